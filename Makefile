@@ -1,0 +1,49 @@
+# Standalone (no apt ROS) workflow: everything comes from PyPI into $(VENV).
+# Needs only python3 (3.11), git and make.
+
+PYTHON ?= python3
+VENV ?= .venv
+PY = $(VENV)/bin/python
+PIP = $(PY) -m pip
+
+# Re-install when the requirements or the package metadata (entry points, data files) change.
+VENV_STAMP = $(VENV)/.stamp-venv
+TEST_STAMP = $(VENV)/.stamp-test-venv
+PKG_META = setup.py setup.cfg package.xml
+
+.PHONY: all venv test-venv demo test bench clean distclean
+
+all: test
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install --upgrade pip
+
+$(VENV_STAMP): $(PY) requirements.txt $(PKG_META)
+	$(PIP) install -r requirements.txt
+	$(PIP) install -e . --no-deps
+	touch $@
+
+$(TEST_STAMP): $(VENV_STAMP) requirements-test.txt
+	$(PIP) install -r requirements-test.txt
+	touch $@
+
+venv: $(VENV_STAMP)
+
+test-venv: $(TEST_STAMP)
+
+demo: venv
+	$(VENV)/bin/tosm_check
+
+test: test-venv
+	$(PY) -m pytest test -q
+
+bench: venv
+	$(PY) bench/core.py
+
+clean:
+	rm -rf build install log out .pytest_cache *.egg-info
+	find . -path ./$(VENV) -prune -o -name __pycache__ -type d -prune -exec rm -rf {} +
+
+distclean: clean
+	rm -rf $(VENV)
