@@ -100,6 +100,14 @@ def test_colcon_build_and_ros2_run(tmp_path):
         [str(exe), '--help'], cwd=tmp_path, env=run_env, stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT, text=True, timeout=300)
     assert run.returncode == 0, run.stdout
+    # The real job from the install space: the robot config must come from its share folder.
+    job = subprocess.run(
+        [str(exe), '--posture', 'home'], cwd=tmp_path, env=run_env, stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True, timeout=300)
+    assert job.returncode == 0, job.stdout
+    assert 'critical axis' in job.stdout, job.stdout
+    assert f'config: {share.resolve()}' in job.stdout or f'config: {share}' in job.stdout, \
+        job.stdout
     # the installed copy must be the one that ran, not the source tree
     probe = subprocess.run(
         [sys.executable, '-c', f'import {PKG}; print({PKG}.__file__)'], cwd=tmp_path,

@@ -83,6 +83,10 @@ class SupportPolygon:
         (n,) p_i · n_i [m], so that the distance of x to edge line i is x · n_i - offsets[i].
     lengths
         (n,) edge lengths |p_{i+1} - p_i| [m].
+    plane_basis
+        (2, 3) orthonormal in-plane axes e_1, e_2 (e_1 × e_2 = normal).
+    plane_corners
+        The vertices in those axes relative to p_1, as a tuple of (x, y) pairs [m].
 
     """
 
@@ -95,6 +99,8 @@ class SupportPolygon:
     plucker: np.ndarray
     offsets: np.ndarray
     lengths: np.ndarray
+    plane_basis: np.ndarray
+    plane_corners: tuple
 
     @classmethod
     def from_points(cls, points: np.ndarray) -> 'SupportPolygon':
@@ -143,14 +149,16 @@ class SupportPolygon:
         inward = np.cross(normal, axes)
         plucker = np.hstack([np.cross(vertices, axes), axes])
         offsets = np.einsum('ik,ik->i', vertices, inward)
-        arrays = (pts, vertices, hull, normal, axes, inward, plucker, offsets, lengths)
+        basis = np.stack([e1, e2])
+        arrays = (pts, vertices, hull, normal, axes, inward, plucker, offsets, lengths, basis)
         for array in arrays:
             array.setflags(write=False)
-        return cls(*arrays)
+        corners = tuple(tuple(c) for c in ((vertices - vertices[0]) @ basis.T).tolist())
+        return cls(*arrays, corners)
 
     @property
     def n_axes(self) -> int:
-        """Number of tip-over axes (polygon edges)."""
+        """Return the number of tip-over axes (polygon edges)."""
         return len(self.vertices)
 
     def edge(self, i: int) -> np.ndarray:
@@ -185,6 +193,8 @@ class SupportPolygon:
         pts = np.asarray(points, dtype=float)
         d = pts @ self.inward.T - self.offsets
         inside = d.min(axis=-1)
+        if pts.ndim == 1:
+            return inside if inside >= 0.0 else -self._outside_distance(pts)
         # Outside: distance to the nearest edge segment: |d_i| where the foot of the
         # perpendicular falls on the segment, else the distance to the segment's start
         # (each vertex starts one segment, so the ends are covered too).
@@ -195,3 +205,21 @@ class SupportPolygon:
         on_segment = (along >= 0.0) & (along <= self.lengths)
         segment = np.where(on_segment, np.abs(d), to_start)
         return np.where(inside >= 0.0, inside, -segment.min(axis=-1))
+
+    def _outside_distance(self, point: np.ndarray) -> float:
+        """
+        Return the distance of one point to the polygon boundary [m].
+
+        Scalar loop over the few edges in in-plane coordinates: for a single point it is several
+        times faster than the broadcast form above.
+        """
+        x, y = (self.plane_basis @ (point - self.vertices[0])).tolist()
+        corners = self.plane_corners
+        best = float('inf')
+        for k, (x0, y0) in enumerate(corners):
+            x1, y1 = corners[(k + 1) % len(corners)]
+            dx, dy = x1 - x0, y1 - y0
+            t = min(max(((x - x0) * dx + (y - y0) * dy) / (dx * dx + dy * dy), 0.0), 1.0)
+            ex, ey = x - x0 - t * dx, y - y0 - t * dy
+            best = min(best, ex * ex + ey * ey)
+        return best ** 0.5

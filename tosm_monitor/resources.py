@@ -83,12 +83,13 @@ def resolve_path(path: str, relative_to: Optional[Path] = None) -> Path:
         package, _, relative = path[len('package://'):].partition('/')
         found = package_share(package, relative)
         if found is None:
-            raise FileNotFoundError(f'{path!r}: package {package!r} or file {relative!r} '
-                                    'not found (ament index, sys.prefix/share, cmeel prefix)')
+            raise FileNotFoundError(f'package {package!r} or its file {relative!r} not found '
+                                    '(searched the ament index, sys.prefix/share and the cmeel '
+                                    'prefix)')
         return found
     candidate = Path(os.path.expanduser(path))
     if not candidate.is_absolute() and relative_to is not None:
         candidate = relative_to / candidate
     if not candidate.exists():
-        raise FileNotFoundError(f'{path!r}: no such file ({candidate})')
+        raise FileNotFoundError(f'no such file ({candidate})')
     return candidate

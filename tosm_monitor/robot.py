@@ -25,10 +25,9 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
 
 import numpy as np
 import pinocchio as pin
-import yaml
-
 from tosm_monitor.polygon import SupportPolygon
 from tosm_monitor.resources import resolve_path
+import yaml
 
 __all__ = ['ArmGroup', 'ConfigError', 'Payload', 'RobotConfig', 'RobotModel',
            'load_robot_config', 'STANDARD_GRAVITY']
@@ -115,7 +114,7 @@ class RobotConfig:
 
     @property
     def monitored_joints(self) -> Tuple[str, ...]:
-        """All monitored joints: arm joints in group order, then the extra joints."""
+        """Return all monitored joints: arm joints in group order, then the extra joints."""
         names: List[str] = []
         for arm in self.arms:
             names.extend(arm.joints)
@@ -189,7 +188,8 @@ def parse_robot_config(data: Any, source: str = '<config>',
              'tom_norm', 'reference_postures', 'thresholds', 'gravity', 'platform_inertia'}
     for key in data:
         if key not in known:
-            raise ConfigError(source, str(key), data[key], f'unknown field; known: {sorted(known)}')
+            raise ConfigError(source, str(key), data[key],
+                              f'unknown field; known: {sorted(known)}')
     name = _string(source, 'name', data.get('name'))
     urdf_field = _string(source, 'urdf', data.get('urdf'))
     try:
@@ -246,7 +246,8 @@ def parse_robot_config(data: Any, source: str = '<config>',
     if 'points' in contacts:
         raw_points = contacts['points']
         if not isinstance(raw_points, list):
-            raise ConfigError(source, 'contacts.points', raw_points, 'expected a list of [x, y, z]')
+            raise ConfigError(source, 'contacts.points', raw_points,
+                              'expected a list of [x, y, z]')
         points = np.array([_vector(source, f'contacts.points[{k}]', p, 3)
                            for k, p in enumerate(raw_points)]).reshape(-1, 3)
         try:
@@ -263,7 +264,8 @@ def parse_robot_config(data: Any, source: str = '<config>',
             entry = _mapping(source, f'contacts.links[{k}]', entry)
             radius = _number(source, f'contacts.links[{k}].radius', entry.get('radius', 0.0))
             if radius < 0.0:
-                raise ConfigError(source, f'contacts.links[{k}].radius', radius, 'must be >= 0 [m]')
+                raise ConfigError(source, f'contacts.links[{k}].radius', radius,
+                                  'must be >= 0 [m]')
             parsed.append((_string(source, f'contacts.links[{k}].link', entry.get('link')),
                            radius))
         links = tuple(parsed)
@@ -327,7 +329,7 @@ def load_robot_config(path: Union[str, Path]) -> RobotConfig:
     try:
         file_path = resolve_path(text_path)
     except FileNotFoundError as error:
-        raise ConfigError(text_path, 'file', text_path, str(error)) from None
+        raise ConfigError('robot config', 'file', text_path, str(error)) from None
     try:
         with open(file_path) as stream:
             data = yaml.safe_load(stream)
@@ -393,17 +395,17 @@ class RobotModel:
 
     @property
     def n_joints(self) -> int:
-        """Number of monitored joints."""
+        """Return the number of monitored joints."""
         return len(self.joint_names)
 
     @property
     def payloads(self) -> Dict[str, Payload]:
-        """Current payload of each arm group that has an end effector."""
+        """Return the current payload of each arm group that has an end effector."""
         return dict(self._payloads)
 
     @property
     def total_mass(self) -> float:
-        """Mass of the whole robot including payloads [kg]."""
+        """Return the mass of the whole robot including payloads [kg]."""
         return float(sum(inertia.mass for inertia in self.model.inertias))
 
     def set_payload(self, arm: str, payload: Payload) -> None:
@@ -467,11 +469,21 @@ class RobotModel:
 
     @property
     def v_index(self) -> np.ndarray:
-        """Index of each monitored joint in Pinocchio's velocity vector."""
+        """Return the index of each monitored joint in Pinocchio's velocity vector."""
         return self._v_index
 
+    @property
+    def q_index(self) -> np.ndarray:
+        """Return the index of each monitored joint in Pinocchio's configuration vector."""
+        return self._q_index
+
+    @property
+    def plain_joints(self) -> bool:
+        """Return True if every monitored joint has one configuration coordinate."""
+        return not self._continuous.any()
+
     def posture(self, name: str) -> np.ndarray:
-        """Monitored joint positions of a named reference posture (unlisted joints at 0)."""
+        """Return the joint positions of the named reference posture; unlisted joints at 0."""
         values = self.config.reference_postures[name]
         return np.array([values.get(joint, 0.0) for joint in self.joint_names])
 
@@ -544,7 +556,8 @@ class RobotModel:
         base = model.frames[model.getFrameId(config.base_frame)]
         if base.parentJoint != 1:
             raise ConfigError(source, 'base_frame', config.base_frame,
-                              'not rigidly attached to the platform (moves with a monitored joint)')
+                              'not rigidly attached to the platform '
+                              '(moves with a monitored joint)')
         _reroot(model, base.placement)
 
         if config.contact_points is not None:

@@ -102,7 +102,7 @@ class StabilityResult:
 
 
 def _skew(x: np.ndarray) -> np.ndarray:
-    """The matrix [x]x with [x]x y = x × y."""
+    """Return the matrix [x]x with [x]x y = x × y."""
     return np.array([[0.0, -x[2], x[1]], [x[2], 0.0, -x[0]], [-x[1], x[0], 0.0]])
 
 
@@ -162,6 +162,11 @@ class StabilityEvaluator:
         self._lines_t = np.ascontiguousarray(self.polygon.plucker.T)   # (6, n)
         self._nv = self.model.nv
         self._v_index = robot.v_index
+        self._q_index = robot.q_index
+        self._plain_joints = robot.plain_joints
+        self._q_buf = robot.q_neutral.copy()
+        self._v_buf = np.zeros(self._nv)
+        self._a_buf = np.zeros(self._nv)
         self._edges = np.stack([self.polygon.edge(i) for i in range(self.polygon.n_axes)])
         # ZMP as linear maps of the wrench (np.cross costs ~25 µs a call on small arrays):
         # ν·f = W·[ν; 0] and ν × (n_O - p_0 × f) = Z W with Z = [ν]x [-[p_0]x, I].
@@ -199,22 +204,27 @@ class StabilityEvaluator:
 
     # -- state vectors -------------------------------------------------------------------------
 
+    # Reused buffers: RNEA keeps no reference to its inputs, and filling preallocated arrays
+    # saves a few µs per state on the single-state path.
+
+    def _configuration(self, q) -> np.ndarray:
+        if self._plain_joints:
+            self._q_buf[self._q_index] = q
+            return self._q_buf
+        return self.robot.configuration(q)
+
     def _velocity(self, twist, dq) -> np.ndarray:
-        v = np.zeros(self._nv)
-        if twist is not None:
-            v[:6] = twist
-        if dq is not None:
-            v[self._v_index] = dq
+        v = self._v_buf
+        v[:6] = 0.0 if twist is None else twist
+        v[self._v_index] = 0.0 if dq is None else dq
         return v
 
     def _acceleration(self, accel, ddq, gravity) -> np.ndarray:
         """Pinocchio acceleration with gravity folded in: a_0 - g (Pinocchio's own trick)."""
-        a = np.zeros(self._nv)
-        if accel is not None:
-            a[:6] = accel
+        a = self._a_buf
+        a[:6] = 0.0 if accel is None else accel
         a[:3] -= self.default_gravity if gravity is None else gravity
-        if ddq is not None:
-            a[self._v_index] = ddq
+        a[self._v_index] = 0.0 if ddq is None else ddq
         return a
 
     # -- wrenches ------------------------------------------------------------------------------
@@ -227,7 +237,7 @@ class StabilityEvaluator:
         One RNEA pass on the free-flyer model: the free-flyer's joint wrench is the platform's
         gravity and inertia plus the reactions of every module mounted on it.
         """
-        tau = pin.rnea(self.model, self.data, self.robot.configuration(q),
+        tau = pin.rnea(self.model, self.data, self._configuration(q),
                        self._velocity(twist, dq), self._acceleration(accel, ddq, gravity))
         wrench = tau[:6]
         if not self.platform_inertia:
@@ -294,7 +304,7 @@ class StabilityEvaluator:
         g = self.default_gravity if gravity is None else np.asarray(gravity, dtype=float)
         a = self._acceleration(accel, ddq, np.zeros(3))
         pin.computeCentroidalMomentumTimeVariation(
-            self.model, data, self.robot.configuration(q), self._velocity(twist, dq), a)
+            self.model, data, self._configuration(q), self._velocity(twist, dq), a)
         mass = data.mass[0]
         com = data.com[0]
         force = data.dhg.linear - mass * g

@@ -1,0 +1,68 @@
+"""The ``tosm_check`` command and the core benchmark's output contract."""
+
+import json
+from pathlib import Path
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from tosm_monitor.check import main, robot_config_path, standard_cases
+from tosm_monitor.robot import RobotModel
+from tosm_monitor.stability import StabilityEvaluator
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.mark.parametrize('robot', ['reference_dual_arm', 'tiago_dual'])
+def test_json_output_matches_core(robot, capsys):
+    assert main(['--robot', robot, '--json']) == 0
+    report = json.loads(capsys.readouterr().out)
+    model = RobotModel.load(robot_config_path(robot))
+    evaluator = StabilityEvaluator(model)
+    cases = standard_cases(model)
+    assert [c['case'] for c in report['cases']] == [name for name, _ in cases]
+    assert report['tom_norm'] == pytest.approx(evaluator.tom_norm, rel=1e-12)
+    for printed, (_, state) in zip(report['cases'], cases):
+        result = evaluator.evaluate(**state)
+        np.testing.assert_allclose(printed['tom'], result.tom, rtol=1e-12, atol=1e-9)
+        assert printed['critical_axis'] == result.critical_axis + 1
+        assert printed['margin'] == pytest.approx(float(result.margin), abs=1e-12)
+
+
+def test_table_output(capsys):
+    assert main(['--posture', 'home']) == 0
+    out = capsys.readouterr().out
+    assert 'reference_dual_arm' in out and 'TOM_norm' in out
+    assert out.count('critical axis') == 4          # four cases of one posture
+    assert out.count('← critical') == 4
+
+
+@pytest.mark.parametrize('args', [['--robot', 'no_such_robot'], ['--posture', 'nowhere']])
+def test_errors_exit_2(args, capsys):
+    assert main(args) == 2
+    assert 'error' in capsys.readouterr().err
+
+
+def test_paper_form_only_changes_platform_motion_cases(capsys):
+    assert main(['--json', '--posture', 'zero']) == 0
+    full = json.loads(capsys.readouterr().out)['cases']
+    assert main(['--json', '--posture', 'zero', '--paper-form']) == 0
+    paper = json.loads(capsys.readouterr().out)['cases']
+    for a, b in zip(full, paper):
+        if 'braking' in a['case']:
+            assert a['margin'] < b['margin']        # the platform's inertia tips it forward
+        else:
+            assert a['margin'] == pytest.approx(b['margin'], abs=1e-12)
+
+
+def test_bench_prints_table_then_json():
+    run = subprocess.run([sys.executable, str(ROOT / 'bench' / 'core.py'), '--states', '40',
+                          '--repeats', '1'], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, timeout=300, check=True)
+    lines = run.stdout.strip().splitlines()
+    assert 'single [µs]' in run.stdout
+    figures = json.loads(lines[-1])
+    assert [r['robot'] for r in figures['results']] == ['reference_dual_arm', 'tiago_dual']
+    for row in figures['results']:
+        assert row['rnea_us'] > 0 and row['single_over_rnea'] > 0

@@ -1,0 +1,158 @@
+"""
+``tosm_check``: print the per-axis TOM, TOSM and critical axis of a robot in a few states.
+
+The states are every reference posture of the robot config, at rest, and each posture under
+three motions: the paper's speed case (joints 1-3 of every arm at +π/2 rad/s), its
+acceleration case (joints 1-3 at -π/2 rad/s²) and a hard platform braking
+(-3 m/s² along x while driving forward at 1 m/s).  Exit code 0, or 2 on a configuration error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+import sys
+from typing import Dict, Iterable, List, Optional, Sequence, Tuple
+
+import numpy as np
+from tosm_monitor.robot import ConfigError, RobotModel
+from tosm_monitor.stability import StabilityEvaluator, StabilityResult
+
+__all__ = ['main', 'robot_config_path', 'standard_cases']
+
+PAPER_SPEED = math.pi / 2          # [rad/s], paper section 5.2
+PAPER_ACCELERATION = -math.pi / 2  # [rad/s²], paper section 5.3
+BRAKING = -3.0                     # [m/s²]
+DRIVING_SPEED = 1.0                # [m/s]
+
+
+def robot_config_path(robot: str) -> str:
+    """Return a config path for a bundled robot name or pass a file path through."""
+    if Path(robot).suffix in ('.yaml', '.yml') or Path(robot).exists():
+        return robot
+    return f'package://tosm_monitor/config/robots/{robot}.yaml'
+
+
+def _first_joints(robot: RobotModel, count: int = 3) -> np.ndarray:
+    """Return a mask of joints 1..count of every arm, in state order."""
+    mask = np.zeros(robot.n_joints, dtype=bool)
+    for arm in robot.config.arms:
+        for joint in arm.joints[:count]:
+            mask[robot.joint_names.index(joint)] = True
+    return mask
+
+
+def standard_cases(robot: RobotModel, postures: Optional[Sequence[str]] = None
+                   ) -> List[Tuple[str, Dict[str, np.ndarray]]]:
+    """
+    Build the named states that ``tosm_check`` reports.
+
+    Returns
+    -------
+    list
+        (case name, keyword arguments of ``StabilityEvaluator.evaluate``) pairs.
+
+    """
+    names = list(postures) if postures else list(robot.config.reference_postures)
+    first = _first_joints(robot)
+    cases = []
+    for name in names:
+        q = robot.posture(name)
+        cases.append((f'{name}, at rest', {'q': q}))
+        cases.append((f'{name}, joints 1-3 at +π/2 rad/s',
+                      {'q': q, 'dq': np.where(first, PAPER_SPEED, 0.0)}))
+        cases.append((f'{name}, joints 1-3 at -π/2 rad/s²',
+                      {'q': q, 'ddq': np.where(first, PAPER_ACCELERATION, 0.0)}))
+        cases.append((f'{name}, braking {BRAKING:+.0f} m/s² at {DRIVING_SPEED:.0f} m/s',
+                      {'q': q, 'twist': np.array([DRIVING_SPEED, 0, 0, 0, 0, 0.0]),
+                       'accel': np.array([BRAKING, 0, 0, 0, 0, 0.0])}))
+    return cases
+
+
+def _point(p: Iterable[float]) -> str:
+    x, y = list(p)[:2]
+    return f'({x:+.3f}, {y:+.3f})'
+
+
+def format_result(case: str, evaluator: StabilityEvaluator, result: StabilityResult) -> str:
+    """Format one state's result as a small table (TOM [N·m], φ per axis)."""
+    polygon = evaluator.polygon
+    lines = [case]
+    lines.append('  axis  from → to (x, y) [m]                TOM [N·m]        φ')
+    for i in range(polygon.n_axes):
+        start, end = polygon.edge(i)
+        mark = '  ← critical' if i == result.critical_axis else ''
+        lines.append(f'  {i + 1:>4}  {_point(start)} → {_point(end)}  '
+                     f'{result.tom[i]:>11.1f}  {result.margins[i]:>+7.3f}{mark}')
+    state = 'stable' if result.margin > 0.0 else 'MAY TIP'
+    zmp = (f'ZMP {_point(result.zmp)} m, {result.zmp_distance:+.3f} m from the edge'
+           if np.isfinite(result.zmp_distance) else 'ZMP undefined (no normal force)')
+    lines.append(f'  φ = {result.margin:+.3f} ({state}), critical axis {result.critical_axis + 1}; '
+                 f'{zmp}')
+    return '\n'.join(lines)
+
+
+def _result_json(case: str, result: StabilityResult) -> dict:
+    return {'case': case, 'margin': float(result.margin),
+            'critical_axis': int(result.critical_axis) + 1,
+            'tom': [float(t) for t in result.tom],
+            'margins': [float(m) for m in result.margins],
+            'zmp': [float(z) for z in result.zmp], 'zmp_distance': float(result.zmp_distance)}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the command-line parser."""
+    parser = argparse.ArgumentParser(
+        prog='tosm_check', description=__doc__.strip().splitlines()[0].split(': ', 1)[1])
+    parser.add_argument('--robot', default='reference_dual_arm',
+                        help='bundled robot name (reference_dual_arm, tiago_dual) or a robot '
+                             'YAML path (default: %(default)s)')
+    parser.add_argument('--posture', action='append', default=None,
+                        help='reference posture to report (repeatable; default: all)')
+    parser.add_argument('--payload', type=float, default=None,
+                        help='payload at every end effector [kg] (default: the config)')
+    parser.add_argument('--paper-form', action='store_true',
+                        help="drop the platform's own inertia (the paper's exact form)")
+    parser.add_argument('--json', action='store_true', help='print JSON instead of tables')
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run ``tosm_check``; return the exit code."""
+    args = build_parser().parse_args(argv)
+    try:
+        robot = RobotModel.load(robot_config_path(args.robot))
+        evaluator = StabilityEvaluator(robot, platform_inertia=False if args.paper_form else None)
+        if args.payload is not None:
+            for arm in robot.payloads:
+                evaluator.set_payload(arm, args.payload)
+        unknown = set(args.posture or ()) - set(robot.config.reference_postures)
+        if unknown:
+            raise ConfigError(robot.config.source, '--posture', sorted(unknown),
+                              f'not one of {sorted(robot.config.reference_postures)}')
+    except (ConfigError, ValueError, KeyError) as error:
+        print(f'tosm_check: error: {error}', file=sys.stderr)
+        return 2
+    cases = standard_cases(robot, args.posture)
+    results = [(case, evaluator.evaluate(**state)) for case, state in cases]
+    if args.json:
+        print(json.dumps({'robot': robot.config.name, 'tom_norm': evaluator.tom_norm,
+                          'cases': [_result_json(c, r) for c, r in results]}, indent=1))
+        return 0
+    payloads = ', '.join(f'{arm} {p.mass:g} kg' for arm, p in robot.payloads.items())
+    print(f'{robot.config.name}: {robot.n_joints} monitored joints, {robot.total_mass:.1f} kg '
+          f'with payloads ({payloads}); TOM_norm = {evaluator.tom_norm:.1f} N·m; platform '
+          f"inertia {'on' if evaluator.platform_inertia else 'off (paper form)'}")
+    print(f'config: {robot.config.source}')
+    print('TOM_i > 0 restores; φ_i = TOM_i / TOM_norm; φ = min φ_i; axes counter-clockwise '
+          'seen from above.\n')
+    for case, result in results:
+        print(format_result(case, evaluator, result))
+        print()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
