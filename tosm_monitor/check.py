@@ -89,8 +89,8 @@ def format_result(case: str, evaluator: StabilityEvaluator, result: StabilityRes
     state = 'stable' if result.margin > 0.0 else 'MAY TIP'
     zmp = (f'ZMP {_point(result.zmp)} m, {result.zmp_distance:+.3f} m from the edge'
            if np.isfinite(result.zmp_distance) else 'ZMP undefined (no normal force)')
-    lines.append(f'  φ = {result.margin:+.3f} ({state}), critical axis {result.critical_axis + 1}; '
-                 f'{zmp}')
+    lines.append(f'  φ = {result.margin:+.3f} ({state}), '
+                 f'critical axis {result.critical_axis + 1}; {zmp}')
     return '\n'.join(lines)
 
 

@@ -182,6 +182,10 @@ def parse_robot_config(data: Any, source: str = '<config>',
 
     """
     if isinstance(data, Mapping) and 'robot' in data:
+        extra = sorted(str(key) for key in data if key != 'robot')
+        if extra:
+            raise ConfigError(source, extra[0], data[extra[0]],
+                              'unknown top-level field; everything goes under robot:')
         data = data['robot']
     data = _mapping(source, 'robot', data)
     known = {'name', 'urdf', 'base_frame', 'arms', 'extra_joints', 'locked_joints', 'contacts',
@@ -336,6 +340,14 @@ def load_robot_config(path: Union[str, Path]) -> RobotConfig:
     except (OSError, yaml.YAMLError) as error:
         raise ConfigError(str(file_path), 'file', text_path, f'cannot parse: {error}') from None
     return parse_robot_config(data, str(file_path), file_path.parent)
+
+
+def _joint_field(config: RobotConfig, joint: str) -> str:
+    """Name the config field that lists a monitored joint, for error messages."""
+    for k, arm in enumerate(config.arms):
+        if joint in arm.joints:
+            return f'arms[{k}].joints'
+    return 'extra_joints'
 
 
 def _set_joint_value(model: pin.Model, q: np.ndarray, joint_id: int, value: float) -> None:
@@ -508,11 +520,12 @@ class RobotModel:
                 from None
         movable = [full.names[j] for j in range(2, full.njoints)]
         for joint in config.monitored_joints:
+            where = _joint_field(config, joint)
             if joint not in movable:
-                raise ConfigError(source, 'arms.joints', joint,
+                raise ConfigError(source, where, joint,
                                   f'no such movable joint in {config.urdf_path.name}')
             if full.joints[full.getJointId(joint)].nv != 1:
-                raise ConfigError(source, 'arms.joints', joint, 'monitored joints must be 1-DoF')
+                raise ConfigError(source, where, joint, 'monitored joints must be 1-DoF')
         for joint in config.locked_joints:
             if joint not in movable:
                 raise ConfigError(source, f'locked_joints.{joint}', config.locked_joints[joint],
@@ -530,24 +543,24 @@ class RobotModel:
             lock_ids.append(joint_id)
         model = pin.buildReducedModel(full, lock_ids, q_ref) if lock_ids else full
 
-        for arm in config.arms:
+        for k, arm in enumerate(config.arms):
             mount = model.getJointId(arm.mount_joint)
             for joint in arm.joints[1:]:
                 ancestor = model.getJointId(joint)
                 while ancestor not in (0, mount):
                     ancestor = model.parents[ancestor]
                 if ancestor != mount:
-                    raise ConfigError(source, f'arms.{arm.name}.joints', joint,
+                    raise ConfigError(source, f'arms[{k}].joints', joint,
                                       f'not below the mount joint {arm.mount_joint!r}')
             if arm.end_effector is not None:
                 if not model.existFrame(arm.end_effector):
-                    raise ConfigError(source, f'arms.{arm.name}.end_effector', arm.end_effector,
+                    raise ConfigError(source, f'arms[{k}].end_effector', arm.end_effector,
                                       f'no such frame in {config.urdf_path.name}')
                 carrier = model.frames[model.getFrameId(arm.end_effector)].parentJoint
                 while carrier not in (0, 1, mount):
                     carrier = model.parents[carrier]
                 if carrier != mount:
-                    raise ConfigError(source, f'arms.{arm.name}.end_effector', arm.end_effector,
+                    raise ConfigError(source, f'arms[{k}].end_effector', arm.end_effector,
                                       f'not carried by the arm below {arm.mount_joint!r}')
 
         if not model.existFrame(config.base_frame):

@@ -168,6 +168,7 @@ class StabilityEvaluator:
         self._v_buf = np.zeros(self._nv)
         self._a_buf = np.zeros(self._nv)
         self._edges = np.stack([self.polygon.edge(i) for i in range(self.polygon.n_axes)])
+        self._edges.setflags(write=False)   # results hand out views of it
         # ZMP as linear maps of the wrench (np.cross costs ~25 µs a call on small arrays):
         # ν·f = W·[ν; 0] and ν × (n_O - p_0 × f) = Z W with Z = [ν]x [-[p_0]x, I].
         normal = self.polygon.normal
