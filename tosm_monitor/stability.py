@@ -312,6 +312,10 @@ class StabilityEvaluator:
         moment = data.dhg.angular + np.cross(com, force)
         return np.concatenate([force, moment])
 
+    def center_of_mass(self, q) -> np.ndarray:
+        """Return the whole robot's centre of mass in the base frame, payloads included [m]."""
+        return np.array(pin.centerOfMass(self.model, self._data_check, self._configuration(q)))
+
     # -- evaluation ----------------------------------------------------------------------------
 
     def evaluate(self, q, dq=None, ddq=None, twist=None, accel=None,
