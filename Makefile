@@ -32,8 +32,11 @@ venv: $(VENV_STAMP)
 
 test-venv: $(TEST_STAMP)
 
+# DDS discovery stays on this machine for the demo and the tests.
+export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+
 demo: venv
-	$(VENV)/bin/tosm_check
+	$(VENV)/bin/tosm_demo
 
 test: test-venv
 	$(PY) -m pytest test -q

@@ -32,7 +32,7 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-    ] + config_data_files(),
+    ] + config_data_files('config') + config_data_files('bags'),
     install_requires=['setuptools'],
     zip_safe=True,
     maintainer='tosm_monitor developers',
@@ -45,6 +45,9 @@ setup(
     entry_points={
         'console_scripts': [
             'tosm_check = tosm_monitor.check:main',
+            'tosm_monitor_node = tosm_monitor.node:main',
+            'tosm_player = tosm_monitor.player:main',
+            'tosm_demo = tosm_monitor.demo:main',
         ],
     },
 )

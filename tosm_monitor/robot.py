@@ -380,11 +380,15 @@ class RobotModel:
     platform_children
         Ids of the joints whose parent is the platform: the modules whose reaction wrenches,
         with the platform's own gravity (and inertia), make up the platform's load.
+    urdf_joint_names
+        Every movable joint of the URDF, monitored or locked.
 
     """
 
-    def __init__(self, config: RobotConfig, model: pin.Model, polygon: SupportPolygon):
+    def __init__(self, config: RobotConfig, model: pin.Model, polygon: SupportPolygon,
+                 urdf_joint_names: Tuple[str, ...] = ()):
         self.config = config
+        self.urdf_joint_names = tuple(urdf_joint_names) or tuple(model.names[2:])
         self.model = model
         self.polygon = polygon
         self.joint_names: Tuple[str, ...] = config.monitored_joints
@@ -595,7 +599,7 @@ class RobotModel:
             raise ConfigError(source, 'contacts', np.round(points, 4).tolist(), str(error)) \
                 from None
         model.gravity = pin.Motion.Zero()   # gravity enters as a base acceleration, per state
-        return cls(config, model, polygon)
+        return cls(config, model, polygon, tuple(movable))
 
     @classmethod
     def load(cls, path: Union[str, Path]) -> 'RobotModel':

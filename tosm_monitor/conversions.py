@@ -1,0 +1,152 @@
+"""
+Messages to arrays, by field name only.
+
+rclpy messages and rosbags' deserialised objects have the same field names, so both go
+through these functions; nothing here imports ROS.  Each function validates what it reads
+and raises ``InputRejected`` with a short reason code and a message naming the problem.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+from typing import Any, Optional, Tuple
+
+import numpy as np
+
+__all__ = ['InputRejected', 'JointStateSample', 'OdometrySample', 'ImuSample',
+           'stamp_to_seconds', 'joint_state_sample', 'odometry_sample', 'imu_sample']
+
+
+class InputRejected(ValueError):
+    """
+    A message that cannot be used.
+
+    Attributes
+    ----------
+    reason
+        Short machine-readable code, e.g. ``non_finite`` or ``length_mismatch``.
+
+    """
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class JointStateSample:
+    """A sensor_msgs/JointState as arrays: stamp [s], names, positions, velocities or None."""
+
+    stamp: float
+    names: Tuple[str, ...]
+    positions: np.ndarray
+    velocities: Optional[np.ndarray]
+
+
+@dataclass(frozen=True)
+class OdometrySample:
+    """A nav_msgs/Odometry's twist: stamp [s], child frame, [v; ω] [m/s, rad/s]."""
+
+    stamp: float
+    child_frame_id: str
+    twist: np.ndarray
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    """A sensor_msgs/Imu: stamp [s], frame, orientation (x, y, z, w) or None, accel [m/s²]."""
+
+    stamp: float
+    frame_id: str
+    orientation: Optional[np.ndarray]
+    linear_acceleration: np.ndarray
+
+
+def stamp_to_seconds(stamp: Any) -> float:
+    """Return a builtin_interfaces/Time as seconds [s]."""
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def _floats(values: Any) -> np.ndarray:
+    return np.asarray(values, dtype=float).reshape(-1)
+
+
+def joint_state_sample(msg: Any) -> JointStateSample:
+    """
+    Read a sensor_msgs/JointState.
+
+    Raises
+    ------
+    InputRejected
+        ``length_mismatch`` (position or velocity length differs from name's),
+        ``duplicate_joint``, ``non_finite`` (NaN or inf in a position or velocity),
+        ``empty``.
+
+    """
+    names = tuple(msg.name)
+    positions = _floats(msg.position)
+    velocities = _floats(msg.velocity)
+    if not names:
+        raise InputRejected('empty', 'JointState has no joints')
+    if len(positions) != len(names):
+        raise InputRejected('length_mismatch', f'JointState has {len(names)} names but '
+                            f'{len(positions)} positions')
+    if len(velocities) not in (0, len(names)):
+        raise InputRejected('length_mismatch', f'JointState has {len(names)} names but '
+                            f'{len(velocities)} velocities')
+    if len(set(names)) != len(names):
+        raise InputRejected('duplicate_joint', f'JointState names a joint twice: {names}')
+    for label, values in (('position', positions), ('velocity', velocities)):
+        bad = ~np.isfinite(values)
+        if bad.any():
+            joint = names[int(np.argmax(bad))]
+            raise InputRejected('non_finite', f'JointState {label} of {joint!r} is '
+                                f'{values[bad][0]}')
+    return JointStateSample(stamp_to_seconds(msg.header.stamp), names, positions,
+                            velocities if len(velocities) else None)
+
+
+def odometry_sample(msg: Any) -> OdometrySample:
+    """
+    Read the twist of a nav_msgs/Odometry (expressed in its child frame).
+
+    Raises
+    ------
+    InputRejected
+        ``non_finite`` if a twist component is NaN or inf.
+
+    """
+    linear, angular = msg.twist.twist.linear, msg.twist.twist.angular
+    twist = np.array([linear.x, linear.y, linear.z, angular.x, angular.y, angular.z],
+                     dtype=float)
+    if not np.isfinite(twist).all():
+        raise InputRejected('non_finite', f'Odometry twist is not finite: {twist.tolist()}')
+    return OdometrySample(stamp_to_seconds(msg.header.stamp), str(msg.child_frame_id), twist)
+
+
+def imu_sample(msg: Any) -> ImuSample:
+    """
+    Read a sensor_msgs/Imu (orientation None when its covariance[0] is -1, per REP-145).
+
+    Raises
+    ------
+    InputRejected
+        ``non_finite`` if the acceleration or a used orientation is NaN or inf.
+
+    """
+    acc = msg.linear_acceleration
+    accel = np.array([acc.x, acc.y, acc.z], dtype=float)
+    if not np.isfinite(accel).all():
+        raise InputRejected('non_finite', f'Imu acceleration is not finite: {accel.tolist()}')
+    orientation = None
+    if float(msg.orientation_covariance[0]) != -1.0:
+        o = msg.orientation
+        orientation = np.array([o.x, o.y, o.z, o.w], dtype=float)
+        norm = float(np.linalg.norm(orientation))
+        if not math.isfinite(norm) or norm < 1e-6:
+            raise InputRejected('non_finite', f'Imu orientation is not a rotation: '
+                                f'{orientation.tolist()}')
+        orientation = orientation / norm
+    return ImuSample(stamp_to_seconds(msg.header.stamp), str(msg.header.frame_id), orientation,
+                     accel)

@@ -1,0 +1,290 @@
+"""
+The monitoring pipeline: timed samples in, margins and alarm transitions out.
+
+Pure Python (numpy + the core); the online node and the replay tool both feed it, so they
+give the same numbers on the same data.  Inputs are the arrays of ``conversions``; every
+sample is either accepted or rejected with a reason that is counted per source, and a state
+is evaluated only when every input it needs is present, fresh and finite.  Otherwise
+``problem`` says why and no margin is produced (fail closed).
+
+Timing: all logic uses the messages' stamps.  A joint value is stale when it is older than
+``joint_timeout`` relative to the newest joint sample; odometry is stale when its stamp is
+more than ``odom_timeout`` away from that sample's.  Samples from one source must have
+strictly increasing stamps.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+import math
+from typing import Dict, Optional, Tuple
+
+import numpy as np
+from tosm_monitor.alarms import AlarmLevel, AlarmMonitor, AlarmTransition
+from tosm_monitor.conversions import InputRejected, JointStateSample, OdometrySample
+from tosm_monitor.estimation import Differentiator, JointMotionEstimator
+from tosm_monitor.stability import StabilityEvaluator, StabilityResult
+
+__all__ = ['MonitorOutput', 'MonitorSettings', 'StabilityMonitor']
+
+
+@dataclass
+class MonitorSettings:
+    """
+    Estimator, freshness and alarm settings.
+
+    Attributes
+    ----------
+    cutoff_hz
+        Low-pass cut-off of the q̇, q̈ and platform-acceleration estimates [Hz].
+    joint_timeout
+        Largest age of a joint value relative to the newest joint sample [s].
+    odom_timeout
+        Largest |stamp difference| between odometry and the joint sample [s].
+    max_gap
+        A longer interval between two samples of one source restarts its filters [s].
+    require_odometry
+        If False the platform is taken at rest when no odometry is configured.
+    odom_child_frame
+        Required Odometry child_frame_id ('' accepts any).
+    warn, critical, hysteresis, min_dwell
+        Alarm settings (see ``alarms``) [-, -, -, s].
+
+    """
+
+    cutoff_hz: float = 25.0
+    joint_timeout: float = 0.1
+    odom_timeout: float = 0.2
+    max_gap: float = 0.1
+    require_odometry: bool = True
+    odom_child_frame: str = ''
+    warn: float = 0.3
+    critical: float = 0.1
+    hysteresis: float = 0.02
+    min_dwell: float = 0.5
+
+
+@dataclass(frozen=True)
+class MonitorOutput:
+    """
+    One evaluated state.
+
+    Attributes
+    ----------
+    stamp
+        Stamp of the joint sample it describes [s].
+    result
+        The core's result.
+    level
+        Alarm level after this sample.
+    transition
+        The alarm transition this sample caused, or None.
+    joint_age
+        Age of the oldest joint value used [s].
+    odom_age
+        Joint stamp minus odometry stamp [s] (0 without odometry).
+
+    """
+
+    stamp: float
+    result: StabilityResult
+    level: AlarmLevel
+    transition: Optional[AlarmTransition]
+    joint_age: float
+    odom_age: float
+
+
+@dataclass
+class _Source:
+    names: Tuple[str, ...]
+    message_index: np.ndarray      # position in the message of each monitored joint it has
+    state_index: np.ndarray        # their index in the state vector
+    estimator: JointMotionEstimator
+    last_stamp: Optional[float] = None
+
+
+@dataclass
+class InputStats:
+    """Per-source counters: accepted samples, rejections by reason, last stamp [s]."""
+
+    accepted: int = 0
+    rejected: Counter = field(default_factory=Counter)
+    last_stamp: Optional[float] = None
+    last_reason: str = ''
+
+
+class StabilityMonitor:
+    """
+    Turn JointState / Odometry samples into margins and alarm transitions.
+
+    Parameters
+    ----------
+    evaluator
+        The stability core for the robot.
+    settings
+        Estimator, freshness and alarm settings.
+
+    """
+
+    def __init__(self, evaluator: StabilityEvaluator, settings: MonitorSettings):
+        self.evaluator = evaluator
+        self.robot = evaluator.robot
+        self.settings = settings
+        n = self.robot.n_joints
+        self._index = {name: k for k, name in enumerate(self.robot.joint_names)}
+        self._known = set(self.robot.urdf_joint_names)
+        self._q = np.zeros(n)
+        self._dq = np.zeros(n)
+        self._ddq = np.zeros(n)
+        self._joint_stamp = np.full(n, -np.inf)
+        self._sources: Dict[str, _Source] = {}
+        self._odom_diff = Differentiator(6, settings.cutoff_hz)
+        self._odom: Optional[OdometrySample] = None
+        self._odom_accel: Optional[np.ndarray] = None
+        self.alarm = AlarmMonitor(settings.warn, settings.critical, settings.hysteresis,
+                                  settings.min_dwell)
+        self.stats: Dict[str, InputStats] = {}
+        self.problem: Optional[str] = 'no joint state received yet'
+        self.last_output: Optional[MonitorOutput] = None
+        self.first_stamp: float = float('nan')
+
+    @property
+    def joint_positions(self) -> np.ndarray:
+        """Return the latest monitored joint positions [rad or m] (a copy)."""
+        return self._q.copy()
+
+    # -- inputs --------------------------------------------------------------------------------
+
+    def _reject(self, source: str, error: InputRejected) -> None:
+        stats = self.stats.setdefault(source, InputStats())
+        stats.rejected[error.reason] += 1
+        stats.last_reason = str(error)
+
+    def _accept(self, source: str, stamp: float) -> None:
+        stats = self.stats.setdefault(source, InputStats())
+        stats.accepted += 1
+        stats.last_stamp = stamp
+
+    def reject(self, source: str, error: InputRejected) -> None:
+        """Count a message that failed conversion (see ``conversions``)."""
+        self._reject(source, error)
+
+    def odometry(self, sample: OdometrySample, source: str = 'odom') -> None:
+        """
+        Feed one odometry sample.
+
+        Rejected (and counted): a child frame other than the configured one, a stamp not after
+        the previous one.
+        """
+        expected = self.settings.odom_child_frame
+        try:
+            if expected and sample.child_frame_id and sample.child_frame_id != expected:
+                raise InputRejected('wrong_frame', f'Odometry child_frame_id '
+                                    f'{sample.child_frame_id!r} is not {expected!r}')
+            if self._odom is not None:
+                if not sample.stamp > self._odom.stamp:
+                    raise InputRejected('out_of_order', f'Odometry stamp {sample.stamp:.6f} '
+                                        f'not after {self._odom.stamp:.6f}')
+                if sample.stamp - self._odom.stamp > self.settings.max_gap:
+                    self._odom_diff.reset()
+                    self._odom_accel = None
+        except InputRejected as error:
+            self._reject(source, error)
+            return
+        self._odom_accel = self._odom_diff.update(sample.stamp, sample.twist)
+        self._odom = sample
+        self._accept(source, sample.stamp)
+
+    def _source_for(self, source: str, sample: JointStateSample) -> _Source:
+        current = self._sources.get(source)
+        if current is not None and current.names == sample.names:
+            return current
+        unknown = [name for name in sample.names if name not in self._known]
+        if unknown:
+            raise InputRejected('unknown_joint', f'JointState names joints that are not in '
+                                f'the robot model: {unknown}')
+        pairs = [(k, self._index[name]) for k, name in enumerate(sample.names)
+                 if name in self._index]
+        if not pairs:
+            raise InputRejected('no_monitored_joints', 'JointState has none of the monitored '
+                                'joints')
+        message_index, state_index = (np.array(column, dtype=int) for column in zip(*pairs))
+        created = _Source(sample.names, message_index, state_index,
+                          JointMotionEstimator(len(pairs), self.settings.cutoff_hz,
+                                               self.settings.max_gap),
+                          current.last_stamp if current else None)
+        self._sources[source] = created
+        return created
+
+    def joint_state(self, sample: JointStateSample, source: str = 'joint_states'
+                    ) -> Optional[MonitorOutput]:
+        """
+        Feed one joint-state sample; return the evaluated state when one can be given.
+
+        Returns None, with ``problem`` set, while joints are missing or stale, the filters
+        warm up, odometry is missing or stale; also when the sample is rejected (counted in
+        ``stats``: unknown joints, no monitored joint, stamp not after the previous one).
+        """
+        try:
+            src = self._source_for(source, sample)
+            if src.last_stamp is not None and not sample.stamp > src.last_stamp:
+                raise InputRejected('out_of_order', f'JointState stamp {sample.stamp:.6f} not '
+                                    f'after {src.last_stamp:.6f}')
+        except InputRejected as error:
+            self._reject(source, error)
+            return None
+        self._accept(source, sample.stamp)
+        if math.isnan(self.first_stamp):
+            self.first_stamp = sample.stamp        # the first accepted joint sample [s]
+        src.last_stamp = sample.stamp
+        q = sample.positions[src.message_index]
+        dq = None if sample.velocities is None else sample.velocities[src.message_index]
+        motion = src.estimator.update(sample.stamp, q, dq)
+        self._q[src.state_index] = q
+        if motion is None:
+            self._joint_stamp[src.state_index] = -np.inf
+            self.problem = f'joint filters of {source!r} warming up'
+            return None
+        self._dq[src.state_index], self._ddq[src.state_index] = motion
+        self._joint_stamp[src.state_index] = sample.stamp
+        return self._evaluate(sample.stamp)
+
+    # -- evaluation ----------------------------------------------------------------------------
+
+    def _evaluate(self, stamp: float) -> Optional[MonitorOutput]:
+        settings = self.settings
+        oldest = float(self._joint_stamp.min())
+        if stamp - oldest > settings.joint_timeout:
+            names = [self.robot.joint_names[k] for k in
+                     np.flatnonzero(stamp - self._joint_stamp > settings.joint_timeout)]
+            never = not np.isfinite(oldest)
+            self.problem = (f"{'missing' if never else 'stale'} joints: {names[:6]}"
+                            f"{' …' if len(names) > 6 else ''}")
+            return None
+        twist = accel = None
+        odom_age = 0.0
+        if self._odom is not None or settings.require_odometry:
+            if self._odom is None:
+                self.problem = 'no odometry received yet'
+                return None
+            odom_age = stamp - self._odom.stamp
+            if abs(odom_age) > settings.odom_timeout:
+                self.problem = (f'odometry stale: {odom_age:.3f} s from the joint state '
+                                f'(timeout {settings.odom_timeout:.3f} s)')
+                return None
+            if self._odom_accel is None:
+                self.problem = 'odometry filter warming up'
+                return None
+            twist, accel = self._odom.twist, self._odom_accel
+        try:
+            result = self.evaluator.evaluate(self._q, self._dq, self._ddq, twist, accel)
+        except ValueError as error:
+            self.problem = f'no margin: {error}'
+            return None
+        transition = self.alarm.update(stamp, float(result.margin))
+        self.problem = None
+        output = MonitorOutput(stamp, result, self.alarm.level, transition, stamp - oldest,
+                               odom_age)
+        self.last_output = output
+        return output

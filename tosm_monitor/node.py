@@ -1,0 +1,409 @@
+"""
+``tosm_monitor_node``: the tip-over stability margin every control cycle.
+
+Subscribes to the robot's sensor_msgs/JointState topics (merged by joint name) and
+nav_msgs/Odometry, runs the shared ``StabilityMonitor`` (estimator, core, alarms) on every
+joint state and publishes, stamped with the joint state's time (see ``outputs`` for the
+message choices):
+
+``~/margin``, ``~/axis_margins``, ``~/tip_over_moments``, ``~/critical_axis``, ``~/zmp``,
+``~/alarm`` (latched, on change), ``~/markers`` (at ``markers_period``) and ``/diagnostics``
+(at ``diagnostics_period``).
+
+Inputs are subscribed best-effort (which matches reliable and best-effort publishers);
+outputs are reliable.  All logic runs on message stamps and the node clock, so
+``use_sim_time`` works.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from typing import Any, Dict, List, Optional
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from nav_msgs.msg import Odometry
+import numpy as np
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Float64MultiArray, Header
+from tosm_monitor import outputs
+from tosm_monitor.alarms import AlarmLevel
+from tosm_monitor.check import robot_config_path
+from tosm_monitor.conversions import InputRejected, joint_state_sample, odometry_sample
+from tosm_monitor.monitor import MonitorOutput, MonitorSettings, StabilityMonitor
+from tosm_monitor.robot import ConfigError, Payload, RobotModel
+from tosm_monitor.stability import StabilityEvaluator
+from visualization_msgs.msg import Marker, MarkerArray
+
+__all__ = ['TosmMonitorNode', 'main']
+
+INPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                       reliability=ReliabilityPolicy.BEST_EFFORT)
+OUTPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                        reliability=ReliabilityPolicy.RELIABLE)
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+LIVE_PARAMETERS = ('warn_threshold', 'critical_threshold', 'hysteresis', 'min_dwell')
+
+
+def _descriptor(description: str, read_only: bool = False, low: Optional[float] = None,
+                high: Optional[float] = None) -> ParameterDescriptor:
+    descriptor = ParameterDescriptor(description=description, read_only=read_only)
+    if low is not None:
+        descriptor.floating_point_range = [FloatingPointRange(from_value=low, to_value=high)]
+    return descriptor
+
+
+class TosmMonitorNode(Node):
+    """
+    The online monitor (see the module docstring).
+
+    Raises
+    ------
+    ConfigError
+        At construction, if the robot configuration cannot be used.
+
+    """
+
+    def __init__(self, **kwargs: Any):
+        super().__init__('tosm_monitor', **kwargs)
+        robot_name = self.declare_parameter(
+            'robot_config', 'reference_dual_arm',
+            _descriptor('bundled robot name or robot YAML path', read_only=True)).value
+        self.robot = RobotModel.load(robot_config_path(robot_name))
+        config = self.robot.config
+        self._declare_parameters(config)
+        p = self._params()
+        self.evaluator = StabilityEvaluator(self.robot, platform_inertia=p['platform_inertia'])
+        settings = MonitorSettings(
+            cutoff_hz=p['cutoff_hz'], joint_timeout=p['joint_timeout'],
+            odom_timeout=p['odom_timeout'], max_gap=p['max_gap'],
+            require_odometry=bool(p['odom_topic']),
+            odom_child_frame=(config.base_frame if p['odom_child_frame'] == ''
+                              else '' if p['odom_child_frame'] == '*'
+                              else p['odom_child_frame']),
+            warn=p['warn_threshold'], critical=p['critical_threshold'],
+            hysteresis=p['hysteresis'], min_dwell=p['min_dwell'])
+        self.monitor = StabilityMonitor(self.evaluator, settings)
+        for arm in self.robot.payloads:
+            self._apply_payload(arm)
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+
+        self._pub_margin = self.create_publisher(Float64, '~/margin', OUTPUT_QOS)
+        self._pub_axis_margins = self.create_publisher(Float64MultiArray, '~/axis_margins',
+                                                       OUTPUT_QOS)
+        self._pub_moments = self.create_publisher(Float64MultiArray, '~/tip_over_moments',
+                                                  OUTPUT_QOS)
+        self._pub_critical = self.create_publisher(Marker, '~/critical_axis', OUTPUT_QOS)
+        self._pub_zmp = self.create_publisher(outputs.PointStamped, '~/zmp', OUTPUT_QOS)
+        self._pub_alarm = self.create_publisher(DiagnosticArray, '~/alarm', LATCHED_QOS)
+        self._pub_markers = self.create_publisher(MarkerArray, '~/markers', OUTPUT_QOS)
+        self._pub_diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
+                                                      OUTPUT_QOS)
+        for topic in p['joint_state_topics']:
+            self.create_subscription(JointState, topic,
+                                     lambda msg, t=topic: self._on_joint_state(msg, t),
+                                     INPUT_QOS)
+        if p['odom_topic']:
+            self.create_subscription(Odometry, p['odom_topic'], self._on_odometry, INPUT_QOS)
+        self.create_timer(p['diagnostics_period'], self._on_diagnostics_timer)
+        if p['markers_period'] > 0.0:
+            self.create_timer(p['markers_period'], self._on_markers_timer)
+        if p['log_period'] > 0.0:
+            self.create_timer(p['log_period'], self._on_log_timer)
+
+        self._header = Header(frame_id=config.base_frame)
+        self._messages = outputs.CycleMessages(config.base_frame, self.robot.polygon.n_axes)
+        self._published_alarm: Optional[object] = ()   # () = nothing published yet
+        self._last_output_receipt: Optional[float] = None
+        self._receipts: Dict[str, List[float]] = {}
+        self._compute_us: List[float] = []
+        self._publish_alarm(None, 'starting: ' + str(self.monitor.problem))
+        self.get_logger().info(
+            f'monitoring {config.name} ({self.robot.n_joints} joints, '
+            f'{self.robot.polygon.n_axes} tip-over axes, TOM_norm '
+            f'{self.evaluator.tom_norm:.1f} N·m) from {p["joint_state_topics"]} and '
+            f'{p["odom_topic"] or "no odometry (platform at rest)"}')
+
+    # -- parameters ----------------------------------------------------------------------------
+
+    def _declare_parameters(self, config) -> None:
+        ro = True
+        self.declare_parameter('joint_state_topics', ['joint_states'],
+                               _descriptor('sensor_msgs/JointState topics, merged by joint '
+                                           'name', ro))
+        self.declare_parameter('odom_topic', 'odom',
+                               _descriptor("nav_msgs/Odometry topic; '' = platform at rest",
+                                           ro))
+        self.declare_parameter('odom_child_frame', '',
+                               _descriptor("required Odometry child_frame_id: '' = the "
+                                           "robot's base frame, '*' = any", ro))
+        self.declare_parameter('platform_inertia', config.platform_inertia,
+                               _descriptor("include the platform's own inertia (false: the "
+                                           "paper's exact form)", ro))
+        self.declare_parameter('cutoff_hz', 25.0, _descriptor(
+            'low-pass cut-off of the velocity/acceleration estimates [Hz]', ro, 0.1, 1000.0))
+        self.declare_parameter('joint_timeout', 0.1, _descriptor(
+            'largest age of a joint value vs the newest joint state [s]', ro, 0.001, 10.0))
+        self.declare_parameter('odom_timeout', 0.2, _descriptor(
+            'largest stamp difference between odometry and joint state [s]', ro, 0.001, 10.0))
+        self.declare_parameter('max_gap', 0.1, _descriptor(
+            'a longer gap between two samples restarts the filters [s]', ro, 0.001, 10.0))
+        self.declare_parameter('stale_timeout', 0.5, _descriptor(
+            'no margin for this long makes the alarm and diagnostics STALE [s]', ro,
+            0.001, 60.0))
+        self.declare_parameter('diagnostics_period', 1.0, _descriptor(
+            'period of /diagnostics [s]', ro, 0.01, 60.0))
+        self.declare_parameter('markers_period', 0.1, _descriptor(
+            'period of ~/markers [s], 0 = off', ro, 0.0, 60.0))
+        self.declare_parameter('log_period', 1.0, _descriptor(
+            'period of the margin log line [s], 0 = off', ro, 0.0, 3600.0))
+        self.declare_parameter('warn_threshold', config.warn_threshold, _descriptor(
+            'WARN when φ <= this [-]', False, -10.0, 10.0))
+        self.declare_parameter('critical_threshold', config.critical_threshold, _descriptor(
+            'CRITICAL when φ <= this [-]; below warn_threshold', False, -10.0, 10.0))
+        self.declare_parameter('hysteresis', 0.02, _descriptor(
+            'φ must clear a threshold by this to leave its level [-]', False, 0.0, 1.0))
+        self.declare_parameter('min_dwell', 0.5, _descriptor(
+            'the calmer level must hold this long before de-escalating [s]', False,
+            0.0, 60.0))
+        for arm, payload in self.robot.payloads.items():
+            self.declare_parameter(f'payload.{arm}.mass', payload.mass, _descriptor(
+                f'payload at the {arm} end effector [kg]', False, 0.0, 1000.0))
+            self.declare_parameter(f'payload.{arm}.com', list(payload.com), _descriptor(
+                f'payload centre of mass in the {arm} end-effector frame [m], 3 values'))
+
+    def _params(self) -> Dict[str, Any]:
+        names = self.list_parameters([], 0).names
+        return {p.name: p.value for p in self.get_parameters(names)}
+
+    def _validate_parameters(self, parameters: List[Parameter]) -> SetParametersResult:
+        """Validate the changed parameters together with the current ones."""
+        values = self._params()
+        values.update({p.name: p.value for p in parameters})
+        if not values['warn_threshold'] > values['critical_threshold']:
+            return SetParametersResult(
+                successful=False, reason=f"warn_threshold ({values['warn_threshold']}) must be "
+                f"above critical_threshold ({values['critical_threshold']})")
+        for p in parameters:
+            if p.name.endswith('.com'):
+                com = list(p.value) if p.value is not None else []
+                if len(com) != 3 or not all(math.isfinite(float(c)) for c in com):
+                    return SetParametersResult(successful=False,
+                                               reason=f'{p.name} needs 3 finite values [m]')
+            if p.name.endswith('.mass') and not (math.isfinite(p.value) and p.value >= 0.0):
+                return SetParametersResult(successful=False, reason=f'{p.name} must be >= 0')
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, parameters: List[Parameter]) -> None:
+        names = {p.name for p in parameters}
+        if names & set(LIVE_PARAMETERS):
+            v = self._params()
+            self.monitor.alarm.configure(v['warn_threshold'], v['critical_threshold'],
+                                         v['hysteresis'], v['min_dwell'])
+            self.get_logger().info(
+                f"alarm thresholds: warn {v['warn_threshold']}, critical "
+                f"{v['critical_threshold']}, hysteresis {v['hysteresis']}, dwell "
+                f"{v['min_dwell']} s")
+        for arm in self.robot.payloads:
+            if f'payload.{arm}.mass' in names or f'payload.{arm}.com' in names:
+                self._apply_payload(arm)
+
+    def _apply_payload(self, arm: str) -> None:
+        mass = float(self.get_parameter(f'payload.{arm}.mass').value)
+        com = tuple(float(c) for c in self.get_parameter(f'payload.{arm}.com').value)
+        self.robot.set_payload(arm, Payload(mass, com))
+        self.get_logger().info(f'payload {arm}: {mass:g} kg at {com} m')
+
+    # -- inputs --------------------------------------------------------------------------------
+
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _received(self, topic: str) -> None:
+        times = self._receipts.setdefault(topic, [])
+        times.append(self._now())
+        if len(times) > 2000:
+            del times[:1000]
+
+    def _on_joint_state(self, msg: JointState, topic: str) -> None:
+        self._received(topic)
+        start = time.perf_counter()
+        try:
+            output = self.monitor.joint_state(joint_state_sample(msg), topic)
+        except InputRejected as error:
+            self.monitor.reject(topic, error)
+            output = None
+        except Exception as error:  # a monitor must outlive any single message: count it
+            self.monitor.reject(topic, InputRejected('internal_error', repr(error)))
+            self.get_logger().error(f'{topic}: message not processed: {error!r}',
+                                    throttle_duration_sec=1.0)
+            output = None
+        if output is not None:
+            self._publish(output, msg.header.stamp)
+            self._compute_us.append((time.perf_counter() - start) * 1e6)
+
+    def _on_odometry(self, msg: Odometry) -> None:
+        topic = self.get_parameter('odom_topic').value
+        self._received(topic)
+        try:
+            self.monitor.odometry(odometry_sample(msg), topic)
+        except InputRejected as error:
+            self.monitor.reject(topic, error)
+        except Exception as error:  # as for joint states
+            self.monitor.reject(topic, InputRejected('internal_error', repr(error)))
+            self.get_logger().error(f'{topic}: message not processed: {error!r}',
+                                    throttle_duration_sec=1.0)
+
+    # -- outputs -------------------------------------------------------------------------------
+
+    def _publish(self, output: MonitorOutput, stamp) -> None:
+        result = output.result
+        self._last_output_receipt = self._now()
+        messages = self._messages
+        messages.fill(result, stamp)
+        self._pub_margin.publish(messages.margin)
+        self._pub_axis_margins.publish(messages.axis_margins)
+        self._pub_moments.publish(messages.tip_over_moments)
+        self._pub_critical.publish(messages.critical_axis)
+        self._pub_zmp.publish(messages.zmp)
+        if output.transition is not None:
+            self._log_transition(output)
+        if output.level != self._published_alarm:
+            self._publish_alarm(output.level, f'{output.level.name}: φ = '
+                                f'{float(result.margin):+.3f} on axis '
+                                f'{int(result.critical_axis) + 1}', stamp)
+
+    def _log_transition(self, output: MonitorOutput) -> None:
+        tr = output.transition
+        text = (f'alarm {tr.previous.name} -> {tr.level.name} at t = '
+                f'{tr.time - self.monitor.first_stamp:+.3f} s: '
+                f'φ = {tr.margin:+.3f}, critical axis {int(output.result.critical_axis) + 1}')
+        # rclpy loggers refuse a different severity from one call site: one call per level.
+        if tr.level is AlarmLevel.CRITICAL:
+            self.get_logger().error(text)
+        elif tr.level is AlarmLevel.WARN:
+            self.get_logger().warning(text)
+        else:
+            self.get_logger().info(text)
+
+    def _publish_alarm(self, level: Optional[AlarmLevel], text: str, stamp=None) -> None:
+        last = self.monitor.last_output
+        margin = float(last.result.margin) if last else float('nan')
+        axis = int(last.result.critical_axis) if last else -1
+        if level is None and self._published_alarm is not None:
+            self.get_logger().warning(f'alarm STALE: {text}')
+        self._published_alarm = level
+        self._pub_alarm.publish(outputs.alarm_message(
+            stamp if stamp is not None else self.get_clock().now().to_msg(), level, margin,
+            axis, text, self.robot.config.name))
+
+    def _fresh(self) -> bool:
+        stale_timeout = self.get_parameter('stale_timeout').value
+        return (self._last_output_receipt is not None and self.monitor.problem is None
+                and self._now() - self._last_output_receipt <= stale_timeout)
+
+    def _on_diagnostics_timer(self) -> None:
+        now = self._now()
+        fresh = self._fresh()
+        if not fresh and self._published_alarm is not None:
+            self._publish_alarm(None, self._stale_reason(now))
+        values = []
+        last = self.monitor.last_output
+        if last is not None:
+            values += [('margin', f'{float(last.result.margin):.4f}'),
+                       ('critical_axis', int(last.result.critical_axis) + 1),
+                       ('alarm', last.level.name), ('stamp', f'{last.stamp:.6f}')]
+        for topic, stats in sorted(self.monitor.stats.items()):
+            times = self._receipts.get(topic, [])
+            recent = [t for t in times if now - t <= 1.0]
+            age = now - times[-1] if times else float('inf')
+            values += [(f'{topic}: age [s]', f'{age:.3f}'),
+                       (f'{topic}: rate [Hz]', len(recent)),
+                       (f'{topic}: accepted', stats.accepted)]
+            for reason, count in sorted(stats.rejected.items()):
+                values.append((f'{topic}: rejected {reason}', count))
+            if stats.last_reason:
+                values.append((f'{topic}: last rejection', stats.last_reason))
+        if self._compute_us:
+            values += [('compute mean [µs]', f'{np.mean(self._compute_us):.1f}'),
+                       ('compute max [µs]', f'{np.max(self._compute_us):.1f}')]
+            self._compute_us.clear()
+        if not fresh:
+            level, message = DiagnosticStatus.STALE, self._stale_reason(now)
+        elif last.level is AlarmLevel.OK:
+            level, message = DiagnosticStatus.OK, f'φ = {float(last.result.margin):+.3f}'
+        else:
+            level = (DiagnosticStatus.WARN if last.level is AlarmLevel.WARN
+                     else DiagnosticStatus.ERROR)
+            message = (f'{last.level.name}: φ = {float(last.result.margin):+.3f} on axis '
+                       f'{int(last.result.critical_axis) + 1}')
+        rejected_recently = [f'{topic}: {stats.last_reason}' for topic, stats in
+                             sorted(self.monitor.stats.items()) if stats.last_reason]
+        if rejected_recently and level == DiagnosticStatus.OK:
+            message += f' (inputs rejected: {rejected_recently[-1]})'
+        for stats in self.monitor.stats.values():
+            stats.last_reason = ''
+        self._pub_diagnostics.publish(outputs.diagnostic_array(
+            self.get_clock().now().to_msg(), level, message, self.robot.config.name, values))
+
+    def _stale_reason(self, now: float) -> str:
+        problem = self.monitor.problem or 'no new joint state'
+        if self._last_output_receipt is None:
+            return f'no margin yet: {problem}'
+        return f'no margin for {now - self._last_output_receipt:.2f} s: {problem}'
+
+    def _on_markers_timer(self) -> None:
+        last = self.monitor.last_output
+        if last is None or not self._fresh():
+            return
+        header = Header(stamp=outputs.seconds_to_stamp(last.stamp),
+                        frame_id=self._header.frame_id)
+        v = self._params()
+        com = self.evaluator.center_of_mass(self.monitor.joint_positions)
+        self._pub_markers.publish(outputs.markers(last.result, self.robot.polygon, com, header,
+                                                  v['warn_threshold'], v['critical_threshold']))
+
+    def _on_log_timer(self) -> None:
+        last = self.monitor.last_output
+        if last is None or not self._fresh():
+            self.get_logger().info(f'no margin: {self._stale_reason(self._now())}')
+            return
+        start, end = last.result.critical_edge
+        self.get_logger().info(
+            f'φ = {float(last.result.margin):+.3f} [{last.level.name}], critical axis '
+            f'{int(last.result.critical_axis) + 1} ({start[0]:+.2f}, {start[1]:+.2f}) → '
+            f'({end[0]:+.2f}, {end[1]:+.2f}) m, ZMP margin {last.result.zmp_distance:+.3f} m')
+
+
+def main(args: Optional[List[str]] = None) -> int:
+    """Run the node until Ctrl-C or shutdown; return the exit code (2: bad configuration)."""
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = TosmMonitorNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ConfigError as error:
+        print(f'tosm_monitor_node: configuration error: {error}', file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == '__main__':
+    sys.exit(main())

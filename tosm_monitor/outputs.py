@@ -1,0 +1,215 @@
+"""
+Output messages of the monitor: margins, critical axis, ZMP, alarm, diagnostics, markers.
+
+ROS message builders (std_msgs, geometry_msgs, diagnostic_msgs, visualization_msgs); the
+node publishes them and the replay tool serialises the same messages into bags.
+
+Message choices:
+
+* ``~/margin`` std_msgs/Float64: φ.
+* ``~/axis_margins`` and ``~/tip_over_moments`` std_msgs/Float64MultiArray: φ_i and TOM_i
+  [N·m], one dimension labelled ``axis`` of size n, axes in the order of the robot's support
+  polygon (counter-clockwise, axis 1 = index 0).
+* ``~/critical_axis`` visualization_msgs/Marker: stamped with the input time in the base
+  frame; ``id`` = the critical axis index (0-based), ``points`` = its endpoints p_i, p_{i+1},
+  ``text`` = a readable label.  A LINE_STRIP, so RViz draws it as is.
+* ``~/zmp`` geometry_msgs/PointStamped: the ZMP in the base frame (NaN when undefined).
+* ``~/alarm`` diagnostic_msgs/DiagnosticArray with one status: level OK / WARN / ERROR
+  (= CRITICAL) / STALE (no fresh margin), message, and values ``alarm`` (OK, WARN, CRITICAL,
+  STALE), ``margin``, ``critical_axis``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Iterable, List, Optional, Sequence, Tuple
+
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point, PointStamped
+import numpy as np
+from std_msgs.msg import ColorRGBA, Float64, Float64MultiArray, Header, MultiArrayDimension
+from tosm_monitor.alarms import AlarmLevel
+from tosm_monitor.polygon import SupportPolygon
+from tosm_monitor.stability import StabilityResult
+from visualization_msgs.msg import Marker, MarkerArray
+
+__all__ = ['ALARM_NAME', 'DIAGNOSTIC_NAME', 'CycleMessages', 'alarm_message', 'axis_array',
+           'critical_axis_marker', 'diagnostic_array', 'margin_message', 'markers',
+           'seconds_to_stamp', 'zmp_message']
+
+ALARM_NAME = 'tosm_monitor: tip-over alarm'
+DIAGNOSTIC_NAME = 'tosm_monitor: tip-over stability'
+_LEVEL_BYTES = {AlarmLevel.OK: DiagnosticStatus.OK, AlarmLevel.WARN: DiagnosticStatus.WARN,
+                AlarmLevel.CRITICAL: DiagnosticStatus.ERROR}
+
+
+def seconds_to_stamp(seconds: float) -> Time:
+    """Return a builtin_interfaces/Time for a time in seconds."""
+    sec = math.floor(seconds)
+    nanosec = int(round((seconds - sec) * 1e9))
+    if nanosec >= 1_000_000_000:
+        sec, nanosec = sec + 1, nanosec - 1_000_000_000
+    return Time(sec=int(sec), nanosec=nanosec)
+
+
+def margin_message(result: StabilityResult) -> Float64:
+    """Return φ as std_msgs/Float64."""
+    return Float64(data=float(result.margin))
+
+
+def axis_array(values: Sequence[float]) -> Float64MultiArray:
+    """Return per-axis values as a Float64MultiArray with one dimension labelled ``axis``."""
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label='axis', size=len(values), stride=len(values))]
+    msg.data = [float(v) for v in values]
+    return msg
+
+
+def _point(p: Iterable[float]) -> Point:
+    x, y, z = (float(c) for c in p)
+    return Point(x=x, y=y, z=z)
+
+
+def critical_axis_marker(result: StabilityResult, header: Header) -> Marker:
+    """Return the critical axis as a LINE_STRIP marker; ``id`` is its 0-based index."""
+    i = int(result.critical_axis)
+    marker = critical_axis_marker_template(header)
+    marker.id = i
+    marker.points = [_point(p) for p in result.critical_edge]
+    marker.text = f'axis {i + 1}: φ = {float(result.margin):+.3f}'
+    return marker
+
+
+def zmp_message(result: StabilityResult, header: Header) -> PointStamped:
+    """Return the ZMP as geometry_msgs/PointStamped in the base frame."""
+    return PointStamped(header=header, point=_point(result.zmp))
+
+
+class CycleMessages:
+    """
+    The per-cycle messages, allocated once and refilled for each evaluated state.
+
+    Building rclpy messages costs tens of µs each; ``publish`` serialises immediately, so
+    refilling the same objects is safe.  They equal what the builder functions above return.
+    """
+
+    def __init__(self, frame_id: str, n_axes: int):
+        self.margin = Float64()
+        self.axis_margins = axis_array([0.0] * n_axes)
+        self.tip_over_moments = axis_array([0.0] * n_axes)
+        header = Header(frame_id=frame_id)
+        self.critical_axis = critical_axis_marker_template(header)
+        self._ends = [Point(), Point()]
+        self.zmp = PointStamped(header=Header(frame_id=frame_id))
+
+    def fill(self, result: StabilityResult, stamp: Time) -> None:
+        """Write one result into the messages, stamped ``stamp``."""
+        margin = float(result.margin)
+        self.margin.data = margin
+        self.axis_margins.data = result.margins.tolist()
+        self.tip_over_moments.data = result.tom.tolist()
+        i = int(result.critical_axis)
+        marker = self.critical_axis
+        marker.header.stamp = stamp
+        marker.id = i
+        for point, end in zip(self._ends, result.critical_edge.tolist()):
+            point.x, point.y, point.z = end
+        marker.points = self._ends
+        marker.text = f'axis {i + 1}: φ = {margin:+.3f}'
+        self.zmp.header.stamp = stamp
+        self.zmp.point.x, self.zmp.point.y, self.zmp.point.z = result.zmp.tolist()
+
+
+def critical_axis_marker_template(header: Header) -> Marker:
+    """Return the fixed part of the critical-axis marker."""
+    marker = Marker(header=header, ns='critical_axis', type=Marker.LINE_STRIP,
+                    action=Marker.ADD)
+    marker.scale.x = 0.03
+    marker.color = ColorRGBA(r=1.0, g=0.0, b=1.0, a=1.0)
+    marker.pose.orientation.w = 1.0
+    return marker
+
+
+def _values(pairs: Iterable[Tuple[str, object]]) -> List[KeyValue]:
+    return [KeyValue(key=str(k), value=str(v)) for k, v in pairs]
+
+
+def alarm_message(stamp: Time, level: Optional[AlarmLevel], margin: float, axis: int,
+                  text: str, hardware_id: str) -> DiagnosticArray:
+    """
+    Return the alarm state (``level`` None = STALE: no fresh margin).
+
+    The status level is OK, WARN, ERROR for CRITICAL, or STALE.
+    """
+    status = DiagnosticStatus(
+        level=DiagnosticStatus.STALE if level is None else _LEVEL_BYTES[level],
+        name=ALARM_NAME, message=text, hardware_id=hardware_id)
+    status.values = _values([('alarm', 'STALE' if level is None else level.name),
+                             ('margin', f'{margin:.6f}'), ('critical_axis', axis + 1)])
+    return DiagnosticArray(header=Header(stamp=stamp), status=[status])
+
+
+def diagnostic_array(stamp: Time, level: bytes, message: str, hardware_id: str,
+                     values: Iterable[Tuple[str, object]]) -> DiagnosticArray:
+    """Return the node's /diagnostics message with one status."""
+    status = DiagnosticStatus(level=level, name=DIAGNOSTIC_NAME, message=message,
+                              hardware_id=hardware_id)
+    status.values = _values(values)
+    return DiagnosticArray(header=Header(stamp=stamp), status=[status])
+
+
+def _margin_colour(margin: float, warn: float, critical: float) -> ColorRGBA:
+    """Green above warn, yellow to red between warn and critical, red below."""
+    if not math.isfinite(margin) or margin <= critical:
+        return ColorRGBA(r=1.0, g=0.0, b=0.0, a=1.0)
+    if margin >= warn:
+        return ColorRGBA(r=0.0, g=0.8, b=0.0, a=1.0)
+    s = (margin - critical) / (warn - critical)
+    return ColorRGBA(r=1.0, g=float(s), b=0.0, a=1.0)
+
+
+def markers(result: StabilityResult, polygon: SupportPolygon, com: np.ndarray,
+            header: Header, warn: float, critical: float) -> MarkerArray:
+    """
+    Return the RViz markers.
+
+    The support polygon's edges coloured by their margins, the critical axis highlighted,
+    the CoM and the ZMP projected on the ground (spheres), and a text with φ.
+    """
+    out = []
+    edges = Marker(header=header, ns='support_polygon', id=0, type=Marker.LINE_LIST,
+                   action=Marker.ADD)
+    edges.pose.orientation.w = 1.0
+    edges.scale.x = 0.015
+    for i in range(polygon.n_axes):
+        start, end = polygon.edge(i)
+        colour = _margin_colour(float(result.margins[i]), warn, critical)
+        edges.points.extend([_point(start), _point(end)])
+        edges.colors.extend([colour, colour])
+    out.append(edges)
+    critical_marker = critical_axis_marker(result, header)
+    critical_marker.id = 0
+    out.append(critical_marker)
+    ground = polygon.vertices[0] @ polygon.normal
+    com_ground = com - (com @ polygon.normal - ground) * polygon.normal
+    for ns, point, colour in (('com', com_ground, ColorRGBA(r=0.1, g=0.3, b=1.0, a=1.0)),
+                              ('zmp', result.zmp, ColorRGBA(r=1.0, g=0.5, b=0.0, a=1.0))):
+        sphere = Marker(header=header, ns=ns, id=0, type=Marker.SPHERE, action=Marker.ADD)
+        if np.isfinite(point).all():
+            sphere.pose.position = _point(point)
+        else:
+            sphere.action = Marker.DELETE
+        sphere.pose.orientation.w = 1.0
+        sphere.scale.x = sphere.scale.y = sphere.scale.z = 0.05
+        sphere.color = colour
+        out.append(sphere)
+    text = Marker(header=header, ns='margin', id=0, type=Marker.TEXT_VIEW_FACING,
+                  action=Marker.ADD)
+    text.pose.position = _point(com_ground + 0.3 * polygon.normal)
+    text.pose.orientation.w = 1.0
+    text.scale.z = 0.08
+    text.color = _margin_colour(float(result.margin), warn, critical)
+    text.text = f'φ = {float(result.margin):+.3f}, axis {int(result.critical_axis) + 1}'
+    out.append(text)
+    return MarkerArray(markers=out)
