@@ -24,12 +24,48 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-__all__ = ['Differentiator', 'JointMotionEstimator', 'filter_delay']
+__all__ = ['Differentiator', 'JointMotionEstimator', 'LowPass', 'filter_delay']
 
 
 def filter_delay(cutoff_hz: float, sample_dt: float, stages: int = 1) -> float:
     """Return the low-frequency delay of ``stages`` difference + low-pass stages [s]."""
     return stages * (sample_dt / 2.0 + 1.0 / (2.0 * math.pi * cutoff_hz))
+
+
+class LowPass:
+    """
+    First-order low-pass of a vector signal at irregular times (delay τ = 1 / (2π f_c)).
+
+    Parameters
+    ----------
+    cutoff_hz
+        Cut-off f_c [Hz], > 0.
+
+    """
+
+    def __init__(self, cutoff_hz: float):
+        if not cutoff_hz > 0.0:
+            raise ValueError(f'cut-off must be > 0 Hz, got {cutoff_hz}')
+        self._omega = 2.0 * math.pi * float(cutoff_hz)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all samples."""
+        self._t: Optional[float] = None
+        self.value: Optional[np.ndarray] = None
+
+    def update(self, t: float, x: np.ndarray) -> np.ndarray:
+        """Feed ``x`` at time ``t`` [s] (after the previous sample); return the output."""
+        x = np.array(x, dtype=float)
+        if self._t is None or self.value is None:
+            self.value = x
+        else:
+            dt = t - self._t
+            if not dt > 0.0:
+                raise ValueError(f'sample time {t} not after the previous one {self._t}')
+            self.value = self.value + (1.0 - math.exp(-self._omega * dt)) * (x - self.value)
+        self._t = t
+        return self.value
 
 
 class Differentiator:

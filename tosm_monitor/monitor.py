@@ -22,8 +22,9 @@ from typing import Dict, Optional, Tuple
 
 import numpy as np
 from tosm_monitor.alarms import AlarmLevel, AlarmMonitor, AlarmTransition
-from tosm_monitor.conversions import InputRejected, JointStateSample, OdometrySample
-from tosm_monitor.estimation import Differentiator, JointMotionEstimator
+from tosm_monitor.conversions import (ImuSample, InputRejected, JointStateSample,
+                                      OdometrySample)
+from tosm_monitor.estimation import Differentiator, JointMotionEstimator, LowPass
 from tosm_monitor.stability import StabilityEvaluator, StabilityResult
 
 __all__ = ['MonitorOutput', 'MonitorSettings', 'StabilityMonitor']
@@ -48,6 +49,14 @@ class MonitorSettings:
         If False the platform is taken at rest when no odometry is configured.
     odom_child_frame
         Required Odometry child_frame_id ('' accepts any).
+    use_imu
+        Use sensor_msgs/Imu samples: their orientation gives the gravity direction in the
+        base frame (ground inclination) and their linear acceleration replaces the
+        odometry-derived linear platform acceleration.
+    imu_timeout
+        Largest |stamp difference| between the IMU sample and the joint sample [s].
+    imu_frame
+        Frame of the IMU in the robot model ('' = the message's header.frame_id).
     warn, critical, hysteresis, min_dwell
         Alarm settings (see ``alarms``) [-, -, -, s].
 
@@ -59,6 +68,9 @@ class MonitorSettings:
     max_gap: float = 0.1
     require_odometry: bool = True
     odom_child_frame: str = ''
+    use_imu: bool = False
+    imu_timeout: float = 0.1
+    imu_frame: str = ''
     warn: float = 0.3
     critical: float = 0.1
     hysteresis: float = 0.02
@@ -148,6 +160,11 @@ class StabilityMonitor:
         self.problem: Optional[str] = 'no joint state received yet'
         self.last_output: Optional[MonitorOutput] = None
         self.first_stamp: float = float('nan')
+        self._imu_filter = LowPass(settings.cutoff_hz)
+        self._imu_stamp: Optional[float] = None
+        self._imu_gravity: Optional[np.ndarray] = None
+        self._imu_accel: Optional[np.ndarray] = None
+        self._imu_frames: Dict[str, Tuple[np.ndarray, np.ndarray]] = {}
 
     @property
     def joint_positions(self) -> np.ndarray:
@@ -194,6 +211,55 @@ class StabilityMonitor:
             return
         self._odom_accel = self._odom_diff.update(sample.stamp, sample.twist)
         self._odom = sample
+        self._accept(source, sample.stamp)
+
+    def _imu_placement(self, frame: str) -> Tuple[np.ndarray, np.ndarray]:
+        """Return (R_BI, p_BI) of an IMU frame rigidly attached to the platform."""
+        if frame not in self._imu_frames:
+            model = self.robot.model
+            if not frame or not model.existFrame(frame):
+                raise InputRejected('unknown_frame', f'Imu frame {frame!r} is not in the robot '
+                                    'model')
+            placed = model.frames[model.getFrameId(frame)]
+            if placed.parentJoint != 1:
+                raise InputRejected('unknown_frame', f'Imu frame {frame!r} is not rigidly '
+                                    'attached to the platform')
+            self._imu_frames[frame] = (np.array(placed.placement.rotation),
+                                       np.array(placed.placement.translation))
+        return self._imu_frames[frame]
+
+    def imu(self, sample: ImuSample, source: str = 'imu') -> None:
+        """
+        Feed one IMU sample (used only with ``settings.use_imu``).
+
+        With orientation q_WI (REP-145: relative to a z-up, gravity-aligned frame), the
+        gravity in the base frame is g_B = R_BI R_WI^T (0, 0, -|g|); the measured specific
+        force f_I gives the IMU point's acceleration a_B = R_BI f_I + g_B, low-passed.
+        Rejected: unknown frame, stamp not after the previous one.
+        """
+        try:
+            rotation, _ = self._imu_placement(self.settings.imu_frame or sample.frame_id)
+            if self._imu_stamp is not None and not sample.stamp > self._imu_stamp:
+                raise InputRejected('out_of_order', f'Imu stamp {sample.stamp:.6f} not after '
+                                    f'{self._imu_stamp:.6f}')
+        except InputRejected as error:
+            self._reject(source, error)
+            return
+        g = float(np.linalg.norm(self.evaluator.default_gravity))
+        if sample.orientation is not None:
+            x, y, z, w = sample.orientation
+            # Third row of R_WI = the world z axis in IMU coordinates.
+            world_z = np.array([2 * (x * z - w * y), 2 * (y * z + w * x),
+                                1 - 2 * (x * x + y * y)])
+            gravity = rotation @ (-g * world_z)
+        else:
+            gravity = self.evaluator.default_gravity
+        if self._imu_stamp is not None and sample.stamp - self._imu_stamp > self.settings.max_gap:
+            self._imu_filter.reset()
+        self._imu_accel = self._imu_filter.update(
+            sample.stamp, rotation @ sample.linear_acceleration + gravity)
+        self._imu_gravity = np.array(gravity)
+        self._imu_stamp = sample.stamp
         self._accept(source, sample.stamp)
 
     def _source_for(self, source: str, sample: JointStateSample) -> _Source:
@@ -277,8 +343,19 @@ class StabilityMonitor:
                 self.problem = 'odometry filter warming up'
                 return None
             twist, accel = self._odom.twist, self._odom_accel
+        gravity = None
+        if settings.use_imu:
+            if self._imu_stamp is None:
+                self.problem = 'no IMU sample received yet'
+                return None
+            if abs(stamp - self._imu_stamp) > settings.imu_timeout:
+                self.problem = (f'IMU stale: {stamp - self._imu_stamp:.3f} s from the joint '
+                                f'state (timeout {settings.imu_timeout:.3f} s)')
+                return None
+            gravity = self._imu_gravity
+            accel = self._imu_platform_accel(twist, accel)
         try:
-            result = self.evaluator.evaluate(self._q, self._dq, self._ddq, twist, accel)
+            result = self.evaluator.evaluate(self._q, self._dq, self._ddq, twist, accel, gravity)
         except ValueError as error:
             self.problem = f'no margin: {error}'
             return None
@@ -288,3 +365,20 @@ class StabilityMonitor:
                                odom_age)
         self.last_output = output
         return output
+
+    def _imu_platform_accel(self, twist: Optional[np.ndarray],
+                            accel: Optional[np.ndarray]) -> np.ndarray:
+        """
+        Return the platform acceleration with its linear part from the IMU.
+
+        a_O = a_IMU - α × r - ω × (ω × r) moves the IMU point's acceleration to the base
+        origin (r = IMU position in B; ω, α from odometry, 0 without), and Pinocchio's
+        spatial acceleration is a_O - ω × v.
+        """
+        twist = np.zeros(6) if twist is None else twist
+        out = np.zeros(6) if accel is None else np.array(accel, dtype=float)
+        _, r = self._imu_placement(self.settings.imu_frame or next(iter(self._imu_frames)))
+        v, omega, alpha = twist[:3], twist[3:], out[3:]
+        origin = self._imu_accel - np.cross(alpha, r) - np.cross(omega, np.cross(omega, r))
+        out[:3] = origin - np.cross(omega, v)
+        return out

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from typing import Any, Dict, List, Optional
+from typing import Any, Callable, Dict, List, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry
@@ -31,12 +31,13 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import JointState
+from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64, Float64MultiArray, Header
 from tosm_monitor import outputs
 from tosm_monitor.alarms import AlarmLevel
 from tosm_monitor.check import robot_config_path
-from tosm_monitor.conversions import InputRejected, joint_state_sample, odometry_sample
+from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
+                                      odometry_sample)
 from tosm_monitor.monitor import MonitorOutput, MonitorSettings, StabilityMonitor
 from tosm_monitor.robot import ConfigError, Payload, RobotModel
 from tosm_monitor.stability import StabilityEvaluator
@@ -90,6 +91,7 @@ class TosmMonitorNode(Node):
             odom_child_frame=(config.base_frame if p['odom_child_frame'] == ''
                               else '' if p['odom_child_frame'] == '*'
                               else p['odom_child_frame']),
+            use_imu=p['use_imu'], imu_timeout=p['imu_timeout'], imu_frame=p['imu_frame'],
             warn=p['warn_threshold'], critical=p['critical_threshold'],
             hysteresis=p['hysteresis'], min_dwell=p['min_dwell'])
         self.monitor = StabilityMonitor(self.evaluator, settings)
@@ -109,12 +111,15 @@ class TosmMonitorNode(Node):
         self._pub_markers = self.create_publisher(MarkerArray, '~/markers', OUTPUT_QOS)
         self._pub_diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
                                                       OUTPUT_QOS)
+        self._odom_topic, self._imu_topic = p['odom_topic'], p['imu_topic']
         for topic in p['joint_state_topics']:
             self.create_subscription(JointState, topic,
                                      lambda msg, t=topic: self._on_joint_state(msg, t),
                                      INPUT_QOS)
         if p['odom_topic']:
             self.create_subscription(Odometry, p['odom_topic'], self._on_odometry, INPUT_QOS)
+        if p['use_imu']:
+            self.create_subscription(Imu, p['imu_topic'], self._on_imu, INPUT_QOS)
         self.create_timer(p['diagnostics_period'], self._on_diagnostics_timer)
         if p['markers_period'] > 0.0:
             self.create_timer(p['markers_period'], self._on_markers_timer)
@@ -147,6 +152,14 @@ class TosmMonitorNode(Node):
         self.declare_parameter('odom_child_frame', '',
                                _descriptor("required Odometry child_frame_id: '' = the "
                                            "robot's base frame, '*' = any", ro))
+        self.declare_parameter('use_imu', False, _descriptor(
+            'use sensor_msgs/Imu: orientation for the gravity direction, linear acceleration '
+            'for the platform', ro))
+        self.declare_parameter('imu_topic', 'imu', _descriptor('sensor_msgs/Imu topic', ro))
+        self.declare_parameter('imu_frame', '', _descriptor(
+            "IMU frame in the robot model; '' = the message's frame_id", ro))
+        self.declare_parameter('imu_timeout', 0.1, _descriptor(
+            'largest stamp difference between IMU and joint state [s]', ro, 0.001, 10.0))
         self.declare_parameter('platform_inertia', config.platform_inertia,
                                _descriptor("include the platform's own inertia (false: the "
                                            "paper's exact form)", ro))
@@ -235,34 +248,37 @@ class TosmMonitorNode(Node):
         if len(times) > 2000:
             del times[:1000]
 
+    def _guarded(self, topic: str, feed: Callable[[], Optional[MonitorOutput]]
+                 ) -> Optional[MonitorOutput]:
+        """Run ``feed``; count a rejected message, and survive (and count) anything else."""
+        try:
+            return feed()
+        except InputRejected as error:
+            self.monitor.reject(topic, error)
+        except Exception as error:  # a monitor must outlive any single message
+            self.monitor.reject(topic, InputRejected('internal_error', repr(error)))
+            self.get_logger().error(f'{topic}: message not processed: {error!r}',
+                                    throttle_duration_sec=1.0)
+        return None
+
     def _on_joint_state(self, msg: JointState, topic: str) -> None:
         self._received(topic)
         start = time.perf_counter()
-        try:
-            output = self.monitor.joint_state(joint_state_sample(msg), topic)
-        except InputRejected as error:
-            self.monitor.reject(topic, error)
-            output = None
-        except Exception as error:  # a monitor must outlive any single message: count it
-            self.monitor.reject(topic, InputRejected('internal_error', repr(error)))
-            self.get_logger().error(f'{topic}: message not processed: {error!r}',
-                                    throttle_duration_sec=1.0)
-            output = None
+        output = self._guarded(topic, lambda: self.monitor.joint_state(joint_state_sample(msg),
+                                                                       topic))
         if output is not None:
-            self._publish(output, msg.header.stamp)
             self._compute_us.append((time.perf_counter() - start) * 1e6)
+            self._publish(output, msg.header.stamp)
 
     def _on_odometry(self, msg: Odometry) -> None:
-        topic = self.get_parameter('odom_topic').value
-        self._received(topic)
-        try:
-            self.monitor.odometry(odometry_sample(msg), topic)
-        except InputRejected as error:
-            self.monitor.reject(topic, error)
-        except Exception as error:  # as for joint states
-            self.monitor.reject(topic, InputRejected('internal_error', repr(error)))
-            self.get_logger().error(f'{topic}: message not processed: {error!r}',
-                                    throttle_duration_sec=1.0)
+        self._received(self._odom_topic)
+        self._guarded(self._odom_topic,
+                      lambda: self.monitor.odometry(odometry_sample(msg), self._odom_topic))
+
+    def _on_imu(self, msg: Imu) -> None:
+        self._received(self._imu_topic)
+        self._guarded(self._imu_topic,
+                      lambda: self.monitor.imu(imu_sample(msg), self._imu_topic))
 
     # -- outputs -------------------------------------------------------------------------------
 
