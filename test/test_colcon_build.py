@@ -11,7 +11,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PKG = 'tosm_monitor'
 # What an ament_python build reads: the manifest, setup files, the marker, code and config.
-SOURCES = ['package.xml', 'setup.py', 'setup.cfg', 'resource', PKG, 'config',
+SOURCES = ['package.xml', 'setup.py', 'setup.cfg', 'resource', PKG, 'config', 'bags',
            'README.md', 'LICENSE']
 
 
