@@ -27,7 +27,7 @@ from tosm_monitor.conversions import (ImuSample, InputRejected, JointStateSample
 from tosm_monitor.estimation import Differentiator, JointMotionEstimator, LowPass
 from tosm_monitor.stability import StabilityEvaluator, StabilityResult
 
-__all__ = ['MonitorOutput', 'MonitorSettings', 'StabilityMonitor']
+__all__ = ['MonitorOutput', 'MonitorSettings', 'PreparedState', 'StabilityMonitor']
 
 
 @dataclass
@@ -103,6 +103,26 @@ class MonitorOutput:
     result: StabilityResult
     level: AlarmLevel
     transition: Optional[AlarmTransition]
+    joint_age: float
+    odom_age: float
+
+
+@dataclass(frozen=True)
+class PreparedState:
+    """
+    One state ready for the core.
+
+    Stamp [s], joint q, q̇, q̈, platform twist and acceleration (None: at rest), gravity
+    (None: the robot's default), joint and odometry ages [s].
+    """
+
+    stamp: float
+    q: np.ndarray
+    dq: np.ndarray
+    ddq: np.ndarray
+    twist: Optional[np.ndarray]
+    accel: Optional[np.ndarray]
+    gravity: Optional[np.ndarray]
     joint_age: float
     odom_age: float
 
@@ -292,6 +312,25 @@ class StabilityMonitor:
         warm up, odometry is missing or stale; also when the sample is rejected (counted in
         ``stats``: unknown joints, no monitored joint, stamp not after the previous one).
         """
+        prepared = self.prepare(sample, source)
+        if prepared is None:
+            return None
+        try:
+            result = self.evaluator.evaluate(prepared.q, prepared.dq, prepared.ddq,
+                                             prepared.twist, prepared.accel, prepared.gravity)
+        except ValueError as error:
+            self.problem = f'no margin: {error}'
+            return None
+        return self.finish(prepared, result)
+
+    def prepare(self, sample: JointStateSample, source: str = 'joint_states'
+                ) -> Optional[PreparedState]:
+        """
+        Do everything ``joint_state`` does up to the core's evaluation; return its input.
+
+        The replay tool collects these and evaluates them in one batch, then calls
+        ``finish`` on each in order: the same numbers as ``joint_state``.
+        """
         try:
             src = self._source_for(source, sample)
             if src.last_stamp is not None and not sample.stamp > src.last_stamp:
@@ -314,11 +353,24 @@ class StabilityMonitor:
             return None
         self._dq[src.state_index], self._ddq[src.state_index] = motion
         self._joint_stamp[src.state_index] = sample.stamp
-        return self._evaluate(sample.stamp)
+        return self._prepare_state(sample.stamp)
+
+    def finish(self, prepared: PreparedState, result: StabilityResult
+               ) -> Optional[MonitorOutput]:
+        """Run the alarm on an evaluated state and record it (see ``prepare``)."""
+        if not bool(result.valid):
+            self.problem = 'no margin: non-finite state'
+            return None
+        transition = self.alarm.update(prepared.stamp, float(result.margin))
+        self.problem = None
+        output = MonitorOutput(prepared.stamp, result, self.alarm.level, transition,
+                               prepared.joint_age, prepared.odom_age)
+        self.last_output = output
+        return output
 
     # -- evaluation ----------------------------------------------------------------------------
 
-    def _evaluate(self, stamp: float) -> Optional[MonitorOutput]:
+    def _prepare_state(self, stamp: float) -> Optional[PreparedState]:
         settings = self.settings
         oldest = float(self._joint_stamp.min())
         if stamp - oldest > settings.joint_timeout:
@@ -354,17 +406,8 @@ class StabilityMonitor:
                 return None
             gravity = self._imu_gravity
             accel = self._imu_platform_accel(twist, accel)
-        try:
-            result = self.evaluator.evaluate(self._q, self._dq, self._ddq, twist, accel, gravity)
-        except ValueError as error:
-            self.problem = f'no margin: {error}'
-            return None
-        transition = self.alarm.update(stamp, float(result.margin))
-        self.problem = None
-        output = MonitorOutput(stamp, result, self.alarm.level, transition, stamp - oldest,
-                               odom_age)
-        self.last_output = output
-        return output
+        return PreparedState(stamp, self._q.copy(), self._dq.copy(), self._ddq.copy(), twist,
+                             accel, gravity, stamp - oldest, odom_age)
 
     def _imu_platform_accel(self, twist: Optional[np.ndarray],
                             accel: Optional[np.ndarray]) -> np.ndarray:
