@@ -38,7 +38,8 @@ from tosm_monitor.alarms import AlarmLevel
 from tosm_monitor.check import robot_config_path
 from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
                                       odometry_sample)
-from tosm_monitor.monitor import MonitorOutput, MonitorSettings, StabilityMonitor
+from tosm_monitor.monitor import MonitorOutput, StabilityMonitor
+from tosm_monitor.parameters import monitor_settings, PARAMETERS
 from tosm_monitor.robot import ConfigError, Payload, RobotModel
 from tosm_monitor.stability import StabilityEvaluator
 from visualization_msgs.msg import Marker, MarkerArray
@@ -84,16 +85,8 @@ class TosmMonitorNode(Node):
         self._declare_parameters(config)
         p = self._params()
         self.evaluator = StabilityEvaluator(self.robot, platform_inertia=p['platform_inertia'])
-        settings = MonitorSettings(
-            cutoff_hz=p['cutoff_hz'], joint_timeout=p['joint_timeout'],
-            odom_timeout=p['odom_timeout'], max_gap=p['max_gap'],
-            require_odometry=bool(p['odom_topic']),
-            odom_child_frame=(config.base_frame if p['odom_child_frame'] == ''
-                              else '' if p['odom_child_frame'] == '*'
-                              else p['odom_child_frame']),
-            use_imu=p['use_imu'], imu_timeout=p['imu_timeout'], imu_frame=p['imu_frame'],
-            warn=p['warn_threshold'], critical=p['critical_threshold'],
-            hysteresis=p['hysteresis'], min_dwell=p['min_dwell'])
+        settings = monitor_settings(p, config.base_frame, config.warn_threshold,
+                                    config.critical_threshold)
         self.monitor = StabilityMonitor(self.evaluator, settings)
         for arm in self.robot.payloads:
             self._apply_payload(arm)
@@ -142,53 +135,17 @@ class TosmMonitorNode(Node):
     # -- parameters ----------------------------------------------------------------------------
 
     def _declare_parameters(self, config) -> None:
-        ro = True
-        self.declare_parameter('joint_state_topics', ['joint_states'],
-                               _descriptor('sensor_msgs/JointState topics, merged by joint '
-                                           'name', ro))
-        self.declare_parameter('odom_topic', 'odom',
-                               _descriptor("nav_msgs/Odometry topic; '' = platform at rest",
-                                           ro))
-        self.declare_parameter('odom_child_frame', '',
-                               _descriptor("required Odometry child_frame_id: '' = the "
-                                           "robot's base frame, '*' = any", ro))
-        self.declare_parameter('use_imu', False, _descriptor(
-            'use sensor_msgs/Imu: orientation for the gravity direction, linear acceleration '
-            'for the platform', ro))
-        self.declare_parameter('imu_topic', 'imu', _descriptor('sensor_msgs/Imu topic', ro))
-        self.declare_parameter('imu_frame', '', _descriptor(
-            "IMU frame in the robot model; '' = the message's frame_id", ro))
-        self.declare_parameter('imu_timeout', 0.1, _descriptor(
-            'largest stamp difference between IMU and joint state [s]', ro, 0.001, 10.0))
+        for name, spec in PARAMETERS.items():
+            low, high = spec.limits or (None, None)
+            self.declare_parameter(name, spec.default,
+                                   _descriptor(spec.description, spec.read_only, low, high))
         self.declare_parameter('platform_inertia', config.platform_inertia,
                                _descriptor("include the platform's own inertia (false: the "
-                                           "paper's exact form)", ro))
-        self.declare_parameter('cutoff_hz', 25.0, _descriptor(
-            'low-pass cut-off of the velocity/acceleration estimates [Hz]', ro, 0.1, 1000.0))
-        self.declare_parameter('joint_timeout', 0.1, _descriptor(
-            'largest age of a joint value vs the newest joint state [s]', ro, 0.001, 10.0))
-        self.declare_parameter('odom_timeout', 0.2, _descriptor(
-            'largest stamp difference between odometry and joint state [s]', ro, 0.001, 10.0))
-        self.declare_parameter('max_gap', 0.1, _descriptor(
-            'a longer gap between two samples restarts the filters [s]', ro, 0.001, 10.0))
-        self.declare_parameter('stale_timeout', 0.5, _descriptor(
-            'no margin for this long makes the alarm and diagnostics STALE [s]', ro,
-            0.001, 60.0))
-        self.declare_parameter('diagnostics_period', 1.0, _descriptor(
-            'period of /diagnostics [s]', ro, 0.01, 60.0))
-        self.declare_parameter('markers_period', 0.1, _descriptor(
-            'period of ~/markers [s], 0 = off', ro, 0.0, 60.0))
-        self.declare_parameter('log_period', 1.0, _descriptor(
-            'period of the margin log line [s], 0 = off', ro, 0.0, 3600.0))
+                                           "paper's exact form)", True))
         self.declare_parameter('warn_threshold', config.warn_threshold, _descriptor(
             'WARN when φ <= this [-]', False, -10.0, 10.0))
         self.declare_parameter('critical_threshold', config.critical_threshold, _descriptor(
             'CRITICAL when φ <= this [-]; below warn_threshold', False, -10.0, 10.0))
-        self.declare_parameter('hysteresis', 0.02, _descriptor(
-            'φ must clear a threshold by this to leave its level [-]', False, 0.0, 1.0))
-        self.declare_parameter('min_dwell', 0.5, _descriptor(
-            'the calmer level must hold this long before de-escalating [s]', False,
-            0.0, 60.0))
         for arm, payload in self.robot.payloads.items():
             self.declare_parameter(f'payload.{arm}.mass', payload.mass, _descriptor(
                 f'payload at the {arm} end effector [kg]', False, 0.0, 1000.0))
