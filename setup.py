@@ -48,6 +48,7 @@ setup(
             'tosm_monitor_node = tosm_monitor.node:main',
             'tosm_player = tosm_monitor.player:main',
             'tosm_demo = tosm_monitor.demo:main',
+            'tosm_replay = tosm_monitor.replay:main',
         ],
     },
 )

@@ -96,6 +96,8 @@ class MonitorOutput:
         Age of the oldest joint value used [s].
     odom_age
         Joint stamp minus odometry stamp [s] (0 without odometry).
+    q
+        The joint positions evaluated [rad or m].
 
     """
 
@@ -105,6 +107,7 @@ class MonitorOutput:
     transition: Optional[AlarmTransition]
     joint_age: float
     odom_age: float
+    q: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -364,7 +367,7 @@ class StabilityMonitor:
         transition = self.alarm.update(prepared.stamp, float(result.margin))
         self.problem = None
         output = MonitorOutput(prepared.stamp, result, self.alarm.level, transition,
-                               prepared.joint_age, prepared.odom_age)
+                               prepared.joint_age, prepared.odom_age, prepared.q)
         self.last_output = output
         return output
 

@@ -342,7 +342,7 @@ class TosmMonitorNode(Node):
         header = Header(stamp=outputs.seconds_to_stamp(last.stamp),
                         frame_id=self._header.frame_id)
         v = self._params()
-        com = self.evaluator.center_of_mass(self.monitor.joint_positions)
+        com = self.evaluator.center_of_mass(last.q)
         self._pub_markers.publish(outputs.markers(last.result, self.robot.polygon, com, header,
                                                   v['warn_threshold'], v['critical_threshold']))
 

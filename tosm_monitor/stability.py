@@ -100,6 +100,13 @@ class StabilityResult:
     zmp_distance: np.ndarray
     valid: np.ndarray
 
+    def row(self, k: int) -> 'StabilityResult':
+        """Return state ``k`` of a batch result as a single-state result."""
+        return StabilityResult(self.tom[k], self.margins[k], float(self.margin[k]),
+                               int(self.critical_axis[k]), self.critical_edge[k],
+                               self.contact_wrench[k], self.zmp[k], float(self.zmp_distance[k]),
+                               bool(self.valid[k]))
+
 
 def _skew(x: np.ndarray) -> np.ndarray:
     """Return the matrix [x]x with [x]x y = x × y."""

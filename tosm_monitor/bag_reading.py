@@ -1,0 +1,250 @@
+"""
+Read recorded messages from rosbag2 bags and bare MCAP files, salvaging damaged ones.
+
+Intact bags are read with rosbags (``AnyReader``, the Jazzy typestore plus every message
+definition embedded in the bag).  A truncated or corrupt MCAP file that rosbags cannot open
+is read by ``salvage_mcap``, record by record, up to the first damaged record: every message
+before the damage is recovered, and where the reading stopped is reported.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+import struct
+from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple
+
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import get_types_from_msg, get_typestore, Stores
+
+__all__ = ['BagMessages', 'RawMessage', 'open_bag', 'salvage_mcap']
+
+MCAP_MAGIC = b'\x89MCAP0\r\n'
+_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END = 0x03, 0x04, 0x05, 0x06, 0x0F
+
+
+@dataclass(frozen=True)
+class RawMessage:
+    """One recorded message: topic, ROS type name, log time [ns] and CDR bytes."""
+
+    topic: str
+    msgtype: str
+    log_time: int
+    data: bytes
+
+
+@dataclass
+class BagMessages:
+    """
+    An opened bag: its topics and an iterator over its messages in time order.
+
+    Attributes
+    ----------
+    topics
+        Topic name -> message type, for every topic in the bag.
+    counts
+        Topic name -> number of messages the bag's index announces (None if unknown).
+    messages
+        Call with a set of topics to iterate over their messages.
+    deserialize
+        Turn (data, msgtype) into a message object.
+    stopped
+        Set when the bag could not be read to its end: where and why.
+    salvaged
+        True if the file was read by the salvage reader.
+    typestore
+        The rosbags typestore holding the bag's message definitions.
+
+    """
+
+    topics: Dict[str, str]
+    counts: Dict[str, Optional[int]]
+    messages: Callable[[Sequence[str]], Iterator[RawMessage]]
+    deserialize: Callable[[bytes, str], object]
+    close: Callable[[], None]
+    typestore: object = None
+    stopped: Optional[str] = None
+    salvaged: bool = False
+
+
+def _mcap_files(path: Path) -> List[Path]:
+    if path.is_file():
+        return [path] if path.suffix == '.mcap' else []
+    return sorted(path.glob('*.mcap'))
+
+
+def open_bag(path: Path) -> BagMessages:
+    """
+    Open a bag folder or a bare ``.mcap`` file.
+
+    Raises
+    ------
+    ValueError
+        If the bag can be read neither by rosbags nor, for MCAP storage, by the salvage
+        reader; the message names the bag and the cause.
+
+    """
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    try:
+        reader = AnyReader([path], default_typestore=typestore)
+        reader.open()
+    except Exception as error:  # rosbags raises several types: report, then try to salvage
+        files = _mcap_files(path)
+        if not files:
+            raise ValueError(f'{path}: cannot open bag: {error}') from None
+        return salvage_mcap(files[0], f'rosbags could not open it ({error})')
+    topics = {c.topic: c.msgtype for c in reader.connections}
+    counts: Dict[str, Optional[int]] = {}
+    for connection in reader.connections:
+        counts[connection.topic] = (counts.get(connection.topic) or 0) + connection.msgcount
+    result = BagMessages(topics, counts, lambda wanted: iter(()), reader.deserialize,
+                         reader.close, reader.typestore)
+
+    def messages(wanted: Sequence[str]) -> Iterator[RawMessage]:
+        connections = [c for c in reader.connections if c.topic in wanted]
+        try:
+            for connection, timestamp, data in reader.messages(connections=connections):
+                yield RawMessage(connection.topic, connection.msgtype, timestamp, bytes(data))
+        except Exception as error:  # damaged storage: keep what was read, say where it ended
+            result.stopped = f'reading stopped: {error}'
+
+    result.messages = messages
+    return result
+
+
+class _Truncated(Exception):
+    pass
+
+
+def _take(buffer: memoryview, offset: int, size: int) -> Tuple[memoryview, int]:
+    if offset + size > len(buffer):
+        raise _Truncated()
+    return buffer[offset:offset + size], offset + size
+
+
+def _string(buffer: memoryview, offset: int) -> Tuple[str, int]:
+    raw, offset = _take(buffer, offset, 4)
+    text, offset = _take(buffer, offset, struct.unpack('<I', raw)[0])
+    return bytes(text).decode('utf-8'), offset
+
+
+def _records(buffer: memoryview) -> Iterator[Tuple[int, memoryview, int]]:
+    """Yield (opcode, content, offset) of each complete record; stop at an incomplete one."""
+    offset = 0
+    while offset < len(buffer):
+        head, after = _take(buffer, offset, 9)
+        opcode, length = struct.unpack('<BQ', head)
+        content, end = _take(buffer, after, length)
+        yield opcode, content, offset
+        offset = end
+
+
+def salvage_mcap(path: Path, why: str = '') -> BagMessages:
+    """
+    Read a truncated or corrupt MCAP file up to its first damaged record.
+
+    Written by hand because the mcap and rosbags readers refuse a file without a valid footer,
+    and the mcap stream reader drops the whole chunk that the damage falls in: here every
+    complete message of an uncompressed chunk before the damage is recovered (a damaged
+    compressed chunk is lost whole).
+
+    Raises
+    ------
+    ValueError
+        If the file is not MCAP at all.
+
+    """
+    data = memoryview(path.read_bytes())
+    if bytes(data[:8]) != MCAP_MAGIC:
+        raise ValueError(f'{path}: not an MCAP file (bad magic)')
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    schemas: Dict[int, str] = {}
+    channels: Dict[int, Tuple[str, str]] = {}
+    messages: List[RawMessage] = []
+    stopped = None
+
+    def handle(opcode: int, content: memoryview, where: str) -> None:
+        nonlocal stopped
+        if opcode == _OP_SCHEMA:
+            schema_id = struct.unpack('<H', content[:2])[0]
+            name, offset = _string(content, 2)
+            _, offset = _string(content, offset)                       # encoding
+            raw, offset = _take(content, offset, 4)
+            text, _ = _take(content, offset, struct.unpack('<I', raw)[0])
+            schemas[schema_id] = name
+            if name not in typestore.types:
+                try:
+                    typestore.register(get_types_from_msg(bytes(text).decode(), name))
+                except Exception:  # an unknown, unparsable definition: its messages fail later
+                    pass
+        elif opcode == _OP_CHANNEL:
+            channel_id, schema_id = struct.unpack('<HH', content[:4])
+            topic, _ = _string(content, 4)
+            channels[channel_id] = (topic, schemas.get(schema_id, ''))
+        elif opcode == _OP_MESSAGE:
+            channel_id, _, log_time, _ = struct.unpack('<HIQQ', content[:22])
+            topic, msgtype = channels.get(channel_id, ('', ''))
+            messages.append(RawMessage(topic, msgtype, log_time, bytes(content[22:])))
+        elif opcode == _OP_CHUNK:
+            start = 8 + 8 + 8 + 4
+            compression, offset = _string(content, start)
+            raw, offset = _take(content, offset, 8)
+            size = struct.unpack('<Q', raw)[0]
+            if compression:
+                chunk = _decompress(compression, content[offset:offset + size])
+            else:
+                chunk = content[offset:offset + size]
+            try:
+                for inner, inner_content, _ in _records(chunk):
+                    handle(inner, inner_content, where)
+            except _Truncated:
+                stopped = f'{where}: chunk cut short after {len(messages)} messages'
+                raise
+
+    body = data[8:]
+    offset = 0
+    try:
+        while offset < len(body):
+            head, after = _take(body, offset, 9)
+            opcode, length = struct.unpack('<BQ', head)
+            available = body[after:after + length]
+            where = f'byte {offset + 8}'
+            if opcode == _OP_DATA_END:
+                break
+            if len(available) < length:
+                if opcode == _OP_CHUNK:        # a cut-off uncompressed chunk: salvage inside
+                    handle(opcode, available, where)
+                stopped = stopped or f'{where}: record cut short ({len(available)} of ' \
+                    f'{length} bytes)'
+                break
+            handle(opcode, available, where)
+            offset = after + length
+    except _Truncated:
+        stopped = stopped or f'byte {offset + 8}: damaged record'
+    except Exception as error:  # garbage where a record should be
+        stopped = f'byte {offset + 8}: damaged record ({error})'
+    if stopped:
+        stopped = f'{why}; read up to {stopped}' if why else f'read up to {stopped}'
+    else:
+        stopped = why or None
+    topics = dict(channels.values())
+    counts: Dict[str, Optional[int]] = dict.fromkeys(topics)
+
+    def iterate(wanted: Sequence[str]) -> Iterator[RawMessage]:
+        for message in messages:
+            if message.topic in wanted:
+                yield message
+
+    return BagMessages(topics, counts, iterate,
+                       lambda raw, msgtype: typestore.deserialize_cdr(raw, msgtype),
+                       lambda: None, typestore, stopped, True)
+
+
+def _decompress(compression: str, payload: memoryview) -> memoryview:
+    if compression == 'zstd':
+        import zstandard
+        return memoryview(zstandard.ZstdDecompressor().decompress(bytes(payload)))
+    if compression == 'lz4':
+        import lz4.frame
+        return memoryview(lz4.frame.decompress(bytes(payload)))
+    raise ValueError(f'unsupported chunk compression {compression!r}')

@@ -1,0 +1,498 @@
+"""
+``tosm_replay``: score recorded bags offline with exactly the online node's computation.
+
+Every bag is read (``bag_reading``), its JointState / Odometry / Imu messages go through the
+same conversions, estimator, core and alarm logic as in ``tosm_monitor_node`` (the shared
+``StabilityMonitor``; the core runs batched, which gives the same numbers), with the same
+parameters (``--params-file`` takes the node's file).  Per bag, into ``OUTPUT/<bag>/``:
+``timeseries.csv`` (and ``timeseries.parquet`` when pyarrow is installed), ``summary.json``,
+``plot.png`` and, with ``--write-bag``, ``scored/`` (a copy of the bag with the node's output
+topics added).  Over all bags: ``index.csv`` and ``index.json``.
+
+Exit code: 0 every bag stayed above the fail level; 1 some bag reached it (``--fail-on``,
+default CRITICAL); 2 an input or configuration error (a bag that cannot be read, is damaged,
+lacks the configured topics or gives no margin at all) — 2 wins over 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+from concurrent.futures import ProcessPoolExecutor
+import csv
+from dataclasses import dataclass, field
+import glob
+import json
+from pathlib import Path
+import sys
+import time
+from typing import Any, Dict, Iterable, List, Optional, Sequence
+
+import numpy as np
+from tosm_monitor.alarms import AlarmLevel
+from tosm_monitor.bag_reading import BagMessages, open_bag
+from tosm_monitor.check import robot_config_path
+from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
+                                      odometry_sample)
+from tosm_monitor.monitor import MonitorOutput, PreparedState, StabilityMonitor
+from tosm_monitor.parameters import defaults, load_params_file, monitor_settings
+from tosm_monitor.robot import ConfigError, Payload, RobotModel
+from tosm_monitor.stability import StabilityEvaluator
+
+__all__ = ['ReplayConfig', 'find_bags', 'main', 'score_bag']
+
+FAIL_LEVELS = {'WARN': AlarmLevel.WARN, 'CRITICAL': AlarmLevel.CRITICAL, 'never': None}
+EXIT_OK, EXIT_FAIL_LEVEL, EXIT_ERROR = 0, 1, 2
+
+
+@dataclass
+class ReplayConfig:
+    """
+    What to score and how: robot, node parameters, topics, outputs.
+
+    ``parameters`` are node parameters (defaults + ``--params-file`` + overrides); the topic
+    names default to the node's (relative names resolve in the root namespace, as the node's).
+    """
+
+    robot: str = 'reference_dual_arm'
+    parameters: Dict[str, Any] = field(default_factory=dict)
+    output: Path = Path('out/replay')
+    fail_on: str = 'CRITICAL'
+    write_bag: bool = False
+    plot: bool = True
+    progress: bool = False
+
+    def topic(self, name: str) -> str:
+        """Return a parameter's topic name made absolute ('' stays '')."""
+        value = str(self.parameters.get(name, defaults().get(name, '')))
+        return value if not value or value.startswith('/') else '/' + value
+
+    @property
+    def joint_topics(self) -> List[str]:
+        """Return the JointState topics, absolute."""
+        topics = self.parameters.get('joint_state_topics', defaults()['joint_state_topics'])
+        return [t if t.startswith('/') else '/' + t for t in topics]
+
+
+def bag_name(path: Path) -> str:
+    """Return the name a bag's outputs are filed under (the folder or file stem)."""
+    return path.stem if path.suffix == '.mcap' else path.name
+
+
+def find_bags(inputs: Sequence[str]) -> List[Path]:
+    """
+    Expand paths, folders and globs into bags: rosbag2 folders and bare ``.mcap`` files.
+
+    A folder with ``metadata.yaml`` is one bag; another folder is searched for bags.
+    """
+    found: List[Path] = []
+    for item in inputs:
+        matches = [Path(p) for p in sorted(glob.glob(item))] or [Path(item)]
+        for path in matches:
+            if path.is_dir() and not (path / 'metadata.yaml').exists():
+                inner = sorted({p.parent for p in path.rglob('metadata.yaml')})
+                inner += sorted(p for p in path.rglob('*.mcap')
+                                if not (p.parent / 'metadata.yaml').exists())
+                found.extend(inner if inner else [path])
+            else:
+                found.append(path)
+    unique: List[Path] = []
+    for path in found:
+        if path not in unique:
+            unique.append(path)
+    return unique
+
+
+class _Progress:
+    def __init__(self, enabled: bool, label: str, total: Optional[int]):
+        self.enabled, self.label, self.total = enabled, label, total
+        self.count = 0
+        self._last = 0.0
+
+    def step(self) -> None:
+        self.count += 1
+        if self.enabled and time.monotonic() - self._last > 0.2:
+            self._last = time.monotonic()
+            if self.total:
+                done = min(self.count / self.total, 1.0)
+                bar = '#' * int(30 * done)
+                sys.stderr.write(f'\r{self.label}: [{bar:<30}] {100 * done:3.0f}%')
+            else:
+                sys.stderr.write(f'\r{self.label}: {self.count} messages')
+            sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write('\r' + ' ' * 60 + '\r')
+
+
+def _episodes(stamps: np.ndarray, levels: np.ndarray, margins: np.ndarray,
+              axes: np.ndarray) -> List[Dict[str, Any]]:
+    """Return the spans where the alarm was WARN or CRITICAL, with their worst sample."""
+    episodes = []
+    start = None
+    for k in range(len(levels) + 1):
+        active = k < len(levels) and levels[k] > AlarmLevel.OK
+        if active and start is None:
+            start = k
+        elif not active and start is not None:
+            span = slice(start, k)
+            worst = start + int(np.argmin(margins[span]))
+            episodes.append({
+                'level': AlarmLevel(int(levels[span].max())).name,
+                'start': float(stamps[start]), 'end': float(stamps[k - 1]),
+                'duration': float(stamps[k - 1] - stamps[start]),
+                'worst_margin': float(margins[worst]), 'worst_time': float(stamps[worst]),
+                'axis': int(axes[worst]) + 1})
+            start = None
+    return episodes
+
+
+def _time_in(stamps: np.ndarray, levels: np.ndarray, level: AlarmLevel, cap: float) -> float:
+    """Return the time [s] spent at ``level``: sample intervals, each capped at ``cap``."""
+    if len(stamps) < 2:
+        return 0.0
+    dt = np.minimum(np.diff(stamps), cap)
+    return float(dt[levels[:-1] == level].sum())
+
+
+def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
+          report: Dict[str, Any], progress: _Progress) -> List[PreparedState]:
+    """Feed the bag's messages to the monitor; return the states ready for the core."""
+    joint_topics = config.joint_topics
+    odom, imu = config.topic('odom_topic'), config.topic('imu_topic')
+    use_imu = bool(config.parameters.get('use_imu', False))
+    wanted = [t for t in joint_topics + [odom] + ([imu] if use_imu else []) if t]
+    prepared: List[PreparedState] = []
+    problems: Dict[str, int] = {}
+    read: Dict[str, int] = dict.fromkeys(wanted, 0)
+    gaps: List[Dict[str, float]] = []
+    last_joint: Optional[float] = None
+    max_gap = float(config.parameters.get('max_gap', defaults()['max_gap']))
+    for message in bag.messages(wanted):
+        progress.step()
+        read[message.topic] += 1
+        try:
+            msg = bag.deserialize(message.data, message.msgtype)
+        except Exception as error:  # a corrupt message inside an intact bag: count it
+            monitor.reject(message.topic, InputRejected('undecodable', f'{error}'))
+            continue
+        try:
+            if message.topic in joint_topics:
+                sample = joint_state_sample(msg)
+                state = monitor.prepare(sample, message.topic)
+                if last_joint is not None and sample.stamp - last_joint > max_gap:
+                    gaps.append({'start': last_joint, 'duration': sample.stamp - last_joint})
+                last_joint = sample.stamp if last_joint is None else max(last_joint,
+                                                                         sample.stamp)
+                if state is None:
+                    if monitor.problem:
+                        key = monitor.problem.split(':')[0]
+                        problems[key] = problems.get(key, 0) + 1
+                else:
+                    prepared.append(state)
+            elif message.topic == odom:
+                monitor.odometry(odometry_sample(msg), message.topic)
+            elif message.topic == imu:
+                monitor.imu(imu_sample(msg), message.topic)
+        except InputRejected as error:
+            monitor.reject(message.topic, error)
+    report['messages_read'] = read
+    report['gaps'] = gaps
+    report['no_margin_samples'] = problems
+    return prepared
+
+
+def _configured(config: ReplayConfig) -> tuple:
+    robot = RobotModel.load(robot_config_path(config.robot))
+    p = dict(defaults())
+    p.update(config.parameters)
+    evaluator = StabilityEvaluator(robot, platform_inertia=p.get('platform_inertia'))
+    for arm, payload in robot.payloads.items():
+        mass = p.get(f'payload.{arm}.mass', payload.mass)
+        com = p.get(f'payload.{arm}.com', payload.com)
+        robot.set_payload(arm, Payload(float(mass), tuple(float(c) for c in com)))
+    settings = monitor_settings(p, robot.config.base_frame, robot.config.warn_threshold,
+                                robot.config.critical_threshold)
+    return robot, evaluator, settings
+
+
+def score_bag(path: Path, config: ReplayConfig) -> Dict[str, Any]:
+    """
+    Score one bag; write its outputs; return its summary (also written as summary.json).
+
+    Never raises for a bad bag: the summary's ``status`` is ``error`` with the cause in
+    ``errors``.  Raises ConfigError for a bad robot configuration.
+    """
+    robot, evaluator, settings = _configured(config)
+    monitor = StabilityMonitor(evaluator, settings)
+    name = bag_name(path)
+    out = config.output / name
+    report: Dict[str, Any] = {'bag': str(path), 'robot': robot.config.name, 'errors': [],
+                              'status': 'error'}
+    started = time.perf_counter()
+    try:
+        bag = open_bag(path)
+    except ValueError as error:
+        report['errors'].append(str(error))
+        return _finish_report(report, out)
+    report['salvaged'] = bag.salvaged
+    wanted = config.joint_topics + [config.topic('odom_topic')]
+    missing = [t for t in wanted if t and t not in bag.topics]
+    if missing:
+        report['errors'].append(f'{path}: configured topics missing: {missing}; the bag has '
+                                f'{sorted(bag.topics)}')
+    total = sum(bag.counts.get(t) or 0 for t in wanted) or None
+    progress = _Progress(config.progress, name, total)
+    try:
+        prepared = _read(bag, config, monitor, report, progress)
+    finally:
+        progress.close()
+        bag.close()
+    if bag.stopped:
+        report['errors'].append(f'{path}: damaged: {bag.stopped}')
+    outputs: List[MonitorOutput] = []
+    if prepared:
+        batch = evaluator.evaluate_batch(
+            np.array([s.q for s in prepared]), np.array([s.dq for s in prepared]),
+            np.array([s.ddq for s in prepared]),
+            np.array([np.zeros(6) if s.twist is None else s.twist for s in prepared]),
+            np.array([np.zeros(6) if s.accel is None else s.accel for s in prepared]),
+            np.array([evaluator.default_gravity if s.gravity is None else s.gravity
+                      for s in prepared]))
+        for k, state in enumerate(prepared):
+            output = monitor.finish(state, batch.row(k))
+            if output is not None:
+                outputs.append(output)
+    report['rejected'] = {topic: dict(stats.rejected) for topic, stats
+                          in sorted(monitor.stats.items()) if stats.rejected}
+    report['accepted'] = {topic: stats.accepted for topic, stats
+                          in sorted(monitor.stats.items())}
+    if not outputs:
+        report['errors'].append(f'{path}: no margin could be computed ('
+                                f'{_why_no_margin(report, monitor)})')
+    report['warn_threshold'], report['critical_threshold'] = settings.warn, settings.critical
+    _summarise(report, outputs, robot, evaluator, settings.max_gap)
+    report['seconds_to_score'] = time.perf_counter() - started
+    if outputs:
+        config.output.mkdir(parents=True, exist_ok=True)
+        out.mkdir(parents=True, exist_ok=True)
+        _write_timeseries(out, outputs, robot.polygon.n_axes)
+        if config.plot:
+            from tosm_monitor.plots import plot_replay
+            plot_replay(out / 'plot.png', outputs, report, evaluator)
+        if config.write_bag:
+            from tosm_monitor.scored_bag import write_scored_bag
+            write_scored_bag(path, out / 'scored', outputs, evaluator, settings,
+                             float(config.parameters.get('markers_period', 0.1)))
+    return _finish_report(report, out)
+
+
+def _why_no_margin(report: Dict[str, Any], monitor: StabilityMonitor) -> str:
+    reasons = [f'{topic}: {reason} x{count}' for topic, counts in report['rejected'].items()
+               for reason, count in counts.items()]
+    if reasons:
+        return 'rejected: ' + ', '.join(reasons)
+    if monitor.problem:
+        return monitor.problem
+    return 'no JointState on the configured topics'
+
+
+def _summarise(report: Dict[str, Any], outputs: List[MonitorOutput], robot: RobotModel,
+               evaluator: StabilityEvaluator, max_gap: float) -> None:
+    report['samples_evaluated'] = len(outputs)
+    report['tom_norm'] = evaluator.tom_norm
+    if not outputs:
+        report['max_level'] = None
+        return
+    stamps = np.array([o.stamp for o in outputs])
+    margins = np.array([float(o.result.margin) for o in outputs])
+    axes = np.array([int(o.result.critical_axis) for o in outputs])
+    levels = np.array([int(o.level) for o in outputs])
+    worst = int(np.argmin(margins))
+    report.update({
+        'start': float(stamps[0]), 'end': float(stamps[-1]),
+        'duration': float(stamps[-1] - stamps[0]),
+        'min_margin': float(margins[worst]), 'min_margin_time': float(stamps[worst]),
+        'min_margin_axis': int(axes[worst]) + 1,
+        'min_margin_edge': outputs[worst].result.critical_edge.tolist(),
+        'time_in_warn': _time_in(stamps, levels, AlarmLevel.WARN, max_gap),
+        'time_in_critical': _time_in(stamps, levels, AlarmLevel.CRITICAL, max_gap),
+        'max_level': AlarmLevel(int(levels.max())).name,
+        'episodes': _episodes(stamps, levels, margins, axes),
+        'critical_axis_histogram': {str(i + 1): int((axes == i).sum())
+                                    for i in range(robot.polygon.n_axes)},
+    })
+
+
+def _finish_report(report: Dict[str, Any], out: Path) -> Dict[str, Any]:
+    if not report['errors']:
+        report['status'] = (report.get('max_level') or 'error').lower()
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / 'summary.json', 'w') as stream:
+        json.dump(report, stream, indent=1, default=float)
+    return report
+
+
+def _write_timeseries(out: Path, outputs: List[MonitorOutput], n_axes: int) -> None:
+    columns = (['time', 'margin', 'critical_axis', 'alarm']
+               + [f'margin_{i + 1}' for i in range(n_axes)]
+               + [f'tom_{i + 1}' for i in range(n_axes)]
+               + ['zmp_x', 'zmp_y', 'zmp_z', 'zmp_distance', 'joint_age', 'odom_age'])
+    rows = [[f'{o.stamp:.9f}', float(o.result.margin), int(o.result.critical_axis) + 1,
+             o.level.name, *o.result.margins.tolist(), *o.result.tom.tolist(),
+             *o.result.zmp.tolist(), float(o.result.zmp_distance), o.joint_age, o.odom_age]
+            for o in outputs]
+    with open(out / 'timeseries.csv', 'w', newline='') as stream:
+        writer = csv.writer(stream)
+        writer.writerow(columns)
+        writer.writerows(rows)
+    try:
+        import pyarrow
+        import pyarrow.parquet
+    except ImportError:
+        return
+    table = pyarrow.table({c: [r[k] for r in rows] for k, c in enumerate(columns)})
+    pyarrow.parquet.write_table(table, out / 'timeseries.parquet')
+
+
+def _score_safely(args: tuple) -> Dict[str, Any]:
+    path, config = args
+    try:
+        return score_bag(path, config)
+    except ConfigError:
+        raise
+    except Exception as error:  # one bag's failure must not stop the batch
+        report = {'bag': str(path), 'status': 'error', 'errors': [f'{path}: {error!r}']}
+        return _finish_report(report, config.output / bag_name(path))
+
+
+def exit_code(reports: Iterable[Dict[str, Any]], fail_on: str) -> int:
+    """Return 2 if any bag had an error, else 1 if any reached the fail level, else 0."""
+    reports = list(reports)
+    if not reports or any(r['status'] == 'error' for r in reports):
+        return EXIT_ERROR
+    level = FAIL_LEVELS[fail_on]
+    if level is not None and any(
+            AlarmLevel[r['max_level']] >= level for r in reports if r.get('max_level')):
+        return EXIT_FAIL_LEVEL
+    return EXIT_OK
+
+
+def _terminal_summary(reports: List[Dict[str, Any]], config: ReplayConfig) -> str:
+    lines = [f"{'bag':<28}{'length':>9}{'margins':>9}{'min φ':>8}{'at [s]':>9}{'axis':>6}"
+             f"{'WARN [s]':>10}{'CRIT [s]':>10}  status"]
+    for r in reports:
+        name = Path(r['bag']).name[:27]
+        if r.get('samples_evaluated'):
+            lines.append(
+                f"{name:<28}{r['duration']:>8.1f}s{r['samples_evaluated']:>9}"
+                f"{r['min_margin']:>+8.3f}{r['min_margin_time'] - r['start']:>9.2f}"
+                f"{r['min_margin_axis']:>6}{r['time_in_warn']:>10.2f}"
+                f"{r['time_in_critical']:>10.2f}  {r['status'].upper()}")
+        else:
+            dash = '-'
+            lines.append(f'{name:<28}{dash:>9}{0:>9}{dash:>8}{dash:>9}{dash:>6}{dash:>10}'
+                         f'{dash:>10}  ERROR')
+        for error in r.get('errors', []):
+            lines.append(f'    ! {error}')
+    lines.append(f'outputs in {config.output}/ (per bag: summary.json, timeseries.csv, '
+                 'plot.png); index.csv, index.json')
+    return '\n'.join(lines)
+
+
+def _write_index(reports: List[Dict[str, Any]], output: Path) -> None:
+    output.mkdir(parents=True, exist_ok=True)
+    keys = ['bag', 'status', 'robot', 'duration', 'samples_evaluated', 'min_margin',
+            'min_margin_time', 'min_margin_axis', 'time_in_warn', 'time_in_critical',
+            'max_level', 'errors']
+    with open(output / 'index.csv', 'w', newline='') as stream:
+        writer = csv.writer(stream)
+        writer.writerow(keys)
+        for r in reports:
+            writer.writerow(['; '.join(r.get(k, [])) if k == 'errors' else r.get(k, '')
+                             for k in keys])
+    with open(output / 'index.json', 'w') as stream:
+        json.dump([{k: r.get(k) for k in keys} for r in reports], stream, indent=1,
+                  default=float)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the command-line parser."""
+    parser = argparse.ArgumentParser(prog='tosm_replay', description=__doc__.strip()
+                                     .splitlines()[0].split(': ', 1)[1])
+    parser.add_argument('bags', nargs='+', help='bag folders, .mcap files, folders of bags, '
+                        'globs')
+    parser.add_argument('--robot', default=None, help='bundled robot name or robot YAML '
+                        '(default: robot_config of the params file, else reference_dual_arm)')
+    parser.add_argument('--params-file', type=Path, default=None,
+                        help="the node's parameters YAML (config/params/<robot>.yaml)")
+    parser.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
+                        help='override a node parameter (YAML value), like --ros-args -p')
+    parser.add_argument('--joint-topics', nargs='+', default=None, help='JointState topics')
+    parser.add_argument('--odom-topic', default=None, help="Odometry topic ('' = none)")
+    parser.add_argument('--output', type=Path, default=Path('out/replay'),
+                        help='output folder (default: %(default)s)')
+    parser.add_argument('--fail-on', choices=sorted(FAIL_LEVELS), default='CRITICAL',
+                        help='alarm level that makes the exit code 1 (default: %(default)s)')
+    parser.add_argument('--write-bag', action='store_true',
+                        help="also write a copy of each bag with the node's output topics")
+    parser.add_argument('--no-plot', action='store_true', help='skip plot.png')
+    parser.add_argument('--jobs', type=int, default=1, help='bags scored in parallel')
+    parser.add_argument('--quiet', action='store_true', help='no progress bar')
+    return parser
+
+
+def _config_from_args(args: argparse.Namespace) -> ReplayConfig:
+    import yaml
+
+    parameters: Dict[str, Any] = {}
+    if args.params_file is not None:
+        parameters.update(load_params_file(args.params_file))
+    for item in args.param:
+        name, sep, value = item.partition(':=')
+        if not sep:
+            raise ValueError(f'-p {item!r}: expected NAME:=VALUE')
+        parameters[name] = yaml.safe_load(value)
+    if args.joint_topics is not None:
+        parameters['joint_state_topics'] = args.joint_topics
+    if args.odom_topic is not None:
+        parameters['odom_topic'] = args.odom_topic
+    robot = args.robot or parameters.get('robot_config') or 'reference_dual_arm'
+    return ReplayConfig(robot=str(robot), parameters=parameters, output=args.output,
+                        fail_on=args.fail_on, write_bag=args.write_bag,
+                        plot=not args.no_plot,
+                        progress=not args.quiet and sys.stderr.isatty())
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """Score the bags; print the summary; return the exit code."""
+    args = build_parser().parse_args(argv)
+    try:
+        config = _config_from_args(args)
+        _configured(config)                  # fail fast on a broken robot config
+    except (ConfigError, ValueError) as error:
+        print(f'tosm_replay: configuration error: {error}', file=sys.stderr)
+        return EXIT_ERROR
+    bags = find_bags(args.bags)
+    jobs = [(bag, config) for bag in bags]
+    if args.jobs > 1 and len(jobs) > 1:
+        config.progress = False
+        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+            reports = list(pool.map(_score_safely, jobs))
+    else:
+        reports = [_score_safely(job) for job in jobs]
+    if not reports:
+        print(f'tosm_replay: error: no bags found in {args.bags}', file=sys.stderr)
+        return EXIT_ERROR
+    _write_index(reports, config.output)
+    print(_terminal_summary(reports, config))
+    code = exit_code(reports, args.fail_on)
+    meaning = {EXIT_OK: 'all bags within thresholds',
+               EXIT_FAIL_LEVEL: f'a bag reached {args.fail_on}',
+               EXIT_ERROR: 'input errors (see above)'}
+    print(f'exit code {code}: {meaning[code]}')
+    return code
+
+
+if __name__ == '__main__':
+    sys.exit(main())
