@@ -97,13 +97,128 @@ def _reference_twist(t: np.ndarray) -> np.ndarray:
     return twist
 
 
+def _drive_brake(speed: float, t_up: Tuple[float, float], t_down: Tuple[float, float]
+                 ) -> Callable[[np.ndarray], np.ndarray]:
+    """Return a twist profile: smooth ramp to ``speed`` [m/s] over t_up, back to 0 over t_down."""
+    def twist(t: np.ndarray) -> np.ndarray:
+        up, _ = smoothstep(t, *t_up)
+        down, _ = smoothstep(t, *t_down)
+        out = np.zeros((len(t), 6))
+        out[:, 0] = speed * up * (1 - down)
+        return out
+    return twist
+
+
+def _at_rest(t: np.ndarray) -> np.ndarray:
+    return np.zeros((len(t), 6))
+
+
+def _first_joints(robot: RobotModel, arm: int, count: int = 3) -> List[int]:
+    return [robot.joint_names.index(j) for j in robot.config.arms[arm].joints[:count]]
+
+
+def _ramped(t: np.ndarray, t0: float, t1: float, ramp: float) -> Tuple[np.ndarray, np.ndarray]:
+    """Return a smooth 0 -> 1 -> 0 envelope on [t0, t1] and its derivative [1/s]."""
+    up, dup = smoothstep(t, t0, t0 + ramp)
+    down, ddown = smoothstep(t, t1 - ramp, t1)
+    return up * (1 - down), dup * (1 - down) - up * ddown
+
+
+def _table2(robot: RobotModel, configuration: float) -> np.ndarray:
+    """Return home with the left arm in a Table 2 configuration [c, c, c, 0, 0, 0] [rad]."""
+    q = robot.posture('home')
+    for k in _first_joints(robot, 0):
+        q[k] = configuration
+    for k in _first_joints(robot, 0, 6)[3:]:
+        q[k] = 0.0
+    return q
+
+
+def _static_reach(robot: RobotModel, t: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Left arm from home to Table 2 configuration 1 (1-4 s), then held still."""
+    home, reach = robot.posture('home'), _table2(robot, math.pi / 2)
+    s, ds = smoothstep(t, 1.0, 4.0)
+    return home + np.outer(s, reach - home), np.outer(ds, reach - home)
+
+
+def _constant_speed(robot: RobotModel, t: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Left joints 1-3 from Table 2 configuration 2 at +π/2 rad/s (ramped in/out in 0.5 s)."""
+    q = np.repeat(_table2(robot, math.pi / 3)[None, :], len(t), axis=0)
+    dq = np.zeros_like(q)
+    envelope, _ = _ramped(t, 1.0, 5.0, 0.5)
+    speed = math.pi / 2 * envelope
+    angle = np.concatenate([[0.0], np.cumsum((speed[1:] + speed[:-1]) / 2 * np.diff(t))])
+    for k in _first_joints(robot, 0):
+        q[:, k] += angle
+        dq[:, k] = speed
+    return q, dq
+
+
+def _constant_acceleration(robot: RobotModel, t: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Left joints 1-3 from rest in Table 2 configuration 3: -π/2 rad/s² for 1 s, then back."""
+    q = np.repeat(_table2(robot, math.pi / 6)[None, :], len(t), axis=0)
+    dq = np.zeros_like(q)
+    alpha = -math.pi / 2
+    speeding = np.clip(t - 1.0, 0.0, 1.0)          # 1-2 s: accelerate at alpha
+    braking = np.clip(t - 2.0, 0.0, 1.0)           # 2-3 s: decelerate at -alpha to rest
+    angle = 0.5 * alpha * speeding ** 2 + alpha * braking - 0.5 * alpha * braking ** 2
+    speed = alpha * speeding - alpha * braking
+    for k in _first_joints(robot, 0):
+        q[:, k] += angle
+        dq[:, k] = speed
+    return q, dq
+
+
+def _arms_forward(robot: RobotModel, t: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    return _move(robot, t, [(0, 0, 'home'), (0.5, 2.0, 'zero')])
+
+
+def _tiago_reach(robot: RobotModel, t: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    return _move(robot, t, [(0, 0, 'home'), (0.5, 2.5, 'reach_out')])
+
+
+def _tiago_fling(robot: RobotModel, t: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Both arms flung from home to reach_out in 0.8 s (about twice the rated joint speed)."""
+    return _move(robot, t, [(0, 0, 'home'), (1.0, 1.8, 'reach_out')])
+
+
 SCENARIOS: Dict[str, Scenario] = {
     'reference_reach_brake': Scenario(
         'reference_reach_brake', 'reference_dual_arm', 12.0, 200.0, 50.0,
         _reference_joints, _reference_twist,
-        'Reference robot, 5 kg per arm: arms reach forward (1-3 s), the platform drives to '
-        '2 m/s (3-5 s) and brakes hard to rest in 0.6 s, joints 1-3 swing at up to π/2 rad/s '
-        '(5.5-9 s), arms return home (9-11 s).'),
+        'arms reach forward (1-3 s), the platform drives to 2 m/s (3-5 s) and brakes hard to '
+        'rest in 0.6 s (CRITICAL), joints 1-3 swing at up to π/2 rad/s (5.5-9 s, WARN), '
+        'arms return home (9-11 s)'),
+    'reference_static_reach': Scenario(
+        'reference_static_reach', 'reference_dual_arm', 8.0, 100.0, 50.0,
+        _static_reach, _at_rest,
+        "paper's static case: the left arm moves slowly to Table 2 configuration 1 "
+        '[π/2, π/2, π/2, 0, 0, 0] (1-4 s) and holds it; the right arm stays home'),
+    'reference_joint_speed': Scenario(
+        'reference_joint_speed', 'reference_dual_arm', 6.0, 100.0, 50.0,
+        _constant_speed, _at_rest,
+        "paper's speed case: from Table 2 configuration 2, left joints 1-3 turn at "
+        '+π/2 rad/s (1-5 s, ramped in and out over 0.5 s)'),
+    'reference_joint_accel': Scenario(
+        'reference_joint_accel', 'reference_dual_arm', 5.0, 100.0, 50.0,
+        _constant_acceleration, _at_rest,
+        "paper's acceleration case: from rest in Table 2 configuration 3, left joints 1-3 "
+        'accelerate at -π/2 rad/s² for 1 s (1-2 s), then decelerate to rest (2-3 s)'),
+    'reference_tip_over': Scenario(
+        'reference_tip_over', 'reference_dual_arm', 4.0, 100.0, 100.0,
+        _arms_forward, _drive_brake(3.0, (0.5, 2.5), (3.0, 3.25)),
+        'arms stretched forward, the platform drives to 3 m/s and crashes to rest in 0.25 s '
+        '(peak -22 m/s²): φ < 0 over the front axis, the robot tips over'),
+    'tiago_reach_brake': Scenario(
+        'tiago_reach_brake', 'tiago_dual', 8.0, 100.0, 50.0,
+        _tiago_reach, _drive_brake(1.0, (3.0, 5.0), (5.5, 6.5)),
+        'TIAGo++: torso up and both arms out (0.5-2.5 s), drives to 1 m/s (3-5 s) and brakes '
+        'to rest in 1 s'),
+    'tiago_tip_over': Scenario(
+        'tiago_tip_over', 'tiago_dual', 2.5, 100.0, 50.0,
+        _tiago_fling, _at_rest,
+        'TIAGo++ flings both arms from home to reach_out in 0.8 s: φ < 0, it tips (the '
+        'MuJoCo cross-check shows the same motion really tipping the robot)'),
 }
 
 

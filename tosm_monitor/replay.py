@@ -35,7 +35,8 @@ from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sam
                                       odometry_sample)
 from tosm_monitor.monitor import MonitorOutput, PreparedState, StabilityMonitor
 from tosm_monitor.parameters import defaults, load_params_file, monitor_settings
-from tosm_monitor.robot import ConfigError, Payload, RobotModel
+from tosm_monitor.resources import PACKAGE_NAME, package_share
+from tosm_monitor.robot import ConfigError, load_robot_config, Payload, RobotModel
 from tosm_monitor.stability import StabilityEvaluator
 
 __all__ = ['ReplayConfig', 'find_bags', 'main', 'score_bag']
@@ -53,7 +54,7 @@ class ReplayConfig:
     names default to the node's (relative names resolve in the root namespace, as the node's).
     """
 
-    robot: str = 'reference_dual_arm'
+    robot: str = 'auto'
     parameters: Dict[str, Any] = field(default_factory=dict)
     output: Path = Path('out/replay')
     fail_on: str = 'CRITICAL'
@@ -202,11 +203,56 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
     return prepared
 
 
-def _configured(config: ReplayConfig) -> tuple:
-    robot = RobotModel.load(robot_config_path(config.robot))
+_MODELS: Dict[str, tuple] = {}   # robot name -> (RobotModel, StabilityEvaluator), per process
+
+
+def bundled_robots() -> List[str]:
+    """Return the names of the robot configs shipped in config/robots/."""
+    folder = package_share(PACKAGE_NAME, 'config/robots')
+    return sorted(p.stem for p in folder.glob('*.yaml')) if folder else []
+
+
+def detect_robot(bag: BagMessages, joint_topics: Sequence[str], samples: int = 50) -> str:
+    """
+    Return the bundled robot whose monitored joints the bag's JointStates name.
+
+    Raises
+    ------
+    ValueError
+        If no bundled robot matches; the message lists the joints seen.
+
+    """
+    names: set = set()
+    for k, message in enumerate(bag.messages(list(joint_topics))):
+        try:
+            names.update(bag.deserialize(message.data, message.msgtype).name)
+        except Exception:  # an undecodable message says nothing about the robot
+            pass
+        if k + 1 >= samples:
+            break
+    matches = []
+    for robot in bundled_robots():
+        monitored = load_robot_config(robot_config_path(robot)).monitored_joints
+        if set(monitored) <= names:
+            matches.append((len(monitored), robot))
+    if not matches:
+        shown = sorted(names)[:8]
+        raise ValueError(f'no bundled robot ({", ".join(bundled_robots())}) has the joints '
+                         f'of this bag ({shown}{" …" if len(names) > 8 else ""}); give --robot')
+    return max(matches)[1]
+
+
+def _configured(config: ReplayConfig, robot_name: Optional[str] = None) -> tuple:
+    name = robot_name or config.robot
+    if name not in _MODELS:
+        robot = RobotModel.load(robot_config_path(name))
+        p = dict(defaults())
+        p.update(config.parameters)
+        _MODELS[name] = (robot, StabilityEvaluator(robot,
+                                                   platform_inertia=p.get('platform_inertia')))
+    robot, evaluator = _MODELS[name]
     p = dict(defaults())
     p.update(config.parameters)
-    evaluator = StabilityEvaluator(robot, platform_inertia=p.get('platform_inertia'))
     for arm, payload in robot.payloads.items():
         mass = p.get(f'payload.{arm}.mass', payload.mass)
         com = p.get(f'payload.{arm}.com', payload.com)
@@ -223,18 +269,22 @@ def score_bag(path: Path, config: ReplayConfig) -> Dict[str, Any]:
     Never raises for a bad bag: the summary's ``status`` is ``error`` with the cause in
     ``errors``.  Raises ConfigError for a bad robot configuration.
     """
-    robot, evaluator, settings = _configured(config)
-    monitor = StabilityMonitor(evaluator, settings)
     name = bag_name(path)
     out = config.output / name
-    report: Dict[str, Any] = {'bag': str(path), 'robot': robot.config.name, 'errors': [],
+    report: Dict[str, Any] = {'bag': str(path), 'robot': config.robot, 'errors': [],
                               'status': 'error'}
     started = time.perf_counter()
     try:
         bag = open_bag(path)
+        robot_name = (detect_robot(bag, config.joint_topics) if config.robot == 'auto'
+                      else config.robot)
     except ValueError as error:
-        report['errors'].append(str(error))
+        report['errors'].append(f'{path}: {error}' if str(path) not in str(error)
+                                else str(error))
         return _finish_report(report, out)
+    robot, evaluator, settings = _configured(config, robot_name)
+    monitor = StabilityMonitor(evaluator, settings)
+    report['robot'] = robot.config.name
     report['salvaged'] = bag.salvaged
     wanted = config.joint_topics + [config.topic('odom_topic')]
     missing = [t for t in wanted if t and t not in bag.topics]
@@ -291,7 +341,10 @@ def _why_no_margin(report: Dict[str, Any], monitor: StabilityMonitor) -> str:
     reasons = [f'{topic}: {reason} x{count}' for topic, counts in report['rejected'].items()
                for reason, count in counts.items()]
     if reasons:
-        return 'rejected: ' + ', '.join(reasons)
+        hint = ''
+        if any('unknown_joint' in counts for counts in report['rejected'].values()):
+            hint = f'; is the bag from another robot than {report["robot"]!r}?'
+        return 'rejected: ' + ', '.join(reasons) + hint
     if monitor.problem:
         return monitor.problem
     return 'no JointState on the configured topics'
@@ -379,20 +432,20 @@ def exit_code(reports: Iterable[Dict[str, Any]], fail_on: str) -> int:
 
 
 def _terminal_summary(reports: List[Dict[str, Any]], config: ReplayConfig) -> str:
-    lines = [f"{'bag':<28}{'length':>9}{'margins':>9}{'min φ':>8}{'at [s]':>9}{'axis':>6}"
-             f"{'WARN [s]':>10}{'CRIT [s]':>10}  status"]
+    lines = [f"{'bag':<26}{'robot':<20}{'length':>8}{'margins':>9}{'min φ':>8}{'at [s]':>8}"
+             f"{'axis':>5}{'WARN [s]':>9}{'CRIT [s]':>9}  status"]
     for r in reports:
-        name = Path(r['bag']).name[:27]
+        name = f"{Path(r['bag']).name[:25]:<26}{str(r.get('robot', ''))[:19]:<20}"
         if r.get('samples_evaluated'):
             lines.append(
-                f"{name:<28}{r['duration']:>8.1f}s{r['samples_evaluated']:>9}"
-                f"{r['min_margin']:>+8.3f}{r['min_margin_time'] - r['start']:>9.2f}"
-                f"{r['min_margin_axis']:>6}{r['time_in_warn']:>10.2f}"
-                f"{r['time_in_critical']:>10.2f}  {r['status'].upper()}")
+                f"{name}{r['duration']:>7.1f}s{r['samples_evaluated']:>9}"
+                f"{r['min_margin']:>+8.3f}{r['min_margin_time'] - r['start']:>8.2f}"
+                f"{r['min_margin_axis']:>5}{r['time_in_warn']:>9.2f}"
+                f"{r['time_in_critical']:>9.2f}  {r['status'].upper()}")
         else:
             dash = '-'
-            lines.append(f'{name:<28}{dash:>9}{0:>9}{dash:>8}{dash:>9}{dash:>6}{dash:>10}'
-                         f'{dash:>10}  ERROR')
+            lines.append(f'{name}{dash:>8}{0:>9}{dash:>8}{dash:>8}{dash:>5}{dash:>9}'
+                         f'{dash:>9}  ERROR')
         for error in r.get('errors', []):
             lines.append(f'    ! {error}')
     lines.append(f'outputs in {config.output}/ (per bag: summary.json, timeseries.csv, '
@@ -423,7 +476,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('bags', nargs='+', help='bag folders, .mcap files, folders of bags, '
                         'globs')
     parser.add_argument('--robot', default=None, help='bundled robot name or robot YAML '
-                        '(default: robot_config of the params file, else reference_dual_arm)')
+                        "(default: the params file's robot_config, else 'auto': the bundled "
+                        "robot whose joints the bag's JointStates name)")
     parser.add_argument('--params-file', type=Path, default=None,
                         help="the node's parameters YAML (config/params/<robot>.yaml)")
     parser.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
@@ -457,7 +511,7 @@ def _config_from_args(args: argparse.Namespace) -> ReplayConfig:
         parameters['joint_state_topics'] = args.joint_topics
     if args.odom_topic is not None:
         parameters['odom_topic'] = args.odom_topic
-    robot = args.robot or parameters.get('robot_config') or 'reference_dual_arm'
+    robot = args.robot or parameters.get('robot_config') or 'auto'
     return ReplayConfig(robot=str(robot), parameters=parameters, output=args.output,
                         fail_on=args.fail_on, write_bag=args.write_bag,
                         plot=not args.no_plot,
@@ -469,7 +523,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         config = _config_from_args(args)
-        _configured(config)                  # fail fast on a broken robot config
+        if config.robot != 'auto':
+            _configured(config)              # fail fast on a broken robot config
     except (ConfigError, ValueError) as error:
         print(f'tosm_replay: configuration error: {error}', file=sys.stderr)
         return EXIT_ERROR
