@@ -98,8 +98,8 @@ def joint_state_sample(msg: Any) -> JointStateSample:
     if len(set(names)) != len(names):
         raise InputRejected('duplicate_joint', f'JointState names a joint twice: {names}')
     for label, values in (('position', positions), ('velocity', velocities)):
-        bad = ~np.isfinite(values)
-        if bad.any():
+        if not np.isfinite(values).all():     # the fast check first: this runs per message
+            bad = ~np.isfinite(values)
             joint = names[int(np.argmax(bad))]
             raise InputRejected('non_finite', f'JointState {label} of {joint!r} is '
                                 f'{values[bad][0]}')

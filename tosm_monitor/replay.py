@@ -129,22 +129,17 @@ class _Progress:
 def _episodes(stamps: np.ndarray, levels: np.ndarray, margins: np.ndarray,
               axes: np.ndarray) -> List[Dict[str, Any]]:
     """Return the spans where the alarm was WARN or CRITICAL, with their worst sample."""
+    active = np.concatenate([[False], levels > AlarmLevel.OK, [False]])
+    edges = np.flatnonzero(np.diff(active.astype(int)))
     episodes = []
-    start = None
-    for k in range(len(levels) + 1):
-        active = k < len(levels) and levels[k] > AlarmLevel.OK
-        if active and start is None:
-            start = k
-        elif not active and start is not None:
-            span = slice(start, k)
-            worst = start + int(np.argmin(margins[span]))
-            episodes.append({
-                'level': AlarmLevel(int(levels[span].max())).name,
-                'start': float(stamps[start]), 'end': float(stamps[k - 1]),
-                'duration': float(stamps[k - 1] - stamps[start]),
-                'worst_margin': float(margins[worst]), 'worst_time': float(stamps[worst]),
-                'axis': int(axes[worst]) + 1})
-            start = None
+    for start, stop in zip(edges[0::2], edges[1::2]):     # rows [start, stop) are active
+        worst = start + int(np.argmin(margins[start:stop]))
+        episodes.append({
+            'level': AlarmLevel(int(levels[start:stop].max())).name,
+            'start': float(stamps[start]), 'end': float(stamps[stop - 1]),
+            'duration': float(stamps[stop - 1] - stamps[start]),
+            'worst_margin': float(margins[worst]), 'worst_time': float(stamps[worst]),
+            'axis': int(axes[worst]) + 1})
     return episodes
 
 
@@ -391,21 +386,26 @@ def _write_timeseries(out: Path, outputs: List[MonitorOutput], n_axes: int) -> N
                + [f'margin_{i + 1}' for i in range(n_axes)]
                + [f'tom_{i + 1}' for i in range(n_axes)]
                + ['zmp_x', 'zmp_y', 'zmp_z', 'zmp_distance', 'joint_age', 'odom_age'])
-    rows = [[f'{o.stamp:.9f}', float(o.result.margin), int(o.result.critical_axis) + 1,
-             o.level.name, *o.result.margins.tolist(), *o.result.tom.tolist(),
-             *o.result.zmp.tolist(), float(o.result.zmp_distance), o.joint_age, o.odom_age]
-            for o in outputs]
-    with open(out / 'timeseries.csv', 'w', newline='') as stream:
-        writer = csv.writer(stream)
-        writer.writerow(columns)
-        writer.writerows(rows)
+    numbers = np.array([[o.stamp, float(o.result.margin), *o.result.margins, *o.result.tom,
+                         *o.result.zmp, float(o.result.zmp_distance), o.joint_age, o.odom_age]
+                        for o in outputs])
+    axes = [int(o.result.critical_axis) + 1 for o in outputs]
+    levels = [o.level.name for o in outputs]
+    # One format string per row: several times faster than csv.writer on floats.
+    row = ('%.9f,%.17g,%d,%s,' + ','.join(['%.17g'] * (2 * n_axes + 6)) + '\n')
+    with open(out / 'timeseries.csv', 'w') as stream:
+        stream.write(','.join(columns) + '\n')
+        stream.writelines(row % (r[0], r[1], a, level, *r[2:])
+                          for r, a, level in zip(numbers.tolist(), axes, levels))
     try:
         import pyarrow
         import pyarrow.parquet
     except ImportError:
         return
-    table = pyarrow.table({c: [r[k] for r in rows] for k, c in enumerate(columns)})
-    pyarrow.parquet.write_table(table, out / 'timeseries.parquet')
+    data = {'time': numbers[:, 0], 'margin': numbers[:, 1], 'critical_axis': axes,
+            'alarm': levels}
+    data.update({c: numbers[:, k + 2] for k, c in enumerate(columns[4:])})
+    pyarrow.parquet.write_table(pyarrow.table(data), out / 'timeseries.parquet')
 
 
 def _score_safely(args: tuple) -> Dict[str, Any]:

@@ -1,0 +1,158 @@
+#!/usr/bin/env python3
+"""
+Benchmark the replay tool against reading and deserialising the same bag with rosbags alone.
+
+Writes a 60 s dual-arm bag (reference robot, JointState at 500 Hz, odometry at 50 Hz) into a
+temporary folder, then measures, in the same run:
+
+* the baseline: rosbags ``AnyReader`` reading and deserialising every message of the bag;
+* ``score_bag``: the full replay (conversion, estimator, core, alarms, CSV and JSON; no plot);
+* batches of copies of the bag with ``--jobs 1`` and ``--jobs 2``.
+
+Prints a table, then as its last line one JSON object with the same figures.
+Usage: ``python bench/replay.py [--seconds 60] [--rate 500] [--copies 4] [--repeats 3]``.
+"""
+
+import argparse
+import json
+import math
+import os
+from pathlib import Path
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+
+import numpy as np
+from rosbags.highlevel import AnyReader
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / 'scripts'))
+
+from make_sample_bags import Scenario, write_bag  # noqa: E402
+from tosm_monitor.replay import main as replay_main, ReplayConfig, score_bag  # noqa: E402
+
+TARGET_REALTIME = 50.0          # x real time, one core
+TARGET_OVER_READ = 2.0          # scoring time / read-and-deserialise time
+
+
+def _joints(robot, t):
+    """Both arms' joints 1-3 swinging (0.5 Hz, ±0.6 rad) around the home posture."""
+    q = np.repeat(robot.posture('home')[None, :], len(t), axis=0)
+    dq = np.zeros_like(q)
+    for arm in robot.config.arms:
+        for k, joint in enumerate(arm.joints[:3]):
+            i = robot.joint_names.index(joint)
+            w = 2 * math.pi * (0.5 + 0.1 * k)
+            q[:, i] += 0.6 * np.sin(w * t)
+            dq[:, i] = 0.6 * w * np.cos(w * t)
+    return q, dq
+
+
+def _twist(t):
+    out = np.zeros((len(t), 6))
+    out[:, 0] = 0.8 * np.sin(2 * math.pi * 0.1 * t)
+    return out
+
+
+def median_time(function, repeats: int) -> float:
+    """Return the median wall time of ``function()`` over ``repeats`` runs [s]."""
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        samples.append(time.perf_counter() - start)
+    return statistics.median(samples)
+
+
+def read_and_deserialise(path: Path) -> int:
+    """Read and deserialise every message of the bag with rosbags; return the count."""
+    count = 0
+    with AnyReader([path]) as reader:
+        for connection, _, raw in reader.messages():
+            reader.deserialize(raw, connection.msgtype)
+            count += 1
+    return count
+
+
+def main() -> None:
+    """Run the benchmark and print the table and the JSON line."""
+    parser = argparse.ArgumentParser(description='Benchmark tosm_replay.')
+    parser.add_argument('--seconds', type=float, default=60.0, help='bag length [s]')
+    parser.add_argument('--rate', type=float, default=500.0, help='JointState rate [Hz]')
+    parser.add_argument('--copies', type=int, default=4, help='bags in the --jobs batches')
+    parser.add_argument('--repeats', type=int, default=3, help='runs per figure (median)')
+    args = parser.parse_args()
+    work = Path(tempfile.mkdtemp(prefix='tosm_bench_replay_'))
+    try:
+        scenario = Scenario('bench_dual_arm', 'reference_dual_arm', args.seconds, args.rate,
+                            50.0, _joints, _twist, 'benchmark')
+        bag = write_bag(scenario, work)
+        size_mb = sum(f.stat().st_size for f in bag.iterdir()) / 1e6
+        messages = read_and_deserialise(bag)
+        states = int(round(args.seconds * args.rate))
+        read_s = median_time(lambda: read_and_deserialise(bag), args.repeats)
+        config = ReplayConfig(robot='reference_dual_arm', output=work / 'out', plot=False)
+        reports = []
+        score_s = median_time(lambda: reports.append(score_bag(bag, config)), args.repeats)
+        scored = reports[-1]['samples_evaluated']
+        batch = work / 'batch'
+        batch.mkdir()
+        for k in range(args.copies):
+            shutil.copytree(bag, batch / f'copy_{k}')
+        batch_s = {}
+        for jobs in (1, 2):
+            argv = [str(batch), '--robot', 'reference_dual_arm', '--no-plot', '--quiet',
+                    '--output', str(work / f'out_jobs{jobs}'), '--jobs', str(jobs),
+                    '--fail-on', 'never']
+            with open(os.devnull, 'w') as devnull:
+                stdout = sys.stdout
+                sys.stdout = devnull
+                try:
+                    batch_s[jobs] = median_time(lambda: replay_main(argv), args.repeats)
+                finally:
+                    sys.stdout = stdout
+        figures = {
+            'bag_seconds': args.seconds, 'joint_rate_hz': args.rate, 'messages': messages,
+            'bag_mb': size_mb, 'states_scored': scored,
+            'read_deserialise_s': read_s,
+            'read_deserialise_msgs_per_s': messages / read_s,
+            'score_s': score_s, 'score_states_per_s': states / score_s,
+            'score_realtime_factor': args.seconds / score_s,
+            'score_over_read': score_s / read_s,
+            'batch_copies': args.copies,
+            'batch_jobs1_s': batch_s[1], 'batch_jobs2_s': batch_s[2],
+            'batch_jobs1_realtime_factor': args.copies * args.seconds / batch_s[1],
+            'batch_jobs2_realtime_factor': args.copies * args.seconds / batch_s[2],
+            'jobs2_speedup': batch_s[1] / batch_s[2],
+        }
+        targets = {'realtime_factor_ge_50': figures['score_realtime_factor'] >= TARGET_REALTIME,
+                   'score_over_read_le_2': figures['score_over_read'] <= TARGET_OVER_READ}
+        print(f'tosm_replay vs rosbags read+deserialise: {args.seconds:g} s bag, '
+              f'{args.rate:g} Hz JointState + 50 Hz odometry, {messages} messages, '
+              f'{size_mb:.1f} MB; median of {args.repeats} runs')
+        rows = [
+            ('rosbags read + deserialise (baseline)', read_s, messages / read_s, 'msg/s',
+             args.seconds / read_s),
+            ('score_bag (one core)', score_s, states / score_s, 'states/s',
+             args.seconds / score_s),
+            (f'{args.copies} bags, --jobs 1', batch_s[1], args.copies * states / batch_s[1],
+             'states/s', args.copies * args.seconds / batch_s[1]),
+            (f'{args.copies} bags, --jobs 2', batch_s[2], args.copies * states / batch_s[2],
+             'states/s', args.copies * args.seconds / batch_s[2]),
+        ]
+        print(f"{'':<40}{'time [s]':>10}{'throughput':>14}{'':>10}{'x real time':>13}")
+        for label, seconds, rate, unit, realtime in rows:
+            print(f'{label:<40}{seconds:>10.3f}{rate:>14.0f}{unit:>10}{realtime:>13.1f}')
+        print(f"scoring / baseline = {figures['score_over_read']:.2f}; "
+              f"--jobs 2 speed-up = {figures['jobs2_speedup']:.2f}")
+        for name, met in targets.items():
+            print(f"target {name}: {'met' if met else 'NOT met'}")
+        print(json.dumps({'benchmark': 'replay', **figures, 'targets': targets}))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == '__main__':
+    main()
