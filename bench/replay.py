@@ -30,7 +30,7 @@ from rosbags.highlevel import AnyReader
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / 'scripts'))
 
-from make_sample_bags import Scenario, write_bag  # noqa: E402
+from make_sample_bags import Scenario, write_bag  # noqa: E402, I100  (scripts/ on sys.path)
 from tosm_monitor.replay import main as replay_main, ReplayConfig, score_bag  # noqa: E402
 
 TARGET_REALTIME = 50.0          # x real time, one core
