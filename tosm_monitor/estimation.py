@@ -8,13 +8,15 @@ cut-off f_c [Hz], discretised exactly for the actual, possibly irregular, sample
 y_k = y_{k-1} + α (u_k - y_{k-1}), α = 1 - exp(-2π f_c Δt).  The low-pass starts at its
 first input (no start-up transient from zero).
 
-Delay, for signal frequencies well below f_c, with τ = 1 / (2π f_c):
+Delay, for signal frequencies well below f_c: the backward difference lags by Δt/2 and the
+discrete low-pass by Δt / (exp(2π f_c Δt) - 1) ≈ 1/(2π f_c) - Δt/2, so one stage lags by
+d = Δt/2 + Δt / expm1(2π f_c Δt) ≈ 1/(2π f_c):
 
-* one derivative (q̇ from positions, q̈ from measured velocities, platform acceleration
-  from odometry twist): Δt/2 + τ;
-* q̈ from positions (two stages): Δt + 2τ.
+* one stage (q̇ from positions, q̈ from measured velocities, platform acceleration from
+  odometry twist): d;
+* q̈ from positions (two stages): 2 d.
 
-At f_c = 25 Hz and 500 Hz input that is 7.4 ms, and 14.7 ms for q̈ from positions.
+At f_c = 25 Hz and 500 Hz input, d = 6.4 ms (12.8 ms for q̈ from positions).
 """
 
 from __future__ import annotations
@@ -29,12 +31,15 @@ __all__ = ['Differentiator', 'JointMotionEstimator', 'LowPass', 'filter_delay']
 
 def filter_delay(cutoff_hz: float, sample_dt: float, stages: int = 1) -> float:
     """Return the low-frequency delay of ``stages`` difference + low-pass stages [s]."""
-    return stages * (sample_dt / 2.0 + 1.0 / (2.0 * math.pi * cutoff_hz))
+    return stages * (sample_dt / 2.0
+                     + sample_dt / math.expm1(2.0 * math.pi * cutoff_hz * sample_dt))
 
 
 class LowPass:
     """
-    First-order low-pass of a vector signal at irregular times (delay τ = 1 / (2π f_c)).
+    First-order low-pass of a vector signal at irregular times.
+
+    Its low-frequency delay is Δt / expm1(2π f_c Δt) ≈ 1/(2π f_c) - Δt/2.
 
     Parameters
     ----------

@@ -10,7 +10,9 @@ is evaluated only when every input it needs is present, fresh and finite.  Other
 Timing: all logic uses the messages' stamps.  A joint value is stale when it is older than
 ``joint_timeout`` relative to the newest joint sample; odometry is stale when its stamp is
 more than ``odom_timeout`` away from that sample's.  Samples from one source must have
-strictly increasing stamps.
+strictly increasing stamps; after ``TIME_RESET_SAMPLES`` consecutive samples of one source
+that are not, time is taken to have jumped back for good (a simulation reset, a looped bag):
+that source starts afresh (its filters warm up again) and ``InputStats.time_resets`` counts it.
 """
 
 from __future__ import annotations
@@ -27,7 +29,10 @@ from tosm_monitor.conversions import (ImuSample, InputRejected, JointStateSample
 from tosm_monitor.estimation import Differentiator, JointMotionEstimator, LowPass
 from tosm_monitor.stability import StabilityEvaluator, StabilityResult
 
-__all__ = ['MonitorOutput', 'MonitorSettings', 'PreparedState', 'StabilityMonitor']
+__all__ = ['MonitorOutput', 'MonitorSettings', 'PreparedState', 'StabilityMonitor',
+           'TIME_RESET_SAMPLES']
+
+TIME_RESET_SAMPLES = 10
 
 
 @dataclass
@@ -141,12 +146,14 @@ class _Source:
 
 @dataclass
 class InputStats:
-    """Per-source counters: accepted samples, rejections by reason, last stamp [s]."""
+    """Per-source counters: accepted, rejections by reason, last stamp [s], time resets."""
 
     accepted: int = 0
     rejected: Counter = field(default_factory=Counter)
     last_stamp: Optional[float] = None
     last_reason: str = ''
+    time_resets: int = 0
+    backwards_run: int = 0
 
 
 class StabilityMonitor:
@@ -183,11 +190,14 @@ class StabilityMonitor:
         self.problem: Optional[str] = 'no joint state received yet'
         self.last_output: Optional[MonitorOutput] = None
         self.first_stamp: float = float('nan')
+        self._last_rejection: Optional[str] = None
+        self._rejections = self._rejections_at_output = 0
         self._imu_filter = LowPass(settings.cutoff_hz)
         self._imu_stamp: Optional[float] = None
         self._imu_gravity: Optional[np.ndarray] = None
         self._imu_accel: Optional[np.ndarray] = None
         self._imu_frames: Dict[str, Tuple[np.ndarray, np.ndarray]] = {}
+        self._imu_frame_name = ''
 
     @property
     def joint_positions(self) -> np.ndarray:
@@ -200,11 +210,29 @@ class StabilityMonitor:
         stats = self.stats.setdefault(source, InputStats())
         stats.rejected[error.reason] += 1
         stats.last_reason = str(error)
+        self._last_rejection = f'{source}: {error}'
+        self._rejections += 1
+
+    @property
+    def recent_rejection(self) -> Optional[str]:
+        """Return the last rejected input if it came after the last margin, else None."""
+        return self._last_rejection if self._rejections > self._rejections_at_output else None
 
     def _accept(self, source: str, stamp: float) -> None:
         stats = self.stats.setdefault(source, InputStats())
         stats.accepted += 1
         stats.last_stamp = stamp
+        stats.backwards_run = 0
+
+    def _out_of_order(self, source: str, what: str, stamp: float, last: float) -> None:
+        """Raise InputRejected, unless time has gone back for good (then return)."""
+        stats = self.stats.setdefault(source, InputStats())
+        stats.backwards_run += 1
+        if stats.backwards_run < TIME_RESET_SAMPLES:
+            raise InputRejected('out_of_order', f'{what} stamp {stamp:.6f} not after '
+                                f'{last:.6f}')
+        stats.time_resets += 1
+        stats.backwards_run = 0
 
     def reject(self, source: str, error: InputRejected) -> None:
         """Count a message that failed conversion (see ``conversions``)."""
@@ -219,13 +247,15 @@ class StabilityMonitor:
         """
         expected = self.settings.odom_child_frame
         try:
-            if expected and sample.child_frame_id and sample.child_frame_id != expected:
+            if expected and sample.child_frame_id != expected:
                 raise InputRejected('wrong_frame', f'Odometry child_frame_id '
-                                    f'{sample.child_frame_id!r} is not {expected!r}')
+                                    f'{sample.child_frame_id!r} is not {expected!r} '
+                                    "(odom_child_frame: '*' accepts any)")
+            if self._odom is not None and not sample.stamp > self._odom.stamp:
+                self._out_of_order(source, 'Odometry', sample.stamp, self._odom.stamp)
+                self._odom = None                      # time went back: start afresh
+                self._odom_diff.reset()
             if self._odom is not None:
-                if not sample.stamp > self._odom.stamp:
-                    raise InputRejected('out_of_order', f'Odometry stamp {sample.stamp:.6f} '
-                                        f'not after {self._odom.stamp:.6f}')
                 if sample.stamp - self._odom.stamp > self.settings.max_gap:
                     self._odom_diff.reset()
                     self._odom_accel = None
@@ -261,10 +291,12 @@ class StabilityMonitor:
         Rejected: unknown frame, stamp not after the previous one.
         """
         try:
-            rotation, _ = self._imu_placement(self.settings.imu_frame or sample.frame_id)
+            frame = self.settings.imu_frame or sample.frame_id
+            rotation, _ = self._imu_placement(frame)
             if self._imu_stamp is not None and not sample.stamp > self._imu_stamp:
-                raise InputRejected('out_of_order', f'Imu stamp {sample.stamp:.6f} not after '
-                                    f'{self._imu_stamp:.6f}')
+                self._out_of_order(source, 'Imu', sample.stamp, self._imu_stamp)
+                self._imu_stamp = None                 # time went back: start afresh
+                self._imu_filter.reset()
         except InputRejected as error:
             self._reject(source, error)
             return
@@ -283,6 +315,7 @@ class StabilityMonitor:
             sample.stamp, rotation @ sample.linear_acceleration + gravity)
         self._imu_gravity = np.array(gravity)
         self._imu_stamp = sample.stamp
+        self._imu_frame_name = frame
         self._accept(source, sample.stamp)
 
     def _source_for(self, source: str, sample: JointStateSample) -> _Source:
@@ -337,8 +370,10 @@ class StabilityMonitor:
         try:
             src = self._source_for(source, sample)
             if src.last_stamp is not None and not sample.stamp > src.last_stamp:
-                raise InputRejected('out_of_order', f'JointState stamp {sample.stamp:.6f} not '
-                                    f'after {src.last_stamp:.6f}')
+                self._out_of_order(source, 'JointState', sample.stamp, src.last_stamp)
+                src.estimator.reset()                 # time went back: start afresh
+                src.last_stamp = None
+                self._joint_stamp[src.state_index] = -np.inf
         except InputRejected as error:
             self._reject(source, error)
             return None
@@ -366,6 +401,7 @@ class StabilityMonitor:
             return None
         transition = self.alarm.update(prepared.stamp, float(result.margin))
         self.problem = None
+        self._rejections_at_output = self._rejections
         output = MonitorOutput(prepared.stamp, result, self.alarm.level, transition,
                                prepared.joint_age, prepared.odom_age, prepared.q)
         self.last_output = output
@@ -423,7 +459,7 @@ class StabilityMonitor:
         """
         twist = np.zeros(6) if twist is None else twist
         out = np.zeros(6) if accel is None else np.array(accel, dtype=float)
-        _, r = self._imu_placement(self.settings.imu_frame or next(iter(self._imu_frames)))
+        _, r = self._imu_placement(self._imu_frame_name)
         v, omega, alpha = twist[:3], twist[3:], out[3:]
         origin = self._imu_accel - np.cross(alpha, r) - np.cross(omega, np.cross(omega, r))
         out[:3] = origin - np.cross(omega, v)

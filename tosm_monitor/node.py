@@ -27,6 +27,7 @@ from nav_msgs.msg import Odometry
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 import rclpy
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -64,6 +65,10 @@ def _descriptor(description: str, read_only: bool = False, low: Optional[float] 
     return descriptor
 
 
+class ParameterError(ValueError):
+    """Start-up parameters that fail validation."""
+
+
 class TosmMonitorNode(Node):
     """
     The online monitor (see the module docstring).
@@ -72,6 +77,8 @@ class TosmMonitorNode(Node):
     ------
     ConfigError
         At construction, if the robot configuration cannot be used.
+    ParameterError, rclpy.exceptions.ParameterException
+        At construction, for invalid or out-of-range parameters.
 
     """
 
@@ -84,6 +91,9 @@ class TosmMonitorNode(Node):
         config = self.robot.config
         self._declare_parameters(config)
         p = self._params()
+        checked = self._validate_parameters(self.get_parameters(list(p)))
+        if not checked.successful:   # values from --params-file / -p get the live-update checks
+            raise ParameterError(f'invalid parameters: {checked.reason}')
         self.evaluator = StabilityEvaluator(self.robot, platform_inertia=p['platform_inertia'])
         settings = monitor_settings(p, config.base_frame, config.warn_threshold,
                                     config.critical_threshold)
@@ -273,8 +283,8 @@ class TosmMonitorNode(Node):
         last = self.monitor.last_output
         margin = float(last.result.margin) if last else float('nan')
         axis = int(last.result.critical_axis) if last else -1
-        if level is None and self._published_alarm is not None:
-            self.get_logger().warning(f'alarm STALE: {text}')
+        if level is None and isinstance(self._published_alarm, AlarmLevel):
+            self.get_logger().warning(f'alarm {self._published_alarm.name} -> STALE: {text}')
         self._published_alarm = level
         self._pub_alarm.publish(outputs.alarm_message(
             stamp if stamp is not None else self.get_clock().now().to_msg(), level, margin,
@@ -305,6 +315,8 @@ class TosmMonitorNode(Node):
                        (f'{topic}: accepted', stats.accepted)]
             for reason, count in sorted(stats.rejected.items()):
                 values.append((f'{topic}: rejected {reason}', count))
+            if stats.time_resets:
+                values.append((f'{topic}: time resets', stats.time_resets))
             if stats.last_reason:
                 values.append((f'{topic}: last rejection', stats.last_reason))
         if self._compute_us:
@@ -331,6 +343,10 @@ class TosmMonitorNode(Node):
 
     def _stale_reason(self, now: float) -> str:
         problem = self.monitor.problem or 'no new joint state'
+        rejected = self.monitor.recent_rejection
+        if rejected:
+            problem = (f'last rejected input: {rejected}' if self.monitor.problem is None
+                       else f'{problem}; last rejected input: {rejected}')
         if self._last_output_receipt is None:
             return f'no margin yet: {problem}'
         return f'no margin for {now - self._last_output_receipt:.2f} s: {problem}'
@@ -368,7 +384,7 @@ def main(args: Optional[List[str]] = None) -> int:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except ConfigError as error:
+    except (ConfigError, ParameterError, ParameterException) as error:
         print(f'tosm_monitor_node: configuration error: {error}', file=sys.stderr)
         code = 2
     finally:

@@ -1,0 +1,782 @@
+"""
+The online node over real rclpy and DDS: in-process and as a separate process.
+
+In-process tests run ``TosmMonitorNode`` and a probe node on one executor in a fresh context
+(``node_helpers.Harness``); inputs are sent in lock-step, so each test knows exactly which
+messages the node processed.  Joint states carry measured velocities that are constant and
+the platform twist is constant, so q̈ and the platform acceleration are exactly zero and the
+expected margins are ``StabilityEvaluator.evaluate`` on the message state, whatever the
+timing.  The cross-process tests start ``python -m tosm_monitor.node`` (and the console
+script) with the bundled parameter files.
+"""
+
+import math
+import os
+from pathlib import Path
+import re
+import signal
+import subprocess
+import sys
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from node_helpers import BEST_EFFORT, core, expected_result, Harness, imu, joint_names
+from node_helpers import joint_state, key, LATCHED, odometry, Probe, RELIABLE, stamp, tick
+import numpy as np
+import pytest
+from rclpy.parameter import Parameter, parameter_value_to_python
+from rclpy.parameter_client import AsyncParameterClient
+from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from tosm_monitor.check import robot_config_path
+from tosm_monitor.robot import Payload, RobotModel
+from tosm_monitor.stability import StabilityEvaluator
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+PARAMS = ROOT / 'config' / 'params'
+OK, WARN, ERROR, STALE = (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR,
+                          DiagnosticStatus.STALE)
+NAMES = joint_names()
+LEFT, RIGHT = NAMES[:6], NAMES[6:]
+HOME = core().robot.posture('home')
+DQ = np.linspace(-0.3, 0.3, len(NAMES))           # constant measured joint velocities
+
+
+@pytest.fixture
+def harness():
+    """Return a factory of harnesses; every one made is closed after the test."""
+    made = []
+
+    def make(overrides=None, qos=RELIABLE):
+        made.append(Harness(overrides, qos))
+        return made[-1]
+
+    yield make
+    for h in made:
+        h.close()
+
+
+def _lift_posture(s):
+    """Return home with both shoulders lifted from upright (s = 0) to forward (s = 1)."""
+    q = HOME.copy()
+    for name in ('left_shoulder_lift_joint', 'right_shoulder_lift_joint'):
+        q[NAMES.index(name)] = -math.pi / 2.0 * (1.0 - s)
+    return q
+
+
+def _posture_for(margin):
+    """Return a posture whose margin (zero q̇, the probe's twist) is ``margin``, by bisection."""
+    lo, hi = 0.0, 1.0                     # φ falls from 1.09 to 0.72 along this family
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if float(expected_result(_lift_posture(mid)).margin) > margin:
+            lo = mid
+        else:
+            hi = mid
+    q = _lift_posture(0.5 * (lo + hi))
+    assert float(expected_result(q).margin) == pytest.approx(margin, abs=1e-9)
+    return q
+
+
+def _assert_outputs_match(h, states, evaluator=None):
+    """Check every received output cycle against the core on the state of its stamp."""
+    n = len(h.zmp)
+    assert n == len(h.margins) == len(h.axis_margins) == len(h.moments) == len(h.critical)
+    for i in range(n):
+        ns = key(h.zmp[i].header.stamp)
+        q, dq = states[ns]
+        result = expected_result(q, dq, evaluator=evaluator)
+        assert h.margins[i] == pytest.approx(float(result.margin), rel=1e-12, abs=1e-12)
+        np.testing.assert_allclose(h.axis_margins[i], result.margins, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(h.moments[i], result.tom, rtol=1e-12, atol=1e-9)
+        marker = h.critical[i]
+        assert key(marker.header.stamp) == ns and marker.header.frame_id == 'base_link'
+        assert marker.id == int(result.critical_axis)
+        np.testing.assert_allclose([[p.x, p.y, p.z] for p in marker.points],
+                                   result.critical_edge, rtol=0, atol=1e-12)
+        point = h.zmp[i].point
+        np.testing.assert_allclose([point.x, point.y, point.z], result.zmp, rtol=1e-12,
+                                   atol=1e-12)
+        assert h.zmp[i].header.frame_id == 'base_link'
+
+
+# -- margins, QoS ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize('qos', [RELIABLE, BEST_EFFORT], ids=['reliable', 'best_effort'])
+@pytest.mark.parametrize('split', [False, True], ids=['one_topic', 'one_topic_per_arm'])
+def test_margins_match_core(harness, qos, split):
+    topics = ['left/joint_states', 'right/joint_states'] if split else ['joint_states']
+    h = harness({'joint_state_topics': topics}, qos)
+    rng = np.random.default_rng(11)
+    states = {}
+    q = HOME.copy()
+    produced = 0
+    for k in range(20):
+        target = HOME + rng.uniform(-0.6, 0.6, len(NAMES))
+        h.send('odom', odometry(tick(k)))
+        if not split:
+            q = target
+            states[tick(k)] = (q.copy(), DQ)
+            produced += h.send_joints(joint_state(tick(k), NAMES, q, DQ))
+            continue
+        for topic, part, offset in (('right/joint_states', slice(6, 12), 0),
+                                    ('left/joint_states', slice(0, 6), 5_000_000)):
+            ns = tick(k) + offset
+            q[part] = target[part]
+            states[ns] = (q.copy(), DQ)
+            produced += h.send_joints(joint_state(ns, NAMES[part], q[part], DQ[part]), topic)
+    # Warm-up: the first sample of each source, and (split) the right arm's second one,
+    # which still lacks warmed-up left joints.
+    assert produced == (40 - 3 if split else 20 - 1)
+    assert len(h.zmp) == produced
+    _assert_outputs_match(h, states)
+    assert h.node.monitor.stats[topics[0]].rejected == {}
+
+
+def test_output_qos(harness):
+    h = harness()
+
+    def endpoints(info, topic):
+        found = [e for e in info(topic) if e.node_name == 'tosm_monitor']
+        assert found, topic
+        return found
+
+    pubs = h.probe.get_publishers_info_by_topic
+    for topic in ('margin', 'axis_margins', 'tip_over_moments', 'critical_axis', 'zmp',
+                  'markers', 'alarm'):
+        for endpoint in endpoints(pubs, f'/tosm_monitor/{topic}'):
+            assert endpoint.qos_profile.reliability == ReliabilityPolicy.RELIABLE, topic
+    for endpoint in endpoints(pubs, '/tosm_monitor/alarm'):
+        assert endpoint.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    for endpoint in endpoints(pubs, '/diagnostics'):
+        assert endpoint.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+    # Best-effort inputs match reliable and best-effort publishers alike.
+    for topic in ('/joint_states', '/odom'):
+        for endpoint in endpoints(h.probe.get_subscriptions_info_by_topic, topic):
+            assert endpoint.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT, topic
+
+
+# -- alarms ----------------------------------------------------------------------------------
+
+
+def test_alarm_hysteresis_and_dwell(harness):
+    h = harness({'warn_threshold': 0.9, 'critical_threshold': 0.8, 'hysteresis': 0.02,
+                 'min_dwell': 0.205})
+    postures = {m: _posture_for(m) for m in (1.0, 0.95, 0.91, 0.85, 0.75)}
+    plan = ([1.0] * 5 + [0.85] + [0.91] * 25 + [0.95] * 10 + [0.91] + [0.95] * 30 + [0.75]
+            + [0.95 if j % 2 == 0 else 0.85 for j in range(30)] + [0.95] * 30)
+    # (level, tick): OK at the first margin; WARN at once; the 0.91 band (w < φ <= w + h)
+    # holds WARN; calm runs shorter than the dwell do nothing; 21 ticks (0.21 s >= 0.205 s)
+    # of calm de-escalate; CRITICAL at once; a window mixing OK- and WARN-calm samples drops
+    # to WARN only; then OK after another full dwell.
+    expected = [('OK', 1), ('WARN', 5), ('OK', 63), ('CRITICAL', 72), ('WARN', 94),
+                ('OK', 124)]
+    transition_ticks = {k: level for level, k in expected}
+    start = len(h.alarms)
+    for k, margin in enumerate(plan):
+        assert h.send_state(k, postures[margin]) == (k > 0)
+        if k in transition_ticks:        # the latched alarm keeps only the last message
+            h.wait_status('alarm', lambda s, k=k: s.stamp == tick(k), after=start)
+    alarms = h.alarms[start:]
+    assert [(s.values['alarm'], s.stamp) for s in alarms] == [
+        (level, tick(k)) for level, k in expected]
+    for status, (level, k) in zip(alarms, expected):
+        margin = float(expected_result(postures[plan[k]]).margin)
+        assert status.level == {'OK': OK, 'WARN': WARN, 'CRITICAL': ERROR}[level]
+        assert status.values['margin'] == f'{margin:.6f}'
+        assert status.values['critical_axis'] == '1'
+        assert status.message == f'{level}: φ = {margin:+.3f} on axis 1'
+
+
+def test_latched_alarm_reaches_a_late_subscriber(harness):
+    h = harness({'warn_threshold': 1.2, 'critical_threshold': 0.5})
+
+    def late_subscriber():
+        received = []
+        h.probe.create_subscription(DiagnosticArray, '/tosm_monitor/alarm',
+                                    lambda m: received.append(m), LATCHED)
+        assert h.spin_until(lambda: received, 10.0)
+        h.spin_for(0.2)                  # only the last alarm is kept (depth 1)
+        assert len(received) == 1
+        return received[0]
+
+    first = late_subscriber()
+    assert first.status[0].level == STALE
+    assert first.status[0].message == 'starting: no joint state received yet'
+    for k in range(3):
+        h.send_state(k, HOME)
+    h.wait_status('alarm', lambda s: s.values['alarm'] == 'WARN')
+    late = late_subscriber()
+    assert late.status[0].level == WARN
+    assert key(late.header.stamp) == tick(1)
+    assert {kv.key: kv.value for kv in late.status[0].values}['alarm'] == 'WARN'
+
+
+def test_live_thresholds(harness):
+    h = harness({'min_dwell': 0.5})
+    margin = float(expected_result(HOME).margin)
+    assert 1.0 < margin < 1.1
+    for k in range(3):
+        h.send_state(k, HOME)
+    h.wait_status('alarm', lambda s: s.values['alarm'] == 'OK')
+    result = h.node.set_parameters_atomically([Parameter('warn_threshold', value=1.2),
+                                               Parameter('critical_threshold', value=1.1)])
+    assert result.successful
+    h.send_state(3, HOME)
+    h.wait_status('alarm', lambda s: s.values['alarm'] == 'CRITICAL' and s.stamp == tick(3))
+    # warn below the current critical is refused as a whole, the alarm keeps its thresholds
+    (refused,) = h.node.set_parameters([Parameter('warn_threshold', value=0.5)])
+    assert not refused.successful
+    assert refused.reason == ('warn_threshold (0.5) must be above critical_threshold (1.1)')
+    assert (h.node.monitor.alarm.warn, h.node.monitor.alarm.critical) == (1.2, 1.1)
+    # in the right order one at a time, then the dwell, all live
+    for name, value in (('critical_threshold', 0.3), ('warn_threshold', 0.5),
+                        ('min_dwell', 0.0), ('hysteresis', 0.05)):
+        (done,) = h.node.set_parameters([Parameter(name, value=value)])
+        assert done.successful, done.reason
+    alarm = h.node.monitor.alarm
+    assert (alarm.warn, alarm.critical, alarm.min_dwell, alarm.hysteresis) == (
+        0.5, 0.3, 0.0, 0.05)
+    h.send_state(4, HOME)
+    h.wait_status('alarm', lambda s: s.values['alarm'] == 'OK' and s.stamp == tick(4))
+
+
+# -- stale, bad input, recovery ----------------------------------------------------------------
+
+
+def _good_start(h, count=5):
+    for k in range(count):
+        h.send_state(k, HOME, DQ)
+    h.wait_status('diagnostics', lambda s: s.level == OK)
+    return count
+
+
+def test_stale_and_recovery(harness):
+    h = harness()
+    k = _good_start(h)
+    last_output = h.node.monitor.last_output
+    a0, d0 = len(h.alarms), len(h.diagnostics)
+    stale = h.wait_status('alarm', lambda s: s.level == STALE, after=a0)
+    age = float(re.match(r'no margin for ([0-9.]+) s: no new joint state$',
+                         stale.message).group(1))
+    assert 0.3 < age < 0.3 + 0.05 + 2.0          # stale_timeout + a diagnostics period
+    diag = h.wait_status('diagnostics', lambda s: s.level == STALE, after=d0)
+    assert diag.message.startswith('no margin for ')
+    assert diag.message.endswith(' s: no new joint state')
+    assert h.node.monitor.last_output is last_output
+    n_markers = len(h.markers)
+    h.spin_for(0.2)                               # no markers while stale
+    assert len(h.markers) == n_markers
+    # Back after 1 s of stamp time: filters restart, then margins and OK again.
+    k += 100
+    produced = [h.send_state(k + j, HOME, DQ) for j in range(3)]
+    assert produced == [False, True, True]
+    h.wait_status('diagnostics', lambda s: s.level == OK, after=len(h.diagnostics))
+    h.wait_status('alarm', lambda s: s.values['alarm'] == 'OK' and s.stamp == tick(k + 1),
+                  after=a0)
+    _assert_outputs_match(h, {tick(j): (HOME, DQ) for j in list(range(5)) + [k + 1, k + 2]})
+
+
+def _bad(kind, k, j, last_good):
+    """Return the messages [(topic, msg)] of bad tick ``k`` (``j``-th of the bad phase)."""
+    q, dq = HOME.copy(), DQ.copy()
+    odom = [('odom', odometry(tick(k)))]
+    if kind == 'nan_position':
+        q[2] = math.nan
+    elif kind == 'inf_velocity':
+        dq[9] = math.inf
+    elif kind == 'unknown_joint':
+        return odom + [('joint_states', joint_state(
+            tick(k), NAMES + ('gripper_joint',), list(q) + [0.0], list(dq) + [0.0]))]
+    elif kind == 'missing_joints':
+        return odom + [('joint_states', joint_state(tick(k), LEFT, q[:6], dq[:6]))]
+    elif kind == 'length_mismatch':
+        msg = joint_state(tick(k), NAMES, q, dq)
+        msg.position = msg.position[:-1]
+        return odom + [('joint_states', msg)]
+    elif kind == 'old_stamp':
+        return odom + [('joint_states', joint_state(last_good - (j + 1) * 1_000, NAMES, q,
+                                                    dq))]
+    elif kind == 'odom_silent':
+        odom = []
+    elif kind == 'odom_nan':
+        odom = [('odom', odometry(tick(k), (0.3, math.nan, 0.0, 0.0, 0.0, 0.4)))]
+    elif kind == 'odom_wrong_frame':
+        odom = [('odom', odometry(tick(k), child='odom'))]
+    return odom + [('joint_states', joint_state(tick(k), NAMES, q, dq))]
+
+
+# kind: (the text the diagnostics must contain, the rejection counter that must be there)
+BAD_INPUTS = {
+    'nan_position': ("JointState position of 'left_elbow_joint' is nan",
+                     'joint_states: rejected non_finite'),
+    'inf_velocity': ("JointState velocity of 'right_wrist_1_joint' is inf",
+                     'joint_states: rejected non_finite'),
+    'unknown_joint': ("not in the robot model: ['gripper_joint']",
+                      'joint_states: rejected unknown_joint'),
+    'missing_joints': (f'stale joints: {list(RIGHT)}', None),
+    'length_mismatch': ('JointState has 12 names but 11 positions',
+                        'joint_states: rejected length_mismatch'),
+    'old_stamp': ('not after 100.040000',
+                  'joint_states: rejected out_of_order'),
+    'odom_silent': ('odometry stale: ', None),
+    'odom_nan': ('Odometry twist is not finite', 'odom: rejected non_finite'),
+    'odom_wrong_frame': ("Odometry child_frame_id 'odom' is not 'base_link'",
+                         'odom: rejected wrong_frame'),
+}
+
+
+@pytest.mark.parametrize('kind', sorted(BAD_INPUTS))
+def test_bad_input_fails_closed_and_recovers(harness, kind):
+    cause, counter = BAD_INPUTS[kind]
+    h = harness()
+    k = _good_start(h)
+    last_good = tick(k - 1)
+    last_output = h.node.monitor.last_output
+    n_outputs, a0, d0 = len(h.zmp), len(h.alarms), len(h.diagnostics)
+    # Bad phase, 0.5 s of stamp time after the good data: until the diagnostics say why.
+    k += 50
+    bad_stamps = set()
+    found = None
+    deadline = time.monotonic() + 15.0
+    j = 0
+    while found is None and time.monotonic() < deadline:
+        for topic, msg in _bad(kind, k, j, last_good):
+            h.send(topic, msg)
+            if topic == 'joint_states':
+                bad_stamps.add(key(msg.header.stamp))
+        k, j = k + 1, j + 1
+        h.spin_for(0.01)
+        found = next((s for s in h.diagnostics[d0:]
+                      if s.level == STALE and cause in s.text()), None)
+    assert found is not None, (
+        f'no STALE diagnostics naming {cause!r}; last: '
+        f'{h.diagnostics[-1].text() if h.diagnostics else None}')
+    if counter is not None:
+        assert int(found.values[counter]) > 0
+    assert h.wait_status('alarm', lambda s: s.level == STALE, after=a0)
+    # Fail closed: no margin came from the bad phase.
+    assert h.node.monitor.last_output is last_output
+    assert len(h.zmp) == n_outputs
+    # Good data again: margins and OK by themselves.
+    k += 50
+    produced = [h.send_state(k + i, HOME, DQ) for i in range(3)]
+    assert produced == [False, True, True]
+    h.wait_status('diagnostics', lambda s: s.level == OK, after=len(h.diagnostics))
+    h.wait_status('alarm', lambda s: s.values['alarm'] == 'OK' and s.stamp == tick(k + 1),
+                  after=a0)
+    assert not bad_stamps & set(h.zmp_stamps())
+    _assert_outputs_match(h, {tick(i): (HOME, DQ) for i in list(range(5)) + [k + 1, k + 2]})
+    assert h.node.monitor.problem is None
+
+
+def test_stale_message_names_the_rejection(harness):
+    h = harness()
+    k = _good_start(h)
+    d0 = len(h.diagnostics)
+    found = None
+    deadline = time.monotonic() + 10.0
+    while found is None and time.monotonic() < deadline:
+        for topic, msg in _bad('nan_position', k, 0, 0):
+            h.send(topic, msg)
+        k += 1
+        h.spin_for(0.01)
+        found = next((s for s in h.diagnostics[d0:] if s.level == STALE), None)
+    assert found is not None
+    assert "'left_elbow_joint' is nan" in found.message
+
+
+@pytest.mark.parametrize('inputs, message', [
+    ('none', 'no margin yet: no joint state received yet'),
+    ('joints_only', 'no margin yet: no odometry received yet'),
+    ('left_arm_only', f'no margin yet: missing joints: {list(RIGHT)}'),
+])
+def test_startup_without_usable_input(harness, inputs, message):
+    h = harness()
+    for k in range(4):
+        if inputs != 'none':
+            if inputs == 'left_arm_only':
+                h.send('odom', odometry(tick(k)))
+            names = LEFT if inputs == 'left_arm_only' else NAMES
+            h.send('joint_states', joint_state(tick(k), names, HOME[:len(names)]))
+    d0 = len(h.diagnostics)
+    diag = h.wait_status('diagnostics', lambda s: True, after=d0)
+    assert diag.level == STALE and diag.message == message
+    assert [a.message for a in h.alarms] == ['starting: no joint state received yet']
+    assert h.node.monitor.last_output is None
+    h.spin_for(0.1)
+    assert h.zmp == [] and h.margins == []
+
+
+def test_imu_input(harness):
+    h = harness({'use_imu': True})
+    still = (0.0,) * 6
+    for k in range(3):
+        h.send('odom', odometry(tick(k), still))
+        assert not h.send_joints(joint_state(tick(k), NAMES, HOME, DQ))
+    diag = h.wait_status('diagnostics', lambda s: True, after=len(h.diagnostics))
+    assert diag.level == STALE
+    assert diag.message == 'no margin yet: no IMU sample received yet'
+    g = float(np.linalg.norm(core().default_gravity))
+    states = {}
+    for k in range(3, 6):                        # level and at rest: the specific force is +g
+        h.send('imu', imu(tick(k), (0.0, 0.0, g)))
+        h.send('odom', odometry(tick(k), still))
+        states[tick(k)] = (HOME, DQ)
+        assert h.send_joints(joint_state(tick(k), NAMES, HOME, DQ))
+    for i, ns in enumerate(h.zmp_stamps()):
+        result = expected_result(HOME, DQ, twist=still)
+        assert ns in states
+        assert h.margins[i] == pytest.approx(float(result.margin), rel=1e-12, abs=1e-12)
+    h.send('imu', imu(tick(6), (0.0, 0.0, g), frame='camera_link'))
+    assert h.node.monitor.stats['imu'].rejected == {'unknown_frame': 1}
+
+
+def test_use_sim_time(harness):
+    """Staleness and every output stamp follow /clock, not the wall clock."""
+    h = harness({'use_sim_time': True})
+    clock = h.probe.create_publisher(Clock, '/clock', 10)
+    assert h.spin_until(lambda: clock.get_subscription_count() > 0)
+    t0 = 1000 * 1_000_000_000
+
+    def set_clock(ns):
+        for _ in range(3):
+            clock.publish(Clock(clock=stamp(ns)))
+            if h.spin_until(lambda: h.node.get_clock().now().nanoseconds == ns, 3.0):
+                return
+        raise AssertionError('the node clock did not follow /clock')
+
+    set_clock(t0)
+    for k in range(5):
+        h.send_state(k, HOME, DQ)
+    d0 = len(h.diagnostics)
+    set_clock(t0 + 100_000_000)
+    ok = h.wait_status('diagnostics', lambda s: s.stamp == t0 + 100_000_000, after=d0)
+    assert ok.level == OK
+    # Wall time passes (well over stale_timeout = 0.3 s), sim time does not: nothing goes stale.
+    a0, d1 = len(h.alarms), len(h.diagnostics)
+    h.spin_for(0.8)
+    assert all(s.level != STALE for s in h.alarms[a0:] + h.diagnostics[d1:])
+    set_clock(t0 + 200_000_000)
+    ok = h.wait_status('diagnostics', lambda s: s.stamp == t0 + 200_000_000, after=d1)
+    assert ok.level == OK
+    assert all(s.level != STALE for s in h.alarms[a0:])
+    # 0.5 s of sim time without joint states (the last came at sim 1000.0): STALE.
+    set_clock(t0 + 500_000_000)
+    diag = h.wait_status('diagnostics', lambda s: s.stamp == t0 + 500_000_000, after=d1)
+    assert diag.level == STALE
+    assert diag.message == 'no margin for 0.50 s: no new joint state'
+    alarm = h.wait_status('alarm', lambda s: s.level == STALE, after=a0)
+    assert alarm.stamp == t0 + 500_000_000
+    assert alarm.message == 'no margin for 0.50 s: no new joint state'
+    # Recovery at a later sim time.
+    set_clock(t0 + 600_000_000)
+    for j in range(3):
+        h.send_state(200 + j, HOME, DQ)
+    set_clock(t0 + 700_000_000)
+    diag = h.wait_status('diagnostics', lambda s: s.stamp == t0 + 700_000_000, after=d1)
+    assert diag.level == OK
+    assert diag.values['joint_states: age [s]'] == '0.100'
+
+
+# -- parameters -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize('changes, atomic, reason', [
+    ({'warn_threshold': 0.05}, False,
+     'warn_threshold (0.05) must be above critical_threshold (0.1)'),
+    ({'critical_threshold': 0.3}, False,
+     'warn_threshold (0.3) must be above critical_threshold (0.3)'),
+    ({'critical_threshold': 0.5}, False, 'must be above critical_threshold'),
+    ({'warn_threshold': 0.05, 'critical_threshold': 0.2}, True, 'must be above'),
+    ({'warn_threshold': 0.05, 'critical_threshold': 0.01}, True, None),
+    ({'critical_threshold': 0.2, 'warn_threshold': 0.25}, False, None),
+    ({'hysteresis': -0.01}, False, 'out of range'),
+    ({'min_dwell': -1.0}, False, 'out of range'),
+    ({'warn_threshold': 20.0}, False, 'out of range'),
+    ({'warn_threshold': 'high'}, False, 'Wrong parameter type'),
+    ({'payload.left.mass': -1.0}, False, 'out of range'),
+    ({'payload.left.mass': math.nan}, False, 'out of range'),
+    ({'payload.left.com': [0.0, 0.0]}, False, 'payload.left.com needs 3 finite values [m]'),
+    ({'payload.left.com': [0.0, math.inf, 0.0]}, False, 'needs 3 finite values'),
+    ({'payload.right.mass': 3.0}, False, None),
+    ({'payload.left.com': [0.0, 0.0, 0.1]}, False, None),
+])
+def test_parameter_validation(harness, changes, atomic, reason):
+    h = harness()
+    node = h.node
+    before = {p.name: p.value for p in node.get_parameters(list(changes))}
+    params = [Parameter(name, value=value) for name, value in changes.items()]
+    if atomic:
+        results = [node.set_parameters_atomically(params)]
+    else:
+        results = node.set_parameters(params)
+    after = {p.name: p.value for p in node.get_parameters(list(changes))}
+    if reason is None:
+        assert all(r.successful for r in results), [r.reason for r in results]
+        for name, value in changes.items():
+            got = list(after[name]) if isinstance(value, list) else after[name]
+            assert got == value, name
+    else:
+        assert not results[-1].successful
+        assert reason in results[-1].reason
+        for name in changes:                      # nothing of a refused change is applied
+            assert np.array_equal(np.asarray(after[name], dtype=object),
+                                  np.asarray(before[name], dtype=object)), name
+    # The monitor uses exactly what the parameters say.
+    v = {p.name: p.value for p in node.get_parameters(
+        ['warn_threshold', 'critical_threshold', 'hysteresis', 'min_dwell'])}
+    alarm = node.monitor.alarm
+    assert (alarm.warn, alarm.critical, alarm.hysteresis, alarm.min_dwell) == (
+        v['warn_threshold'], v['critical_threshold'], v['hysteresis'], v['min_dwell'])
+    payloads = node.robot.payloads
+    for arm in ('left', 'right'):
+        assert payloads[arm].mass == node.get_parameter(f'payload.{arm}.mass').value
+        assert list(payloads[arm].com) == list(node.get_parameter(f'payload.{arm}.com').value)
+
+
+READ_ONLY = {'robot_config': 'tiago_dual', 'joint_state_topics': ['other'],
+             'odom_topic': 'other', 'odom_child_frame': 'other', 'platform_inertia': False,
+             'cutoff_hz': 10.0, 'joint_timeout': 0.5, 'odom_timeout': 0.5, 'max_gap': 0.5,
+             'stale_timeout': 2.0, 'diagnostics_period': 2.0, 'markers_period': 2.0,
+             'log_period': 2.0, 'use_imu': True, 'imu_topic': 'other', 'imu_frame': 'other',
+             'imu_timeout': 0.5}
+
+
+def test_robot_model_parameters_are_read_only(harness):
+    h = harness()
+    before = {p.name: p.value for p in h.node.get_parameters(list(READ_ONLY))}
+    for name, value in READ_ONLY.items():
+        (result,) = h.node.set_parameters([Parameter(name, value=value)])
+        assert not result.successful, name
+        assert 'read-only' in result.reason, name
+    after = {p.name: p.value for p in h.node.get_parameters(list(READ_ONLY))}
+    assert after == before
+    assert h.node.monitor.settings.joint_timeout == before['joint_timeout']
+
+
+def _evaluator(payloads):
+    model = RobotModel.load(robot_config_path('reference_dual_arm'))
+    for arm, (mass, com) in payloads.items():
+        model.set_payload(arm, Payload(mass, com))
+    return StabilityEvaluator(model)
+
+
+def test_payload_is_live(harness):
+    h = harness()
+    q = _lift_posture(1.0)                        # arms forward: the payload matters
+    states = {}
+    for k in range(3):
+        states[tick(k)] = (q, DQ)
+        h.send_state(k, q, DQ)
+    _assert_outputs_match(h, states)
+    assert h.node.set_parameters_atomically([
+        Parameter('payload.left.mass', value=12.0),
+        Parameter('payload.left.com', value=[0.05, 0.0, 0.02])]).successful
+    heavy = _evaluator({'left': (12.0, (0.05, 0.0, 0.02)), 'right': (5.0, (0.0, 0.0, 0.0))})
+    n = len(h.margins)
+    for k in range(3, 6):
+        assert h.send_state(k, q, DQ)
+    result = expected_result(q, DQ, evaluator=heavy)
+    assert h.margins[n:] == pytest.approx([float(result.margin)] * 3, rel=1e-12)
+    assert float(result.margin) < h.margins[n - 1] - 0.05   # heavier in front: less margin
+
+
+# -- stand-alone process ------------------------------------------------------------------
+
+
+def _flatten(prefix, tree):
+    for name, value in tree.items():
+        if isinstance(value, dict):
+            yield from _flatten(f'{prefix}{name}.', value)
+        else:
+            yield f'{prefix}{name}', value
+
+
+def _file_parameters(path):
+    with open(path) as stream:
+        return dict(_flatten('', yaml.safe_load(stream)['tosm_monitor']['ros__parameters']))
+
+
+def _launch(command, tmp_path, name):
+    out = open(tmp_path / f'{name}.stdout', 'w')
+    err = open(tmp_path / f'{name}.stderr', 'w')
+    process = subprocess.Popen(command, cwd=ROOT, stdout=out, stderr=err,
+                               stdin=subprocess.DEVNULL, env=dict(os.environ))
+    out.close()
+    err.close()
+    return process
+
+
+def _stop(process, tmp_path, name, sig=signal.SIGINT):
+    """Send ``sig``, wait for the exit; return (exit code, stderr text)."""
+    if process.poll() is None:
+        process.send_signal(sig)
+    try:
+        code = process.wait(timeout=20.0)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    return code, (tmp_path / f'{name}.stderr').read_text()
+
+
+def _call(probe, future, timeout=10.0):
+    assert probe.spin_until(future.done, timeout), 'parameter service did not answer'
+    return future.result()
+
+
+def _remote_parameters(probe, client, names):
+    response = _call(probe, client.get_parameters(list(names)))
+    return {name: parameter_value_to_python(value)
+            for name, value in zip(names, response.values)}
+
+
+def _assert_round_trip(remote, expected):
+    for name, value in expected.items():
+        got = remote[name]
+        if isinstance(value, list):
+            assert list(got) == value, name
+        else:
+            assert got == value and type(got) is type(value), name
+
+
+def test_stand_alone_node_with_params_file(tmp_path):
+    """``python -m tosm_monitor.node --ros-args --params-file``: values, margins, Ctrl-C."""
+    params_file = PARAMS / 'reference_dual_arm.yaml'
+    command = [sys.executable, '-m', 'tosm_monitor.node', '--ros-args', '--params-file',
+               str(params_file), '-p', 'payload.left.mass:=2.5']
+    process = _launch(command, tmp_path, 'node')
+    probe = None
+    try:
+        probe = Probe(qos=RELIABLE)
+        probe.wait_connected(timeout=30.0)
+        client = AsyncParameterClient(probe.probe, 'tosm_monitor')
+        assert client.wait_for_services(timeout_sec=20.0)
+        expected = _file_parameters(params_file)
+        expected['payload.left.mass'] = 2.5        # -p after the file wins
+        _assert_round_trip(_remote_parameters(probe, client, list(expected)), expected)
+        # Margins over DDS equal the core with the same payloads.
+        light = _evaluator({'left': (2.5, (0.0, 0.0, 0.0)), 'right': (5.0, (0.0, 0.0, 0.0))})
+        rng = np.random.default_rng(3)
+        k = 0
+        while not (probe.margins and probe.zmp):   # warm-up until both outputs flow
+            assert k < 200, 'no margin from the stand-alone node'
+            probe.publishers['odom'].publish(odometry(tick(k)))
+            probe.publishers['joint_states'].publish(joint_state(tick(k), NAMES, HOME, DQ))
+            probe.spin_until(lambda: probe.margins and probe.zmp, 0.1)
+            k += 1
+        counts = None                              # let the warm-up outputs settle
+        while counts != (len(probe.margins), len(probe.zmp)):
+            counts = (len(probe.margins), len(probe.zmp))
+            probe.spin_for(0.3)
+
+        def exchange(evaluator, count):
+            nonlocal k
+            checked = 0
+            for _ in range(count):
+                m0, z0 = len(probe.margins), len(probe.zmp)
+                q = HOME + rng.uniform(-0.5, 0.5, len(NAMES))
+                probe.publishers['odom'].publish(odometry(tick(k)))
+                probe.publishers['joint_states'].publish(joint_state(tick(k), NAMES, q, DQ))
+                if probe.spin_until(lambda: len(probe.margins) > m0 and len(probe.zmp) > z0,
+                                    5.0):
+                    assert key(probe.zmp[z0].header.stamp) == tick(k)
+                    result = expected_result(q, DQ, evaluator=evaluator)
+                    assert probe.margins[m0] == pytest.approx(float(result.margin), rel=1e-12)
+                    checked += 1
+                k += 1
+            return checked
+
+        assert exchange(light, 10) >= 8               # best effort: allow a lost input
+        # Live and refused parameter changes through the parameter services.
+        refused = _call(probe, client.set_parameters(
+            [Parameter('warn_threshold', value=0.05)])).results[0]
+        assert not refused.successful and 'must be above critical_threshold' in refused.reason
+        read_only = _call(probe, client.set_parameters(
+            [Parameter('robot_config', value='tiago_dual')])).results[0]
+        assert not read_only.successful and 'read-only' in read_only.reason
+        done = _call(probe, client.set_parameters(
+            [Parameter('payload.left.mass', value=0.0)])).results[0]
+        assert done.successful
+        empty = _evaluator({'left': (0.0, (0.0, 0.0, 0.0)), 'right': (5.0, (0.0, 0.0, 0.0))})
+        assert exchange(empty, 5) >= 4
+    finally:
+        if probe is not None:
+            probe.close()
+        code, stderr = _stop(process, tmp_path, 'node')
+    assert code == 0, stderr
+    assert 'Traceback' not in stderr
+    assert 'monitoring reference_dual_arm' in stderr
+
+
+def test_console_script_with_params_file(tmp_path):
+    """The ``tosm_monitor_node`` console script takes a params file; Ctrl-C exits cleanly."""
+    script = Path(sys.executable).with_name('tosm_monitor_node')
+    if not script.exists():
+        pytest.skip('tosm_monitor_node console script not installed in this environment')
+    params_file = PARAMS / 'tiago_dual.yaml'
+    process = _launch([str(script), '--ros-args', '--params-file', str(params_file)],
+                      tmp_path, 'script')
+    probe = None
+    try:
+        probe = Probe(qos=RELIABLE)
+        probe.wait_connected(timeout=30.0)
+        client = AsyncParameterClient(probe.probe, 'tosm_monitor')
+        assert client.wait_for_services(timeout_sec=20.0)
+        expected = _file_parameters(params_file)
+        _assert_round_trip(_remote_parameters(probe, client, list(expected)), expected)
+        alarm = []
+        probe.probe.create_subscription(DiagnosticArray, '/tosm_monitor/alarm',
+                                        alarm.append, LATCHED)
+        assert probe.spin_until(lambda: alarm, 10.0)
+        assert alarm[0].status[0].hardware_id == 'tiago_dual'
+    finally:
+        if probe is not None:
+            probe.close()
+        code, stderr = _stop(process, tmp_path, 'script')
+    assert code == 0, stderr
+    assert 'Traceback' not in stderr
+
+
+def _broken_thresholds(tmp_path):
+    source = ROOT / 'config' / 'robots' / 'reference_dual_arm.yaml'
+    data = yaml.safe_load(source.read_text())
+    data['robot']['urdf'] = str(source.with_name(data['robot']['urdf']))
+    data['robot']['thresholds'] = {'warn': 0.1, 'critical': 0.3}
+    path = tmp_path / 'broken.yaml'
+    path.write_text(yaml.safe_dump(data))
+    return str(path), 'thresholds.warn'
+
+
+def _unparsable(tmp_path):
+    path = tmp_path / 'unparsable.yaml'
+    path.write_text('robot: [unclosed\n')
+    return str(path), 'cannot parse'
+
+
+@pytest.mark.parametrize('make', [
+    _broken_thresholds, _unparsable,
+    lambda tmp_path: ('no_such_robot', "'config/robots/no_such_robot.yaml' not found"),
+], ids=['invalid_field', 'unparsable', 'unknown_robot'])
+def test_broken_robot_config_exits_with_code_2(tmp_path, make):
+    robot_config, detail = make(tmp_path)
+    result = subprocess.run(
+        [sys.executable, '-m', 'tosm_monitor.node', '--ros-args', '-p',
+         f'robot_config:={robot_config}'], cwd=ROOT, capture_output=True, text=True,
+        timeout=60.0, stdin=subprocess.DEVNULL)
+    assert result.returncode == 2, result.stderr
+    assert 'Traceback' not in result.stderr
+    assert 'tosm_monitor_node: configuration error: ' in result.stderr
+    assert detail in result.stderr
+
+
+@pytest.mark.parametrize('override', ['warn_threshold:=0.05', 'payload.left.com:=[0.0,0.1]'])
+def test_invalid_start_up_parameter_exits_with_code_2(override):
+    result = subprocess.run(
+        [sys.executable, '-m', 'tosm_monitor.node', '--ros-args', '-p', override], cwd=ROOT,
+        capture_output=True, text=True, timeout=60.0, stdin=subprocess.DEVNULL)
+    assert result.returncode == 2
+    assert 'Traceback' not in result.stderr
