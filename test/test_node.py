@@ -319,7 +319,9 @@ BAD_INPUTS = {
     'missing_joints': (f'stale joints: {list(RIGHT)}', None),
     'length_mismatch': ('JointState has 12 names but 11 positions',
                         'joint_states: rejected length_mismatch'),
-    'old_stamp': ('not after 100.040000',
+    # Ever older stamps: rejected; every 10th restarts the source (a time reset), but no
+    # margin comes back until the stamps increase again.
+    'old_stamp': ('JointState stamp 100.0',
                   'joint_states: rejected out_of_order'),
     'odom_silent': ('odometry stale: ', None),
     'odom_nan': ('Odometry twist is not finite', 'odom: rejected non_finite'),

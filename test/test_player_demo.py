@@ -102,7 +102,7 @@ def test_demo_shows_margins_and_alarm_transitions():
     assert 'monitoring reference_dual_arm' in out
     assert 'critical axis' in out and 'φ = ' in out
     assert 'alarm OK -> WARN' in out and 'alarm WARN -> CRITICAL' in out, out
-    assert 'alarm STALE' in out            # the end of the bag is reported, not hidden
+    assert '-> STALE' in out               # the end of the bag is reported, not hidden
     assert 'Traceback' not in out
 
 

@@ -58,7 +58,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         player = subprocess.run(
             [sys.executable, '-m', 'tosm_monitor.player', bag, '--rate', str(args.rate),
              '--ros-args', '--log-level', 'warn'], env=env)
-        time.sleep(1.0)            # the node reports the end of data as STALE
+        time.sleep(2.0)            # the node reports the end of data as STALE
         if player.returncode != 0:
             return player.returncode
     except KeyboardInterrupt:
