@@ -49,6 +49,7 @@ setup(
             'tosm_player = tosm_monitor.player:main',
             'tosm_demo = tosm_monitor.demo:main',
             'tosm_replay = tosm_monitor.replay:main',
+            'tosm_workspace = tosm_monitor.workspace_cli:main',
         ],
     },
 )

@@ -7,6 +7,7 @@ imported lazily, so matplotlib is needed only when a figure is drawn.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any, Dict, Sequence
 
@@ -85,5 +86,91 @@ def plot_replay(path: Path, outputs: Sequence[MonitorOutput], report: Dict[str, 
     ax_crit.set_xlabel(f'time [s] from {t0:.3f} s')
     for ax in (ax_phi, ax_axes, ax_crit):
         ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def _scatter(ax, points: np.ndarray, psi: np.ndarray, norm, size: float = 6.0):
+    return ax.scatter(points[:, 0], points[:, 1], points[:, 2], c=psi, cmap='viridis',
+                      norm=norm, s=size, depthshade=False, linewidths=0)
+
+
+def plot_workspace(path: Path, workspace_map: Any, robot: str, arm: str) -> None:
+    """
+    Draw ψ over the workspace like the paper's Figs. 6, 8 and 10.
+
+    (a) axonometric view of every reachable point coloured by ψ; (b) a section: the half
+    y <= 0; (c) the X-Y plane (the equator of every sphere, elevation 0); (d) the X-Z plane
+    (azimuth 0 and π).
+    """
+    from matplotlib.colors import Normalize
+
+    grid, psi = workspace_map.grid, workspace_map.psi
+    ok = np.isfinite(psi)
+    points = grid.points[ok]
+    values = psi[ok]
+    fig = Figure(figsize=(12, 10))
+    if not ok.any():
+        ax = fig.add_subplot(1, 1, 1)
+        ax.text(0.5, 0.5, 'no reachable point', ha='center', va='center')
+        fig.savefig(path, dpi=90)
+        return
+    norm = Normalize(vmin=float(values.min()), vmax=float(values.max()))
+    ax = fig.add_subplot(2, 2, 1, projection='3d')
+    artist = _scatter(ax, points, values, norm, 3.0)
+    ax.set_title('(a) axonometric view')
+    half = points[:, 1] <= 1e-9
+    ax = fig.add_subplot(2, 2, 2, projection='3d')
+    _scatter(ax, points[half], values[half], norm, 4.0)
+    ax.set_title('(b) section: y ≤ 0')
+    index = grid.index[ok]
+    # The ring at elevation 0 (j = (N_b + 1) / 2), or the two closest when N_b is even.
+    rings = [(grid.n_b + 1) // 2] if grid.n_b % 2 else [grid.n_b // 2, grid.n_b // 2 + 1]
+    equator = np.isin(index[:, 2], rings)
+    ax = fig.add_subplot(2, 2, 3)
+    ax.scatter(points[equator, 0], points[equator, 1], c=values[equator], cmap='viridis',
+               norm=norm, s=12)
+    ax.set_title('(c) X-Y plane (elevation 0)')
+    ax.set_xlabel('x [m]')
+    ax.set_ylabel('y [m]')
+    ax.set_aspect('equal')
+    # The azimuth rings nearest 0 and π (the grid has no exact θ = 0 when N_a is odd).
+    azimuth = np.arctan2(points[:, 1], points[:, 0])
+    plane = np.abs(np.sin(azimuth)) <= math.sin(math.pi / grid.n_a) + 1e-9
+    ax = fig.add_subplot(2, 2, 4)
+    ax.scatter(points[plane, 0], points[plane, 2], c=values[plane], cmap='viridis',
+               norm=norm, s=12)
+    ax.set_title('(d) X-Z plane (azimuth nearest 0 and π)')
+    ax.set_xlabel('x [m]')
+    ax.set_ylabel('z [m]')
+    ax.set_aspect('equal')
+    for k in (0, 1):
+        axis3d = fig.axes[k]
+        axis3d.set_xlabel('x [m]')
+        axis3d.set_ylabel('y [m]')
+        axis3d.set_zlabel('z [m]')
+    stats = workspace_map.statistics()
+    fig.suptitle(f'{robot}, {arm} arm, {workspace_map.case} case: ψ max {stats["max"]:.2f}, '
+                 f'min {stats["min"]:.2f}, mean {stats["mean"]:.2f}\n{stats["points"]} '
+                 f'reachable points, {workspace_map.method}; arm base frame [m]')
+    fig.subplots_adjust(left=0.06, right=0.88, top=0.90, bottom=0.06, wspace=0.25,
+                        hspace=0.25)
+    fig.colorbar(artist, cax=fig.add_axes([0.91, 0.2, 0.02, 0.6]), label='ψ [-]')
+    fig.savefig(path, dpi=90)
+
+
+def plot_sweeps(path: Path, values: np.ndarray, curves: Dict[int, np.ndarray],
+                kind: str) -> None:
+    """Draw φ against the speed or acceleration of joints 1-3 (paper Figs. 7 and 9)."""
+    fig = Figure(figsize=(7, 4.5))
+    ax = fig.add_subplot(1, 1, 1)
+    for number, margin in curves.items():
+        ax.plot(values, margin, lw=1.6, label=f'configuration {number}')
+    unit = 'rad/s' if kind == 'speed' else 'rad/s²'
+    ax.set_xlabel(f'joint {kind} of joints 1-3 [{unit}]')
+    ax.set_ylabel('TOSM φ [-]')
+    ax.set_title(f'φ against joint {kind} (Table 2 configurations)')
+    ax.grid(alpha=0.3)
+    ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
