@@ -204,6 +204,8 @@ class WorkspaceMap:
         (N,) index of the pose (IK) or sample giving ψ, -1 if unreachable.
     worst_q
         (N, n) arm joint positions giving ψ [rad] (NaN if unreachable).
+    evaluations
+        Number of states the core evaluated (IK solutions, or samples).
 
     """
 
@@ -214,6 +216,7 @@ class WorkspaceMap:
     reachable: np.ndarray
     worst_pose: np.ndarray
     worst_q: np.ndarray
+    evaluations: int = 0
 
     def statistics(self) -> Dict[str, float]:
         """Return Table 3's statistics over the reachable points: max, min, mean, max-min."""
@@ -287,6 +290,7 @@ def map_workspace(robot: RobotModel, evaluator: StabilityEvaluator, arm: str, ca
     reachable = np.zeros(n_points, dtype=int)
     worst_pose = np.full(n_points, -1)
     worst_q = np.full((n_points, len(arm_index)), np.nan)
+    evaluations = 0
     if solver is not None:
         rotations = pose_rotations(n_p) if rotations is None else np.asarray(rotations)
         n_p = len(rotations)
@@ -302,6 +306,7 @@ def map_workspace(robot: RobotModel, evaluator: StabilityEvaluator, arm: str, ca
             q = q.reshape(len(points), n_p, solutions, -1)
             valid = valid.reshape(len(points), n_p, solutions)
             phi = np.full(valid.shape, np.inf)
+            evaluations += int(valid.sum())
             if valid.any():
                 phi[valid] = _evaluate_arm_states(evaluator, arm_index, hold, q[valid],
                                                   dq_arm, ddq_arm)
@@ -316,7 +321,8 @@ def map_workspace(robot: RobotModel, evaluator: StabilityEvaluator, arm: str, ca
             reachable[start:start + len(points)] = valid.any(axis=2).sum(axis=1)
             if progress is not None:
                 progress(min(1.0, (start + len(points)) / n_points))
-        return WorkspaceMap(case, 'closed-form IK', grid, psi, reachable, worst_pose, worst_q)
+        return WorkspaceMap(case, 'closed-form IK', grid, psi, reachable, worst_pose, worst_q,
+                            evaluations)
     # Sampling method: random configurations, binned by their tool position.
     model = robot.model
     lower = model.lowerPositionLimit[[model.joints[j].idx_q for j in joints]]
@@ -348,7 +354,7 @@ def map_workspace(robot: RobotModel, evaluator: StabilityEvaluator, arm: str, ca
     if progress is not None:
         progress(1.0)
     return WorkspaceMap(case, f'joint-space sampling ({samples} configurations)', grid, psi,
-                        reachable, worst_pose, worst_q)
+                        reachable, worst_pose, worst_q, samples)
 
 
 def sweep(evaluator: StabilityEvaluator, arm_index: np.ndarray, hold: np.ndarray,

@@ -94,7 +94,8 @@ def _merge(maps: List[WorkspaceMap], grid: WorkspaceGrid, sampled: bool) -> Work
                             np.concatenate([m.psi for m in maps]),
                             np.concatenate([m.reachable for m in maps]),
                             np.concatenate([m.worst_pose for m in maps]),
-                            np.concatenate([m.worst_q for m in maps]))
+                            np.concatenate([m.worst_q for m in maps]),
+                            sum(m.evaluations for m in maps))
     psi = np.full(len(grid.points), np.nan)           # the same grid, different samples
     reachable = np.zeros(len(grid.points), dtype=int)
     worst_pose = np.full(len(grid.points), -1)
@@ -107,7 +108,8 @@ def _merge(maps: List[WorkspaceMap], grid: WorkspaceGrid, sampled: bool) -> Work
         reachable += m.reachable
         offset += int(m.method.split('(')[1].split()[0]) if '(' in m.method else 0
     method = maps[0].method.split('(')[0] + f'({offset} configurations)'
-    return WorkspaceMap(maps[0].case, method, grid, psi, reachable, worst_pose, worst_q)
+    return WorkspaceMap(maps[0].case, method, grid, psi, reachable, worst_pose, worst_q,
+                        sum(m.evaluations for m in maps))
 
 
 def _write_map(out: Path, workspace_map: WorkspaceMap, joint_names: List[str]) -> None:
@@ -212,7 +214,8 @@ def run(robot_name: str = 'reference_dual_arm', arm: str = 'left',
         stats = workspace_map.statistics()
         stats.update(seconds=seconds, method=workspace_map.method,
                      paper=dict(zip(('max', 'min', 'mean', 'range'), PAPER_TABLE3[case])),
-                     evaluations=int(workspace_map.reachable.sum()))
+                     poses_reached=int(workspace_map.reachable.sum()),
+                     evaluations=workspace_map.evaluations)
         summary['cases'][case] = stats
         if figures:
             from tosm_monitor.plots import plot_workspace
