@@ -68,7 +68,7 @@ def main() -> None:
             'per_evaluation_over_rnea': per_evaluation_us / rnea_us,
         }
         met = case['seconds'] <= TARGET_SECONDS
-        print(f"workspace map, {args.robot} left arm, {args.case} case, paper resolution "
+        print(f'workspace map, {args.robot} left arm, {args.case} case, paper resolution '
               f"({summary['points']} points x {PAPER_RESOLUTION['n_p']} poses), "
               f'{args.jobs} processes')
         print(f"{'poses':>10}{'reached':>10}{'evaluated':>11}{'case [s]':>10}"
