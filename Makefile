@@ -11,7 +11,7 @@ VENV_STAMP = $(VENV)/.stamp-venv
 TEST_STAMP = $(VENV)/.stamp-test-venv
 PKG_META = setup.py setup.cfg package.xml
 
-.PHONY: all venv test-venv demo test bench clean distclean
+.PHONY: all venv test-venv demo test bench replay workspace clean distclean
 
 all: test
 
@@ -41,8 +41,18 @@ demo: venv
 test: test-venv
 	$(PY) -m pytest test -q
 
-bench: venv
+bench: test-venv
 	$(PY) bench/core.py
+	$(PY) bench/replay.py
+	$(PY) bench/workspace.py
+	$(PY) bench/latency.py
+
+# Score every bundled bag (exit code 1: some bag reached CRITICAL, as several do on purpose).
+replay: venv
+	$(VENV)/bin/tosm_replay bags --output out/replay || test $$? -eq 1
+
+workspace: venv
+	$(VENV)/bin/tosm_workspace --output out/workspace
 
 clean:
 	rm -rf build install log out .pytest_cache *.egg-info
