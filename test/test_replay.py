@@ -1,0 +1,924 @@
+"""
+``tosm_replay``: bundled and generated bags scored offline, good and bad input.
+
+The tool runs in-process (``replay.main``) on the bundled bags and on small bags written into
+``tmp_path`` (``bag_helpers``); damaged bags are copies of a bundled one cut or overwritten at
+known MCAP record offsets.  The reference for the numbers is ``StabilityMonitor.joint_state``
+(the node's single-state path) fed the same deserialised messages one by one.
+
+Tests marked xfail(strict=True) show where the tool does not yet do what the issue asks.
+"""
+
+from contextlib import redirect_stderr, redirect_stdout
+import csv
+from dataclasses import dataclass
+import io
+import json
+import math
+from pathlib import Path
+import re
+import shutil
+import struct
+import subprocess
+import sys
+from typing import Any, Dict, List
+
+from bag_helpers import BAGS, copy_bag, copy_with_mcap, JOINT_STATE, joint_state, mcap_file
+from bag_helpers import message_offsets, OP_CHUNK, read_summary, read_timeseries, Record
+from bag_helpers import robot_model, ROOT, synthetic_records, top_level_records, TYPESTORE
+from bag_helpers import write_bag
+import numpy as np
+import pytest
+from rosbags.highlevel import AnyReader
+from tosm_monitor import replay
+from tosm_monitor.alarms import AlarmLevel
+from tosm_monitor.bag_reading import open_bag
+from tosm_monitor.conversions import joint_state_sample, odometry_sample, stamp_to_seconds
+from tosm_monitor.monitor import StabilityMonitor
+from tosm_monitor.parameters import defaults, monitor_settings
+from tosm_monitor.stability import StabilityEvaluator
+import yaml
+
+PARAMS = ROOT / 'config' / 'params'
+ROBOTS = {'reference_joint_accel': 'reference_dual_arm',
+          'reference_joint_speed': 'reference_dual_arm',
+          'reference_reach_brake': 'reference_dual_arm',
+          'reference_static_reach': 'reference_dual_arm',
+          'reference_tip_over': 'reference_dual_arm',
+          'tiago_reach_brake': 'tiago_dual', 'tiago_tip_over': 'tiago_dual'}
+BRAKE = BAGS / 'reference_reach_brake'
+OK_BAG = BAGS / 'reference_joint_speed'        # min φ +0.634: OK with the default thresholds
+SUMMARY_KEYS = {'bag', 'robot', 'status', 'errors', 'salvaged', 'messages_read', 'accepted',
+                'rejected', 'gaps', 'no_margin_samples', 'samples_evaluated', 'start', 'end',
+                'duration', 'min_margin', 'min_margin_time', 'min_margin_axis',
+                'time_in_warn', 'time_in_critical', 'max_level', 'episodes',
+                'critical_axis_histogram', 'warn_threshold', 'critical_threshold'}
+
+
+@dataclass
+class Run:
+    """One in-process ``tosm_replay`` run: exit code, printed text, output folder."""
+
+    code: int
+    out: str
+    err: str
+    output: Path
+
+    def summary(self, name: str) -> Dict[str, Any]:
+        """Return a bag's summary.json."""
+        return read_summary(self.output, name)
+
+    def timeseries(self, name: str) -> Dict[str, Any]:
+        """Return a bag's timeseries.csv columns."""
+        return read_timeseries(self.output / name / 'timeseries.csv')
+
+    def csv_lines(self, name: str) -> List[str]:
+        """Return a bag's timeseries.csv lines, header first."""
+        return (self.output / name / 'timeseries.csv').read_text().splitlines()
+
+    def index(self) -> List[Dict[str, str]]:
+        """Return the rows of index.csv."""
+        with open(self.output / 'index.csv', newline='') as stream:
+            return list(csv.DictReader(stream))
+
+
+def run_replay(output: Path, *args: Any, plot: bool = False) -> Run:
+    """Run ``tosm_replay ARGS --output OUTPUT`` in-process and return what it did."""
+    out, err = io.StringIO(), io.StringIO()
+    argv = [str(a) for a in args] + ['--output', str(output), '--quiet']
+    if not plot:
+        argv.append('--no-plot')
+    with redirect_stdout(out), redirect_stderr(err):
+        code = replay.main(argv)
+    return Run(code, out.getvalue(), err.getvalue(), output)
+
+
+@pytest.fixture(scope='module')
+def bundled(tmp_path_factory):
+    """Score every bundled bag once (folder input, no plots)."""
+    return run_replay(tmp_path_factory.mktemp('bundled'), BAGS)
+
+
+def _single_state_outputs(bag: Path, robot: str) -> list:
+    """Feed a bag's messages one by one to a fresh StabilityMonitor; return its outputs."""
+    model = robot_model(robot)
+    evaluator = StabilityEvaluator(model)
+    config = model.config
+    monitor = StabilityMonitor(evaluator, monitor_settings(
+        defaults(), config.base_frame, config.warn_threshold, config.critical_threshold))
+    outputs = []
+    with AnyReader([bag], default_typestore=TYPESTORE) as reader:
+        for connection, _, data in reader.messages():
+            msg = reader.deserialize(data, connection.msgtype)
+            if connection.msgtype == JOINT_STATE:
+                output = monitor.joint_state(joint_state_sample(msg), connection.topic)
+                if output is not None:
+                    outputs.append(output)
+            else:
+                monitor.odometry(odometry_sample(msg), connection.topic)
+    return outputs
+
+
+def _joint_stamps(bag: Path) -> List[float]:
+    """Return the header stamps [s] of a bag's JointStates, in bag order."""
+    with AnyReader([bag], default_typestore=TYPESTORE) as reader:
+        connections = [c for c in reader.connections if c.msgtype == JOINT_STATE]
+        return [stamp_to_seconds(reader.deserialize(d, c.msgtype).header.stamp)
+                for c, _, d in reader.messages(connections=connections)]
+
+
+def _error_text(run: Run, name: str) -> str:
+    return ' | '.join(run.summary(name)['errors'])
+
+
+# -- the bundled bags -------------------------------------------------------------------------
+
+def test_bundled_bags_are_all_scored_with_their_robots(bundled):
+    assert bundled.code == replay.EXIT_FAIL_LEVEL, bundled.out
+    index = bundled.index()
+    assert [Path(r['bag']).name for r in index] == sorted(ROBOTS)
+    for row in index:
+        name = Path(row['bag']).name
+        summary = bundled.summary(name)
+        assert SUMMARY_KEYS <= set(summary), SUMMARY_KEYS - set(summary)
+        assert summary['errors'] == [] and row['errors'] == ''
+        assert summary['robot'] == row['robot'] == ROBOTS[name]      # auto-detected
+        assert summary['status'] == row['status'] == summary['max_level'].lower()
+        assert summary['salvaged'] is False
+        assert summary['rejected'] == {} and summary['gaps'] == []
+        with open(BAGS / name / 'metadata.yaml') as stream:
+            meta = yaml.safe_load(stream)['rosbag2_bagfile_information']
+        counts = {t['topic_metadata']['name']: t['message_count']
+                  for t in meta['topics_with_message_count']}
+        assert summary['messages_read'] == counts == summary['accepted']
+        assert name in bundled.out                                   # terminal summary
+    assert 'exit code 1' in bundled.out
+
+
+def test_bundled_scores_match_the_readme_table(bundled):
+    text = (BAGS / 'README.md').read_text()
+    rows = re.findall(r'^\| (\w+) \| ([+−-][\d.]+) \| ([\d.]+) \| (\d+) \| ([\d.]+) \| '
+                      r'([\d.]+) \| (\w+) \|$', text, flags=re.M)
+    assert sorted(r[0] for r in rows) == sorted(ROBOTS)
+    for name, phi, at, axis, warn, critical, status in rows:
+        s = bundled.summary(name)
+        assert f"{s['min_margin']:+.3f}" == phi.replace('−', '-'), name
+        assert f"{s['min_margin_time'] - s['start']:.2f}" == at, name
+        assert s['min_margin_axis'] == int(axis), name
+        assert f"{s['time_in_warn']:.2f}" == warn and f"{s['time_in_critical']:.2f}" == critical
+        assert s['status'].upper() == status, name
+
+
+@pytest.mark.parametrize('name', sorted(ROBOTS))
+def test_summary_is_consistent_with_the_timeseries(bundled, name):
+    s, ts = bundled.summary(name), bundled.timeseries(name)
+    t, margin, alarm = ts['time'], ts['margin'], ts['alarm']
+    n_axes = len(s['critical_axis_histogram'])
+    per_axis = np.column_stack([ts[f'margin_{i + 1}'] for i in range(n_axes)])
+    rows = len(t)
+    assert rows == s['samples_evaluated'] > 100
+    assert np.all(np.diff(t) > 0)
+    assert s['start'] == pytest.approx(t[0], abs=1e-6)
+    assert s['end'] == pytest.approx(t[-1], abs=1e-6)
+    # φ = min φ_i on the critical axis, every row.
+    np.testing.assert_array_equal(margin, per_axis.min(axis=1))
+    np.testing.assert_array_equal(ts['critical_axis'], per_axis.argmin(axis=1) + 1)
+    # The minimum: value, time and axis of the csv's smallest φ.
+    worst = int(np.argmin(margin))
+    assert s['min_margin'] == margin[worst]
+    assert s['min_margin_time'] == pytest.approx(t[worst], abs=1e-6)
+    assert s['min_margin_axis'] == ts['critical_axis'][worst]
+    # Time at each level: sample intervals (capped at max_gap) starting at that level.
+    dt = np.minimum(np.diff(t), defaults()['max_gap'])
+    assert s['time_in_warn'] == pytest.approx(dt[alarm[:-1] == 'WARN'].sum(), abs=1e-5)
+    assert s['time_in_critical'] == pytest.approx(dt[alarm[:-1] == 'CRITICAL'].sum(),
+                                                  abs=1e-5)
+    levels = set(alarm)
+    assert s['max_level'] == max(levels, key=lambda x: AlarmLevel[x])
+    # Episodes cover exactly the rows that are not OK, each one run of them.
+    covered = np.zeros(rows, dtype=bool)
+    for episode in s['episodes']:
+        first = int(np.argmin(np.abs(t - episode['start'])))
+        last = int(np.argmin(np.abs(t - episode['end'])))
+        assert abs(t[first] - episode['start']) < 1e-6 and abs(t[last] - episode['end']) < 1e-6
+        span = slice(first, last + 1)
+        assert np.all(alarm[span] != 'OK')
+        assert first == 0 or alarm[first - 1] == 'OK'
+        assert last == rows - 1 or alarm[last + 1] == 'OK'
+        assert episode['level'] == max(set(alarm[span]), key=lambda x: AlarmLevel[x])
+        assert episode['worst_margin'] == margin[span].min()
+        k = first + int(np.argmin(margin[span]))
+        assert episode['worst_time'] == pytest.approx(t[k], abs=1e-6)
+        assert episode['axis'] == ts['critical_axis'][k]
+        assert episode['duration'] == pytest.approx(t[last] - t[first], abs=1e-6)
+        covered[span] = True
+    np.testing.assert_array_equal(covered, alarm != 'OK')
+    # Histogram of the critical axes: one count per row.
+    histogram = s['critical_axis_histogram']
+    assert sum(histogram.values()) == rows
+    for axis, count in histogram.items():
+        assert count == int((ts['critical_axis'] == int(axis)).sum())
+    # Input ages: fresh by the monitor's rules.
+    assert np.all((ts['joint_age'] >= 0) & (ts['joint_age'] <= defaults()['joint_timeout']))
+    assert np.all(np.abs(ts['odom_age']) <= defaults()['odom_timeout'])
+
+
+@pytest.mark.parametrize('name', sorted(ROBOTS))
+def test_margins_equal_the_single_state_path(bundled, name):
+    """Check that the batched replay core gives the numbers of StabilityMonitor.joint_state."""
+    outputs = _single_state_outputs(BAGS / name, ROBOTS[name])
+    ts = bundled.timeseries(name)
+    assert len(outputs) == len(ts['time'])
+    assert [f'{o.stamp:.9f}' for o in outputs] == list(ts['time_text'])
+    n_axes = len(outputs[0].result.margins)
+    close = {'rtol': 1e-12, 'atol': 1e-12}
+    np.testing.assert_allclose([float(o.result.margin) for o in outputs], ts['margin'], **close)
+    for i in range(n_axes):
+        np.testing.assert_allclose([o.result.margins[i] for o in outputs],
+                                   ts[f'margin_{i + 1}'], **close)
+        np.testing.assert_allclose([o.result.tom[i] for o in outputs], ts[f'tom_{i + 1}'],
+                                   **close)
+    for k, axis in enumerate('xyz'):
+        np.testing.assert_allclose([o.result.zmp[k] for o in outputs], ts[f'zmp_{axis}'],
+                                   **close)
+    np.testing.assert_allclose([o.result.zmp_distance for o in outputs], ts['zmp_distance'],
+                               **close)
+    assert [int(o.result.critical_axis) + 1 for o in outputs] == list(ts['critical_axis'])
+    assert [o.level.name for o in outputs] == list(ts['alarm'])
+    np.testing.assert_array_equal([o.joint_age for o in outputs], ts['joint_age'])
+    np.testing.assert_array_equal([o.odom_age for o in outputs], ts['odom_age'])
+
+
+def test_plot_is_a_png_of_reasonable_size(tmp_path):
+    run = run_replay(tmp_path, BRAKE, plot=True)
+    png = tmp_path / 'reference_reach_brake' / 'plot.png'
+    assert run.code == replay.EXIT_FAIL_LEVEL
+    data = png.read_bytes()
+    assert data[:8] == b'\x89PNG\r\n\x1a\n'
+    assert data[12:16] == b'IHDR'
+    width, height = struct.unpack('>II', data[16:24])
+    assert 600 <= width <= 6000 and 400 <= height <= 6000, (width, height)
+    assert 20_000 < len(data) < 5_000_000
+    assert data[-8:-4] == b'IEND'
+
+
+# -- exit codes and configuration ------------------------------------------------------------
+
+@pytest.mark.parametrize('bag, args, code, level', [
+    (OK_BAG, [], 0, 'OK'),
+    (BRAKE, [], 1, 'CRITICAL'),
+    (BRAKE, ['--fail-on', 'WARN'], 1, 'CRITICAL'),
+    (BRAKE, ['--fail-on', 'never'], 0, 'CRITICAL'),
+    (OK_BAG, ['--fail-on', 'WARN'], 0, 'OK'),
+    (OK_BAG, ['-p', 'warn_threshold:=0.7'], 0, 'WARN'),
+    (OK_BAG, ['-p', 'warn_threshold:=0.7', '--fail-on', 'WARN'], 1, 'WARN'),
+    (OK_BAG, ['-p', 'warn_threshold:=0.8', '-p', 'critical_threshold:=0.7'], 1, 'CRITICAL'),
+])
+def test_exit_code_follows_the_fail_level(tmp_path, bag, args, code, level):
+    run = run_replay(tmp_path, bag, *args)
+    assert run.code == code, run.out
+    assert run.summary(bag.name)['max_level'] == level
+    assert f'exit code {code}' in run.out
+
+
+@pytest.mark.parametrize('args, message', [
+    (['--robot', 'no_such_robot'], 'no_such_robot'),
+    (['-p', 'warn_threshold'], 'NAME:=VALUE'),
+    (['--params-file', '/no/such/params.yaml'], '/no/such/params.yaml'),
+])
+def test_configuration_errors_exit_2(tmp_path, args, message):
+    run = run_replay(tmp_path, OK_BAG, *args)
+    assert run.code == replay.EXIT_ERROR
+    assert 'configuration error' in run.err and message in run.err
+
+
+def test_thresholds_in_the_wrong_order_exit_2(tmp_path):
+    run = run_replay(tmp_path, OK_BAG, '-p', 'warn_threshold:=0.05')
+    assert run.code == replay.EXIT_ERROR
+    assert 'warn threshold (0.05) must be above critical (0.1)' in run.out + run.err
+
+
+def test_no_bags_found_exits_2(tmp_path):
+    (tmp_path / 'empty').mkdir()
+    run = run_replay(tmp_path / 'out', tmp_path / 'empty')
+    assert run.code == replay.EXIT_ERROR
+
+
+def test_exit_code_function():
+    ok = {'status': 'ok', 'max_level': 'OK'}
+    warn = {'status': 'warn', 'max_level': 'WARN'}
+    critical = {'status': 'critical', 'max_level': 'CRITICAL'}
+    error = {'status': 'error', 'max_level': None}
+    assert replay.exit_code([ok, warn], 'CRITICAL') == 0
+    assert replay.exit_code([ok, warn], 'WARN') == 1
+    assert replay.exit_code([ok, critical], 'never') == 0
+    assert replay.exit_code([critical, error], 'CRITICAL') == 2          # 2 wins
+    assert replay.exit_code([ok, error], 'never') == 2
+    assert replay.exit_code([], 'CRITICAL') == 2
+
+
+def test_params_file_round_trip(tmp_path, bundled):
+    params = PARAMS / 'reference_dual_arm.yaml'
+    run = run_replay(tmp_path / 'file', BRAKE, '--params-file', params)
+    assert run.code == replay.EXIT_FAIL_LEVEL
+    assert run.summary(BRAKE.name)['robot'] == 'reference_dual_arm'    # robot_config
+    assert run.csv_lines(BRAKE.name) == bundled.csv_lines(BRAKE.name)  # = the defaults
+    tiago = BAGS / 'tiago_reach_brake'
+    run = run_replay(tmp_path / 'tiago', tiago, '--params-file', PARAMS / 'tiago_dual.yaml')
+    assert run.csv_lines(tiago.name) == bundled.csv_lines(tiago.name)
+    # A higher warn threshold than the bag's minimum (+0.644) makes it WARN, not fail.
+    static = BAGS / 'reference_static_reach'
+    assert bundled.summary(static.name)['max_level'] == 'OK'
+    run = run_replay(tmp_path / 'warn', static, '--params-file', params,
+                     '-p', 'warn_threshold:=0.8')
+    s = run.summary(static.name)
+    assert (run.code, s['max_level'], s['warn_threshold']) == (0, 'WARN', 0.8)
+    assert s['time_in_warn'] > 1.0 and s['episodes'][0]['level'] == 'WARN'
+    assert run_replay(tmp_path / 'warn2', static, '--params-file', params, '-p',
+                      'warn_threshold:=0.8', '--fail-on', 'WARN').code == 1
+    # The margins themselves do not depend on the thresholds.
+    margins = run.timeseries(static.name)['margin']
+    np.testing.assert_array_equal(margins, bundled.timeseries(static.name)['margin'])
+
+
+def test_payload_parameter_changes_the_margins(tmp_path, monkeypatch, bundled):
+    monkeypatch.setattr(replay, '_MODELS', {})       # the cache would keep this payload
+    run = run_replay(tmp_path, BRAKE, '-p', 'payload.left.mass:=0.0',
+                     '-p', 'payload.right.mass:=0.0')
+    unloaded = run.summary(BRAKE.name)['min_margin']
+    assert unloaded > bundled.summary(BRAKE.name)['min_margin'] + 0.01
+
+
+@pytest.mark.xfail(strict=True, reason='replay._MODELS caches the evaluator per robot name: '
+                   'platform_inertia and payload overrides of one call leak into the next')
+def test_repeated_calls_do_not_share_parameters(tmp_path, monkeypatch, bundled):
+    monkeypatch.setattr(replay, '_MODELS', {})
+    tip = BAGS / 'reference_tip_over'
+    first = run_replay(tmp_path / 'a', tip, '-p', 'platform_inertia:=false')
+    second = run_replay(tmp_path / 'b', tip)
+    assert first.summary(tip.name)['min_margin'] != second.summary(tip.name)['min_margin']
+    assert second.csv_lines(tip.name) == bundled.csv_lines(tip.name)
+
+
+# -- robots ----------------------------------------------------------------------------------
+
+def test_robot_is_detected_from_the_joint_names():
+    for name, robot in ROBOTS.items():
+        bag = open_bag(BAGS / name)
+        try:
+            assert replay.detect_robot(bag, ['/joint_states']) == robot
+        finally:
+            bag.close()
+
+
+@pytest.mark.parametrize('bag, robot', [(BRAKE, 'tiago_dual'),
+                                        (BAGS / 'tiago_tip_over', 'reference_dual_arm')])
+def test_bag_from_another_robot_is_an_error(tmp_path, bag, robot):
+    run = run_replay(tmp_path, bag, '--robot', robot)
+    assert run.code == replay.EXIT_ERROR
+    s = run.summary(bag.name)
+    assert s['status'] == 'error' and s['robot'] == robot
+    assert 'unknown_joint' in s['rejected']['/joint_states']
+    line = [line for line in run.out.splitlines() if '!' in line]
+    assert line and str(bag) in line[0] and 'unknown_joint' in line[0], run.out
+    assert 'another robot' in line[0]
+
+
+def test_unknown_joints_are_rejected_and_named(tmp_path):
+    names = list(robot_model().joint_names) + ['gripper_finger_joint']
+    bag = write_bag(tmp_path / 'extra_joint', synthetic_records(names=names))
+    run = run_replay(tmp_path / 'out', bag)
+    assert run.code == replay.EXIT_ERROR
+    s = run.summary(bag.name)
+    assert s['robot'] == 'reference_dual_arm'            # detected: a superset of its joints
+    assert s['rejected'] == {'/joint_states': {'unknown_joint': 200}}
+    text = _error_text(run, bag.name)
+    assert str(bag) in text and 'unknown_joint' in text
+
+
+# -- bags without usable data ----------------------------------------------------------------
+
+AUTO_HIDES_CAUSE = pytest.mark.xfail(
+    strict=True, reason='with --robot auto (the default) a failed detection hides the cause: '
+    "'no bundled robot ... has the joints of this bag ([])' instead of the missing topic, "
+    'the zero messages or the damage')
+NO_TOPIC_CRASH = pytest.mark.xfail(
+    strict=True, reason='none of the configured topics in the bag: rosbags reads every topic '
+    "for an empty connection list, and _read fails with KeyError('/js')")
+
+
+def _renamed_joints_bag(folder: Path) -> Path:
+    records = [Record('/js' if r.topic == '/joint_states' else r.topic, r.log_ns, r.data)
+               for r in synthetic_records()]
+    return write_bag(folder / 'renamed', records,
+                     {'/js': JOINT_STATE, '/odom': 'nav_msgs/msg/Odometry'})
+
+
+def _renamed_joints_only_bag(folder: Path) -> Path:
+    records = [Record('/js', r.log_ns, r.data) for r in synthetic_records()
+               if r.topic == '/joint_states']
+    return write_bag(folder / 'js_only', records, {'/js': JOINT_STATE})
+
+
+def _chatter_bag(folder: Path) -> Path:
+    string = 'std_msgs/msg/String'
+    data = TYPESTORE.serialize_cdr(TYPESTORE.types[string](data='hello'), string)
+    records = [Record('/chatter', 10 ** 9 + k, data) for k in range(5)]
+    return write_bag(folder / 'chatter', records, {'/chatter': string})
+
+
+@pytest.mark.parametrize('make, robot', [
+    (_renamed_joints_bag, 'auto'),
+    (_renamed_joints_bag, 'reference_dual_arm'),
+    pytest.param(_renamed_joints_only_bag, 'auto', marks=NO_TOPIC_CRASH),
+    pytest.param(_renamed_joints_only_bag, 'reference_dual_arm', marks=NO_TOPIC_CRASH),
+    pytest.param(_chatter_bag, 'auto', marks=AUTO_HIDES_CAUSE),
+    pytest.param(_chatter_bag, 'reference_dual_arm', marks=NO_TOPIC_CRASH),
+])
+def test_bag_without_the_configured_topics_is_an_error(tmp_path, make, robot):
+    bag = make(tmp_path)
+    run = run_replay(tmp_path / 'out', bag, '--robot', robot)
+    assert run.code == replay.EXIT_ERROR
+    s = run.summary(bag.name)
+    assert s['status'] == 'error' and not s.get('samples_evaluated')
+    text = _error_text(run, bag.name)
+    assert str(bag) in text and 'configured topics missing' in text and '/joint_states' in text
+    assert s['robot'] in ('auto', 'reference_dual_arm')
+
+
+def test_topic_mapping_options(tmp_path):
+    bag = _renamed_joints_bag(tmp_path)
+    for topic in ('/js', 'js'):                          # relative names are made absolute
+        run = run_replay(tmp_path / f'out{len(topic)}', bag, '--joint-topics', topic)
+        assert run.code == replay.EXIT_OK, run.out
+        assert run.summary(bag.name)['samples_evaluated'] > 150
+        assert run.summary(bag.name)['messages_read'] == {'/js': 200, '/odom': 100}
+    bag = _renamed_joints_only_bag(tmp_path)
+    run = run_replay(tmp_path / 'no_odom', bag, '--joint-topics', '/js', '--odom-topic', '')
+    assert run.code == replay.EXIT_OK, run.out
+    assert np.all(run.timeseries(bag.name)['odom_age'] == 0.0)   # platform at rest
+    run = run_replay(tmp_path / 'odom_missing', bag, '--joint-topics', '/js')
+    assert run.code == replay.EXIT_ERROR
+    assert "configured topics missing: ['/odom']" in _error_text(run, bag.name)
+
+
+def _empty_bag(folder: Path) -> Path:
+    return write_bag(folder / 'no_messages', [])
+
+
+def _odometry_only_bag(folder: Path) -> Path:
+    return write_bag(folder / 'odometry_only',
+                     [r for r in synthetic_records() if r.topic == '/odom'])
+
+
+@pytest.mark.parametrize('make, robot', [
+    (_empty_bag, 'reference_dual_arm'),
+    (_odometry_only_bag, 'reference_dual_arm'),
+    pytest.param(_empty_bag, 'auto', marks=AUTO_HIDES_CAUSE),
+    pytest.param(_odometry_only_bag, 'auto', marks=AUTO_HIDES_CAUSE),
+])
+def test_bag_with_zero_messages_is_never_ok(tmp_path, make, robot):
+    bag = make(tmp_path)
+    run = run_replay(tmp_path / 'out', bag, '--robot', robot)
+    assert run.code == replay.EXIT_ERROR
+    s = run.summary(bag.name)
+    assert s['status'] == 'error' and run.index()[0]['status'] == 'error'
+    text = _error_text(run, bag.name)
+    assert str(bag) in text and 'no margin' in text and 'joint state' in text.lower()
+    assert s['messages_read']['/joint_states'] == 0
+
+
+def test_bag_whose_joint_states_are_all_rejected_is_never_ok(tmp_path):
+    names = robot_model().joint_names
+    records = [Record(r.topic, r.log_ns, joint_state(r.log_ns, names, [math.nan] * len(names))
+                      if r.topic == '/joint_states' else r.data) for r in synthetic_records()]
+    bag = write_bag(tmp_path / 'nan', records)
+    run = run_replay(tmp_path / 'out', bag)
+    assert run.code == replay.EXIT_ERROR
+    assert run.summary('nan')['rejected'] == {'/joint_states': {'non_finite': 200}}
+    assert 'non_finite' in _error_text(run, 'nan')
+
+
+@pytest.mark.parametrize('robot', ['reference_dual_arm',
+                                   pytest.param('auto', marks=AUTO_HIDES_CAUSE)])
+def test_mcap_cut_in_its_first_record_is_reported_as_damaged(tmp_path, robot):
+    bag = copy_with_mcap(BRAKE, tmp_path / 'header_only', mcap_file(BRAKE).read_bytes()[:30])
+    run = run_replay(tmp_path / 'out', bag, '--robot', robot)
+    assert run.code == replay.EXIT_ERROR
+    assert 'damaged' in _error_text(run, bag.name) and str(bag) in _error_text(run, bag.name)
+
+
+# -- damaged MCAP ----------------------------------------------------------------------------
+
+@pytest.fixture(scope='module')
+def brake_layout():
+    """Return the bundled brake bag's MCAP bytes, message offsets and chunk offsets."""
+    data = mcap_file(BRAKE).read_bytes()
+    messages = message_offsets(data)
+    chunks = [offset for opcode, offset, _ in top_level_records(data) if opcode == OP_CHUNK]
+    assert len(messages) == 3000 and len(chunks) >= 2
+    return data, messages, chunks
+
+
+def _record_end(data: bytes, offset: int) -> int:
+    return offset + 9 + struct.unpack('<Q', data[offset + 1:offset + 9])[0]
+
+
+CUTS = {
+    'in the first message': lambda m, c, n: m[0] + 20,
+    'early in the first chunk': lambda m, c, n: m[40] + 5,
+    'late in the first chunk': lambda m, c, n: m[1200] + 100,
+    'in the second chunk header': lambda m, c, n: c[1] + 30,
+    'in the second chunk': lambda m, c, n: m[2500] + 9,
+    'in the summary section': lambda m, c, n: n - 200,
+}
+
+
+@pytest.mark.parametrize('where', sorted(CUTS))
+@pytest.mark.parametrize('bare', [False, True], ids=['folder', 'bare'])
+def test_truncated_mcap_scores_every_message_before_the_cut(tmp_path, bundled, brake_layout,
+                                                            where, bare):
+    data, messages, chunks = brake_layout
+    cut = CUTS[where](messages, chunks, len(data))
+    if bare:
+        bag = tmp_path / 'cut.mcap'
+        bag.write_bytes(data[:cut])
+    else:
+        bag = copy_with_mcap(BRAKE, tmp_path / 'cut', data[:cut])
+    run = run_replay(tmp_path / 'out', bag, '--robot', 'reference_dual_arm')
+    assert run.code == replay.EXIT_ERROR, run.out
+    s = run.summary('cut')
+    assert s['status'] == 'error' and s['salvaged'] is True
+    text = _error_text(run, 'cut')
+    assert str(bag) in text and 'damaged' in text
+    complete = sum(_record_end(data, m) <= cut for m in messages)
+    assert sum(s['messages_read'].values()) == complete
+    if where != 'in the summary section':
+        assert re.search(r'read up to byte \d+', text), text
+    # Exactly the intact bag's first samples: those of the joint states read.
+    joints_read = s['messages_read']['/joint_states']
+    read = {f'{t:.9f}' for t in _joint_stamps(BRAKE)[:joints_read]}
+    intact = bundled.csv_lines(BRAKE.name)
+    expected = [line for line in intact[1:] if line.split(',')[0] in read]
+    if expected:
+        assert run.csv_lines('cut') == intact[:1] + expected
+        assert s['samples_evaluated'] == len(expected)
+    else:
+        assert s['samples_evaluated'] == 0
+        assert not (tmp_path / 'out' / 'cut' / 'timeseries.csv').exists()
+    if where == 'in the summary section':
+        assert run.csv_lines('cut') == intact
+
+
+def test_truncated_mcap_with_auto_robot(tmp_path, bundled, brake_layout):
+    data, messages, _ = brake_layout
+    bag = tmp_path / 'half.mcap'
+    bag.write_bytes(data[:messages[1500] + 50])
+    run = run_replay(tmp_path / 'out', bag)
+    assert run.code == replay.EXIT_ERROR
+    s = run.summary('half')
+    assert s['robot'] == 'reference_dual_arm' and s['salvaged']
+    assert 'damaged' in _error_text(run, 'half')
+    lines = run.csv_lines('half')
+    assert len(lines) > 500 and lines == bundled.csv_lines(BRAKE.name)[:len(lines)]
+
+
+@pytest.mark.parametrize('size', [0, 5])
+def test_file_that_is_not_mcap_is_an_error(tmp_path, size):
+    bag = tmp_path / 'junk.mcap'
+    bag.write_bytes(mcap_file(BRAKE).read_bytes()[:size])
+    run = run_replay(tmp_path / 'out', bag)
+    assert run.code == replay.EXIT_ERROR
+    text = _error_text(run, 'junk')
+    assert str(bag) in text and 'not an MCAP file' in text
+
+
+def _name_length_offset(data: bytes, message: int) -> int:
+    """Return the offset of a JointState's name-sequence length in a Message record."""
+    # record header 9, channel/sequence/log/publish times 22, CDR header 4, stamp 8,
+    # frame_id length 4 + '' with its NUL 1, padded to 4.
+    offset = message + 9 + 22 + 4 + 8
+    (frame_length,) = struct.unpack('<I', data[offset:offset + 4])
+    return offset + 4 + (frame_length + 3) // 4 * 4
+
+
+def test_corrupt_message_bytes_are_counted_not_fatal(tmp_path, bundled, brake_layout):
+    data, messages, _ = brake_layout
+    damaged = bytearray(data)
+    where = _name_length_offset(data, messages[500])
+    damaged[where:where + 4] = b'\xff\xff\xff\x7f'           # a 2 GB name sequence
+    bag = copy_with_mcap(BRAKE, tmp_path / 'bad_message', bytes(damaged))
+    run = run_replay(tmp_path / 'out', bag)
+    s = run.summary(bag.name)
+    assert sum(s['messages_read'].values()) == 3000
+    assert sum(sum(r.values()) for r in s['rejected'].values()) == 1
+    assert next(iter(s['rejected'].values())) == {'undecodable': 1}
+    # The other messages are scored as in the intact bag (up to the filters' recovery).
+    assert s['samples_evaluated'] >= bundled.summary(BRAKE.name)['samples_evaluated'] - 5
+    assert run.code in (replay.EXIT_FAIL_LEVEL, replay.EXIT_ERROR)
+
+
+@pytest.mark.xfail(strict=True, reason='an undecodable (corrupt) message is counted in '
+                   "'rejected' only: no error in the summary, status critical, exit code 1")
+def test_corrupt_message_bytes_show_in_summary_and_exit_code(tmp_path, brake_layout):
+    data, messages, _ = brake_layout
+    damaged = bytearray(data)
+    where = _name_length_offset(data, messages[500])
+    damaged[where:where + 4] = b'\xff\xff\xff\x7f'
+    bag = copy_with_mcap(BRAKE, tmp_path / 'bad_message', bytes(damaged))
+    run = run_replay(tmp_path / 'out', bag)
+    assert run.code == replay.EXIT_ERROR
+    assert 'undecodable' in _error_text(run, bag.name)
+
+
+@pytest.mark.xfail(strict=True, reason='open_bag salvages only files rosbags cannot open: a '
+                   'damaged record inside a chunk of a bag with an intact footer loses every '
+                   'message of that chunk before the damage (message 500: 0 scored, message '
+                   "2500: 1351), and the error does not say where ('cannot fit int into an "
+                   "index-sized integer'); salvage_mcap would recover them")
+@pytest.mark.parametrize('damaged_message', [500, 2500])
+def test_corrupt_record_in_a_chunk_scores_the_messages_before_it(tmp_path, bundled,
+                                                                 brake_layout,
+                                                                 damaged_message):
+    data, messages, _ = brake_layout
+    damaged = bytearray(data)
+    start = messages[damaged_message]
+    for k in range(start + 3, start + 19):               # the record's length field
+        damaged[k] ^= 0xFF
+    bag = copy_with_mcap(BRAKE, tmp_path / 'bad_record', bytes(damaged))
+    run = run_replay(tmp_path / 'out', bag, '--robot', 'reference_dual_arm')
+    assert run.code == replay.EXIT_ERROR
+    s = run.summary(bag.name)
+    text = _error_text(run, bag.name)
+    assert 'damaged' in text and re.search(r'byte \d+', text), text
+    assert sum(s['messages_read'].values()) == damaged_message
+    lines = run.csv_lines(bag.name)
+    assert len(lines) > damaged_message * 0.7
+    assert lines == bundled.csv_lines(BRAKE.name)[:len(lines)]
+
+
+FLIPS = [(fraction, delta) for fraction in (0.001, 0.3, 0.7, 0.999) for delta in (3, 40, 300)]
+
+
+@pytest.mark.parametrize('fraction, delta', FLIPS)
+def test_flipped_bytes_inside_a_chunk_never_crash(tmp_path, brake_layout, fraction, delta):
+    data, messages, _ = brake_layout
+    damaged = bytearray(data)
+    start = messages[int(len(messages) * fraction)] + delta
+    for k in range(start, start + 16):
+        damaged[k] ^= 0xFF
+    bag = copy_with_mcap(BRAKE, tmp_path / 'flipped', bytes(damaged))
+    run = run_replay(tmp_path / 'out', bag)
+    s = run.summary(bag.name)
+    assert run.code in (replay.EXIT_FAIL_LEVEL, replay.EXIT_ERROR)
+    assert (s['status'] == 'error') == (run.code == replay.EXIT_ERROR)
+    assert s['errors'] or s['rejected'], 'the damage is reported nowhere'
+    assert run.index()[0]['status'] == s['status']
+    assert 'Traceback' not in run.out + run.err
+
+
+@pytest.mark.xfail(strict=True, reason='a message record with a corrupt channel id is '
+                   'dropped silently: 2399 of the 2400 announced JointStates read, no error')
+def test_message_with_corrupt_channel_id_is_counted(tmp_path, brake_layout):
+    data, messages, _ = brake_layout
+    damaged = bytearray(data)
+    damaged[messages[500] + 9] = 0x07                        # channel id 1 -> 7 (none)
+    bag = copy_with_mcap(BRAKE, tmp_path / 'bad_channel', bytes(damaged))
+    run = run_replay(tmp_path / 'out', bag)
+    s = run.summary(bag.name)
+    assert run.code == replay.EXIT_ERROR
+    assert sum(s['messages_read'].values()) == 2999 and s['errors']
+
+
+# -- stamps ----------------------------------------------------------------------------------
+
+def _stamp_problem_bag(folder: Path) -> Path:
+    """Return a bag with 3 JointStates stamped 30 ms back and a 0.5 s gap after tick 149."""
+    def stamp_of(k, log_ns):
+        shifted = log_ns + (500_000_000 if k >= 150 else 0)
+        return shifted - 30_000_000 if k in (50, 51, 200) else shifted
+
+    records = synthetic_records(count=300, stamp_of=stamp_of, odom_every=0)
+    odometry = [r for r in synthetic_records(count=300, stamp_of=lambda k, n: n + (
+        500_000_000 if k >= 150 else 0)) if r.topic == '/odom']
+    records = sorted(records + odometry, key=lambda r: (r.log_ns, r.topic))
+    return write_bag(folder / 'stamps', records)
+
+
+def test_out_of_order_stamps_and_gaps_are_reported(tmp_path):
+    bag = _stamp_problem_bag(tmp_path)
+    run = run_replay(tmp_path / 'out', bag)
+    s = run.summary('stamps')
+    assert s['rejected'] == {'/joint_states': {'out_of_order': 3}}
+    assert s['accepted']['/joint_states'] == 297
+    assert len(s['gaps']) == 1
+    assert s['gaps'][0]['start'] == pytest.approx(101.49, abs=1e-9)
+    assert s['gaps'][0]['duration'] == pytest.approx(0.51, abs=1e-9)
+    ts = run.timeseries('stamps')
+    assert np.all(np.diff(ts['time']) > 0)                   # the late ones are not scored
+    # The filters restart after the gap: a few samples without a margin, then margins again.
+    assert ts['time'][ts['time'] > 101.5].min() > 102.0
+    assert s['samples_evaluated'] > 280
+
+
+@pytest.mark.xfail(strict=True, reason='out-of-order stamps and time gaps appear only in '
+                   'summary.json: the terminal summary names neither (status OK, exit 0)')
+def test_out_of_order_stamps_and_gaps_get_a_message(tmp_path):
+    bag = _stamp_problem_bag(tmp_path)
+    run = run_replay(tmp_path / 'out', bag)
+    assert 'out_of_order' in run.out and 'gap' in run.out
+
+
+def test_stale_odometry_is_reported(tmp_path):
+    records = [r for r in synthetic_records(count=300)
+               if not (r.topic == '/odom' and r.log_ns >= 101 * 10 ** 9)]
+    bag = write_bag(tmp_path / 'stale', records)
+    run = run_replay(tmp_path / 'out', bag)
+    s = run.summary('stale')
+    assert s['no_margin_samples'].get('odometry stale', 0) > 150
+    assert run.timeseries('stale')['time'].max() < 101.25
+
+
+# -- batches, inputs, outputs ----------------------------------------------------------------
+
+def test_batch_with_broken_bags_scores_the_others(tmp_path, bundled, brake_layout):
+    junk = tmp_path / 'junk.mcap'
+    junk.write_bytes(b'not a bag at all')
+    cut = copy_with_mcap(BRAKE, tmp_path / 'cut', brake_layout[0][:100_000])
+    missing = tmp_path / 'missing_bag'
+    good = [BAGS / 'reference_joint_accel', BAGS / 'tiago_tip_over']
+    inputs = [good[0], junk, cut, missing, good[1]]
+    run = run_replay(tmp_path / 'out', *inputs)
+    assert run.code == replay.EXIT_ERROR
+    index = run.index()
+    assert [row['bag'] for row in index] == [str(p) for p in inputs]
+    assert [row['status'] for row in index] == ['ok', 'error', 'error', 'error', 'critical']
+    for bag in good:
+        assert run.csv_lines(bag.name) == bundled.csv_lines(bag.name)
+    for bag in (junk, cut, missing):
+        row = index[inputs.index(bag)]
+        assert str(bag) in row['errors'], row
+        assert str(bag) in run.out
+    with open(tmp_path / 'out' / 'index.json') as stream:
+        assert [r['status'] for r in json.load(stream)] == [r['status'] for r in index]
+
+
+def _comparable(summary: Dict[str, Any]) -> Dict[str, Any]:
+    return {k: v for k, v in summary.items() if k != 'seconds_to_score'}
+
+
+def test_jobs_2_gives_the_same_results_as_jobs_1(tmp_path, brake_layout):
+    broken = copy_with_mcap(BRAKE, tmp_path / 'broken', brake_layout[0][:300_000])
+    inputs = [str(BAGS / 'tiago_reach_brake'), str(broken), str(BAGS / 'reference_tip_over'),
+              str(BAGS / 'reference_static_reach')]
+    one = run_replay(tmp_path / 'one', *inputs, '--jobs', '1')
+    two = subprocess.run([sys.executable, '-m', 'tosm_monitor.replay', *inputs, '--jobs', '2',
+                          '--no-plot', '--quiet', '--output', str(tmp_path / 'two')],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         timeout=120)
+    assert one.code == two.returncode == replay.EXIT_ERROR, two.stdout + two.stderr
+    for path in inputs:
+        name = Path(path).name
+        assert _comparable(one.summary(name)) == _comparable(read_summary(tmp_path / 'two',
+                                                                          name))
+        if name != 'broken' or (tmp_path / 'one' / name / 'timeseries.csv').exists():
+            assert one.csv_lines(name) == (tmp_path / 'two' / name / 'timeseries.csv') \
+                .read_text().splitlines()
+    assert (tmp_path / 'one' / 'index.csv').read_text() == \
+        (tmp_path / 'two' / 'index.csv').read_text()
+
+
+def _scored_messages(scored: Path) -> Dict[str, list]:
+    """Return topic -> [(log time, deserialised message)] of a scored bag."""
+    found: Dict[str, list] = {}
+    with AnyReader([scored], default_typestore=TYPESTORE) as reader:
+        for connection, timestamp, data in reader.messages():
+            found.setdefault(connection.topic, []).append(
+                (timestamp, reader.deserialize(data, connection.msgtype)))
+    return found
+
+
+def test_write_bag_adds_the_node_topics(tmp_path):
+    run = run_replay(tmp_path, BRAKE, '--write-bag')
+    scored = tmp_path / BRAKE.name / 'scored'
+    ts = run.timeseries(BRAKE.name)
+    rows = len(ts['time'])
+    with AnyReader([scored], default_typestore=TYPESTORE) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+    assert types == {
+        '/joint_states': 'sensor_msgs/msg/JointState', '/odom': 'nav_msgs/msg/Odometry',
+        '/tosm_monitor/margin': 'std_msgs/msg/Float64',
+        '/tosm_monitor/axis_margins': 'std_msgs/msg/Float64MultiArray',
+        '/tosm_monitor/tip_over_moments': 'std_msgs/msg/Float64MultiArray',
+        '/tosm_monitor/critical_axis': 'visualization_msgs/msg/Marker',
+        '/tosm_monitor/zmp': 'geometry_msgs/msg/PointStamped',
+        '/tosm_monitor/alarm': 'diagnostic_msgs/msg/DiagnosticArray',
+        '/tosm_monitor/markers': 'visualization_msgs/msg/MarkerArray'}
+    # The original messages, byte for byte.
+    with AnyReader([BRAKE], default_typestore=TYPESTORE) as reader:
+        original = [(c.topic, t, bytes(d)) for c, t, d in reader.messages()]
+    with AnyReader([scored], default_typestore=TYPESTORE) as reader:
+        kept = [c for c in reader.connections if not c.topic.startswith('/tosm_monitor')]
+        copied = [(c.topic, t, bytes(d)) for c, t, d in reader.messages(connections=kept)]
+    assert copied == original
+    found = _scored_messages(scored)
+    margins = [m.data for _, m in found['/tosm_monitor/margin']]
+    np.testing.assert_array_equal(margins, ts['margin'])
+    axis = np.array([list(m.data) for _, m in found['/tosm_monitor/axis_margins']])
+    assert axis.shape == (rows, 4)
+    for i in range(4):
+        np.testing.assert_array_equal(axis[:, i], ts[f'margin_{i + 1}'])
+        np.testing.assert_array_equal([m.data[i] for _, m in
+                                       found['/tosm_monitor/tip_over_moments']],
+                                      ts[f'tom_{i + 1}'])
+    markers = found['/tosm_monitor/critical_axis']
+    assert [m.id + 1 for _, m in markers] == list(ts['critical_axis'])
+    assert [f'{stamp_to_seconds(m.header.stamp):.9f}' for _, m in markers] == \
+        list(ts['time_text'])
+    zmp = found['/tosm_monitor/zmp']
+    np.testing.assert_array_equal([m.point.x for _, m in zmp], ts['zmp_x'])
+    np.testing.assert_array_equal([m.point.y for _, m in zmp], ts['zmp_y'])
+    # ~/alarm on every change of the alarm column, with the level's name.
+    alarm = ts['alarm']
+    changes = [k for k in range(rows) if k == 0 or alarm[k] != alarm[k - 1]]
+    alarms = found['/tosm_monitor/alarm']
+    assert len(alarms) == len(changes) == 9
+    for k, (_, msg) in zip(changes, alarms):
+        values = {kv.key: kv.value for kv in msg.status[0].values}
+        assert values['alarm'] == alarm[k]
+        assert f'{stamp_to_seconds(msg.header.stamp):.9f}' == ts['time_text'][k]
+    # ~/markers every markers_period (0.1 s) of stamps.
+    marker_times = np.array([stamp_to_seconds(m.markers[0].header.stamp)
+                             for _, m in found['/tosm_monitor/markers']])
+    assert len(marker_times) == pytest.approx((ts['time'][-1] - ts['time'][0]) / 0.1, abs=2)
+    assert np.all(np.diff(marker_times) >= 0.1 - 1e-6)
+
+
+@pytest.mark.xfail(strict=True, reason='output stamps are float seconds: at epoch-scale stamps '
+                   'the scored bag (and timeseries.csv) differ from the input stamps by up to '
+                   '~120 ns, where the node echoes the input stamp exactly')
+def test_write_bag_outputs_carry_the_input_stamps(tmp_path):
+    start = 1_700_000_000 * 10 ** 9 + 123_456_789
+    bag = write_bag(tmp_path / 'odd_stamps',
+                    synthetic_records(count=60, period_ns=10_000_007, start_ns=start))
+    run_replay(tmp_path / 'out', bag, '--write-bag')
+    found = _scored_messages(tmp_path / 'out' / 'odd_stamps' / 'scored')
+    inputs = {m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec
+              for _, m in found['/joint_states']}
+    outputs = [m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec
+               for _, m in found['/tosm_monitor/zmp']]
+    assert outputs and set(outputs) <= inputs
+
+
+def test_sqlite3_bag_gives_the_same_scores(tmp_path, bundled):
+    name = 'reference_static_reach'
+    bag = copy_bag(BAGS / name, tmp_path / name, storage='sqlite3')
+    assert list(bag.glob('*.db3')) and not list(bag.glob('*.mcap'))
+    run = run_replay(tmp_path / 'out', bag)
+    assert run.code == replay.EXIT_OK
+    assert run.csv_lines(name) == bundled.csv_lines(name)
+    s = run.summary(name)
+    assert _comparable({**s, 'bag': ''}) == _comparable({**bundled.summary(name), 'bag': ''})
+
+
+def test_bare_mcap_file(tmp_path, bundled):
+    loose = tmp_path / 'loose.mcap'
+    shutil.copy(mcap_file(BAGS / 'tiago_tip_over'), loose)
+    run = run_replay(tmp_path / 'out', loose)
+    assert run.code == replay.EXIT_FAIL_LEVEL
+    assert run.summary('loose')['robot'] == 'tiago_dual'
+    assert run.csv_lines('loose') == bundled.csv_lines('tiago_tip_over')
+
+
+def test_folders_and_globs_expand_to_bags(tmp_path):
+    root = tmp_path / 'runs'
+    write_bag(root / 'a', synthetic_records(count=20))
+    write_bag(root / 'day2' / 'b', synthetic_records(count=20))
+    loose = root / 'day2' / 'c.mcap'
+    shutil.copy(mcap_file(root / 'a'), loose)
+    (root / 'notes.txt').write_text('not a bag')
+    assert replay.find_bags([str(root)]) == [root / 'a', root / 'day2' / 'b', loose]
+    assert replay.find_bags([str(root / 'a')]) == [root / 'a']           # one bag, not 2
+    assert replay.find_bags([str(loose)]) == [loose]
+    assert replay.find_bags([str(BAGS)]) == [BAGS / n for n in sorted(ROBOTS)]
+    tiago = [BAGS / 'tiago_reach_brake', BAGS / 'tiago_tip_over']
+    assert replay.find_bags([str(BAGS / 'tiago_*')]) == tiago
+    assert replay.find_bags([str(BAGS / 'tiago_tip_over'), str(BAGS / 'tiago_*')]) == [
+        BAGS / 'tiago_tip_over', BAGS / 'tiago_reach_brake']             # no duplicates
+    nothing = str(tmp_path / 'nothing_*')
+    assert replay.find_bags([nothing]) == [Path(nothing)]
+    run = run_replay(tmp_path / 'out', nothing)
+    assert run.code == replay.EXIT_ERROR and nothing in run.out
+
+
+@pytest.mark.xfail(strict=True, reason='outputs are filed under the bag folder name / file '
+                   'stem only: two bags with the same name overwrite each other')
+def test_bags_with_the_same_name_keep_separate_outputs(tmp_path):
+    for day in ('day1', 'day2'):
+        (tmp_path / day).mkdir()
+    shutil.copy(mcap_file(BAGS / 'reference_joint_accel'), tmp_path / 'day1' / 'robot.mcap')
+    shutil.copy(mcap_file(BAGS / 'tiago_tip_over'), tmp_path / 'day2' / 'robot.mcap')
+    run = run_replay(tmp_path / 'out', tmp_path / 'day1', tmp_path / 'day2')
+    summaries = sorted((tmp_path / 'out').rglob('summary.json'))
+    assert len(run.index()) == 2
+    assert len(summaries) == 2, summaries
