@@ -6,7 +6,6 @@ The tool runs in-process (``replay.main``) on the bundled bags and on small bags
 known MCAP record offsets.  The reference for the numbers is ``StabilityMonitor.joint_state``
 (the node's single-state path) fed the same deserialised messages one by one.
 
-Tests marked xfail(strict=True) show where the tool does not yet do what the issue asks.
 """
 
 from contextlib import redirect_stderr, redirect_stdout
@@ -349,8 +348,6 @@ def test_payload_parameter_changes_the_margins(tmp_path, monkeypatch, bundled):
     assert unloaded > bundled.summary(BRAKE.name)['min_margin'] + 0.01
 
 
-@pytest.mark.xfail(strict=True, reason='replay._MODELS caches the evaluator per robot name: '
-                   'platform_inertia and payload overrides of one call leak into the next')
 def test_repeated_calls_do_not_share_parameters(tmp_path, monkeypatch, bundled):
     monkeypatch.setattr(replay, '_MODELS', {})
     tip = BAGS / 'reference_tip_over'
@@ -398,14 +395,6 @@ def test_unknown_joints_are_rejected_and_named(tmp_path):
 
 # -- bags without usable data ----------------------------------------------------------------
 
-AUTO_HIDES_CAUSE = pytest.mark.xfail(
-    strict=True, reason='with --robot auto (the default) a failed detection hides the cause: '
-    "'no bundled robot ... has the joints of this bag ([])' instead of the missing topic, "
-    'the zero messages or the damage')
-NO_TOPIC_CRASH = pytest.mark.xfail(
-    strict=True, reason='none of the configured topics in the bag: rosbags reads every topic '
-    "for an empty connection list, and _read fails with KeyError('/js')")
-
 
 def _renamed_joints_bag(folder: Path) -> Path:
     records = [Record('/js' if r.topic == '/joint_states' else r.topic, r.log_ns, r.data)
@@ -430,10 +419,10 @@ def _chatter_bag(folder: Path) -> Path:
 @pytest.mark.parametrize('make, robot', [
     (_renamed_joints_bag, 'auto'),
     (_renamed_joints_bag, 'reference_dual_arm'),
-    pytest.param(_renamed_joints_only_bag, 'auto', marks=NO_TOPIC_CRASH),
-    pytest.param(_renamed_joints_only_bag, 'reference_dual_arm', marks=NO_TOPIC_CRASH),
-    pytest.param(_chatter_bag, 'auto', marks=AUTO_HIDES_CAUSE),
-    pytest.param(_chatter_bag, 'reference_dual_arm', marks=NO_TOPIC_CRASH),
+    pytest.param(_renamed_joints_only_bag, 'auto'),
+    pytest.param(_renamed_joints_only_bag, 'reference_dual_arm'),
+    pytest.param(_chatter_bag, 'auto'),
+    pytest.param(_chatter_bag, 'reference_dual_arm'),
 ])
 def test_bag_without_the_configured_topics_is_an_error(tmp_path, make, robot):
     bag = make(tmp_path)
@@ -474,8 +463,8 @@ def _odometry_only_bag(folder: Path) -> Path:
 @pytest.mark.parametrize('make, robot', [
     (_empty_bag, 'reference_dual_arm'),
     (_odometry_only_bag, 'reference_dual_arm'),
-    pytest.param(_empty_bag, 'auto', marks=AUTO_HIDES_CAUSE),
-    pytest.param(_odometry_only_bag, 'auto', marks=AUTO_HIDES_CAUSE),
+    pytest.param(_empty_bag, 'auto'),
+    pytest.param(_odometry_only_bag, 'auto'),
 ])
 def test_bag_with_zero_messages_is_never_ok(tmp_path, make, robot):
     bag = make(tmp_path)
@@ -500,7 +489,7 @@ def test_bag_whose_joint_states_are_all_rejected_is_never_ok(tmp_path):
 
 
 @pytest.mark.parametrize('robot', ['reference_dual_arm',
-                                   pytest.param('auto', marks=AUTO_HIDES_CAUSE)])
+                                   'auto'])
 def test_mcap_cut_in_its_first_record_is_reported_as_damaged(tmp_path, robot):
     bag = copy_with_mcap(BRAKE, tmp_path / 'header_only', mcap_file(BRAKE).read_bytes()[:30])
     run = run_replay(tmp_path / 'out', bag, '--robot', robot)
@@ -618,8 +607,6 @@ def test_corrupt_message_bytes_are_counted_not_fatal(tmp_path, bundled, brake_la
     assert run.code in (replay.EXIT_FAIL_LEVEL, replay.EXIT_ERROR)
 
 
-@pytest.mark.xfail(strict=True, reason='an undecodable (corrupt) message is counted in '
-                   "'rejected' only: no error in the summary, status critical, exit code 1")
 def test_corrupt_message_bytes_show_in_summary_and_exit_code(tmp_path, brake_layout):
     data, messages, _ = brake_layout
     damaged = bytearray(data)
@@ -631,11 +618,6 @@ def test_corrupt_message_bytes_show_in_summary_and_exit_code(tmp_path, brake_lay
     assert 'undecodable' in _error_text(run, bag.name)
 
 
-@pytest.mark.xfail(strict=True, reason='open_bag salvages only files rosbags cannot open: a '
-                   'damaged record inside a chunk of a bag with an intact footer loses every '
-                   'message of that chunk before the damage (message 500: 0 scored, message '
-                   "2500: 1351), and the error does not say where ('cannot fit int into an "
-                   "index-sized integer'); salvage_mcap would recover them")
 @pytest.mark.parametrize('damaged_message', [500, 2500])
 def test_corrupt_record_in_a_chunk_scores_the_messages_before_it(tmp_path, bundled,
                                                                  brake_layout,
@@ -677,8 +659,6 @@ def test_flipped_bytes_inside_a_chunk_never_crash(tmp_path, brake_layout, fracti
     assert 'Traceback' not in run.out + run.err
 
 
-@pytest.mark.xfail(strict=True, reason='a message record with a corrupt channel id is '
-                   'dropped silently: 2399 of the 2400 announced JointStates read, no error')
 def test_message_with_corrupt_channel_id_is_counted(tmp_path, brake_layout):
     data, messages, _ = brake_layout
     damaged = bytearray(data)
@@ -721,8 +701,6 @@ def test_out_of_order_stamps_and_gaps_are_reported(tmp_path):
     assert s['samples_evaluated'] > 280
 
 
-@pytest.mark.xfail(strict=True, reason='out-of-order stamps and time gaps appear only in '
-                   'summary.json: the terminal summary names neither (status OK, exit 0)')
 def test_out_of_order_stamps_and_gaps_get_a_message(tmp_path):
     bag = _stamp_problem_bag(tmp_path)
     run = run_replay(tmp_path / 'out', bag)
@@ -854,9 +832,6 @@ def test_write_bag_adds_the_node_topics(tmp_path):
     assert np.all(np.diff(marker_times) >= 0.1 - 1e-6)
 
 
-@pytest.mark.xfail(strict=True, reason='output stamps are float seconds: at epoch-scale stamps '
-                   'the scored bag (and timeseries.csv) differ from the input stamps by up to '
-                   '~120 ns, where the node echoes the input stamp exactly')
 def test_write_bag_outputs_carry_the_input_stamps(tmp_path):
     start = 1_700_000_000 * 10 ** 9 + 123_456_789
     bag = write_bag(tmp_path / 'odd_stamps',
@@ -911,8 +886,6 @@ def test_folders_and_globs_expand_to_bags(tmp_path):
     assert run.code == replay.EXIT_ERROR and nothing in run.out
 
 
-@pytest.mark.xfail(strict=True, reason='outputs are filed under the bag folder name / file '
-                   'stem only: two bags with the same name overwrite each other')
 def test_bags_with_the_same_name_keep_separate_outputs(tmp_path):
     for day in ('day1', 'day2'):
         (tmp_path / day).mkdir()

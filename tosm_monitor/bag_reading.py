@@ -102,11 +102,26 @@ def open_bag(path: Path) -> BagMessages:
 
     def messages(wanted: Sequence[str]) -> Iterator[RawMessage]:
         connections = [c for c in reader.connections if c.topic in wanted]
+        if not connections:      # rosbags reads every topic for an empty list
+            return
+        yielded = 0
         try:
             for connection, timestamp, data in reader.messages(connections=connections):
                 yield RawMessage(connection.topic, connection.msgtype, timestamp, bytes(data))
-        except Exception as error:  # damaged storage: keep what was read, say where it ended
-            result.stopped = f'reading stopped: {error}'
+                yielded += 1
+        except Exception as error:  # damaged storage: salvage the rest up to the damage
+            files = _mcap_files(path)
+            if not files:
+                result.stopped = f'reading stopped after {yielded} messages: {error}'
+                return
+            # rosbags reads a chunk whole: the salvage reader recovers the messages of the
+            # damaged chunk that precede the damage (same order: a chunk stores them by time).
+            salvaged = salvage_mcap(files[0])
+            for k, message in enumerate(salvaged.messages(wanted)):
+                if k >= yielded:
+                    yield message
+            result.stopped = (f'rosbags stopped after {yielded} messages ({error}); '
+                              f'{salvaged.stopped or "the salvage reader read the rest"}')
 
     result.messages = messages
     return result

@@ -36,12 +36,18 @@ class InputRejected(ValueError):
 
 @dataclass(frozen=True)
 class JointStateSample:
-    """A sensor_msgs/JointState as arrays: stamp [s], names, positions, velocities or None."""
+    """
+    A sensor_msgs/JointState as arrays.
+
+    Stamp [s], names, positions, velocities (None when the message has none), and the exact
+    stamp [ns] (None when not from a message).
+    """
 
     stamp: float
     names: Tuple[str, ...]
     positions: np.ndarray
     velocities: Optional[np.ndarray]
+    stamp_ns: Optional[int] = None
 
 
 @dataclass(frozen=True)
@@ -103,8 +109,10 @@ def joint_state_sample(msg: Any) -> JointStateSample:
             joint = names[int(np.argmax(bad))]
             raise InputRejected('non_finite', f'JointState {label} of {joint!r} is '
                                 f'{values[bad][0]}')
-    return JointStateSample(stamp_to_seconds(msg.header.stamp), names, positions,
-                            velocities if len(velocities) else None)
+    stamp = msg.header.stamp
+    return JointStateSample(stamp_to_seconds(stamp), names, positions,
+                            velocities if len(velocities) else None,
+                            int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec))
 
 
 def odometry_sample(msg: Any) -> OdometrySample:

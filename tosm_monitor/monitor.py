@@ -103,6 +103,8 @@ class MonitorOutput:
         Joint stamp minus odometry stamp [s] (0 without odometry).
     q
         The joint positions evaluated [rad or m].
+    stamp_ns
+        The joint sample's exact stamp [ns], when it came from a message.
 
     """
 
@@ -113,6 +115,7 @@ class MonitorOutput:
     joint_age: float
     odom_age: float
     q: np.ndarray
+    stamp_ns: Optional[int] = None
 
 
 @dataclass(frozen=True)
@@ -121,7 +124,7 @@ class PreparedState:
     One state ready for the core.
 
     Stamp [s], joint q, q̇, q̈, platform twist and acceleration (None: at rest), gravity
-    (None: the robot's default), joint and odometry ages [s].
+    (None: the robot's default), joint and odometry ages [s], the exact stamp [ns] if known.
     """
 
     stamp: float
@@ -133,6 +136,7 @@ class PreparedState:
     gravity: Optional[np.ndarray]
     joint_age: float
     odom_age: float
+    stamp_ns: Optional[int] = None
 
 
 @dataclass
@@ -391,7 +395,7 @@ class StabilityMonitor:
             return None
         self._dq[src.state_index], self._ddq[src.state_index] = motion
         self._joint_stamp[src.state_index] = sample.stamp
-        return self._prepare_state(sample.stamp)
+        return self._prepare_state(sample.stamp, sample.stamp_ns)
 
     def finish(self, prepared: PreparedState, result: StabilityResult
                ) -> Optional[MonitorOutput]:
@@ -403,13 +407,15 @@ class StabilityMonitor:
         self.problem = None
         self._rejections_at_output = self._rejections
         output = MonitorOutput(prepared.stamp, result, self.alarm.level, transition,
-                               prepared.joint_age, prepared.odom_age, prepared.q)
+                               prepared.joint_age, prepared.odom_age, prepared.q,
+                               prepared.stamp_ns)
         self.last_output = output
         return output
 
     # -- evaluation ----------------------------------------------------------------------------
 
-    def _prepare_state(self, stamp: float) -> Optional[PreparedState]:
+    def _prepare_state(self, stamp: float, stamp_ns: Optional[int] = None
+                       ) -> Optional[PreparedState]:
         settings = self.settings
         oldest = float(self._joint_stamp.min())
         if stamp - oldest > settings.joint_timeout:
@@ -446,7 +452,7 @@ class StabilityMonitor:
             gravity = self._imu_gravity
             accel = self._imu_platform_accel(twist, accel)
         return PreparedState(stamp, self._q.copy(), self._dq.copy(), self._ddq.copy(), twist,
-                             accel, gravity, stamp - oldest, odom_age)
+                             accel, gravity, stamp - oldest, odom_age, stamp_ns)
 
     def _imu_platform_accel(self, twist: Optional[np.ndarray],
                             accel: Optional[np.ndarray]) -> np.ndarray:

@@ -34,7 +34,7 @@ from tosm_monitor.polygon import SupportPolygon
 from tosm_monitor.stability import StabilityResult
 from visualization_msgs.msg import Marker, MarkerArray
 
-__all__ = ['ALARM_NAME', 'DIAGNOSTIC_NAME', 'CycleMessages', 'alarm_message', 'axis_array',
+__all__ = ['ALARM_NAME', 'DIAGNOSTIC_NAME', 'CycleMessages', 'Time', 'alarm_message', 'axis_array',
            'critical_axis_marker', 'diagnostic_array', 'margin_message', 'markers',
            'seconds_to_stamp', 'zmp_message']
 

@@ -28,7 +28,7 @@ import time
 from typing import Any, Dict, Iterable, List, Optional, Sequence
 
 import numpy as np
-from tosm_monitor.alarms import AlarmLevel
+from tosm_monitor.alarms import AlarmLevel, AlarmMonitor
 from tosm_monitor.bag_reading import BagMessages, open_bag
 from tosm_monitor.check import robot_config_path
 from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
@@ -239,53 +239,74 @@ def detect_robot(bag: BagMessages, joint_topics: Sequence[str], samples: int = 5
 
 def _configured(config: ReplayConfig, robot_name: Optional[str] = None) -> tuple:
     name = robot_name or config.robot
-    if name not in _MODELS:
-        robot = RobotModel.load(robot_config_path(name))
-        p = dict(defaults())
-        p.update(config.parameters)
-        _MODELS[name] = (robot, StabilityEvaluator(robot,
-                                                   platform_inertia=p.get('platform_inertia')))
-    robot, evaluator = _MODELS[name]
     p = dict(defaults())
     p.update(config.parameters)
-    for arm, payload in robot.payloads.items():
-        mass = p.get(f'payload.{arm}.mass', payload.mass)
-        com = p.get(f'payload.{arm}.com', payload.com)
-        robot.set_payload(arm, Payload(float(mass), tuple(float(c) for c in com)))
+    key = (name, p.get('platform_inertia'))
+    if key not in _MODELS:
+        robot = RobotModel.load(robot_config_path(name))
+        _MODELS[key] = (robot, StabilityEvaluator(robot,
+                                                  platform_inertia=p.get('platform_inertia')))
+    robot, evaluator = _MODELS[key]
+    for group in robot.config.arms:        # payloads: parameters, else the robot config's
+        if group.end_effector is not None:
+            mass = p.get(f'payload.{group.name}.mass', group.payload.mass)
+            com = p.get(f'payload.{group.name}.com', group.payload.com)
+            robot.set_payload(group.name, Payload(float(mass), tuple(float(c) for c in com)))
     settings = monitor_settings(p, robot.config.base_frame, robot.config.warn_threshold,
                                 robot.config.critical_threshold)
     return robot, evaluator, settings
 
 
-def score_bag(path: Path, config: ReplayConfig) -> Dict[str, Any]:
+def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
+              ) -> Dict[str, Any]:
     """
     Score one bag; write its outputs; return its summary (also written as summary.json).
 
     Never raises for a bad bag: the summary's ``status`` is ``error`` with the cause in
-    ``errors``.  Raises ConfigError for a bad robot configuration.
+    ``errors``.  Raises ConfigError for a bad robot configuration.  ``name`` is the output
+    sub-folder (default: the bag's name).
     """
-    name = bag_name(path)
+    name = name or bag_name(path)
     out = config.output / name
     report: Dict[str, Any] = {'bag': str(path), 'robot': config.robot, 'errors': [],
                               'status': 'error'}
     started = time.perf_counter()
     try:
         bag = open_bag(path)
-        robot_name = (detect_robot(bag, config.joint_topics) if config.robot == 'auto'
-                      else config.robot)
     except ValueError as error:
         report['errors'].append(f'{path}: {error}' if str(path) not in str(error)
                                 else str(error))
         return _finish_report(report, out)
-    robot, evaluator, settings = _configured(config, robot_name)
-    monitor = StabilityMonitor(evaluator, settings)
-    report['robot'] = robot.config.name
     report['salvaged'] = bag.salvaged
     wanted = config.joint_topics + [config.topic('odom_topic')]
     missing = [t for t in wanted if t and t not in bag.topics]
     if missing:
         report['errors'].append(f'{path}: configured topics missing: {missing}; the bag has '
                                 f'{sorted(bag.topics)}')
+    if not any(t in bag.topics for t in config.joint_topics):
+        if bag.stopped:
+            report['errors'].append(f'{path}: damaged: {bag.stopped}')
+        bag.close()
+        return _finish_report(report, out)
+    counts = [bag.counts.get(t) for t in config.joint_topics if t in bag.topics]
+    if config.robot == 'auto' and all(c == 0 for c in counts):
+        report['messages_read'] = {t: 0 for t in wanted if t in bag.topics}
+        report['errors'].append(f'{path}: no margin could be computed: no joint state '
+                                f'(sensor_msgs/JointState) messages on {config.joint_topics}')
+        bag.close()
+        return _finish_report(report, out)
+    try:
+        robot_name = (detect_robot(bag, config.joint_topics) if config.robot == 'auto'
+                      else config.robot)
+    except ValueError as error:
+        if bag.stopped:
+            report['errors'].append(f'{path}: damaged: {bag.stopped}')
+        report['errors'].append(f'{path}: {error}')
+        bag.close()
+        return _finish_report(report, out)
+    robot, evaluator, settings = _configured(config, robot_name)
+    monitor = StabilityMonitor(evaluator, settings)
+    report['robot'] = robot.config.name
     total = sum(bag.counts.get(t) or 0 for t in wanted) or None
     progress = _Progress(config.progress, name, total)
     try:
@@ -295,6 +316,16 @@ def score_bag(path: Path, config: ReplayConfig) -> Dict[str, Any]:
         bag.close()
     if bag.stopped:
         report['errors'].append(f'{path}: damaged: {bag.stopped}')
+    for topic, read in report['messages_read'].items():
+        announced = bag.counts.get(topic)
+        if announced is not None and read < announced and not bag.stopped:
+            report['errors'].append(f'{path}: damaged: {announced - read} of the {announced} '
+                                    f'messages the index announces on {topic} could not be '
+                                    'read')
+    undecodable = {topic: stats.rejected['undecodable'] for topic, stats
+                   in monitor.stats.items() if stats.rejected.get('undecodable')}
+    if undecodable:
+        report['errors'].append(f'{path}: damaged: undecodable messages {undecodable}')
     outputs: List[MonitorOutput] = []
     if prepared:
         batch = evaluator.evaluate_batch(
@@ -391,12 +422,15 @@ def _write_timeseries(out: Path, outputs: List[MonitorOutput], n_axes: int) -> N
                         for o in outputs])
     axes = [int(o.result.critical_axis) + 1 for o in outputs]
     levels = [o.level.name for o in outputs]
+    # The exact input stamps (float seconds lose ~100 ns at epoch scale).
+    times = [f'{o.stamp_ns // 1_000_000_000}.{o.stamp_ns % 1_000_000_000:09d}'
+             if o.stamp_ns is not None else f'{o.stamp:.9f}' for o in outputs]
     # One format string per row: several times faster than csv.writer on floats.
-    row = ('%.9f,%.17g,%d,%s,' + ','.join(['%.17g'] * (2 * n_axes + 6)) + '\n')
+    row = ('%s,%.17g,%d,%s,' + ','.join(['%.17g'] * (2 * n_axes + 6)) + '\n')
     with open(out / 'timeseries.csv', 'w') as stream:
         stream.write(','.join(columns) + '\n')
-        stream.writelines(row % (r[0], r[1], a, level, *r[2:])
-                          for r, a, level in zip(numbers.tolist(), axes, levels))
+        stream.writelines(row % (t, r[1], a, level, *r[2:])
+                          for t, r, a, level in zip(times, numbers.tolist(), axes, levels))
     try:
         import pyarrow
         import pyarrow.parquet
@@ -408,15 +442,27 @@ def _write_timeseries(out: Path, outputs: List[MonitorOutput], n_axes: int) -> N
     pyarrow.parquet.write_table(pyarrow.table(data), out / 'timeseries.parquet')
 
 
+def output_names(bags: Sequence[Path]) -> List[str]:
+    """Return each bag's output folder name: its name, prefixed by parents where two clash."""
+    names = [bag_name(b) for b in bags]
+    depth = 1
+    while len(set(names)) < len(names) and depth < 8:
+        clashing = {n for n in names if names.count(n) > 1}
+        names = ['_'.join([p.name for p in list(b.parents)[:depth][::-1]] + [bag_name(b)])
+                 if n in clashing else n for b, n in zip(bags, names)]
+        depth += 1
+    return names
+
+
 def _score_safely(args: tuple) -> Dict[str, Any]:
-    path, config = args
+    path, config, name = args
     try:
-        return score_bag(path, config)
+        return score_bag(path, config, name)
     except ConfigError:
         raise
     except Exception as error:  # one bag's failure must not stop the batch
         report = {'bag': str(path), 'status': 'error', 'errors': [f'{path}: {error!r}']}
-        return _finish_report(report, config.output / bag_name(path))
+        return _finish_report(report, config.output / name)
 
 
 def exit_code(reports: Iterable[Dict[str, Any]], fail_on: str) -> int:
@@ -448,6 +494,13 @@ def _terminal_summary(reports: List[Dict[str, Any]], config: ReplayConfig) -> st
                          f'{dash:>9}  ERROR')
         for error in r.get('errors', []):
             lines.append(f'    ! {error}')
+        for topic, reasons in sorted(r.get('rejected', {}).items()):
+            listed = ', '.join(f'{reason} x{count}' for reason, count in sorted(reasons.items()))
+            lines.append(f'    ~ {topic}: rejected {listed}')
+        if r.get('gaps'):
+            longest = max(g['duration'] for g in r['gaps'])
+            lines.append(f"    ~ {len(r['gaps'])} time gap(s) in the joint states, longest "
+                         f'{longest:.3f} s')
     lines.append(f'outputs in {config.output}/ (per bag: summary.json, timeseries.csv, '
                  'plot.png); index.csv, index.json')
     return '\n'.join(lines)
@@ -524,12 +577,15 @@ def main(argv: Optional[List[str]] = None) -> int:
     try:
         config = _config_from_args(args)
         if config.robot != 'auto':
-            _configured(config)              # fail fast on a broken robot config
+            _, _, settings = _configured(config)    # fail fast on a broken config
+        else:
+            settings = monitor_settings(config.parameters, '', 0.3, 0.1)
+        AlarmMonitor(settings.warn, settings.critical, settings.hysteresis, settings.min_dwell)
     except (ConfigError, ValueError) as error:
         print(f'tosm_replay: configuration error: {error}', file=sys.stderr)
         return EXIT_ERROR
     bags = find_bags(args.bags)
-    jobs = [(bag, config) for bag in bags]
+    jobs = list(zip(bags, [config] * len(bags), output_names(bags)))
     if args.jobs > 1 and len(jobs) > 1:
         config.progress = False
         with ProcessPoolExecutor(max_workers=args.jobs) as pool:

@@ -58,8 +58,10 @@ def write_scored_bag(source: Path, target: Path, results: Sequence[MonitorOutput
             level = None
             next_markers = None
             for output in results:
-                stamp = outputs.seconds_to_stamp(output.stamp)
-                time_ns = round(output.stamp * 1e9)
+                time_ns = (output.stamp_ns if output.stamp_ns is not None
+                           else round(output.stamp * 1e9))
+                stamp = outputs.Time(sec=time_ns // 1_000_000_000,
+                                     nanosec=time_ns % 1_000_000_000)
                 messages.fill(output.result, stamp)
                 for name, msg in (('margin', messages.margin),
                                   ('axis_margins', messages.axis_margins),
