@@ -163,17 +163,19 @@ def arm_chain(robot: RobotModel, arm: str) -> Tuple[int, List[int], int]:
     return model.parents[joints[0]], joints, model.getFrameId(group.end_effector)
 
 
-def arm_base_placement(robot: RobotModel, arm: str) -> pin.SE3:
+def arm_base_placement(robot: RobotModel, arm: str, q: Optional[np.ndarray] = None
+                       ) -> pin.SE3:
     """
-    Return the arm base frame in the base frame at the locked posture.
+    Return the arm base frame in the base frame, with the robot at ``q`` (default: zero).
 
     The arm base frame is joint 1's frame at q_1 = 0 (its z axis is joint 1's axis for the
-    UR arms); for an arm mounted on a moving body (TIAGo++'s torso) at the monitored joints'
-    zero.
+    UR arms); for an arm mounted on a moving body (TIAGo++'s torso) it moves with that body,
+    so pass the posture the rest of the robot is held in.
     """
     model = robot.model
     data = model.createData()
-    pin.forwardKinematics(model, data, robot.q_neutral)
+    pin.forwardKinematics(model, data, robot.q_neutral if q is None else
+                          robot.configuration(q))
     parent, joints, _ = arm_chain(robot, arm)
     return data.oMi[parent] * model.jointPlacements[joints[0]]
 
@@ -327,10 +329,12 @@ def map_workspace(robot: RobotModel, evaluator: StabilityEvaluator, arm: str, ca
     model = robot.model
     lower = model.lowerPositionLimit[[model.joints[j].idx_q for j in joints]]
     upper = model.upperPositionLimit[[model.joints[j].idx_q for j in joints]]
-    lower, upper = np.maximum(lower, -math.pi), np.minimum(upper, math.pi)
+    # One turn at most: a wider range repeats configurations (limits of ±2π, continuous).
+    lower = np.maximum(lower, -math.pi)
+    upper = np.minimum(upper, lower + 2 * math.pi)
     rng = np.random.default_rng(seed)
     q_arm = rng.uniform(lower, upper, (samples, len(joints)))
-    base_inverse = arm_base_placement(robot, arm).inverse()
+    base_inverse = arm_base_placement(robot, arm, hold).inverse()
     data = model.createData()
     q_full = robot.configurations(np.repeat(hold[None, :], samples, axis=0))
     q_full[:, [model.joints[j].idx_q for j in joints]] = q_arm

@@ -182,7 +182,7 @@ def run(robot_name: str = 'reference_dual_arm', arm: str = 'left',
     output.mkdir(parents=True, exist_ok=True)
     summary: Dict[str, Any] = {
         'robot': robot.config.name, 'arm': arm, 'arm_length': length,
-        'arm_base_in_base_frame': arm_base_placement(robot, arm).homogeneous.tolist(),
+        'arm_base_in_base_frame': arm_base_placement(robot, arm, hold).homogeneous.tolist(),
         'hold_posture': hold_posture, 'payloads': {k: v.mass for k, v in robot.payloads.items()},
         'resolution': res, 'points': len(grid.points), 'tom_norm': evaluator.tom_norm,
         'method': 'joint-space sampling' if sampled else 'closed-form IK', 'cases': {}}

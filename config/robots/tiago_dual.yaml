@@ -53,6 +53,9 @@ robot:
       arm_right_4_joint: 1.94
       arm_right_5_joint: -1.57
       arm_right_6_joint: 1.37
+    # Every monitored joint at zero (torso down): the "initial state" the workspace maps hold
+    # the other arm in, as the paper does.
+    zero: {}
     # Both arms stretched sideways, torso up.
     reach_out:
       torso_lift_joint: 0.35
