@@ -194,4 +194,8 @@ class JointMotionEstimator:
         acceleration = self._acceleration.update(t, velocity)
         if acceleration is None:
             return None
+        if not (np.isfinite(acceleration).all() and np.isfinite(velocity).all()):
+            self.reset()       # finite inputs whose differences overflowed: start afresh
+            self._last_t = t
+            return None
         return velocity, acceleration

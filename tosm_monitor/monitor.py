@@ -267,6 +267,9 @@ class StabilityMonitor:
             self._reject(source, error)
             return
         self._odom_accel = self._odom_diff.update(sample.stamp, sample.twist)
+        if self._odom_accel is not None and not np.isfinite(self._odom_accel).all():
+            self._odom_diff.reset()                # overflowed: restart the filter
+            self._odom_accel = None
         self._odom = sample
         self._accept(source, sample.stamp)
 
