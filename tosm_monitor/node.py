@@ -17,6 +17,7 @@ outputs are reliable.  All logic runs on message stamps and the node clock, so
 
 from __future__ import annotations
 
+import gc
 import math
 import sys
 import time
@@ -27,6 +28,7 @@ from nav_msgs.msg import Odometry
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 import rclpy
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -103,26 +105,35 @@ class TosmMonitorNode(Node):
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
 
-        self._pub_margin = self.create_publisher(Float64, '~/margin', OUTPUT_QOS)
+        # The per-cycle topics skip rclpy's default QoS-event handlers: each one is added to
+        # every wait set, and at 1 kHz they cost a third of the node's CPU (bench/latency.py).
+        cycle = {'event_callbacks': PublisherEventCallbacks(use_default_callbacks=False)}
+        self._pub_margin = self.create_publisher(Float64, '~/margin', OUTPUT_QOS, **cycle)
         self._pub_axis_margins = self.create_publisher(Float64MultiArray, '~/axis_margins',
-                                                       OUTPUT_QOS)
+                                                       OUTPUT_QOS, **cycle)
         self._pub_moments = self.create_publisher(Float64MultiArray, '~/tip_over_moments',
-                                                  OUTPUT_QOS)
-        self._pub_critical = self.create_publisher(Marker, '~/critical_axis', OUTPUT_QOS)
-        self._pub_zmp = self.create_publisher(outputs.PointStamped, '~/zmp', OUTPUT_QOS)
+                                                  OUTPUT_QOS, **cycle)
+        self._pub_critical = self.create_publisher(Marker, '~/critical_axis', OUTPUT_QOS,
+                                                   **cycle)
+        self._pub_zmp = self.create_publisher(outputs.PointStamped, '~/zmp', OUTPUT_QOS,
+                                              **cycle)
         self._pub_alarm = self.create_publisher(DiagnosticArray, '~/alarm', LATCHED_QOS)
         self._pub_markers = self.create_publisher(MarkerArray, '~/markers', OUTPUT_QOS)
         self._pub_diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
                                                       OUTPUT_QOS)
         self._odom_topic, self._imu_topic = p['odom_topic'], p['imu_topic']
+        # Best-effort, volatile inputs match any publisher: no QoS event to report.
+        inputs = SubscriptionEventCallbacks(use_default_callbacks=False)
         for topic in p['joint_state_topics']:
             self.create_subscription(JointState, topic,
                                      lambda msg, t=topic: self._on_joint_state(msg, t),
-                                     INPUT_QOS)
+                                     INPUT_QOS, event_callbacks=inputs)
         if p['odom_topic']:
-            self.create_subscription(Odometry, p['odom_topic'], self._on_odometry, INPUT_QOS)
+            self.create_subscription(Odometry, p['odom_topic'], self._on_odometry, INPUT_QOS,
+                                     event_callbacks=inputs)
         if p['use_imu']:
-            self.create_subscription(Imu, p['imu_topic'], self._on_imu, INPUT_QOS)
+            self.create_subscription(Imu, p['imu_topic'], self._on_imu, INPUT_QOS,
+                                     event_callbacks=inputs)
         self.create_timer(p['diagnostics_period'], self._on_diagnostics_timer)
         if p['markers_period'] > 0.0:
             self.create_timer(p['markers_period'], self._on_markers_timer)
@@ -381,6 +392,7 @@ def main(args: Optional[List[str]] = None) -> int:
     code = 0
     try:
         node = TosmMonitorNode()
+        gc.freeze()     # the model and messages built so far never need collecting again
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
