@@ -35,8 +35,7 @@ from tosm_monitor.stability import StabilityResult
 from visualization_msgs.msg import Marker, MarkerArray
 
 __all__ = ['ALARM_NAME', 'DIAGNOSTIC_NAME', 'CycleMessages', 'Time', 'alarm_message', 'axis_array',
-           'critical_axis_marker', 'diagnostic_array', 'margin_message', 'markers',
-           'seconds_to_stamp', 'zmp_message']
+           'critical_axis_marker', 'diagnostic_array', 'markers', 'seconds_to_stamp']
 
 ALARM_NAME = 'tosm_monitor: tip-over alarm'
 DIAGNOSTIC_NAME = 'tosm_monitor: tip-over stability'
@@ -51,11 +50,6 @@ def seconds_to_stamp(seconds: float) -> Time:
     if nanosec >= 1_000_000_000:
         sec, nanosec = sec + 1, nanosec - 1_000_000_000
     return Time(sec=int(sec), nanosec=nanosec)
-
-
-def margin_message(result: StabilityResult) -> Float64:
-    """Return φ as std_msgs/Float64."""
-    return Float64(data=float(result.margin))
 
 
 def axis_array(values: Sequence[float]) -> Float64MultiArray:
@@ -81,17 +75,12 @@ def critical_axis_marker(result: StabilityResult, header: Header) -> Marker:
     return marker
 
 
-def zmp_message(result: StabilityResult, header: Header) -> PointStamped:
-    """Return the ZMP as geometry_msgs/PointStamped in the base frame."""
-    return PointStamped(header=header, point=_point(result.zmp))
-
-
 class CycleMessages:
     """
     The per-cycle messages, allocated once and refilled for each evaluated state.
 
     Building rclpy messages costs tens of µs each; ``publish`` serialises immediately, so
-    refilling the same objects is safe.  They equal what the builder functions above return.
+    refilling the same objects is safe.
     """
 
     def __init__(self, frame_id: str, n_axes: int):
