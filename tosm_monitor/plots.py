@@ -127,23 +127,19 @@ def plot_workspace(path: Path, workspace_map: Any, robot: str, arm: str) -> None
     # The ring at elevation 0 (j = (N_b + 1) / 2), or the two closest when N_b is even.
     rings = [(grid.n_b + 1) // 2] if grid.n_b % 2 else [grid.n_b // 2, grid.n_b // 2 + 1]
     equator = np.isin(index[:, 2], rings)
-    ax = fig.add_subplot(2, 2, 3)
-    ax.scatter(points[equator, 0], points[equator, 1], c=values[equator], cmap='viridis',
-               norm=norm, s=12)
-    ax.set_title('(c) X-Y plane (elevation 0)')
-    ax.set_xlabel('x [m]')
-    ax.set_ylabel('y [m]')
-    ax.set_aspect('equal')
     # The azimuth rings nearest 0 and π (the grid has no exact θ = 0 when N_a is odd).
     azimuth = np.arctan2(points[:, 1], points[:, 0])
     plane = np.abs(np.sin(azimuth)) <= math.sin(math.pi / grid.n_a) + 1e-9
-    ax = fig.add_subplot(2, 2, 4)
-    ax.scatter(points[plane, 0], points[plane, 2], c=values[plane], cmap='viridis',
-               norm=norm, s=12)
-    ax.set_title('(d) X-Z plane (azimuth nearest 0 and π)')
-    ax.set_xlabel('x [m]')
-    ax.set_ylabel('z [m]')
-    ax.set_aspect('equal')
+    for position, rows, (u, v), title in (
+            (3, equator, (0, 1), '(c) X-Y plane (elevation 0)'),
+            (4, plane, (0, 2), '(d) X-Z plane (azimuth nearest 0 and π)')):
+        ax = fig.add_subplot(2, 2, position)
+        ax.scatter(points[rows, u], points[rows, v], c=values[rows], cmap='viridis',
+                   norm=norm, s=12)
+        ax.set_title(title)
+        ax.set_xlabel(f"{'xyz'[u]} [m]")
+        ax.set_ylabel(f"{'xyz'[v]} [m]")
+        ax.set_aspect('equal')
     for k in (0, 1):
         axis3d = fig.axes[k]
         axis3d.set_xlabel('x [m]')

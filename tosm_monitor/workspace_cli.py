@@ -106,8 +106,8 @@ def _merge(maps: List[WorkspaceMap], grid: WorkspaceGrid, sampled: bool) -> Work
         psi[better], worst_q[better] = m.psi[better], m.worst_q[better]
         worst_pose[better] = m.worst_pose[better] + offset
         reachable += m.reachable
-        offset += int(m.method.split('(')[1].split()[0]) if '(' in m.method else 0
-    method = maps[0].method.split('(')[0] + f'({offset} configurations)'
+        offset += m.evaluations            # the sampling method evaluates every sample
+    method = f'joint-space sampling ({offset} configurations)'
     return WorkspaceMap(maps[0].case, method, grid, psi, reachable, worst_pose, worst_q,
                         sum(m.evaluations for m in maps))
 
