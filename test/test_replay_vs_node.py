@@ -242,9 +242,12 @@ def reference(replayed):
     differentiator = Differentiator(6, settings.cutoff_hz)
     prepared, odom_index, odometry = [], [], []
     last_odom: Optional[float] = None
+    origin: Optional[int] = None     # the monitor's filter time: from the first exact stamp
     with AnyReader([BAG], default_typestore=TYPESTORE) as reader:
         for connection, _, data in reader.messages():
             msg = reader.deserialize(data, connection.msgtype)
+            stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            origin = stamp_ns if origin is None else origin
             if connection.msgtype == JOINT_STATE:
                 state = monitor.prepare(joint_state_sample(msg), connection.topic)
                 if state is not None:
@@ -255,8 +258,8 @@ def reference(replayed):
                 assert last_odom is None or sample.stamp - last_odom < settings.max_gap
                 last_odom = sample.stamp
                 monitor.odometry(sample, connection.topic)
-                odometry.append((sample.twist, differentiator.update(sample.stamp,
-                                                                     sample.twist)))
+                odometry.append((sample.twist, differentiator.update(
+                    (stamp_ns - origin) * 1e-9, sample.twist)))
     assert [f'{p.stamp:.9f}' for p in prepared] == list(replayed['time_text'])
     for state, m in zip(prepared, odom_index):
         np.testing.assert_array_equal(state.twist, odometry[m][0])

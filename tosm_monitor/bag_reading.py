@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 import struct
-from typing import Callable, Dict, Iterator, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tuple
 
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import get_types_from_msg, get_typestore, Stores
@@ -23,8 +23,7 @@ MCAP_MAGIC = b'\x89MCAP0\r\n'
 _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END = 0x03, 0x04, 0x05, 0x06, 0x0F
 
 
-@dataclass(frozen=True)
-class RawMessage:
+class RawMessage(NamedTuple):
     """One recorded message: topic, ROS type name, log time [ns] and CDR bytes."""
 
     topic: str
@@ -107,7 +106,7 @@ def open_bag(path: Path) -> BagMessages:
         yielded = 0
         try:
             for connection, timestamp, data in reader.messages(connections=connections):
-                yield RawMessage(connection.topic, connection.msgtype, timestamp, bytes(data))
+                yield RawMessage(connection.topic, connection.msgtype, timestamp, data)
                 yielded += 1
         except Exception as error:  # damaged storage: salvage the rest up to the damage
             files = _mcap_files(path)

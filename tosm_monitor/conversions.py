@@ -8,14 +8,14 @@ and raises ``InputRejected`` with a short reason code and a message naming the p
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 import math
-from typing import Any, Optional, Tuple
+from typing import Any, NamedTuple, Optional, Tuple
 
 import numpy as np
 
 __all__ = ['InputRejected', 'JointStateSample', 'OdometrySample', 'ImuSample',
-           'stamp_to_seconds', 'joint_state_sample', 'odometry_sample', 'imu_sample']
+           'stamp_to_nanoseconds', 'stamp_to_seconds', 'joint_state_sample',
+           'odometry_sample', 'imu_sample']
 
 
 class InputRejected(ValueError):
@@ -34,8 +34,9 @@ class InputRejected(ValueError):
         self.reason = reason
 
 
-@dataclass(frozen=True)
-class JointStateSample:
+# NamedTuples, not dataclasses: one of each is made per message, and a NamedTuple is made
+# several times faster than a frozen dataclass.
+class JointStateSample(NamedTuple):
     """
     A sensor_msgs/JointState as arrays.
 
@@ -50,23 +51,27 @@ class JointStateSample:
     stamp_ns: Optional[int] = None
 
 
-@dataclass(frozen=True)
-class OdometrySample:
-    """A nav_msgs/Odometry's twist: stamp [s], child frame, [v; ω] [m/s, rad/s]."""
+class OdometrySample(NamedTuple):
+    """A nav_msgs/Odometry's twist: stamp [s], child frame, [v; ω] [m/s, rad/s], stamp [ns]."""
 
     stamp: float
     child_frame_id: str
     twist: np.ndarray
+    stamp_ns: Optional[int] = None
 
 
-@dataclass(frozen=True)
-class ImuSample:
-    """A sensor_msgs/Imu: stamp [s], frame, orientation (x, y, z, w) or None, accel [m/s²]."""
+class ImuSample(NamedTuple):
+    """
+    A sensor_msgs/Imu.
+
+    Stamp [s], frame, orientation (x, y, z, w) or None, linear acceleration [m/s²], stamp [ns].
+    """
 
     stamp: float
     frame_id: str
     orientation: Optional[np.ndarray]
     linear_acceleration: np.ndarray
+    stamp_ns: Optional[int] = None
 
 
 def stamp_to_seconds(stamp: Any) -> float:
@@ -74,8 +79,21 @@ def stamp_to_seconds(stamp: Any) -> float:
     return stamp.sec + stamp.nanosec * 1e-9
 
 
+def stamp_to_nanoseconds(stamp: Any) -> int:
+    """Return a builtin_interfaces/Time as integer nanoseconds [ns]."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
 def _floats(values: Any) -> np.ndarray:
     return np.asarray(values, dtype=float).reshape(-1)
+
+
+def _all_finite(values: np.ndarray) -> bool:
+    """Return True if no value is NaN or inf."""
+    # A finite sum proves every term finite (inf or NaN would propagate); only when it is
+    # not (or the sum overflowed) is the exact check needed.  Several times faster on a
+    # JointState's few values than np.isfinite(values).all().
+    return math.isfinite(sum(values.tolist())) or bool(np.isfinite(values).all())
 
 
 def joint_state_sample(msg: Any) -> JointStateSample:
@@ -104,7 +122,7 @@ def joint_state_sample(msg: Any) -> JointStateSample:
     if len(set(names)) != len(names):
         raise InputRejected('duplicate_joint', f'JointState names a joint twice: {names}')
     for label, values in (('position', positions), ('velocity', velocities)):
-        if not np.isfinite(values).all():     # the fast check first: this runs per message
+        if not _all_finite(values):
             bad = ~np.isfinite(values)
             joint = names[int(np.argmax(bad))]
             raise InputRejected('non_finite', f'JointState {label} of {joint!r} is '
@@ -112,7 +130,7 @@ def joint_state_sample(msg: Any) -> JointStateSample:
     stamp = msg.header.stamp
     return JointStateSample(stamp_to_seconds(stamp), names, positions,
                             velocities if len(velocities) else None,
-                            int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec))
+                            stamp_to_nanoseconds(stamp))
 
 
 def odometry_sample(msg: Any) -> OdometrySample:
@@ -130,7 +148,9 @@ def odometry_sample(msg: Any) -> OdometrySample:
                      dtype=float)
     if not np.isfinite(twist).all():
         raise InputRejected('non_finite', f'Odometry twist is not finite: {twist.tolist()}')
-    return OdometrySample(stamp_to_seconds(msg.header.stamp), str(msg.child_frame_id), twist)
+    stamp = msg.header.stamp
+    return OdometrySample(stamp_to_seconds(stamp), str(msg.child_frame_id), twist,
+                          stamp_to_nanoseconds(stamp))
 
 
 def imu_sample(msg: Any) -> ImuSample:
@@ -156,5 +176,6 @@ def imu_sample(msg: Any) -> ImuSample:
             raise InputRejected('non_finite', f'Imu orientation is not a rotation: '
                                 f'{orientation.tolist()}')
         orientation = orientation / norm
-    return ImuSample(stamp_to_seconds(msg.header.stamp), str(msg.header.frame_id), orientation,
-                     accel)
+    stamp = msg.header.stamp
+    return ImuSample(stamp_to_seconds(stamp), str(msg.header.frame_id), orientation, accel,
+                     stamp_to_nanoseconds(stamp))

@@ -17,22 +17,106 @@ d = Δt/2 + Δt / expm1(2π f_c Δt) ≈ 1/(2π f_c):
 * q̈ from positions (two stages): 2 d.
 
 At f_c = 25 Hz and 500 Hz input, d = 6.4 ms (12.8 ms for q̈ from positions).
+
+Two ways to run the same filters.  ``update`` computes each estimate as its sample arrives
+(the online node).  ``record`` applies the same sample-by-sample bookkeeping (stamp order,
+gap restarts, warm-up) and only stores the sample; ``recorded`` then computes every stored
+estimate at once (the replay tool): the recursion y_k = c_k y_{k-1} + α_k u_k, with
+c_k = exp(-2π f_c Δt_k) and α_k = 1 - c_k, is a first-order linear recurrence, solved for
+all k by a parallel prefix scan (``first_order_scan``).  The two agree to rounding
+(~1e-15 relative; tested), not bit for bit.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Optional, Tuple
+from typing import List, Optional, Tuple
 
 import numpy as np
 
-__all__ = ['Differentiator', 'JointMotionEstimator', 'LowPass', 'filter_delay']
+__all__ = ['Differentiator', 'JointMotionEstimator', 'LowPass', 'filter_delay',
+           'first_order_scan']
 
 
 def filter_delay(cutoff_hz: float, sample_dt: float, stages: int = 1) -> float:
     """Return the low-frequency delay of ``stages`` difference + low-pass stages [s]."""
     return stages * (sample_dt / 2.0
                      + sample_dt / math.expm1(2.0 * math.pi * cutoff_hz * sample_dt))
+
+
+# Below this the older samples' weight in the scan is negligible (~1e-4 of a float's
+# resolution), so the remaining doubling steps are skipped.
+_SCAN_NEGLIGIBLE = 1e-20
+
+
+def first_order_scan(c: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """
+    Solve y_k = c_k y_{k-1} + d_k for every row k at once (y_{-1} = 0).
+
+    Hillis-Steele doubling: after the step with shift s, row k holds the sum over the last
+    2s inputs and ``c`` their product of decays; log2(N) vector steps replace N Python
+    steps.  Written here because numpy has no recurrence with varying coefficients.  All
+    weights are positive and sum to at most 1, so the rounding stays ~log2(N) ulp.
+
+    Parameters
+    ----------
+    c
+        (N,) decays, in [0, 1]; 0 starts afresh at that row.
+    d
+        (N, M) inputs (already weighted).
+
+    """
+    c = np.array(c, dtype=float)
+    y = np.array(d, dtype=float)
+    shift = 1
+    while shift < len(y) and c[shift:].max() > _SCAN_NEGLIGIBLE:
+        y[shift:] = y[shift:] + c[shift:, None] * y[:-shift]
+        c[shift:] = c[shift:] * c[:-shift]
+        shift *= 2
+    return y
+
+
+def _slopes_filtered(omega: float, t: np.ndarray, x: np.ndarray, has_slope: np.ndarray
+                     ) -> np.ndarray:
+    """
+    Low-passed backward differences of the rows of ``x``, as ``Differentiator`` gives them.
+
+    ``has_slope[k]``: row k and row k-1 are consecutive samples of one run of the filter;
+    the first such row of a run starts the low-pass at its slope.  Other rows give 0.
+    """
+    slope = np.zeros_like(x)
+    c = np.zeros(len(t))
+    alpha = np.zeros(len(t))
+    rows = np.flatnonzero(has_slope)
+    rows = rows[rows > 0]                 # row 0 has no predecessor
+    if len(rows):
+        dt = t[rows] - t[rows - 1]
+        slope[rows] = (x[rows] - x[rows - 1]) / dt[:, None]
+        c[rows] = np.exp(-omega * dt)
+        alpha[rows] = -np.expm1(-omega * dt)
+        first = rows[~has_slope[rows - 1]]
+        c[first], alpha[first] = 0.0, 1.0
+    return first_order_scan(c, alpha[:, None] * slope)
+
+
+class _Recorder:
+    """Samples stored by ``record``: times [s], values, index within the filter's run."""
+
+    def __init__(self):
+        self.times: List[float] = []
+        self.values: List[np.ndarray] = []
+        self.run_index: List[int] = []
+
+    def add(self, t: float, x: np.ndarray, run_index: int) -> int:
+        self.times.append(t)
+        self.values.append(x)
+        self.run_index.append(run_index)
+        return len(self.times) - 1
+
+    def arrays(self, size: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return (np.array(self.times, dtype=float),
+                np.array(self.values, dtype=float).reshape(len(self.times), size),
+                np.array(self.run_index, dtype=int))
 
 
 class LowPass:
@@ -52,25 +136,50 @@ class LowPass:
         if not cutoff_hz > 0.0:
             raise ValueError(f'cut-off must be > 0 Hz, got {cutoff_hz}')
         self._omega = 2.0 * math.pi * float(cutoff_hz)
+        self._recorder = _Recorder()
         self.reset()
 
     def reset(self) -> None:
-        """Forget all samples."""
+        """Forget all samples (recorded ones stay stored; the next one starts afresh)."""
         self._t: Optional[float] = None
         self.value: Optional[np.ndarray] = None
+        self._count = 0
+
+    def _advance(self, t: float) -> int:
+        if self._t is not None and not t > self._t:
+            raise ValueError(f'sample time {t} not after the previous one {self._t}')
+        self._t = t
+        self._count += 1
+        return self._count - 1
 
     def update(self, t: float, x: np.ndarray) -> np.ndarray:
         """Feed ``x`` at time ``t`` [s] (after the previous sample); return the output."""
         x = np.array(x, dtype=float)
-        if self._t is None or self.value is None:
+        previous = self._t
+        if self._advance(t) == 0 or self.value is None:
             self.value = x
         else:
-            dt = t - self._t
-            if not dt > 0.0:
-                raise ValueError(f'sample time {t} not after the previous one {self._t}')
-            self.value = self.value + (1.0 - math.exp(-self._omega * dt)) * (x - self.value)
-        self._t = t
+            dt = t - previous
+            self.value = math.exp(-self._omega * dt) * self.value \
+                - math.expm1(-self._omega * dt) * x
         return self.value
+
+    def record(self, t: float, x: np.ndarray) -> int:
+        """Store ``x`` at time ``t`` [s] (checked as ``update``); return its row."""
+        x = np.array(x, dtype=float)
+        return self._recorder.add(t, x, self._advance(t))
+
+    def recorded(self) -> np.ndarray:
+        """Return the outputs at every recorded row, (rows, size)."""
+        t, x, run = self._recorder.arrays(self._size_hint())
+        rows = np.flatnonzero(run > 0)              # rows that continue a run
+        dt = t[rows] - t[rows - 1]
+        c, alpha = np.zeros(len(t)), np.ones(len(t))
+        c[rows], alpha[rows] = np.exp(-self._omega * dt), -np.expm1(-self._omega * dt)
+        return first_order_scan(c, alpha[:, None] * x)
+
+    def _size_hint(self) -> int:
+        return len(self._recorder.values[0]) if self._recorder.values else 0
 
 
 class Differentiator:
@@ -92,13 +201,21 @@ class Differentiator:
         self.size = size
         self.cutoff_hz = float(cutoff_hz)
         self._omega = 2.0 * math.pi * self.cutoff_hz
+        self._recorder = _Recorder()
         self.reset()
 
     def reset(self) -> None:
-        """Forget all samples."""
+        """Forget all samples (recorded ones stay stored; the next one starts afresh)."""
         self._t: Optional[float] = None
         self._x: Optional[np.ndarray] = None
         self.value: Optional[np.ndarray] = None
+        self._count = 0
+
+    def _advance(self, t: float) -> int:
+        if self._t is not None and not t > self._t:
+            raise ValueError(f'sample time {t} not after the previous one {self._t}')
+        self._count += 1
+        return self._count - 1
 
     def update(self, t: float, x: np.ndarray) -> Optional[np.ndarray]:
         """
@@ -111,18 +228,39 @@ class Differentiator:
 
         """
         x = np.array(x, dtype=float)
-        if self._t is not None:
+        run_index = self._advance(t)
+        if run_index > 0:
             dt = t - self._t
-            if not dt > 0.0:
-                raise ValueError(f'sample time {t} not after the previous one {self._t}')
             slope = (x - self._x) / dt
-            if self.value is None:
+            if run_index == 1:
                 self.value = slope
             else:
-                alpha = 1.0 - math.exp(-self._omega * dt)
-                self.value = self.value + alpha * (slope - self.value)
+                self.value = math.exp(-self._omega * dt) * self.value \
+                    - math.expm1(-self._omega * dt) * slope
         self._t, self._x = t, x
         return self.value
+
+    def record(self, t: float, x: np.ndarray) -> bool:
+        """
+        Store the sample (checked as ``update``); return True if it will have a derivative.
+
+        Raises
+        ------
+        ValueError
+            If ``t`` is not after the previous sample's time.
+
+        """
+        x = np.array(x, dtype=float)
+        run_index = self._advance(t)
+        self._t = t
+        self._recorder.add(t, x, run_index)
+        return run_index > 0
+
+    def recorded(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return (inputs, derivatives, ready) at every recorded row."""
+        t, x, run = self._recorder.arrays(self.size)
+        ready = run > 0
+        return x, _slopes_filtered(self._omega, t, x, ready), ready
 
 
 class JointMotionEstimator:
@@ -131,7 +269,8 @@ class JointMotionEstimator:
 
     Velocities are the measured ones when given (JointState.velocity), otherwise the
     low-passed derivative of the positions; accelerations are the low-passed derivative of
-    those velocities.  After a gap longer than ``max_gap`` the filters restart.
+    those velocities.  After a gap longer than ``max_gap``, and when the samples switch
+    between measured and differentiated velocities, the filters restart.
 
     Parameters
     ----------
@@ -149,7 +288,11 @@ class JointMotionEstimator:
         self.max_gap = float(max_gap)
         self._velocity = Differentiator(size, cutoff_hz)
         self._acceleration = Differentiator(size, cutoff_hz)
+        self._recorder = _Recorder()
+        self._velocities: List[Optional[np.ndarray]] = []
         self._last_t: Optional[float] = None
+        self._measured: Optional[bool] = None
+        self._count = 0
 
     @property
     def cutoff_hz(self) -> float:
@@ -161,6 +304,23 @@ class JointMotionEstimator:
         self._velocity.reset()
         self._acceleration.reset()
         self._last_t = None
+        self._count = 0
+
+    def _advance(self, t: float, measured: bool) -> int:
+        """Apply the stamp order, gap and mode rules; return the sample's index in its run."""
+        if self._last_t is not None:
+            if not t > self._last_t:
+                raise ValueError(f'sample time {t} not after the previous one {self._last_t}')
+            if t - self._last_t > self.max_gap or measured != self._measured:
+                self.reset()
+        self._last_t, self._measured = t, measured
+        self._count += 1
+        return self._count - 1
+
+    @staticmethod
+    def samples_needed(measured: bool) -> int:
+        """Return how many samples of a run give the first estimate (2 measured, else 3)."""
+        return 2 if measured else 3
 
     def update(self, t: float, q: np.ndarray, dq: Optional[np.ndarray] = None
                ) -> Optional[Tuple[np.ndarray, np.ndarray]]:
@@ -182,12 +342,7 @@ class JointMotionEstimator:
             If ``t`` is not after the previous sample's time (the sample is ignored).
 
         """
-        if self._last_t is not None:
-            if not t > self._last_t:
-                raise ValueError(f'sample time {t} not after the previous one {self._last_t}')
-            if t - self._last_t > self.max_gap:
-                self.reset()
-        self._last_t = t
+        self._advance(t, dq is not None)
         velocity = np.array(dq, dtype=float) if dq is not None else self._velocity.update(t, q)
         if velocity is None:
             return None
@@ -199,3 +354,35 @@ class JointMotionEstimator:
             self._last_t = t
             return None
         return velocity, acceleration
+
+    def record(self, t: float, q: np.ndarray, dq: Optional[np.ndarray] = None) -> bool:
+        """
+        Store one sample (rules as ``update``); return True if it will have estimates.
+
+        ``recorded`` computes them.  An overflow, which ``update`` answers with a restart,
+        shows up there as non-finite estimates.
+
+        Raises
+        ------
+        ValueError
+            If ``t`` is not after the previous sample's time (the sample is ignored).
+
+        """
+        measured = dq is not None
+        run_index = self._advance(t, measured)
+        self._recorder.add(t, q, run_index)
+        self._velocities.append(dq)
+        return run_index >= (1 if measured else 2)       # samples_needed() - 1
+
+    def recorded(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Return (q, q̇, q̈, ready) at every recorded row; (rows, size) arrays."""
+        t, q, run = self._recorder.arrays(self.size)
+        measured = np.array([v is not None for v in self._velocities], dtype=bool)
+        omega = self._velocity._omega
+        velocity = _slopes_filtered(omega, t, q, ~measured & (run >= 1))
+        if measured.any():
+            velocity[measured] = np.array([v for v in self._velocities if v is not None],
+                                          dtype=float).reshape(-1, self.size)
+        acceleration = _slopes_filtered(omega, t, velocity, run >= np.where(measured, 1, 2))
+        ready = run >= np.where(measured, 1, 2)
+        return q, velocity, acceleration, ready

@@ -17,10 +17,9 @@ that source starts afresh (its filters warm up again) and ``InputStats.time_rese
 
 from __future__ import annotations
 
-from collections import Counter
+from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
-import math
-from typing import Dict, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 from tosm_monitor.alarms import AlarmLevel, AlarmMonitor, AlarmTransition
@@ -29,8 +28,9 @@ from tosm_monitor.conversions import (ImuSample, InputRejected, JointStateSample
 from tosm_monitor.estimation import Differentiator, JointMotionEstimator, LowPass
 from tosm_monitor.stability import StabilityEvaluator, StabilityResult
 
-__all__ = ['MonitorOutput', 'MonitorSettings', 'PreparedState', 'StabilityMonitor',
-           'TIME_RESET_SAMPLES']
+__all__ = ['DeferredOverflow', 'MonitorOutput', 'MonitorSettings', 'PreparedBatch',
+           'PreparedState', 'ScoredSeries', 'StabilityMonitor', 'TIME_RESET_SAMPLES',
+           'series_from_outputs']
 
 TIME_RESET_SAMPLES = 10
 
@@ -140,12 +140,121 @@ class PreparedState:
 
 
 @dataclass
-class _Source:
+class _JointFilter:
+    """The estimator of one joint set on one topic, and where its joints go."""
+
     names: Tuple[str, ...]
-    message_index: np.ndarray      # position in the message of each monitored joint it has
+    measured: bool                  # velocities measured (JointState.velocity) or estimated
+    message_index: Optional[np.ndarray]   # monitored joints' places in the message (None: all)
     state_index: np.ndarray        # their index in the state vector
     estimator: JointMotionEstimator
+    rows: List[int] = field(default_factory=list)   # deferred: sample id of each row
+
+
+@dataclass
+class _Topic:
+    """One JointState topic: its stamp order and its filters, newest used last."""
+
     last_stamp: Optional[float] = None
+    filters: 'OrderedDict[Tuple[Tuple[str, ...], bool], _JointFilter]' = field(
+        default_factory=OrderedDict)
+    last_filter: Optional[_JointFilter] = None      # the most recently used one
+
+
+@dataclass
+class PreparedBatch:
+    """
+    The deferred states (see ``StabilityMonitor.resolve``), as (N, ·) arrays.
+
+    Stamps [s] and [ns] (None entries when not from messages), q, q̇, q̈, platform twist and
+    acceleration (zeros without odometry), gravity (None: the robot's default), joint and
+    odometry ages [s].
+    """
+
+    stamp: np.ndarray
+    stamp_ns: List[Optional[int]]
+    q: np.ndarray
+    dq: np.ndarray
+    ddq: np.ndarray
+    twist: np.ndarray
+    accel: np.ndarray
+    gravity: Optional[np.ndarray]
+    joint_age: np.ndarray
+    odom_age: np.ndarray
+
+    def __len__(self) -> int:
+        """Return the number of states."""
+        return len(self.stamp)
+
+
+@dataclass
+class ScoredSeries:
+    """
+    The evaluated states of a whole recording, as arrays (the replay tool's output).
+
+    Attributes
+    ----------
+    stamp, stamp_ns
+        (M,) joint-sample stamps [s] and exact stamps [ns] (None where unknown).
+    result
+        The core's batch result, M rows.
+    level
+        (M,) alarm level after each state (``AlarmLevel`` values).
+    transitions
+        Every alarm transition, in order.
+    joint_age, odom_age
+        (M,) as ``MonitorOutput`` [s].
+    q
+        (M, n) joint positions evaluated [rad or m].
+
+    """
+
+    stamp: np.ndarray
+    stamp_ns: List[Optional[int]]
+    result: StabilityResult
+    level: np.ndarray
+    transitions: List[AlarmTransition]
+    joint_age: np.ndarray
+    odom_age: np.ndarray
+    q: np.ndarray
+
+    def __len__(self) -> int:
+        """Return the number of evaluated states."""
+        return len(self.stamp)
+
+    def output(self, k: int) -> MonitorOutput:
+        """Return state ``k`` as the online monitor's ``MonitorOutput`` (no transition)."""
+        return MonitorOutput(float(self.stamp[k]), self.result.row(k),
+                             AlarmLevel(int(self.level[k])), None,
+                             float(self.joint_age[k]), float(self.odom_age[k]), self.q[k],
+                             self.stamp_ns[k])
+
+
+def series_from_outputs(outputs: List[MonitorOutput], n_joints: int, n_axes: int
+                        ) -> ScoredSeries:
+    """Stack online outputs (``StabilityMonitor.joint_state``) into a ``ScoredSeries``."""
+    results = [o.result for o in outputs]
+
+    def stacked(name: str, shape: Tuple[int, ...]) -> np.ndarray:
+        values = [getattr(r, name) for r in results]
+        return np.array(values).reshape((len(values),) + shape)
+
+    result = StabilityResult(
+        stacked('tom', (n_axes,)), stacked('margins', (n_axes,)), stacked('margin', ()),
+        stacked('critical_axis', ()).astype(int), stacked('critical_edge', (2, 3)),
+        stacked('contact_wrench', (6,)), stacked('zmp', (3,)), stacked('zmp_distance', ()),
+        stacked('valid', ()).astype(bool))
+    return ScoredSeries(np.array([o.stamp for o in outputs], dtype=float),
+                        [o.stamp_ns for o in outputs], result,
+                        np.array([int(o.level) for o in outputs], dtype=np.int64),
+                        [o.transition for o in outputs if o.transition is not None],
+                        np.array([o.joint_age for o in outputs], dtype=float),
+                        np.array([o.odom_age for o in outputs], dtype=float),
+                        np.array([o.q for o in outputs], dtype=float).reshape(-1, n_joints))
+
+
+class DeferredOverflow(ArithmeticError):
+    """A deferred filter overflowed: replay the recording with ``deferred=False``."""
 
 
 @dataclass
@@ -164,30 +273,49 @@ class StabilityMonitor:
     """
     Turn JointState / Odometry samples into margins and alarm transitions.
 
+    Two modes run the same bookkeeping (acceptance, stamp order, restarts, freshness).
+    Online (``deferred=False``): ``joint_state`` returns each margin as its sample arrives.
+    Deferred (the replay tool): ``record_joint_state`` only records each state that would
+    be evaluated; ``resolve`` then runs every filter over the whole recording at once and
+    ``finish_batch`` runs the alarm over the core's batch result.
+
+    Joint filters: one per (topic, set and order of names, measured velocities or not), so
+    two publishers with different joints on one topic keep their own filters (at most
+    ``FILTERS_PER_TOPIC``, least recently used dropped).  Stamp order is per topic.
+
     Parameters
     ----------
     evaluator
         The stability core for the robot.
     settings
         Estimator, freshness and alarm settings.
+    deferred
+        Record states for ``resolve`` instead of evaluating them one by one.
 
     """
 
-    def __init__(self, evaluator: StabilityEvaluator, settings: MonitorSettings):
+    FILTERS_PER_TOPIC = 8
+
+    def __init__(self, evaluator: StabilityEvaluator, settings: MonitorSettings,
+                 deferred: bool = False):
         self.evaluator = evaluator
         self.robot = evaluator.robot
         self.settings = settings
+        self.deferred = deferred
         n = self.robot.n_joints
         self._index = {name: k for k, name in enumerate(self.robot.joint_names)}
         self._known = set(self.robot.urdf_joint_names)
+        self._layouts: Dict[Tuple[str, ...], Tuple[np.ndarray, np.ndarray]] = {}
         self._q = np.zeros(n)
         self._dq = np.zeros(n)
         self._ddq = np.zeros(n)
         self._joint_stamp = np.full(n, -np.inf)
-        self._sources: Dict[str, _Source] = {}
+        self._topics: Dict[str, _Topic] = {}
+        self._time_origin: Optional[int] = None
         self._odom_diff = Differentiator(6, settings.cutoff_hz)
         self._odom: Optional[OdometrySample] = None
         self._odom_accel: Optional[np.ndarray] = None
+        self._odom_ready = False
         self.alarm = AlarmMonitor(settings.warn, settings.critical, settings.hysteresis,
                                   settings.min_dwell)
         self.stats: Dict[str, InputStats] = {}
@@ -202,10 +330,21 @@ class StabilityMonitor:
         self._imu_accel: Optional[np.ndarray] = None
         self._imu_frames: Dict[str, Tuple[np.ndarray, np.ndarray]] = {}
         self._imu_frame_name = ''
+        # Deferred mode: every joint filter made, the joint-sample count, the current
+        # owner (sample id) of each joint's value, and per recorded state its columns.
+        self._filters_made: List[_JointFilter] = []
+        self._samples = 0
+        self._owner = np.zeros(n, dtype=np.int64)
+        self._odom_row = self._imu_row = -1
+        self._odom_rows = 0
+        self._imu_gravities: List[np.ndarray] = []
+        self._imu_position = np.zeros(3)
+        # (stamp, stamp_ns, owner, odom row, IMU row, joint age, odometry age) per state
+        self._states: List[tuple] = []
 
     @property
     def joint_positions(self) -> np.ndarray:
-        """Return the latest monitored joint positions [rad or m] (a copy)."""
+        """Return the latest monitored joint positions [rad or m] (a copy; online mode)."""
         return self._q.copy()
 
     # -- inputs --------------------------------------------------------------------------------
@@ -218,12 +357,19 @@ class StabilityMonitor:
         self._rejections += 1
 
     @property
+    def rejection_count(self) -> int:
+        """Return how many inputs have been rejected so far."""
+        return self._rejections
+
+    @property
     def recent_rejection(self) -> Optional[str]:
         """Return the last rejected input if it came after the last margin, else None."""
         return self._last_rejection if self._rejections > self._rejections_at_output else None
 
     def _accept(self, source: str, stamp: float) -> None:
-        stats = self.stats.setdefault(source, InputStats())
+        stats = self.stats.get(source)
+        if stats is None:
+            stats = self.stats[source] = InputStats()
         stats.accepted += 1
         stats.last_stamp = stamp
         stats.backwards_run = 0
@@ -237,6 +383,19 @@ class StabilityMonitor:
                                 f'{last:.6f}')
         stats.time_resets += 1
         stats.backwards_run = 0
+
+    def _filter_time(self, stamp: float, stamp_ns: Optional[int]) -> float:
+        """
+        Return the time the filters use [s].
+
+        From the exact stamp relative to the first one seen (a float at epoch scale resolves
+        only ~0.2 µs, 1e-4 of a 2 ms interval); the float stamp when there is none.
+        """
+        if stamp_ns is None:
+            return stamp
+        if self._time_origin is None:
+            self._time_origin = stamp_ns
+        return (stamp_ns - self._time_origin) * 1e-9
 
     def reject(self, source: str, error: InputRejected) -> None:
         """Count a message that failed conversion (see ``conversions``)."""
@@ -259,17 +418,23 @@ class StabilityMonitor:
                 self._out_of_order(source, 'Odometry', sample.stamp, self._odom.stamp)
                 self._odom = None                      # time went back: start afresh
                 self._odom_diff.reset()
-            if self._odom is not None:
-                if sample.stamp - self._odom.stamp > self.settings.max_gap:
-                    self._odom_diff.reset()
-                    self._odom_accel = None
+                self._odom_ready = False
         except InputRejected as error:
             self._reject(source, error)
             return
-        self._odom_accel = self._odom_diff.update(sample.stamp, sample.twist)
-        if self._odom_accel is not None and not np.isfinite(self._odom_accel).all():
-            self._odom_diff.reset()                # overflowed: restart the filter
-            self._odom_accel = None
+        if self._odom is not None and sample.stamp - self._odom.stamp > self.settings.max_gap:
+            self._odom_diff.reset()
+        t = self._filter_time(sample.stamp, sample.stamp_ns)
+        if self.deferred:
+            self._odom_ready = self._odom_diff.record(t, sample.twist)
+            self._odom_row = self._odom_rows
+            self._odom_rows += 1
+        else:
+            self._odom_accel = self._odom_diff.update(t, sample.twist)
+            if self._odom_accel is not None and not np.isfinite(self._odom_accel).all():
+                self._odom_diff.reset()                # overflowed: restart the filter
+                self._odom_accel = None
+            self._odom_ready = self._odom_accel is not None
         self._odom = sample
         self._accept(source, sample.stamp)
 
@@ -299,7 +464,7 @@ class StabilityMonitor:
         """
         try:
             frame = self.settings.imu_frame or sample.frame_id
-            rotation, _ = self._imu_placement(frame)
+            rotation, position = self._imu_placement(frame)
             if self._imu_stamp is not None and not sample.stamp > self._imu_stamp:
                 self._out_of_order(source, 'Imu', sample.stamp, self._imu_stamp)
                 self._imu_stamp = None                 # time went back: start afresh
@@ -318,32 +483,56 @@ class StabilityMonitor:
             gravity = self.evaluator.default_gravity
         if self._imu_stamp is not None and sample.stamp - self._imu_stamp > self.settings.max_gap:
             self._imu_filter.reset()
-        self._imu_accel = self._imu_filter.update(
-            sample.stamp, rotation @ sample.linear_acceleration + gravity)
+        t = self._filter_time(sample.stamp, sample.stamp_ns)
+        measured = rotation @ sample.linear_acceleration + gravity
+        if self.deferred:
+            self._imu_row = self._imu_filter.record(t, measured)
+            self._imu_gravities.append(np.array(gravity))
+        else:
+            self._imu_accel = self._imu_filter.update(t, measured)
         self._imu_gravity = np.array(gravity)
+        self._imu_position = position
         self._imu_stamp = sample.stamp
         self._imu_frame_name = frame
         self._accept(source, sample.stamp)
 
-    def _source_for(self, source: str, sample: JointStateSample) -> _Source:
-        current = self._sources.get(source)
-        if current is not None and current.names == sample.names:
-            return current
-        unknown = [name for name in sample.names if name not in self._known]
+    def _layout(self, names: Tuple[str, ...]) -> Tuple[np.ndarray, np.ndarray]:
+        """Return (message index, state index) of the monitored joints among ``names``."""
+        layout = self._layouts.get(names)
+        if layout is not None:
+            return layout
+        unknown = [name for name in names if name not in self._known]
         if unknown:
             raise InputRejected('unknown_joint', f'JointState names joints that are not in '
                                 f'the robot model: {unknown}')
-        pairs = [(k, self._index[name]) for k, name in enumerate(sample.names)
-                 if name in self._index]
+        pairs = [(k, self._index[name]) for k, name in enumerate(names) if name in self._index]
         if not pairs:
             raise InputRejected('no_monitored_joints', 'JointState has none of the monitored '
                                 'joints')
-        message_index, state_index = (np.array(column, dtype=int) for column in zip(*pairs))
-        created = _Source(sample.names, message_index, state_index,
-                          JointMotionEstimator(len(pairs), self.settings.cutoff_hz,
-                                               self.settings.max_gap),
-                          current.last_stamp if current else None)
-        self._sources[source] = created
+        layout = tuple(np.array(column, dtype=int) for column in zip(*pairs))
+        if len(self._layouts) >= 64:       # bounded: a fuzzer may send any names
+            self._layouts.clear()
+        self._layouts[names] = layout
+        return layout
+
+    def _filter_for(self, topic: _Topic, names: Tuple[str, ...], measured: bool
+                    ) -> _JointFilter:
+        key = (names, measured)
+        found = topic.filters.get(key)
+        if found is not None:
+            topic.filters.move_to_end(key)
+            return found
+        message_index, state_index = self._layout(names)
+        if np.array_equal(message_index, np.arange(len(names))):
+            message_index = None             # every joint of the message, in order
+        created = _JointFilter(names, measured, message_index, state_index,
+                               JointMotionEstimator(len(state_index), self.settings.cutoff_hz,
+                                                    self.settings.max_gap))
+        topic.filters[key] = created
+        if len(topic.filters) > self.FILTERS_PER_TOPIC:
+            topic.filters.popitem(last=False)
+        if self.deferred:
+            self._filters_made.append(created)
         return created
 
     def joint_state(self, sample: JointStateSample, source: str = 'joint_states'
@@ -371,34 +560,95 @@ class StabilityMonitor:
         """
         Do everything ``joint_state`` does up to the core's evaluation; return its input.
 
-        The replay tool collects these and evaluates them in one batch, then calls
-        ``finish`` on each in order: the same numbers as ``joint_state``.
+        ``finish`` then runs the alarm on the core's result.
         """
+        if self.deferred:
+            raise RuntimeError('prepare() needs deferred=False; use record_joint_state()')
+        if not self._joint_sample(sample, source):
+            return None
+        inputs = self._state_inputs(sample.stamp)
+        if inputs is None:
+            return None
+        joint_age, odom_age, twist, accel, gravity = inputs
+        return PreparedState(sample.stamp, self._q.copy(), self._dq.copy(), self._ddq.copy(),
+                             twist, accel, gravity, joint_age,
+                             0.0 if odom_age is None else odom_age, sample.stamp_ns)
+
+    def record_joint_state(self, sample: JointStateSample,
+                           source: str = 'joint_states') -> bool:
+        """
+        Deferred mode: feed one joint-state sample; return True if it gives a state.
+
+        Everything but the numbers is as ``prepare``: the same acceptance, ``problem`` and
+        ``stats``.  ``resolve`` computes the recorded states.
+        """
+        if not self.deferred:
+            raise RuntimeError('record_joint_state() needs deferred=True')
+        if not self._joint_sample(sample, source):
+            return False
+        inputs = self._state_inputs(sample.stamp)
+        if inputs is None:
+            return False
+        joint_age, odom_age, _, _, gravity = inputs
+        self.problem = None        # unless the core finds the state not finite (finish_batch)
+        self._states.append((sample.stamp, sample.stamp_ns, self._owner.copy(),
+                             -1 if odom_age is None else self._odom_row,
+                             -1 if gravity is None else self._imu_row, joint_age,
+                             0.0 if odom_age is None else odom_age))
+        return True
+
+    def _joint_sample(self, sample: JointStateSample, source: str) -> bool:
+        """Accept (True) or reject (False, counted) a joint sample and run its filter."""
+        topic = self._topics.get(source)
+        if topic is None:
+            topic = self._topics[source] = _Topic()
+        names = sample.names
+        measured = sample.velocities is not None
+        joint_filter = topic.last_filter
+        stamp = sample.stamp
         try:
-            src = self._source_for(source, sample)
-            if src.last_stamp is not None and not sample.stamp > src.last_stamp:
-                self._out_of_order(source, 'JointState', sample.stamp, src.last_stamp)
-                src.estimator.reset()                 # time went back: start afresh
-                src.last_stamp = None
-                self._joint_stamp[src.state_index] = -np.inf
+            if (joint_filter is None or joint_filter.measured != measured
+                    or joint_filter.names != names):
+                self._layout(names)               # rejects unknown or unmonitored names
+                joint_filter = None
+            if topic.last_stamp is not None and not stamp > topic.last_stamp:
+                self._out_of_order(source, 'JointState', stamp, topic.last_stamp)
+                for dropped in topic.filters.values():     # time went back: start afresh
+                    self._joint_stamp[dropped.state_index] = -np.inf
+                topic.filters.clear()
+                joint_filter = None
         except InputRejected as error:
             self._reject(source, error)
-            return None
-        self._accept(source, sample.stamp)
-        if math.isnan(self.first_stamp):
-            self.first_stamp = sample.stamp        # the first accepted joint sample [s]
-        src.last_stamp = sample.stamp
-        q = sample.positions[src.message_index]
-        dq = None if sample.velocities is None else sample.velocities[src.message_index]
-        motion = src.estimator.update(sample.stamp, q, dq)
-        self._q[src.state_index] = q
-        if motion is None:
-            self._joint_stamp[src.state_index] = -np.inf
+            return False
+        if joint_filter is None:
+            joint_filter = topic.last_filter = self._filter_for(topic, names, measured)
+        self._accept(source, stamp)
+        if self.first_stamp != self.first_stamp:
+            self.first_stamp = stamp               # the first accepted joint sample [s]
+        topic.last_stamp = stamp
+        index, message_index = joint_filter.state_index, joint_filter.message_index
+        q = sample.positions if message_index is None else sample.positions[message_index]
+        dq = sample.velocities
+        if measured and message_index is not None:
+            dq = dq[message_index]
+        t = self._filter_time(stamp, sample.stamp_ns)
+        if self.deferred:
+            ready = joint_filter.estimator.record(t, q, dq)
+            joint_filter.rows.append(self._samples)
+            self._owner[index] = self._samples
+            self._samples += 1
+        else:
+            self._q[index] = q
+            motion = joint_filter.estimator.update(t, q, dq)
+            ready = motion is not None
+            if ready:
+                self._dq[index], self._ddq[index] = motion
+        if not ready:
+            self._joint_stamp[index] = -np.inf
             self.problem = f'joint filters of {source!r} warming up'
-            return None
-        self._dq[src.state_index], self._ddq[src.state_index] = motion
-        self._joint_stamp[src.state_index] = sample.stamp
-        return self._prepare_state(sample.stamp, sample.stamp_ns)
+            return False
+        self._joint_stamp[index] = stamp
+        return True
 
     def finish(self, prepared: PreparedState, result: StabilityResult
                ) -> Optional[MonitorOutput]:
@@ -417,10 +667,17 @@ class StabilityMonitor:
 
     # -- evaluation ----------------------------------------------------------------------------
 
-    def _prepare_state(self, stamp: float, stamp_ns: Optional[int] = None
-                       ) -> Optional[PreparedState]:
+    def _state_inputs(self, stamp: float) -> Optional[tuple]:
+        """
+        Check freshness; return (joint age, odometry age, twist, accel, gravity) or None.
+
+        None, with ``problem`` set, when a joint or the odometry or IMU is missing, stale or
+        warming up.  Odometry age is None without odometry; in deferred mode twist, accel and
+        gravity are None (``resolve`` fills them in) except that gravity is not None when
+        the IMU is used.
+        """
         settings = self.settings
-        oldest = float(self._joint_stamp.min())
+        oldest = min(self._joint_stamp.tolist())     # faster than ndarray.min() on a few
         if stamp - oldest > settings.joint_timeout:
             names = [self.robot.joint_names[k] for k in
                      np.flatnonzero(stamp - self._joint_stamp > settings.joint_timeout)]
@@ -428,8 +685,7 @@ class StabilityMonitor:
             self.problem = (f"{'missing' if never else 'stale'} joints: {names[:6]}"
                             f"{' …' if len(names) > 6 else ''}")
             return None
-        twist = accel = None
-        odom_age = 0.0
+        twist = accel = odom_age = None
         if self._odom is not None or settings.require_odometry:
             if self._odom is None:
                 self.problem = 'no odometry received yet'
@@ -439,10 +695,11 @@ class StabilityMonitor:
                 self.problem = (f'odometry stale: {odom_age:.3f} s from the joint state '
                                 f'(timeout {settings.odom_timeout:.3f} s)')
                 return None
-            if self._odom_accel is None:
+            if not self._odom_ready:
                 self.problem = 'odometry filter warming up'
                 return None
-            twist, accel = self._odom.twist, self._odom_accel
+            if not self.deferred:
+                twist, accel = self._odom.twist, self._odom_accel
         gravity = None
         if settings.use_imu:
             if self._imu_stamp is None:
@@ -453,23 +710,98 @@ class StabilityMonitor:
                                 f'state (timeout {settings.imu_timeout:.3f} s)')
                 return None
             gravity = self._imu_gravity
-            accel = self._imu_platform_accel(twist, accel)
-        return PreparedState(stamp, self._q.copy(), self._dq.copy(), self._ddq.copy(), twist,
-                             accel, gravity, stamp - oldest, odom_age, stamp_ns)
+            if not self.deferred:
+                accel = _imu_platform_accel(np.zeros(6) if twist is None else twist,
+                                            np.zeros(6) if accel is None else accel,
+                                            self._imu_accel, self._imu_position)
+        return stamp - oldest, odom_age, twist, accel, gravity
 
-    def _imu_platform_accel(self, twist: Optional[np.ndarray],
-                            accel: Optional[np.ndarray]) -> np.ndarray:
+    def resolve(self) -> PreparedBatch:
         """
-        Return the platform acceleration with its linear part from the IMU.
+        Deferred mode: compute every recorded state's inputs at once.
 
-        a_O = a_IMU - α × r - ω × (ω × r) moves the IMU point's acceleration to the base
-        origin (r = IMU position in B; ω, α from odometry, 0 without), and Pinocchio's
-        spatial acceleration is a_O - ω × v.
+        Raises
+        ------
+        DeferredOverflow
+            If a filter overflowed (finite inputs whose differences are not): the online
+            mode restarts that filter there, so the recording must be replayed with
+            ``deferred=False`` to give the same numbers.
+
         """
-        twist = np.zeros(6) if twist is None else twist
-        out = np.zeros(6) if accel is None else np.array(accel, dtype=float)
-        _, r = self._imu_placement(self._imu_frame_name)
-        v, omega, alpha = twist[:3], twist[3:], out[3:]
-        origin = self._imu_accel - np.cross(alpha, r) - np.cross(omega, np.cross(omega, r))
-        out[:3] = origin - np.cross(omega, v)
-        return out
+        count, n = len(self._states), self.robot.n_joints
+        (stamps, stamps_ns, owners, odom_rows, imu_rows, joint_ages,
+         odom_ages) = zip(*self._states) if count else ((),) * 7
+        q_all = np.zeros((self._samples, n))
+        dq_all = np.zeros((self._samples, n))
+        ddq_all = np.zeros((self._samples, n))
+        for joint_filter in self._filters_made:
+            if not joint_filter.rows:
+                continue
+            q, dq, ddq, ready = joint_filter.estimator.recorded()
+            if not (np.isfinite(dq[ready]).all() and np.isfinite(ddq[ready]).all()):
+                raise DeferredOverflow('a joint filter overflowed')
+            rows = np.array(joint_filter.rows)[:, None]
+            q_all[rows, joint_filter.state_index] = q
+            dq_all[rows, joint_filter.state_index] = dq
+            ddq_all[rows, joint_filter.state_index] = ddq
+        owner = np.array(owners, dtype=np.int64).reshape(count, n)
+        columns = np.arange(n)
+        twist, accel = np.zeros((count, 6)), np.zeros((count, 6))
+        odom_row = np.array(odom_rows, dtype=np.int64)
+        with_odom = odom_row >= 0
+        if self._odom_rows and with_odom.any():
+            twists, accels, ready = self._odom_diff.recorded()
+            if not np.isfinite(accels[ready]).all():
+                raise DeferredOverflow('the odometry filter overflowed')
+            twist[with_odom] = twists[odom_row[with_odom]]
+            accel[with_odom] = accels[odom_row[with_odom]]
+        gravity = None
+        imu_row = np.array(imu_rows, dtype=np.int64)
+        if self.settings.use_imu and count:
+            filtered = self._imu_filter.recorded()
+            if not np.isfinite(filtered).all():
+                raise DeferredOverflow('the IMU filter overflowed')
+            gravity = np.array(self._imu_gravities)[imu_row]
+            accel = _imu_platform_accel(twist, accel, filtered[imu_row], self._imu_position)
+        return PreparedBatch(np.array(stamps, dtype=float), list(stamps_ns),
+                             q_all[owner, columns], dq_all[owner, columns],
+                             ddq_all[owner, columns], twist, accel, gravity,
+                             np.array(joint_ages, dtype=float),
+                             np.array(odom_ages, dtype=float))
+
+    def finish_batch(self, batch: PreparedBatch, result: StabilityResult) -> ScoredSeries:
+        """Deferred mode: run the alarm over the evaluated states, in order."""
+        valid = np.asarray(result.valid, dtype=bool)
+        margins = np.asarray(result.margin, dtype=float).tolist()
+        stamps = batch.stamp.tolist()
+        levels = np.zeros(len(stamps), dtype=np.int64)
+        transitions: List[AlarmTransition] = []
+        alarm = self.alarm
+        for k in np.flatnonzero(valid).tolist():
+            transition = alarm.update(stamps[k], margins[k])
+            if transition is not None:
+                transitions.append(transition)
+            levels[k] = alarm.level
+        if len(valid):
+            self.problem = None if valid[-1] else 'no margin: non-finite state'
+        keep = np.flatnonzero(valid)
+        return ScoredSeries(batch.stamp[keep], [batch.stamp_ns[k] for k in keep.tolist()],
+                            result.select(keep), levels[keep], transitions,
+                            batch.joint_age[keep], batch.odom_age[keep], batch.q[keep])
+
+
+def _imu_platform_accel(twist: np.ndarray, accel: np.ndarray, imu_accel: np.ndarray,
+                        imu_position: np.ndarray) -> np.ndarray:
+    """
+    Return the platform acceleration with its linear part from the IMU, (6,) or (N, 6).
+
+    a_O = a_IMU - α × r - ω × (ω × r) moves the IMU point's acceleration to the base origin
+    (r = IMU position in B; ω, α from odometry, 0 without), and Pinocchio's spatial
+    acceleration is a_O - ω × v.
+    """
+    out = np.array(accel, dtype=float)
+    v, omega, alpha = twist[..., :3], twist[..., 3:], out[..., 3:]
+    origin = (imu_accel - np.cross(alpha, imu_position)
+              - np.cross(omega, np.cross(omega, imu_position)))
+    out[..., :3] = origin - np.cross(omega, v)
+    return out

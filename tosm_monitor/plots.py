@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, Dict, Sequence
+from typing import Any, Dict
 
 from matplotlib.figure import Figure
 import numpy as np
-from tosm_monitor.monitor import MonitorOutput
+from tosm_monitor.monitor import ScoredSeries
 from tosm_monitor.stability import StabilityEvaluator
 
 __all__ = ['plot_replay']
@@ -21,7 +21,7 @@ __all__ = ['plot_replay']
 _LEVEL_COLOURS = {'WARN': '#f5c400', 'CRITICAL': '#e03030'}
 
 
-def plot_replay(path: Path, outputs: Sequence[MonitorOutput], report: Dict[str, Any],
+def plot_replay(path: Path, series: ScoredSeries, report: Dict[str, Any],
                 evaluator: StabilityEvaluator) -> None:
     """
     Draw φ over time with threshold bands and alarm episodes, φ_i, and the critical axis.
@@ -30,7 +30,7 @@ def plot_replay(path: Path, outputs: Sequence[MonitorOutput], report: Dict[str, 
     ----------
     path
         PNG file to write.
-    outputs
+    series
         The evaluated states, in time order.
     report
         The bag's summary (episodes, minimum, thresholds come from the monitor settings).
@@ -38,11 +38,11 @@ def plot_replay(path: Path, outputs: Sequence[MonitorOutput], report: Dict[str, 
         The core (for the axis endpoints in the legend).
 
     """
-    t0 = outputs[0].stamp
-    t = np.array([o.stamp for o in outputs]) - t0
-    margin = np.array([float(o.result.margin) for o in outputs])
-    margins = np.array([o.result.margins for o in outputs])
-    axis = np.array([int(o.result.critical_axis) + 1 for o in outputs])
+    t0 = float(series.stamp[0])
+    t = series.stamp - t0
+    margin = series.result.margin
+    margins = series.result.margins
+    axis = series.result.critical_axis + 1
     warn, critical = report.get('warn_threshold'), report.get('critical_threshold')
     fig = Figure(figsize=(11, 8))
     ax_phi, ax_axes, ax_crit = fig.subplots(3, 1, sharex=True,

@@ -25,7 +25,7 @@ import json
 from pathlib import Path
 import sys
 import time
-from typing import Any, Dict, Iterable, List, Optional, Sequence
+from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 from tosm_monitor.alarms import AlarmLevel, AlarmMonitor
@@ -33,7 +33,8 @@ from tosm_monitor.bag_reading import BagMessages, open_bag
 from tosm_monitor.check import robot_config_path
 from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
                                       odometry_sample)
-from tosm_monitor.monitor import MonitorOutput, PreparedState, StabilityMonitor
+from tosm_monitor.monitor import (DeferredOverflow, MonitorOutput, MonitorSettings,
+                                  ScoredSeries, series_from_outputs, StabilityMonitor)
 from tosm_monitor.parameters import defaults, load_params_file, monitor_settings
 from tosm_monitor.resources import PACKAGE_NAME, package_share
 from tosm_monitor.robot import ConfigError, load_robot_config, Payload, RobotModel
@@ -104,24 +105,26 @@ def find_bags(inputs: Sequence[str]) -> List[Path]:
 
 
 class _Progress:
+    """A progress bar on stderr, redrawn at most every 0.2 s."""
+
     def __init__(self, enabled: bool, label: str, total: Optional[int]):
         self.enabled, self.label, self.total = enabled, label, total
-        self.count = 0
         self._last = 0.0
 
-    def step(self) -> None:
-        self.count += 1
+    def show(self, count: int) -> None:
+        """Show ``count`` messages done."""
         if self.enabled and time.monotonic() - self._last > 0.2:
             self._last = time.monotonic()
             if self.total:
-                done = min(self.count / self.total, 1.0)
+                done = min(count / self.total, 1.0)
                 bar = '#' * int(30 * done)
                 sys.stderr.write(f'\r{self.label}: [{bar:<30}] {100 * done:3.0f}%')
             else:
-                sys.stderr.write(f'\r{self.label}: {self.count} messages')
+                sys.stderr.write(f'\r{self.label}: {count} messages')
             sys.stderr.flush()
 
     def close(self) -> None:
+        """Clear the bar."""
         if self.enabled:
             sys.stderr.write('\r' + ' ' * 60 + '\r')
 
@@ -152,50 +155,96 @@ def _time_in(stamps: np.ndarray, levels: np.ndarray, level: AlarmLevel, cap: flo
 
 
 def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
-          report: Dict[str, Any], progress: _Progress) -> List[PreparedState]:
-    """Feed the bag's messages to the monitor; return the states ready for the core."""
-    joint_topics = config.joint_topics
+          report: Dict[str, Any], progress: _Progress) -> List[MonitorOutput]:
+    """
+    Feed the bag's messages to the monitor.
+
+    Deferred monitor: records the states (``resolve`` computes them), returns [].  Online
+    monitor: returns every output.
+    """
+    joint_topics = set(config.joint_topics)
     odom, imu = config.topic('odom_topic'), config.topic('imu_topic')
     use_imu = bool(config.parameters.get('use_imu', False))
-    wanted = [t for t in joint_topics + [odom] + ([imu] if use_imu else []) if t]
-    prepared: List[PreparedState] = []
+    wanted = [t for t in config.joint_topics + [odom] + ([imu] if use_imu else []) if t]
+    outputs: List[MonitorOutput] = []
     problems: Dict[str, int] = {}
     read: Dict[str, int] = dict.fromkeys(wanted, 0)
     gaps: List[Dict[str, float]] = []
     last_joint: Optional[float] = None
     max_gap = float(config.parameters.get('max_gap', defaults()['max_gap']))
-    for message in bag.messages(wanted):
-        progress.step()
-        read[message.topic] += 1
+    deserialize = bag.deserialize
+    feed = monitor.record_joint_state if monitor.deferred else monitor.joint_state
+    for count, (topic, msgtype, _, data) in enumerate(bag.messages(wanted), 1):
+        if not count & 1023:
+            progress.show(count)
+        read[topic] += 1
         try:
-            msg = bag.deserialize(message.data, message.msgtype)
+            msg = deserialize(data, msgtype)
         except Exception as error:  # a corrupt message inside an intact bag: count it
-            monitor.reject(message.topic, InputRejected('undecodable', f'{error}'))
+            monitor.reject(topic, InputRejected('undecodable', f'{error}'))
             continue
         try:
-            if message.topic in joint_topics:
+            if topic in joint_topics:
                 sample = joint_state_sample(msg)
-                state = monitor.prepare(sample, message.topic)
-                if last_joint is not None and sample.stamp - last_joint > max_gap:
-                    gaps.append({'start': last_joint, 'duration': sample.stamp - last_joint})
-                last_joint = sample.stamp if last_joint is None else max(last_joint,
-                                                                         sample.stamp)
-                if state is None:
-                    if monitor.problem:
+                rejections = monitor.rejection_count
+                state = feed(sample, topic)
+                stamp = sample.stamp
+                if last_joint is None:
+                    last_joint = stamp
+                elif stamp > last_joint:
+                    if stamp - last_joint > max_gap:
+                        gaps.append({'start': last_joint, 'duration': stamp - last_joint})
+                    last_joint = stamp
+                if not state:
+                    if monitor.problem and monitor.rejection_count == rejections:
                         key = monitor.problem.split(':')[0]
                         problems[key] = problems.get(key, 0) + 1
-                else:
-                    prepared.append(state)
-            elif message.topic == odom:
-                monitor.odometry(odometry_sample(msg), message.topic)
-            elif message.topic == imu:
-                monitor.imu(imu_sample(msg), message.topic)
+                elif state is not True:
+                    outputs.append(state)
+            elif topic == odom:
+                monitor.odometry(odometry_sample(msg), topic)
+            elif topic == imu:
+                monitor.imu(imu_sample(msg), topic)
         except InputRejected as error:
-            monitor.reject(message.topic, error)
+            monitor.reject(topic, error)
     report['messages_read'] = read
     report['gaps'] = gaps
     report['no_margin_samples'] = problems
-    return prepared
+    return outputs
+
+
+def _evaluate(bag: BagMessages, path: Path, config: ReplayConfig,
+              evaluator: StabilityEvaluator, settings: MonitorSettings,
+              report: Dict[str, Any], progress: _Progress) -> Tuple[StabilityMonitor,
+                                                                    ScoredSeries]:
+    """
+    Score the bag's states; return the monitor (for its statistics) and the series.
+
+    Deferred first: every filter and the core run over the whole bag at once.  If a filter
+    overflowed there (finite inputs whose differences are not), the bag is read again with
+    the online monitor, which restarts that filter exactly where the node would.
+    """
+    monitor = StabilityMonitor(evaluator, settings, deferred=True)
+    _read(bag, config, monitor, report, progress)
+    try:
+        batch = monitor.resolve()
+    except DeferredOverflow:
+        bag.close()
+        bag = open_bag(path)
+        monitor = StabilityMonitor(evaluator, settings)
+        outputs = _read(bag, config, monitor, report, _Progress(False, '', None))
+        return monitor, series_from_outputs(outputs, evaluator.robot.n_joints,
+                                            evaluator.polygon.n_axes)
+    finally:
+        bag.close()
+    result = evaluator.evaluate_batch(batch.q, batch.dq, batch.ddq, batch.twist, batch.accel,
+                                      batch.gravity)
+    series = monitor.finish_batch(batch, result)
+    invalid = len(batch) - len(series)
+    if invalid:          # what the online monitor reports for each of them
+        problems = report['no_margin_samples']
+        problems['no margin'] = problems.get('no margin', 0) + invalid
+    return monitor, series
 
 
 _MODELS: Dict[str, tuple] = {}   # robot name -> (RobotModel, StabilityEvaluator), per process
@@ -305,15 +354,13 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
         bag.close()
         return _finish_report(report, out)
     robot, evaluator, settings = _configured(config, robot_name)
-    monitor = StabilityMonitor(evaluator, settings)
     report['robot'] = robot.config.name
     total = sum(bag.counts.get(t) or 0 for t in wanted) or None
     progress = _Progress(config.progress, name, total)
     try:
-        prepared = _read(bag, config, monitor, report, progress)
+        monitor, series = _evaluate(bag, path, config, evaluator, settings, report, progress)
     finally:
         progress.close()
-        bag.close()
     if bag.stopped:
         report['errors'].append(f'{path}: damaged: {bag.stopped}')
     for topic, read in report['messages_read'].items():
@@ -326,39 +373,26 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
                    in monitor.stats.items() if stats.rejected.get('undecodable')}
     if undecodable:
         report['errors'].append(f'{path}: damaged: undecodable messages {undecodable}')
-    outputs: List[MonitorOutput] = []
-    if prepared:
-        batch = evaluator.evaluate_batch(
-            np.array([s.q for s in prepared]), np.array([s.dq for s in prepared]),
-            np.array([s.ddq for s in prepared]),
-            np.array([np.zeros(6) if s.twist is None else s.twist for s in prepared]),
-            np.array([np.zeros(6) if s.accel is None else s.accel for s in prepared]),
-            np.array([evaluator.default_gravity if s.gravity is None else s.gravity
-                      for s in prepared]))
-        for k, state in enumerate(prepared):
-            output = monitor.finish(state, batch.row(k))
-            if output is not None:
-                outputs.append(output)
     report['rejected'] = {topic: dict(stats.rejected) for topic, stats
                           in sorted(monitor.stats.items()) if stats.rejected}
     report['accepted'] = {topic: stats.accepted for topic, stats
                           in sorted(monitor.stats.items())}
-    if not outputs:
+    if not len(series):
         report['errors'].append(f'{path}: no margin could be computed ('
                                 f'{_why_no_margin(report, monitor)})')
     report['warn_threshold'], report['critical_threshold'] = settings.warn, settings.critical
-    _summarise(report, outputs, robot, evaluator, settings.max_gap)
+    _summarise(report, series, robot, evaluator, settings.max_gap)
     report['seconds_to_score'] = time.perf_counter() - started
-    if outputs:
+    if len(series):
         config.output.mkdir(parents=True, exist_ok=True)
         out.mkdir(parents=True, exist_ok=True)
-        _write_timeseries(out, outputs, robot.polygon.n_axes)
+        _write_timeseries(out, series, robot.polygon.n_axes)
         if config.plot:
             from tosm_monitor.plots import plot_replay
-            plot_replay(out / 'plot.png', outputs, report, evaluator)
+            plot_replay(out / 'plot.png', series, report, evaluator)
         if config.write_bag:
             from tosm_monitor.scored_bag import write_scored_bag
-            write_scored_bag(path, out / 'scored', outputs, evaluator, settings,
+            write_scored_bag(path, out / 'scored', series, evaluator, settings,
                              float(config.parameters.get('markers_period', 0.1)))
     return _finish_report(report, out)
 
@@ -376,24 +410,22 @@ def _why_no_margin(report: Dict[str, Any], monitor: StabilityMonitor) -> str:
     return 'no JointState on the configured topics'
 
 
-def _summarise(report: Dict[str, Any], outputs: List[MonitorOutput], robot: RobotModel,
+def _summarise(report: Dict[str, Any], series: ScoredSeries, robot: RobotModel,
                evaluator: StabilityEvaluator, max_gap: float) -> None:
-    report['samples_evaluated'] = len(outputs)
+    report['samples_evaluated'] = len(series)
     report['tom_norm'] = evaluator.tom_norm
-    if not outputs:
+    if not len(series):
         report['max_level'] = None
         return
-    stamps = np.array([o.stamp for o in outputs])
-    margins = np.array([float(o.result.margin) for o in outputs])
-    axes = np.array([int(o.result.critical_axis) for o in outputs])
-    levels = np.array([int(o.level) for o in outputs])
+    stamps, margins = series.stamp, series.result.margin
+    axes, levels = series.result.critical_axis, series.level
     worst = int(np.argmin(margins))
     report.update({
         'start': float(stamps[0]), 'end': float(stamps[-1]),
         'duration': float(stamps[-1] - stamps[0]),
         'min_margin': float(margins[worst]), 'min_margin_time': float(stamps[worst]),
         'min_margin_axis': int(axes[worst]) + 1,
-        'min_margin_edge': outputs[worst].result.critical_edge.tolist(),
+        'min_margin_edge': series.result.critical_edge[worst].tolist(),
         'time_in_warn': _time_in(stamps, levels, AlarmLevel.WARN, max_gap),
         'time_in_critical': _time_in(stamps, levels, AlarmLevel.CRITICAL, max_gap),
         'max_level': AlarmLevel(int(levels.max())).name,
@@ -412,33 +444,36 @@ def _finish_report(report: Dict[str, Any], out: Path) -> Dict[str, Any]:
     return report
 
 
-def _write_timeseries(out: Path, outputs: List[MonitorOutput], n_axes: int) -> None:
+def _write_timeseries(out: Path, series: ScoredSeries, n_axes: int) -> None:
     columns = (['time', 'margin', 'critical_axis', 'alarm']
                + [f'margin_{i + 1}' for i in range(n_axes)]
                + [f'tom_{i + 1}' for i in range(n_axes)]
                + ['zmp_x', 'zmp_y', 'zmp_z', 'zmp_distance', 'joint_age', 'odom_age'])
-    numbers = np.array([[o.stamp, float(o.result.margin), *o.result.margins, *o.result.tom,
-                         *o.result.zmp, float(o.result.zmp_distance), o.joint_age, o.odom_age]
-                        for o in outputs])
-    axes = [int(o.result.critical_axis) + 1 for o in outputs]
-    levels = [o.level.name for o in outputs]
+    result = series.result
+    numbers = np.column_stack([result.margin, result.margins, result.tom, result.zmp,
+                               result.zmp_distance, series.joint_age, series.odom_age])
+    axes = (result.critical_axis + 1).tolist()
+    names = {int(level): level.name for level in AlarmLevel}
+    levels = [names[level] for level in series.level.tolist()]
     # The exact input stamps (float seconds lose ~100 ns at epoch scale).
-    times = [f'{o.stamp_ns // 1_000_000_000}.{o.stamp_ns % 1_000_000_000:09d}'
-             if o.stamp_ns is not None else f'{o.stamp:.9f}' for o in outputs]
-    # One format string per row: several times faster than csv.writer on floats.
+    times = [f'{ns // 1_000_000_000}.{ns % 1_000_000_000:09d}' if ns is not None
+             else f'{t:.9f}' for t, ns in zip(series.stamp.tolist(), series.stamp_ns)]
+    # One format string per row, fed column lists: several times faster than csv.writer.
+    # %.17g: every float read back exactly.
     row = ('%s,%.17g,%d,%s,' + ','.join(['%.17g'] * (2 * n_axes + 6)) + '\n')
+    values = [times, numbers[:, 0].tolist(), axes, levels] + [
+        column.tolist() for column in numbers[:, 1:].T]
     with open(out / 'timeseries.csv', 'w') as stream:
         stream.write(','.join(columns) + '\n')
-        stream.writelines(row % (t, r[1], a, level, *r[2:])
-                          for t, r, a, level in zip(times, numbers.tolist(), axes, levels))
+        stream.writelines(map(row.__mod__, zip(*values)))
     try:
         import pyarrow
         import pyarrow.parquet
     except ImportError:
         return
-    data = {'time': numbers[:, 0], 'margin': numbers[:, 1], 'critical_axis': axes,
+    data = {'time': series.stamp, 'margin': numbers[:, 0], 'critical_axis': axes,
             'alarm': levels}
-    data.update({c: numbers[:, k + 2] for k, c in enumerate(columns[4:])})
+    data.update({c: numbers[:, k + 1] for k, c in enumerate(columns[4:])})
     pyarrow.parquet.write_table(pyarrow.table(data), out / 'timeseries.parquet')
 
 

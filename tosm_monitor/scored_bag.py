@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from pathlib import Path
 import shutil
-from typing import Sequence
 
 from rclpy.serialization import serialize_message
 from rosbags.rosbag2 import StoragePlugin, Writer
@@ -17,7 +16,7 @@ from rosbags.typesys import get_typestore, Stores
 from std_msgs.msg import Header
 from tosm_monitor import outputs
 from tosm_monitor.bag_reading import open_bag
-from tosm_monitor.monitor import MonitorOutput, MonitorSettings
+from tosm_monitor.monitor import MonitorSettings, ScoredSeries
 from tosm_monitor.parameters import NODE_NAME
 from tosm_monitor.stability import StabilityEvaluator
 
@@ -31,7 +30,7 @@ _TYPES = {'margin': 'std_msgs/msg/Float64', 'axis_margins': 'std_msgs/msg/Float6
           'markers': 'visualization_msgs/msg/MarkerArray'}
 
 
-def write_scored_bag(source: Path, target: Path, results: Sequence[MonitorOutput],
+def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
                      evaluator: StabilityEvaluator, settings: MonitorSettings,
                      markers_period: float = 0.1) -> None:
     """
@@ -57,7 +56,8 @@ def write_scored_bag(source: Path, target: Path, results: Sequence[MonitorOutput
                      for name, msgtype in _TYPES.items()}
             level = None
             next_markers = None
-            for output in results:
+            for k in range(len(series)):
+                output = series.output(k)
                 time_ns = (output.stamp_ns if output.stamp_ns is not None
                            else round(output.stamp * 1e9))
                 stamp = outputs.Time(sec=time_ns // 1_000_000_000,

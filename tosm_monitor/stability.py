@@ -57,6 +57,7 @@ from tosm_monitor.robot import ConfigError, Payload, RobotModel
 
 __all__ = ['StabilityEvaluator', 'StabilityResult', 'motion_cross_force']
 
+_BATCH_CHUNK = 16384     # states per batched RNEA call (bounds the temporary arrays)
 _MIN_NORMAL_FORCE = 1e-6   # [N] below this the ZMP is undefined (robot not pressed on ground)
 
 
@@ -106,6 +107,14 @@ class StabilityResult:
                                int(self.critical_axis[k]), self.critical_edge[k],
                                self.contact_wrench[k], self.zmp[k], float(self.zmp_distance[k]),
                                bool(self.valid[k]))
+
+    def select(self, rows: np.ndarray) -> 'StabilityResult':
+        """Return the states ``rows`` (indices or a mask) of a batch result as a batch."""
+        return StabilityResult(*(getattr(self, name)[rows] for name in _RESULT_FIELDS))
+
+
+_RESULT_FIELDS = ('tom', 'margins', 'margin', 'critical_axis', 'critical_edge',
+                  'contact_wrench', 'zmp', 'zmp_distance', 'valid')
 
 
 def _skew(x: np.ndarray) -> np.ndarray:
@@ -350,27 +359,40 @@ class StabilityEvaluator:
         """
         q = np.asarray(q, dtype=float)
         count = len(q)
+        twist = np.broadcast_to(0.0 if twist is None else twist, (count, 6))
+        accel = np.broadcast_to(0.0 if accel is None else accel, (count, 6))
+        gravity = np.broadcast_to(self.default_gravity if gravity is None else gravity,
+                                  (count, 3))
+        wrench = np.empty((count, 6))
+        for start in range(0, count, _BATCH_CHUNK):
+            rows = slice(start, start + _BATCH_CHUNK)
+            wrench[rows] = self._batch_wrench(q[rows], None if dq is None else dq[rows],
+                                              None if ddq is None else ddq[rows],
+                                              twist[rows], accel[rows], gravity[rows])
+        if not self.platform_inertia:
+            wrench -= self._platform_inertial_wrench(twist, accel)
+        return self.from_wrench(wrench)
+
+    def _batch_wrench(self, q: np.ndarray, dq: Optional[np.ndarray],
+                      ddq: Optional[np.ndarray], twist: np.ndarray, accel: np.ndarray,
+                      gravity: np.ndarray) -> np.ndarray:
+        """Return the ground wrenches W_c of a chunk of states, (N, 6) [N, N·m]."""
+        count = len(q)
         q_full = self.robot.configurations(q)
         v = np.zeros((count, self._nv))
         a = np.zeros((count, self._nv))
-        if twist is not None:
-            v[:, :6] = twist
+        v[:, :6] = twist
+        a[:, :6] = accel
+        a[:, :3] -= gravity
         if dq is not None:
             v[:, self._v_index] = dq
-        if accel is not None:
-            a[:, :6] = accel
-        a[:, :3] -= self.default_gravity if gravity is None else gravity
         if ddq is not None:
             a[:, self._v_index] = ddq
-        wrench = np.empty((count, 6))
-        model, data, rnea = self.model, self.data, pin.rnea
-        for k in range(count):
-            wrench[k] = rnea(model, data, q_full[k], v[k], a[k])[:6]
-        if not self.platform_inertia:
-            wrench -= self._platform_inertial_wrench(
-                None if twist is None else np.broadcast_to(twist, (count, 6)),
-                None if accel is None else np.broadcast_to(accel, (count, 6)))
-        return self.from_wrench(wrench)
+        # Pinocchio's batched RNEA on one thread: the same C++ per state as pin.rnea, without
+        # a Python call per state.  The pool copies the model, so it is made per call
+        # (~0.1 ms): payloads may have changed the model's inertias since the last one.
+        pool = pin.ModelPool(self.model, 1)
+        return pin.rneaInParallel(1, pool, q_full.T, v.T, a.T)[:6].T
 
     def from_wrench(self, wrench: np.ndarray) -> StabilityResult:
         """

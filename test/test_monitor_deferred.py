@@ -1,0 +1,166 @@
+"""
+Deferred monitoring (the replay tool) gives the online monitor's numbers on the same samples.
+
+The online ``StabilityMonitor`` evaluates each joint sample as it comes; the deferred one
+records states and computes them all at once (filters by prefix scan, batched core).  Random
+streams with every irregularity the bookkeeping knows (two topics, a second joint set on one
+topic, measured and estimated velocities, jitter, gaps, stamps out of order, time going back
+for good, odometry stopping, the IMU) must give the same states, margins to rounding, alarm
+levels and transitions, statistics and problems.
+"""
+
+from typing import List, Tuple
+
+import numpy as np
+import pytest
+from tosm_monitor.check import robot_config_path
+from tosm_monitor.conversions import ImuSample, JointStateSample, OdometrySample
+from tosm_monitor.monitor import (DeferredOverflow, MonitorSettings, series_from_outputs,
+                                  StabilityMonitor, TIME_RESET_SAMPLES)
+from tosm_monitor.robot import RobotModel
+from tosm_monitor.stability import StabilityEvaluator
+
+EPOCH_NS = 1_700_000_000 * 1_000_000_000     # epoch-scale stamps, as from a robot
+
+
+@pytest.fixture(scope='module')
+def evaluator():
+    return StabilityEvaluator(RobotModel.load(robot_config_path('reference_dual_arm')))
+
+
+def _stream(evaluator, seed: int, use_imu: bool = False) -> List[Tuple[str, object]]:
+    """Return a random, irregular stream of (topic, sample)."""
+    rng = np.random.default_rng(seed)
+    names = tuple(evaluator.robot.joint_names)
+    left, right = names[:6], names[6:]
+    home = evaluator.robot.posture('home')
+    base = evaluator.robot.config.base_frame
+    stream = []
+    ns = EPOCH_NS
+    back_at = rng.integers(400, 700)
+    for k in range(1200):
+        ns += int(rng.choice([2_000_000, 1_900_000, 2_150_000]))
+        if k in (300, 301) or rng.random() < 0.004:
+            ns += int(rng.uniform(0.12, 0.3) * 1e9)                 # a gap over max_gap
+        if k == back_at:
+            ns -= 5 * 10**9                                         # time goes back for good
+        t = ns * 1e-9
+        q = home + 0.4 * np.sin(2 * np.pi * 0.7 * t + np.arange(12))
+        dq = 0.4 * 2 * np.pi * 0.7 * np.cos(2 * np.pi * 0.7 * t + np.arange(12))
+        if k % 5 == 0 and not 800 < k < 900:                        # odometry stops a while
+            twist = np.array([0.5 * np.sin(t), 0.1, 0.0, 0.0, 0.0, 0.3 * np.cos(t)])
+            stamp_ns = ns - int(rng.integers(0, 3)) * 1_000_000
+            if rng.random() < 0.02:
+                stamp_ns -= 50_000_000                              # out of order
+            stream.append(('odom', OdometrySample(stamp_ns * 1e-9, base, twist, stamp_ns)))
+        if use_imu and k % 2 == 0:
+            roll = 0.05 * np.sin(t)
+            orientation = np.array([np.sin(roll / 2), 0.0, 0.0, np.cos(roll / 2)])
+            accel = np.array([0.2 * np.cos(t), 0.0, 9.81]) + rng.normal(0, 0.05, 3)
+            stream.append(('imu', ImuSample(t, base, orientation, accel, ns)))
+        stamp_ns = ns - (80_000_000 if rng.random() < 0.01 else 0)   # out of order
+        measured = (k // 150) % 2 == 0
+        if k % 3 == 0 and 100 < k < 250:      # the second arm also on the first topic
+            stream.append(('left', JointStateSample(stamp_ns * 1e-9, right, q[6:],
+                                                    dq[6:] if measured else None, stamp_ns)))
+            stamp_ns += 100_000
+        stream.append(('left', JointStateSample(stamp_ns * 1e-9, left[::-1], q[5::-1],
+                                                dq[5::-1] if measured else None, stamp_ns)))
+        if k % 2 == 0 or k > 1000:
+            stream.append(('right', JointStateSample(stamp_ns * 1e-9, right, q[6:],
+                                                     dq[6:] if not measured else None,
+                                                     stamp_ns)))
+    return stream
+
+
+def _settings(evaluator, use_imu: bool) -> MonitorSettings:
+    return MonitorSettings(odom_child_frame=evaluator.robot.config.base_frame, warn=0.75,
+                           critical=0.6, min_dwell=0.05, use_imu=use_imu)
+
+
+def _feed(monitor: StabilityMonitor, stream, deferred: bool):
+    problems, outputs = [], []
+    for topic, sample in stream:
+        if topic == 'odom':
+            monitor.odometry(sample, topic)
+        elif topic == 'imu':
+            monitor.imu(sample, topic)
+        else:
+            rejections = monitor.rejection_count
+            output = (monitor.record_joint_state if deferred else monitor.joint_state)(
+                sample, topic)
+            if not output:
+                problems.append(monitor.problem if monitor.rejection_count == rejections
+                                else 'rejected')
+            elif not deferred:
+                outputs.append(output)
+    return problems, outputs
+
+
+@pytest.mark.parametrize('seed, use_imu', [(1, False), (2, False), (3, True), (4, True)])
+def test_deferred_equals_online(evaluator, seed, use_imu):
+    stream = _stream(evaluator, seed, use_imu)
+    settings = _settings(evaluator, use_imu)
+    online = StabilityMonitor(evaluator, settings)
+    online_problems, outputs = _feed(online, stream, deferred=False)
+    expected = series_from_outputs(outputs, evaluator.robot.n_joints, evaluator.polygon.n_axes)
+    deferred = StabilityMonitor(evaluator, settings, deferred=True)
+    deferred_problems, _ = _feed(deferred, stream, deferred=True)
+    batch = deferred.resolve()
+    series = deferred.finish_batch(batch, evaluator.evaluate_batch(
+        batch.q, batch.dq, batch.ddq, batch.twist, batch.accel, batch.gravity))
+
+    assert len(series) > 300
+    assert deferred_problems == online_problems
+    assert len(set(online_problems)) >= 4                      # the stream is irregular
+    assert {topic: stats.time_resets for topic, stats in online.stats.items()} == {
+        topic: stats.time_resets for topic, stats in deferred.stats.items()}
+    assert sum(s.time_resets for s in online.stats.values()) >= 1
+    assert all(online.stats[t].rejected == deferred.stats[t].rejected for t in online.stats)
+    assert sum(sum(s.rejected.values()) for s in online.stats.values()) >= 5
+    assert series.stamp_ns == expected.stamp_ns
+    np.testing.assert_array_equal(series.q, expected.q)
+    np.testing.assert_allclose(series.result.margins, expected.result.margins, rtol=0,
+                               atol=1e-11)
+    np.testing.assert_allclose(series.result.tom, expected.result.tom, rtol=1e-11,
+                               atol=1e-9)
+    np.testing.assert_allclose(series.result.zmp, expected.result.zmp, rtol=0, atol=1e-11)
+    np.testing.assert_array_equal(series.result.critical_axis, expected.result.critical_axis)
+    np.testing.assert_array_equal(series.level, expected.level)
+    assert len(series.transitions) >= 2
+    assert [(t.time, t.previous, t.level) for t in series.transitions] == [
+        (t.time, t.previous, t.level) for t in expected.transitions]
+    np.testing.assert_array_equal(series.joint_age, expected.joint_age)
+    np.testing.assert_array_equal(series.odom_age, expected.odom_age)
+
+
+def test_two_joint_sets_on_one_topic_keep_their_filters(evaluator):
+    stream = [(topic, sample) for topic, sample in _stream(evaluator, 5) if topic != 'right']
+    for deferred in (False, True):
+        monitor = StabilityMonitor(evaluator, _settings(evaluator, False), deferred)
+        problems, _ = _feed(monitor, stream[:800], deferred)
+        warming = [p for p in problems if 'warming up' in p]
+        assert len(warming) < 20, deferred      # the set changes ~50 times
+
+
+def test_overflow_is_left_to_the_online_monitor(evaluator):
+    names = tuple(evaluator.robot.joint_names)
+    base = evaluator.robot.config.base_frame
+    deferred = StabilityMonitor(evaluator, _settings(evaluator, False), deferred=True)
+    for k in range(6):
+        t = 1.0 + 0.002 * k
+        deferred.odometry(OdometrySample(t, base, np.zeros(6)))
+        q = np.full(12, 1e308 * (-1) ** k)                     # finite, differences are not
+        deferred.record_joint_state(JointStateSample(t, names, q, None))
+    with np.errstate(over='ignore', invalid='ignore'), pytest.raises(DeferredOverflow):
+        deferred.resolve()
+
+
+def test_modes_are_not_mixed(evaluator):
+    online = StabilityMonitor(evaluator, _settings(evaluator, False))
+    sample = JointStateSample(0.0, tuple(evaluator.robot.joint_names), np.zeros(12), None)
+    with pytest.raises(RuntimeError):
+        online.record_joint_state(sample)
+    with pytest.raises(RuntimeError):
+        StabilityMonitor(evaluator, _settings(evaluator, False), deferred=True).prepare(sample)
+    assert TIME_RESET_SAMPLES > 1
