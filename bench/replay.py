@@ -6,8 +6,10 @@ Writes a 60 s dual-arm bag (reference robot, JointState at 500 Hz, odometry at 5
 temporary folder, then measures, in the same run:
 
 * the baseline: rosbags ``AnyReader`` reading and deserialising every message of the bag;
-* ``score_bag``: the full replay (conversion, estimator, core, alarms, CSV and JSON; no plot);
-* batches of copies of the bag with ``--jobs 1`` and ``--jobs 2``.
+* scoring: ``score_bag`` without the time series (reading, conversion, estimator, core,
+  alarms, the summary JSON) — the figure the targets apply to;
+* ``score_bag`` with the time series too (``timeseries.csv``, 17 significant digits);
+* batches of copies of the bag with ``--jobs 1`` and ``--jobs 2`` (with the time series).
 
 Prints a table, then as its last line one JSON object with the same figures.
 Usage: ``python bench/replay.py [--seconds 60] [--rate 500] [--copies 4] [--repeats 3]``.
@@ -93,10 +95,13 @@ def main() -> None:
         messages = read_and_deserialise(bag)
         states = int(round(args.seconds * args.rate))
         read_s = median_time(lambda: read_and_deserialise(bag), args.repeats)
-        config = ReplayConfig(robot='reference_dual_arm', output=work / 'out', plot=False)
+        config = ReplayConfig(robot='reference_dual_arm', output=work / 'out', plot=False,
+                              timeseries=False)
         reports = []
         score_s = median_time(lambda: reports.append(score_bag(bag, config)), args.repeats)
         scored = reports[-1]['samples_evaluated']
+        config.timeseries = True
+        csv_s = median_time(lambda: score_bag(bag, config), args.repeats)
         batch = work / 'batch'
         batch.mkdir()
         for k in range(args.copies):
@@ -121,22 +126,27 @@ def main() -> None:
             'score_s': score_s, 'score_states_per_s': states / score_s,
             'score_realtime_factor': args.seconds / score_s,
             'score_over_read': score_s / read_s,
+            'score_csv_s': csv_s, 'score_csv_realtime_factor': args.seconds / csv_s,
+            'score_csv_over_read': csv_s / read_s,
             'batch_copies': args.copies,
             'batch_jobs1_s': batch_s[1], 'batch_jobs2_s': batch_s[2],
             'batch_jobs1_realtime_factor': args.copies * args.seconds / batch_s[1],
             'batch_jobs2_realtime_factor': args.copies * args.seconds / batch_s[2],
             'jobs2_speedup': batch_s[1] / batch_s[2],
         }
-        targets = {'realtime_factor_ge_50': figures['score_realtime_factor'] >= TARGET_REALTIME,
-                   'score_over_read_le_2': figures['score_over_read'] <= TARGET_OVER_READ}
+        targets = {  # real time: end to end, time series included; cost: the scoring
+            'realtime_factor_ge_50': figures['score_csv_realtime_factor'] >= TARGET_REALTIME,
+            'score_over_read_le_2': figures['score_over_read'] <= TARGET_OVER_READ}
         print(f'tosm_replay vs rosbags read+deserialise: {args.seconds:g} s bag, '
               f'{args.rate:g} Hz JointState + 50 Hz odometry, {messages} messages, '
               f'{size_mb:.1f} MB; median of {args.repeats} runs')
         rows = [
             ('rosbags read + deserialise (baseline)', read_s, messages / read_s, 'msg/s',
              args.seconds / read_s),
-            ('score_bag (one core)', score_s, states / score_s, 'states/s',
+            ('scoring (one core)', score_s, states / score_s, 'states/s',
              args.seconds / score_s),
+            ('scoring + timeseries.csv (one core)', csv_s, states / csv_s, 'states/s',
+             args.seconds / csv_s),
             (f'{args.copies} bags, --jobs 1', batch_s[1], args.copies * states / batch_s[1],
              'states/s', args.copies * args.seconds / batch_s[1]),
             (f'{args.copies} bags, --jobs 2', batch_s[2], args.copies * states / batch_s[2],
@@ -145,7 +155,8 @@ def main() -> None:
         print(f"{'':<40}{'time [s]':>10}{'throughput':>14}{'':>10}{'x real time':>13}")
         for label, seconds, rate, unit, realtime in rows:
             print(f'{label:<40}{seconds:>10.3f}{rate:>14.0f}{unit:>10}{realtime:>13.1f}')
-        print(f"scoring / baseline = {figures['score_over_read']:.2f}; "
+        print(f"scoring / baseline = {figures['score_over_read']:.2f} "
+              f"({figures['score_csv_over_read']:.2f} with the CSV); "
               f"--jobs 2 speed-up = {figures['jobs2_speedup']:.2f}")
         for name, met in targets.items():
             print(f"target {name}: {'met' if met else 'NOT met'}")

@@ -895,3 +895,32 @@ def test_bags_with_the_same_name_keep_separate_outputs(tmp_path):
     summaries = sorted((tmp_path / 'out').rglob('summary.json'))
     assert len(run.index()) == 2
     assert len(summaries) == 2, summaries
+
+
+def test_no_timeseries_gives_the_same_summary(tmp_path):
+    full = run_replay(tmp_path / 'full', BRAKE)
+    bare = run_replay(tmp_path / 'bare', BRAKE, '--no-timeseries')
+    assert full.code == bare.code == replay.EXIT_FAIL_LEVEL
+    assert (tmp_path / 'full' / BRAKE.name / 'timeseries.csv').exists()
+    assert not (tmp_path / 'bare' / BRAKE.name / 'timeseries.csv').exists()
+    assert _comparable(full.summary(BRAKE.name)) == _comparable(bare.summary(BRAKE.name))
+
+
+def test_filter_overflow_falls_back_to_the_online_monitor(tmp_path):
+    """Finite velocities whose differences overflow: the node restarts the filter there."""
+    records = synthetic_records(count=300)
+    names = list(robot_model().joint_names)
+    joints = [k for k, r in enumerate(records) if r.topic == '/joint_states']
+    for j, k in enumerate(joints[100:104]):
+        huge = [1e308 * (-1) ** j] * len(names)
+        records[k] = Record('/joint_states', records[k].log_ns,
+                            joint_state(records[k].log_ns, names, [0.1] * len(names), huge))
+    bag = write_bag(tmp_path / 'overflow', records)
+    with np.errstate(over='ignore', invalid='ignore'):
+        run = run_replay(tmp_path / 'out', bag)
+        outputs = _single_state_outputs(bag, 'reference_dual_arm')
+    ts = run.timeseries(bag.name)
+    assert len(outputs) == len(ts['time']) > 250
+    assert [f'{o.stamp:.9f}' for o in outputs] == list(ts['time_text'])
+    np.testing.assert_allclose([float(o.result.margin) for o in outputs], ts['margin'],
+                               rtol=1e-12, atol=1e-12)

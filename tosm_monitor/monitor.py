@@ -25,7 +25,8 @@ import numpy as np
 from tosm_monitor.alarms import AlarmLevel, AlarmMonitor, AlarmTransition
 from tosm_monitor.conversions import (ImuSample, InputRejected, JointStateSample,
                                       OdometrySample)
-from tosm_monitor.estimation import Differentiator, JointMotionEstimator, LowPass
+from tosm_monitor.estimation import (Differentiator, JointMotionEstimator, LowPass,
+                                     RowBuffer)
 from tosm_monitor.stability import StabilityEvaluator, StabilityResult
 
 __all__ = ['DeferredOverflow', 'MonitorOutput', 'MonitorSettings', 'PreparedBatch',
@@ -148,6 +149,7 @@ class _JointFilter:
     message_index: Optional[np.ndarray]   # monitored joints' places in the message (None: all)
     state_index: np.ndarray        # their index in the state vector
     estimator: JointMotionEstimator
+    covers_all: bool               # it has every monitored joint
     rows: List[int] = field(default_factory=list)   # deferred: sample id of each row
 
 
@@ -310,6 +312,7 @@ class StabilityMonitor:
         self._dq = np.zeros(n)
         self._ddq = np.zeros(n)
         self._joint_stamp = np.full(n, -np.inf)
+        self._all_fresh = False       # the last joint sample set every joint's stamp
         self._topics: Dict[str, _Topic] = {}
         self._time_origin: Optional[int] = None
         self._odom_diff = Differentiator(6, settings.cutoff_hz)
@@ -339,8 +342,9 @@ class StabilityMonitor:
         self._odom_rows = 0
         self._imu_gravities: List[np.ndarray] = []
         self._imu_position = np.zeros(3)
-        # (stamp, stamp_ns, owner, odom row, IMU row, joint age, odometry age) per state
+        # (stamp, stamp_ns, odom row, IMU row, joint age, odometry age) per state
         self._states: List[tuple] = []
+        self._owners = RowBuffer(n, np.int64)
 
     @property
     def joint_positions(self) -> np.ndarray:
@@ -527,7 +531,8 @@ class StabilityMonitor:
             message_index = None             # every joint of the message, in order
         created = _JointFilter(names, measured, message_index, state_index,
                                JointMotionEstimator(len(state_index), self.settings.cutoff_hz,
-                                                    self.settings.max_gap))
+                                                    self.settings.max_gap),
+                               len(state_index) == self.robot.n_joints)
         topic.filters[key] = created
         if len(topic.filters) > self.FILTERS_PER_TOPIC:
             topic.filters.popitem(last=False)
@@ -591,7 +596,8 @@ class StabilityMonitor:
             return False
         joint_age, odom_age, _, _, gravity = inputs
         self.problem = None        # unless the core finds the state not finite (finish_batch)
-        self._states.append((sample.stamp, sample.stamp_ns, self._owner.copy(),
+        self._owners.append(self._owner)
+        self._states.append((sample.stamp, sample.stamp_ns,
                              -1 if odom_age is None else self._odom_row,
                              -1 if gravity is None else self._imu_row, joint_age,
                              0.0 if odom_age is None else odom_age))
@@ -622,7 +628,12 @@ class StabilityMonitor:
             return False
         if joint_filter is None:
             joint_filter = topic.last_filter = self._filter_for(topic, names, measured)
-        self._accept(source, stamp)
+        stats = self.stats.get(source)            # self._accept(), inlined: once per message
+        if stats is None:
+            stats = self.stats[source] = InputStats()
+        stats.accepted += 1
+        stats.last_stamp = stamp
+        stats.backwards_run = 0
         if self.first_stamp != self.first_stamp:
             self.first_stamp = stamp               # the first accepted joint sample [s]
         topic.last_stamp = stamp
@@ -648,6 +659,7 @@ class StabilityMonitor:
             self.problem = f'joint filters of {source!r} warming up'
             return False
         self._joint_stamp[index] = stamp
+        self._all_fresh = joint_filter.covers_all    # then the oldest joint value is this one
         return True
 
     def finish(self, prepared: PreparedState, result: StabilityResult
@@ -677,7 +689,8 @@ class StabilityMonitor:
         the IMU is used.
         """
         settings = self.settings
-        oldest = min(self._joint_stamp.tolist())     # faster than ndarray.min() on a few
+        # min() of a list: faster than ndarray.min() on a few values.
+        oldest = stamp if self._all_fresh else min(self._joint_stamp.tolist())
         if stamp - oldest > settings.joint_timeout:
             names = [self.robot.joint_names[k] for k in
                      np.flatnonzero(stamp - self._joint_stamp > settings.joint_timeout)]
@@ -729,8 +742,8 @@ class StabilityMonitor:
 
         """
         count, n = len(self._states), self.robot.n_joints
-        (stamps, stamps_ns, owners, odom_rows, imu_rows, joint_ages,
-         odom_ages) = zip(*self._states) if count else ((),) * 7
+        (stamps, stamps_ns, odom_rows, imu_rows, joint_ages,
+         odom_ages) = zip(*self._states) if count else ((),) * 6
         q_all = np.zeros((self._samples, n))
         dq_all = np.zeros((self._samples, n))
         ddq_all = np.zeros((self._samples, n))
@@ -744,7 +757,7 @@ class StabilityMonitor:
             q_all[rows, joint_filter.state_index] = q
             dq_all[rows, joint_filter.state_index] = dq
             ddq_all[rows, joint_filter.state_index] = ddq
-        owner = np.array(owners, dtype=np.int64).reshape(count, n)
+        owner = self._owners.array()
         columns = np.arange(n)
         twist, accel = np.zeros((count, 6)), np.zeros((count, 6))
         odom_row = np.array(odom_rows, dtype=np.int64)

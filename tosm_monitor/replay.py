@@ -22,6 +22,7 @@ import csv
 from dataclasses import dataclass, field
 import glob
 import json
+import os
 from pathlib import Path
 import sys
 import time
@@ -61,6 +62,7 @@ class ReplayConfig:
     fail_on: str = 'CRITICAL'
     write_bag: bool = False
     plot: bool = True
+    timeseries: bool = True
     progress: bool = False
 
     def topic(self, name: str) -> str:
@@ -386,7 +388,8 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
     if len(series):
         config.output.mkdir(parents=True, exist_ok=True)
         out.mkdir(parents=True, exist_ok=True)
-        _write_timeseries(out, series, robot.polygon.n_axes)
+        if config.timeseries:
+            _write_timeseries(out, series, robot.polygon.n_axes)
         if config.plot:
             from tosm_monitor.plots import plot_replay
             plot_replay(out / 'plot.png', series, report, evaluator)
@@ -579,7 +582,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--write-bag', action='store_true',
                         help="also write a copy of each bag with the node's output topics")
     parser.add_argument('--no-plot', action='store_true', help='skip plot.png')
-    parser.add_argument('--jobs', type=int, default=1, help='bags scored in parallel')
+    parser.add_argument('--no-timeseries', action='store_true',
+                        help='skip timeseries.csv/.parquet (summaries and exit code only)')
+    parser.add_argument('--jobs', type=int, default=os.cpu_count() or 1,
+                        help='bags scored in parallel processes (default: one per core, '
+                        '%(default)s here)')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
     return parser
 
@@ -602,7 +609,7 @@ def _config_from_args(args: argparse.Namespace) -> ReplayConfig:
     robot = args.robot or parameters.get('robot_config') or 'auto'
     return ReplayConfig(robot=str(robot), parameters=parameters, output=args.output,
                         fail_on=args.fail_on, write_bag=args.write_bag,
-                        plot=not args.no_plot,
+                        plot=not args.no_plot, timeseries=not args.no_timeseries,
                         progress=not args.quiet and sys.stderr.isatty())
 
 
