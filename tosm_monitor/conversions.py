@@ -84,7 +84,12 @@ def stamp_to_nanoseconds(stamp: Any) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
+_FLOAT64 = np.dtype(float)
+
+
 def _floats(values: Any) -> np.ndarray:
+    if type(values) is np.ndarray and values.dtype == _FLOAT64 and values.ndim == 1:
+        return values                  # rosbags' arrays: as they are (half the time)
     return np.asarray(values, dtype=float).reshape(-1)
 
 
