@@ -80,32 +80,65 @@ class CycleMessages:
     The per-cycle messages, allocated once and refilled for each evaluated state.
 
     Building rclpy messages costs tens of µs each; ``publish`` serialises immediately, so
-    refilling the same objects is safe.
+    refilling the same objects is safe.  ``fill`` writes all five; the node fills only the
+    messages of outputs that have subscribers, one ``fill_*`` method each.  The per-axis
+    arrays are preallocated ``array.array('d')`` objects written in place through numpy
+    views, and the marker keeps its two endpoint objects: no per-cycle list or array is
+    built, and the values are bit for bit those of the result.
+
+    Parameters
+    ----------
+    frame_id
+        Frame of the stamped messages (the base frame).
+    n_axes
+        Number of tip-over axes (the length of the per-axis arrays).
+
     """
 
     def __init__(self, frame_id: str, n_axes: int):
         self.margin = Float64()
         self.axis_margins = axis_array([0.0] * n_axes)
         self.tip_over_moments = axis_array([0.0] * n_axes)
+        self._axis_margins = np.frombuffer(self.axis_margins.data, dtype=np.float64)
+        self._tip_over_moments = np.frombuffer(self.tip_over_moments.data, dtype=np.float64)
         header = Header(frame_id=frame_id)
         self.critical_axis = critical_axis_marker_template(header)
-        self._ends = [Point(), Point()]
+        self._ends = (Point(), Point())
+        self.critical_axis.points = list(self._ends)
         self.zmp = PointStamped(header=Header(frame_id=frame_id))
 
     def fill(self, result: StabilityResult, stamp: Time) -> None:
-        """Write one result into the messages, stamped ``stamp``."""
-        margin = float(result.margin)
-        self.margin.data = margin
-        self.axis_margins.data = result.margins.tolist()
-        self.tip_over_moments.data = result.tom.tolist()
+        """Write one result into all the messages, stamped ``stamp``."""
+        self.fill_margin(result)
+        self.fill_axis_margins(result)
+        self.fill_tip_over_moments(result)
+        self.fill_critical_axis(result, stamp)
+        self.fill_zmp(result, stamp)
+
+    def fill_margin(self, result: StabilityResult) -> None:
+        """Write φ into ``margin``."""
+        self.margin.data = float(result.margin)
+
+    def fill_axis_margins(self, result: StabilityResult) -> None:
+        """Write φ_i into ``axis_margins``."""
+        self._axis_margins[:] = result.margins
+
+    def fill_tip_over_moments(self, result: StabilityResult) -> None:
+        """Write TOM_i into ``tip_over_moments``."""
+        self._tip_over_moments[:] = result.tom
+
+    def fill_critical_axis(self, result: StabilityResult, stamp: Time) -> None:
+        """Write the critical axis (index, endpoints, label) into ``critical_axis``."""
         i = int(result.critical_axis)
         marker = self.critical_axis
         marker.header.stamp = stamp
         marker.id = i
         for point, end in zip(self._ends, result.critical_edge.tolist()):
             point.x, point.y, point.z = end
-        marker.points = self._ends
-        marker.text = f'axis {i + 1}: φ = {margin:+.3f}'
+        marker.text = f'axis {i + 1}: φ = {float(result.margin):+.3f}'
+
+    def fill_zmp(self, result: StabilityResult, stamp: Time) -> None:
+        """Write the ZMP into ``zmp``."""
         self.zmp.header.stamp = stamp
         self.zmp.point.x, self.zmp.point.y, self.zmp.point.z = result.zmp.tolist()
 
