@@ -317,8 +317,23 @@ class Harness(Probe):
             rclpy.try_shutdown(context=context)
             raise
         self.wait_connected()
+        self.wait_matched_by_node()
         # The latched start-up alarm, so that later alarms can be told apart from it.
         assert self.spin_until(lambda: self.alarms, 10.0), 'no start-up alarm'
+
+    def wait_matched_by_node(self, timeout: float = 20.0) -> None:
+        """
+        Wait until the node's publishers count every probe subscription.
+
+        The per-cycle outputs are lazy: the node publishes one only while its publisher
+        counts a subscriber, which the middleware may report a little later than the probe
+        sees the publisher.
+        """
+        publishers = {p.topic_name: p for p in self.node.publishers}
+        subs = self.subscriptions + [self.marker_subscription]
+        assert self.spin_until(
+            lambda: all(publishers[s.topic_name].get_subscription_count() > 0 for s in subs),
+            timeout), 'the monitor node did not match the probe subscriptions'
 
     def processed(self, topic: str) -> int:
         """Return how many messages of ``topic`` the node has counted."""

@@ -21,16 +21,20 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from node_helpers import BEST_EFFORT, core, expected_result, Harness, imu, joint_names
-from node_helpers import joint_state, key, LATCHED, odometry, Probe, RELIABLE, stamp, tick
+from node_helpers import joint_state, key, LATCHED, odometry, Probe, RECORD, RELIABLE, stamp
+from node_helpers import tick
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64MultiArray
+from tosm_monitor import outputs
 from tosm_monitor.check import robot_config_path
 from tosm_monitor.robot import Payload, RobotModel
 from tosm_monitor.stability import StabilityEvaluator
+from visualization_msgs.msg import Marker, MarkerArray
 import yaml
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -241,6 +245,128 @@ def test_live_thresholds(harness):
         0.5, 0.3, 0.0, 0.05)
     h.send_state(4, HOME)
     h.wait_status('alarm', lambda s: s.values['alarm'] == 'OK' and s.stamp == tick(4))
+
+
+# -- lazy outputs -------------------------------------------------------------------------------
+
+CYCLE_OUTPUTS = ('margin', 'axis_margins', 'tip_over_moments', 'critical_axis', 'zmp')
+
+
+def _record_calls(monkeypatch, owner, name, extract=lambda first: None):
+    """Wrap ``owner.name`` to record ``extract(first argument)`` per call; return the record."""
+    calls = []
+    original = getattr(owner, name)
+
+    def recorded(*args, **kwargs):
+        calls.append(extract(args[0]))   # at call time: the node reuses its messages
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(owner, name, recorded)
+    return calls
+
+
+def test_lazy_outputs(harness, monkeypatch):
+    """
+    Unsubscribed per-cycle outputs are neither built nor published; a new one starts at once.
+
+    Only ``~/margin`` and ``~/zmp`` keep their subscribers; ``~/alarm`` and ``/diagnostics``
+    lose theirs and are still published.  Then ``~/axis_margins``, ``~/critical_axis`` and
+    ``~/markers`` get a subscriber: they are published from the first cycle after the node
+    has matched it, and stop again when it leaves.  ``~/margin`` carries the core's margin
+    throughout, exactly what the node computed.
+    """
+    h = harness()
+    node, probe = h.node, h.probe
+    by_topic = {s.topic_name: s for s in h.subscriptions + [h.marker_subscription]}
+    for name in ('axis_margins', 'tip_over_moments', 'critical_axis', 'markers', 'alarm'):
+        probe.destroy_subscription(by_topic[f'/tosm_monitor/{name}'])
+    probe.destroy_subscription(by_topic['/diagnostics'])
+    publishers = {p.topic_name.rsplit('/', 1)[-1]: p for p in node.publishers}
+    unsubscribed = ('axis_margins', 'tip_over_moments', 'critical_axis', 'markers', 'alarm',
+                    'diagnostics')
+    assert h.spin_until(lambda: all(publishers[name].get_subscription_count() == 0
+                                    for name in unsubscribed))
+    assert node.subscribed_outputs() == {name: name in ('margin', 'zmp')
+                                         for name in CYCLE_OUTPUTS}
+    published = {name: _record_calls(monkeypatch, publishers[name], 'publish')
+                 for name in CYCLE_OUTPUTS[1:] + ('markers', 'alarm', 'diagnostics')}
+    published['margin'] = _record_calls(monkeypatch, publishers['margin'], 'publish',
+                                        lambda msg: msg.data)
+    built = {name: _record_calls(monkeypatch, node._messages, f'fill_{name}')
+             for name in CYCLE_OUTPUTS}
+    built['markers'] = _record_calls(monkeypatch, outputs, 'markers')
+    rng = np.random.default_rng(5)
+    states = {}
+
+    def send(k):
+        """Send tick ``k``; return whether it gave a margin (then wait for its ZMP)."""
+        q = HOME + rng.uniform(-0.3, 0.3, len(NAMES))
+        states[tick(k)] = (q, DQ)
+        last = node.monitor.last_output
+        h.send('odom', odometry(tick(k)))
+        h.send('joint_states', joint_state(tick(k), NAMES, q, DQ))
+        if node.monitor.last_output is last:
+            return False
+        assert h.spin_until(lambda: tick(k) in h.zmp_stamps()), f'no ZMP for tick {k}'
+        return True
+
+    # Phase 1: ~/margin and ~/zmp subscribed only.
+    produced = sum(send(k) for k in range(10))
+    assert produced == 9
+    h.spin_for(0.15)                     # markers and diagnostics ticks, data still fresh
+    assert [len(published[name]) for name in CYCLE_OUTPUTS] == [9, 0, 0, 0, 9]
+    assert [len(built[name]) for name in CYCLE_OUTPUTS] == [9, 0, 0, 0, 9]
+    assert published['markers'] == [] and built['markers'] == []
+    # Unconditional: the alarm's change at the first margin, diagnostics every period.
+    assert len(published['alarm']) >= 1 and len(published['diagnostics']) >= 2
+    assert all(publishers[name].get_subscription_count() == 0 for name in unsubscribed)
+
+    # Phase 2: new subscribers; from the first cycle after the node matched them.
+    late_axis, late_critical, late_markers = [], [], []
+    late = [probe.create_subscription(Float64MultiArray, '/tosm_monitor/axis_margins',
+                                      lambda m: late_axis.append(list(m.data)), RECORD),
+            probe.create_subscription(Marker, '/tosm_monitor/critical_axis',
+                                      late_critical.append, RECORD),
+            probe.create_subscription(MarkerArray, '/tosm_monitor/markers',
+                                      late_markers.append, RECORD)]
+    assert h.spin_until(lambda: all(publishers[name].get_subscription_count() > 0
+                                    for name in ('axis_margins', 'critical_axis', 'markers')))
+    assert node.subscribed_outputs() == {
+        name: name != 'tip_over_moments' for name in CYCLE_OUTPUTS}
+    first = 10
+    for k in range(first, first + 10):
+        assert send(k)
+    assert h.spin_until(lambda: len(late_axis) == 10 and len(late_critical) == 10
+                        and late_markers)
+    assert [key(m.header.stamp) for m in late_critical] == [tick(k) for k in
+                                                            range(first, first + 10)]
+    for axis_margins, marker in zip(late_axis, late_critical):
+        result = expected_result(*states[key(marker.header.stamp)])
+        np.testing.assert_allclose(axis_margins, result.margins, rtol=1e-12, atol=1e-12)
+        assert marker.id == int(result.critical_axis)
+        np.testing.assert_allclose([[p.x, p.y, p.z] for p in marker.points],
+                                   result.critical_edge, rtol=0, atol=1e-12)
+    assert published['tip_over_moments'] == [] and built['tip_over_moments'] == []
+
+    # Phase 3: they leave; the node stops building them with the next cycle.
+    for subscription in late:
+        probe.destroy_subscription(subscription)
+    assert h.spin_until(lambda: all(publishers[name].get_subscription_count() == 0
+                                    for name in ('axis_margins', 'critical_axis', 'markers')))
+    counts = {name: len(calls) for name, calls in published.items()}
+    for k in range(first + 10, first + 15):
+        assert send(k)
+    h.spin_for(0.15)
+    for name in ('axis_margins', 'tip_over_moments', 'critical_axis', 'markers'):
+        assert len(published[name]) == counts[name], name
+    assert len(published['diagnostics']) > counts['diagnostics']
+
+    # ~/margin throughout: every cycle, the core's value, bit for bit what was published.
+    assert len(h.margins) == len(h.zmp) == len(published['margin']) == 9 + 10 + 5
+    assert h.margins == published['margin']
+    for margin, zmp in zip(h.margins, h.zmp):
+        result = expected_result(*states[key(zmp.header.stamp)])
+        assert margin == pytest.approx(float(result.margin), rel=1e-12, abs=1e-12)
 
 
 # -- stale, bad input, recovery ----------------------------------------------------------------

@@ -10,6 +10,19 @@ message choices):
 ``~/alarm`` (latched, on change), ``~/markers`` (at ``markers_period``) and ``/diagnostics``
 (at ``diagnostics_period``).
 
+Lazy outputs: the five per-cycle outputs and ``~/markers`` are built and published only
+while they have at least one subscriber, like image_transport's lazy publishers.  Each cycle
+asks every per-cycle publisher for its count (``Publisher.get_subscription_count``, a
+counter the middleware keeps: ~0.7 µs), so there is no cache to refresh and no delay: a
+subscriber receives from the first cycle after the middleware has matched it, and one that
+leaves stops costing at once; ``~/markers`` asks at each of its ticks.  (A count cached
+and refreshed by a timer would cost about the same, as a timer adds 2-4 µs to every
+executor cycle, and would delay a new subscriber; matched-event callbacks would add ~4 µs
+per publisher to every executor cycle: ``bench/latency.py --executor-overhead``.)  Nothing
+else changes: the evaluation, the alarm and ``/diagnostics`` run for every input whoever
+listens, ``~/alarm`` (latched) and ``/diagnostics`` are always published, and a subscribed
+output carries exactly the values it would carry with all five subscribed.
+
 Inputs are subscribed best-effort (which matches reliable and best-effort publishers);
 outputs are reliable.  All logic runs on message stamps and the node clock, so
 ``use_sim_time`` works.
@@ -121,6 +134,10 @@ class TosmMonitorNode(Node):
         self._pub_markers = self.create_publisher(MarkerArray, '~/markers', OUTPUT_QOS)
         self._pub_diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
                                                       OUTPUT_QOS)
+        self._cycle_publishers = {'margin': self._pub_margin,
+                                  'axis_margins': self._pub_axis_margins,
+                                  'tip_over_moments': self._pub_moments,
+                                  'critical_axis': self._pub_critical, 'zmp': self._pub_zmp}
         self._odom_topic, self._imu_topic = p['odom_topic'], p['imu_topic']
         # Best-effort, volatile inputs match any publisher: no QoS event to report.
         inputs = SubscriptionEventCallbacks(use_default_callbacks=False)
@@ -260,16 +277,52 @@ class TosmMonitorNode(Node):
 
     # -- outputs -------------------------------------------------------------------------------
 
+    def subscribed_outputs(self) -> Dict[str, bool]:
+        """
+        Return which per-cycle outputs the next cycle builds and publishes.
+
+        Returns
+        -------
+        dict
+            Output name (``margin``, ``axis_margins``, ``tip_over_moments``,
+            ``critical_axis``, ``zmp``) to whether it has a subscriber now (lazy outputs,
+            see the module docstring).
+
+        """
+        return {name: publisher.get_subscription_count() > 0
+                for name, publisher in self._cycle_publishers.items()}
+
     def _publish(self, output: MonitorOutput, stamp) -> None:
+        """
+        Publish one evaluated state: the per-cycle outputs with subscribers, then the alarm.
+
+        Parameters
+        ----------
+        output
+            The monitor's output for the joint state.
+        stamp
+            builtin_interfaces/Time of the joint state: the stamp of the outputs.
+
+        """
         result = output.result
         self._last_output_receipt = self._now()
         messages = self._messages
-        messages.fill(result, stamp)
-        self._pub_margin.publish(messages.margin)
-        self._pub_axis_margins.publish(messages.axis_margins)
-        self._pub_moments.publish(messages.tip_over_moments)
-        self._pub_critical.publish(messages.critical_axis)
-        self._pub_zmp.publish(messages.zmp)
+        # Lazy outputs, in the fixed order margin ... zmp (bench/latency.py relies on it).
+        if self._pub_margin.get_subscription_count():
+            messages.fill_margin(result)
+            self._pub_margin.publish(messages.margin)
+        if self._pub_axis_margins.get_subscription_count():
+            messages.fill_axis_margins(result)
+            self._pub_axis_margins.publish(messages.axis_margins)
+        if self._pub_moments.get_subscription_count():
+            messages.fill_tip_over_moments(result)
+            self._pub_moments.publish(messages.tip_over_moments)
+        if self._pub_critical.get_subscription_count():
+            messages.fill_critical_axis(result, stamp)
+            self._pub_critical.publish(messages.critical_axis)
+        if self._pub_zmp.get_subscription_count():
+            messages.fill_zmp(result, stamp)
+            self._pub_zmp.publish(messages.zmp)
         if output.transition is not None:
             self._log_transition(output)
         if output.level != self._published_alarm:
@@ -364,8 +417,9 @@ class TosmMonitorNode(Node):
 
     def _on_markers_timer(self) -> None:
         last = self.monitor.last_output
-        if last is None or not self._fresh():
-            return
+        if (last is None or self._pub_markers.get_subscription_count() == 0
+                or not self._fresh()):
+            return            # lazy: nobody to draw for, or nothing fresh to draw
         header = Header(stamp=outputs.seconds_to_stamp(last.stamp),
                         frame_id=self._header.frame_id)
         v = self._params()
