@@ -25,7 +25,9 @@ output carries exactly the values it would carry with all five subscribed.
 
 Inputs are subscribed best-effort (which matches reliable and best-effort publishers);
 outputs are reliable.  All logic runs on message stamps and the node clock, so
-``use_sim_time`` works.
+``use_sim_time`` works.  No subscription or publisher has a QoS-event handler: each would
+be one more wait-set entry in every executor cycle; a subscriber with incompatible QoS is
+still reported on its own side.
 """
 
 from __future__ import annotations
@@ -118,22 +120,24 @@ class TosmMonitorNode(Node):
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
 
-        # The per-cycle topics skip rclpy's default QoS-event handlers: each one is added to
-        # every wait set, and at 1 kHz they cost a third of the node's CPU (bench/latency.py).
-        cycle = {'event_callbacks': PublisherEventCallbacks(use_default_callbacks=False)}
-        self._pub_margin = self.create_publisher(Float64, '~/margin', OUTPUT_QOS, **cycle)
+        # No publisher has rclpy's default QoS-event handlers: each one is added to every
+        # wait set, and at 1 kHz they cost a third of the node's CPU (bench/latency.py).
+        quiet = {'event_callbacks': PublisherEventCallbacks(use_default_callbacks=False)}
+        self._pub_margin = self.create_publisher(Float64, '~/margin', OUTPUT_QOS, **quiet)
         self._pub_axis_margins = self.create_publisher(Float64MultiArray, '~/axis_margins',
-                                                       OUTPUT_QOS, **cycle)
+                                                       OUTPUT_QOS, **quiet)
         self._pub_moments = self.create_publisher(Float64MultiArray, '~/tip_over_moments',
-                                                  OUTPUT_QOS, **cycle)
+                                                  OUTPUT_QOS, **quiet)
         self._pub_critical = self.create_publisher(Marker, '~/critical_axis', OUTPUT_QOS,
-                                                   **cycle)
+                                                   **quiet)
         self._pub_zmp = self.create_publisher(outputs.PointStamped, '~/zmp', OUTPUT_QOS,
-                                              **cycle)
-        self._pub_alarm = self.create_publisher(DiagnosticArray, '~/alarm', LATCHED_QOS)
-        self._pub_markers = self.create_publisher(MarkerArray, '~/markers', OUTPUT_QOS)
+                                              **quiet)
+        self._pub_alarm = self.create_publisher(DiagnosticArray, '~/alarm', LATCHED_QOS,
+                                                **quiet)
+        self._pub_markers = self.create_publisher(MarkerArray, '~/markers', OUTPUT_QOS,
+                                                  **quiet)
         self._pub_diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
-                                                      OUTPUT_QOS)
+                                                      OUTPUT_QOS, **quiet)
         self._cycle_publishers = {'margin': self._pub_margin,
                                   'axis_margins': self._pub_axis_margins,
                                   'tip_over_moments': self._pub_moments,
@@ -237,32 +241,44 @@ class TosmMonitorNode(Node):
     def _now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
 
-    def _received(self, topic: str) -> None:
+    def _received(self, topic: str) -> float:
+        """Record a receipt on ``topic`` for its rate and age; return the node time [s]."""
+        now = self._now()
         times = self._receipts.setdefault(topic, [])
-        times.append(self._now())
+        times.append(now)
         if len(times) > 2000:
             del times[:1000]
+        return now
 
     def _guarded(self, topic: str, feed: Callable[[], Optional[MonitorOutput]]
                  ) -> Optional[MonitorOutput]:
         """Run ``feed``; count a rejected message, and survive (and count) anything else."""
         try:
             return feed()
-        except InputRejected as error:
-            self.monitor.reject(topic, error)
         except Exception as error:  # a monitor must outlive any single message
-            self.monitor.reject(topic, InputRejected('internal_error', repr(error)))
-            self.get_logger().error(f'{topic}: message not processed: {error!r}',
-                                    throttle_duration_sec=1.0)
+            self._reject(topic, error)
         return None
 
+    def _reject(self, topic: str, error: Exception) -> None:
+        """Count ``error`` as a rejection of ``topic``: its reason, or ``internal_error``."""
+        if isinstance(error, InputRejected):
+            self.monitor.reject(topic, error)
+            return
+        self.monitor.reject(topic, InputRejected('internal_error', repr(error)))
+        self.get_logger().error(f'{topic}: message not processed: {error!r}',
+                                throttle_duration_sec=1.0)
+
     def _on_joint_state(self, msg: JointState, topic: str) -> None:
-        self._received(topic)
+        received = self._received(topic)
         start = time.perf_counter()
-        output = self._guarded(topic, lambda: self.monitor.joint_state(joint_state_sample(msg),
-                                                                       topic))
+        try:        # _guarded inline, without a closure per input
+            output = self.monitor.joint_state(joint_state_sample(msg), topic)
+        except Exception as error:  # a monitor must outlive any single message
+            self._reject(topic, error)
+            return
         if output is not None:
             self._compute_us.append((time.perf_counter() - start) * 1e6)
+            self._last_output_receipt = received
             self._publish(output, msg.header.stamp)
 
     def _on_odometry(self, msg: Odometry) -> None:
@@ -305,7 +321,6 @@ class TosmMonitorNode(Node):
 
         """
         result = output.result
-        self._last_output_receipt = self._now()
         messages = self._messages
         # Lazy outputs, in the fixed order margin ... zmp (bench/latency.py relies on it).
         if self._pub_margin.get_subscription_count():
