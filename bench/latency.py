@@ -13,6 +13,13 @@ never delays publishing).  Targets, each a separate process started by the bench
 * ``tosm_monitor``: ``python -m tosm_monitor.node`` with the reference robot's parameters
   (``log_period`` and ``markers_period`` off).
 
+The node's per-cycle outputs are lazy (built and published only with a subscriber): the bench
+subscribes to ``~/margin`` and ``~/zmp``, so the node publishes those two.  With
+``--all-outputs`` it also subscribes to ``~/axis_margins``, ``~/tip_over_moments`` and
+``~/critical_axis`` (counted only), so the node publishes all five, as before lazy outputs
+or with RViz and a recorder attached; the bench's receiving thread then takes five messages
+per input instead of two.
+
 Matching: ``~/margin`` (std_msgs/Float64) has no stamp.  Per evaluated input the target
 publishes ``~/margin`` then, later in the same cycle, ``~/zmp`` with the input's stamp, both
 reliable and in order from one publisher each, so the i-th margin received belongs to the
@@ -32,8 +39,14 @@ skipped inputs.  Prints a table, then, as its last line, one JSON object with ev
 and whether each target is met.  ROS traffic stays on this host (``LOCALHOST`` discovery) on a
 domain id derived from the process id; child processes are stopped on exit, also on error.
 
+``--executor-overhead`` instead measures, in this process, what rclpy's executor spends per
+cycle for each extra wait-set entry (a timer, QoS-event handlers such as matched-event
+callbacks) and what one ``Publisher.get_subscription_count`` costs: the figures behind the
+node's choice of reading the subscriber counts in every cycle rather than caching them.
+
 Usage: ``python bench/latency.py [--rates 500 1000] [--seconds 10] [--soak]
-[--soak-seconds 600] [--json-only]``.
+[--soak-seconds 600] [--all-outputs] [--json-only]`` or
+``python bench/latency.py --executor-overhead``.
 """
 
 import argparse
@@ -58,7 +71,8 @@ from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallba
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64, Float64MultiArray
+from visualization_msgs.msg import Marker
 
 ROOT = Path(__file__).resolve().parent.parent
 PARAMS = ROOT / 'config' / 'params' / 'reference_dual_arm.yaml'
@@ -67,6 +81,9 @@ JOINTS = tuple(f'{arm}_{joint}' for arm in ARMS for joint in (
     'shoulder_pan_joint', 'shoulder_lift_joint', 'elbow_joint', 'wrist_1_joint',
     'wrist_2_joint', 'wrist_3_joint'))
 ODOM_HZ = 100.0
+# The per-cycle outputs besides ~/margin and ~/zmp, subscribed with --all-outputs.
+OTHER_OUTPUTS = (('axis_margins', Float64MultiArray), ('tip_over_moments', Float64MultiArray),
+                 ('critical_axis', Marker))
 WARMUP_S = 1.0
 DRAIN_S = 0.5
 TARGET_P99_MS = 2.0            # margin latency at 1 kHz
@@ -182,9 +199,13 @@ class Target:
 # -- the bench side --------------------------------------------------------------------------
 
 class Receiver:
-    """Receive ~/margin and ~/zmp in a thread of its own; record arrival times."""
+    """
+    Receive ~/margin and ~/zmp in a thread of its own; record arrival times.
 
-    def __init__(self, context, capacity: int):
+    With ``all_outputs`` also subscribe to the other per-cycle outputs and count them.
+    """
+
+    def __init__(self, context, capacity: int, all_outputs: bool = False):
         self.node = rclpy.create_node('tosm_latency_receiver', context=context,
                                       start_parameter_services=False)
         self.margin_t = np.full(capacity, np.nan)
@@ -212,6 +233,18 @@ class Receiver:
             Float64, '/tosm_monitor/margin', on_margin, RECEIVE_QOS, event_callbacks=quiet)
         self.zmp_sub = self.node.create_subscription(
             PointStamped, '/tosm_monitor/zmp', on_zmp, RECEIVE_QOS, event_callbacks=quiet)
+        self.other_counts = {name: 0 for name, _ in OTHER_OUTPUTS} if all_outputs else {}
+        self.other_subs = []
+
+        def counter(name):
+            def on_message(_msg) -> None:
+                self.other_counts[name] += 1
+            return on_message
+
+        for name, msg_type in OTHER_OUTPUTS if all_outputs else ():
+            self.other_subs.append(self.node.create_subscription(
+                msg_type, f'/tosm_monitor/{name}', counter(name), RECEIVE_QOS,
+                event_callbacks=quiet))
         self.executor = SingleThreadedExecutor(context=context)
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self._spin, daemon=True)
@@ -337,7 +370,8 @@ def wait_for_graph(publisher: Publisher, receiver: Receiver, target: Target,
         if (publisher.joint_pub.get_subscription_count() >= 1
                 and publisher.odom_pub.get_subscription_count() >= 1
                 and receiver.margin_sub.get_publisher_count() >= 1
-                and receiver.zmp_sub.get_publisher_count() >= 1):
+                and receiver.zmp_sub.get_publisher_count() >= 1
+                and all(s.get_publisher_count() >= 1 for s in receiver.other_subs)):
             time.sleep(0.5)              # let both sides finish matching
             return
         time.sleep(0.05)
@@ -376,6 +410,7 @@ def measure(target: Target, publisher: Publisher, receiver: Receiver, rate: floa
     warm = round(WARMUP_S * rate)
     window = round(seconds * rate)
     first_output = receiver.zmps
+    other_before = dict(receiver.other_counts)
     step = round(trace_every * rate) if trace_every > 0 else 0
     marks = {}
 
@@ -419,7 +454,11 @@ def measure(target: Target, publisher: Publisher, receiver: Receiver, rate: floa
               **marks[warm].usage(marks[warm + window]),
               'rss_mb_start': marks[warm].rss,
               'rss_growth_mb': marks[warm + window].rss - marks[warm].rss,
-              'publish_hz': sent['achieved_hz']}
+              'publish_hz': sent['achieved_hz'],
+              'outputs_subscribed': ['margin', 'zmp'] + list(receiver.other_counts),
+              'other_outputs_received': {name: count - other_before[name]
+                                         for name, count in receiver.other_counts.items()},
+              'zmp_received': last_output - first_output}
     if step:
         keys = sorted(marks)
         result['trace'] = [{'t_s': (lo - warm) / rate, **figures(lo, hi),
@@ -440,7 +479,8 @@ def wait_until_quiet(max_wait: float, threshold: float = QUIET_PERCENT) -> float
 
 
 def run_target(name: str, rates, seconds: float, log_dir: str, context,
-               soak_seconds: float = 0.0, profile: str = '', quiet_wait: float = 0.0) -> list:
+               soak_seconds: float = 0.0, profile: str = '', quiet_wait: float = 0.0,
+               all_outputs: bool = False) -> list:
     """Start one target, measure every rate (and the soak), stop it."""
     capacity = round(sum(r * (seconds + WARMUP_S) for r in rates)
                      + (1000.0 * (soak_seconds + WARMUP_S) if soak_seconds else 0.0)) + 1000
@@ -448,7 +488,7 @@ def run_target(name: str, rates, seconds: float, log_dir: str, context,
     publisher = receiver = None
     try:
         publisher = Publisher(context)
-        receiver = Receiver(context, capacity)
+        receiver = Receiver(context, capacity, all_outputs)
         wait_for_graph(publisher, receiver, target)
         rows = []
         for rate in rates:
@@ -468,6 +508,94 @@ def run_target(name: str, rates, seconds: float, log_dir: str, context,
             receiver.close()
         if publisher is not None:
             publisher.close()
+
+
+# -- executor overhead per wait-set entry (--executor-overhead) --------------------------------
+
+OVERHEAD_VARIANTS = {
+    'bare node': 'a node with its parameter services and one guard condition',
+    '+ 1 timer': 'a 0.5 s timer (a cached subscriber count refreshed by a timer)',
+    '+ 5 matched-event handlers': '5 publishers with a matched-event callback each',
+    '+ 6 default QoS-event handlers': "3 publishers with rclpy's default handlers",
+    '+ 5 publishers, no handlers': '5 publishers with use_default_callbacks=False',
+}
+
+
+def _executor_cycle_us(variant: str, cycles: int) -> float:
+    """Return the CPU time of one executor cycle [µs] with ``variant``'s extra entries."""
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('tosm_executor_overhead', context=context)
+    quiet = PublisherEventCallbacks(use_default_callbacks=False)
+    matched = PublisherEventCallbacks(matched=lambda _info: None, use_default_callbacks=False)
+    if variant == '+ 1 timer':
+        node.create_timer(0.5, lambda: None)
+    for i in range({'+ 5 matched-event handlers': 5, '+ 6 default QoS-event handlers': 3,
+                    '+ 5 publishers, no handlers': 5}.get(variant, 0)):
+        callbacks = {'+ 5 matched-event handlers': {'event_callbacks': matched},
+                     '+ 5 publishers, no handlers': {'event_callbacks': quiet}}.get(variant, {})
+        node.create_publisher(Float64, f'overhead_{i}', 10, **callbacks)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    guard = None
+
+    def again() -> None:            # every cycle runs one callback and re-arms it
+        guard.trigger()
+
+    guard = node.create_guard_condition(again)
+    guard.trigger()
+    try:
+        for _ in range(500):
+            executor.spin_once(timeout_sec=1.0)
+        start = time.process_time()
+        for _ in range(cycles):
+            executor.spin_once(timeout_sec=1.0)
+        return (time.process_time() - start) / cycles * 1e6
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def _subscription_count_us(calls: int) -> float:
+    """Return the wall time of one ``Publisher.get_subscription_count`` call [µs]."""
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('tosm_count_overhead', context=context)
+    try:
+        publisher = node.create_publisher(
+            Float64, 'overhead_count', 10,
+            event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
+        count = publisher.get_subscription_count
+        start = time.perf_counter()
+        for _ in range(calls):
+            count()
+        return (time.perf_counter() - start) / calls * 1e6
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def executor_overhead(json_only: bool = False, repeats: int = 5, cycles: int = 20000) -> int:
+    """Print the executor's CPU per cycle for each variant (median of ``repeats`` runs)."""
+    runs = {variant: [] for variant in OVERHEAD_VARIANTS}
+    for _ in range(repeats):                  # interleaved: drifts of the host hit all alike
+        for variant in OVERHEAD_VARIANTS:
+            runs[variant].append(_executor_cycle_us(variant, cycles))
+    median = {variant: float(np.median(times)) for variant, times in runs.items()}
+    count_us = float(np.median([_subscription_count_us(100_000) for _ in range(repeats)]))
+    bare = median['bare node']
+    if not json_only:
+        print(f'rclpy SingleThreadedExecutor, CPU per cycle (median of {repeats} x {cycles} '
+              f'cycles, python {platform.python_version()}, {os.cpu_count()} CPUs)')
+        print(f"{'variant':<32}{'µs/cycle':>10}{'added':>9}  what")
+        for variant, what in OVERHEAD_VARIANTS.items():
+            print(f'{variant:<32}{median[variant]:>10.2f}{median[variant] - bare:>+9.2f}  {what}')
+        print(f'Publisher.get_subscription_count: {count_us:.2f} µs per call')
+    print(json.dumps({'benchmark': 'executor_overhead', 'repeats': repeats, 'cycles': cycles,
+                      'cycle_us': median, 'runs_us': runs,
+                      'get_subscription_count_us': count_us}))
+    return 0
 
 
 def _row(r: dict) -> str:
@@ -490,6 +618,12 @@ def main(argv=None) -> int:
                         help='also run the node --soak-seconds at 1 kHz')
     parser.add_argument('--soak-seconds', type=float, default=600.0, help=argparse.SUPPRESS)
     parser.add_argument('--json-only', action='store_true', help='print only the JSON line')
+    parser.add_argument('--all-outputs', action='store_true',
+                        help='subscribe to all five per-cycle outputs of the node, not only '
+                        '~/margin and ~/zmp (the node publishes only subscribed outputs)')
+    parser.add_argument('--executor-overhead', action='store_true',
+                        help="measure rclpy's executor cost per extra wait-set entry and of "
+                        'get_subscription_count in this process, instead of the latency')
     parser.add_argument('--quiet-wait', type=float, default=60.0, metavar='S',
                         help='before each window wait up to S s for other load on the host '
                         f'to drop below {QUIET_PERCENT:.0f}%% of a core (0: do not wait)')
@@ -508,6 +642,8 @@ def main(argv=None) -> int:
     # Before rclpy.init; the target processes inherit both.
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     os.environ.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
+    if args.executor_overhead:
+        return executor_overhead(args.json_only)
     sys.setswitchinterval(1e-4)           # publisher and receiver threads share the GIL
     context = rclpy.Context()
     rclpy.init(context=context)
@@ -520,7 +656,7 @@ def main(argv=None) -> int:
             rows += run_target('tosm_monitor', args.rates, args.seconds, log_dir, context,
                                args.soak_seconds if args.soak else 0.0,
                                str(Path(args.profile).resolve()) if args.profile else '',
-                               args.quiet_wait)
+                               args.quiet_wait, args.all_outputs)
     finally:
         rclpy.try_shutdown(context=context)
 
@@ -554,7 +690,8 @@ def main(argv=None) -> int:
         print(header)
         print('-' * len(header))
         for r in rows:
-            print(_row(r) + ('  (soak)' if r.get('soak') else ''))
+            print(_row(r) + ('  (soak)' if r.get('soak') else '')
+                  + ('  (all 5 outputs subscribed)' if r['other_outputs_received'] else ''))
             if not r['margin_zmp_paired']:
                 print('  margin/zmp counts differ: margin latency not paired')
         for r in rows:
