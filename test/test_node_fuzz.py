@@ -21,11 +21,11 @@ checked against an oracle written from the documented rules (README, "Fail close
 * after each sequence a few good messages bring the margin back.
 
 Stamps going back are rejected unless ``TIME_RESET_SAMPLES`` in a row restart the source
-(time went back); the fuzzer provokes that too.  The ``xfail(strict=True)`` tests at the end
-reproduce inputs that still wedge the node.
+(time went back); the fuzzer provokes that too.  The tests at the end replay inputs that once
+wedged the node.
 """
 
-from collections import Counter
+from collections import Counter, OrderedDict
 import itertools
 import math
 import os
@@ -45,7 +45,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 from tosm_monitor.check import robot_config_path
-from tosm_monitor.monitor import TIME_RESET_SAMPLES
+from tosm_monitor.monitor import StabilityMonitor, TIME_RESET_SAMPLES
 from tosm_monitor.node import TosmMonitorNode
 from tosm_monitor.outputs import seconds_to_stamp
 from tosm_monitor.robot import RobotModel
@@ -136,7 +136,8 @@ BAD_JOINT_STEP = st.one_of(
     st.tuples(st.just('duplicate_joint'), _duplicate()),
     st.tuples(st.just('non_finite'), _non_finite()),
     st.tuples(st.just('unknown_joint'), _unknown()),
-    st.tuples(st.just('out_of_order'), OLD_STAMP),
+    # Any names: stamp order is per topic, whatever the joint set.
+    st.tuples(st.just('out_of_order'), st.tuples(JOINTS, OLD_STAMP)),
     st.tuples(st.just('chaos'), _chaos_joint()),
 )
 ODOM_STEP = st.one_of(
@@ -176,12 +177,13 @@ class Oracle:
     """
     Expected node behaviour, from the documented rules only (all stamps are message stamps).
 
-    Joint states: per topic one filter that restarts when the set and order of names changes
-    or after a gap over ``max_gap``; it needs two samples with measured velocities.  Odometry:
-    a filter that needs two samples, restarting after a gap.  Freshness: ``joint_timeout``
-    between the oldest joint value and the newest sample, ``odom_timeout`` to the odometry.
-    A stamp not after its source's last is rejected, unless it is the ``TIME_RESET_SAMPLES``-th
-    such in a row: time went back, the source starts afresh from it.
+    Joint states: a filter per set and order of names on the topic (the least recently used
+    dropped beyond ``FILTERS_PER_TOPIC``), restarting after a gap over ``max_gap`` since its
+    own last sample; it needs two samples with measured velocities.  Odometry: a filter that
+    needs two samples, restarting after a gap.  Freshness: ``joint_timeout`` between the
+    oldest joint value and the newest sample, ``odom_timeout`` to the odometry.  A stamp not
+    after its topic's last is rejected, unless it is the ``TIME_RESET_SAMPLES``-th such in a
+    row: time went back, the topic's filters start afresh from it.
     """
 
     def __init__(self, joint_timeout: float, odom_timeout: float, max_gap: float):
@@ -193,11 +195,11 @@ class Oracle:
         self.rejected = {JOINT_TOPIC: Counter(), ODOM_TOPIC: Counter()}
         self.time_resets = Counter()
         self.backwards = Counter()          # stamps not after the last, since an acceptance
-        self.names = None                   # names of the current joint filter
-        self.joint_count = 0                # samples since that filter (re)started
+        self.names = None                   # names of the last accepted joint state
+        # names -> [samples since the filter (re)started, its last stamp, its velocities]
+        self.filters: 'OrderedDict[tuple, list]' = OrderedDict()
         self.joint_last = None              # last accepted joint stamp [s]
         self.q, self.dq = np.zeros(N), np.zeros(N)
-        self.velocity = None                # velocities of the filter's previous sample
         self.fresh = np.full(N, -np.inf)    # stamp of each joint's usable value [s]
         self.odom_last = None
         self.odom_count = 0
@@ -252,23 +254,31 @@ class Oracle:
         names = tuple(msg.name)
         index = [NAMES.index(name) for name in names]
         if reset:
-            self.joint_count = 0
-            self.fresh[index] = -np.inf
-        if names != self.names:
-            self.names, self.joint_count = names, 0
-        elif not reset and stamp - self.joint_last > self.max_gap:
-            self.joint_count = 0
-        self.joint_count += 1
+            for dropped in self.filters:
+                self.fresh[[NAMES.index(name) for name in dropped]] = -np.inf
+            self.filters.clear()
+        joint_filter = self.filters.get(names)
+        if joint_filter is None:
+            joint_filter = self.filters[names] = [0, stamp, None]
+            if len(self.filters) > StabilityMonitor.FILTERS_PER_TOPIC:
+                self.filters.popitem(last=False)
+        else:
+            self.filters.move_to_end(names)
+            if stamp - joint_filter[1] > self.max_gap:
+                joint_filter[0] = 0
+        joint_filter[0] += 1
+        joint_filter[1] = stamp
+        self.names = names
         self.joint_last = stamp
         self.backwards[JOINT_TOPIC] = 0
         self.accepted[JOINT_TOPIC] += 1
         self.q[index] = msg.position
         velocity = np.array(msg.velocity)
         assert len(velocity) == len(names), 'the oracle needs measured velocities'
-        assert self.joint_count == 1 or np.array_equal(velocity, self.velocity), \
+        assert joint_filter[0] == 1 or np.array_equal(velocity, joint_filter[2]), \
             'the oracle assumes q̈ = 0: constant velocities while a filter runs'
-        self.velocity = velocity
-        if self.joint_count < 2:
+        joint_filter[2] = velocity
+        if joint_filter[0] < 2:
             self.fresh[index] = -np.inf
             return None
         self.dq[index] = velocity
@@ -601,13 +611,10 @@ class Harness:
             joints = joints[:where] + [name] + joints[where + 1 if replace else where:]
             msg = self.joint_msg(joints, stamp, trajectory)
         elif kind == 'out_of_order':
-            # The current filter's names: an old stamp with other names also restarts the
-            # filter today (see test_rejected_old_message_keeps_the_filters).
             if self.oracle.joint_last is None:
                 return
-            joints = [NAMES.index(name) for name in self.oracle.names]
-            msg = self.joint_msg(joints, self._old(self.oracle.joint_last, args[0]),
-                                 trajectory)
+            joints, mode = args[0]
+            msg = self.joint_msg(joints, self._old(self.oracle.joint_last, mode), trajectory)
         else:                                # chaos: random names and arrays
             names, positions, velocities = args[0]
             msg = self.joint_msg(names, stamp, trajectory, positions, velocities)
@@ -685,7 +692,7 @@ def test_fuzz_live_node(harness):
         'clock_back', 'time_reset'])), harness.count
 
 
-# -- single inputs that once wedged or still wedge the node (strict xfail: still wrong) ---------
+# -- single inputs that once wedged the node -------------------------------------------------
 
 @pytest.fixture
 def fresh():
@@ -715,10 +722,6 @@ def _start(live: Harness) -> None:
     assert _good(live, 0.1) > 0
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    'a rejected out-of-order JointState with other names replaces the topic filter '
-    '(StabilityMonitor._source_for runs before the stamp check), so the next good message '
-    'gives no margin'))
 def test_rejected_old_message_keeps_the_filters(fresh):
     _start(fresh)
     old = fresh.joint_msg([0, 1, 2], fresh.clock - 1.0, ([0.1] * N, [0.2] * N))
@@ -753,9 +756,6 @@ def test_future_stamp_does_not_wedge(fresh, topic):
     assert _good(fresh, 0.1) > 0
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    'two publishers on one JointState topic with disjoint joints (e.g. one per arm) restart '
-    'the topic filter on every message: no margin ever'))
 def test_two_publishers_on_one_topic(fresh):
     fresh.start = fresh.clock
     left, right = list(range(6)), list(range(6, N))
