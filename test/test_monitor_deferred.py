@@ -112,6 +112,7 @@ def test_deferred_equals_online(evaluator, seed, use_imu):
 
     assert len(series) > 300
     assert deferred_problems == online_problems
+    assert deferred.problem == online.problem
     assert len(set(online_problems)) >= 4                      # the stream is irregular
     assert {topic: stats.time_resets for topic, stats in online.stats.items()} == {
         topic: stats.time_resets for topic, stats in deferred.stats.items()}
@@ -164,3 +165,27 @@ def test_modes_are_not_mixed(evaluator):
     with pytest.raises(RuntimeError):
         StabilityMonitor(evaluator, _settings(evaluator, False), deferred=True).prepare(sample)
     assert TIME_RESET_SAMPLES > 1
+
+
+def test_a_last_state_that_is_not_finite_is_the_final_problem(evaluator):
+    names = tuple(evaluator.robot.joint_names)
+    base = evaluator.robot.config.base_frame
+    monitors = (StabilityMonitor(evaluator, _settings(evaluator, False)),
+                StabilityMonitor(evaluator, _settings(evaluator, False), deferred=True))
+    for k in range(5):
+        t = 1.0 + 0.002 * k
+        velocity = np.full(12, 1e200 if k == 4 else 0.1)   # finite, the core's sums are not
+        for monitor in monitors:
+            monitor.odometry(OdometrySample(t, base, np.zeros(6)))
+            sample = JointStateSample(t, names, np.zeros(12), velocity)
+            if monitor.deferred:
+                monitor.record_joint_state(sample)
+            else:
+                monitor.joint_state(sample)
+    online, deferred = monitors
+    batch = deferred.resolve()
+    with np.errstate(over='ignore', invalid='ignore'):
+        series = deferred.finish_batch(batch, evaluator.evaluate_batch(
+            batch.q, batch.dq, batch.ddq, batch.twist, batch.accel, batch.gravity))
+    assert len(series) == 3 == len(batch) - 1
+    assert deferred.problem == online.problem == 'no margin: non-finite state'

@@ -345,6 +345,7 @@ class StabilityMonitor:
         # (stamp, stamp_ns, odom row, IMU row, joint age, odometry age) per state
         self._states: List[tuple] = []
         self._owners = RowBuffer(n, np.int64)
+        self._recorded_last = False      # the last joint sample gave a state
 
     @property
     def joint_positions(self) -> np.ndarray:
@@ -589,11 +590,13 @@ class StabilityMonitor:
         """
         if not self.deferred:
             raise RuntimeError('record_joint_state() needs deferred=True')
+        self._recorded_last = False
         if not self._joint_sample(sample, source):
             return False
         inputs = self._state_inputs(sample.stamp)
         if inputs is None:
             return False
+        self._recorded_last = True
         joint_age, odom_age, _, _, gravity = inputs
         self.problem = None        # unless the core finds the state not finite (finish_batch)
         self._owners.append(self._owner)
@@ -795,8 +798,8 @@ class StabilityMonitor:
             if transition is not None:
                 transitions.append(transition)
             levels[k] = alarm.level
-        if len(valid):
-            self.problem = None if valid[-1] else 'no margin: non-finite state'
+        if self._recorded_last and len(valid) and not valid[-1]:
+            self.problem = 'no margin: non-finite state'    # as the online monitor ends
         keep = np.flatnonzero(valid)
         return ScoredSeries(batch.stamp[keep], [batch.stamp_ns[k] for k in keep.tolist()],
                             result.select(keep), levels[keep], transitions,
