@@ -341,7 +341,7 @@ def test_unevaluable_state_gives_no_margin(evaluator):
         monitor.odometry(_odom(k * DT))
         output = monitor.joint_state(_joints(k * DT, names, q, huge))
     assert output is None
-    assert monitor.problem == 'no margin: non-finite state: no margin'
+    assert monitor.problem == 'no margin: non-finite state'
     assert monitor.alarm.level is AlarmLevel.OK
 
 

@@ -347,7 +347,7 @@ class StabilityEvaluator:
         """
         result = self.from_wrench(self.contact_wrench(q, dq, ddq, twist, accel, gravity))
         if not result.valid:
-            raise ValueError('non-finite state: no margin')
+            raise ValueError('non-finite state')
         return result
 
     def evaluate_batch(self, q, dq=None, ddq=None, twist=None, accel=None,
