@@ -105,8 +105,9 @@ def open_bag(path: Path) -> BagMessages:
             return
         yielded = 0
         try:
+            make = RawMessage._make        # a little faster than RawMessage(...) per message
             for connection, timestamp, data in reader.messages(connections=connections):
-                yield RawMessage(connection.topic, connection.msgtype, timestamp, data)
+                yield make((connection.topic, connection.msgtype, timestamp, data))
                 yielded += 1
         except Exception as error:  # damaged storage: salvage the rest up to the damage
             files = _mcap_files(path)

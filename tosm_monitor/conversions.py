@@ -126,16 +126,19 @@ def joint_state_sample(msg: Any) -> JointStateSample:
                             f'{len(velocities)} velocities')
     if len(set(names)) != len(names):
         raise InputRejected('duplicate_joint', f'JointState names a joint twice: {names}')
-    for label, values in (('position', positions), ('velocity', velocities)):
-        if not _all_finite(values):
-            bad = ~np.isfinite(values)
-            joint = names[int(np.argmax(bad))]
-            raise InputRejected('non_finite', f'JointState {label} of {joint!r} is '
-                                f'{values[bad][0]}')
+    # One finite sum proves every value finite (see _all_finite); else find the culprit.
+    if not math.isfinite(sum(positions.tolist()) + sum(velocities.tolist())):
+        for label, values in (('position', positions), ('velocity', velocities)):
+            if not _all_finite(values):
+                bad = ~np.isfinite(values)
+                joint = names[int(np.argmax(bad))]
+                raise InputRejected('non_finite', f'JointState {label} of {joint!r} is '
+                                    f'{values[bad][0]}')
     stamp = msg.header.stamp
-    return JointStateSample(stamp_to_seconds(stamp), names, positions,
+    sec, nanosec = int(stamp.sec), int(stamp.nanosec)     # stamp_to_*, inlined: per message
+    return JointStateSample(sec + nanosec * 1e-9, names, positions,
                             velocities if len(velocities) else None,
-                            stamp_to_nanoseconds(stamp))
+                            sec * 1_000_000_000 + nanosec)
 
 
 def odometry_sample(msg: Any) -> OdometrySample:

@@ -539,8 +539,10 @@ def _terminal_summary(reports: List[Dict[str, Any]], config: ReplayConfig) -> st
             longest = max(g['duration'] for g in r['gaps'])
             lines.append(f"    ~ {len(r['gaps'])} time gap(s) in the joint states, longest "
                          f'{longest:.3f} s')
-    lines.append(f'outputs in {config.output}/ (per bag: summary.json, timeseries.csv, '
-                 'plot.png); index.csv, index.json')
+    per_bag = (['summary.json'] + (['timeseries.csv'] if config.timeseries else [])
+               + (['plot.png'] if config.plot else []) + (['scored/'] if config.write_bag else []))
+    lines.append(f"outputs in {config.output}/ (per bag: {', '.join(per_bag)}); index.csv, "
+                 'index.json')
     return '\n'.join(lines)
 
 
