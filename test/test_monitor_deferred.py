@@ -189,3 +189,131 @@ def test_a_last_state_that_is_not_finite_is_the_final_problem(evaluator):
             batch.q, batch.dq, batch.ddq, batch.twist, batch.accel, batch.gravity))
     assert len(series) == 3 == len(batch) - 1
     assert deferred.problem == online.problem == 'no margin: non-finite state'
+
+
+# -- regressions found in review ---------------------------------------------------------------
+
+
+def _both(evaluator, stream, **changes):
+    """
+    Run ``stream`` through both modes.
+
+    Returns (online problems, online series, deferred problems, deferred series, online
+    monitor, deferred monitor).
+    """
+    settings = _settings(evaluator, changes.pop('use_imu', False))
+    for name, value in changes.items():
+        setattr(settings, name, value)
+    online = StabilityMonitor(evaluator, settings)
+    online_problems, outputs = _feed(online, stream, deferred=False)
+    deferred = StabilityMonitor(evaluator, settings, deferred=True)
+    deferred_problems, _ = _feed(deferred, stream, deferred=True)
+    batch = deferred.resolve()
+    series = deferred.finish_batch(batch, evaluator.evaluate_batch(
+        batch.q, batch.dq, batch.ddq, batch.twist, batch.accel, batch.gravity))
+    return (online_problems, series_from_outputs(outputs, evaluator.robot.n_joints,
+                                                 evaluator.polygon.n_axes),
+            deferred_problems, series, online, deferred)
+
+
+def _joints_at(evaluator, ns: int, names=None, topic: str = 'joint_states'):
+    names = tuple(evaluator.robot.joint_names) if names is None else names
+    index = [evaluator.robot.joint_names.index(name) for name in names]
+    t = ns * 1e-9
+    q = evaluator.robot.posture('home')[index] + 0.1 * np.sin(t)
+    return topic, JointStateSample(t, names, q, np.full(len(names), 0.1 * np.cos(t)), ns)
+
+
+def _odom_at(evaluator, ns: int, yaw_rate: float = 0.3):
+    return 'odom', OdometrySample(ns * 1e-9, evaluator.robot.config.base_frame,
+                                  np.array([0.3, 0.0, 0.0, 0.0, 0.0, yaw_rate]), ns)
+
+
+def test_each_state_uses_the_position_of_its_own_imu_frame(evaluator):
+    stream = []
+    for k in range(60):
+        ns = EPOCH_NS + k * 2_000_000
+        stream.append(_odom_at(evaluator, ns, 1.5))
+        frame = 'base_link' if k < 30 else 'contact_p1_link'
+        stream.append(('imu', ImuSample(ns * 1e-9, frame, np.array([0.0, 0.0, 0.0, 1.0]),
+                                        np.array([0.1, 0.0, 9.81]), ns)))
+        stream.append(_joints_at(evaluator, ns))
+    _, expected, _, series, _, _ = _both(evaluator, stream, use_imu=True)
+    assert len(series) == len(expected) > 50
+    np.testing.assert_allclose(series.result.margin, expected.result.margin, atol=1e-12)
+
+
+def test_joint_values_stamped_ahead_are_stale(evaluator):
+    """One arm's values stamped 1 s ahead are no more usable than values 1 s old."""
+    left, right = (tuple(evaluator.robot.joint_names[:6]),
+                   tuple(evaluator.robot.joint_names[6:]))
+    stream = []
+    for k in range(200):
+        ns = EPOCH_NS + k * 2_000_000
+        stream.append(_odom_at(evaluator, ns))
+        stream.append(_joints_at(evaluator, ns, left, 'left'))
+        if k < 20:
+            stream.append(_joints_at(evaluator, ns + 10**9, right, 'right'))
+    problems, expected, deferred_problems, series, _, _ = _both(evaluator, stream)
+    assert len(series) == len(expected) == 0
+    assert deferred_problems == problems
+    assert problems[-1] == f'stale joints: {list(right)}'
+
+
+@pytest.mark.parametrize('offset_s', [0, 3600, 86400])
+def test_numbers_do_not_depend_on_the_first_stamp_seen(evaluator, offset_s):
+    """The node starts at its first message, the replay at the bag's: same filter Δt."""
+    stream = []
+    for k in range(300):
+        ns = EPOCH_NS + k * 2_000_000
+        if k % 5 == 0:
+            stream.append(_odom_at(evaluator, ns))
+        stream.append(_joints_at(evaluator, ns))
+    reference = _both(evaluator, stream)[3]
+    early = [_odom_at(evaluator, EPOCH_NS - offset_s * 10**9 - 10**9)] + stream
+    shifted = _both(evaluator, early)[3]
+    np.testing.assert_array_equal(shifted.result.margin, reference.result.margin)
+
+
+def test_an_interval_of_exactly_max_gap_is_not_a_gap(evaluator):
+    stream = []
+    for k in range(40):                           # everything at 10 Hz, max_gap 0.1 s
+        ns = EPOCH_NS + k * 100_000_000
+        stream += [_odom_at(evaluator, ns), _joints_at(evaluator, ns)]
+    problems, expected, deferred_problems, series, _, _ = _both(evaluator, stream)
+    assert len(series) == len(expected) == 39                # only the first warms up
+    assert deferred_problems == problems
+
+
+def test_a_restart_forgets_an_overflowed_run(evaluator):
+    """Positions ±1e308 (velocity -inf, never used), a gap, then a clean run: no fallback."""
+    names = tuple(evaluator.robot.joint_names)
+    stream = []
+    for k, value in enumerate([1e308, -1e308]):
+        ns = EPOCH_NS + k * 2_000_000
+        stream += [_odom_at(evaluator, ns),
+                   ('joint_states', JointStateSample(ns * 1e-9, names, np.full(12, value),
+                                                     None, ns))]
+    for k in range(20):
+        ns = EPOCH_NS + 10**9 + k * 2_000_000
+        stream += [_odom_at(evaluator, ns),
+                   ('joint_states', JointStateSample(ns * 1e-9, names, np.full(12, 0.1 * k),
+                                                     None, ns))]
+    with np.errstate(over='ignore', invalid='ignore'):
+        problems, expected, deferred_problems, series, _, _ = _both(evaluator, stream)
+    assert len(series) == len(expected) == 18
+    np.testing.assert_allclose(series.result.margin, expected.result.margin, atol=1e-11)
+
+
+def test_a_rejection_after_the_last_state_keeps_the_final_problem(evaluator):
+    stream = []
+    for k in range(5):
+        ns = EPOCH_NS + k * 2_000_000
+        topic, sample = _joints_at(evaluator, ns)
+        if k == 4:
+            sample = sample._replace(velocities=np.full(12, 1e200))
+        stream += [_odom_at(evaluator, ns), (topic, sample)]
+    stream.append(_joints_at(evaluator, EPOCH_NS))                  # out of order
+    with np.errstate(over='ignore', invalid='ignore'):
+        _, _, _, _, online, deferred = _both(evaluator, stream)
+    assert deferred.problem == online.problem == 'no margin: non-finite state'

@@ -239,15 +239,12 @@ def reference(replayed):
     settings = monitor_settings(params, model.config.base_frame, model.config.warn_threshold,
                                 model.config.critical_threshold)
     monitor = StabilityMonitor(evaluator, settings)
-    differentiator = Differentiator(6, settings.cutoff_hz)
+    differentiator = Differentiator(6, settings.cutoff_hz, time_unit=1e-9)   # as the monitor
     prepared, odom_index, odometry = [], [], []
     last_odom: Optional[float] = None
-    origin: Optional[int] = None     # the monitor's filter time: from the first exact stamp
     with AnyReader([BAG], default_typestore=TYPESTORE) as reader:
         for connection, _, data in reader.messages():
             msg = reader.deserialize(data, connection.msgtype)
-            stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-            origin = stamp_ns if origin is None else origin
             if connection.msgtype == JOINT_STATE:
                 state = monitor.prepare(joint_state_sample(msg), connection.topic)
                 if state is not None:
@@ -258,8 +255,8 @@ def reference(replayed):
                 assert last_odom is None or sample.stamp - last_odom < settings.max_gap
                 last_odom = sample.stamp
                 monitor.odometry(sample, connection.topic)
-                odometry.append((sample.twist, differentiator.update(
-                    (stamp_ns - origin) * 1e-9, sample.twist)))
+                odometry.append((sample.twist, differentiator.update(sample.stamp_ns,
+                                                                     sample.twist)))
     assert [f'{p.stamp:.9f}' for p in prepared] == list(replayed['time_text'])
     for state, m in zip(prepared, odom_index):
         np.testing.assert_array_equal(state.twist, odometry[m][0])

@@ -24,7 +24,7 @@ gap restarts, warm-up) and only stores the sample; ``recorded`` then computes ev
 estimate at once (the replay tool): the recursion y_k = c_k y_{k-1} + α_k u_k, with
 c_k = exp(-2π f_c Δt_k) and α_k = 1 - c_k, is a first-order linear recurrence, solved for
 all k by a parallel prefix scan (``first_order_scan``).  The two agree to rounding
-(~1e-15 relative; tested), not bit for bit.
+(~1e-15 relative, tested within 1e-11), not bit for bit.
 """
 
 from __future__ import annotations
@@ -44,11 +44,6 @@ def filter_delay(cutoff_hz: float, sample_dt: float, stages: int = 1) -> float:
                      + sample_dt / math.expm1(2.0 * math.pi * cutoff_hz * sample_dt))
 
 
-# Below this the older samples' weight in the scan is negligible (~1e-4 of a float's
-# resolution), so the remaining doubling steps are skipped.
-_SCAN_NEGLIGIBLE = 1e-20
-
-
 def first_order_scan(c: np.ndarray, d: np.ndarray) -> np.ndarray:
     """
     Solve y_k = c_k y_{k-1} + d_k for every row k at once (y_{-1} = 0).
@@ -56,7 +51,9 @@ def first_order_scan(c: np.ndarray, d: np.ndarray) -> np.ndarray:
     Hillis-Steele doubling: after the step with shift s, row k holds the sum over the last
     2s inputs and ``c`` their product of decays; log2(N) vector steps replace N Python
     steps.  Written here because numpy has no recurrence with varying coefficients.  All
-    weights are positive and sum to at most 1, so the rounding stays ~log2(N) ulp.
+    weights are positive and sum to at most 1, so the rounding stays ~log2(N) ulp.  The
+    steps go on until every product of decays is 0 (it underflows after a few thousand
+    samples), so nothing is cut short.
 
     Parameters
     ----------
@@ -68,21 +65,27 @@ def first_order_scan(c: np.ndarray, d: np.ndarray) -> np.ndarray:
     """
     c = np.array(c, dtype=float)
     y = np.array(d, dtype=float)
+    # A restart (c = 0) must ignore the past even where it is not finite: 0 · inf is NaN.
+    guard = not np.isfinite(y).all()
     shift = 1
-    while shift < len(y) and c[shift:].max() > _SCAN_NEGLIGIBLE:
-        y[shift:] = y[shift:] + c[shift:, None] * y[:-shift]
+    while shift < len(y) and c[shift:].any():
+        carried = c[shift:, None] * y[:-shift]
+        if guard:
+            carried[c[shift:] == 0.0] = 0.0
+        y[shift:] = y[shift:] + carried
         c[shift:] = c[shift:] * c[:-shift]
         shift *= 2
     return y
 
 
-def _slopes_filtered(omega: float, t: np.ndarray, x: np.ndarray, has_slope: np.ndarray
-                     ) -> np.ndarray:
+def _slopes_filtered(omega: float, t: np.ndarray, x: np.ndarray, has_slope: np.ndarray,
+                     time_unit: float) -> np.ndarray:
     """
     Low-passed backward differences of the rows of ``x``, as ``Differentiator`` gives them.
 
     ``has_slope[k]``: row k and row k-1 are consecutive samples of one run of the filter;
     the first such row of a run starts the low-pass at its slope.  Other rows give 0.
+    ``t`` is in units of ``time_unit`` seconds (integer nanoseconds stay exact).
     """
     slope = np.zeros_like(x)
     c = np.zeros(len(t))
@@ -90,7 +93,7 @@ def _slopes_filtered(omega: float, t: np.ndarray, x: np.ndarray, has_slope: np.n
     rows = np.flatnonzero(has_slope)
     rows = rows[rows > 0]                 # row 0 has no predecessor
     if len(rows):
-        dt = t[rows] - t[rows - 1]
+        dt = (t[rows] - t[rows - 1]) * time_unit
         slope[rows] = (x[rows] - x[rows - 1]) / dt[:, None]
         c[rows] = np.exp(-omega * dt)
         alpha[rows] = -np.expm1(-omega * dt)
@@ -138,8 +141,10 @@ class _Recorder:
         return self.values.append(x)
 
     def arrays(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return (np.array(self.times, dtype=float), self.values.array(),
-                np.array(self.run_index, dtype=int))
+        # Integer times (nanoseconds) stay int64: their differences are exact.
+        times = np.array(self.times)
+        return (times if times.dtype.kind == 'i' else times.astype(float),
+                self.values.array(), np.array(self.run_index, dtype=int))
 
 
 class LowPass:
@@ -152,13 +157,17 @@ class LowPass:
     ----------
     cutoff_hz
         Cut-off f_c [Hz], > 0.
+    time_unit
+        Seconds per unit of the sample times ``t`` (1e-9: integer nanoseconds, whose
+        differences are exact).
 
     """
 
-    def __init__(self, cutoff_hz: float):
+    def __init__(self, cutoff_hz: float, time_unit: float = 1.0):
         if not cutoff_hz > 0.0:
             raise ValueError(f'cut-off must be > 0 Hz, got {cutoff_hz}')
         self._omega = 2.0 * math.pi * float(cutoff_hz)
+        self.time_unit = float(time_unit)
         self._recorder: Optional[_Recorder] = None     # made by the first record()
         self.reset()
 
@@ -176,19 +185,19 @@ class LowPass:
         return self._count - 1
 
     def update(self, t: float, x: np.ndarray) -> np.ndarray:
-        """Feed ``x`` at time ``t`` [s] (after the previous sample); return the output."""
+        """Feed ``x`` at time ``t`` (after the previous sample's); return the output."""
         x = np.array(x, dtype=float)
         previous = self._t
         if self._advance(t) == 0 or self.value is None:
             self.value = x
         else:
-            dt = t - previous
+            dt = (t - previous) * self.time_unit
             self.value = math.exp(-self._omega * dt) * self.value \
                 - math.expm1(-self._omega * dt) * x
         return self.value
 
     def record(self, t: float, x: np.ndarray) -> int:
-        """Store ``x`` at time ``t`` [s] (checked as ``update``); return its row."""
+        """Store ``x`` at time ``t`` (checked as ``update``); return its row."""
         x = np.asarray(x, dtype=float)
         if self._recorder is None:
             self._recorder = _Recorder(len(x))
@@ -200,7 +209,7 @@ class LowPass:
             return np.zeros((0, 0))
         t, x, run = self._recorder.arrays()
         rows = np.flatnonzero(run > 0)              # rows that continue a run
-        dt = t[rows] - t[rows - 1]
+        dt = (t[rows] - t[rows - 1]) * self.time_unit
         c, alpha = np.zeros(len(t)), np.ones(len(t))
         c[rows], alpha[rows] = np.exp(-self._omega * dt), -np.expm1(-self._omega * dt)
         return first_order_scan(c, alpha[:, None] * x)
@@ -216,14 +225,18 @@ class Differentiator:
         Length of the signal.
     cutoff_hz
         Low-pass cut-off f_c [Hz], > 0.
+    time_unit
+        Seconds per unit of the sample times ``t`` (1e-9: integer nanoseconds, whose
+        differences are exact).
 
     """
 
-    def __init__(self, size: int, cutoff_hz: float):
+    def __init__(self, size: int, cutoff_hz: float, time_unit: float = 1.0):
         if not cutoff_hz > 0.0:
             raise ValueError(f'cut-off must be > 0 Hz, got {cutoff_hz}')
         self.size = size
         self.cutoff_hz = float(cutoff_hz)
+        self.time_unit = float(time_unit)
         self._omega = 2.0 * math.pi * self.cutoff_hz
         self._recorder = _Recorder(size)
         self.reset()
@@ -243,7 +256,7 @@ class Differentiator:
 
     def update(self, t: float, x: np.ndarray) -> Optional[np.ndarray]:
         """
-        Feed the sample ``x`` at time ``t`` [s]; return the derivative once two are known.
+        Feed the sample ``x`` at time ``t``; return the derivative once two are known.
 
         Raises
         ------
@@ -254,7 +267,7 @@ class Differentiator:
         x = np.array(x, dtype=float)
         run_index = self._advance(t)
         if run_index > 0:
-            dt = t - self._t
+            dt = (t - self._t) * self.time_unit
             slope = (x - self._x) / dt
             if run_index == 1:
                 self.value = slope
@@ -283,7 +296,7 @@ class Differentiator:
         """Return (inputs, derivatives, ready) at every recorded row."""
         t, x, run = self._recorder.arrays()
         ready = run > 0
-        return x, _slopes_filtered(self._omega, t, x, ready), ready
+        return x, _slopes_filtered(self._omega, t, x, ready, self.time_unit), ready
 
 
 class JointMotionEstimator:
@@ -303,14 +316,19 @@ class JointMotionEstimator:
         Cut-off of every low-pass [Hz].
     max_gap
         Longest tolerated interval between samples [s].
+    time_unit
+        Seconds per unit of the sample times ``t`` (1e-9: integer nanoseconds, whose
+        differences are exact).
 
     """
 
-    def __init__(self, size: int, cutoff_hz: float, max_gap: float = 0.1):
+    def __init__(self, size: int, cutoff_hz: float, max_gap: float = 0.1,
+                 time_unit: float = 1.0):
         self.size = size
         self.max_gap = float(max_gap)
-        self._velocity = Differentiator(size, cutoff_hz)
-        self._acceleration = Differentiator(size, cutoff_hz)
+        self.time_unit = float(time_unit)
+        self._velocity = Differentiator(size, cutoff_hz, time_unit)
+        self._acceleration = Differentiator(size, cutoff_hz, time_unit)
         self._recorder = _Recorder(size)
         self._measured_velocities = RowBuffer(size)   # zeros where not measured
         self._measured_rows: List[bool] = []
@@ -335,7 +353,8 @@ class JointMotionEstimator:
         if self._last_t is not None:
             if not t > self._last_t:
                 raise ValueError(f'sample time {t} not after the previous one {self._last_t}')
-            if t - self._last_t > self.max_gap or measured != self._measured:
+            if ((t - self._last_t) * self.time_unit > self.max_gap
+                    or measured != self._measured):
                 self.reset()
         self._last_t, self._measured = t, measured
         self._count += 1
@@ -354,7 +373,7 @@ class JointMotionEstimator:
         Parameters
         ----------
         t
-            Sample time [s], increasing.
+            Sample time [time_unit s], increasing.
         q
             Positions [rad or m].
         dq
@@ -404,9 +423,11 @@ class JointMotionEstimator:
         t, q, run = self._recorder.arrays()
         measured = np.array(self._measured_rows, dtype=bool)
         omega = self._velocity._omega
-        velocity = _slopes_filtered(omega, t, q, ~measured & (run >= 1))
+        unit = self.time_unit
+        velocity = _slopes_filtered(omega, t, q, ~measured & (run >= 1), unit)
         if measured.any():
             velocity[measured] = self._measured_velocities.array()[measured]
-        acceleration = _slopes_filtered(omega, t, velocity, run >= np.where(measured, 1, 2))
+        acceleration = _slopes_filtered(omega, t, velocity, run >= np.where(measured, 1, 2),
+                                        unit)
         ready = run >= np.where(measured, 1, 2)
         return q, velocity, acceleration, ready

@@ -7,9 +7,11 @@ sample is either accepted or rejected with a reason that is counted per source, 
 is evaluated only when every input it needs is present, fresh and finite.  Otherwise
 ``problem`` says why and no margin is produced (fail closed).
 
-Timing: all logic uses the messages' stamps.  A joint value is stale when it is older than
-``joint_timeout`` relative to the newest joint sample; odometry is stale when its stamp is
-more than ``odom_timeout`` away from that sample's.  Samples from one source must have
+Timing: all logic uses the messages' stamps, compared in exact nanoseconds where a message
+gave them (filter intervals, the ``max_gap`` rule, stamp order).  A joint value is stale
+when its stamp is more than ``joint_timeout`` away from the newest joint sample's (older, or
+ahead after time went back); odometry and IMU are stale when their stamps are more than
+``odom_timeout`` / ``imu_timeout`` away from that sample's.  Samples from one source must have
 strictly increasing stamps; after ``TIME_RESET_SAMPLES`` consecutive samples of one source
 that are not, time is taken to have jumped back for good (a simulation reset, a looped bag):
 that source starts afresh (its filters warm up again) and ``InputStats.time_resets`` counts it.
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
+import math
 from typing import Dict, List, Optional, Tuple
 
 import numpy as np
@@ -34,6 +37,27 @@ __all__ = ['DeferredOverflow', 'MonitorOutput', 'MonitorSettings', 'PreparedBatc
            'series_from_outputs']
 
 TIME_RESET_SAMPLES = 10
+
+
+def _nanoseconds(stamp: float, stamp_ns: Optional[int]) -> int:
+    return stamp_ns if stamp_ns is not None else round(stamp * 1e9)
+
+
+def _after(stamp: float, stamp_ns: Optional[int], last: Tuple[float, Optional[int]]) -> bool:
+    """Return True if (stamp, stamp_ns) is after ``last``: exact nanoseconds when both have."""
+    if stamp_ns is not None and last[1] is not None:
+        return stamp_ns > last[1]
+    return stamp > last[0]
+
+
+def _filter_unit(stamp_ns: Optional[int]) -> float:
+    """Return the time unit a filter made for this sample uses: ns when it has them."""
+    return 1.0 if stamp_ns is None else 1e-9
+
+
+def _filter_time(unit: float, stamp: float, stamp_ns: Optional[int]):
+    """Return the sample's time in a filter's unit (integer ns: exact differences)."""
+    return stamp if unit == 1.0 else _nanoseconds(stamp, stamp_ns)
 
 
 @dataclass
@@ -150,6 +174,8 @@ class _JointFilter:
     state_index: np.ndarray        # their index in the state vector
     estimator: JointMotionEstimator
     covers_all: bool               # it has every monitored joint
+    time_unit: float               # of the estimator's times (1e-9: integer ns)
+    last_ns: Optional[int] = None  # its last sample [ns], for the gap rule
     rows: List[int] = field(default_factory=list)   # deferred: sample id of each row
 
 
@@ -158,6 +184,7 @@ class _Topic:
     """One JointState topic: its stamp order and its filters, newest used last."""
 
     last_stamp: Optional[float] = None
+    last_ns: Optional[int] = None
     filters: 'OrderedDict[Tuple[Tuple[str, ...], bool], _JointFilter]' = field(
         default_factory=OrderedDict)
     last_filter: Optional[_JointFilter] = None      # the most recently used one
@@ -256,7 +283,12 @@ def series_from_outputs(outputs: List[MonitorOutput], n_joints: int, n_axes: int
 
 
 class DeferredOverflow(ArithmeticError):
-    """A deferred filter overflowed: replay the recording with ``deferred=False``."""
+    """
+    A deferred filter gave a non-finite estimate: replay the recording with ``deferred=False``.
+
+    Finite inputs whose differences overflow (e.g. velocities of ±1e308): the online mode
+    restarts the filter where that happens, which the one-pass scan cannot reproduce.
+    """
 
 
 @dataclass
@@ -314,8 +346,8 @@ class StabilityMonitor:
         self._joint_stamp = np.full(n, -np.inf)
         self._all_fresh = False       # the last joint sample set every joint's stamp
         self._topics: Dict[str, _Topic] = {}
-        self._time_origin: Optional[int] = None
-        self._odom_diff = Differentiator(6, settings.cutoff_hz)
+        self._max_gap_ns = round(settings.max_gap * 1e9)
+        self._odom_diff: Optional[Differentiator] = None     # made by the first sample
         self._odom: Optional[OdometrySample] = None
         self._odom_accel: Optional[np.ndarray] = None
         self._odom_ready = False
@@ -327,8 +359,9 @@ class StabilityMonitor:
         self.first_stamp: float = float('nan')
         self._last_rejection: Optional[str] = None
         self._rejections = self._rejections_at_output = 0
-        self._imu_filter = LowPass(settings.cutoff_hz)
+        self._imu_filter: Optional[LowPass] = None           # made by the first sample
         self._imu_stamp: Optional[float] = None
+        self._imu_last: Tuple[float, Optional[int]] = (0.0, None)
         self._imu_gravity: Optional[np.ndarray] = None
         self._imu_accel: Optional[np.ndarray] = None
         self._imu_frames: Dict[str, Tuple[np.ndarray, np.ndarray]] = {}
@@ -341,6 +374,7 @@ class StabilityMonitor:
         self._odom_row = self._imu_row = -1
         self._odom_rows = 0
         self._imu_gravities: List[np.ndarray] = []
+        self._imu_positions: List[np.ndarray] = []
         self._imu_position = np.zeros(3)
         # (stamp, stamp_ns, odom row, IMU row, joint age, odometry age) per state
         self._states: List[tuple] = []
@@ -389,18 +423,12 @@ class StabilityMonitor:
         stats.time_resets += 1
         stats.backwards_run = 0
 
-    def _filter_time(self, stamp: float, stamp_ns: Optional[int]) -> float:
-        """
-        Return the time the filters use [s].
-
-        From the exact stamp relative to the first one seen (a float at epoch scale resolves
-        only ~0.2 µs, 1e-4 of a 2 ms interval); the float stamp when there is none.
-        """
-        if stamp_ns is None:
-            return stamp
-        if self._time_origin is None:
-            self._time_origin = stamp_ns
-        return (stamp_ns - self._time_origin) * 1e-9
+    def _gap(self, stamp_ns: Optional[int], stamp: float, last_ns: Optional[int],
+             last_stamp: float) -> bool:
+        """Return True if the interval since the last sample is longer than ``max_gap``."""
+        if stamp_ns is not None and last_ns is not None:
+            return stamp_ns - last_ns > self._max_gap_ns        # exact, no float edge
+        return stamp - last_stamp > self.settings.max_gap
 
     def reject(self, source: str, error: InputRejected) -> None:
         """Count a message that failed conversion (see ``conversions``)."""
@@ -419,17 +447,23 @@ class StabilityMonitor:
                 raise InputRejected('wrong_frame', f'Odometry child_frame_id '
                                     f'{sample.child_frame_id!r} is not {expected!r} '
                                     "(odom_child_frame: '*' accepts any)")
-            if self._odom is not None and not sample.stamp > self._odom.stamp:
+            if self._odom is not None and not _after(sample.stamp, sample.stamp_ns, (
+                    self._odom.stamp, self._odom.stamp_ns)):
                 self._out_of_order(source, 'Odometry', sample.stamp, self._odom.stamp)
                 self._odom = None                      # time went back: start afresh
-                self._odom_diff.reset()
+                if self._odom_diff is not None:
+                    self._odom_diff.reset()
                 self._odom_ready = False
         except InputRejected as error:
             self._reject(source, error)
             return
-        if self._odom is not None and sample.stamp - self._odom.stamp > self.settings.max_gap:
+        if self._odom_diff is None:
+            self._odom_diff = Differentiator(6, self.settings.cutoff_hz,
+                                             _filter_unit(sample.stamp_ns))
+        if self._odom is not None and self._gap(sample.stamp_ns, sample.stamp,
+                                                self._odom.stamp_ns, self._odom.stamp):
             self._odom_diff.reset()
-        t = self._filter_time(sample.stamp, sample.stamp_ns)
+        t = _filter_time(self._odom_diff.time_unit, sample.stamp, sample.stamp_ns)
         if self.deferred:
             self._odom_ready = self._odom_diff.record(t, sample.twist)
             self._odom_row = self._odom_rows
@@ -470,7 +504,8 @@ class StabilityMonitor:
         try:
             frame = self.settings.imu_frame or sample.frame_id
             rotation, position = self._imu_placement(frame)
-            if self._imu_stamp is not None and not sample.stamp > self._imu_stamp:
+            if self._imu_stamp is not None and not _after(sample.stamp, sample.stamp_ns,
+                                                          self._imu_last):
                 self._out_of_order(source, 'Imu', sample.stamp, self._imu_stamp)
                 self._imu_stamp = None                 # time went back: start afresh
                 self._imu_filter.reset()
@@ -486,18 +521,24 @@ class StabilityMonitor:
             gravity = rotation @ (-g * world_z)
         else:
             gravity = self.evaluator.default_gravity
-        if self._imu_stamp is not None and sample.stamp - self._imu_stamp > self.settings.max_gap:
+        if self._imu_filter is None:
+            self._imu_filter = LowPass(self.settings.cutoff_hz, _filter_unit(sample.stamp_ns))
+        last_stamp, last_ns = self._imu_last
+        if self._imu_stamp is not None and self._gap(sample.stamp_ns, sample.stamp, last_ns,
+                                                     last_stamp):
             self._imu_filter.reset()
-        t = self._filter_time(sample.stamp, sample.stamp_ns)
+        t = _filter_time(self._imu_filter.time_unit, sample.stamp, sample.stamp_ns)
         measured = rotation @ sample.linear_acceleration + gravity
         if self.deferred:
             self._imu_row = self._imu_filter.record(t, measured)
             self._imu_gravities.append(np.array(gravity))
+            self._imu_positions.append(position)
         else:
             self._imu_accel = self._imu_filter.update(t, measured)
         self._imu_gravity = np.array(gravity)
         self._imu_position = position
         self._imu_stamp = sample.stamp
+        self._imu_last = (sample.stamp, sample.stamp_ns)
         self._imu_frame_name = frame
         self._accept(source, sample.stamp)
 
@@ -520,8 +561,8 @@ class StabilityMonitor:
         self._layouts[names] = layout
         return layout
 
-    def _filter_for(self, topic: _Topic, names: Tuple[str, ...], measured: bool
-                    ) -> _JointFilter:
+    def _filter_for(self, topic: _Topic, names: Tuple[str, ...], measured: bool,
+                    stamp_ns: Optional[int]) -> _JointFilter:
         key = (names, measured)
         found = topic.filters.get(key)
         if found is not None:
@@ -530,10 +571,12 @@ class StabilityMonitor:
         message_index, state_index = self._layout(names)
         if np.array_equal(message_index, np.arange(len(names))):
             message_index = None             # every joint of the message, in order
+        unit = _filter_unit(stamp_ns)
+        # The gap rule is applied here, on exact stamps (see _joint_sample).
         created = _JointFilter(names, measured, message_index, state_index,
                                JointMotionEstimator(len(state_index), self.settings.cutoff_hz,
-                                                    self.settings.max_gap),
-                               len(state_index) == self.robot.n_joints)
+                                                    math.inf, unit),
+                               len(state_index) == self.robot.n_joints, unit)
         topic.filters[key] = created
         if len(topic.filters) > self.FILTERS_PER_TOPIC:
             topic.filters.popitem(last=False)
@@ -590,11 +633,14 @@ class StabilityMonitor:
         """
         if not self.deferred:
             raise RuntimeError('record_joint_state() needs deferred=True')
-        self._recorded_last = False
+        rejections = self._rejections
         if not self._joint_sample(sample, source):
+            if self._rejections == rejections:     # accepted, no state (rejected: no change)
+                self._recorded_last = False
             return False
         inputs = self._state_inputs(sample.stamp)
         if inputs is None:
+            self._recorded_last = False
             return False
         self._recorded_last = True
         joint_age, odom_age, _, _, gravity = inputs
@@ -620,7 +666,8 @@ class StabilityMonitor:
                     or joint_filter.names != names):
                 self._layout(names)               # rejects unknown or unmonitored names
                 joint_filter = None
-            if topic.last_stamp is not None and not stamp > topic.last_stamp:
+            if topic.last_stamp is not None and not _after(stamp, sample.stamp_ns, (
+                    topic.last_stamp, topic.last_ns)):
                 self._out_of_order(source, 'JointState', stamp, topic.last_stamp)
                 for dropped in topic.filters.values():     # time went back: start afresh
                     self._joint_stamp[dropped.state_index] = -np.inf
@@ -630,7 +677,8 @@ class StabilityMonitor:
             self._reject(source, error)
             return False
         if joint_filter is None:
-            joint_filter = topic.last_filter = self._filter_for(topic, names, measured)
+            joint_filter = topic.last_filter = self._filter_for(topic, names, measured,
+                                                                sample.stamp_ns)
         stats = self.stats.get(source)            # self._accept(), inlined: once per message
         if stats is None:
             stats = self.stats[source] = InputStats()
@@ -639,13 +687,17 @@ class StabilityMonitor:
         stats.backwards_run = 0
         if self.first_stamp != self.first_stamp:
             self.first_stamp = stamp               # the first accepted joint sample [s]
-        topic.last_stamp = stamp
+        topic.last_stamp, topic.last_ns = stamp, sample.stamp_ns
         index, message_index = joint_filter.state_index, joint_filter.message_index
         q = sample.positions if message_index is None else sample.positions[message_index]
         dq = sample.velocities
         if measured and message_index is not None:
             dq = dq[message_index]
-        t = self._filter_time(stamp, sample.stamp_ns)
+        ns = _nanoseconds(stamp, sample.stamp_ns)
+        if joint_filter.last_ns is not None and ns - joint_filter.last_ns > self._max_gap_ns:
+            joint_filter.estimator.reset()              # a gap over max_gap, exact in ns
+        joint_filter.last_ns = ns
+        t = ns if joint_filter.time_unit != 1.0 else stamp
         if self.deferred:
             ready = joint_filter.estimator.record(t, q, dq)
             joint_filter.rows.append(self._samples)
@@ -692,11 +744,15 @@ class StabilityMonitor:
         the IMU is used.
         """
         settings = self.settings
-        # min() of a list: faster than ndarray.min() on a few values.
-        oldest = stamp if self._all_fresh else min(self._joint_stamp.tolist())
-        if stamp - oldest > settings.joint_timeout:
+        if self._all_fresh:
+            oldest = newest = stamp
+        else:       # min() and max() of a list: faster than ndarray's on a few values
+            stamps = self._joint_stamp.tolist()
+            oldest, newest = min(stamps), max(stamps)
+        # Stale: older than the timeout, or stamped that far ahead (time went back).
+        if stamp - oldest > settings.joint_timeout or newest - stamp > settings.joint_timeout:
             names = [self.robot.joint_names[k] for k in
-                     np.flatnonzero(stamp - self._joint_stamp > settings.joint_timeout)]
+                     np.flatnonzero(abs(stamp - self._joint_stamp) > settings.joint_timeout)]
             never = not np.isfinite(oldest)
             self.problem = (f"{'missing' if never else 'stale'} joints: {names[:6]}"
                             f"{' …' if len(names) > 6 else ''}")
@@ -778,7 +834,8 @@ class StabilityMonitor:
             if not np.isfinite(filtered).all():
                 raise DeferredOverflow('the IMU filter overflowed')
             gravity = np.array(self._imu_gravities)[imu_row]
-            accel = _imu_platform_accel(twist, accel, filtered[imu_row], self._imu_position)
+            positions = np.array(self._imu_positions)[imu_row]
+            accel = _imu_platform_accel(twist, accel, filtered[imu_row], positions)
         return PreparedBatch(np.array(stamps, dtype=float), list(stamps_ns),
                              q_all[owner, columns], dq_all[owner, columns],
                              ddq_all[owner, columns], twist, accel, gravity,
