@@ -660,14 +660,15 @@ class StabilityMonitor:
         names = sample.names
         measured = sample.velocities is not None
         joint_filter = topic.last_filter
-        stamp = sample.stamp
+        stamp, ns = sample.stamp, sample.stamp_ns
+        if ns is None:
+            ns = round(stamp * 1e9)               # a sample made without one (tests)
         try:
             if (joint_filter is None or joint_filter.measured != measured
                     or joint_filter.names != names):
                 self._layout(names)               # rejects unknown or unmonitored names
                 joint_filter = None
-            if topic.last_stamp is not None and not _after(stamp, sample.stamp_ns, (
-                    topic.last_stamp, topic.last_ns)):
+            if topic.last_ns is not None and not ns > topic.last_ns:
                 self._out_of_order(source, 'JointState', stamp, topic.last_stamp)
                 for dropped in topic.filters.values():     # time went back: start afresh
                     self._joint_stamp[dropped.state_index] = -np.inf
@@ -687,13 +688,12 @@ class StabilityMonitor:
         stats.backwards_run = 0
         if self.first_stamp != self.first_stamp:
             self.first_stamp = stamp               # the first accepted joint sample [s]
-        topic.last_stamp, topic.last_ns = stamp, sample.stamp_ns
+        topic.last_stamp, topic.last_ns = stamp, ns
         index, message_index = joint_filter.state_index, joint_filter.message_index
         q = sample.positions if message_index is None else sample.positions[message_index]
         dq = sample.velocities
         if measured and message_index is not None:
             dq = dq[message_index]
-        ns = _nanoseconds(stamp, sample.stamp_ns)
         if joint_filter.last_ns is not None and ns - joint_filter.last_ns > self._max_gap_ns:
             joint_filter.estimator.reset()              # a gap over max_gap, exact in ns
         joint_filter.last_ns = ns
