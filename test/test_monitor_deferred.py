@@ -317,3 +317,28 @@ def test_a_rejection_after_the_last_state_keeps_the_final_problem(evaluator):
     with np.errstate(over='ignore', invalid='ignore'):
         _, _, _, _, online, deferred = _both(evaluator, stream)
     assert deferred.problem == online.problem == 'no margin: non-finite state'
+
+
+def test_absurd_imu_values_give_no_margin_in_both_modes(evaluator):
+    """Finite IMU accelerations of 1e308: infinite moments are no margin, never an error."""
+    stream = []
+    for k in range(40):
+        ns = EPOCH_NS + k * 2_000_000
+        accel = np.array([1e308, 1e308, 9.81]) if k in (20, 21) else np.array([0.1, 0.0, 9.81])
+        stream += [_odom_at(evaluator, ns),
+                   ('imu', ImuSample(ns * 1e-9, evaluator.robot.config.base_frame,
+                                     np.array([0.0, 0.0, 0.0, 1.0]), accel, ns)),
+                   _joints_at(evaluator, ns)]
+    with np.errstate(over='ignore', invalid='ignore'):
+        problems, expected, deferred_problems, series, online, deferred = _both(
+            evaluator, stream, use_imu=True)
+    assert len(series) == len(expected) >= 20
+    # Deferred, a state turns out non-finite only in the core's batch (the replay counts
+    # those after it): its per-sample problems are the online ones without them.
+    non_finite = 'no margin: non-finite state'
+    assert problems.count(non_finite) >= 2
+    assert deferred_problems == [p for p in problems if p != non_finite]
+    assert online.problem == deferred.problem
+    np.testing.assert_array_equal(series.stamp, expected.stamp)
+    np.testing.assert_allclose(series.result.margin, expected.result.margin, rtol=1e-11,
+                               atol=1e-11)

@@ -535,6 +535,9 @@ class StabilityMonitor:
             self._imu_positions.append(position)
         else:
             self._imu_accel = self._imu_filter.update(t, measured)
+            if not np.isfinite(self._imu_accel).all():
+                self._imu_filter.reset()               # overflowed: restart the filter
+                self._imu_accel = None
         self._imu_gravity = np.array(gravity)
         self._imu_position = position
         self._imu_stamp = sample.stamp
@@ -783,6 +786,9 @@ class StabilityMonitor:
                 return None
             gravity = self._imu_gravity
             if not self.deferred:
+                if self._imu_accel is None:
+                    self.problem = 'IMU filter restarting (its output overflowed)'
+                    return None
                 accel = _imu_platform_accel(np.zeros(6) if twist is None else twist,
                                             np.zeros(6) if accel is None else accel,
                                             self._imu_accel, self._imu_position)

@@ -48,6 +48,7 @@ default; ``platform_inertia=False`` drops it, giving the paper's exact form.
 from __future__ import annotations
 
 from dataclasses import dataclass
+import math
 from typing import Dict, Optional
 
 import numpy as np
@@ -407,9 +408,10 @@ class StabilityEvaluator:
         wrench = np.asarray(wrench, dtype=float)
         if wrench.ndim == 1:
             return self._from_single_wrench(wrench)
-        valid = np.isfinite(wrench).all(axis=-1)
         tom = wrench @ self._lines_t
         margins = tom * self._inv_norm
+        # A finite wrench can still give infinite moments (huge values): not a margin either.
+        valid = np.isfinite(wrench).all(axis=-1) & np.isfinite(margins).all(axis=-1)
         safe = np.where(valid[:, None], margins, np.inf)
         critical = np.argmin(safe, axis=1)
         margin = np.where(valid, safe[np.arange(len(safe)), critical], np.nan)
@@ -434,7 +436,8 @@ class StabilityEvaluator:
         margins = tom * self._inv_norm
         critical = int(margins.argmin())
         margin = float(margins[critical])
-        if margin != margin or not np.isfinite(wrench).all():
+        if not (math.isfinite(margin) and np.isfinite(margins).all()
+                and np.isfinite(wrench).all()):
             return self._invalid(tom.shape)
         normal_force = float(wrench @ self._normal_row)
         if normal_force > _MIN_NORMAL_FORCE:
