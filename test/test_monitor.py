@@ -3,7 +3,8 @@ The monitoring pipeline without ROS: merging, freshness, rejection, warm-up and 
 
 Expected margins come from ``StabilityEvaluator.evaluate`` on a state built here: the joint
 and platform motion estimates are reproduced with separate ``JointMotionEstimator`` and
-``Differentiator`` instances fed the same samples, so the comparisons are exact.
+``Differentiator`` instances fed the same samples (in integer nanoseconds, as the monitor
+does), so the comparisons are exact.
 Stamps are multiples of 1/512 s and the timeouts binary fractions where a boundary is tested.
 """
 
@@ -21,6 +22,7 @@ from tosm_monitor.robot import RobotModel
 from tosm_monitor.stability import StabilityEvaluator
 
 DT = 1.0 / 512.0
+NS = 1e-9           # the monitor's filters run on integer-nanosecond stamps
 TWIST = np.array([0.4, -0.1, 0.0, 0.0, 0.0, 0.3])
 
 
@@ -55,6 +57,11 @@ def _posture(evaluator, t):
 
 def _twist(t):
     return TWIST * (1.0 + 0.5 * np.sin(2.0 * np.pi * t))
+
+
+def _ns(t):
+    """Return the stamp [ns] the monitor uses for a sample made with float stamp ``t``."""
+    return round(t * 1e9)
 
 
 def _joints(t, names, positions, velocities=None):
@@ -98,8 +105,8 @@ def _stream(monitor, evaluator, start, count, with_odom=True):
 def test_single_source_margins_equal_core(evaluator):
     monitor = _monitor(evaluator)
     names = _names(evaluator)
-    joints = JointMotionEstimator(len(names), 25.0, 0.1)
-    platform = Differentiator(6, 25.0)
+    joints = JointMotionEstimator(len(names), 25.0, 0.1, NS)
+    platform = Differentiator(6, 25.0, NS)
     accel = None
     checked = 0
     for k in range(150):
@@ -107,9 +114,9 @@ def test_single_source_margins_equal_core(evaluator):
         if k % 4 == 0:                            # odometry at a quarter of the joint rate
             twist = _twist(t)
             monitor.odometry(_odom(t, twist))
-            odom_t, accel = t, platform.update(t, twist)
+            odom_t, accel = t, platform.update(_ns(t), twist)
         q = _posture(evaluator, t)
-        motion = joints.update(t, q)
+        motion = joints.update(_ns(t), q)
         output = monitor.joint_state(_joints(t, names, q))
         if motion is None or accel is None:
             assert output is None
@@ -149,8 +156,8 @@ def test_two_sources_each_with_one_arm_are_merged(evaluator):
     monitor = _monitor(evaluator)
     left, right = _arms(evaluator)
     n_left = len(left)
-    estimators = {'left': JointMotionEstimator(6, 25.0, 0.1),
-                  'right': JointMotionEstimator(6, 25.0, 0.1)}
+    estimators = {'left': JointMotionEstimator(6, 25.0, 0.1, NS),
+                  'right': JointMotionEstimator(6, 25.0, 0.1, NS)}
     q = np.zeros(12)
     dq = np.full(12, np.nan)
     ddq = np.full(12, np.nan)
@@ -168,7 +175,7 @@ def test_two_sources_each_with_one_arm_are_merged(evaluator):
             full = _posture(evaluator, t_sample)
             q_part = full[part][::-1]             # each message lists its joints backwards
             output = monitor.joint_state(_joints(t_sample, names[::-1], q_part), source)
-            motion = estimators[source].update(t_sample, q_part[::-1])
+            motion = estimators[source].update(_ns(t_sample), q_part[::-1])
             q[part] = full[part]
             if motion is not None:
                 warm[source] = True

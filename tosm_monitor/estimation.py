@@ -299,6 +299,11 @@ class Differentiator:
         return x, _slopes_filtered(self._omega, t, x, ready, self.time_unit), ready
 
 
+# Index within a run of the first sample with (q̇, q̈): the 2nd with measured velocities (q̈
+# needs two of them), else the 3rd (q̇ needs two positions, q̈ two q̇).
+_FIRST_ESTIMATE = {True: 1, False: 2}
+
+
 class JointMotionEstimator:
     """
     Joint velocities and accelerations from JointState-like samples.
@@ -360,11 +365,6 @@ class JointMotionEstimator:
         self._count += 1
         return self._count - 1
 
-    @staticmethod
-    def samples_needed(measured: bool) -> int:
-        """Return how many samples of a run give the first estimate (2 measured, else 3)."""
-        return 2 if measured else 3
-
     def update(self, t: float, q: np.ndarray, dq: Optional[np.ndarray] = None
                ) -> Optional[Tuple[np.ndarray, np.ndarray]]:
         """
@@ -416,7 +416,7 @@ class JointMotionEstimator:
         self._recorder.add(t, q, run_index)
         self._measured_velocities.append(0.0 if dq is None else dq)
         self._measured_rows.append(measured)
-        return run_index >= (1 if measured else 2)       # samples_needed() - 1
+        return run_index >= _FIRST_ESTIMATE[measured]
 
     def recorded(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Return (q, q̇, q̈, ready) at every recorded row; (rows, size) arrays."""
@@ -427,7 +427,7 @@ class JointMotionEstimator:
         velocity = _slopes_filtered(omega, t, q, ~measured & (run >= 1), unit)
         if measured.any():
             velocity[measured] = self._measured_velocities.array()[measured]
-        acceleration = _slopes_filtered(omega, t, velocity, run >= np.where(measured, 1, 2),
-                                        unit)
-        ready = run >= np.where(measured, 1, 2)
+        # q̈ exists from the first estimate on: the rows after the first velocity of a run.
+        ready = run >= np.where(measured, _FIRST_ESTIMATE[True], _FIRST_ESTIMATE[False])
+        acceleration = _slopes_filtered(omega, t, velocity, ready, unit)
         return q, velocity, acceleration, ready

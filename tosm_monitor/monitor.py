@@ -7,8 +7,8 @@ sample is either accepted or rejected with a reason that is counted per source, 
 is evaluated only when every input it needs is present, fresh and finite.  Otherwise
 ``problem`` says why and no margin is produced (fail closed).
 
-Timing: all logic uses the messages' stamps, compared in exact nanoseconds where a message
-gave them (filter intervals, the ``max_gap`` rule, stamp order).  A joint value is stale
+Timing: all logic uses the messages' stamps; filter intervals, the ``max_gap`` rule and stamp
+order use them in exact integer nanoseconds.  A joint value is stale
 when its stamp is more than ``joint_timeout`` away from the newest joint sample's (older, or
 ahead after time went back); odometry and IMU are stale when their stamps are more than
 ``odom_timeout`` / ``imu_timeout`` away from that sample's.  Samples from one source must have
@@ -39,25 +39,12 @@ __all__ = ['DeferredOverflow', 'MonitorOutput', 'MonitorSettings', 'PreparedBatc
 TIME_RESET_SAMPLES = 10
 
 
+_NS = 1e-9      # the filters' time unit: integer nanoseconds, whose differences are exact
+
+
 def _nanoseconds(stamp: float, stamp_ns: Optional[int]) -> int:
+    """Return a sample's exact stamp [ns] (from its float stamp if it was made without)."""
     return stamp_ns if stamp_ns is not None else round(stamp * 1e9)
-
-
-def _after(stamp: float, stamp_ns: Optional[int], last: Tuple[float, Optional[int]]) -> bool:
-    """Return True if (stamp, stamp_ns) is after ``last``: exact nanoseconds when both have."""
-    if stamp_ns is not None and last[1] is not None:
-        return stamp_ns > last[1]
-    return stamp > last[0]
-
-
-def _filter_unit(stamp_ns: Optional[int]) -> float:
-    """Return the time unit a filter made for this sample uses: ns when it has them."""
-    return 1.0 if stamp_ns is None else 1e-9
-
-
-def _filter_time(unit: float, stamp: float, stamp_ns: Optional[int]):
-    """Return the sample's time in a filter's unit (integer ns: exact differences)."""
-    return stamp if unit == 1.0 else _nanoseconds(stamp, stamp_ns)
 
 
 @dataclass
@@ -174,7 +161,6 @@ class _JointFilter:
     state_index: np.ndarray        # their index in the state vector
     estimator: JointMotionEstimator
     covers_all: bool               # it has every monitored joint
-    time_unit: float               # of the estimator's times (1e-9: integer ns)
     last_ns: Optional[int] = None  # its last sample [ns], for the gap rule
     rows: List[int] = field(default_factory=list)   # deferred: sample id of each row
 
@@ -347,8 +333,9 @@ class StabilityMonitor:
         self._all_fresh = False       # the last joint sample set every joint's stamp
         self._topics: Dict[str, _Topic] = {}
         self._max_gap_ns = round(settings.max_gap * 1e9)
-        self._odom_diff: Optional[Differentiator] = None     # made by the first sample
+        self._odom_diff = Differentiator(6, settings.cutoff_hz, _NS)
         self._odom: Optional[OdometrySample] = None
+        self._odom_ns = 0
         self._odom_accel: Optional[np.ndarray] = None
         self._odom_ready = False
         self.alarm = AlarmMonitor(settings.warn, settings.critical, settings.hysteresis,
@@ -359,13 +346,12 @@ class StabilityMonitor:
         self.first_stamp: float = float('nan')
         self._last_rejection: Optional[str] = None
         self._rejections = self._rejections_at_output = 0
-        self._imu_filter: Optional[LowPass] = None           # made by the first sample
+        self._imu_filter = LowPass(settings.cutoff_hz, _NS)
         self._imu_stamp: Optional[float] = None
-        self._imu_last: Tuple[float, Optional[int]] = (0.0, None)
+        self._imu_ns = 0
         self._imu_gravity: Optional[np.ndarray] = None
         self._imu_accel: Optional[np.ndarray] = None
         self._imu_frames: Dict[str, Tuple[np.ndarray, np.ndarray]] = {}
-        self._imu_frame_name = ''
         # Deferred mode: every joint filter made, the joint-sample count, the current
         # owner (sample id) of each joint's value, and per recorded state its columns.
         self._filters_made: List[_JointFilter] = []
@@ -423,13 +409,6 @@ class StabilityMonitor:
         stats.time_resets += 1
         stats.backwards_run = 0
 
-    def _gap(self, stamp_ns: Optional[int], stamp: float, last_ns: Optional[int],
-             last_stamp: float) -> bool:
-        """Return True if the interval since the last sample is longer than ``max_gap``."""
-        if stamp_ns is not None and last_ns is not None:
-            return stamp_ns - last_ns > self._max_gap_ns        # exact, no float edge
-        return stamp - last_stamp > self.settings.max_gap
-
     def reject(self, source: str, error: InputRejected) -> None:
         """Count a message that failed conversion (see ``conversions``)."""
         self._reject(source, error)
@@ -442,39 +421,33 @@ class StabilityMonitor:
         the previous one.
         """
         expected = self.settings.odom_child_frame
+        ns = _nanoseconds(sample.stamp, sample.stamp_ns)
         try:
             if expected and sample.child_frame_id != expected:
                 raise InputRejected('wrong_frame', f'Odometry child_frame_id '
                                     f'{sample.child_frame_id!r} is not {expected!r} '
                                     "(odom_child_frame: '*' accepts any)")
-            if self._odom is not None and not _after(sample.stamp, sample.stamp_ns, (
-                    self._odom.stamp, self._odom.stamp_ns)):
+            if self._odom is not None and not ns > self._odom_ns:
                 self._out_of_order(source, 'Odometry', sample.stamp, self._odom.stamp)
                 self._odom = None                      # time went back: start afresh
-                if self._odom_diff is not None:
-                    self._odom_diff.reset()
+                self._odom_diff.reset()
                 self._odom_ready = False
         except InputRejected as error:
             self._reject(source, error)
             return
-        if self._odom_diff is None:
-            self._odom_diff = Differentiator(6, self.settings.cutoff_hz,
-                                             _filter_unit(sample.stamp_ns))
-        if self._odom is not None and self._gap(sample.stamp_ns, sample.stamp,
-                                                self._odom.stamp_ns, self._odom.stamp):
+        if self._odom is not None and ns - self._odom_ns > self._max_gap_ns:
             self._odom_diff.reset()
-        t = _filter_time(self._odom_diff.time_unit, sample.stamp, sample.stamp_ns)
         if self.deferred:
-            self._odom_ready = self._odom_diff.record(t, sample.twist)
+            self._odom_ready = self._odom_diff.record(ns, sample.twist)
             self._odom_row = self._odom_rows
             self._odom_rows += 1
         else:
-            self._odom_accel = self._odom_diff.update(t, sample.twist)
+            self._odom_accel = self._odom_diff.update(ns, sample.twist)
             if self._odom_accel is not None and not np.isfinite(self._odom_accel).all():
                 self._odom_diff.reset()                # overflowed: restart the filter
                 self._odom_accel = None
             self._odom_ready = self._odom_accel is not None
-        self._odom = sample
+        self._odom, self._odom_ns = sample, ns
         self._accept(source, sample.stamp)
 
     def _imu_placement(self, frame: str) -> Tuple[np.ndarray, np.ndarray]:
@@ -501,11 +474,11 @@ class StabilityMonitor:
         force f_I gives the IMU point's acceleration a_B = R_BI f_I + g_B, low-passed.
         Rejected: unknown frame, stamp not after the previous one.
         """
+        ns = _nanoseconds(sample.stamp, sample.stamp_ns)
         try:
             frame = self.settings.imu_frame or sample.frame_id
             rotation, position = self._imu_placement(frame)
-            if self._imu_stamp is not None and not _after(sample.stamp, sample.stamp_ns,
-                                                          self._imu_last):
+            if self._imu_stamp is not None and not ns > self._imu_ns:
                 self._out_of_order(source, 'Imu', sample.stamp, self._imu_stamp)
                 self._imu_stamp = None                 # time went back: start afresh
                 self._imu_filter.reset()
@@ -521,28 +494,21 @@ class StabilityMonitor:
             gravity = rotation @ (-g * world_z)
         else:
             gravity = self.evaluator.default_gravity
-        if self._imu_filter is None:
-            self._imu_filter = LowPass(self.settings.cutoff_hz, _filter_unit(sample.stamp_ns))
-        last_stamp, last_ns = self._imu_last
-        if self._imu_stamp is not None and self._gap(sample.stamp_ns, sample.stamp, last_ns,
-                                                     last_stamp):
+        if self._imu_stamp is not None and ns - self._imu_ns > self._max_gap_ns:
             self._imu_filter.reset()
-        t = _filter_time(self._imu_filter.time_unit, sample.stamp, sample.stamp_ns)
         measured = rotation @ sample.linear_acceleration + gravity
         if self.deferred:
-            self._imu_row = self._imu_filter.record(t, measured)
+            self._imu_row = self._imu_filter.record(ns, measured)
             self._imu_gravities.append(np.array(gravity))
             self._imu_positions.append(position)
         else:
-            self._imu_accel = self._imu_filter.update(t, measured)
+            self._imu_accel = self._imu_filter.update(ns, measured)
             if not np.isfinite(self._imu_accel).all():
                 self._imu_filter.reset()               # overflowed: restart the filter
                 self._imu_accel = None
         self._imu_gravity = np.array(gravity)
         self._imu_position = position
-        self._imu_stamp = sample.stamp
-        self._imu_last = (sample.stamp, sample.stamp_ns)
-        self._imu_frame_name = frame
+        self._imu_stamp, self._imu_ns = sample.stamp, ns
         self._accept(source, sample.stamp)
 
     def _layout(self, names: Tuple[str, ...]) -> Tuple[np.ndarray, np.ndarray]:
@@ -564,8 +530,8 @@ class StabilityMonitor:
         self._layouts[names] = layout
         return layout
 
-    def _filter_for(self, topic: _Topic, names: Tuple[str, ...], measured: bool,
-                    stamp_ns: Optional[int]) -> _JointFilter:
+    def _filter_for(self, topic: _Topic, names: Tuple[str, ...], measured: bool
+                    ) -> _JointFilter:
         key = (names, measured)
         found = topic.filters.get(key)
         if found is not None:
@@ -574,12 +540,11 @@ class StabilityMonitor:
         message_index, state_index = self._layout(names)
         if np.array_equal(message_index, np.arange(len(names))):
             message_index = None             # every joint of the message, in order
-        unit = _filter_unit(stamp_ns)
-        # The gap rule is applied here, on exact stamps (see _joint_sample).
+        # The gap rule is applied by _joint_sample, on exact stamps.
         created = _JointFilter(names, measured, message_index, state_index,
                                JointMotionEstimator(len(state_index), self.settings.cutoff_hz,
-                                                    math.inf, unit),
-                               len(state_index) == self.robot.n_joints, unit)
+                                                    math.inf, _NS),
+                               len(state_index) == self.robot.n_joints)
         topic.filters[key] = created
         if len(topic.filters) > self.FILTERS_PER_TOPIC:
             topic.filters.popitem(last=False)
@@ -663,9 +628,8 @@ class StabilityMonitor:
         names = sample.names
         measured = sample.velocities is not None
         joint_filter = topic.last_filter
-        stamp, ns = sample.stamp, sample.stamp_ns
-        if ns is None:
-            ns = round(stamp * 1e9)               # a sample made without one (tests)
+        stamp = sample.stamp
+        ns = _nanoseconds(stamp, sample.stamp_ns)
         try:
             if (joint_filter is None or joint_filter.measured != measured
                     or joint_filter.names != names):
@@ -681,8 +645,7 @@ class StabilityMonitor:
             self._reject(source, error)
             return False
         if joint_filter is None:
-            joint_filter = topic.last_filter = self._filter_for(topic, names, measured,
-                                                                sample.stamp_ns)
+            joint_filter = topic.last_filter = self._filter_for(topic, names, measured)
         stats = self.stats.get(source)            # self._accept(), inlined: once per message
         if stats is None:
             stats = self.stats[source] = InputStats()
@@ -700,15 +663,14 @@ class StabilityMonitor:
         if joint_filter.last_ns is not None and ns - joint_filter.last_ns > self._max_gap_ns:
             joint_filter.estimator.reset()              # a gap over max_gap, exact in ns
         joint_filter.last_ns = ns
-        t = ns if joint_filter.time_unit != 1.0 else stamp
         if self.deferred:
-            ready = joint_filter.estimator.record(t, q, dq)
+            ready = joint_filter.estimator.record(ns, q, dq)
             joint_filter.rows.append(self._samples)
             self._owner[index] = self._samples
             self._samples += 1
         else:
             self._q[index] = q
-            motion = joint_filter.estimator.update(t, q, dq)
+            motion = joint_filter.estimator.update(ns, q, dq)
             ready = motion is not None
             if ready:
                 self._dq[index], self._ddq[index] = motion
