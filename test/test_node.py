@@ -233,7 +233,8 @@ def test_live_thresholds(harness):
     # warn below the current critical is refused as a whole, the alarm keeps its thresholds
     (refused,) = h.node.set_parameters([Parameter('warn_threshold', value=0.5)])
     assert not refused.successful
-    assert refused.reason == ('warn_threshold (0.5) must be above critical_threshold (1.1)')
+    assert refused.reason == ('parameter warn_threshold = 0.5: must be above critical_threshold '
+                              '(1.1)')
     assert (h.node.monitor.alarm.warn, h.node.monitor.alarm.critical) == (1.2, 1.1)
     # in the right order one at a time, then the dwell, all live
     for name, value in (('critical_threshold', 0.3), ('warn_threshold', 0.5),
@@ -387,7 +388,8 @@ def test_stale_and_recovery(harness):
     stale = h.wait_status('alarm', lambda s: s.level == STALE, after=a0)
     age = float(re.match(r'no margin for ([0-9.]+) s: no new joint state$',
                          stale.message).group(1))
-    assert 0.3 < age < 0.3 + 0.05 + 2.0          # stale_timeout + a diagnostics period
+    assert 0.3 - 0.005 <= age < 0.3 + 0.05 + 2.0   # stale_timeout + a diagnostics period (age
+    # printed with 2 decimals: 0.3001 s reads 0.30)
     diag = h.wait_status('diagnostics', lambda s: s.level == STALE, after=d0)
     assert diag.message.startswith('no margin for ')
     assert diag.message.endswith(' s: no new joint state')
@@ -614,9 +616,9 @@ def test_use_sim_time(harness):
 
 @pytest.mark.parametrize('changes, atomic, reason', [
     ({'warn_threshold': 0.05}, False,
-     'warn_threshold (0.05) must be above critical_threshold (0.1)'),
+     'warn_threshold = 0.05: must be above critical_threshold (0.1)'),
     ({'critical_threshold': 0.3}, False,
-     'warn_threshold (0.3) must be above critical_threshold (0.3)'),
+     'warn_threshold = 0.3: must be above critical_threshold (0.3)'),
     ({'critical_threshold': 0.5}, False, 'must be above critical_threshold'),
     ({'warn_threshold': 0.05, 'critical_threshold': 0.2}, True, 'must be above'),
     ({'warn_threshold': 0.05, 'critical_threshold': 0.01}, True, None),
@@ -627,7 +629,7 @@ def test_use_sim_time(harness):
     ({'warn_threshold': 'high'}, False, 'Wrong parameter type'),
     ({'payload.left.mass': -1.0}, False, 'out of range'),
     ({'payload.left.mass': math.nan}, False, 'out of range'),
-    ({'payload.left.com': [0.0, 0.0]}, False, 'payload.left.com needs 3 finite values [m]'),
+    ({'payload.left.com': [0.0, 0.0]}, False, 'payload.left.com = [0.0, 0.0]: needs 3 finite values [m]'),
     ({'payload.left.com': [0.0, math.inf, 0.0]}, False, 'needs 3 finite values'),
     ({'payload.right.mass': 3.0}, False, None),
     ({'payload.left.com': [0.0, 0.0, 0.1]}, False, None),

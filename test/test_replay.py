@@ -294,7 +294,7 @@ def test_configuration_errors_exit_2(tmp_path, args, message):
 def test_thresholds_in_the_wrong_order_exit_2(tmp_path):
     run = run_replay(tmp_path, OK_BAG, '-p', 'warn_threshold:=0.05')
     assert run.code == replay.EXIT_ERROR
-    assert 'warn threshold (0.05) must be above critical (0.1)' in run.out + run.err
+    assert 'warn_threshold = 0.05: must be above critical_threshold (0.1)' in run.out + run.err
 
 
 def test_no_bags_found_exits_2(tmp_path):

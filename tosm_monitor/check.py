@@ -4,7 +4,9 @@
 The states are every reference posture of the robot config, at rest, and each posture under
 three motions: the paper's speed case (joints 1-3 of every arm at +π/2 rad/s), its
 acceleration case (joints 1-3 at -π/2 rad/s²) and a hard platform braking
-(-3 m/s² along x while driving forward at 1 m/s).  Exit code 0, or 2 on a configuration error.
+(-3 m/s² along x while driving forward at 1 m/s).  ``--plot [FILE.png]`` also draws the support
+polygon seen from above with its numbered tip-over axes, the projected centre of mass and the
+ZMPs (default file ``<robot>_axes.png``).  Exit code 0, or 2 on a configuration error.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import numpy as np
 from tosm_monitor.robot import ConfigError, RobotModel
 from tosm_monitor.stability import StabilityEvaluator, StabilityResult
 
-__all__ = ['main', 'robot_config_path', 'standard_cases']
+__all__ = ['main', 'plot_posture', 'robot_config_path', 'standard_cases']
 
 PAPER_SPEED = math.pi / 2          # [rad/s], paper section 5.2
 PAPER_ACCELERATION = -math.pi / 2  # [rad/s²], paper section 5.3
@@ -71,6 +73,21 @@ def standard_cases(robot: RobotModel, postures: Optional[Sequence[str]] = None
     return cases
 
 
+def plot_posture(robot: RobotModel, requested: Optional[Sequence[str]] = None
+                 ) -> Optional[str]:
+    """
+    Return the posture ``--plot`` draws.
+
+    The first ``--posture`` given, else the TOM_norm reference posture, else the first
+    reference posture, else None (every monitored joint at 0).
+    """
+    if requested:
+        return requested[0]
+    if isinstance(robot.config.tom_norm, str):
+        return robot.config.tom_norm
+    return next(iter(robot.config.reference_postures), None)
+
+
 def _point(p: Iterable[float]) -> str:
     x, y = list(p)[:2]
     return f'({x:+.3f}, {y:+.3f})'
@@ -116,6 +133,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--paper-form', action='store_true',
                         help="drop the platform's own inertia (the paper's exact form)")
     parser.add_argument('--json', action='store_true', help='print JSON instead of tables')
+    parser.add_argument('--plot', nargs='?', const='', default=None, metavar='FILE.png',
+                        help='also draw the support polygon seen from above: numbered tip-over '
+                             'axes with φ at rest, contacts, projected centre of mass and the '
+                             'ZMPs, in the TOM_norm posture or the first --posture (default '
+                             'file: <robot>_axes.png in the current folder)')
     return parser
 
 
@@ -140,7 +162,33 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.json:
         print(json.dumps({'robot': robot.config.name, 'tom_norm': evaluator.tom_norm,
                           'cases': [_result_json(c, r) for c, r in results]}, indent=1))
-        return 0
+    else:
+        _print_tables(robot, evaluator, results)
+    if args.plot is not None:
+        return _plot(args, robot, evaluator)
+    return 0
+
+
+def _plot(args: argparse.Namespace, robot: RobotModel, evaluator: StabilityEvaluator) -> int:
+    """Draw ``--plot``'s figure; print the path written (stderr with ``--json``)."""
+    path = Path(args.plot or f'{robot.config.name}_axes.png')
+    posture = plot_posture(robot, args.posture)
+    cases = standard_cases(robot, [posture]) if posture is not None else []
+    try:
+        from tosm_monitor.plots import plot_support_polygon
+        plot_support_polygon(path, robot, evaluator, posture, cases)
+    except ImportError as error:
+        print(f'tosm_check: error: --plot needs matplotlib ({error})', file=sys.stderr)
+        return 2
+    except OSError as error:
+        print(f'tosm_check: error: --plot: cannot write {path}: {error}', file=sys.stderr)
+        return 2
+    print(f'wrote {path}', file=sys.stderr if args.json else sys.stdout)
+    return 0
+
+
+def _print_tables(robot: RobotModel, evaluator: StabilityEvaluator,
+                  results: List[Tuple[str, StabilityResult]]) -> None:
     payloads = ', '.join(f'{arm} {p.mass:g} kg' for arm, p in robot.payloads.items())
     print(f'{robot.config.name}: {robot.n_joints} monitored joints, {robot.total_mass:.1f} kg '
           f'with payloads ({payloads}); TOM_norm = {evaluator.tom_norm:.1f} N·m; platform '
@@ -151,7 +199,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for case, result in results:
         print(format_result(case, evaluator, result))
         print()
-    return 0
 
 
 if __name__ == '__main__':

@@ -32,7 +32,8 @@ from tosm_monitor.estimation import (Differentiator, JointMotionEstimator, LowPa
                                      RowBuffer)
 from tosm_monitor.stability import StabilityEvaluator, StabilityResult
 
-__all__ = ['DeferredOverflow', 'MonitorOutput', 'MonitorSettings', 'PreparedBatch',
+__all__ = ['DeferredOverflow', 'LockedMotion', 'MonitorOutput', 'MonitorSettings',
+           'PreparedBatch',
            'PreparedState', 'ScoredSeries', 'StabilityMonitor', 'TIME_RESET_SAMPLES',
            'series_from_outputs']
 
@@ -76,6 +77,10 @@ class MonitorSettings:
         Frame of the IMU in the robot model ('' = the message's header.frame_id).
     warn, critical, hysteresis, min_dwell
         Alarm settings (see ``alarms``) [-, -, -, s].
+    locked_joint_tolerance
+        A joint that the model locks but a JointState reports is reported when its deviation
+        from the lock value could change a tip-over moment by more than this fraction of
+        TOM_norm [-] (``LockedMotion``; the bound is ``LockedJoint.sensitivity``).
 
     """
 
@@ -92,6 +97,63 @@ class MonitorSettings:
     critical: float = 0.1
     hysteresis: float = 0.02
     min_dwell: float = 0.5
+    locked_joint_tolerance: float = 0.005
+
+
+@dataclass
+class LockedMotion:
+    """
+    A joint the model holds locked that the data move: the model's assumption is wrong.
+
+    Attributes
+    ----------
+    joint
+        Joint name.
+    lock_value
+        The value the model holds it at [rad or m].
+    tolerance
+        The deviation allowed before it is reported [rad or m]: ``locked_joint_tolerance``
+        × TOM_norm / its sensitivity.
+    max_deviation
+        Largest |recorded − lock value| seen [rad or m] (angles wrapped to [-π, π)).
+    samples
+        Joint states in which it was beyond the tolerance.
+    first_stamp, last_stamp
+        Stamps of the first and last such joint state [s].
+    last_deviation
+        The latest such deviation, signed [rad or m].
+    moment_bound
+        max_deviation × sensitivity: how much a TOM_i could be off [N·m] (static bound).
+    unit
+        'rad' or 'm'.
+    current
+        The latest joint state that reported it had it beyond the tolerance.
+
+    """
+
+    joint: str
+    lock_value: float
+    tolerance: float
+    unit: str = 'rad'
+    max_deviation: float = 0.0
+    samples: int = 0
+    first_stamp: float = float('nan')
+    last_stamp: float = float('nan')
+    last_deviation: float = 0.0
+    moment_bound: float = 0.0
+    current: bool = True
+
+
+@dataclass(frozen=True)
+class _LockedLayout:
+    """Where the reported locked joints of one joint set are, and their limits."""
+
+    message_index: np.ndarray
+    values: np.ndarray
+    angular: np.ndarray
+    tolerance: np.ndarray
+    sensitivity: np.ndarray
+    names: Tuple[str, ...]
 
 
 @dataclass(frozen=True)
@@ -163,6 +225,7 @@ class _JointFilter:
     covers_all: bool               # it has every monitored joint
     last_ns: Optional[int] = None  # its last sample [ns], for the gap rule
     rows: List[int] = field(default_factory=list)   # deferred: sample id of each row
+    locked: Optional[_LockedLayout] = None   # locked joints the messages report
 
 
 @dataclass
@@ -325,6 +388,10 @@ class StabilityMonitor:
         n = self.robot.n_joints
         self._index = {name: k for k, name in enumerate(self.robot.joint_names)}
         self._known = set(self.robot.urdf_joint_names)
+        allowed = settings.locked_joint_tolerance * evaluator.tom_norm     # [N·m]
+        self._lockable = {joint.name: (joint, allowed / joint.sensitivity)
+                          for joint in self.robot.locked_joints if joint.sensitivity > 0.0}
+        self.locked_motion: Dict[str, LockedMotion] = {}
         self._layouts: Dict[Tuple[str, ...], Tuple[np.ndarray, np.ndarray]] = {}
         self._q = np.zeros(n)
         self._dq = np.zeros(n)
@@ -544,13 +611,56 @@ class StabilityMonitor:
         created = _JointFilter(names, measured, message_index, state_index,
                                JointMotionEstimator(len(state_index), self.settings.cutoff_hz,
                                                     math.inf, _NS),
-                               len(state_index) == self.robot.n_joints)
+                               len(state_index) == self.robot.n_joints,
+                               locked=self._locked_layout(names))
         topic.filters[key] = created
         if len(topic.filters) > self.FILTERS_PER_TOPIC:
             topic.filters.popitem(last=False)
         if self.deferred:
             self._filters_made.append(created)
         return created
+
+    def _locked_layout(self, names: Tuple[str, ...]) -> Optional[_LockedLayout]:
+        """Return where the locked joints whose motion matters are among ``names``."""
+        found = [(k, self._lockable[name]) for k, name in enumerate(names)
+                 if name in self._lockable]
+        if not found:
+            return None
+        joints = [joint for _, (joint, _) in found]
+        return _LockedLayout(np.array([k for k, _ in found], dtype=int),
+                             np.array([j.value for j in joints]),
+                             np.array([j.angular for j in joints]),
+                             np.array([tolerance for _, (_, tolerance) in found]),
+                             np.array([j.sensitivity for j in joints]),
+                             tuple(j.name for j in joints))
+
+    def _check_locked(self, layout: _LockedLayout, positions: np.ndarray, stamp: float) -> None:
+        """Record locked joints reported beyond their tolerance (``locked_motion``)."""
+        deviation = positions[layout.message_index] - layout.values
+        deviation = np.where(layout.angular, (deviation + math.pi) % (2 * math.pi) - math.pi,
+                             deviation)
+        beyond = np.abs(deviation) > layout.tolerance
+        if self.locked_motion:
+            for name in layout.names:
+                record = self.locked_motion.get(name)
+                if record is not None:
+                    record.current = False
+        if not beyond.any():
+            return
+        for k in np.flatnonzero(beyond).tolist():
+            name = layout.names[k]
+            record = self.locked_motion.get(name)
+            if record is None:
+                record = self.locked_motion[name] = LockedMotion(
+                    name, float(layout.values[k]), float(layout.tolerance[k]),
+                    'rad' if layout.angular[k] else 'm', first_stamp=stamp)
+            size = abs(float(deviation[k]))
+            if size > record.max_deviation:
+                record.max_deviation = size
+                record.moment_bound = size * float(layout.sensitivity[k])
+            record.samples += 1
+            record.current = True
+            record.last_stamp, record.last_deviation = stamp, float(deviation[k])
 
     def joint_state(self, sample: JointStateSample, source: str = 'joint_states'
                     ) -> Optional[MonitorOutput]:
@@ -655,6 +765,8 @@ class StabilityMonitor:
         if self.first_stamp != self.first_stamp:
             self.first_stamp = stamp               # the first accepted joint sample [s]
         topic.last_stamp, topic.last_ns = stamp, ns
+        if joint_filter.locked is not None:
+            self._check_locked(joint_filter.locked, sample.positions, stamp)
         index, message_index = joint_filter.state_index, joint_filter.message_index
         q = sample.positions if message_index is None else sample.positions[message_index]
         dq = sample.velocities

@@ -33,10 +33,10 @@ still reported on its own side.
 from __future__ import annotations
 
 import gc
-import math
+from pathlib import Path
 import sys
 import time
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any, Callable, Dict, List, Optional, Set, Tuple
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry
@@ -57,7 +57,8 @@ from tosm_monitor.check import robot_config_path
 from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
                                       odometry_sample)
 from tosm_monitor.monitor import MonitorOutput, StabilityMonitor
-from tosm_monitor.parameters import monitor_settings, PARAMETERS
+from tosm_monitor.parameters import (check_together, monitor_settings, parameter_table,
+                                     ParameterValueError, ROBOT_CONFIG)
 from tosm_monitor.robot import ConfigError, Payload, RobotModel
 from tosm_monitor.stability import StabilityEvaluator
 from visualization_msgs.msg import Marker, MarkerArray
@@ -102,8 +103,8 @@ class TosmMonitorNode(Node):
     def __init__(self, **kwargs: Any):
         super().__init__('tosm_monitor', **kwargs)
         robot_name = self.declare_parameter(
-            'robot_config', 'reference_dual_arm',
-            _descriptor('bundled robot name or robot YAML path', read_only=True)).value
+            'robot_config', ROBOT_CONFIG.default,
+            _descriptor(ROBOT_CONFIG.description, read_only=True)).value
         self.robot = RobotModel.load(robot_config_path(robot_name))
         config = self.robot.config
         self._declare_parameters(config)
@@ -167,6 +168,7 @@ class TosmMonitorNode(Node):
         self._last_output_receipt: Optional[float] = None
         self._receipts: Dict[str, List[float]] = {}
         self._compute_us: List[float] = []
+        self._locked_logged: Set[str] = set()
         self._publish_alarm(None, 'starting: ' + str(self.monitor.problem))
         self.get_logger().info(
             f'monitoring {config.name} ({self.robot.n_joints} joints, '
@@ -177,22 +179,13 @@ class TosmMonitorNode(Node):
     # -- parameters ----------------------------------------------------------------------------
 
     def _declare_parameters(self, config) -> None:
-        for name, spec in PARAMETERS.items():
+        """Declare every entry of the robot's parameter table (shared with the replay)."""
+        for name, spec in parameter_table(config).items():
+            if name == 'robot_config':
+                continue                      # declared first: it names the robot
             low, high = spec.limits or (None, None)
             self.declare_parameter(name, spec.default,
                                    _descriptor(spec.description, spec.read_only, low, high))
-        self.declare_parameter('platform_inertia', config.platform_inertia,
-                               _descriptor("include the platform's own inertia (false: the "
-                                           "paper's exact form)", True))
-        self.declare_parameter('warn_threshold', config.warn_threshold, _descriptor(
-            'WARN when φ <= this [-]', False, -10.0, 10.0))
-        self.declare_parameter('critical_threshold', config.critical_threshold, _descriptor(
-            'CRITICAL when φ <= this [-]; below warn_threshold', False, -10.0, 10.0))
-        for arm, payload in self.robot.payloads.items():
-            self.declare_parameter(f'payload.{arm}.mass', payload.mass, _descriptor(
-                f'payload at the {arm} end effector [kg]', False, 0.0, 1000.0))
-            self.declare_parameter(f'payload.{arm}.com', list(payload.com), _descriptor(
-                f'payload centre of mass in the {arm} end-effector frame [m], 3 values'))
 
     def _params(self) -> Dict[str, Any]:
         names = self.list_parameters([], 0).names
@@ -202,18 +195,10 @@ class TosmMonitorNode(Node):
         """Validate the changed parameters together with the current ones."""
         values = self._params()
         values.update({p.name: p.value for p in parameters})
-        if not values['warn_threshold'] > values['critical_threshold']:
-            return SetParametersResult(
-                successful=False, reason=f"warn_threshold ({values['warn_threshold']}) must be "
-                f"above critical_threshold ({values['critical_threshold']})")
-        for p in parameters:
-            if p.name.endswith('.com'):
-                com = list(p.value) if p.value is not None else []
-                if len(com) != 3 or not all(math.isfinite(float(c)) for c in com):
-                    return SetParametersResult(successful=False,
-                                               reason=f'{p.name} needs 3 finite values [m]')
-            if p.name.endswith('.mass') and not (math.isfinite(p.value) and p.value >= 0.0):
-                return SetParametersResult(successful=False, reason=f'{p.name} must be >= 0')
+        try:
+            check_together(values)
+        except ParameterValueError as error:
+            return SetParametersResult(successful=False, reason=str(error))
         return SetParametersResult(successful=True)
 
     def _apply_parameters(self, parameters: List[Parameter]) -> None:
@@ -411,6 +396,7 @@ class TosmMonitorNode(Node):
                      else DiagnosticStatus.ERROR)
             message = (f'{last.level.name}: φ = {float(last.result.margin):+.3f} on axis '
                        f'{int(last.result.critical_axis) + 1}')
+        level, message = self._locked_joint_report(level, message, values)
         rejected_recently = [f'{topic}: {stats.last_reason}' for topic, stats in
                              sorted(self.monitor.stats.items()) if stats.last_reason]
         if rejected_recently and level == DiagnosticStatus.OK:
@@ -419,6 +405,38 @@ class TosmMonitorNode(Node):
             stats.last_reason = ''
         self._pub_diagnostics.publish(outputs.diagnostic_array(
             self.get_clock().now().to_msg(), level, message, self.robot.config.name, values))
+
+    def _locked_joint_report(self, level: bytes, message: str, values: list
+                             ) -> Tuple[bytes, str]:
+        """Add locked joints that the data move: a WARN at least while one is off now."""
+        moved = self.monitor.locked_motion
+        if not moved:
+            return level, message
+        source = Path(self.robot.config.source).name
+        for joint, m in sorted(moved.items()):
+            values += [(f'locked joint {joint}: deviation [{m.unit}]', f'{m.last_deviation:+.4g}'),
+                       (f'locked joint {joint}: max deviation [{m.unit}]',
+                        f'{m.max_deviation:.4g}'),
+                       (f'locked joint {joint}: tolerance [{m.unit}]', f'{m.tolerance:.4g}'),
+                       (f'locked joint {joint}: joint states beyond', m.samples)]
+            if joint not in self._locked_logged:
+                self._locked_logged.add(joint)
+                self.get_logger().warning(
+                    f'{joint} is locked at {m.lock_value:g} {m.unit} by {source}, but joint '
+                    f'states move it {m.last_deviation:+.3g} {m.unit} from there (tolerance '
+                    f'{m.tolerance:.3g} {m.unit}): the margins assume it locked; monitor it or '
+                    'lock it at its real value')
+        current = [m for m in moved.values() if m.current]
+        if not current:
+            return level, message
+        worst = max(current, key=lambda m: m.moment_bound)
+        more = f' (+{len(current) - 1} more)' if len(current) > 1 else ''
+        text = (f'locked joint {worst.joint} is {worst.last_deviation:+.3g} {worst.unit} from '
+                f'its lock value {worst.lock_value:g} in {source}{more}: margins may be off by '
+                f'up to {worst.moment_bound:.2g} N·m')
+        if level == DiagnosticStatus.OK:
+            return DiagnosticStatus.WARN, f'{text}; {message}'
+        return level, f'{message}; {text}'
 
     def _stale_reason(self, now: float) -> str:
         problem = self.monitor.problem or 'no new joint state'

@@ -1,22 +1,29 @@
 """
 The monitor's settings as ROS parameters: one table for the node and the replay tool.
 
-The node declares each entry (with its description, range and read-only flag); the replay tool
-reads the same defaults and the same ``--params-file`` YAML, so both run with identical
-settings.  Pure Python: no ROS import.
+``parameter_table`` lists every parameter of a robot (the fixed ones below, the thresholds,
+``platform_inertia`` and the payloads of its arms) with its type, default, description, range
+and read-only flag.  The node declares each entry with a descriptor; the replay tool checks
+``--params-file`` and ``-p`` values against the same table with ``validate_parameters``
+(names, types and ranges as rclpy checks them at declaration, then the checks that need
+several values, ``check_together``, which the node runs on every update too), so both run
+with identical, identically validated settings.  Pure Python: no ROS import.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+import difflib
+import math
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional, Tuple, Union
+from typing import Any, Dict, Iterable, Mapping, Optional, Tuple, Union
 
 from tosm_monitor.monitor import MonitorSettings
 import yaml
 
-__all__ = ['NODE_NAME', 'ParameterSpec', 'PARAMETERS', 'defaults', 'load_params_file',
-           'monitor_settings']
+__all__ = ['NODE_NAME', 'ParameterSpec', 'ParameterValueError', 'PARAMETERS', 'ROBOT_CONFIG',
+           'check_together', 'defaults', 'load_params_file', 'monitor_settings',
+           'parameter_table', 'parse_override', 'validate_parameters']
 
 NODE_NAME = 'tosm_monitor'
 
@@ -29,6 +36,36 @@ class ParameterSpec:
     description: str
     read_only: bool = True
     limits: Optional[Tuple[float, float]] = None
+
+    @property
+    def type_name(self) -> str:
+        """Return the ROS parameter type its default gives (rclpy's static typing)."""
+        return _type_name(self.default)
+
+
+class ParameterValueError(ValueError):
+    """A parameter value that the node would refuse; the message names it and what is allowed."""
+
+    def __init__(self, name: str, value: Any, allowed: str):
+        super().__init__(f'parameter {name} = {value!r}: {allowed}')
+        self.name, self.value, self.allowed = name, value, allowed
+
+
+def _type_name(value: Any) -> str:
+    if isinstance(value, bool):
+        return 'bool'
+    if isinstance(value, int):
+        return 'integer'
+    if isinstance(value, float):
+        return 'double'
+    if isinstance(value, str):
+        return 'string'
+    if isinstance(value, (list, tuple)):
+        kinds = {_type_name(v) for v in value}
+        if len(kinds) == 1 and kinds <= {'bool', 'integer', 'double', 'string'}:
+            return f'{kinds.pop()}_array'
+        return 'mixed list' if value else 'empty list'
+    return type(value).__name__
 
 
 PARAMETERS: Dict[str, ParameterSpec] = {
@@ -62,9 +99,188 @@ PARAMETERS: Dict[str, ParameterSpec] = {
                                 '[-]', False, (0.0, 1.0)),
     'min_dwell': ParameterSpec(0.5, 'the calmer level must hold this long before '
                                'de-escalating [s]', False, (0.0, 60.0)),
+    'locked_joint_tolerance': ParameterSpec(
+        0.005, 'a joint the robot config locks but JointStates move is reported (diagnostics '
+        'WARN, replay summary) when its deviation could change a tip-over moment by more than '
+        'this fraction of TOM_norm [-]', True, (1e-6, 10.0)),
 }
 """Parameters beside ``robot_config``, the thresholds (defaults from the robot config),
 ``platform_inertia`` (default from the robot config) and the payloads (one pair per arm)."""
+
+ROBOT_CONFIG = ParameterSpec('reference_dual_arm', 'bundled robot name or robot YAML path')
+ROS_PARAMETERS = {'use_sim_time': ParameterSpec(False, "ROS's own: the node clock follows "
+                                                '/clock (the replay uses message stamps)')}
+"""Parameters every rclpy node has; accepted in files, not used by the replay."""
+
+
+def parameter_table(config: Any = None, arms: Optional[Iterable[str]] = None
+                    ) -> Dict[str, ParameterSpec]:
+    """
+    Return every parameter of the node for a robot, with its default and limits.
+
+    Parameters
+    ----------
+    config
+        The robot's ``RobotConfig``: thresholds, ``platform_inertia`` and payload defaults
+        come from it.  None: generic defaults, the payloads of ``arms``.
+    arms
+        Arm names to list payload parameters for when ``config`` is None (a replay whose
+        robot is detected per bag).
+
+    """
+    table: Dict[str, ParameterSpec] = {'robot_config': ROBOT_CONFIG}
+    table.update(PARAMETERS)
+    warn = config.warn_threshold if config is not None else 0.3
+    critical = config.critical_threshold if config is not None else 0.1
+    inertia = config.platform_inertia if config is not None else True
+    table['platform_inertia'] = ParameterSpec(
+        bool(inertia), "include the platform's own inertia (false: the paper's exact form)")
+    table['warn_threshold'] = ParameterSpec(float(warn), 'WARN when φ <= this [-]', False,
+                                            (-10.0, 10.0))
+    table['critical_threshold'] = ParameterSpec(
+        float(critical), 'CRITICAL when φ <= this [-]; below warn_threshold', False,
+        (-10.0, 10.0))
+    if config is not None:
+        payloads = [(arm.name, arm.payload) for arm in config.arms
+                    if arm.end_effector is not None]
+    else:
+        payloads = [(name, None) for name in (arms or ())]
+    for arm, payload in payloads:
+        mass = float(payload.mass) if payload is not None else 0.0
+        com = [float(c) for c in payload.com] if payload is not None else [0.0, 0.0, 0.0]
+        table[f'payload.{arm}.mass'] = ParameterSpec(
+            mass, f'payload at the {arm} end effector [kg]', False, (0.0, 1000.0))
+        table[f'payload.{arm}.com'] = ParameterSpec(
+            com, f'payload centre of mass in the {arm} end-effector frame [m], 3 values', False)
+    return table
+
+
+def _a(kind: str) -> str:
+    kind = kind.replace('_', ' ')
+    return f"{'an' if kind[0] in 'aeiou' else 'a'} {kind}"
+
+
+def _allowed(spec: ParameterSpec) -> str:
+    if spec.limits is not None:
+        return f'{_a(spec.type_name)} in [{spec.limits[0]:g}, {spec.limits[1]:g}]'
+    return _a(spec.type_name)
+
+
+def _check_value(name: str, value: Any, spec: ParameterSpec) -> None:
+    expected, given = spec.type_name, _type_name(value)
+    if expected == 'empty list':
+        expected = 'string_array'
+    if given != expected and not (expected.endswith('_array') and given == 'empty list'):
+        hint = ''
+        if expected == 'double' and given == 'integer':
+            hint = f' (write {value}.0: ROS parameters are typed, an integer is not a double)'
+        elif expected == 'double_array' and given in ('integer_array', 'mixed list'):
+            hint = ' (write every element with a decimal point)'
+        raise ParameterValueError(name, value,
+                                  f'expected {_allowed(spec)}, got {_a(given)}{hint}')
+    if expected == 'double' and not math.isfinite(value):
+        raise ParameterValueError(name, value, f'expected a finite value: {_allowed(spec)}')
+    if spec.limits is not None and not spec.limits[0] <= value <= spec.limits[1]:
+        raise ParameterValueError(name, value, f'out of range: allowed {_allowed(spec)}')
+
+
+def check_together(values: Mapping[str, Any]) -> None:
+    """
+    Run the checks that involve several values or element counts (node and replay alike).
+
+    Raises
+    ------
+    ParameterValueError
+        ``warn_threshold`` not above ``critical_threshold``; a payload centre of mass that is
+        not 3 finite numbers; a negative or non-finite payload mass.
+
+    """
+    warn, critical = values.get('warn_threshold'), values.get('critical_threshold')
+    if warn is not None and critical is not None and not warn > critical:
+        raise ParameterValueError('warn_threshold', warn,
+                                  f'must be above critical_threshold ({critical})')
+    for name, value in values.items():
+        if name.startswith('payload.') and name.endswith('.com'):
+            com = list(value) if isinstance(value, (list, tuple)) else []
+            if len(com) != 3 or not all(
+                    isinstance(c, (int, float)) and math.isfinite(c) for c in com):
+                raise ParameterValueError(name, value, 'needs 3 finite values [m]')
+        if name.startswith('payload.') and name.endswith('.mass') and not (
+                isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
+            raise ParameterValueError(name, value, 'must be >= 0 [kg]')
+
+
+def validate_parameters(values: Mapping[str, Any], table: Mapping[str, ParameterSpec],
+                        source: str = '') -> Dict[str, Any]:
+    """
+    Check parameter values against the table as the node would; return them.
+
+    Parameters
+    ----------
+    values
+        Parameter values by name (from a params file and ``-p`` overrides).
+    table
+        ``parameter_table`` of the robot.
+    source
+        Where the values come from, for the message (e.g. the params file).
+
+    Raises
+    ------
+    ParameterValueError
+        An unknown name (with the closest known one), a value of the wrong type, out of its
+        range, or failing ``check_together``.
+
+    """
+    known = dict(table)
+    known.update(ROS_PARAMETERS)
+    where = f' (in {source})' if source else ''
+    for name, value in values.items():
+        spec = known.get(name)
+        if spec is None:
+            close = difflib.get_close_matches(name, list(known), 1, 0.6)
+            hint = f'; did you mean {close[0]!r}?' if close else ''
+            payloads = sorted({n.split('.')[1] for n in known if n.startswith('payload.')})
+            if name.startswith('payload.'):
+                hint += f'; arms with a payload: {payloads}'
+            raise ParameterValueError(name, value, f'unknown parameter{where}{hint}; known: '
+                                      f'{", ".join(sorted(known))}')
+        try:
+            _check_value(name, value, spec)
+        except ParameterValueError as error:
+            raise ParameterValueError(name, value, error.allowed + where) from None
+    merged = {name: spec.default for name, spec in table.items()}
+    merged.update(values)
+    check_together(merged)
+    return dict(values)
+
+
+def parse_override(item: str, table: Mapping[str, ParameterSpec]) -> Tuple[str, Any]:
+    """
+    Parse one ``NAME:=VALUE`` override as ``--ros-args -p`` does (a YAML value).
+
+    A string parameter takes the text as it is (``odom_child_frame:=*`` is the string '*',
+    which YAML would read as an alias); quotes around it are removed.
+
+    Raises
+    ------
+    ParameterValueError
+        No ``:=``, or a value that is not YAML.
+
+    """
+    name, sep, text = item.partition(':=')
+    if not sep or not name:
+        raise ParameterValueError(item, item, 'expected NAME:=VALUE')
+    spec = table.get(name)
+    if spec is not None and spec.type_name == 'string':
+        stripped = text.strip()
+        if len(stripped) >= 2 and stripped[0] == stripped[-1] and stripped[0] in '\'"':
+            stripped = stripped[1:-1]
+        return name, stripped
+    try:
+        return name, yaml.safe_load(text)
+    except yaml.YAMLError as error:
+        problem = str(error).splitlines()[0]
+        raise ParameterValueError(name, text, f'not a YAML value ({problem})') from None
 
 
 def defaults() -> Dict[str, Any]:
@@ -140,4 +356,5 @@ def monitor_settings(values: Mapping[str, Any], base_frame: str, warn: float,
         imu_frame=str(v['imu_frame']),
         warn=float(v.get('warn_threshold', warn)),
         critical=float(v.get('critical_threshold', critical)),
-        hysteresis=float(v['hysteresis']), min_dwell=float(v['min_dwell']))
+        hysteresis=float(v['hysteresis']), min_dwell=float(v['min_dwell']),
+        locked_joint_tolerance=float(v['locked_joint_tolerance']))

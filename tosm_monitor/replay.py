@@ -36,7 +36,9 @@ from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sam
                                       odometry_sample)
 from tosm_monitor.monitor import (DeferredOverflow, MonitorOutput, MonitorSettings,
                                   ScoredSeries, series_from_outputs, StabilityMonitor)
-from tosm_monitor.parameters import defaults, load_params_file, monitor_settings
+from tosm_monitor.parameters import (defaults, load_params_file, monitor_settings,
+                                     parameter_table, ParameterValueError, parse_override,
+                                     validate_parameters)
 from tosm_monitor.resources import PACKAGE_NAME, package_share
 from tosm_monitor.robot import ConfigError, load_robot_config, Payload, RobotModel
 from tosm_monitor.stability import StabilityEvaluator
@@ -64,6 +66,7 @@ class ReplayConfig:
     plot: bool = True
     timeseries: bool = True
     progress: bool = False
+    params_file: Optional[str] = None
 
     def topic(self, name: str) -> str:
         """Return a parameter's topic name made absolute ('' stays '')."""
@@ -289,6 +292,17 @@ def detect_robot(bag: BagMessages, joint_topics: Sequence[str], samples: int = 5
 
 
 def _configured(config: ReplayConfig, robot_name: Optional[str] = None) -> tuple:
+    """
+    Return (robot, evaluator, settings) for the configured (or detected) robot.
+
+    Raises
+    ------
+    ConfigError
+        The robot configuration cannot be used.
+    ParameterValueError
+        A parameter does not fit this robot (e.g. the payload of an arm it does not have).
+
+    """
     name = robot_name or config.robot
     p = dict(defaults())
     p.update(config.parameters)
@@ -298,6 +312,7 @@ def _configured(config: ReplayConfig, robot_name: Optional[str] = None) -> tuple
         _MODELS[key] = (robot, StabilityEvaluator(robot,
                                                   platform_inertia=p.get('platform_inertia')))
     robot, evaluator = _MODELS[key]
+    validate_parameters(config.parameters, parameter_table(robot.config))
     for group in robot.config.arms:        # payloads: parameters, else the robot config's
         if group.end_effector is not None:
             mass = p.get(f'payload.{group.name}.mass', group.payload.mass)
@@ -320,7 +335,7 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
     name = name or bag_name(path)
     out = config.output / name
     report: Dict[str, Any] = {'bag': str(path), 'robot': config.robot, 'errors': [],
-                              'status': 'error'}
+                              'warnings': [], 'status': 'error'}
     started = time.perf_counter()
     try:
         bag = open_bag(path)
@@ -355,8 +370,16 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
         report['errors'].append(f'{path}: {error}')
         bag.close()
         return _finish_report(report, out)
-    robot, evaluator, settings = _configured(config, robot_name)
+    try:
+        robot, evaluator, settings = _configured(config, robot_name)
+    except ParameterValueError as error:      # a parameter that the detected robot lacks
+        report['errors'].append(f'{path}: robot {robot_name!r} detected: {error}')
+        bag.close()
+        return _finish_report(report, out)
     report['robot'] = robot.config.name
+    report['settings'] = _settings_report(config, robot, evaluator, settings)
+    if config.robot == 'auto':
+        report['warnings'].append(_auto_warning(report['settings']))
     total = sum(bag.counts.get(t) or 0 for t in wanted) or None
     progress = _Progress(config.progress, name, total)
     try:
@@ -375,6 +398,21 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
                    in monitor.stats.items() if stats.rejected.get('undecodable')}
     if undecodable:
         report['errors'].append(f'{path}: damaged: undecodable messages {undecodable}')
+    report['locked_joints_moved'] = {
+        joint: {'lock_value': m.lock_value, 'unit': m.unit, 'tolerance': m.tolerance,
+                'max_deviation': m.max_deviation, 'moment_bound': m.moment_bound,
+                'moment_bound_of_tom_norm': m.moment_bound / evaluator.tom_norm,
+                'samples': m.samples, 'first_time': m.first_stamp, 'last_time': m.last_stamp}
+        for joint, m in sorted(monitor.locked_motion.items())}
+    for joint, m in sorted(monitor.locked_motion.items()):
+        report['warnings'].append(
+            f'{joint} is locked at {m.lock_value:g} {m.unit} by '
+            f'{Path(robot.config.source).name} but the data move it up to '
+            f'{m.max_deviation:.3g} {m.unit} from there ({m.samples} joint states beyond the '
+            f'tolerance {m.tolerance:.3g} {m.unit}): the margins assume it locked and may be '
+            f'off by up to {m.moment_bound:.3g} N·m '
+            f'({100 * m.moment_bound / evaluator.tom_norm:.1f}% of TOM_norm); monitor it '
+            '(arms or extra_joints) or lock it at its real value')
     report['rejected'] = {topic: dict(stats.rejected) for topic, stats
                           in sorted(monitor.stats.items()) if stats.rejected}
     report['accepted'] = {topic: stats.accepted for topic, stats
@@ -398,6 +436,56 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
             write_scored_bag(path, out / 'scored', series, evaluator, settings,
                              float(config.parameters.get('markers_period', 0.1)))
     return _finish_report(report, out)
+
+
+def _settings_report(config: ReplayConfig, robot: RobotModel, evaluator: StabilityEvaluator,
+                     settings: MonitorSettings) -> Dict[str, Any]:
+    """Return every setting that changes the results, and where each came from."""
+    given = set(config.parameters)
+    frames = {arm.name: arm.end_effector for arm in robot.config.arms}
+    payloads = {arm: {'mass': load.mass, 'com': list(load.com), 'frame': frames[arm],
+                      'from': 'parameter' if f'payload.{arm}.mass' in given
+                      else 'robot config'}
+                for arm, load in robot.payloads.items()}
+    estimator = {name: config.parameters.get(name, defaults()[name]) for name in (
+        'cutoff_hz', 'max_gap', 'joint_timeout', 'odom_timeout', 'use_imu', 'imu_timeout',
+        'odom_topic', 'odom_child_frame', 'joint_state_topics', 'locked_joint_tolerance')}
+    return {
+        'robot': robot.config.name, 'robot_config': robot.config.source,
+        'robot_from': ('auto-detected from the joint names' if config.robot == 'auto'
+                       else 'parameter robot_config' if config.robot ==
+                       config.parameters.get('robot_config') else '--robot'),
+        'params_file': config.params_file,
+        'payloads': payloads,
+        'warn_threshold': settings.warn, 'critical_threshold': settings.critical,
+        'hysteresis': settings.hysteresis, 'min_dwell': settings.min_dwell,
+        'platform_inertia': bool(evaluator.platform_inertia),
+        'tom_norm': evaluator.tom_norm, 'estimator': estimator,
+        'defaults_used': sorted(n for n in defaults() if n not in given)}
+
+
+def _payload_text(payloads: Dict[str, Dict[str, Any]]) -> str:
+    return ', '.join(f"{arm} {p['mass']:g} kg at {p['frame']}" for arm, p in payloads.items())
+
+
+def _auto_warning(settings: Dict[str, Any]) -> str:
+    return (f"robot auto-detected as {settings['robot']} from the joint names: its config's "
+            f"assumptions apply (payload {_payload_text(settings['payloads']) or 'none'}, "
+            f"warn {settings['warn_threshold']:g} / critical "
+            f"{settings['critical_threshold']:g}); give --robot and -p "
+            'payload.<arm>.mass:=KG if the robot carried a load')
+
+
+def _settings_line(settings: Dict[str, Any]) -> str:
+    est = settings['estimator']
+    imu = 'IMU on' if est['use_imu'] else 'IMU off'
+    odom = est['odom_topic'] or 'no odometry (platform at rest)'
+    return (f"robot {settings['robot_config']}; payload "
+            f"{_payload_text(settings['payloads']) or 'none'}; warn "
+            f"{settings['warn_threshold']:g}, critical {settings['critical_threshold']:g}; "
+            f"platform_inertia {str(settings['platform_inertia']).lower()}; TOM_norm "
+            f"{settings['tom_norm']:.1f} N·m; low-pass {est['cutoff_hz']:g} Hz, max_gap "
+            f"{est['max_gap']:g} s, {odom}, {imu}")
 
 
 def _why_no_margin(report: Dict[str, Any], monitor: StabilityMonitor) -> str:
@@ -530,6 +618,10 @@ def _terminal_summary(reports: List[Dict[str, Any]], config: ReplayConfig) -> st
             dash = '-'
             lines.append(f'{name}{dash:>8}{0:>9}{dash:>8}{dash:>8}{dash:>5}{dash:>9}'
                          f'{dash:>9}  ERROR')
+        if r.get('settings'):
+            lines.append(f"    = {_settings_line(r['settings'])}")
+        for warning in r.get('warnings', []):
+            lines.append(f'    ! warning: {warning}')
         for error in r.get('errors', []):
             lines.append(f'    ! {error}')
         for topic, reasons in sorted(r.get('rejected', {}).items()):
@@ -574,7 +666,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--params-file', type=Path, default=None,
                         help="the node's parameters YAML (config/params/<robot>.yaml)")
     parser.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
-                        help='override a node parameter (YAML value), like --ros-args -p')
+                        help='override a node parameter (YAML value; string parameters take '
+                        'the text as it is), like --ros-args -p; checked against the '
+                        "node's parameter table")
+    parser.add_argument('--paper-form', action='store_true',
+                        help="the paper's exact form: without the platform's own inertia "
+                        '(= -p platform_inertia:=false)')
     parser.add_argument('--joint-topics', nargs='+', default=None, help='JointState topics')
     parser.add_argument('--odom-topic', default=None, help="Odometry topic ('' = none)")
     parser.add_argument('--output', type=Path, default=Path('out/replay'),
@@ -593,26 +690,56 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _config_from_args(args: argparse.Namespace) -> ReplayConfig:
-    import yaml
+def _bundled_arms() -> List[str]:
+    """Return the arm names of every bundled robot (payload parameters before detection)."""
+    arms: set = set()
+    for robot in bundled_robots():
+        arms.update(arm.name for arm in load_robot_config(robot_config_path(robot)).arms
+                    if arm.end_effector is not None)
+    return sorted(arms)
 
-    parameters: Dict[str, Any] = {}
+
+def _config_from_args(args: argparse.Namespace) -> ReplayConfig:
+    """
+    Build the replay's configuration; every parameter is validated as the node would.
+
+    Raises
+    ------
+    ParameterValueError
+        An unknown parameter, a wrong type or a value out of range (``-p`` or the file).
+    ConfigError
+        A robot configuration that cannot be used.
+
+    """
+    generic = parameter_table(None, _bundled_arms())
+    from_file: Dict[str, Any] = {}
     if args.params_file is not None:
-        parameters.update(load_params_file(args.params_file))
-    for item in args.param:
-        name, sep, value = item.partition(':=')
-        if not sep:
-            raise ValueError(f'-p {item!r}: expected NAME:=VALUE')
-        parameters[name] = yaml.safe_load(value)
+        from_file = load_params_file(args.params_file)
+    overrides = dict(parse_override(item, generic) for item in args.param)
+    if args.paper_form:
+        if overrides.get('platform_inertia') is True:
+            raise ParameterValueError('platform_inertia', True,
+                                      'contradicts --paper-form (which sets it false)')
+        overrides['platform_inertia'] = False
     if args.joint_topics is not None:
-        parameters['joint_state_topics'] = args.joint_topics
+        overrides['joint_state_topics'] = list(args.joint_topics)
     if args.odom_topic is not None:
-        parameters['odom_topic'] = args.odom_topic
-    robot = args.robot or parameters.get('robot_config') or 'auto'
+        overrides['odom_topic'] = args.odom_topic
+    robot = args.robot or overrides.get('robot_config') or from_file.get('robot_config') \
+        or 'auto'
+    table = generic if robot == 'auto' else parameter_table(
+        load_robot_config(robot_config_path(str(robot))))
+    validate_parameters(from_file, table, str(args.params_file))
+    validate_parameters(overrides, table, '-p')
+    parameters = dict(from_file)
+    parameters.update(overrides)
+    validate_parameters(parameters, table)         # file and -p together (warn > critical)
     return ReplayConfig(robot=str(robot), parameters=parameters, output=args.output,
                         fail_on=args.fail_on, write_bag=args.write_bag,
                         plot=not args.no_plot, timeseries=not args.no_timeseries,
-                        progress=not args.quiet and sys.stderr.isatty())
+                        progress=not args.quiet and sys.stderr.isatty(),
+                        params_file=None if args.params_file is None
+                        else str(args.params_file))
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -625,7 +752,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         else:
             settings = monitor_settings(config.parameters, '', 0.3, 0.1)
         AlarmMonitor(settings.warn, settings.critical, settings.hysteresis, settings.min_dwell)
-    except (ConfigError, ValueError) as error:
+    except (ConfigError, ValueError) as error:   # ParameterValueError is a ValueError
         print(f'tosm_replay: configuration error: {error}', file=sys.stderr)
         return EXIT_ERROR
     bags = find_bags(args.bags)

@@ -29,10 +29,13 @@ from tosm_monitor.polygon import SupportPolygon
 from tosm_monitor.resources import resolve_path
 import yaml
 
-__all__ = ['ArmGroup', 'ConfigError', 'Payload', 'RobotConfig', 'RobotModel',
+__all__ = ['ArmGroup', 'ConfigError', 'LockedJoint', 'Payload', 'RobotConfig', 'RobotModel',
            'load_robot_config', 'STANDARD_GRAVITY']
 
 STANDARD_GRAVITY = 9.80665   # [m/s²]
+LOCKED_REFERENCE_ACCELERATION = 3.0
+"""Horizontal platform acceleration [m/s²] (hard braking, as ``tosm_check``'s braking case)
+at which a locked joint's motion along gravity is judged (``LockedJoint.sensitivity``)."""
 
 
 class ConfigError(ValueError):
@@ -61,6 +64,33 @@ class Payload:
 
     mass: float = 0.0
     com: Tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class LockedJoint:
+    """
+    A movable URDF joint that the model holds fixed.
+
+    Attributes
+    ----------
+    name
+        Joint name.
+    value
+        Lock value [rad or m] (``locked_joints`` of the config, else 0).
+    angular
+        Revolute or continuous: deviations are angles, wrapped to [-π, π).
+    sensitivity
+        Bound on how fast a tip-over moment changes with the joint near its lock value
+        [N·m per rad or m] (static moment of the links it carries, displacement of the
+        contacts it carries); 0 when moving it cannot change any margin (a wheel turning on
+        its axle).
+
+    """
+
+    name: str
+    value: float
+    angular: bool
+    sensitivity: float
 
 
 @dataclass(frozen=True)
@@ -159,6 +189,14 @@ def _payload(source: str, name: str, value: Any) -> Payload:
         raise ConfigError(source, f'{name}.mass', mass, 'mass must be >= 0 [kg]')
     com = _vector(source, f'{name}.com', value.get('com', [0.0, 0.0, 0.0]), 3)
     return Payload(mass, tuple(float(c) for c in com))
+
+
+_TOM_NORM_HELP = (
+    'missing: the margins are TOM_i / TOM_norm, so give either a number [N·m] '
+    '(tom_norm: 400.0) or a reference posture whose smallest TOM at rest, without payload, '
+    'becomes TOM_norm (tom_norm: {reference_posture: home} with reference_postures: {home: '
+    '{joint: value, …}}); choose the posture you call nominal (arms tucked, as the robot '
+    'drives): φ = 1 there, and φ < 1 means less margin than that')
 
 
 def parse_robot_config(data: Any, source: str = '<config>',
@@ -285,12 +323,16 @@ def parse_robot_config(data: Any, source: str = '<config>',
                 raise ConfigError(source, f'reference_postures.{posture}.{joint}',
                                   values[joint], 'not a monitored joint')
 
+    if 'tom_norm' not in data and not postures:
+        raise ConfigError(source, 'tom_norm', None, _TOM_NORM_HELP)
     norm_field = data.get('tom_norm', {'reference_posture': next(iter(postures), None)})
     if isinstance(norm_field, Mapping):
         posture = norm_field.get('reference_posture')
         if posture not in postures:
+            known = (f'one of reference_postures {sorted(postures)}' if postures
+                     else 'a posture under reference_postures (there is none)')
             raise ConfigError(source, 'tom_norm.reference_posture', posture,
-                              f'not one of reference_postures {sorted(postures)}')
+                              f'must name {known}; or give tom_norm as a number [N·m]')
         tom_norm: Union[float, str] = str(posture)
     else:
         tom_norm = _number(source, 'tom_norm', norm_field)
@@ -382,13 +424,18 @@ class RobotModel:
         with the platform's own gravity (and inertia), make up the platform's load.
     urdf_joint_names
         Every movable joint of the URDF, monitored or locked.
+    locked_joints
+        Every movable joint the model holds fixed, with its value and whether recorded
+        motion of it is reported (``LockedJoint``).
 
     """
 
     def __init__(self, config: RobotConfig, model: pin.Model, polygon: SupportPolygon,
-                 urdf_joint_names: Tuple[str, ...] = ()):
+                 urdf_joint_names: Tuple[str, ...] = (),
+                 locked_joints: Tuple[LockedJoint, ...] = ()):
         self.config = config
         self.urdf_joint_names = tuple(urdf_joint_names) or tuple(model.names[2:])
+        self.locked_joints = tuple(locked_joints)
         self.model = model
         self.polygon = polygon
         self.joint_names: Tuple[str, ...] = config.monitored_joints
@@ -545,6 +592,9 @@ class RobotModel:
             except ValueError as error:
                 raise ConfigError(source, 'locked_joints', joint, str(error)) from None
             lock_ids.append(joint_id)
+        locked = _locked_joints(_with_payloads(full, config), q_ref, lock_ids,
+                                [link for link, _ in config.contact_links], config.base_frame,
+                                config.gravity)
         model = pin.buildReducedModel(full, lock_ids, q_ref) if lock_ids else full
 
         for k, arm in enumerate(config.arms):
@@ -599,12 +649,89 @@ class RobotModel:
             raise ConfigError(source, 'contacts', np.round(points, 4).tolist(), str(error)) \
                 from None
         model.gravity = pin.Motion.Zero()   # gravity enters as a base acceleration, per state
-        return cls(config, model, polygon, tuple(movable))
+        return cls(config, model, polygon, tuple(movable), locked)
 
     @classmethod
     def load(cls, path: Union[str, Path]) -> 'RobotModel':
         """Load a robot configuration file and build its model."""
         return cls.from_config(load_robot_config(path))
+
+
+def _with_payloads(full: pin.Model, config: RobotConfig) -> pin.Model:
+    """Return a copy of the URDF model carrying the configured payloads as point masses."""
+    loaded = pin.Model(full)
+    for arm in config.arms:
+        if arm.end_effector is None or arm.payload.mass <= 0.0 or not loaded.existFrame(
+                arm.end_effector):
+            continue            # (a missing frame is reported when the model is checked)
+        frame = loaded.frames[loaded.getFrameId(arm.end_effector)]
+        point = pin.Inertia(arm.payload.mass, np.asarray(arm.payload.com, dtype=float),
+                            np.zeros((3, 3)))
+        loaded.inertias[frame.parentJoint] = (loaded.inertias[frame.parentJoint]
+                                              + frame.placement.act(point))
+    return loaded
+
+
+def _locked_joints(full: pin.Model, q_ref: np.ndarray, lock_ids: List[int],
+                   contact_links: List[str], base_frame: str, gravity: np.ndarray
+                   ) -> Tuple[LockedJoint, ...]:
+    """
+    Describe the locked joints and how much moving each could change a tip-over moment.
+
+    Each joint is moved by a small step δ from its lock value.  Its sensitivity [N·m per rad
+    or m] bounds how fast a TOM_i changes with it: the links it carries change their static
+    moment by |g| |Δ(m c)_⊥| (across gravity) and, under a horizontal acceleration of
+    ``LOCKED_REFERENCE_ACCELERATION``, their inertial moment by a |Δ(m c)_∥| (along gravity);
+    a contact it carries shifts under the robot's weight across gravity and under the
+    friction of that acceleration along it.  Statics and that one acceleration only, at the
+    lock posture with the monitored joints at 0 and the configured payloads; a wheel turning
+    on its axle or a massless frame has sensitivity 0.
+    """
+    data = full.createData()
+    contacts = [full.getFrameId(link) for link in contact_links if full.existFrame(link)]
+    g = float(np.linalg.norm(gravity))
+    weight = g * sum(inertia.mass for inertia in full.inertias)
+    pin.framesForwardKinematics(full, data, q_ref)
+    rotation = (data.oMf[full.getFrameId(base_frame)].rotation if full.existFrame(base_frame)
+                else np.eye(3))
+    down = rotation @ (gravity / g)          # gravity direction in the URDF root frame
+    across = np.eye(3) - np.outer(down, down)
+    step = 1e-3
+
+    def moment_and_contacts(q: np.ndarray, subtree: List[int]) -> Tuple[np.ndarray, np.ndarray]:
+        pin.forwardKinematics(full, data, q)
+        pin.updateFramePlacements(full, data)
+        moment = sum((full.inertias[k].mass * data.oMi[k].act(full.inertias[k].lever)
+                      for k in subtree), np.zeros(3))
+        points = np.array([data.oMf[f].translation for f in contacts
+                           if full.frames[f].parentJoint in subtree]).reshape(-1, 3)
+        return moment, points
+
+    result = []
+    for joint_id in lock_ids:
+        joint = full.joints[joint_id]
+        if joint.nv != 1:
+            continue                     # only 1-DoF joints can be reported by JointState
+        angular = not joint.shortname().startswith(('JointModelP', 'JointModelPrismatic'))
+        value = float(np.arctan2(q_ref[joint.idx_q + 1], q_ref[joint.idx_q])
+                      if joint.nq == 2 else q_ref[joint.idx_q])
+        subtree = list(full.subtrees[joint_id])
+        moved = q_ref.copy()
+        _set_joint_value(full, moved, joint_id, value + step)
+        moment0, points0 = moment_and_contacts(q_ref, subtree)
+        moment1, points1 = moment_and_contacts(moved, subtree)
+        change = moment1 - moment0
+        sensitivity = (g * float(np.linalg.norm(across @ change))
+                       + LOCKED_REFERENCE_ACCELERATION * abs(float(down @ change))) / step
+        if len(points0):
+            shift = points1 - points0
+            sensitivity += max(
+                weight * float(np.linalg.norm(shift @ across, axis=1).max()),
+                weight / g * LOCKED_REFERENCE_ACCELERATION * float(np.abs(shift @ down).max())
+            ) / step
+        result.append(LockedJoint(full.names[joint_id], value, angular,
+                                  sensitivity if sensitivity > 1e-6 else 0.0))
+    return tuple(result)
 
 
 def _reroot(model: pin.Model, base_in_root: pin.SE3) -> None:

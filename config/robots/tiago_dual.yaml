@@ -7,13 +7,17 @@ robot:
   arms:
     - name: left
       mount_joint: arm_left_1_joint
-      end_effector: hand_left_tool_link
+      # Payload frame: the grasping frame, where an object held in the hand has its centre of
+      # mass (0.13 m beyond the wrist flange hand_left_tool_link, 0.02 m off its axis); a
+      # load given at the flange would be ~0.13 m too close to the wrist (with 5 kg ~10% of
+      # TOM_norm). payload.com is relative to this frame.
+      end_effector: hand_left_grasping_frame
       joints: [arm_left_1_joint, arm_left_2_joint, arm_left_3_joint, arm_left_4_joint,
                arm_left_5_joint, arm_left_6_joint, arm_left_7_joint]
       payload: {mass: 0.0, com: [0.0, 0.0, 0.0]}    # rated arm payload: 2 kg
     - name: right
       mount_joint: arm_right_1_joint
-      end_effector: hand_right_tool_link
+      end_effector: hand_right_grasping_frame   # as on the left
       joints: [arm_right_1_joint, arm_right_2_joint, arm_right_3_joint, arm_right_4_joint,
                arm_right_5_joint, arm_right_6_joint, arm_right_7_joint]
       payload: {mass: 0.0, com: [0.0, 0.0, 0.0]}
