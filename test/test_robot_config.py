@@ -504,3 +504,38 @@ def test_base_frame_other_than_urdf_root(tmp_path):
             np.testing.assert_allclose(result_root.zmp, root_m_fp.act(result_fp.zmp),
                                        atol=1e-9)
             assert result_root.zmp_distance == pytest.approx(result_fp.zmp_distance, abs=1e-9)
+
+
+# -- what the messages say and what the locked joints can do ---------------------------------
+
+def test_missing_tom_norm_says_what_to_write(robot_dir):
+    """Without tom_norm and without postures the message shows both ways to give it."""
+    config = pm_config()
+    del config['robot']['tom_norm']
+    del config['robot']['reference_postures']
+    with pytest.raises(ConfigError) as info:
+        _load(robot_dir, config)
+    message = str(info.value)
+    assert info.value.field_name == 'tom_norm'
+    assert 'tom_norm: 400.0' in message
+    assert 'tom_norm: {reference_posture: home}' in message
+    assert 'reference_postures' in message and 'nominal' in message
+    config['robot']['tom_norm'] = {'reference_posture': 'home'}
+    with pytest.raises(ConfigError, match='there is none.*or give tom_norm as a number'):
+        _load(robot_dir, config)
+
+
+def test_locked_joint_sensitivity_by_hand(robot_dir):
+    """
+    The point-mass robot's locks: the mast slides 5 kg along x, the flap swings 1 kg at 0.1 m.
+
+    Sensitivity = |g| × d(m c)/dq across gravity: 5 g N·m per m and 0.1 g N·m per rad.
+    """
+    robot, _ = _load(robot_dir, pm_config())
+    by_name = {joint.name: joint for joint in robot.locked_joints}
+    assert set(by_name) == {'mast_joint', 'flap_joint'}
+    mast, flap = by_name['mast_joint'], by_name['flap_joint']
+    assert (mast.value, mast.angular) == (0.1, False)
+    assert (flap.value, flap.angular) == (0.0, True)
+    assert mast.sensitivity == pytest.approx(5.0 * G, rel=1e-9)
+    assert flap.sensitivity == pytest.approx(0.1 * G, rel=1e-6)   # chord of a 1e-3 rad step
