@@ -203,9 +203,13 @@ def test_every_summary_states_its_settings(tmp_path):
     assert settings['estimator']['cutoff_hz'] == 12.0
     assert settings['estimator']['max_gap'] == 0.1
     assert 'cutoff_hz' not in settings['defaults_used'] and 'max_gap' in settings['defaults_used']
-    line = next(line for line in run.out.splitlines() if line.startswith('    = robot'))
-    assert 'tiago_dual.yaml' in line and 'left 2 kg at hand_left_grasping_frame' in line
-    assert 'low-pass 12 Hz' in line and 'platform_inertia true' in line
+    lines = run.out.splitlines()
+    at = lines.index('settings of tiago_reach_brake:')
+    robot_line, numbers_line = lines[at + 1:at + 3]
+    assert robot_line.startswith('    = robot ') and 'tiago_dual.yaml (--robot)' in robot_line
+    assert 'left 2 kg at hand_left_grasping_frame' in robot_line
+    assert numbers_line.startswith('    = warn 0.3, critical 0.1; platform_inertia true')
+    assert 'low-pass 12 Hz' in numbers_line
     assert not report['warnings']                  # robot given, nothing moved while locked
 
 

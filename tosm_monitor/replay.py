@@ -468,24 +468,53 @@ def _payload_text(payloads: Dict[str, Dict[str, Any]]) -> str:
     return ', '.join(f"{arm} {p['mass']:g} kg at {p['frame']}" for arm, p in payloads.items())
 
 
+_AUTO = 'robot auto-detected as '
+
+
 def _auto_warning(settings: Dict[str, Any]) -> str:
-    return (f"robot auto-detected as {settings['robot']} from the joint names: its config's "
+    return (f"{_AUTO}{settings['robot']} from the joint names: its config's "
             f"assumptions apply (payload {_payload_text(settings['payloads']) or 'none'}, "
             f"warn {settings['warn_threshold']:g} / critical "
             f"{settings['critical_threshold']:g}); give --robot and -p "
             'payload.<arm>.mass:=KG if the robot carried a load')
 
 
-def _settings_line(settings: Dict[str, Any]) -> str:
+def _settings_lines(settings: Dict[str, Any]) -> List[str]:
+    """Return the settings a bag was scored with, as two terminal lines."""
     est = settings['estimator']
     imu = 'IMU on' if est['use_imu'] else 'IMU off'
-    odom = est['odom_topic'] or 'no odometry (platform at rest)'
-    return (f"robot {settings['robot_config']}; payload "
-            f"{_payload_text(settings['payloads']) or 'none'}; warn "
-            f"{settings['warn_threshold']:g}, critical {settings['critical_threshold']:g}; "
+    odom = f"odometry {est['odom_topic']}" if est['odom_topic'] else \
+        'no odometry (platform at rest)'
+    path = Path(settings['robot_config'])
+    try:
+        path = path.relative_to(Path.cwd())
+    except ValueError:
+        pass
+    params = f", params {settings['params_file']}" if settings.get('params_file') else ''
+    return [f"robot {path} ({settings['robot_from']}{params}); payload "
+            f"{_payload_text(settings['payloads']) or 'none'}",
+            f"warn {settings['warn_threshold']:g}, critical {settings['critical_threshold']:g}; "
             f"platform_inertia {str(settings['platform_inertia']).lower()}; TOM_norm "
             f"{settings['tom_norm']:.1f} N·m; low-pass {est['cutoff_hz']:g} Hz, max_gap "
-            f"{est['max_gap']:g} s, {odom}, {imu}")
+            f"{est['max_gap']:g} s; {odom}, {imu}"]
+
+
+def _settings_groups(reports: List[Dict[str, Any]]) -> List[str]:
+    """Return the settings of the scored bags, once per distinct set, with its warnings."""
+    groups: Dict[str, List[Dict[str, Any]]] = {}
+    for r in reports:
+        if r.get('settings'):
+            groups.setdefault(json.dumps(r['settings'], sort_keys=True, default=float),
+                              []).append(r)
+    lines = []
+    for members in groups.values():
+        names = [Path(r['bag']).name for r in members]
+        shown = ', '.join(names[:3]) + (f', … ({len(names)} bags)' if len(names) > 3 else '')
+        lines.append(f'settings of {shown}:')
+        lines += [f'    = {line}' for line in _settings_lines(members[0]['settings'])]
+        auto = [w for w in members[0].get('warnings', []) if w.startswith(_AUTO)]
+        lines += [f'    ! warning: {w}' for w in auto]
+    return lines
 
 
 def _why_no_margin(report: Dict[str, Any], monitor: StabilityMonitor) -> str:
@@ -618,10 +647,9 @@ def _terminal_summary(reports: List[Dict[str, Any]], config: ReplayConfig) -> st
             dash = '-'
             lines.append(f'{name}{dash:>8}{0:>9}{dash:>8}{dash:>8}{dash:>5}{dash:>9}'
                          f'{dash:>9}  ERROR')
-        if r.get('settings'):
-            lines.append(f"    = {_settings_line(r['settings'])}")
         for warning in r.get('warnings', []):
-            lines.append(f'    ! warning: {warning}')
+            if not warning.startswith(_AUTO):        # said once per settings group below
+                lines.append(f'    ! warning: {warning}')
         for error in r.get('errors', []):
             lines.append(f'    ! {error}')
         for topic, reasons in sorted(r.get('rejected', {}).items()):
@@ -631,6 +659,7 @@ def _terminal_summary(reports: List[Dict[str, Any]], config: ReplayConfig) -> st
             longest = max(g['duration'] for g in r['gaps'])
             lines.append(f"    ~ {len(r['gaps'])} time gap(s) in the joint states, longest "
                          f'{longest:.3f} s')
+    lines += _settings_groups(reports)
     per_bag = (['summary.json'] + (['timeseries.csv'] if config.timeseries else [])
                + (['plot.png'] if config.plot else []) + (['scored/'] if config.write_bag else []))
     lines.append(f"outputs in {config.output}/ (per bag: {', '.join(per_bag)}); index.csv, "
