@@ -50,6 +50,7 @@ setup(
             'tosm_demo = tosm_monitor.demo:main',
             'tosm_replay = tosm_monitor.replay:main',
             'tosm_workspace = tosm_monitor.workspace_cli:main',
+            'tosm_config = tosm_monitor.config_init:main',
         ],
     },
 )
