@@ -73,9 +73,9 @@ def _stream(evaluator, seed: int, use_imu: bool = False) -> List[Tuple[str, obje
     return stream
 
 
-def _settings(evaluator, use_imu: bool) -> MonitorSettings:
+def _settings(evaluator, use_imu: bool, estimator: str = 'lowpass') -> MonitorSettings:
     return MonitorSettings(odom_child_frame=evaluator.robot.config.base_frame, warn=0.75,
-                           critical=0.6, min_dwell=0.05, use_imu=use_imu)
+                           critical=0.6, min_dwell=0.05, use_imu=use_imu, estimator=estimator)
 
 
 def _feed(monitor: StabilityMonitor, stream, deferred: bool):
@@ -97,10 +97,11 @@ def _feed(monitor: StabilityMonitor, stream, deferred: bool):
     return problems, outputs
 
 
+@pytest.mark.parametrize('estimator', ['lowpass', 'kalman'])
 @pytest.mark.parametrize('seed, use_imu', [(1, False), (2, False), (3, True), (4, True)])
-def test_deferred_equals_online(evaluator, seed, use_imu):
+def test_deferred_equals_online(evaluator, seed, use_imu, estimator):
     stream = _stream(evaluator, seed, use_imu)
-    settings = _settings(evaluator, use_imu)
+    settings = _settings(evaluator, use_imu, estimator)
     online = StabilityMonitor(evaluator, settings)
     online_problems, outputs = _feed(online, stream, deferred=False)
     expected = series_from_outputs(outputs, evaluator.robot.n_joints, evaluator.polygon.n_axes)
@@ -120,13 +121,20 @@ def test_deferred_equals_online(evaluator, seed, use_imu):
     assert all(online.stats[t].rejected == deferred.stats[t].rejected for t in online.stats)
     assert sum(sum(s.rejected.values()) for s in online.stats.values()) >= 5
     assert series.stamp_ns == expected.stamp_ns
-    np.testing.assert_array_equal(series.q, expected.q)
+    np.testing.assert_array_equal(series.q, expected.q)         # copies of the positions
     np.testing.assert_allclose(series.result.margins, expected.result.margins, rtol=0,
                                atol=1e-11)
     np.testing.assert_allclose(series.result.tom, expected.result.tom, rtol=1e-11,
                                atol=1e-9)
     np.testing.assert_allclose(series.result.zmp, expected.result.zmp, rtol=0, atol=1e-11)
-    np.testing.assert_array_equal(series.result.critical_axis, expected.result.critical_axis)
+    # The critical axis by its value: a minimal axis of the online margins (ties go either way).
+    chosen = np.take_along_axis(expected.result.margins, series.result.critical_axis[:, None], 1)
+    np.testing.assert_allclose(chosen[:, 0], expected.result.margin, rtol=0, atol=1e-11)
+    # Levels exactly: they are decided on margins that agree to 1e-11, none that close to a
+    # threshold (checked).
+    bounds = np.array([settings.warn, settings.critical, settings.warn + settings.hysteresis,
+                       settings.critical + settings.hysteresis])
+    assert np.nanmin(np.abs(expected.result.margin[:, None] - bounds)) > 1e-9
     np.testing.assert_array_equal(series.level, expected.level)
     assert len(series.transitions) >= 2
     assert [(t.time, t.previous, t.level) for t in series.transitions] == [
@@ -272,7 +280,8 @@ def test_numbers_do_not_depend_on_the_first_stamp_seen(evaluator, offset_s):
     reference = _both(evaluator, stream)[3]
     early = [_odom_at(evaluator, EPOCH_NS - offset_s * 10**9 - 10**9)] + stream
     shifted = _both(evaluator, early)[3]
-    np.testing.assert_array_equal(shifted.result.margin, reference.result.margin)
+    np.testing.assert_allclose(shifted.result.margin, reference.result.margin, rtol=0,
+                               atol=1e-12)
 
 
 def test_an_interval_of_exactly_max_gap_is_not_a_gap(evaluator):

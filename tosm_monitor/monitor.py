@@ -28,8 +28,8 @@ import numpy as np
 from tosm_monitor.alarms import AlarmLevel, AlarmMonitor, AlarmTransition
 from tosm_monitor.conversions import (ImuSample, InputRejected, JointStateSample,
                                       OdometrySample)
-from tosm_monitor.estimation import (Differentiator, JointMotionEstimator, LowPass,
-                                     RowBuffer)
+from tosm_monitor.estimation import (Differentiator, JointMotionEstimator, JointNoise,
+                                     KalmanJointEstimator, LowPass, RowBuffer)
 from tosm_monitor.stability import StabilityEvaluator, StabilityResult
 
 __all__ = ['DeferredOverflow', 'LockedMotion', 'MonitorOutput', 'MonitorSettings',
@@ -81,6 +81,20 @@ class MonitorSettings:
         A joint that the model locks but a JointState reports is reported when its deviation
         from the lock value could change a tip-over moment by more than this fraction of
         TOM_norm [-] (``LockedMotion``; the bound is ``LockedJoint.sensitivity``).
+    estimator
+        'kalman' (``estimation.kalman``) or 'lowpass' (``estimation.lowpass``, R9).
+    joint_resolution, prismatic_resolution
+        Encoder resolution of revolute [rad] and prismatic [m] joints (Kalman filter).
+    joint_velocity_noise, prismatic_velocity_noise
+        σ of measured joint velocities [rad/s, m/s] (Kalman filter).
+    joint_snap_psd, prismatic_snap_psd
+        Process noise: spectral density of the snap [rad²/s⁷, m²/s⁷] (Kalman filter).
+    joint_clock
+        'estimated' (the publisher's sampling clock behind jittered stamps) or 'stamps'.
+    clock_gain
+        Gain of the sampling-clock tracker [-].
+    kalman_warmup
+        Time from a filter's first sample to its first estimate [s].
 
     """
 
@@ -98,6 +112,23 @@ class MonitorSettings:
     hysteresis: float = 0.02
     min_dwell: float = 0.5
     locked_joint_tolerance: float = 0.005
+    estimator: str = 'lowpass'
+    joint_resolution: float = 2.0 * math.pi / 2 ** 19
+    prismatic_resolution: float = 1e-6
+    joint_velocity_noise: float = 0.01
+    prismatic_velocity_noise: float = 0.001
+    joint_snap_psd: float = 1e4
+    prismatic_snap_psd: float = 1e2
+    joint_clock: str = 'estimated'
+    clock_gain: float = 0.02
+    kalman_warmup: float = 0.025
+
+    def joint_noise(self, prismatic: bool) -> JointNoise:
+        """Return the Kalman filter's noise model of a revolute or prismatic joint."""
+        if prismatic:
+            return JointNoise(self.prismatic_resolution, self.prismatic_velocity_noise,
+                              self.prismatic_snap_psd)
+        return JointNoise(self.joint_resolution, self.joint_velocity_noise, self.joint_snap_psd)
 
 
 @dataclass
@@ -221,7 +252,7 @@ class _JointFilter:
     measured: bool                  # velocities measured (JointState.velocity) or estimated
     message_index: Optional[np.ndarray]   # monitored joints' places in the message (None: all)
     state_index: np.ndarray        # their index in the state vector
-    estimator: JointMotionEstimator
+    estimator: 'JointMotionEstimator | KalmanJointEstimator'
     covers_all: bool               # it has every monitored joint
     last_ns: Optional[int] = None  # its last sample [ns], for the gap rule
     rows: List[int] = field(default_factory=list)   # deferred: sample id of each row
@@ -609,8 +640,7 @@ class StabilityMonitor:
             message_index = None             # every joint of the message, in order
         # The gap rule is applied by _joint_sample, on exact stamps.
         created = _JointFilter(names, measured, message_index, state_index,
-                               JointMotionEstimator(len(state_index), self.settings.cutoff_hz,
-                                                    math.inf, _NS),
+                               self._joint_estimator(state_index),
                                len(state_index) == self.robot.n_joints,
                                locked=self._locked_layout(names))
         topic.filters[key] = created
@@ -619,6 +649,15 @@ class StabilityMonitor:
         if self.deferred:
             self._filters_made.append(created)
         return created
+
+    def _joint_estimator(self, state_index: np.ndarray):
+        """Return a new joint estimator for the monitored joints ``state_index``."""
+        settings = self.settings
+        if settings.estimator == 'kalman':
+            noises = [settings.joint_noise(bool(p)) for p in self.robot.prismatic[state_index]]
+            return KalmanJointEstimator(noises, math.inf, _NS, settings.joint_clock,
+                                        settings.clock_gain, settings.kalman_warmup)
+        return JointMotionEstimator(len(state_index), settings.cutoff_hz, math.inf, _NS)
 
     def _locked_layout(self, names: Tuple[str, ...]) -> Optional[_LockedLayout]:
         """Return where the locked joints whose motion matters are among ``names``."""

@@ -417,6 +417,8 @@ class RobotModel:
         Monitored joint names in state-vector order (``config.monitored_joints``).
     polygon
         Support polygon in the base frame.
+    prismatic
+        (n,) True for each monitored joint that is prismatic (its unit is m, not rad).
     mount_joint_ids
         Pinocchio joint id of each arm group's mount joint (joint 1).
     platform_children
@@ -443,6 +445,8 @@ class RobotModel:
         self._q_index = np.array([model.joints[j].idx_q for j in ids], dtype=int)
         self._v_index = np.array([model.joints[j].idx_v for j in ids], dtype=int)
         self._continuous = np.array([model.joints[j].nq == 2 for j in ids], dtype=bool)
+        self.prismatic = np.array([model.joints[j].shortname().startswith(
+            ('JointModelP', 'JointModelPrismatic')) for j in ids], dtype=bool)
         self.q_neutral = pin.neutral(model)
         self.mount_joint_ids = {arm.name: model.getJointId(arm.mount_joint)
                                 for arm in config.arms}

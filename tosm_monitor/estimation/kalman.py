@@ -1,0 +1,505 @@
+"""
+Joint motion by a constant-jerk Kalman filter per joint, on an estimated sampling clock.
+
+Model (README R9k), per joint, state x = [q, q̇, q̈, q⃛] [rad, rad/s, rad/s², rad/s³] (m for a
+prismatic joint), driven by white snap (the 4th derivative) of power spectral density S
+[rad²/s⁷]: over an interval T
+
+    x_k = F(T) x_{k-1} + w_k,
+    F = [[1, T, T²/2, T³/6], [0, 1, T, T²/2], [0, 0, 1, T], [0, 0, 0, 1]],
+    Q_ij = S T^(7-i-j) / ((7-i-j) (3-i)! (3-j)!)      (i, j = 0..3),
+
+measured z = [q] or [q, q̇] (JointState.velocity when given) with noise R = diag(σ_q², σ_v²);
+σ_q = resolution / √12 (the quantisation of an encoder of that resolution).  The estimate at a
+sample is the filter's posterior there: no delay for motions of constant jerk.
+
+Sample times: a stamp may be the sampling instant (a real-time loop that stamps what it
+reads) or that instant plus a jitter δt (a stamp taken when the message is built), and a
+jitter read as time turns into a position error q̇ δt — at 1 rad/s and ±0.1 ms already 30
+times an encoder step of 19 bits.  ``SampleClock`` tells the two apart from the stamps
+themselves.  With d_k the deviation of an interval from the period, stamp noise e on a
+regular clock gives a lag-1 autocorrelation ρ = cov(d_k, d_{k-1}) / var d = -1/2, while
+irregular but true sampling instants (each interval drawn afresh) give ρ = 0.  While
+ρ < ``REGULAR_RHO`` (over ``CLOCK_WINDOW`` intervals) the samples are taken to lie on a
+regular clock, tracked by a critically damped α-β filter (t̂_k = t̂_{k-1} + m T̂ + α r,
+T̂ += β r / m, β = α² / (2 - α), r the stamp's residual, m the periods since the last sample:
+dropped samples are accepted); otherwise, and until enough intervals are seen, the stamps
+are the sampling instants.  A stamp more than ``RESYNC`` periods off resyncs the clock (a rate
+change, a pause).  ``clock='stamps'`` always uses the stamps.
+
+Gains: every joint of one noise class shares its covariance and gains, which depend only on
+the intervals.  The covariance recursion runs on intervals rounded to a relative
+``GAIN_QUANTUM``, so a regular stream soon reaches steady gains that are reused; the state is
+propagated over the exact estimated interval, A_k = (I - K H) F(T_k).  ``update`` (the node)
+and ``record`` + ``recorded`` (the replay) run the same clock and gain sequence, so they
+agree to rounding.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+import math
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+from tosm_monitor.estimation.lowpass import RowBuffer
+
+__all__ = ['JointNoise', 'KalmanJointEstimator', 'SampleClock']
+
+GAIN_QUANTUM = 0.005        # [-] relative resolution of the intervals the gains are made for
+_LOG_STEP = math.log1p(GAIN_QUANTUM)
+RESYNC = 0.3                 # [periods] a stamp farther from the clock resyncs it
+CLOCK_WINDOW = 200           # [samples] window of the clock's noise statistics
+REGULAR_RHO = (-0.35, -0.25)  # ρ below the first: a regular clock; above the second: stamps
+_STEADY_RTOL = 1e-12         # covariance change below which the gains are steady
+_PRIOR_STD = (10.0, 100.0, 1.0e4)   # prior std of q̇, q̈, q⃛ at a run's first sample
+
+
+@dataclass(frozen=True)
+class JointNoise:
+    """
+    Noise model of one joint (see the module docstring).
+
+    Attributes
+    ----------
+    resolution
+        Position resolution [rad or m]; σ_q = resolution / √12.
+    velocity_sigma
+        Noise of a measured velocity [rad/s or m/s].
+    snap_psd
+        Process noise: power spectral density S of the snap [rad²/s⁷ or m²/s⁷].
+
+    """
+
+    resolution: float
+    velocity_sigma: float
+    snap_psd: float
+
+    @property
+    def position_sigma(self) -> float:
+        """Return σ_q [rad or m]."""
+        return self.resolution / math.sqrt(12.0)
+
+
+class SampleClock:
+    """
+    The sampling instants behind the stamps of one stream (see the module docstring).
+
+    Parameters
+    ----------
+    gain
+        α of the regular clock's tracker [-]; 1 (or more) always follows the stamps.
+
+    Attributes
+    ----------
+    regular
+        True while the stamps look like a regular clock with jitter.
+    period
+        Estimated sample period [s].
+    resyncs
+        How often the stamps left the clock.
+
+    """
+
+    def __init__(self, gain: float = 0.02):
+        self.alpha = min(float(gain), 1.0)
+        self.beta = self.alpha ** 2 / (2.0 - self.alpha)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start afresh at the next stamp."""
+        self._origin: Optional[int] = None
+        self._t = 0.0
+        self._stamp = 0.0
+        self.period: Optional[float] = None
+        self.regular = False
+        self.resyncs = 0
+        self._c0 = self._c1 = self._mean = 0.0
+        self._last_d: Optional[float] = None
+        self._samples = 0
+
+    @property
+    def autocorrelation(self) -> float:
+        """Return ρ, the lag-1 autocorrelation of the interval deviations [-]."""
+        return self._c1 / self._c0 if self._c0 > 0.0 else 0.0
+
+    def _judge(self, d: float) -> None:
+        """Add an interval deviation ``d`` [s] to the statistics; decide ``regular``."""
+        w = 1.0 / min(self._samples + 1, CLOCK_WINDOW)
+        self._c0 += w * (d * d - self._c0)
+        if self._last_d is not None:
+            self._c1 += w * (d * self._last_d - self._c1)
+        self._last_d = d
+        self._samples += 1
+        if self._samples < CLOCK_WINDOW or self.alpha >= 1.0:
+            return
+        rho = self.autocorrelation
+        if self.regular and rho > REGULAR_RHO[1]:
+            self.regular = False
+        elif not self.regular and rho < REGULAR_RHO[0]:
+            self.regular = True
+            self._t = self._stamp             # the clock starts from the latest stamp
+
+    def update(self, ns: int) -> Tuple[float, float]:
+        """
+        Return (estimated sample time, interval from the previous one) [s] of stamp ``ns``.
+
+        Times are seconds from the run's first stamp; the first interval is 0.
+        """
+        if self._origin is None:
+            self._origin = ns
+            self._t = self._stamp = 0.0
+            return 0.0, 0.0
+        stamp = (ns - self._origin) * 1e-9
+        previous = self._t
+        if self.period is None:
+            self.period = self._mean = stamp - self._stamp
+            self._t = self._stamp = stamp
+            return stamp, stamp - previous
+        periods = max(1.0, round((stamp - self._t) / self.period))
+        predicted = self._t + periods * self.period
+        residual = stamp - predicted
+        if abs(residual) > RESYNC * self.period:
+            self.resyncs += 1
+            if periods == 1.0:
+                self.period = stamp - self._stamp
+            self._t = max(stamp, previous + 1e-9)
+            self._stamp = stamp
+            return self._t, self._t - previous
+        was_regular = self.regular
+        raw = (stamp - self._stamp) / periods
+        self._judge(raw - self._mean)
+        self._mean += (raw - self._mean) / min(self._samples, CLOCK_WINDOW)
+        if was_regular:
+            self.period += self.beta * residual / periods
+        else:
+            self.period = self._mean           # the stamps' mean period
+        if was_regular and self.regular:
+            interval = periods * self.period
+            self._t = previous + interval + self.alpha * residual
+        else:
+            self._t = max(stamp, previous + 1e-9)
+            interval = self._t - previous
+        self._stamp = stamp
+        return self._t, interval
+
+
+def _transition(interval: float) -> np.ndarray:
+    t = interval
+    return np.array([[1.0, t, t * t / 2.0, t ** 3 / 6.0],
+                     [0.0, 1.0, t, t * t / 2.0],
+                     [0.0, 0.0, 1.0, t],
+                     [0.0, 0.0, 0.0, 1.0]])
+
+
+def _process_noise(interval: float, psd: float) -> np.ndarray:
+    q = np.empty((4, 4))
+    for i in range(4):
+        for j in range(4):
+            power = 7 - i - j
+            q[i, j] = psd * interval ** power / (
+                power * math.factorial(3 - i) * math.factorial(3 - j))
+    return q
+
+
+class _GainSchedule:
+    """
+    Covariance and gains of one noise class, sample by sample (see the module docstring).
+
+    ``start`` returns the gains of a run's first sample, ``step`` those of the next; each is
+    an index into ``gains``: (I - K H, K), so that x_k = (I - K H) F(T_k) x_{k-1} + K z_k
+    (the first sample's entry sets x from the measurement).
+    """
+
+    CACHE = 64
+
+    def __init__(self, noise: JointNoise, measured: bool):
+        self.measured = measured
+        self.psd = noise.snap_psd
+        sigma_v = noise.velocity_sigma
+        self.r = np.diag([noise.position_sigma ** 2] + ([sigma_v ** 2] if measured else []))
+        self.h = np.eye(4)[:2 if measured else 1]
+        prior = [noise.position_sigma ** 2, (sigma_v if measured else _PRIOR_STD[0]) ** 2,
+                 _PRIOR_STD[1] ** 2, _PRIOR_STD[2] ** 2]
+        self._p0 = np.diag(prior)
+        init = np.zeros((4, len(self.r)))
+        init[0, 0] = 1.0
+        if measured:
+            init[1, 1] = 1.0
+        self.gains: List[Tuple[np.ndarray, np.ndarray]] = [(np.zeros((4, 4)), init)]
+        self._steady: 'OrderedDict[int, Tuple[int, np.ndarray]]' = OrderedDict()
+        self._models: Dict[int, Tuple[np.ndarray, np.ndarray]] = {}
+        self._p = self._p0
+        self._interval: Optional[int] = None
+        self._is_steady = False
+
+    def start(self) -> int:
+        """Return the gain index of a run's first sample (state set from the measurement)."""
+        self._p = self._p0
+        self._interval = None
+        self._is_steady = False
+        return 0
+
+    def step(self, interval: float) -> int:
+        """
+        Return the gain index for the next sample, ``interval`` [s] after the previous.
+
+        The covariance runs on the interval rounded to a relative ``GAIN_QUANTUM``.
+        """
+        key = round(math.log(max(interval, 1e-9)) / _LOG_STEP)
+        if self._is_steady and key == self._interval:
+            return self._steady[key][0]
+        cached = self._steady.get(key)
+        if cached is not None and self._is_steady:
+            self._steady.move_to_end(key)
+            self._p = cached[1]
+            self._interval = key
+            return cached[0]
+        model = self._models.get(key)
+        if model is None:
+            t = math.exp(key * _LOG_STEP)
+            model = self._models[key] = (_transition(t), _process_noise(t, self.psd))
+            if len(self._models) > 4 * self.CACHE:
+                self._models.clear()
+        f, q = model
+        p = f @ self._p @ f.T + q
+        s = self.h @ p @ self.h.T + self.r
+        k = np.linalg.solve(s, self.h @ p).T          # P Hᵀ S⁻¹ (S, P symmetric)
+        i_kh = np.eye(4) - k @ self.h
+        p = i_kh @ p @ i_kh.T + k @ self.r @ k.T      # Joseph form: stays symmetric, > 0
+        converged = key == self._interval and np.all(
+            np.abs(p - self._p) <= _STEADY_RTOL * np.abs(p))
+        self.gains.append((i_kh, k))
+        index = len(self.gains) - 1
+        self._is_steady = bool(converged)
+        if converged:
+            self._steady[key] = (index, p)
+            if len(self._steady) > self.CACHE:
+                self._steady.popitem(last=False)
+        self._p = p
+        self._interval = key
+        return index
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """Return the posterior covariance of one joint of the class, (4, 4)."""
+        return self._p
+
+
+class KalmanJointEstimator:
+    """
+    Joint velocities, accelerations and jerks from JointState-like samples.
+
+    The interface of ``lowpass.JointMotionEstimator``: ``update`` returns (q̇, q̈) once a run
+    has lasted ``warmup`` [s] (and at least 3 samples, 2 with measured velocities); ``jerk``
+    holds q⃛ of the last update; ``record`` / ``recorded`` give the same for a whole
+    recording.  A gap longer than ``max_gap``, or a switch between measured and estimated
+    velocities, restarts the run.
+
+    Parameters
+    ----------
+    noises
+        One ``JointNoise`` per joint.
+    max_gap
+        Longest tolerated interval between samples [s].
+    time_unit
+        Seconds per unit of the sample times (1e-9: integer nanoseconds).
+    clock
+        'estimated' (``SampleClock``) or 'stamps'.
+    clock_gain
+        ``SampleClock`` gain α.
+    warmup
+        Time from a run's first sample to its first estimate [s].
+
+    """
+
+    def __init__(self, noises: Sequence[JointNoise], max_gap: float = 0.1,
+                 time_unit: float = 1e-9, clock: str = 'estimated', clock_gain: float = 0.02,
+                 warmup: float = 0.025):
+        if clock not in ('estimated', 'stamps'):
+            raise ValueError(f"clock must be 'estimated' or 'stamps', got {clock!r}")
+        self.size = len(noises)
+        self.max_gap = float(max_gap)
+        self.time_unit = float(time_unit)
+        self.warmup = float(warmup)
+        self.clock = SampleClock(clock_gain if clock == 'estimated' else 1.0)
+        classes: Dict[JointNoise, List[int]] = {}
+        for k, noise in enumerate(noises):
+            classes.setdefault(noise, []).append(k)
+        self._classes = [np.array(index, dtype=int) for index in classes.values()]
+        self._whole = len(self._classes) == 1
+        self._schedules: Dict[bool, List[_GainSchedule]] = {
+            measured: [_GainSchedule(noise, measured) for noise in classes]
+            for measured in (False, True)}
+        self._x = np.zeros((4, self.size))
+        self.jerk: Optional[np.ndarray] = None
+        self._last_t: Optional[float] = None
+        self._measured: Optional[bool] = None
+        self._count = 0
+        # record(): positions, measured velocities and their row (-1: none), intervals,
+        # gain keys (2 × gain index + measured, per class), ready
+        self._rec_q = RowBuffer(self.size)
+        self._rec_v = RowBuffer(self.size)
+        self._rec_vrow: List[int] = []
+        self._rec_interval: List[float] = []
+        self._rec_keys: list = []
+        self._rec_ready: List[bool] = []
+
+    def reset(self) -> None:
+        """Forget all samples (the next estimates need a fresh run)."""
+        self.clock.reset()
+        self._last_t = None
+        self._count = 0
+        self.jerk = None
+
+    def _advance(self, t: float, measured: bool) -> Tuple[int, float, float]:
+        """Apply the stamp order, gap and mode rules; return (index in run, time, interval)."""
+        if self._last_t is not None:
+            if not t > self._last_t:
+                raise ValueError(f'sample time {t} not after the previous one {self._last_t}')
+            if ((t - self._last_t) * self.time_unit > self.max_gap
+                    or measured != self._measured):
+                self.reset()
+        ns = int(t) if self.time_unit == 1e-9 else int(round(t * self.time_unit * 1e9))
+        self._last_t, self._measured = t, measured
+        self._count += 1
+        return (self._count - 1,) + self.clock.update(ns)
+
+    def _gain_ids(self, run_index: int, interval: float, measured: bool) -> List[int]:
+        schedules = self._schedules[measured]
+        if run_index == 0:
+            return [s.start() for s in schedules]
+        return [s.step(interval) for s in schedules]
+
+    def _ready(self, run_index: int, sample_time: float, measured: bool) -> bool:
+        return run_index >= (1 if measured else 2) and sample_time >= self.warmup - 1e-12
+
+    def update(self, t: float, q: np.ndarray, dq: Optional[np.ndarray] = None
+               ) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+        """
+        Feed one sample; return (q̇, q̈) once the run has warmed up, else None.
+
+        The arrays returned (and ``jerk``) are views of the state, replaced at the next update.
+
+        Raises
+        ------
+        ValueError
+            If ``t`` is not after the previous sample's time (the sample is ignored).
+
+        """
+        measured = dq is not None
+        run_index, sample_time, interval = self._advance(t, measured)
+        ids = self._gain_ids(run_index, interval, measured)
+        schedules = self._schedules[measured]
+        prior = _transition(interval) @ self._x if run_index else self._x
+        if self._whole:
+            a, b = schedules[0].gains[ids[0]]
+            x = a @ prior + (b[:, :1] * q + b[:, 1:] * dq if measured else b * q)
+        else:
+            x = np.empty_like(prior)
+            for index, schedule, gain in zip(self._classes, schedules, ids):
+                a, b = schedule.gains[gain]
+                z = b[:, :1] * q[index] + (b[:, 1:] * dq[index] if measured else 0.0)
+                x[:, index] = a @ prior[:, index] + z
+        self._x = x
+        if not math.isfinite(float(x[1:].sum())):
+            self.reset()            # finite inputs whose estimates overflowed: start afresh
+            self._last_t = t
+            self._x = np.zeros((4, self.size))
+            return None
+        if not self._ready(run_index, sample_time, measured):
+            return None
+        self.jerk = x[3]
+        return x[1], x[2]
+
+    def record(self, t: float, q: np.ndarray, dq: Optional[np.ndarray] = None) -> bool:
+        """
+        Store one sample (rules as ``update``); return True if it will have estimates.
+
+        Raises
+        ------
+        ValueError
+            If ``t`` is not after the previous sample's time (the sample is ignored).
+
+        """
+        measured = dq is not None
+        run_index, sample_time, interval = self._advance(t, measured)
+        ids = self._gain_ids(run_index, interval, measured)
+        ready = self._ready(run_index, sample_time, measured)
+        self._rec_q.append(q)
+        self._rec_vrow.append(self._rec_v.append(dq) if measured else -1)
+        self._rec_interval.append(interval if run_index else -1.0)
+        self._rec_keys.append(2 * ids[0] + measured if self._whole
+                              else tuple(2 * i + measured for i in ids))
+        self._rec_ready.append(ready)
+        return ready
+
+    def recorded(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """
+        Return (q, q̇, q̈, ready) at every recorded row; (rows, size) arrays.
+
+        ``recorded_jerk`` then holds q⃛ of every row.  The same recursion as ``update``'s,
+        with the matrices of all rows made at once.  An overflow, which ``update`` answers
+        with a restart, shows up as non-finite estimates.
+        """
+        q = self._rec_q.array()
+        rows = len(q)
+        v = np.zeros_like(q)
+        vrow = np.array(self._rec_vrow, dtype=np.int64)
+        if (vrow >= 0).any():
+            v[vrow >= 0] = self._rec_v.array()[vrow[vrow >= 0]]
+        interval = np.array(self._rec_interval)
+        start = interval < 0.0
+        transition = _transitions(np.where(start, 0.0, interval))
+        keys = np.array(self._rec_keys, dtype=np.int64).reshape(rows, len(self._classes))
+        states = np.zeros((rows, 4, self.size))
+        for c, index in enumerate(self._classes):
+            tables = []
+            for measured in (False, True):
+                gains = self._schedules[measured][c].gains
+                tables.append((np.array([g[0] for g in gains]),
+                               np.array([np.pad(g[1], ((0, 0), (0, 2 - g[1].shape[1])))
+                                         for g in gains])))
+            key = keys[:, c]
+            measured = (key & 1).astype(bool)
+            gain = key >> 1
+            a = np.where(measured[:, None, None], tables[1][0][np.minimum(
+                gain, len(tables[1][0]) - 1)], tables[0][0][np.minimum(
+                    gain, len(tables[0][0]) - 1)])
+            b = np.where(measured[:, None, None], tables[1][1][np.minimum(
+                gain, len(tables[1][1]) - 1)], tables[0][1][np.minimum(
+                    gain, len(tables[0][1]) - 1)])
+            a[start] = 0.0
+            inputs = b[:, :, :1] * q[:, None, index] + b[:, :, 1:] * v[:, None, index]
+            states[:, :, index] = _linear_recursion(a, transition, inputs)
+        self.recorded_jerk = states[:, 3]
+        return q, states[:, 1], states[:, 2], np.array(self._rec_ready, dtype=bool)
+
+
+def _transitions(intervals: np.ndarray) -> np.ndarray:
+    """Return F(T) for every interval, (n, 4, 4)."""
+    t = intervals
+    f = np.zeros((len(t), 4, 4))
+    f[:, range(4), range(4)] = 1.0
+    f[:, 0, 1] = f[:, 1, 2] = f[:, 2, 3] = t
+    f[:, 0, 2] = f[:, 1, 3] = t * t / 2.0
+    f[:, 0, 3] = t ** 3 / 6.0
+    return f
+
+
+def _linear_recursion(a: np.ndarray, f: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+    """
+    Return x_k = A_k (F_k x_{k-1}) + u_k for every row (x_{-1} = 0): (n, 4, m).
+
+    Step by step, the matrices made beforehand: the same products in the same order as the
+    online filter (so the two agree to the last bits but for the inputs' own rounding),
+    two small matrix products per row: numpy has no linear recurrence with matrix
+    coefficients.
+    """
+    out = np.empty_like(inputs)
+    x = np.zeros(inputs.shape[1:])
+    for k in range(len(inputs)):
+        x = a[k] @ (f[k] @ x) + inputs[k]
+        out[k] = x
+    return out
