@@ -64,7 +64,8 @@ class ImuSample(NamedTuple):
     """
     A sensor_msgs/Imu.
 
-    Stamp [s], frame, orientation (x, y, z, w) or None, linear acceleration [m/s²], stamp [ns].
+    Stamp [s], frame, orientation (x, y, z, w) or None, linear acceleration [m/s²], stamp
+    [ns], angular velocity [rad/s] or None.
     """
 
     stamp: float
@@ -72,6 +73,7 @@ class ImuSample(NamedTuple):
     orientation: Optional[np.ndarray]
     linear_acceleration: np.ndarray
     stamp_ns: Optional[int] = None
+    angular_velocity: Optional[np.ndarray] = None
 
 
 def stamp_to_seconds(stamp: Any) -> float:
@@ -163,12 +165,14 @@ def odometry_sample(msg: Any) -> OdometrySample:
 
 def imu_sample(msg: Any) -> ImuSample:
     """
-    Read a sensor_msgs/Imu (orientation None when its covariance[0] is -1, per REP-145).
+    Read a sensor_msgs/Imu.
+
+    The orientation or the angular velocity is None when its covariance[0] is -1 (REP-145).
 
     Raises
     ------
     InputRejected
-        ``non_finite`` if the acceleration or a used orientation is NaN or inf.
+        ``non_finite`` if the acceleration or a used orientation or rate is NaN or inf.
 
     """
     acc = msg.linear_acceleration
@@ -184,6 +188,13 @@ def imu_sample(msg: Any) -> ImuSample:
             raise InputRejected('non_finite', f'Imu orientation is not a rotation: '
                                 f'{orientation.tolist()}')
         orientation = orientation / norm
+    rate = None
+    if float(msg.angular_velocity_covariance[0]) != -1.0:
+        w = msg.angular_velocity
+        rate = np.array([w.x, w.y, w.z], dtype=float)
+        if not np.isfinite(rate).all():
+            raise InputRejected('non_finite', f'Imu angular velocity is not finite: '
+                                f'{rate.tolist()}')
     stamp = msg.header.stamp
     return ImuSample(stamp_to_seconds(stamp), str(msg.header.frame_id), orientation, accel,
-                     stamp_to_nanoseconds(stamp))
+                     stamp_to_nanoseconds(stamp), rate)

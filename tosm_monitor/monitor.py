@@ -30,6 +30,7 @@ from tosm_monitor.conversions import (ImuSample, InputRejected, JointStateSample
                                       OdometrySample)
 from tosm_monitor.estimation import (Differentiator, JointMotionEstimator, JointNoise,
                                      KalmanJointEstimator, LowPass, RowBuffer)
+from tosm_monitor.estimation.base_motion import PlatformEstimator, PlatformNoise
 from tosm_monitor.stability import StabilityEvaluator, StabilityResult
 
 __all__ = ['DeferredOverflow', 'LockedMotion', 'MonitorOutput', 'MonitorSettings',
@@ -95,6 +96,12 @@ class MonitorSettings:
         Gain of the sampling-clock tracker [-].
     kalman_warmup
         Time from a filter's first sample to its first estimate [s].
+    platform
+        Noise and tuning of the platform filter (Kalman estimator; ``PlatformNoise``).
+    rate_timeouts
+        Kalman estimator: odometry and IMU are judged against their own rates — stale when
+        older than max(timeout, this many of their periods); a gap over max(max_gap, this
+        many periods) restarts the platform filter [-].
 
     """
 
@@ -122,6 +129,8 @@ class MonitorSettings:
     joint_clock: str = 'estimated'
     clock_gain: float = 0.02
     kalman_warmup: float = 0.025
+    platform: PlatformNoise = field(default_factory=PlatformNoise)
+    rate_timeouts: float = 2.5
 
     def joint_noise(self, prismatic: bool) -> JointNoise:
         """Return the Kalman filter's noise model of a revolute or prismatic joint."""
@@ -383,6 +392,25 @@ class InputStats:
     backwards_run: int = 0
 
 
+class _Period:
+    """An input's sample period: the running mean of its intervals [s] (20 samples)."""
+
+    def __init__(self):
+        self.period = 0.0
+        self._last: Optional[int] = None
+        self._count = 0
+
+    def update(self, ns: int) -> float:
+        if self._last is not None and ns > self._last:
+            self._count = min(self._count + 1, 20)
+            self.period += ((ns - self._last) * 1e-9 - self.period) / self._count
+        self._last = ns
+        return self.period
+
+
+_SNAPSHOT = PlatformEstimator.SNAPSHOT_SIZE
+
+
 class StabilityMonitor:
     """
     Turn JointState / Odometry samples into margins and alarm transitions.
@@ -450,6 +478,13 @@ class StabilityMonitor:
         self._imu_gravity: Optional[np.ndarray] = None
         self._imu_accel: Optional[np.ndarray] = None
         self._imu_frames: Dict[str, Tuple[np.ndarray, np.ndarray]] = {}
+        self._platform: Optional[PlatformEstimator] = None
+        if settings.estimator == 'kalman':
+            self._platform = PlatformEstimator(settings.platform, evaluator.default_gravity,
+                                               settings.kalman_warmup)
+        self._periods = {'odom': _Period(), 'imu': _Period()}
+        self._platform_rows = RowBuffer(_SNAPSHOT)   # deferred: the filter after each sample
+        self._platform_jerk = np.zeros(6)
         # Deferred mode: every joint filter made, the joint-sample count, the current
         # owner (sample id) of each joint's value, and per recorded state its columns.
         self._filters_made: List[_JointFilter] = []
@@ -530,8 +565,15 @@ class StabilityMonitor:
                 self._odom = None                      # time went back: start afresh
                 self._odom_diff.reset()
                 self._odom_ready = False
+                if self._platform is not None:
+                    self._platform.reset()
         except InputRejected as error:
             self._reject(source, error)
+            return
+        if self._platform is not None:
+            self._platform_odometry(sample, ns)
+            self._odom, self._odom_ns = sample, ns
+            self._accept(source, sample.stamp)
             return
         if self._odom is not None and ns - self._odom_ns > self._max_gap_ns:
             self._odom_diff.reset()
@@ -547,6 +589,29 @@ class StabilityMonitor:
             self._odom_ready = self._odom_accel is not None
         self._odom, self._odom_ns = sample, ns
         self._accept(source, sample.stamp)
+
+    def _platform_gap(self, kind: str, ns: int, last_ns: int) -> bool:
+        """Return True if ``ns`` follows ``last_ns`` by more than the gap rule for ``kind``."""
+        period = self._periods[kind].update(ns)
+        gap = max(self._max_gap_ns, self.settings.rate_timeouts * period * 1e9)
+        return ns - last_ns > gap
+
+    def _platform_odometry(self, sample: OdometrySample, ns: int) -> None:
+        """Kalman estimator: measure the odometry twist (see ``odometry``)."""
+        platform = self._platform
+        if self._odom is not None and self._platform_gap('odom', ns, self._odom_ns):
+            platform.reset()
+        platform.odometry(ns, sample.twist)
+        if not platform.finite:
+            platform.reset()                          # overflowed: restart the filter
+        self._odom_ready = platform.ready
+        self._snapshot()
+
+    def _snapshot(self) -> None:
+        """Deferred mode: keep the platform filter's state after a sample for ``resolve``."""
+        if self.deferred:
+            row = self._platform_rows.append(self._platform.snapshot())
+            self._odom_row = self._imu_row = row
 
     def _imu_placement(self, frame: str) -> Tuple[np.ndarray, np.ndarray]:
         """Return (R_BI, p_BI) of an IMU frame rigidly attached to the platform."""
@@ -580,6 +645,9 @@ class StabilityMonitor:
                 self._out_of_order(source, 'Imu', sample.stamp, self._imu_stamp)
                 self._imu_stamp = None                 # time went back: start afresh
                 self._imu_filter.reset()
+                if self._platform is not None:
+                    self._platform.reset()
+                    self._odom_ready = False
         except InputRejected as error:
             self._reject(source, error)
             return
@@ -592,6 +660,21 @@ class StabilityMonitor:
             gravity = rotation @ (-g * world_z)
         else:
             gravity = self.evaluator.default_gravity
+        if self._platform is not None:
+            self._periods['imu'].update(ns)
+            self._platform.imu(ns, rotation, position,
+                               None if sample.orientation is None else gravity,
+                               sample.angular_velocity, sample.linear_acceleration)
+            if not self._platform.finite:
+                self._platform.reset()
+                self._odom_ready = False
+            self._snapshot()
+            self._imu_gravity = self._platform.gravity if self._platform.gravity is not None \
+                else gravity
+            self._imu_position = position
+            self._imu_stamp, self._imu_ns = sample.stamp, ns
+            self._accept(source, sample.stamp)
+            return
         if self._imu_stamp is not None and ns - self._imu_ns > self._max_gap_ns:
             self._imu_filter.reset()
         measured = rotation @ sample.linear_acceleration + gravity
@@ -732,7 +815,7 @@ class StabilityMonitor:
             raise RuntimeError('prepare() needs deferred=False; use record_joint_state()')
         if not self._joint_sample(sample, source):
             return None
-        inputs = self._state_inputs(sample.stamp)
+        inputs = self._state_inputs(sample.stamp, _nanoseconds(sample.stamp, sample.stamp_ns))
         if inputs is None:
             return None
         joint_age, odom_age, twist, accel, gravity = inputs
@@ -755,7 +838,7 @@ class StabilityMonitor:
             if self._rejections == rejections:     # accepted, no state (rejected: no change)
                 self._recorded_last = False
             return False
-        inputs = self._state_inputs(sample.stamp)
+        inputs = self._state_inputs(sample.stamp, _nanoseconds(sample.stamp, sample.stamp_ns))
         if inputs is None:
             self._recorded_last = False
             return False
@@ -850,7 +933,7 @@ class StabilityMonitor:
 
     # -- evaluation ----------------------------------------------------------------------------
 
-    def _state_inputs(self, stamp: float) -> Optional[tuple]:
+    def _state_inputs(self, stamp: float, ns: int) -> Optional[tuple]:
         """
         Check freshness; return (joint age, odometry age, twist, accel, gravity) or None.
 
@@ -879,9 +962,10 @@ class StabilityMonitor:
                 self.problem = 'no odometry received yet'
                 return None
             odom_age = stamp - self._odom.stamp
-            if abs(odom_age) > settings.odom_timeout:
+            timeout = self._timeout('odom', settings.odom_timeout)
+            if abs(odom_age) > timeout:
                 self.problem = (f'odometry stale: {odom_age:.3f} s from the joint state '
-                                f'(timeout {settings.odom_timeout:.3f} s)')
+                                f'(timeout {timeout:.3f} s)')
                 return None
             if not self._odom_ready:
                 self.problem = 'odometry filter warming up'
@@ -893,19 +977,31 @@ class StabilityMonitor:
             if self._imu_stamp is None:
                 self.problem = 'no IMU sample received yet'
                 return None
-            if abs(stamp - self._imu_stamp) > settings.imu_timeout:
+            timeout = self._timeout('imu', settings.imu_timeout)
+            if abs(stamp - self._imu_stamp) > timeout:
                 self.problem = (f'IMU stale: {stamp - self._imu_stamp:.3f} s from the joint '
-                                f'state (timeout {settings.imu_timeout:.3f} s)')
+                                f'state (timeout {timeout:.3f} s)')
                 return None
             gravity = self._imu_gravity
-            if not self.deferred:
+            if self._platform is None and not self.deferred:
                 if self._imu_accel is None:
                     self.problem = 'IMU filter restarting (its output overflowed)'
                     return None
                 accel = _imu_platform_accel(np.zeros(6) if twist is None else twist,
                                             np.zeros(6) if accel is None else accel,
                                             self._imu_accel, self._imu_position)
+        if self._platform is not None and not self.deferred:
+            if self._platform.ready:
+                twist, accel, self._platform_jerk = self._platform.state_at(ns)
+            else:
+                twist = accel = np.zeros(6)
         return stamp - oldest, odom_age, twist, accel, gravity
+
+    def _timeout(self, kind: str, seconds: float) -> float:
+        """Return the staleness limit of an input [s]: its own rate counts (Kalman)."""
+        if self._platform is None:
+            return seconds
+        return max(seconds, self.settings.rate_timeouts * self._periods[kind].period)
 
     def resolve(self) -> PreparedBatch:
         """
@@ -940,6 +1036,14 @@ class StabilityMonitor:
         twist, accel = np.zeros((count, 6)), np.zeros((count, 6))
         odom_row = np.array(odom_rows, dtype=np.int64)
         with_odom = odom_row >= 0
+        if self._platform is not None:
+            twist, accel, gravity = self._platform_batch(odom_row, np.array(
+                stamps_ns, dtype=np.int64), np.array(imu_rows, dtype=np.int64) >= 0)
+            return PreparedBatch(np.array(stamps, dtype=float), list(stamps_ns),
+                                 q_all[owner, columns], dq_all[owner, columns],
+                                 ddq_all[owner, columns], twist, accel, gravity,
+                                 np.array(joint_ages, dtype=float),
+                                 np.array(odom_ages, dtype=float))
         if self._odom_rows and with_odom.any():
             twists, accels, ready = self._odom_diff.recorded()
             if not np.isfinite(accels[ready]).all():
@@ -960,6 +1064,24 @@ class StabilityMonitor:
                              ddq_all[owner, columns], twist, accel, gravity,
                              np.array(joint_ages, dtype=float),
                              np.array(odom_ages, dtype=float))
+
+    def _platform_batch(self, rows: np.ndarray, stamps_ns: np.ndarray, with_imu: np.ndarray
+                        ) -> Tuple[np.ndarray, np.ndarray, Optional[np.ndarray]]:
+        """Deferred, Kalman: twist, acceleration and gravity at every state, (N, 6) ×2."""
+        count = len(rows)
+        twist, accel = np.zeros((count, 6)), np.zeros((count, 6))
+        gravity = None
+        snapshots = self._platform_rows.array()
+        used = rows >= 0
+        if used.any():
+            twist[used], accel[used], _, g = PlatformEstimator.batch_state(
+                snapshots[rows[used]], stamps_ns[used] - self._platform.origin)
+            if not (np.isfinite(twist[used]).all() and np.isfinite(accel[used]).all()):
+                raise DeferredOverflow('the platform filter overflowed')
+            if self.settings.use_imu:
+                gravity = np.tile(self.evaluator.default_gravity, (count, 1))
+                gravity[used] = g
+        return twist, accel, gravity
 
     def finish_batch(self, batch: PreparedBatch, result: StabilityResult) -> ScoredSeries:
         """Deferred mode: run the alarm over the evaluated states, in order."""
