@@ -108,8 +108,7 @@ def test_deferred_equals_online(evaluator, seed, use_imu, estimator):
     deferred = StabilityMonitor(evaluator, settings, deferred=True)
     deferred_problems, _ = _feed(deferred, stream, deferred=True)
     batch = deferred.resolve()
-    series = deferred.finish_batch(batch, evaluator.evaluate_batch(
-        batch.q, batch.dq, batch.ddq, batch.twist, batch.accel, batch.gravity))
+    series = deferred.score_batch(batch)
 
     assert len(series) > 300
     assert deferred_problems == online_problems
@@ -127,6 +126,19 @@ def test_deferred_equals_online(evaluator, seed, use_imu, estimator):
     np.testing.assert_allclose(series.result.tom, expected.result.tom, rtol=1e-11,
                                atol=1e-9)
     np.testing.assert_allclose(series.result.zmp, expected.result.zmp, rtol=0, atol=1e-11)
+    if estimator == 'kalman':            # the predicted margin (R9p), in both modes
+        assert series.horizon == expected.horizon == settings.prediction_horizon
+        np.testing.assert_allclose(series.predicted.margins, expected.predicted.margins,
+                                   rtol=0, atol=1e-10)
+        # t_c divides by the margin's fall over the horizon: compared where it is meaningful
+        # (< 60 s, a fall of more than ~1e-3 over 0.2 s); beyond, both are long or infinite.
+        near = expected.time_to_critical < 60.0
+        assert near.sum() > 20
+        np.testing.assert_allclose(series.time_to_critical[near],
+                                   expected.time_to_critical[near], rtol=1e-6)
+        assert (series.time_to_critical[~near] > 30.0).all()
+    else:
+        assert series.predicted is None and expected.predicted is None
     # The critical axis by its value: a minimal axis of the online margins (ties go either way).
     chosen = np.take_along_axis(expected.result.margins, series.result.critical_axis[:, None], 1)
     np.testing.assert_allclose(chosen[:, 0], expected.result.margin, rtol=0, atol=1e-11)

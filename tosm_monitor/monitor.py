@@ -31,6 +31,7 @@ from tosm_monitor.conversions import (ImuSample, InputRejected, JointStateSample
 from tosm_monitor.estimation import (Differentiator, JointMotionEstimator, JointNoise,
                                      KalmanJointEstimator, LowPass, RowBuffer)
 from tosm_monitor.estimation.base_motion import PlatformEstimator, PlatformNoise
+from tosm_monitor.prediction import extrapolate, time_to_critical as _time_to_critical
 from tosm_monitor.stability import StabilityEvaluator, StabilityResult
 
 __all__ = ['DeferredOverflow', 'LockedMotion', 'MonitorOutput', 'MonitorSettings',
@@ -98,6 +99,8 @@ class MonitorSettings:
         Time from a filter's first sample to its first estimate [s].
     platform
         Noise and tuning of the platform filter (Kalman estimator; ``PlatformNoise``).
+    prediction_horizon
+        Kalman estimator: the horizon of the predicted margin [s] (0: none; R9p).
     rate_timeouts
         Kalman estimator: odometry and IMU are judged against their own rates — stale when
         older than max(timeout, this many of their periods); a gap over max(max_gap, this
@@ -131,6 +134,7 @@ class MonitorSettings:
     kalman_warmup: float = 0.025
     platform: PlatformNoise = field(default_factory=PlatformNoise)
     rate_timeouts: float = 2.5
+    prediction_horizon: float = 0.2
 
     def joint_noise(self, prismatic: bool) -> JointNoise:
         """Return the Kalman filter's noise model of a revolute or prismatic joint."""
@@ -197,6 +201,27 @@ class _LockedLayout:
 
 
 @dataclass(frozen=True)
+class Prediction:
+    """
+    The margin ``horizon`` ahead (README R9p).
+
+    Attributes
+    ----------
+    horizon
+        [s].
+    result
+        The core's result for the extrapolated state.
+    time_to_critical
+        Time until φ reaches the critical threshold [s] (inf: not approaching it).
+
+    """
+
+    horizon: float
+    result: StabilityResult
+    time_to_critical: float
+
+
+@dataclass(frozen=True)
 class MonitorOutput:
     """
     One evaluated state.
@@ -219,6 +244,8 @@ class MonitorOutput:
         The joint positions evaluated [rad or m].
     stamp_ns
         The joint sample's exact stamp [ns], when it came from a message.
+    prediction
+        The predicted margin (Kalman estimator), or None.
 
     """
 
@@ -230,6 +257,7 @@ class MonitorOutput:
     odom_age: float
     q: np.ndarray
     stamp_ns: Optional[int] = None
+    prediction: Optional[Prediction] = None
 
 
 @dataclass(frozen=True)
@@ -251,6 +279,8 @@ class PreparedState:
     joint_age: float
     odom_age: float
     stamp_ns: Optional[int] = None
+    dddq: Optional[np.ndarray] = None     # joint jerks (Kalman) [rad/s³ or m/s³]
+    jerk: Optional[np.ndarray] = None     # platform jerk (Kalman), (6,)
 
 
 @dataclass
@@ -299,6 +329,8 @@ class PreparedBatch:
     gravity: Optional[np.ndarray]
     joint_age: np.ndarray
     odom_age: np.ndarray
+    dddq: Optional[np.ndarray] = None    # Kalman: joint and platform jerks
+    jerk: Optional[np.ndarray] = None
 
     def __len__(self) -> int:
         """Return the number of states."""
@@ -324,6 +356,12 @@ class ScoredSeries:
         (M,) as ``MonitorOutput`` [s].
     q
         (M, n) joint positions evaluated [rad or m].
+    predicted
+        The core's result for the predicted states (Kalman estimator), or None.
+    time_to_critical
+        (M,) [s], or None.
+    horizon
+        Prediction horizon [s] (0: none).
 
     """
 
@@ -335,6 +373,9 @@ class ScoredSeries:
     joint_age: np.ndarray
     odom_age: np.ndarray
     q: np.ndarray
+    predicted: Optional[StabilityResult] = None
+    time_to_critical: Optional[np.ndarray] = None
+    horizon: float = 0.0
 
     def __len__(self) -> int:
         """Return the number of evaluated states."""
@@ -342,33 +383,45 @@ class ScoredSeries:
 
     def output(self, k: int) -> MonitorOutput:
         """Return state ``k`` as the online monitor's ``MonitorOutput`` (no transition)."""
+        prediction = None
+        if self.predicted is not None:
+            prediction = Prediction(self.horizon, self.predicted.row(k),
+                                    float(self.time_to_critical[k]))
         return MonitorOutput(float(self.stamp[k]), self.result.row(k),
                              AlarmLevel(int(self.level[k])), None,
                              float(self.joint_age[k]), float(self.odom_age[k]), self.q[k],
-                             self.stamp_ns[k])
+                             self.stamp_ns[k], prediction)
 
 
 def series_from_outputs(outputs: List[MonitorOutput], n_joints: int, n_axes: int
                         ) -> ScoredSeries:
     """Stack online outputs (``StabilityMonitor.joint_state``) into a ``ScoredSeries``."""
-    results = [o.result for o in outputs]
+    def stacked(results: List[StabilityResult]) -> StabilityResult:
+        def column(name: str, shape: Tuple[int, ...]) -> np.ndarray:
+            values = [getattr(r, name) for r in results]
+            return np.array(values).reshape((len(values),) + shape)
 
-    def stacked(name: str, shape: Tuple[int, ...]) -> np.ndarray:
-        values = [getattr(r, name) for r in results]
-        return np.array(values).reshape((len(values),) + shape)
+        return StabilityResult(
+            column('tom', (n_axes,)), column('margins', (n_axes,)), column('margin', ()),
+            column('critical_axis', ()).astype(int), column('critical_edge', (2, 3)),
+            column('contact_wrench', (6,)), column('zmp', (3,)), column('zmp_distance', ()),
+            column('valid', ()).astype(bool))
 
-    result = StabilityResult(
-        stacked('tom', (n_axes,)), stacked('margins', (n_axes,)), stacked('margin', ()),
-        stacked('critical_axis', ()).astype(int), stacked('critical_edge', (2, 3)),
-        stacked('contact_wrench', (6,)), stacked('zmp', (3,)), stacked('zmp_distance', ()),
-        stacked('valid', ()).astype(bool))
+    result = stacked([o.result for o in outputs])
+    predicted = time_left = None
+    horizon = 0.0
+    if outputs and all(o.prediction is not None for o in outputs):
+        predicted = stacked([o.prediction.result for o in outputs])
+        time_left = np.array([o.prediction.time_to_critical for o in outputs], dtype=float)
+        horizon = outputs[0].prediction.horizon
     return ScoredSeries(np.array([o.stamp for o in outputs], dtype=float),
                         [o.stamp_ns for o in outputs], result,
                         np.array([int(o.level) for o in outputs], dtype=np.int64),
                         [o.transition for o in outputs if o.transition is not None],
                         np.array([o.joint_age for o in outputs], dtype=float),
                         np.array([o.odom_age for o in outputs], dtype=float),
-                        np.array([o.q for o in outputs], dtype=float).reshape(-1, n_joints))
+                        np.array([o.q for o in outputs], dtype=float).reshape(-1, n_joints),
+                        predicted, time_left, horizon)
 
 
 class DeferredOverflow(ArithmeticError):
@@ -455,6 +508,7 @@ class StabilityMonitor:
         self._q = np.zeros(n)
         self._dq = np.zeros(n)
         self._ddq = np.zeros(n)
+        self._dddq = np.zeros(n)
         self._joint_stamp = np.full(n, -np.inf)
         self._all_fresh = False       # the last joint sample set every joint's stamp
         self._topics: Dict[str, _Topic] = {}
@@ -799,10 +853,26 @@ class StabilityMonitor:
         try:
             result = self.evaluator.evaluate(prepared.q, prepared.dq, prepared.ddq,
                                              prepared.twist, prepared.accel, prepared.gravity)
+            prediction = self.predict(prepared, result)
         except ValueError as error:
             self.problem = f'no margin: {error}'
             return None
-        return self.finish(prepared, result)
+        return self.finish(prepared, result, prediction)
+
+    def predict(self, prepared: PreparedState, result: StabilityResult
+                ) -> Optional[Prediction]:
+        """Return the predicted margin of a prepared state (None without jerks; R9p)."""
+        horizon = self.settings.prediction_horizon
+        if prepared.dddq is None or not horizon > 0.0 or not bool(result.valid):
+            return None
+        zeros = np.zeros(6)
+        twist = zeros if prepared.twist is None else prepared.twist
+        accel = zeros if prepared.accel is None else prepared.accel
+        ahead = extrapolate(horizon, prepared.q, prepared.dq, prepared.ddq, prepared.dddq,
+                            twist, accel, zeros if prepared.jerk is None else prepared.jerk)
+        predicted = self.evaluator.evaluate(*ahead, prepared.gravity)
+        return Prediction(horizon, predicted, _time_to_critical(
+            float(result.margin), float(predicted.margin), horizon, self.alarm.critical))
 
     def prepare(self, sample: JointStateSample, source: str = 'joint_states'
                 ) -> Optional[PreparedState]:
@@ -819,9 +889,11 @@ class StabilityMonitor:
         if inputs is None:
             return None
         joint_age, odom_age, twist, accel, gravity = inputs
+        jerks = (self._dddq.copy(), self._platform_jerk) if self._platform is not None \
+            else (None, None)
         return PreparedState(sample.stamp, self._q.copy(), self._dq.copy(), self._ddq.copy(),
                              twist, accel, gravity, joint_age,
-                             0.0 if odom_age is None else odom_age, sample.stamp_ns)
+                             0.0 if odom_age is None else odom_age, sample.stamp_ns, *jerks)
 
     def record_joint_state(self, sample: JointStateSample,
                            source: str = 'joint_states') -> bool:
@@ -908,6 +980,8 @@ class StabilityMonitor:
             ready = motion is not None
             if ready:
                 self._dq[index], self._ddq[index] = motion
+                if self._platform is not None:
+                    self._dddq[index] = joint_filter.estimator.jerk
         if not ready:
             self._joint_stamp[index] = -np.inf
             self.problem = f'joint filters of {source!r} warming up'
@@ -916,8 +990,8 @@ class StabilityMonitor:
         self._all_fresh = joint_filter.covers_all    # then the oldest joint value is this one
         return True
 
-    def finish(self, prepared: PreparedState, result: StabilityResult
-               ) -> Optional[MonitorOutput]:
+    def finish(self, prepared: PreparedState, result: StabilityResult,
+               prediction: Optional[Prediction] = None) -> Optional[MonitorOutput]:
         """Run the alarm on an evaluated state and record it (see ``prepare``)."""
         if not bool(result.valid):
             self.problem = 'no margin: non-finite state'
@@ -927,7 +1001,7 @@ class StabilityMonitor:
         self._rejections_at_output = self._rejections
         output = MonitorOutput(prepared.stamp, result, self.alarm.level, transition,
                                prepared.joint_age, prepared.odom_age, prepared.q,
-                               prepared.stamp_ns)
+                               prepared.stamp_ns, prediction)
         self.last_output = output
         return output
 
@@ -994,7 +1068,7 @@ class StabilityMonitor:
             if self._platform.ready:
                 twist, accel, self._platform_jerk = self._platform.state_at(ns)
             else:
-                twist = accel = np.zeros(6)
+                twist = accel = self._platform_jerk = np.zeros(6)
         return stamp - oldest, odom_age, twist, accel, gravity
 
     def _timeout(self, kind: str, seconds: float) -> float:
@@ -1021,6 +1095,7 @@ class StabilityMonitor:
         q_all = np.zeros((self._samples, n))
         dq_all = np.zeros((self._samples, n))
         ddq_all = np.zeros((self._samples, n))
+        dddq_all = np.zeros((self._samples, n)) if self._platform is not None else None
         for joint_filter in self._filters_made:
             if not joint_filter.rows:
                 continue
@@ -1031,19 +1106,22 @@ class StabilityMonitor:
             q_all[rows, joint_filter.state_index] = q
             dq_all[rows, joint_filter.state_index] = dq
             ddq_all[rows, joint_filter.state_index] = ddq
+            if dddq_all is not None:
+                dddq_all[rows, joint_filter.state_index] = joint_filter.estimator.recorded_jerk
         owner = self._owners.array()
         columns = np.arange(n)
         twist, accel = np.zeros((count, 6)), np.zeros((count, 6))
         odom_row = np.array(odom_rows, dtype=np.int64)
         with_odom = odom_row >= 0
         if self._platform is not None:
-            twist, accel, gravity = self._platform_batch(odom_row, np.array(
-                stamps_ns, dtype=np.int64), np.array(imu_rows, dtype=np.int64) >= 0)
+            twist, accel, jerk, gravity = self._platform_batch(odom_row, np.array(
+                stamps_ns, dtype=np.int64))
             return PreparedBatch(np.array(stamps, dtype=float), list(stamps_ns),
                                  q_all[owner, columns], dq_all[owner, columns],
                                  ddq_all[owner, columns], twist, accel, gravity,
                                  np.array(joint_ages, dtype=float),
-                                 np.array(odom_ages, dtype=float))
+                                 np.array(odom_ages, dtype=float),
+                                 dddq_all[owner, columns], jerk)
         if self._odom_rows and with_odom.any():
             twists, accels, ready = self._odom_diff.recorded()
             if not np.isfinite(accels[ready]).all():
@@ -1065,25 +1143,37 @@ class StabilityMonitor:
                              np.array(joint_ages, dtype=float),
                              np.array(odom_ages, dtype=float))
 
-    def _platform_batch(self, rows: np.ndarray, stamps_ns: np.ndarray, with_imu: np.ndarray
-                        ) -> Tuple[np.ndarray, np.ndarray, Optional[np.ndarray]]:
-        """Deferred, Kalman: twist, acceleration and gravity at every state, (N, 6) ×2."""
+    def _platform_batch(self, rows: np.ndarray, stamps_ns: np.ndarray) -> tuple:
+        """Deferred, Kalman: twist, rate, jerk (N, 6) and gravity (N, 3) or None per state."""
         count = len(rows)
-        twist, accel = np.zeros((count, 6)), np.zeros((count, 6))
+        twist, accel, jerk = np.zeros((count, 6)), np.zeros((count, 6)), np.zeros((count, 6))
         gravity = None
         snapshots = self._platform_rows.array()
         used = rows >= 0
         if used.any():
-            twist[used], accel[used], _, g = PlatformEstimator.batch_state(
+            twist[used], accel[used], jerk[used], g = PlatformEstimator.batch_state(
                 snapshots[rows[used]], stamps_ns[used] - self._platform.origin)
             if not (np.isfinite(twist[used]).all() and np.isfinite(accel[used]).all()):
                 raise DeferredOverflow('the platform filter overflowed')
             if self.settings.use_imu:
                 gravity = np.tile(self.evaluator.default_gravity, (count, 1))
                 gravity[used] = g
-        return twist, accel, gravity
+        return twist, accel, jerk, gravity
 
-    def finish_batch(self, batch: PreparedBatch, result: StabilityResult) -> ScoredSeries:
+    def score_batch(self, batch: PreparedBatch) -> ScoredSeries:
+        """Deferred mode: evaluate the states (and their predictions), run the alarm."""
+        evaluate = self.evaluator.evaluate_batch
+        result = evaluate(batch.q, batch.dq, batch.ddq, batch.twist, batch.accel, batch.gravity)
+        predicted = None
+        horizon = self.settings.prediction_horizon
+        if batch.dddq is not None and horizon > 0.0:
+            predicted = evaluate(*extrapolate(horizon, batch.q, batch.dq, batch.ddq, batch.dddq,
+                                              batch.twist, batch.accel, batch.jerk),
+                                 batch.gravity)
+        return self.finish_batch(batch, result, predicted)
+
+    def finish_batch(self, batch: PreparedBatch, result: StabilityResult,
+                     predicted: Optional[StabilityResult] = None) -> ScoredSeries:
         """Deferred mode: run the alarm over the evaluated states, in order."""
         valid = np.asarray(result.valid, dtype=bool)
         margins = np.asarray(result.margin, dtype=float).tolist()
@@ -1099,9 +1189,15 @@ class StabilityMonitor:
         if self._recorded_last and len(valid) and not valid[-1]:
             self.problem = 'no margin: non-finite state'    # as the online monitor ends
         keep = np.flatnonzero(valid)
+        horizon, time_left = self.settings.prediction_horizon, None
+        if predicted is not None:
+            predicted = predicted.select(keep)
+            time_left = _time_to_critical(result.margin[keep], predicted.margin, horizon,
+                                          self.alarm.critical)
         return ScoredSeries(batch.stamp[keep], [batch.stamp_ns[k] for k in keep.tolist()],
                             result.select(keep), levels[keep], transitions,
-                            batch.joint_age[keep], batch.odom_age[keep], batch.q[keep])
+                            batch.joint_age[keep], batch.odom_age[keep], batch.q[keep],
+                            predicted, time_left, horizon if predicted is not None else 0.0)
 
 
 def _imu_platform_accel(twist: np.ndarray, accel: np.ndarray, imu_accel: np.ndarray,

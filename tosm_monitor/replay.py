@@ -242,9 +242,7 @@ def _evaluate(bag: BagMessages, path: Path, config: ReplayConfig,
                                             evaluator.polygon.n_axes)
     finally:
         bag.close()
-    result = evaluator.evaluate_batch(batch.q, batch.dq, batch.ddq, batch.twist, batch.accel,
-                                      batch.gravity)
-    series = monitor.finish_batch(batch, result)
+    series = monitor.score_batch(batch)
     invalid = len(batch) - len(series)
     if invalid:          # what the online monitor reports for each of them
         problems = report['no_margin_samples']

@@ -1,0 +1,54 @@
+"""
+The predicted margin: the state a short horizon ahead, from the estimated jerks (pure numpy).
+
+README R9p.  The Kalman estimator gives, per joint, q, q̇, q̈ and q⃛, and for the platform the
+twist, its rate and its jerk (all in the base frame B).  Over a horizon h, at constant jerk,
+
+    q(h) = q + q̇ h + q̈ h²/2 + q⃛ h³/6,   q̇(h) = q̇ + q̈ h + q⃛ h²/2,   q̈(h) = q̈ + q⃛ h,
+    V(h) = V + V̇ h + V̈ h²/2,            V̇(h) = V̇ + V̈ h             (V = [v; ω] in B),
+
+gravity in B unchanged; the core evaluated there gives the predicted margin φ(h) and its axes.
+The time to critical extrapolates φ linearly through φ(0) and φ(h):
+t_c = (φ - φ_crit) / ((φ - φ(h)) / h) when φ(h) < φ, 0 when φ ≤ φ_crit already, and ∞ when φ
+is not falling.  Works on single states (1-D arrays) and batches (leading dimension N).
+"""
+
+from __future__ import annotations
+
+from typing import Tuple
+
+import numpy as np
+
+__all__ = ['extrapolate', 'time_to_critical']
+
+
+def extrapolate(horizon: float, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray,
+                dddq: np.ndarray, twist: np.ndarray, accel: np.ndarray, jerk: np.ndarray
+                ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """
+    Return (q, q̇, q̈, twist, accel) ``horizon`` [s] ahead, at constant jerk.
+
+    Units as the inputs: joints [rad or m, /s, /s², /s³], twist [m/s, rad/s], its rate and
+    jerk [/s, /s²].
+    """
+    h = float(horizon)
+    return (q + h * (dq + h * (ddq / 2.0 + h * dddq / 6.0)),
+            dq + h * (ddq + h * dddq / 2.0),
+            ddq + h * dddq,
+            twist + h * (accel + h * jerk / 2.0),
+            accel + h * jerk)
+
+
+def time_to_critical(margin, predicted, horizon: float, critical: float):
+    """
+    Return the time until φ reaches ``critical`` [s] (see the module docstring).
+
+    ``margin`` and ``predicted`` are φ now and ``horizon`` [s] ahead (scalars or arrays).
+    """
+    margin = np.asarray(margin, dtype=float)
+    predicted = np.asarray(predicted, dtype=float)
+    rate = (margin - predicted) / float(horizon)          # > 0: φ falling
+    with np.errstate(divide='ignore', invalid='ignore'):
+        ahead = np.where(rate > 0.0, (margin - critical) / rate, np.inf)
+    out = np.where(margin <= critical, 0.0, ahead)
+    return float(out) if out.ndim == 0 else out
