@@ -133,6 +133,10 @@ class TosmMonitorNode(Node):
                                                    **quiet)
         self._pub_zmp = self.create_publisher(outputs.PointStamped, '~/zmp', OUTPUT_QOS,
                                               **quiet)
+        self._pub_predicted = self.create_publisher(Float64MultiArray, '~/predicted_margin',
+                                                    OUTPUT_QOS, **quiet)
+        self._pub_time_to_critical = self.create_publisher(Float64, '~/time_to_critical',
+                                                           OUTPUT_QOS, **quiet)
         self._pub_alarm = self.create_publisher(DiagnosticArray, '~/alarm', LATCHED_QOS,
                                                 **quiet)
         self._pub_markers = self.create_publisher(MarkerArray, '~/markers', OUTPUT_QOS,
@@ -142,7 +146,9 @@ class TosmMonitorNode(Node):
         self._cycle_publishers = {'margin': self._pub_margin,
                                   'axis_margins': self._pub_axis_margins,
                                   'tip_over_moments': self._pub_moments,
-                                  'critical_axis': self._pub_critical, 'zmp': self._pub_zmp}
+                                  'critical_axis': self._pub_critical, 'zmp': self._pub_zmp,
+                                  'predicted_margin': self._pub_predicted,
+                                  'time_to_critical': self._pub_time_to_critical}
         self._odom_topic, self._imu_topic = p['odom_topic'], p['imu_topic']
         # Best-effort, volatile inputs match any publisher: no QoS event to report.
         inputs = SubscriptionEventCallbacks(use_default_callbacks=False)
@@ -323,6 +329,16 @@ class TosmMonitorNode(Node):
         if self._pub_zmp.get_subscription_count():
             messages.fill_zmp(result, stamp)
             self._pub_zmp.publish(messages.zmp)
+        prediction = output.prediction
+        if prediction is not None:      # Kalman estimator only
+            predicted = self._pub_predicted.get_subscription_count()
+            time_left = self._pub_time_to_critical.get_subscription_count()
+            if predicted or time_left:
+                messages.fill_prediction(prediction)
+            if predicted:
+                self._pub_predicted.publish(messages.predicted_margin)
+            if time_left:
+                self._pub_time_to_critical.publish(messages.time_to_critical)
         if output.transition is not None:
             self._log_transition(output)
         if output.level != self._published_alarm:

@@ -106,6 +106,23 @@ class CycleMessages:
         self._ends = (Point(), Point())
         self.critical_axis.points = list(self._ends)
         self.zmp = PointStamped(header=Header(frame_id=frame_id))
+        self.predicted_margin = Float64MultiArray()
+        self.predicted_margin.layout.dim = [MultiArrayDimension(
+            label='min_then_axis', size=n_axes + 1, stride=n_axes + 1)]
+        self.predicted_margin.data = [0.0] * (n_axes + 1)
+        self._predicted = np.frombuffer(self.predicted_margin.data, dtype=np.float64)
+        self.time_to_critical = Float64()
+
+    def fill_prediction(self, prediction) -> None:
+        """
+        Write a ``monitor.Prediction`` into ``predicted_margin`` and ``time_to_critical``.
+
+        ``predicted_margin.data`` = [φ(h), φ_1(h), …, φ_n(h)]; ``time_to_critical`` [s], inf
+        when φ is not falling.
+        """
+        self._predicted[0] = prediction.result.margin
+        self._predicted[1:] = prediction.result.margins
+        self.time_to_critical.data = float(prediction.time_to_critical)
 
     def fill(self, result: StabilityResult, stamp: Time) -> None:
         """Write one result into all the messages, stamped ``stamp``."""

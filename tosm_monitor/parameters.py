@@ -18,6 +18,7 @@ import math
 from pathlib import Path
 from typing import Any, Dict, Iterable, Mapping, Optional, Tuple, Union
 
+from tosm_monitor.estimation.base_motion import PlatformNoise
 from tosm_monitor.monitor import MonitorSettings
 import yaml
 
@@ -99,6 +100,65 @@ PARAMETERS: Dict[str, ParameterSpec] = {
                                 '[-]', False, (0.0, 1.0)),
     'min_dwell': ParameterSpec(0.5, 'the calmer level must hold this long before '
                                'de-escalating [s]', False, (0.0, 60.0)),
+    'estimator': ParameterSpec(
+        'lowpass', "joint and platform estimator: 'kalman' (README R9k) or 'lowpass' (R9)"),
+    'prediction_horizon': ParameterSpec(
+        0.2, 'horizon of ~/predicted_margin and ~/time_to_critical [s] (Kalman estimator; 0 = '
+        'off)', True, (0.0, 5.0)),
+    'kalman.joint_resolution': ParameterSpec(
+        2.0 * math.pi / 2 ** 19, 'encoder resolution of revolute joints [rad] (19 bits per '
+        'revolution); position noise = resolution / √12', True, (1e-9, 0.1)),
+    'kalman.prismatic_resolution': ParameterSpec(
+        1e-6, 'encoder resolution of prismatic joints [m]', True, (1e-9, 0.1)),
+    'kalman.joint_velocity_noise': ParameterSpec(
+        0.01, 'σ of measured joint velocities [rad/s]', True, (1e-9, 100.0)),
+    'kalman.prismatic_velocity_noise': ParameterSpec(
+        0.001, 'σ of measured prismatic joint velocities [m/s]', True, (1e-9, 100.0)),
+    'kalman.joint_snap_psd': ParameterSpec(
+        1e4, "process noise: spectral density of the joints' snap [rad²/s⁷]", True,
+        (1e-9, 1e15)),
+    'kalman.prismatic_snap_psd': ParameterSpec(
+        1e2, 'process noise of prismatic joints [m²/s⁷]', True, (1e-9, 1e15)),
+    'kalman.joint_clock': ParameterSpec(
+        'estimated', "joint sample times: 'estimated' (a regular clock behind jittered "
+        "stamps, when the stamps look like one) or 'stamps'"),
+    'kalman.clock_gain': ParameterSpec(
+        0.02, 'gain of the sampling-clock tracker [-]', True, (1e-4, 1.0)),
+    'kalman.warmup': ParameterSpec(
+        0.025, "time from a filter's first sample to its first estimate [s]", True,
+        (0.0, 10.0)),
+    'kalman.odom_linear_noise': ParameterSpec(
+        0.01, 'σ of the odometry linear velocity [m/s]', True, (1e-9, 100.0)),
+    'kalman.odom_angular_noise': ParameterSpec(
+        0.01, 'σ of the odometry angular velocity [rad/s]', True, (1e-9, 100.0)),
+    'kalman.imu_accel_noise': ParameterSpec(
+        0.02, 'σ of one IMU specific-force sample [m/s²]', True, (1e-9, 100.0)),
+    'kalman.imu_gyro_noise': ParameterSpec(
+        0.002, 'σ of one IMU angular-velocity sample [rad/s]', True, (1e-9, 100.0)),
+    'kalman.platform_linear_psd': ParameterSpec(
+        1e3, "process noise of the platform's linear jerk rate [m²/s⁷]", True,
+        (1e-9, 1e15)),
+    'kalman.platform_angular_psd': ParameterSpec(
+        1e3, "process noise of the platform's angular jerk rate [rad²/s⁷]", True,
+        (1e-9, 1e15)),
+    'kalman.gravity_time_constant': ParameterSpec(
+        0.5, 'low-pass of the gravity direction from the IMU orientation [s]', True,
+        (1e-3, 100.0)),
+    'kalman.still_speed': ParameterSpec(
+        0.005, 'odometry speed below which the robot may be still (IMU bias) [m/s]', True,
+        (0.0, 10.0)),
+    'kalman.still_rate': ParameterSpec(
+        0.01, 'odometry and gyro turn rate below which the robot may be still [rad/s]', True,
+        (0.0, 10.0)),
+    'kalman.still_time': ParameterSpec(
+        0.5, 'stillness must last this long before the IMU bias is averaged [s]', True,
+        (0.0, 100.0)),
+    'kalman.bias_window': ParameterSpec(
+        5.0, 'longest averaging of the IMU bias [s]', True, (0.01, 1000.0)),
+    'kalman.rate_timeouts': ParameterSpec(
+        2.5, 'odometry and IMU are stale after max(timeout, this many of their periods); a '
+        'gap over max(max_gap, this many periods) restarts the platform filter [-]', True,
+        (1.0, 100.0)),
     'locked_joint_tolerance': ParameterSpec(
         0.005, 'a joint the robot config locks but JointStates move is reported (diagnostics '
         'WARN, replay summary) when its deviation could change a tip-over moment by more than '
@@ -192,9 +252,13 @@ def check_together(values: Mapping[str, Any]) -> None:
     ------
     ParameterValueError
         ``warn_threshold`` not above ``critical_threshold``; a payload centre of mass that is
-        not 3 finite numbers; a negative or non-finite payload mass.
+        not 3 finite numbers; a negative or non-finite payload mass; a string parameter
+        outside its ``CHOICES``.
 
     """
+    for name, allowed in CHOICES.items():
+        if name in values and values[name] not in allowed:
+            raise ParameterValueError(name, values[name], f'must be one of {list(allowed)}')
     warn, critical = values.get('warn_threshold'), values.get('critical_threshold')
     if warn is not None and critical is not None and not warn > critical:
         raise ParameterValueError('warn_threshold', warn,
@@ -283,6 +347,10 @@ def parse_override(item: str, table: Mapping[str, ParameterSpec]) -> Tuple[str, 
         raise ParameterValueError(name, text, f'not a YAML value ({problem})') from None
 
 
+CHOICES = {'estimator': ('kalman', 'lowpass'), 'kalman.joint_clock': ('estimated', 'stamps')}
+"""String parameters with a fixed set of values."""
+
+
 def defaults() -> Dict[str, Any]:
     """Return the default value of every parameter in ``PARAMETERS``."""
     return {name: spec.default for name, spec in PARAMETERS.items()}
@@ -357,4 +425,26 @@ def monitor_settings(values: Mapping[str, Any], base_frame: str, warn: float,
         warn=float(v.get('warn_threshold', warn)),
         critical=float(v.get('critical_threshold', critical)),
         hysteresis=float(v['hysteresis']), min_dwell=float(v['min_dwell']),
-        locked_joint_tolerance=float(v['locked_joint_tolerance']))
+        locked_joint_tolerance=float(v['locked_joint_tolerance']),
+        estimator=str(v['estimator']),
+        joint_resolution=float(v['kalman.joint_resolution']),
+        prismatic_resolution=float(v['kalman.prismatic_resolution']),
+        joint_velocity_noise=float(v['kalman.joint_velocity_noise']),
+        prismatic_velocity_noise=float(v['kalman.prismatic_velocity_noise']),
+        joint_snap_psd=float(v['kalman.joint_snap_psd']),
+        prismatic_snap_psd=float(v['kalman.prismatic_snap_psd']),
+        joint_clock=str(v['kalman.joint_clock']), clock_gain=float(v['kalman.clock_gain']),
+        kalman_warmup=float(v['kalman.warmup']),
+        platform=PlatformNoise(
+            odom_linear=float(v['kalman.odom_linear_noise']),
+            odom_angular=float(v['kalman.odom_angular_noise']),
+            accel=float(v['kalman.imu_accel_noise']), gyro=float(v['kalman.imu_gyro_noise']),
+            linear_psd=float(v['kalman.platform_linear_psd']),
+            angular_psd=float(v['kalman.platform_angular_psd']),
+            gravity_time_constant=float(v['kalman.gravity_time_constant']),
+            still_speed=float(v['kalman.still_speed']),
+            still_rate=float(v['kalman.still_rate']),
+            still_time=float(v['kalman.still_time']),
+            bias_window=float(v['kalman.bias_window'])),
+        rate_timeouts=float(v['kalman.rate_timeouts']),
+        prediction_horizon=float(v['prediction_horizon']))

@@ -445,9 +445,13 @@ def _settings_report(config: ReplayConfig, robot: RobotModel, evaluator: Stabili
                       'from': 'parameter' if f'payload.{arm}.mass' in given
                       else 'robot config'}
                 for arm, load in robot.payloads.items()}
-    estimator = {name: config.parameters.get(name, defaults()[name]) for name in (
-        'cutoff_hz', 'max_gap', 'joint_timeout', 'odom_timeout', 'use_imu', 'imu_timeout',
-        'odom_topic', 'odom_child_frame', 'joint_state_topics', 'locked_joint_tolerance')}
+    names = ['estimator', 'cutoff_hz', 'max_gap', 'joint_timeout', 'odom_timeout', 'use_imu',
+             'imu_timeout', 'odom_topic', 'odom_child_frame', 'joint_state_topics',
+             'locked_joint_tolerance']
+    if settings.estimator == 'kalman':
+        names = [n for n in names if n != 'cutoff_hz'] + ['prediction_horizon'] + sorted(
+            n for n in defaults() if n.startswith('kalman.'))
+    estimator = {name: config.parameters.get(name, defaults()[name]) for name in names}
     return {
         'robot': robot.config.name, 'robot_config': robot.config.source,
         'robot_from': ('auto-detected from the joint names' if config.robot == 'auto'
@@ -493,8 +497,15 @@ def _settings_lines(settings: Dict[str, Any]) -> List[str]:
             f"{_payload_text(settings['payloads']) or 'none'}",
             f"warn {settings['warn_threshold']:g}, critical {settings['critical_threshold']:g}; "
             f"platform_inertia {str(settings['platform_inertia']).lower()}; TOM_norm "
-            f"{settings['tom_norm']:.1f} N·m; low-pass {est['cutoff_hz']:g} Hz, max_gap "
+            f"{settings['tom_norm']:.1f} N·m; {_estimator_text(est)}, max_gap "
             f"{est['max_gap']:g} s; {odom}, {imu}"]
+
+
+def _estimator_text(est: Dict[str, Any]) -> str:
+    if est['estimator'] != 'kalman':
+        return f"low-pass {est['cutoff_hz']:g} Hz"
+    return (f"Kalman (joint clock {est['kalman.joint_clock']}, prediction "
+            f"{est['prediction_horizon']:g} s)")
 
 
 def _settings_groups(reports: List[Dict[str, Any]]) -> List[str]:
@@ -551,6 +562,26 @@ def _summarise(report: Dict[str, Any], series: ScoredSeries, robot: RobotModel,
         'critical_axis_histogram': {str(i + 1): int((axes == i).sum())
                                     for i in range(robot.polygon.n_axes)},
     })
+    if series.predicted is not None:
+        predicted = series.predicted.margin
+        low = int(np.argmin(predicted))
+        critical = np.flatnonzero(predicted <= report['critical_threshold'])
+        report['prediction'] = {
+            'horizon': series.horizon,
+            'min_predicted_margin': float(predicted[low]),
+            'min_predicted_margin_time': float(stamps[low]),
+            'first_predicted_critical_time': (float(stamps[critical[0]]) if len(critical)
+                                              else None),
+            'first_critical_time': _first_at_or_below(stamps, margins,
+                                                      report['critical_threshold']),
+            'min_time_to_critical': float(np.min(series.time_to_critical))}
+
+
+def _first_at_or_below(stamps: np.ndarray, values: np.ndarray, level: float
+                       ) -> Optional[float]:
+    """Return the first stamp whose value is at or below ``level`` [s], or None."""
+    found = np.flatnonzero(values <= level)
+    return float(stamps[found[0]]) if len(found) else None
 
 
 def _finish_report(report: Dict[str, Any], out: Path) -> Dict[str, Any]:
@@ -568,8 +599,13 @@ def _write_timeseries(out: Path, series: ScoredSeries, n_axes: int) -> None:
                + [f'tom_{i + 1}' for i in range(n_axes)]
                + ['zmp_x', 'zmp_y', 'zmp_z', 'zmp_distance', 'joint_age', 'odom_age'])
     result = series.result
-    numbers = np.column_stack([result.margin, result.margins, result.tom, result.zmp,
-                               result.zmp_distance, series.joint_age, series.odom_age])
+    blocks = [result.margin, result.margins, result.tom, result.zmp, result.zmp_distance,
+              series.joint_age, series.odom_age]
+    if series.predicted is not None:     # Kalman estimator: the predicted margin (R9p)
+        columns += (['predicted_margin'] + [f'predicted_margin_{i + 1}' for i in range(n_axes)]
+                    + ['time_to_critical'])
+        blocks += [series.predicted.margin, series.predicted.margins, series.time_to_critical]
+    numbers = np.column_stack(blocks)
     axes = (result.critical_axis + 1).tolist()
     names = {int(level): level.name for level in AlarmLevel}
     levels = [names[level] for level in series.level.tolist()]
@@ -578,7 +614,7 @@ def _write_timeseries(out: Path, series: ScoredSeries, n_axes: int) -> None:
              else f'{t:.9f}' for t, ns in zip(series.stamp.tolist(), series.stamp_ns)]
     # One format string per row, fed column lists: several times faster than csv.writer.
     # %.17g: every float read back exactly.
-    row = ('%s,%.17g,%d,%s,' + ','.join(['%.17g'] * (2 * n_axes + 6)) + '\n')
+    row = ('%s,%.17g,%d,%s,' + ','.join(['%.17g'] * (numbers.shape[1] - 1)) + '\n')
     values = [times, numbers[:, 0].tolist(), axes, levels] + [
         column.tolist() for column in numbers[:, 1:].T]
     with open(out / 'timeseries.csv', 'w') as stream:
