@@ -96,9 +96,11 @@ def _assert_outputs_match(h, states, evaluator=None):
         np.testing.assert_allclose(h.moments[i], result.tom, rtol=1e-12, atol=1e-9)
         marker = h.critical[i]
         assert key(marker.header.stamp) == ns and marker.header.frame_id == 'base_link'
-        assert marker.id == int(result.critical_axis)
+        # The critical axis by its value (HOME has two axes within 4e-12 of each other).
+        assert result.margins[marker.id] == pytest.approx(float(result.margin), abs=1e-12)
         np.testing.assert_allclose([[p.x, p.y, p.z] for p in marker.points],
-                                   result.critical_edge, rtol=0, atol=1e-12)
+                                   (evaluator or core()).polygon.edge(marker.id), rtol=0,
+                                   atol=1e-12)
         point = h.zmp[i].point
         np.testing.assert_allclose([point.x, point.y, point.z], result.zmp, rtol=1e-12,
                                    atol=1e-12)
@@ -251,6 +253,7 @@ def test_live_thresholds(harness):
 # -- lazy outputs -------------------------------------------------------------------------------
 
 CYCLE_OUTPUTS = ('margin', 'axis_margins', 'tip_over_moments', 'critical_axis', 'zmp')
+PREDICTION_OUTPUTS = ('predicted_margin', 'time_to_critical')      # Kalman estimator only
 
 
 def _record_calls(monkeypatch, owner, name, extract=lambda first: None):
@@ -288,7 +291,7 @@ def test_lazy_outputs(harness, monkeypatch):
     assert h.spin_until(lambda: all(publishers[name].get_subscription_count() == 0
                                     for name in unsubscribed))
     assert node.subscribed_outputs() == {name: name in ('margin', 'zmp')
-                                         for name in CYCLE_OUTPUTS}
+                                         for name in CYCLE_OUTPUTS + PREDICTION_OUTPUTS}
     published = {name: _record_calls(monkeypatch, publishers[name], 'publish')
                  for name in CYCLE_OUTPUTS[1:] + ('markers', 'alarm', 'diagnostics')}
     published['margin'] = _record_calls(monkeypatch, publishers['margin'], 'publish',
@@ -333,7 +336,8 @@ def test_lazy_outputs(harness, monkeypatch):
     assert h.spin_until(lambda: all(publishers[name].get_subscription_count() > 0
                                     for name in ('axis_margins', 'critical_axis', 'markers')))
     assert node.subscribed_outputs() == {
-        name: name != 'tip_over_moments' for name in CYCLE_OUTPUTS}
+        name: name in CYCLE_OUTPUTS and name != 'tip_over_moments'
+        for name in CYCLE_OUTPUTS + PREDICTION_OUTPUTS}
     first = 10
     for k in range(first, first + 10):
         assert send(k)
@@ -344,9 +348,10 @@ def test_lazy_outputs(harness, monkeypatch):
     for axis_margins, marker in zip(late_axis, late_critical):
         result = expected_result(*states[key(marker.header.stamp)])
         np.testing.assert_allclose(axis_margins, result.margins, rtol=1e-12, atol=1e-12)
-        assert marker.id == int(result.critical_axis)
+        # the critical axis by its value (HOME: two axes within 4e-12)
+        assert result.margins[marker.id] == pytest.approx(float(result.margin), abs=1e-12)
         np.testing.assert_allclose([[p.x, p.y, p.z] for p in marker.points],
-                                   result.critical_edge, rtol=0, atol=1e-12)
+                                   core().polygon.edge(marker.id), rtol=0, atol=1e-12)
     assert published['tip_over_moments'] == [] and built['tip_over_moments'] == []
 
     # Phase 3: they leave; the node stops building them with the next cycle.
