@@ -101,6 +101,9 @@ class MonitorSettings:
         Noise and tuning of the platform filter (Kalman estimator; ``PlatformNoise``).
     prediction_horizon
         Kalman estimator: the horizon of the predicted margin [s] (0: none; R9p).
+    smoother
+        Deferred mode, Kalman estimator: the Rauch-Tung-Striebel smoother instead of the
+        filter (non-causal: post-analysis only, not what the node computes).
     rate_timeouts
         Kalman estimator: odometry and IMU are judged against their own rates — stale when
         older than max(timeout, this many of their periods); a gap over max(max_gap, this
@@ -135,6 +138,7 @@ class MonitorSettings:
     platform: PlatformNoise = field(default_factory=PlatformNoise)
     rate_timeouts: float = 2.5
     prediction_horizon: float = 0.2
+    smoother: bool = False
 
     def joint_noise(self, prismatic: bool) -> JointNoise:
         """Return the Kalman filter's noise model of a revolute or prismatic joint."""
@@ -537,7 +541,8 @@ class StabilityMonitor:
             self._platform = PlatformEstimator(settings.platform, evaluator.default_gravity,
                                                settings.kalman_warmup)
         self._periods = {'odom': _Period(), 'imu': _Period()}
-        self._platform_rows = RowBuffer(_SNAPSHOT)   # deferred: the filter after each sample
+        self._platform_rows = RowBuffer(   # deferred: the filter after each sample
+            _SNAPSHOT + (PlatformEstimator.COVARIANCE_SIZE if settings.smoother else 0))
         self._platform_jerk = np.zeros(6)
         # Deferred mode: every joint filter made, the joint-sample count, the current
         # owner (sample id) of each joint's value, and per recorded state its columns.
@@ -664,7 +669,7 @@ class StabilityMonitor:
     def _snapshot(self) -> None:
         """Deferred mode: keep the platform filter's state after a sample for ``resolve``."""
         if self.deferred:
-            row = self._platform_rows.append(self._platform.snapshot())
+            row = self._platform_rows.append(self._platform.snapshot(self.settings.smoother))
             self._odom_row = self._imu_row = row
 
     def _imu_placement(self, frame: str) -> Tuple[np.ndarray, np.ndarray]:
@@ -1099,7 +1104,10 @@ class StabilityMonitor:
         for joint_filter in self._filters_made:
             if not joint_filter.rows:
                 continue
-            q, dq, ddq, ready = joint_filter.estimator.recorded()
+            if isinstance(joint_filter.estimator, KalmanJointEstimator):
+                q, dq, ddq, ready = joint_filter.estimator.recorded(self.settings.smoother)
+            else:
+                q, dq, ddq, ready = joint_filter.estimator.recorded()
             if not (np.isfinite(dq[ready]).all() and np.isfinite(ddq[ready]).all()):
                 raise DeferredOverflow('a joint filter overflowed')
             rows = np.array(joint_filter.rows)[:, None]
@@ -1150,7 +1158,11 @@ class StabilityMonitor:
         gravity = None
         snapshots = self._platform_rows.array()
         used = rows >= 0
-        if used.any():
+        if used.any() and self.settings.smoother:
+            twist[used], accel[used], jerk[used], g = PlatformEstimator.smoothed_batch(
+                snapshots, rows[used], stamps_ns[used] - self._platform.origin,
+                self.settings.platform)
+        elif used.any():
             twist[used], accel[used], jerk[used], g = PlatformEstimator.batch_state(
                 snapshots[rows[used]], stamps_ns[used] - self._platform.origin)
             if not (np.isfinite(twist[used]).all() and np.isfinite(accel[used]).all()):

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 from concurrent.futures import ProcessPoolExecutor
 import csv
+import dataclasses
 from dataclasses import dataclass, field
 import glob
 import json
@@ -67,6 +68,7 @@ class ReplayConfig:
     timeseries: bool = True
     progress: bool = False
     params_file: Optional[str] = None
+    smoother: bool = False
 
     def topic(self, name: str) -> str:
         """Return a parameter's topic name made absolute ('' stays '')."""
@@ -236,6 +238,10 @@ def _evaluate(bag: BagMessages, path: Path, config: ReplayConfig,
     except DeferredOverflow:
         bag.close()
         bag = open_bag(path)
+        if settings.smoother:
+            report['warnings'].append('a filter overflowed (finite inputs whose estimates are '
+                                      'not): scored without the smoother, as the node would')
+            settings = dataclasses.replace(settings, smoother=False)
         monitor = StabilityMonitor(evaluator, settings)
         outputs = _read(bag, config, monitor, report, _Progress(False, '', None))
         return monitor, series_from_outputs(outputs, evaluator.robot.n_joints,
@@ -318,6 +324,8 @@ def _configured(config: ReplayConfig, robot_name: Optional[str] = None) -> tuple
             robot.set_payload(group.name, Payload(float(mass), tuple(float(c) for c in com)))
     settings = monitor_settings(p, robot.config.base_frame, robot.config.warn_threshold,
                                 robot.config.critical_threshold)
+    if config.smoother:
+        settings = dataclasses.replace(settings, smoother=True)
     return robot, evaluator, settings
 
 
@@ -463,6 +471,7 @@ def _settings_report(config: ReplayConfig, robot: RobotModel, evaluator: Stabili
         'hysteresis': settings.hysteresis, 'min_dwell': settings.min_dwell,
         'platform_inertia': bool(evaluator.platform_inertia),
         'tom_norm': evaluator.tom_norm, 'estimator': estimator,
+        'smoother': settings.smoother,
         'defaults_used': sorted(n for n in defaults() if n not in given)}
 
 
@@ -497,13 +506,16 @@ def _settings_lines(settings: Dict[str, Any]) -> List[str]:
             f"{_payload_text(settings['payloads']) or 'none'}",
             f"warn {settings['warn_threshold']:g}, critical {settings['critical_threshold']:g}; "
             f"platform_inertia {str(settings['platform_inertia']).lower()}; TOM_norm "
-            f"{settings['tom_norm']:.1f} N·m; {_estimator_text(est)}, max_gap "
+            f"{settings['tom_norm']:.1f} N·m; {_estimator_text(est, settings.get('smoother'))}"
+            ', max_gap '
             f"{est['max_gap']:g} s; {odom}, {imu}"]
 
 
-def _estimator_text(est: Dict[str, Any]) -> str:
+def _estimator_text(est: Dict[str, Any], smoother: bool = False) -> str:
     if est['estimator'] != 'kalman':
         return f"low-pass {est['cutoff_hz']:g} Hz"
+    if smoother:
+        return "Kalman with RTS smoother (post-analysis, not the node's computation)"
     return (f"Kalman (joint clock {est['kalman.joint_clock']}, prediction "
             f"{est['prediction_horizon']:g} s)")
 
@@ -732,6 +744,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help='override a node parameter (YAML value; string parameters take '
                         'the text as it is), like --ros-args -p; checked against the '
                         "node's parameter table")
+    parser.add_argument('--smoother', action='store_true',
+                        help='post-analysis: the Kalman estimator with its Rauch-Tung-Striebel '
+                        'smoother (each state from the samples before and after it; not '
+                        "causal, so not the node's computation; implies -p estimator:=kalman)")
     parser.add_argument('--paper-form', action='store_true',
                         help="the paper's exact form: without the platform's own inertia "
                         '(= -p platform_inertia:=false)')
@@ -784,6 +800,11 @@ def _config_from_args(args: argparse.Namespace) -> ReplayConfig:
             raise ParameterValueError('platform_inertia', True,
                                       'contradicts --paper-form (which sets it false)')
         overrides['platform_inertia'] = False
+    if args.smoother:
+        if overrides.get('estimator', from_file.get('estimator', 'kalman')) != 'kalman':
+            raise ParameterValueError('estimator', overrides.get('estimator', from_file.get(
+                'estimator')), '--smoother needs the Kalman estimator')
+        overrides['estimator'] = 'kalman'
     if args.joint_topics is not None:
         overrides['joint_state_topics'] = list(args.joint_topics)
     if args.odom_topic is not None:
@@ -802,7 +823,7 @@ def _config_from_args(args: argparse.Namespace) -> ReplayConfig:
                         plot=not args.no_plot, timeseries=not args.no_timeseries,
                         progress=not args.quiet and sys.stderr.isatty(),
                         params_file=None if args.params_file is None
-                        else str(args.params_file))
+                        else str(args.params_file), smoother=args.smoother)
 
 
 def main(argv: Optional[List[str]] = None) -> int:

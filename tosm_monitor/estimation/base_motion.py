@@ -95,6 +95,7 @@ class _Group:
         self.psd = psd
         self.x = np.zeros((3, 3))          # rows ν, ν̇, ν̈; columns the components
         self.p = np.diag([1e4, 1e4, 1e6])
+        self.prior = self.p                # the covariance before the latest sample's update
         self.started = False
 
     def predict(self, t: float) -> None:
@@ -102,6 +103,7 @@ class _Group:
             f = _transition(t)
             self.x = f @ self.x
             self.p = f @ self.p @ f.T + _process_noise(t, self.psd)
+        self.prior = self.p
 
     def update(self, row: int, z: np.ndarray, sigma: float) -> None:
         """Measure state row ``row`` (0: ν, 1: ν̇) of all three components, noise σ."""
@@ -154,6 +156,8 @@ class PlatformEstimator:
         self._bias_weight = 0.0
         self._still_since: Optional[int] = None
         self._last_odom = np.full(6, np.inf)
+        self._snapshots = 0
+        self._started_before = False
 
     @property
     def ready(self) -> bool:
@@ -241,19 +245,83 @@ class PlatformEstimator:
         self._bias_weight = min(self._bias_weight + 1.0, noise.bias_window * 200.0)
         self.bias = self.bias + (offset - self.bias) / self._bias_weight
 
-    SNAPSHOT_SIZE = 22
-    """Floats in a ``snapshot``: the time [ns], the linear and angular states, gravity."""
+    SNAPSHOT_SIZE = 23
+    """Floats in a ``snapshot``: time [ns], linear and angular states, gravity, run start."""
+    COVARIANCE_SIZE = 36
+    """Floats added by ``snapshot(covariances=True)``: P and the prior P of both groups."""
 
     @property
     def finite(self) -> bool:
         """Return False if the state overflowed (finite inputs, non-finite estimates)."""
         return math.isfinite(float(self._linear.x.sum() + self._angular.x.sum()))
 
-    def snapshot(self) -> np.ndarray:
-        """Return the filter's state after its latest sample, for ``batch_state``."""
+    def snapshot(self, covariances: bool = False) -> np.ndarray:
+        """
+        Return the filter's state after its latest sample, for ``batch_state``.
+
+        ``covariances``: with the covariances, for ``smoothed_batch``.
+        """
         gravity = self.gravity if self.gravity is not None else self.default_gravity
-        return np.concatenate([[float(self._ns - self.origin)], self._linear.x.ravel(),
-                               self._angular.x.ravel(), gravity])
+        starts = float(self._snapshots == 0 or not self._started_before)
+        self._started_before = self._linear.started
+        self._snapshots += 1
+        parts = [[float(self._ns - self.origin)], self._linear.x.ravel(),
+                 self._angular.x.ravel(), gravity, [starts]]
+        if covariances:
+            parts += [self._linear.p.ravel(), self._angular.p.ravel(),
+                      self._linear.prior.ravel(), self._angular.prior.ravel()]
+        return np.concatenate(parts)
+
+    @staticmethod
+    def smoothed_batch(snapshots: np.ndarray, rows: np.ndarray, ns: np.ndarray,
+                       noise: PlatformNoise
+                       ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """
+        Return the Rauch-Tung-Striebel estimates (twist, rate, jerk, gravity) at ``ns``.
+
+        ``snapshots`` are every sample's (with covariances), ``rows[k]`` the latest one
+        before query k, ``ns`` [ns] counts from ``origin``.  Each query between samples e and
+        e + 1 of one run gets F x_e + C (x̂_{e+1} - x⁻_{e+1}), C = P(t|e) F(t_{e+1} - t)ᵀ
+        (P⁻_{e+1})⁻¹; after a run's last sample, the smoothed state predicted.  Not causal:
+        for post-analysis only.
+        """
+        n = len(snapshots)
+        times = snapshots[:, 0] * 1e-9
+        starts = snapshots[:, 22] > 0.0
+        groups = []
+        for offset, cov, prior, psd in ((1, 23, 41, noise.linear_psd),
+                                        (10, 32, 50, noise.angular_psd)):
+            x = snapshots[:, offset:offset + 9].reshape(n, 3, 3)
+            p = snapshots[:, cov:cov + 9].reshape(n, 3, 3)
+            p_prior = snapshots[:, prior:prior + 9].reshape(n, 3, 3)
+            smoothed = x.copy()
+            for e in range(n - 2, -1, -1):
+                if starts[e + 1]:
+                    continue
+                f = _transition(times[e + 1] - times[e])
+                gain = np.linalg.solve(p_prior[e + 1], f @ p[e]).T
+                smoothed[e] = x[e] + gain @ (smoothed[e + 1] - f @ x[e])
+            groups.append((x, p, p_prior, smoothed, psd))
+        count = len(rows)
+        out = np.zeros((3, count, 6))
+        t_query = np.asarray(ns, dtype=float) * 1e-9
+        for g, (x, p, p_prior, smoothed, psd) in enumerate(groups):
+            columns = slice(3 * g, 3 * g + 3)
+            for k in range(count):
+                e = rows[k]
+                dt = t_query[k] - times[e]
+                linked = e + 1 < n and not starts[e + 1] and dt > 0.0 \
+                    and times[e + 1] > t_query[k]
+                if not linked:
+                    out[:, k, columns] = _transition(dt) @ smoothed[e]
+                    continue
+                f = _transition(dt)
+                p_t = f @ p[e] @ f.T + _process_noise(dt, psd)
+                f_next = _transition(times[e + 1] - t_query[k])
+                gain = np.linalg.solve(p_prior[e + 1], f_next @ p_t).T
+                predicted = f @ x[e]
+                out[:, k, columns] = predicted + gain @ (smoothed[e + 1] - f_next @ predicted)
+        return out[0], out[1], out[2], snapshots[rows, 19:22]
 
     @staticmethod
     def batch_state(snapshots: np.ndarray, ns: np.ndarray

@@ -228,6 +228,7 @@ class _GainSchedule:
         if measured:
             init[1, 1] = 1.0
         self.gains: List[Tuple[np.ndarray, np.ndarray]] = [(np.zeros((4, 4)), init)]
+        self.smoother_gains: List[np.ndarray] = [np.zeros((4, 4))]
         self._steady: 'OrderedDict[int, Tuple[int, np.ndarray]]' = OrderedDict()
         self._models: Dict[int, Tuple[np.ndarray, np.ndarray]] = {}
         self._p = self._p0
@@ -263,14 +264,16 @@ class _GainSchedule:
             if len(self._models) > 4 * self.CACHE:
                 self._models.clear()
         f, q = model
-        p = f @ self._p @ f.T + q
-        s = self.h @ p @ self.h.T + self.r
-        k = np.linalg.solve(s, self.h @ p).T          # P Hᵀ S⁻¹ (S, P symmetric)
+        prior = f @ self._p @ f.T + q
+        s = self.h @ prior @ self.h.T + self.r
+        k = np.linalg.solve(s, self.h @ prior).T      # P Hᵀ S⁻¹ (S, P symmetric)
         i_kh = np.eye(4) - k @ self.h
-        p = i_kh @ p @ i_kh.T + k @ self.r @ k.T      # Joseph form: stays symmetric, > 0
+        p = i_kh @ prior @ i_kh.T + k @ self.r @ k.T  # Joseph form: stays symmetric, > 0
         converged = key == self._interval and np.all(
             np.abs(p - self._p) <= _STEADY_RTOL * np.abs(p))
         self.gains.append((i_kh, k))
+        # RTS smoother gain of the previous sample: P_{k-1} Fᵀ (P⁻_k)⁻¹ (``recorded(smooth)``)
+        self.smoother_gains.append(np.linalg.solve(prior, f @ self._p).T)
         index = len(self.gains) - 1
         self._is_steady = bool(converged)
         if converged:
@@ -435,13 +438,16 @@ class KalmanJointEstimator:
         self._rec_ready.append(ready)
         return ready
 
-    def recorded(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def recorded(self, smooth: bool = False
+                 ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """
         Return (q, q̇, q̈, ready) at every recorded row; (rows, size) arrays.
 
         ``recorded_jerk`` then holds q⃛ of every row.  The same recursion as ``update``'s,
         with the matrices of all rows made at once.  An overflow, which ``update`` answers
-        with a restart, shows up as non-finite estimates.
+        with a restart, shows up as non-finite estimates.  ``smooth``: the
+        Rauch-Tung-Striebel smoother instead (every row from all samples of its run, before
+        and after it; not causal, for post-analysis).
         """
         q = self._rec_q.array()
         rows = len(q)
@@ -473,8 +479,30 @@ class KalmanJointEstimator:
             a[start] = 0.0
             inputs = b[:, :, :1] * q[:, None, index] + b[:, :, 1:] * v[:, None, index]
             states[:, :, index] = _linear_recursion(a, transition, inputs)
+            if smooth:
+                smoother = [np.array(self._schedules[m][c].smoother_gains) for m in (0, 1)]
+                c_rows = np.where(measured[:, None, None],
+                                  smoother[1][np.minimum(gain, len(smoother[1]) - 1)],
+                                  smoother[0][np.minimum(gain, len(smoother[0]) - 1)])
+                states[:, :, index] = _rts(states[:, :, index], c_rows, transition, start)
         self.recorded_jerk = states[:, 3]
         return q, states[:, 1], states[:, 2], np.array(self._rec_ready, dtype=bool)
+
+
+def _rts(filtered: np.ndarray, gains: np.ndarray, f: np.ndarray, start: np.ndarray
+         ) -> np.ndarray:
+    """
+    Rauch-Tung-Striebel backward pass: x̂_k = x_k + C_{k+1} (x̂_{k+1} - F_{k+1} x_k).
+
+    ``gains[k]`` holds C for the step into row k (made with the covariances of the forward
+    pass), ``f[k]`` that step's transition; a row where a run starts is not linked to the
+    one before it.
+    """
+    out = filtered.copy()
+    for k in range(len(out) - 2, -1, -1):
+        if not start[k + 1]:
+            out[k] = filtered[k] + gains[k + 1] @ (out[k + 1] - f[k + 1] @ filtered[k])
+    return out
 
 
 def _transitions(intervals: np.ndarray) -> np.ndarray:
