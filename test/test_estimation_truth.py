@@ -15,6 +15,7 @@ from contextlib import redirect_stdout
 import csv
 import importlib.util
 import io
+import sys
 from typing import Dict
 
 from bag_helpers import BAGS, ROOT
@@ -28,6 +29,7 @@ from tosm_monitor.stability import StabilityEvaluator
 _SPEC = importlib.util.spec_from_file_location('make_sample_bags',
                                                ROOT / 'scripts' / 'make_sample_bags.py')
 make_sample_bags = importlib.util.module_from_spec(_SPEC)   # the bags' own generator
+sys.modules.setdefault('make_sample_bags', make_sample_bags)  # its dataclasses need it
 _SPEC.loader.exec_module(make_sample_bags)
 
 EPOCH = 1_700_000_000.0        # [s] the sample bags' first stamp (make_sample_bags)
