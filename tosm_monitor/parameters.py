@@ -144,17 +144,10 @@ PARAMETERS: Dict[str, ParameterSpec] = {
     'kalman.gravity_time_constant': ParameterSpec(
         0.5, 'low-pass of the gravity direction from the IMU orientation [s]', True,
         (1e-3, 100.0)),
-    'kalman.still_speed': ParameterSpec(
-        0.005, 'odometry speed below which the robot may be still (IMU bias) [m/s]', True,
-        (0.0, 10.0)),
-    'kalman.still_rate': ParameterSpec(
-        0.01, 'odometry and gyro turn rate below which the robot may be still [rad/s]', True,
-        (0.0, 10.0)),
-    'kalman.still_time': ParameterSpec(
-        0.5, 'stillness must last this long before the IMU bias is averaged [s]', True,
-        (0.0, 100.0)),
-    'kalman.bias_window': ParameterSpec(
-        5.0, 'longest averaging of the IMU bias [s]', True, (0.01, 1000.0)),
+    'kalman.imu_bias_prior': ParameterSpec(
+        0.1, 'σ of the accelerometer bias before it is estimated [m/s²]', True, (1e-6, 100.0)),
+    'kalman.imu_bias_walk': ParameterSpec(
+        1e-6, 'spectral density of the accelerometer bias drift [m²/s⁵]', True, (0.0, 1.0)),
     'kalman.rate_timeouts': ParameterSpec(
         2.5, 'odometry and IMU are stale after max(timeout, this many of their periods); a '
         'gap over max(max_gap, this many periods) restarts the platform filter [-]', True,
@@ -442,9 +435,7 @@ def monitor_settings(values: Mapping[str, Any], base_frame: str, warn: float,
             linear_psd=float(v['kalman.platform_linear_psd']),
             angular_psd=float(v['kalman.platform_angular_psd']),
             gravity_time_constant=float(v['kalman.gravity_time_constant']),
-            still_speed=float(v['kalman.still_speed']),
-            still_rate=float(v['kalman.still_rate']),
-            still_time=float(v['kalman.still_time']),
-            bias_window=float(v['kalman.bias_window'])),
+            bias_prior=float(v['kalman.imu_bias_prior']),
+            bias_walk=float(v['kalman.imu_bias_walk'])),
         rate_timeouts=float(v['kalman.rate_timeouts']),
         prediction_horizon=float(v['prediction_horizon']))

@@ -11,16 +11,15 @@ of ``kalman`` one order down.  Measurements, each at its own rate:
   differentiated raw;
 * IMU gyro: ω_B = R_BI ω_I (σ ``gyro``);
 * IMU accelerometer: the specific force f_I at the IMU point p gives the spatial linear
-  acceleration of B's origin,
-  v̇ = R_BI (f_I - b) + g_B - ω̇ × p - ω × (ω × p) - ω × v
-  (σ ``accel``), with ω, ω̇, v the filter's current estimates (after the gyro update) and
-  b the accelerometer bias.
+  acceleration of B's origin plus the accelerometer bias b (in B),
+  v̇ + b = R_BI f_I + g_B - ω̇ × p - ω × (ω × p) - ω × v
+  (σ ``accel``), with ω, ω̇, v the filter's current estimates (after the gyro update).  The
+  bias is a fourth state of each linear component (prior σ ``bias_prior``, a random walk of
+  density ``bias_walk``): odometry's velocity and the integrated accelerations disagree by
+  exactly it, so it is estimated all the time, moving or still.
 
 Gravity in B, g_B = R_BI R_WI^T (0, 0, -|g|), comes from the IMU's orientation, low-passed with
-``gravity_time_constant`` (a slope changes slowly; orientation noise does not).  The bias b is
-estimated while the robot stands still — odometry below ``still_speed`` and the gyro below
-``still_rate`` for ``still_time`` — as the running mean of f_I + R_BI^T g_B (what an IMU at
-rest measures beyond gravity), over at most ``bias_window`` seconds.
+``gravity_time_constant`` (a slope changes slowly; orientation noise does not).
 
 Between measurements the state is predicted: the estimate at a joint state's stamp is
 F(t - t_e) x_e from the latest measurement t_e, so odometry at 10 Hz and an IMU at 30 Hz
@@ -54,11 +53,10 @@ class PlatformNoise:
         Process noise on the jerk's rate [m²/s⁷, rad²/s⁷].
     gravity_time_constant
         Low-pass of the gravity direction [s].
-    still_speed, still_rate, still_time
-        Stillness for the bias: odometry speed [m/s] and turn rate [rad/s], gyro rate
-        [rad/s] below these for this long [s].
-    bias_window
-        Longest averaging of the bias [s].
+    bias_prior
+        σ of the accelerometer bias before any sample [m/s²].
+    bias_walk
+        Spectral density of the bias's random walk [m²/s⁵].
 
     """
 
@@ -69,10 +67,8 @@ class PlatformNoise:
     linear_psd: float = 1e3
     angular_psd: float = 1e3
     gravity_time_constant: float = 0.5
-    still_speed: float = 0.005
-    still_rate: float = 0.01
-    still_time: float = 0.5
-    bias_window: float = 5.0
+    bias_prior: float = 0.1
+    bias_walk: float = 1e-6
 
 
 def _transition(t: float) -> np.ndarray:
@@ -89,36 +85,52 @@ def _process_noise(t: float, psd: float) -> np.ndarray:
 
 
 class _Group:
-    """Three components (linear or angular) that share a covariance: (3, 3) P, (3, 3) x."""
+    """
+    Three components (linear or angular) that share a covariance.
 
-    def __init__(self, psd: float):
+    State rows ν, ν̇, ν̈ (and the bias b for the linear group), columns the components.
+    """
+
+    def __init__(self, psd: float, bias: Optional[Tuple[float, float]] = None):
         self.psd = psd
-        self.x = np.zeros((3, 3))          # rows ν, ν̇, ν̈; columns the components
-        self.p = np.diag([1e4, 1e4, 1e6])
+        self.bias = bias                   # (prior σ, walk density) or None
+        self.n = 3 if bias is None else 4
+        self.x = np.zeros((self.n, 3))
+        self.p = self._p0(1e2)
         self.prior = self.p                # the covariance before the latest sample's update
         self.started = False
 
+    def _p0(self, sigma: float) -> np.ndarray:
+        variances = [sigma * sigma, 1e4, 1e6] + ([self.bias[0] ** 2] if self.bias else [])
+        return np.diag(variances)
+
     def predict(self, t: float) -> None:
         if t > 0.0:
-            f = _transition(t)
+            f = np.eye(self.n)
+            f[:3, :3] = _transition(t)
+            q = np.zeros((self.n, self.n))
+            q[:3, :3] = _process_noise(t, self.psd)
+            if self.bias:
+                q[3, 3] = self.bias[1] * t
             self.x = f @ self.x
-            self.p = f @ self.p @ f.T + _process_noise(t, self.psd)
+            self.p = f @ self.p @ f.T + q
         self.prior = self.p
 
-    def update(self, row: int, z: np.ndarray, sigma: float) -> None:
-        """Measure state row ``row`` (0: ν, 1: ν̇) of all three components, noise σ."""
+    def update(self, h: Tuple[float, ...], z: np.ndarray, sigma: float) -> None:
+        """Measure h·x of all three components (h over the state rows), noise σ."""
+        h = np.array(h[:self.n], dtype=float)
         if not self.started:               # the first odometry sample sets ν
-            if row == 0:
-                self.x = np.zeros((3, 3))
+            if h[0] == 1.0 and not h[1:].any():
+                self.x = np.zeros((self.n, 3))
                 self.x[0] = z
-                self.p = np.diag([sigma * sigma, 1e4, 1e6])
+                self.p = self._p0(sigma)
                 self.started = True
             return
         p = self.p
-        gain = p[:, row] / (p[row, row] + sigma * sigma)
-        self.x = self.x + np.outer(gain, z - self.x[row])
-        i_kh = np.eye(3)
-        i_kh[:, row] -= gain
+        ph = p @ h
+        gain = ph / (h @ ph + sigma * sigma)
+        self.x = self.x + np.outer(gain, z - h @ self.x)
+        i_kh = np.eye(self.n) - np.outer(gain, h)
         self.p = i_kh @ p @ i_kh.T + sigma * sigma * np.outer(gain, gain)
 
 
@@ -146,16 +158,13 @@ class PlatformEstimator:
 
     def reset(self) -> None:
         """Forget everything (the next odometry sample starts afresh)."""
-        self._linear = _Group(self.noise.linear_psd)
+        self._linear = _Group(self.noise.linear_psd,
+                              (self.noise.bias_prior, self.noise.bias_walk))
         self._angular = _Group(self.noise.angular_psd)
         self._ns: Optional[int] = None
         self._first_odom: Optional[int] = None
         self._odom_count = 0
         self.gravity: Optional[np.ndarray] = None
-        self.bias = np.zeros(3)
-        self._bias_weight = 0.0
-        self._still_since: Optional[int] = None
-        self._last_odom = np.full(6, np.inf)
         self._snapshots = 0
         self._started_before = False
 
@@ -181,12 +190,11 @@ class PlatformEstimator:
         """Measure the twist [v; ω] in B [m/s, rad/s] at ``ns`` (after the previous sample)."""
         twist = np.asarray(twist, dtype=float)
         self._advance(ns)
-        self._linear.update(0, twist[:3], self.noise.odom_linear)
-        self._angular.update(0, twist[3:], self.noise.odom_angular)
+        self._linear.update((1.0, 0.0, 0.0, 0.0), twist[:3], self.noise.odom_linear)
+        self._angular.update((1.0, 0.0, 0.0), twist[3:], self.noise.odom_angular)
         if self._first_odom is None:
             self._first_odom = ns
         self._odom_count += 1
-        self._last_odom = twist
 
     def imu(self, ns: int, rotation: np.ndarray, position: np.ndarray,
             gravity: Optional[np.ndarray], gyro: np.ndarray, specific_force: np.ndarray
@@ -213,37 +221,22 @@ class PlatformEstimator:
                 self.gravity = self.gravity + (-math.expm1(
                     -dt / noise.gravity_time_constant)) * (gravity - self.gravity)
         g_b = self.gravity if self.gravity is not None else self.default_gravity
-        self._still(ns, gyro, specific_force, rotation, g_b)
         if self._first_odom is None:
             self._ns = ns if self._ns is None else max(self._ns, ns)
             return                        # no state to measure into before odometry
         self._advance(ns)
         if gyro is not None:
-            self._angular.update(0, rotation @ gyro, noise.gyro)
+            self._angular.update((1.0, 0.0, 0.0), rotation @ gyro, noise.gyro)
         omega, alpha = self._angular.x[0], self._angular.x[1]
         v = self._linear.x[0]
-        measured = (rotation @ (specific_force - self.bias) + g_b
-                    - np.cross(alpha, position)
+        measured = (rotation @ specific_force + g_b - np.cross(alpha, position)
                     - np.cross(omega, np.cross(omega, position)) - np.cross(omega, v))
-        self._linear.update(1, measured, noise.accel)
+        self._linear.update((0.0, 1.0, 0.0, 1.0), measured, noise.accel)
 
-    def _still(self, ns: int, gyro: np.ndarray, specific_force: np.ndarray,
-               rotation: np.ndarray, g_b: np.ndarray) -> None:
-        """Track stillness; while still, average the accelerometer bias."""
-        noise = self.noise
-        still = (np.linalg.norm(self._last_odom[:3]) < noise.still_speed
-                 and np.linalg.norm(self._last_odom[3:]) < noise.still_rate
-                 and (gyro is None or np.linalg.norm(gyro) < noise.still_rate))
-        if not still:
-            self._still_since = None
-            return
-        if self._still_since is None:
-            self._still_since = ns
-        if (ns - self._still_since) * 1e-9 < noise.still_time:
-            return
-        offset = specific_force + rotation.T @ g_b      # what rest adds to -g in the IMU frame
-        self._bias_weight = min(self._bias_weight + 1.0, noise.bias_window * 200.0)
-        self.bias = self.bias + (offset - self.bias) / self._bias_weight
+    @property
+    def bias(self) -> np.ndarray:
+        """Return the estimated accelerometer bias in B [m/s²]."""
+        return self._linear.x[3].copy()
 
     SNAPSHOT_SIZE = 23
     """Floats in a ``snapshot``: time [ns], linear and angular states, gravity, run start."""
@@ -265,11 +258,12 @@ class PlatformEstimator:
         starts = float(self._snapshots == 0 or not self._started_before)
         self._started_before = self._linear.started
         self._snapshots += 1
-        parts = [[float(self._ns - self.origin)], self._linear.x.ravel(),
+        linear = self._linear
+        parts = [[float(self._ns - self.origin)], linear.x[:3].ravel(),
                  self._angular.x.ravel(), gravity, [starts]]
-        if covariances:
-            parts += [self._linear.p.ravel(), self._angular.p.ravel(),
-                      self._linear.prior.ravel(), self._angular.prior.ravel()]
+        if covariances:     # of ν, ν̇, ν̈ (the bias is a near-constant the smoother leaves)
+            parts += [linear.p[:3, :3].ravel(), self._angular.p.ravel(),
+                      linear.prior[:3, :3].ravel(), self._angular.prior.ravel()]
         return np.concatenate(parts)
 
     @staticmethod
@@ -351,7 +345,7 @@ class PlatformEstimator:
         """
         dt = 0.0 if self._ns is None else (ns - self._ns) * 1e-9
         f = _transition(dt)
-        linear, angular = f @ self._linear.x, f @ self._angular.x
+        linear, angular = f @ self._linear.x[:3], f @ self._angular.x
         return (np.concatenate([linear[0], angular[0]]),
                 np.concatenate([linear[1], angular[1]]),
                 np.concatenate([linear[2], angular[2]]))
