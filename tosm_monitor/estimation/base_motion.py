@@ -18,8 +18,10 @@ of ``kalman`` one order down.  Measurements, each at its own rate:
   density ``bias_walk``): odometry's velocity and the integrated accelerations disagree by
   exactly it, so it is estimated all the time, moving or still.
 
-Gravity in B, g_B = R_BI R_WI^T (0, 0, -|g|), comes from the IMU's orientation, low-passed with
-``gravity_time_constant`` (a slope changes slowly; orientation noise does not).
+Gravity in B, g_B = R_BI R_WI^T (0, 0, -|g|), comes from the IMU's orientation through a
+complementary filter: between samples it turns with the gyro's rate (ġ_B = -ω × g_B: no lag
+when the robot turns on a slope), and the orientation pulls it back with the time constant
+``gravity_time_constant`` (its noise averages out).
 
 Between measurements the state is predicted: the estimate at a joint state's stamp is
 F(t - t_e) x_e from the latest measurement t_e, so odometry at 10 Hz and an IMU at 30 Hz
@@ -69,6 +71,16 @@ class PlatformNoise:
     gravity_time_constant: float = 0.5
     bias_prior: float = 0.1
     bias_walk: float = 1e-6
+
+
+def _rotate(vector: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rotate ``vector`` by the rotation vector ``angle`` [rad] (Rodrigues)."""
+    theta = float(np.linalg.norm(angle))
+    if theta < 1e-12:
+        return vector + np.cross(angle, vector)
+    axis = angle / theta
+    return (vector * math.cos(theta) + np.cross(axis, vector) * math.sin(theta)
+            + axis * float(axis @ vector) * (1.0 - math.cos(theta)))
 
 
 def _transition(t: float) -> np.ndarray:
@@ -165,6 +177,7 @@ class PlatformEstimator:
         self._first_odom: Optional[int] = None
         self._odom_count = 0
         self.gravity: Optional[np.ndarray] = None
+        self._gravity_ns = 0
         self._snapshots = 0
         self._started_before = False
 
@@ -214,12 +227,17 @@ class PlatformEstimator:
         """
         noise = self.noise
         if gravity is not None:
-            if self.gravity is None or self._ns is None:
+            if self.gravity is None:
                 self.gravity = np.array(gravity, dtype=float)
             else:
-                dt = max((ns - self._ns) * 1e-9, 0.0)
-                self.gravity = self.gravity + (-math.expm1(
-                    -dt / noise.gravity_time_constant)) * (gravity - self.gravity)
+                dt = max((ns - self._gravity_ns) * 1e-9, 0.0)
+                # Gravity is fixed in the world: in B it turns at -ω (the gyro's rotation,
+                # no lag); the orientation corrects it slowly (its noise averages out).
+                rate = rotation @ gyro if gyro is not None else self._angular.x[0]
+                turned = _rotate(self.gravity, -rate * dt)
+                blend = -math.expm1(-dt / noise.gravity_time_constant)
+                self.gravity = turned + blend * (gravity - turned)
+            self._gravity_ns = ns
         g_b = self.gravity if self.gravity is not None else self.default_gravity
         if self._first_odom is None:
             self._ns = ns if self._ns is None else max(self._ns, ns)
