@@ -14,7 +14,10 @@ and the twin then gets
   bottom on p_k: the only geoms that touch the ground;
 * each arm's payload as a near-point mass welded to its end-effector link;
 * a computed-torque servo (motor actuators) on every monitored joint, tracking a trajectory
-  given as a function of time.
+  given as a function of time;
+* optionally (``imu_frame``) an IMU: MuJoCo's own accelerometer, gyro and frame-orientation
+  sensors on a site at the origin of that (platform) body, and (``gravity``) a world gravity
+  other than MuJoCo's default, e.g. tilted for a slope while the ground stays the plane z = 0.
 
 ``MujocoTwin.sample`` reads MuJoCo's state after ``mj_forward`` and converts it to the
 core's conventions (all in B): MuJoCo's free joint has qvel = [v_w; ω_b], the linear velocity
@@ -25,8 +28,9 @@ gravity = Rᵀ g_w.  The ground wrench is summed from MuJoCo's contact forces.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
-from typing import Callable, Dict, Optional, Tuple
+from typing import Callable, Dict, Optional, Sequence, Tuple
 import xml.etree.ElementTree as ET
 
 import mujoco
@@ -34,7 +38,7 @@ import numpy as np
 
 from tosm_monitor.robot import RobotModel
 
-__all__ = ['MujocoTwin', 'Samples', 'contact_distances', 'mujoco_urdf']
+__all__ = ['MujocoTwin', 'Recording', 'Samples', 'contact_distances', 'mujoco_urdf']
 
 SPHERE_RADIUS = 0.01            # [m] contact spheres
 PAYLOAD_INERTIA = 1e-7          # [kg·m²] principal moments of the (near-point) payload bodies
@@ -192,12 +196,25 @@ class MujocoTwin:
     moving_ground
         Stand the robot on a plate with two horizontal slide joints and a yaw hinge, driven
         by the ``ground`` trajectory of ``run``, instead of on the fixed world plane.
+    gravity
+        World gravity [m/s²] (None: MuJoCo's default).  Tilted, it makes the ground plane
+        z = 0 a slope.
+    imu_frame
+        Name of a body rigidly attached to the platform (a URDF link) that carries an IMU:
+        a site ``imu`` at its origin with MuJoCo's accelerometer (specific force), gyro and
+        frame-orientation sensors (see ``imu_reading``).  None: no IMU.
+    solimp
+        MuJoCo's contact impedance (dmin, dmax, width, midpoint, power) of the ground and
+        the contact spheres (None: MuJoCo's default).  A small dmin over a small width makes
+        a contact soft near zero penetration, so that one carrying little load does not
+        chatter (drop out for single steps) as the stiff default does.
 
     """
 
     def __init__(self, robot: RobotModel, timestep: float = 5e-4, friction: float = 1.5,
                  solref: Tuple[float, float] = (0.002, 1.0), bandwidth: float = 15.0,
-                 moving_ground: bool = False):
+                 moving_ground: bool = False, gravity: Optional[Sequence[float]] = None,
+                 imu_frame: Optional[str] = None, solimp: Optional[Sequence[float]] = None):
         self.robot = robot
         text, self.inertia_changes = mujoco_urdf(robot)
         spec = mujoco.MjSpec.from_string(text)
@@ -259,6 +276,21 @@ class MujocoTwin:
             actuator = spec.add_actuator(name=name, target=name,
                                          trntype=mujoco.mjtTrn.mjTRN_JOINT)
             actuator.set_to_motor()
+        if gravity is not None:
+            spec.option.gravity = [float(g) for g in gravity]
+        if solimp is not None:
+            for name in ['ground'] + self.contact_names:
+                spec.geom(name).solimp = [float(v) for v in solimp]
+        if imu_frame is not None:
+            carrier = spec.body(imu_frame)
+            assert carrier is not None, f'no MuJoCo body {imu_frame!r} for the IMU'
+            carrier.add_site(name='imu', pos=[0.0, 0.0, 0.0], quat=[1.0, 0.0, 0.0, 0.0])
+            for suffix, kind in (('accel', mujoco.mjtSensor.mjSENS_ACCELEROMETER),
+                                 ('gyro', mujoco.mjtSensor.mjSENS_GYRO),
+                                 ('quat', mujoco.mjtSensor.mjSENS_FRAMEQUAT)):
+                spec.add_sensor(name=f'imu_{suffix}', type=kind,
+                                objtype=mujoco.mjtObj.mjOBJ_SITE, objname='imu')
+        self.imu_frame = imu_frame
         self.spec = spec
         self.model = model = spec.compile()
         self.data = mujoco.MjData(model)
@@ -285,6 +317,20 @@ class MujocoTwin:
         self.omega = 2.0 * np.pi * bandwidth
         self._inertia = np.zeros((model.nv, model.nv))
         self._force = np.zeros(6)
+        self.contact_geoms = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n)
+                                       for n in self.contact_names], dtype=int)
+        self._geom_to_contact = np.full(model.ngeom, -1, dtype=int)
+        self._geom_to_contact[self.contact_geoms] = np.arange(len(self.contact_names))
+        self.imu_site = -1
+        self._imu_slices: Tuple[slice, ...] = ()
+        if imu_frame is not None:
+            self.imu_site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, 'imu')
+            slices = []
+            for suffix in ('accel', 'gyro', 'quat'):
+                sensor = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, f'imu_{suffix}')
+                start = int(model.sensor_adr[sensor])
+                slices.append(slice(start, start + int(model.sensor_dim[sensor])))
+            self._imu_slices = tuple(slices)
 
     def _joint_indices(self, names) -> Tuple[np.ndarray, np.ndarray]:
         ids = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in names]
@@ -399,3 +445,204 @@ class MujocoTwin:
         return (data.time, data.qpos[self.qpos_index].copy(), data.qvel[self.dof_index].copy(),
                 data.qacc[self.dof_index].copy(), twist, accel, gravity, normal, wrench,
                 rotation, origin)
+
+    # -- additions for the estimator validation (IMU, slope, every-step recording) ------------
+
+    def imu_reading(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        Return MuJoCo's IMU sensors (``mj_forward`` must have run; needs ``imu_frame``).
+
+        (specific force [m/s²], angular velocity [rad/s], both in the IMU frame; orientation
+        of the IMU frame in the world as a quaternion (w, x, y, z)).  The specific force is
+        MuJoCo's accelerometer: the site's acceleration minus gravity (+|g| up at rest).
+        """
+        assert self.imu_site >= 0, 'the twin has no IMU (imu_frame)'
+        accel, gyro, quat = (self.data.sensordata[s].copy() for s in self._imu_slices)
+        return accel, gyro, quat
+
+    def imu_placement(self) -> Tuple[np.ndarray, np.ndarray]:
+        """Return (R_BI, p_BI): the IMU site in the base frame, from MuJoCo's kinematics."""
+        assert self.imu_site >= 0, 'the twin has no IMU (imu_frame)'
+        data = self.data
+        rotation = data.xmat[self.root_id].reshape(3, 3)
+        site = data.site_xmat[self.imu_site].reshape(3, 3)
+        return (rotation.T @ site,
+                rotation.T @ (data.site_xpos[self.imu_site] - data.xpos[self.root_id]))
+
+    def contact_heights(self) -> np.ndarray:
+        """Return the (m,) heights of the contact spheres' lowest points above z = 0 [m]."""
+        return self.data.geom_xpos[self.contact_geoms, 2] - SPHERE_RADIUS
+
+    def _raw_row(self, qpos: np.ndarray, qvel: np.ndarray) -> tuple:
+        """
+        Copy what one recorded row needs from MuJoCo's data, without converting it.
+
+        ``qpos``, ``qvel``: the state the accelerations, forces and sensors in ``data`` belong
+        to (``record`` takes them before ``mj_step2`` integrates).  Contacts go into one slot
+        per contact sphere: (normal, tangent, tangent) force in the contact frame, the sign
+        of that force on the robot, the frame's rows in the world, and the point.
+        """
+        data = self.data
+        m = len(self.contact_names)
+        local = np.zeros((m, 3))
+        sign = np.zeros(m)
+        frames = np.zeros((m, 9))
+        points = np.zeros((m, 3))
+        count = data.ncon
+        if count:
+            contact = data.contact
+            address = contact.efc_address[:count]
+            keep = (contact.exclude[:count] == 0) & (address >= 0)
+            geom1, geom2 = contact.geom1[:count], contact.geom2[:count]
+            on2 = self._geom_to_contact[geom2] >= 0
+            slot = np.where(on2, self._geom_to_contact[geom2], self._geom_to_contact[geom1])
+            if not keep.all():
+                slot, on2, address = slot[keep], on2[keep], address[keep]
+                frame, pos = contact.frame[:count][keep], contact.pos[:count][keep]
+            else:
+                frame, pos = contact.frame[:count], contact.pos[:count]
+            if len(np.unique(slot)) != len(slot) or (slot < 0).any():
+                raise AssertionError('one contact per contact sphere expected, and no other')
+            force = data.efc_force[address[:, None] + self._force_columns]
+            local[slot] = force
+            sign[slot] = np.where(on2, 1.0, -1.0)
+            frames[slot] = frame
+            points[slot] = pos
+        return (qpos, qvel, data.qacc[self._record_dofs].copy(),
+                data.xmat[self.root_id].copy(), data.xpos[self.root_id].copy(),
+                local, sign, frames, points, data.sensordata.copy(),
+                data.geom_xpos[self.contact_geoms, 2].copy())
+
+    def _convert(self, times: np.ndarray, raw: list) -> 'Recording':
+        """Turn the raw rows of ``record`` into a ``Recording`` (vectorised ``sample``)."""
+        (qpos, qvel, qacc, xmat, xpos, local, sign, frames, points, sensors,
+         heights) = (np.array(column) for column in zip(*raw))
+        count, joints = len(times), len(self.robot.joint_names)
+        rotation = xmat.reshape(count, 3, 3)
+        free = self.free_dof
+        to_base = np.einsum('nji,nj->ni', rotation, qvel[:, free:free + 3])    # Rᵀ v_w
+        omega = qvel[:, free + 3:free + 6]
+        twist = np.concatenate([to_base, omega], axis=1)
+        linear = (np.einsum('nji,nj->ni', rotation, qacc[:, :3]) - np.cross(omega, to_base))
+        accel = np.concatenate([linear, qacc[:, 3:6]], axis=1)
+        gravity = np.einsum('nji,j->ni', rotation, self.gravity_world)
+        normal = local[:, :, 0]
+        world = sign[:, :, None] * np.einsum('nki,nkij->nkj', local,
+                                             frames.reshape(count, -1, 3, 3))
+        force = np.einsum('nji,nkj->nki', rotation, world)
+        point = np.einsum('nji,nkj->nki', rotation, points - xpos[:, None, :])
+        touching = (frames != 0.0).any(axis=2)[:, :, None]
+        point = np.where(touching, point, 0.0)
+        wrench = np.concatenate([force.sum(axis=1), np.cross(point, force).sum(axis=1)], axis=1)
+        if self.imu_site >= 0:
+            accel_imu, gyro, quat = (sensors[:, s] for s in self._imu_slices)
+        else:
+            accel_imu = gyro = np.full((count, 3), np.nan)
+            quat = np.full((count, 4), np.nan)
+        return Recording(np.asarray(times, dtype=float), qpos[:, self.qpos_index],
+                         qvel[:, self.dof_index], qacc[:, 6:6 + joints], twist, accel,
+                         gravity, normal, wrench, rotation, xpos, imu_accel=accel_imu,
+                         imu_gyro=gyro, imu_quat=quat, heights=heights - SPHERE_RADIUS,
+                         timestep=float(self.model.opt.timestep))
+
+    def sample_recorded(self) -> 'Recording':
+        """
+        Return the current state as a one-row ``Recording`` (``mj_forward`` must have run).
+
+        The conversion ``record`` uses; a test checks it against ``sample``.
+        """
+        data = self.data
+        self._prepare_record()
+        return self._convert(np.array([data.time]),
+                             [self._raw_row(data.qpos.copy(), data.qvel.copy())])
+
+    def _prepare_record(self) -> None:
+        self._force_columns = np.arange(3)
+        self._record_dofs = np.concatenate([np.arange(self.free_dof, self.free_dof + 6),
+                                            self.dof_index]).astype(int)
+        dofs = self.servo_dof
+        self._servo_block = np.ix_(dofs, dofs)
+
+    def _servo(self, q_ref, dq_ref, ddq_ref) -> None:
+        """Apply ``_control``'s computed torques, with the index arrays made once."""
+        data = self.data
+        _full_inertia(self.model, data, self._inertia)
+        dofs = self.servo_dof
+        command = (ddq_ref + self.omega ** 2 * (q_ref - data.qpos[self.servo_qpos])
+                   + 2.0 * self.omega * (dq_ref - data.qvel[dofs]))
+        data.ctrl[self.actuator_ids] = (self._inertia[self._servo_block] @ command
+                                        + data.qfrc_bias[dofs])
+
+    def record(self, trajectory: Trajectory, duration: float, settle: float = 0.3,
+               ground: Optional[Trajectory] = None,
+               stop: Optional[Callable[[np.ndarray], bool]] = None) -> 'Recording':
+        """
+        Settle, then servo the joints on ``trajectory`` and record every time step.
+
+        As ``run`` with ``every=1``, with these differences: the references are asked at
+        exact step times t_k = k · timestep (k counted from the end of settling, the
+        ``Recording``'s ``time``); each step is ``mj_step1`` (positions, velocities, mass
+        matrix), the servo on that fresh state, then ``mj_step2`` (forces, accelerations,
+        sensors, integration), and the row is that state with those accelerations, forces
+        and sensor readings (one forward pass per step instead of two); rows also carry the
+        IMU (with ``imu_frame``) and the contact heights; ``stop(heights)``, given the
+        contact heights [m] of each row once recorded, ends the run when it returns True.
+        """
+        model, data = self.model, self.data
+        self._prepare_record()
+        dt = float(model.opt.timestep)
+        q_hold = trajectory(0.0)[0]
+        hold = np.concatenate([q_hold, np.zeros(len(self.ground_joints))])
+        rest = np.zeros_like(hold)
+        for _ in range(int(round(settle / dt))):
+            self._control(hold, rest, rest)
+            mujoco.mj_step(model, data)
+        start = float(data.time)
+        raw, times = [], []
+        for step in range(int(round(duration / dt))):
+            t = step * dt
+            references = trajectory(t)
+            if self.ground_joints:
+                plate = ground(t) if ground is not None else (rest[:3],) * 3
+                references = [np.concatenate(pair) for pair in zip(references, plate)]
+            mujoco.mj_step1(model, data)
+            qpos, qvel = data.qpos.copy(), data.qvel.copy()
+            self._servo(*references)
+            mujoco.mj_step2(model, data)
+            raw.append(self._raw_row(qpos, qvel))
+            times.append(t)
+            if stop is not None and stop(raw[-1][-1] - SPHERE_RADIUS):
+                break
+        recording = self._convert(np.array(times), raw)
+        return dataclasses.replace(recording, start=start)
+
+
+@dataclass(frozen=True)
+class Recording(Samples):
+    """
+    A ``MujocoTwin.record`` run: ``Samples`` at every time step, plus the IMU and heights.
+
+    ``time`` is k · timestep from the end of settling (exact step times).
+
+    Attributes
+    ----------
+    imu_accel, imu_gyro
+        (N, 3) MuJoCo's accelerometer (specific force [m/s²]) and gyro [rad/s], IMU frame
+        (NaN without an IMU).
+    imu_quat
+        (N, 4) the IMU frame's orientation in the world, (w, x, y, z).
+    heights
+        (N, m) contact spheres' lowest points above the ground plane z = 0 [m].
+    timestep
+        MuJoCo's time step [s].
+    start
+        MuJoCo's time at the first row (the end of settling) [s].
+
+    """
+
+    imu_accel: np.ndarray = None
+    imu_gyro: np.ndarray = None
+    imu_quat: np.ndarray = None
+    heights: np.ndarray = None
+    timestep: float = 5e-4
+    start: float = 0.0
