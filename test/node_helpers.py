@@ -52,7 +52,11 @@ LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
 
 # Fast periods so that staleness shows within a fraction of a second; no periodic log lines.
 FAST = {'diagnostics_period': 0.05, 'stale_timeout': 0.3, 'markers_period': 0.05,
-        'log_period': 0.0}
+        'log_period': 0.0, 'estimator': 'lowpass'}
+# The pipeline tests use the low-pass estimator: measured velocities pass through unchanged and
+# constant ones give q̈ = 0 exactly, so every margin is known in closed form.  The Kalman
+# estimator (the default) is tested over DDS in test_node_prediction.py, its numbers in
+# test_monitor_deferred.py and test_estimation_accuracy.py.
 
 
 @functools.lru_cache(maxsize=None)

@@ -162,8 +162,8 @@ def test_scenarios_do_what_they_say(robot):
     assert rec.twist[:, 0].max() > 0.4, 'drove up'
     # The IMU sees the slope: through the monitor (noise-free IMU), gravity in B is MuJoCo's.
     streams = make_streams(slope, sensor_model('noise_free'))
-    monitor = StabilityMonitor(load_robot(robot)[1], monitor_settings(robot))
-    seen = []
+    monitor = StabilityMonitor(load_robot(robot)[1], monitor_settings(robot, 'lowpass'))
+    seen = []                # (the low-pass estimator holds the IMU's latest gravity as is)
     for kind, index, sample in streams.events():
         if kind == 'joint':
             prepared = monitor.prepare(sample)

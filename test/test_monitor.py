@@ -4,7 +4,7 @@ The monitoring pipeline without ROS: merging, freshness, rejection, warm-up and 
 Expected margins come from ``StabilityEvaluator.evaluate`` on a state built here: the joint
 and platform motion estimates are reproduced with separate ``JointMotionEstimator`` and
 ``Differentiator`` instances fed the same samples (in integer nanoseconds, as the monitor
-does), so the comparisons are exact.
+does), so the results agree to rounding (1e-12; equal bits today).
 Stamps are multiples of 1/512 s and the timeouts binary fractions where a boundary is tested.
 """
 
@@ -74,17 +74,22 @@ def _odom(t, twist=TWIST, child='base_link'):
 
 
 def _monitor(evaluator, **changes):
-    settings = {'odom_child_frame': evaluator.robot.config.base_frame}
+    # The low-pass estimator: its numbers are known in closed form (see node_helpers.FAST).
+    settings = {'odom_child_frame': evaluator.robot.config.base_frame, 'estimator': 'lowpass'}
     settings.update(changes)
     return StabilityMonitor(evaluator, MonitorSettings(**settings))
 
 
 def _assert_same_result(output, expected):
-    np.testing.assert_array_equal(output.result.tom, expected.tom)
-    np.testing.assert_array_equal(output.result.margins, expected.margins)
-    assert float(output.result.margin) == float(expected.margin)
-    assert int(output.result.critical_axis) == int(expected.critical_axis)
-    np.testing.assert_array_equal(output.result.zmp, expected.zmp)
+    # The same computation on the same samples: within 1e-12 (TOM_i: 1e-12 relative, ~400 N·m),
+    # not bit for bit, so that the test does not depend on the order of the operations; the
+    # critical axis by its value (the home posture has two axes within 4e-12).
+    np.testing.assert_allclose(output.result.tom, expected.tom, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(output.result.margins, expected.margins, rtol=0, atol=1e-12)
+    assert float(output.result.margin) == pytest.approx(float(expected.margin), abs=1e-12)
+    assert expected.margins[int(output.result.critical_axis)] == pytest.approx(
+        float(expected.margin), abs=1e-12)
+    np.testing.assert_allclose(output.result.zmp, expected.zmp, rtol=0, atol=1e-12)
 
 
 def _stream(monitor, evaluator, start, count, with_odom=True):
@@ -576,12 +581,13 @@ def test_alarm_transitions_follow_the_margin(evaluator):
     assert outputs[1].transition.previous is AlarmLevel.OK
     assert outputs[1].transition.level is AlarmLevel.WARN
     assert outputs[1].transition.time == DT
-    assert outputs[1].transition.margin == phi
+    assert outputs[1].transition.margin == pytest.approx(phi, abs=1e-12)
     assert outputs[2].transition is None and outputs[2].level is AlarmLevel.WARN
     monitor.alarm.configure(phi - 0.2, phi - 0.3, 0.02, 0.0)    # as the node does, live
     monitor.odometry(_odom(4 * DT))
     out = monitor.joint_state(_joints(4 * DT, names, q, np.zeros(12)))
-    assert out.transition == AlarmTransition(4 * DT, AlarmLevel.WARN, AlarmLevel.OK, phi)
+    assert out.transition == AlarmTransition(4 * DT, AlarmLevel.WARN, AlarmLevel.OK,
+                                             pytest.approx(phi, abs=1e-12))
 
 
 # -- IMU ---------------------------------------------------------------------------------------

@@ -783,7 +783,8 @@ def test_stand_alone_node_with_params_file(tmp_path):
     """``python -m tosm_monitor.node --ros-args --params-file``: values, margins, Ctrl-C."""
     params_file = PARAMS / 'reference_dual_arm.yaml'
     command = [sys.executable, '-m', 'tosm_monitor.node', '--ros-args', '--params-file',
-               str(params_file), '-p', 'payload.left.mass:=2.5']
+               str(params_file), '-p', 'payload.left.mass:=2.5',
+               '-p', 'estimator:=lowpass']          # margins in closed form (node_helpers.FAST)
     process = _launch(command, tmp_path, 'node')
     probe = None
     try:

@@ -344,6 +344,9 @@ class Harness:
         self.node = TosmMonitorNode(context=self.context, namespace=namespace, cli_args=[
             '--ros-args', '--params-file', PARAMS, '-p', 'log_period:=0.0',
             '-p', 'markers_period:=0.0', '-p', 'diagnostics_period:=0.05',
+            # the oracle's rules are the low-pass estimator's (fixed odometry timeout; the
+            # Kalman estimator judges odometry against its own rate)
+            '-p', 'estimator:=lowpass',
             '-r', f'/diagnostics:={namespace}/diagnostics'])
         self.outputs = []                   # (margin, stamp) of every _publish call
         publish = self.node._publish

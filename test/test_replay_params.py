@@ -70,6 +70,9 @@ def summary(run: Run, bag: str) -> dict:
     ('payload.left.mass:=-1.0', 'payload.left.mass', 'out of range'),
     ('warn_threshold:=0.05', 'warn_threshold', 'must be above critical_threshold (0.1)'),
     ('hysteresis:=[1', 'hysteresis', 'not a YAML value'),
+    ('estimator:=kalmann', 'estimator', "must be one of ['kalman', 'lowpass']"),
+    ('kalman.joint_clock:=ntp', 'kalman.joint_clock', "must be one of ['estimated', 'stamps']"),
+    ('kalman.joint_resolution:=0.0', 'kalman.joint_resolution', 'out of range'),
 ])
 def test_bad_override_is_refused_before_any_bag(tmp_path, override, named, allowed):
     run = run_replay(tmp_path, NOWHERE, '-p', override)
@@ -188,7 +191,8 @@ def test_paper_form_is_platform_inertia_false(tmp_path):
 
 def test_every_summary_states_its_settings(tmp_path):
     run = run_replay(tmp_path, TIAGO_BAG, '--robot', 'tiago_dual', '-p',
-                     'payload.left.mass:=2.0', '-p', 'cutoff_hz:=12.0')
+                     'payload.left.mass:=2.0', '-p', 'cutoff_hz:=12.0', '-p',
+                     'estimator:=lowpass')
     report = summary(run, 'tiago_reach_brake')
     settings = report['settings']
     assert settings['robot_config'].endswith('config/robots/tiago_dual.yaml')
@@ -203,6 +207,7 @@ def test_every_summary_states_its_settings(tmp_path):
     assert settings['estimator']['cutoff_hz'] == 12.0
     assert settings['estimator']['max_gap'] == 0.1
     assert 'cutoff_hz' not in settings['defaults_used'] and 'max_gap' in settings['defaults_used']
+    assert settings['estimator']['estimator'] == 'lowpass' and settings['smoother'] is False
     lines = run.out.splitlines()
     at = lines.index('settings of tiago_reach_brake:')
     robot_line, numbers_line = lines[at + 1:at + 3]
@@ -274,3 +279,23 @@ def test_wheels_turning_are_not_reported():
     assert sensitivity['caster_front_left_1_joint'] > 1.0           # swivel moves a contact
     assert sensitivity['head_1_joint'] > 0.0
     assert all(np.isfinite(list(sensitivity.values())))
+
+
+def test_kalman_settings_are_stated(tmp_path):
+    """The default estimator: every noise and tuning value in the summary and the terminal."""
+    run = run_replay(tmp_path, TIAGO_BAG, '--robot', 'tiago_dual', '-p',
+                     'kalman.imu_accel_noise:=0.05')
+    settings = summary(run, 'tiago_reach_brake')['settings']
+    estimator = settings['estimator']
+    assert estimator['estimator'] == 'kalman' and 'cutoff_hz' not in estimator
+    assert estimator['kalman.imu_accel_noise'] == 0.05
+    assert estimator['kalman.joint_resolution'] == pytest.approx(2 * np.pi / 2 ** 19)
+    assert estimator['prediction_horizon'] == 0.2
+    assert 'kalman.imu_accel_noise' not in settings['defaults_used']
+    assert 'kalman.joint_snap_psd' in settings['defaults_used']
+    assert 'Kalman (joint clock estimated, prediction 0.2 s)' in run.out
+    smoothed = run_replay(tmp_path / 'smoothed', TIAGO_BAG, '--robot', 'tiago_dual', '--smoother')
+    assert summary(smoothed, 'tiago_reach_brake')['settings']['smoother'] is True
+    assert "RTS smoother (post-analysis, not the node's computation)" in smoothed.out
+    refused = run_replay(tmp_path / 'x', NOWHERE, '--smoother', '-p', 'estimator:=lowpass')
+    assert refused.code == replay.EXIT_ERROR and 'needs the Kalman estimator' in refused.err

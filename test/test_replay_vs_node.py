@@ -32,8 +32,8 @@ import time
 from typing import Dict, List, Optional
 import warnings
 
-from bag_helpers import BAGS, JOINT_STATE, read_timeseries, Record, robot_model, ROOT
-from bag_helpers import TYPESTORE, write_bag
+from bag_helpers import assert_timeseries_equivalent, BAGS, JOINT_STATE, read_timeseries
+from bag_helpers import Record, robot_model, ROOT, TYPESTORE, write_bag
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped
 import numpy as np
@@ -56,6 +56,9 @@ from visualization_msgs.msg import Marker
 
 BAG = BAGS / 'reference_reach_brake'
 PARAMS = ROOT / 'config' / 'params' / 'reference_dual_arm.yaml'
+# The low-pass estimator: the states are rebuilt below with its own filters, odometry by
+# odometry (the Kalman estimator's node = replay is test_monitor_deferred.py's).
+ESTIMATOR = 'estimator:=lowpass'
 RATE = 1.0
 # A namespace of this process's own: another session's nodes on the same domain stay apart.
 NAMESPACE = f'/replay_vs_node_{os.getpid()}'
@@ -105,7 +108,8 @@ def _stop(process: subprocess.Popen) -> None:
 def _replay(bag: Path, output: Path) -> Path:
     """Score a bag with the node's parameter file; return its timeseries.csv."""
     with redirect_stdout(io.StringIO()):
-        code = replay.main([str(bag), '--params-file', str(PARAMS), '--output', str(output),
+        code = replay.main([str(bag), '--params-file', str(PARAMS), '-p', ESTIMATOR,
+                            '--output', str(output),
                             '--no-plot', '--quiet'])
     assert code == replay.EXIT_FAIL_LEVEL
     return output / bag.name / 'timeseries.csv'
@@ -135,7 +139,7 @@ def played_bag(tmp_path_factory):
 
 
 def test_played_copy_scores_exactly_as_the_bag(tmp_path, played_bag, replayed_csv):
-    assert _replay(played_bag, tmp_path).read_text() == replayed_csv.read_text()
+    assert_timeseries_equivalent(_replay(played_bag, tmp_path), replayed_csv)
 
 
 @pytest.fixture(scope='module')
@@ -148,7 +152,7 @@ def node_run(tmp_path_factory, replayed, played_bag):
     with open(log_path, 'w') as log:
         process = subprocess.Popen(
             [sys.executable, '-m', 'tosm_monitor.node', '--ros-args', '--params-file',
-             str(PARAMS), '-p', 'log_period:=0.0', '-p', 'markers_period:=0.0',
+             str(PARAMS), '-p', 'log_period:=0.0', '-p', 'markers_period:=0.0', '-p', ESTIMATOR,
              '-r', f'__ns:={NAMESPACE}', '-r', REMAPS[2]],
             stdout=log, stderr=subprocess.STDOUT, cwd=str(ROOT), env=dict(os.environ))
     executor = probe = player = spinner = None
@@ -234,6 +238,7 @@ class Reference:
 def reference(replayed):
     """Rebuild the replay's states with the single-state monitor, odometry by odometry."""
     params = load_params_file(PARAMS)
+    params['estimator'] = 'lowpass'
     model = robot_model(params['robot_config'])
     evaluator = StabilityEvaluator(model)
     settings = monitor_settings(params, model.config.base_frame, model.config.warn_threshold,
@@ -259,8 +264,8 @@ def reference(replayed):
                                                                      sample.twist)))
     assert [f'{p.stamp:.9f}' for p in prepared] == list(replayed['time_text'])
     for state, m in zip(prepared, odom_index):
-        np.testing.assert_array_equal(state.twist, odometry[m][0])
-        np.testing.assert_array_equal(state.accel, odometry[m][1])
+        np.testing.assert_array_equal(state.twist, odometry[m][0])        # a copy
+        np.testing.assert_allclose(state.accel, odometry[m][1], rtol=1e-12, atol=1e-12)
     return Reference(prepared, odom_index, odometry, evaluator, settings)
 
 
@@ -279,7 +284,9 @@ def _matches(node: Dict[str, np.ndarray], k, result) -> np.ndarray:
     same &= np.all(np.abs(result.tom - node['tom'][k]) <= 1e-12 * np.abs(result.tom) + 1e-9,
                    axis=1)
     same &= np.abs(result.margin - node['margin'][k]) <= 1e-12
-    same &= result.critical_axis == node['axis'][k]
+    # the node's critical axis by its value (the home posture: two axes 3.7e-12 apart)
+    chosen = np.take_along_axis(result.margins, np.reshape(node['axis'][k], (-1, 1)), 1)[:, 0]
+    same &= np.abs(chosen - result.margin) <= 1e-12
     zmp = np.abs(result.zmp - node['zmp'][k]) <= 1e-12
     same &= np.all(zmp | (np.isnan(result.zmp) & np.isnan(node['zmp'][k])), axis=1)
     return same
@@ -393,7 +400,11 @@ def test_node_margins_equal_the_replay(node_run, replayed, reference, node_order
                                    rtol=1e-12, atol=1e-9)
     csv_zmp = np.column_stack([replayed['zmp_x'], replayed['zmp_y'], replayed['zmp_z']])
     np.testing.assert_allclose(node['zmp'][same], csv_zmp[same], **close)
-    np.testing.assert_array_equal(node['axis'][same] + 1, replayed['critical_axis'][same])
+    # The node's critical axis by its value (home: two axes 3.7e-12 apart) ...
+    per_axis = np.column_stack([replayed[f'margin_{i + 1}'] for i in range(4)])
+    np.testing.assert_allclose(per_axis[same][np.arange(same.sum()), node['axis'][same]],
+                               replayed['margin'][same], **close)
+    # ... and its φ a copy of one of its φ_i, exactly.
     np.testing.assert_array_equal(node['margins'].min(axis=1), node['margin'])
 
 

@@ -125,7 +125,7 @@ class MonitorSettings:
     hysteresis: float = 0.02
     min_dwell: float = 0.5
     locked_joint_tolerance: float = 0.005
-    estimator: str = 'lowpass'
+    estimator: str = 'kalman'
     joint_resolution: float = 2.0 * math.pi / 2 ** 19
     prismatic_resolution: float = 1e-6
     joint_velocity_noise: float = 0.01
@@ -134,7 +134,7 @@ class MonitorSettings:
     prismatic_snap_psd: float = 1e2
     joint_clock: str = 'estimated'
     clock_gain: float = 0.02
-    kalman_warmup: float = 0.025
+    kalman_warmup: float = 0.0
     platform: PlatformNoise = field(default_factory=PlatformNoise)
     rate_timeouts: float = 2.5
     prediction_horizon: float = 0.2

@@ -101,7 +101,7 @@ PARAMETERS: Dict[str, ParameterSpec] = {
     'min_dwell': ParameterSpec(0.5, 'the calmer level must hold this long before '
                                'de-escalating [s]', False, (0.0, 60.0)),
     'estimator': ParameterSpec(
-        'lowpass', "joint and platform estimator: 'kalman' (README R9k) or 'lowpass' (R9)"),
+        'kalman', "joint and platform estimator: 'kalman' (README R9k) or 'lowpass' (R9)"),
     'prediction_horizon': ParameterSpec(
         0.2, 'horizon of ~/predicted_margin and ~/time_to_critical [s] (Kalman estimator; 0 = '
         'off)', True, (0.0, 5.0)),
@@ -125,7 +125,7 @@ PARAMETERS: Dict[str, ParameterSpec] = {
     'kalman.clock_gain': ParameterSpec(
         0.02, 'gain of the sampling-clock tracker [-]', True, (1e-4, 1.0)),
     'kalman.warmup': ParameterSpec(
-        0.025, "time from a filter's first sample to its first estimate [s]", True,
+        0.0, "time from a filter's first sample to its first estimate [s]", True,
         (0.0, 10.0)),
     'kalman.odom_linear_noise': ParameterSpec(
         0.01, 'σ of the odometry linear velocity [m/s]', True, (1e-9, 100.0)),
@@ -136,11 +136,13 @@ PARAMETERS: Dict[str, ParameterSpec] = {
     'kalman.imu_gyro_noise': ParameterSpec(
         0.002, 'σ of one IMU angular-velocity sample [rad/s]', True, (1e-9, 100.0)),
     'kalman.platform_linear_psd': ParameterSpec(
-        1e3, "process noise of the platform's linear jerk rate [m²/s⁷]", True,
+        1e4, "process noise of the platform's linear jerk rate [m²/s⁷]", True,
         (1e-9, 1e15)),
     'kalman.platform_angular_psd': ParameterSpec(
-        1e3, "process noise of the platform's angular jerk rate [rad²/s⁷]", True,
-        (1e-9, 1e15)),
+        3e2, "process noise of the platform's yaw jerk rate [rad²/s⁷]", True, (1e-9, 1e15)),
+    'kalman.platform_tilt_psd': ParameterSpec(
+        10.0, "process noise of the platform's roll and pitch jerk rates [rad²/s⁷]: a robot on "
+        'its wheels does not roll or pitch until it tips', True, (1e-9, 1e15)),
     'kalman.gravity_time_constant': ParameterSpec(
         0.5, 'low-pass of the gravity direction from the IMU orientation [s]', True,
         (1e-3, 100.0)),
@@ -434,6 +436,7 @@ def monitor_settings(values: Mapping[str, Any], base_frame: str, warn: float,
             accel=float(v['kalman.imu_accel_noise']), gyro=float(v['kalman.imu_gyro_noise']),
             linear_psd=float(v['kalman.platform_linear_psd']),
             angular_psd=float(v['kalman.platform_angular_psd']),
+            tilt_psd=float(v['kalman.platform_tilt_psd']),
             gravity_time_constant=float(v['kalman.gravity_time_constant']),
             bias_prior=float(v['kalman.imu_bias_prior']),
             bias_walk=float(v['kalman.imu_bias_walk'])),

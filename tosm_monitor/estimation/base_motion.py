@@ -51,8 +51,12 @@ class PlatformNoise:
         σ of the odometry twist [m/s, rad/s].
     accel, gyro
         σ of one IMU sample: specific force [m/s²], angular velocity [rad/s].
-    linear_psd, angular_psd
-        Process noise on the jerk's rate [m²/s⁷, rad²/s⁷].
+    linear_psd, angular_psd, tilt_psd
+        Process noise on the jerk's rate [m²/s⁷, rad²/s⁷] of the linear components, the yaw
+        rate ω_z and the tilt rates ω_x, ω_y.  A robot on its wheels cannot roll or pitch
+        until it tips (or its suspension gives), so tilt is modelled much stiffer than yaw:
+        gyro noise on ω_x, ω_y would otherwise read as angular accelerations about the
+        tip-over axes, where the robot's inertia is largest.
     gravity_time_constant
         Low-pass of the gravity direction [s].
     bias_prior
@@ -66,8 +70,9 @@ class PlatformNoise:
     odom_angular: float = 0.01
     accel: float = 0.02
     gyro: float = 0.002
-    linear_psd: float = 1e3
-    angular_psd: float = 1e3
+    linear_psd: float = 1e4
+    angular_psd: float = 3e2
+    tilt_psd: float = 10.0
     gravity_time_constant: float = 0.5
     bias_prior: float = 0.1
     bias_walk: float = 1e-6
@@ -98,16 +103,18 @@ def _process_noise(t: float, psd: float) -> np.ndarray:
 
 class _Group:
     """
-    Three components (linear or angular) that share a covariance.
+    Components that share a covariance (the linear ones; tilt; yaw).
 
     State rows ν, ν̇, ν̈ (and the bias b for the linear group), columns the components.
     """
 
-    def __init__(self, psd: float, bias: Optional[Tuple[float, float]] = None):
+    def __init__(self, psd: float, bias: Optional[Tuple[float, float]] = None,
+                 columns: int = 3):
         self.psd = psd
         self.bias = bias                   # (prior σ, walk density) or None
         self.n = 3 if bias is None else 4
-        self.x = np.zeros((self.n, 3))
+        self.columns = columns
+        self.x = np.zeros((self.n, columns))
         self.p = self._p0(1e2)
         self.prior = self.p                # the covariance before the latest sample's update
         self.started = False
@@ -133,7 +140,7 @@ class _Group:
         h = np.array(h[:self.n], dtype=float)
         if not self.started:               # the first odometry sample sets ν
             if h[0] == 1.0 and not h[1:].any():
-                self.x = np.zeros((self.n, 3))
+                self.x = np.zeros((self.n, self.columns))
                 self.x[0] = z
                 self.p = self._p0(sigma)
                 self.started = True
@@ -144,6 +151,30 @@ class _Group:
         self.x = self.x + np.outer(gain, z - h @ self.x)
         i_kh = np.eye(self.n) - np.outer(gain, h)
         self.p = i_kh @ p @ i_kh.T + sigma * sigma * np.outer(gain, gain)
+
+
+class _Angular:
+    """The angular components: tilt (ω_x, ω_y) and yaw (ω_z), each with its process noise."""
+
+    def __init__(self, tilt_psd: float, yaw_psd: float):
+        self.tilt = _Group(tilt_psd, columns=2)
+        self.yaw = _Group(yaw_psd, columns=1)
+
+    @property
+    def x(self) -> np.ndarray:
+        return np.hstack([self.tilt.x, self.yaw.x])
+
+    @property
+    def started(self) -> bool:
+        return self.yaw.started
+
+    def predict(self, t: float) -> None:
+        self.tilt.predict(t)
+        self.yaw.predict(t)
+
+    def update(self, h: Tuple[float, ...], z: np.ndarray, sigma: float) -> None:
+        self.tilt.update(h, z[:2], sigma)
+        self.yaw.update(h, z[2:], sigma)
 
 
 class PlatformEstimator:
@@ -172,7 +203,7 @@ class PlatformEstimator:
         """Forget everything (the next odometry sample starts afresh)."""
         self._linear = _Group(self.noise.linear_psd,
                               (self.noise.bias_prior, self.noise.bias_walk))
-        self._angular = _Group(self.noise.angular_psd)
+        self._angular = _Angular(self.noise.tilt_psd, self.noise.angular_psd)
         self._ns: Optional[int] = None
         self._first_odom: Optional[int] = None
         self._odom_count = 0
@@ -217,6 +248,8 @@ class PlatformEstimator:
 
         Parameters
         ----------
+        ns
+            The sample's stamp [ns].
         rotation, position
             R_BI and p (the IMU in B) [-, m].
         gravity
@@ -258,8 +291,8 @@ class PlatformEstimator:
 
     SNAPSHOT_SIZE = 23
     """Floats in a ``snapshot``: time [ns], linear and angular states, gravity, run start."""
-    COVARIANCE_SIZE = 36
-    """Floats added by ``snapshot(covariances=True)``: P and the prior P of both groups."""
+    COVARIANCE_SIZE = 54
+    """Floats added by ``snapshot(covariances=True)``: P and prior P of the three groups."""
 
     @property
     def finite(self) -> bool:
@@ -280,8 +313,9 @@ class PlatformEstimator:
         parts = [[float(self._ns - self.origin)], linear.x[:3].ravel(),
                  self._angular.x.ravel(), gravity, [starts]]
         if covariances:     # of ν, ν̇, ν̈ (the bias is a near-constant the smoother leaves)
-            parts += [linear.p[:3, :3].ravel(), self._angular.p.ravel(),
-                      linear.prior[:3, :3].ravel(), self._angular.prior.ravel()]
+            tilt, yaw = self._angular.tilt, self._angular.yaw
+            parts += [linear.p[:3, :3].ravel(), tilt.p.ravel(), yaw.p.ravel(),
+                      linear.prior[:3, :3].ravel(), tilt.prior.ravel(), yaw.prior.ravel()]
         return np.concatenate(parts)
 
     @staticmethod
@@ -300,12 +334,17 @@ class PlatformEstimator:
         n = len(snapshots)
         times = snapshots[:, 0] * 1e-9
         starts = snapshots[:, 22] > 0.0
-        groups = []
-        for offset, cov, prior, psd in ((1, 23, 41, noise.linear_psd),
-                                        (10, 32, 50, noise.angular_psd)):
-            x = snapshots[:, offset:offset + 9].reshape(n, 3, 3)
+        x_all = np.concatenate([snapshots[:, 1:10].reshape(n, 3, 3),
+                                snapshots[:, 10:19].reshape(n, 3, 3)], axis=2)   # (n, 3, 6)
+        count = len(rows)
+        out = np.zeros((3, count, 6))
+        t_query = np.asarray(ns, dtype=float) * 1e-9
+        for columns, cov, psd in ((slice(0, 3), 23, noise.linear_psd),
+                                  (slice(3, 5), 32, noise.tilt_psd),
+                                  (slice(5, 6), 41, noise.angular_psd)):
+            x = x_all[:, :, columns]
             p = snapshots[:, cov:cov + 9].reshape(n, 3, 3)
-            p_prior = snapshots[:, prior:prior + 9].reshape(n, 3, 3)
+            p_prior = snapshots[:, cov + 27:cov + 36].reshape(n, 3, 3)
             smoothed = x.copy()
             for e in range(n - 2, -1, -1):
                 if starts[e + 1]:
@@ -313,12 +352,6 @@ class PlatformEstimator:
                 f = _transition(times[e + 1] - times[e])
                 gain = np.linalg.solve(p_prior[e + 1], f @ p[e]).T
                 smoothed[e] = x[e] + gain @ (smoothed[e + 1] - f @ x[e])
-            groups.append((x, p, p_prior, smoothed, psd))
-        count = len(rows)
-        out = np.zeros((3, count, 6))
-        t_query = np.asarray(ns, dtype=float) * 1e-9
-        for g, (x, p, p_prior, smoothed, psd) in enumerate(groups):
-            columns = slice(3 * g, 3 * g + 3)
             for k in range(count):
                 e = rows[k]
                 dt = t_query[k] - times[e]

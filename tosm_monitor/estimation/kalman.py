@@ -54,6 +54,7 @@ CLOCK_WINDOW = 200           # [samples] window of the clock's noise statistics
 REGULAR_RHO = (-0.35, -0.25)  # ρ below the first: a regular clock; above the second: stamps
 _STEADY_RTOL = 1e-12         # covariance change below which the gains are steady
 _PRIOR_STD = (10.0, 100.0, 1.0e4)   # prior std of q̇, q̈, q⃛ at a run's first sample
+VELOCITY_GATE = 6.0          # [σ] a measured velocity farther from the prediction is not used
 
 
 @dataclass(frozen=True)
@@ -229,6 +230,7 @@ class _GainSchedule:
             init[1, 1] = 1.0
         self.gains: List[Tuple[np.ndarray, np.ndarray]] = [(np.zeros((4, 4)), init)]
         self.smoother_gains: List[np.ndarray] = [np.zeros((4, 4))]
+        self.gates: List[float] = [math.inf]     # velocity innovation bound per gain entry
         self._steady: 'OrderedDict[int, Tuple[int, np.ndarray]]' = OrderedDict()
         self._models: Dict[int, Tuple[np.ndarray, np.ndarray]] = {}
         self._p = self._p0
@@ -272,6 +274,7 @@ class _GainSchedule:
         converged = key == self._interval and np.all(
             np.abs(p - self._p) <= _STEADY_RTOL * np.abs(p))
         self.gains.append((i_kh, k))
+        self.gates.append(VELOCITY_GATE * math.sqrt(s[1, 1]) if self.measured else math.inf)
         # RTS smoother gain of the previous sample: P_{k-1} Fᵀ (P⁻_k)⁻¹ (``recorded(smooth)``)
         self.smoother_gains.append(np.linalg.solve(prior, f @ self._p).T)
         index = len(self.gains) - 1
@@ -337,6 +340,7 @@ class KalmanJointEstimator:
             for measured in (False, True)}
         self._x = np.zeros((4, self.size))
         self.jerk: Optional[np.ndarray] = None
+        self.velocity_rejections = 0      # measured velocities not used (inconsistent)
         self._last_t: Optional[float] = None
         self._measured: Optional[bool] = None
         self._count = 0
@@ -398,12 +402,19 @@ class KalmanJointEstimator:
         prior = _transition(interval) @ self._x if run_index else self._x
         if self._whole:
             a, b = schedules[0].gains[ids[0]]
-            x = a @ prior + (b[:, :1] * q + b[:, 1:] * dq if measured else b * q)
+            if measured:
+                dq = self._gated(dq, prior[1], schedules[0].gates[ids[0]])
+                x = a @ prior + (b[:, :1] * q + b[:, 1:] * dq)
+            else:
+                x = a @ prior + b * q
         else:
             x = np.empty_like(prior)
             for index, schedule, gain in zip(self._classes, schedules, ids):
                 a, b = schedule.gains[gain]
-                z = b[:, :1] * q[index] + (b[:, 1:] * dq[index] if measured else 0.0)
+                z = b[:, :1] * q[index]
+                if measured:
+                    z = z + b[:, 1:] * self._gated(dq[index], prior[1, index],
+                                                   schedule.gates[gain])
                 x[:, index] = a @ prior[:, index] + z
         self._x = x
         if not math.isfinite(float(x[1:].sum())):
@@ -415,6 +426,14 @@ class KalmanJointEstimator:
             return None
         self.jerk = x[3]
         return x[1], x[2]
+
+    def _gated(self, measured: np.ndarray, predicted: np.ndarray, gate: float) -> np.ndarray:
+        """Return the measured velocities, the prediction where one is off by over ``gate``."""
+        off = np.abs(measured - predicted) > gate
+        if not off.any():
+            return measured
+        self.velocity_rejections += int(off.sum())
+        return np.where(off, predicted, measured)
 
     def record(self, t: float, q: np.ndarray, dq: Optional[np.ndarray] = None) -> bool:
         """
@@ -476,9 +495,12 @@ class KalmanJointEstimator:
             b = np.where(measured[:, None, None], tables[1][1][np.minimum(
                 gain, len(tables[1][1]) - 1)], tables[0][1][np.minimum(
                     gain, len(tables[0][1]) - 1)])
+            gates = np.array(self._schedules[True][c].gates)[np.minimum(
+                gain, len(self._schedules[True][c].gates) - 1)]
+            gates = np.where(measured, gates, np.inf)
             a[start] = 0.0
-            inputs = b[:, :, :1] * q[:, None, index] + b[:, :, 1:] * v[:, None, index]
-            states[:, :, index] = _linear_recursion(a, transition, inputs)
+            states[:, :, index] = _linear_recursion(a, transition, b, q[:, index],
+                                                    v[:, index], gates)
             if smooth:
                 smoother = [np.array(self._schedules[m][c].smoother_gains) for m in (0, 1)]
                 c_rows = np.where(measured[:, None, None],
@@ -516,18 +538,30 @@ def _transitions(intervals: np.ndarray) -> np.ndarray:
     return f
 
 
-def _linear_recursion(a: np.ndarray, f: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+def _linear_recursion(a: np.ndarray, f: np.ndarray, b: np.ndarray, q: np.ndarray,
+                      v: np.ndarray, gates: np.ndarray) -> np.ndarray:
     """
-    Return x_k = A_k (F_k x_{k-1}) + u_k for every row (x_{-1} = 0): (n, 4, m).
+    Return x_k = A_k P_k + B_k [q_k; v_k] with P_k = F_k x_{k-1}, every row: (n, 4, m).
 
-    Step by step, the matrices made beforehand: the same products in the same order as the
-    online filter (so the two agree to the last bits but for the inputs' own rounding),
-    two small matrix products per row: numpy has no linear recurrence with matrix
-    coefficients.
+    v_k is replaced by the prediction P_k[1] for a joint where it is off by more than
+    ``gates[k]`` (inf: never; no velocity measured: B's second column is 0).  Step by step
+    with the matrices made beforehand: the same products, in the same order, as the online
+    filter (numpy has no linear recurrence with matrix coefficients).
     """
-    out = np.empty_like(inputs)
-    x = np.zeros(inputs.shape[1:])
-    for k in range(len(inputs)):
-        x = a[k] @ (f[k] @ x) + inputs[k]
+    n, m = q.shape
+    out = np.empty((n, 4, m))
+    x = np.zeros((4, m))
+    inputs = b[:, :, :1] * q[:, None, :] + b[:, :, 1:] * v[:, None, :]
+    gated = np.isfinite(gates)
+    for k in range(n):
+        prior = f[k] @ x
+        if gated[k]:
+            off = np.abs(v[k] - prior[1]) > gates[k]
+            if off.any():
+                velocity = np.where(off, prior[1], v[k])
+                x = a[k] @ prior + (b[k][:, :1] * q[k] + b[k][:, 1:] * velocity)
+                out[k] = x
+                continue
+        x = a[k] @ prior + inputs[k]
         out[k] = x
     return out
