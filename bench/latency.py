@@ -76,6 +76,7 @@ from visualization_msgs.msg import Marker
 
 ROOT = Path(__file__).resolve().parent.parent
 PARAMS = ROOT / 'config' / 'params' / 'reference_dual_arm.yaml'
+ESTIMATOR = ['kalman']          # the node's estimator (--estimator)
 ARMS = ('left', 'right')
 JOINTS = tuple(f'{arm}_{joint}' for arm in ARMS for joint in (
     'shoulder_pan_joint', 'shoulder_lift_joint', 'elbow_joint', 'wrist_1_joint',
@@ -153,7 +154,8 @@ class Target:
         else:
             command = [sys.executable] + (['-m', 'cProfile', '-o', profile] if profile else [])
             command += ['-m', 'tosm_monitor.node', '--ros-args', '--params-file', str(PARAMS),
-                        '-p', 'log_period:=0.0', '-p', 'markers_period:=0.0']
+                        '-p', 'log_period:=0.0', '-p', 'markers_period:=0.0',
+                        '-p', f'estimator:={ESTIMATOR[0]}']
         self.log_path = Path(log_dir) / f'{name}.log'
         self._log = open(self.log_path, 'wb')
         self.process = subprocess.Popen(command, cwd=ROOT, env=dict(os.environ),
@@ -610,6 +612,8 @@ def _row(r: dict) -> str:
 def main(argv=None) -> int:
     """Run the benchmark and print the table and the JSON line."""
     parser = argparse.ArgumentParser(description='End-to-end latency of tosm_monitor_node.')
+    parser.add_argument('--estimator', default='kalman', choices=['kalman', 'lowpass'],
+                        help="the node's estimator (default: %(default)s, the node's default)")
     parser.add_argument('--rates', type=float, nargs='+', default=[500.0, 1000.0],
                         help='JointState rates [Hz]')
     parser.add_argument('--seconds', type=float, default=10.0,
@@ -632,6 +636,7 @@ def main(argv=None) -> int:
                         'then not representative), skip the baseline, print the top entries')
     parser.add_argument('--echo', action='store_true', help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    ESTIMATOR[0] = args.estimator
     if args.echo:
         return run_echo()
 

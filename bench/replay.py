@@ -100,6 +100,11 @@ def main() -> None:
         reports = []
         score_s = median_time(lambda: reports.append(score_bag(bag, config)), args.repeats)
         scored = reports[-1]['samples_evaluated']
+        # The earlier default estimator, in the same run: what the Kalman filters cost.
+        lowpass = ReplayConfig(robot='reference_dual_arm', output=work / 'out_lowpass',
+                               plot=False, timeseries=False,
+                               parameters={'estimator': 'lowpass'})
+        lowpass_s = median_time(lambda: score_bag(bag, lowpass), args.repeats)
         config.timeseries = True
         csv_s = median_time(lambda: score_bag(bag, config), args.repeats)
         batch = work / 'batch'
@@ -126,6 +131,7 @@ def main() -> None:
             'score_s': score_s, 'score_states_per_s': states / score_s,
             'score_realtime_factor': args.seconds / score_s,
             'score_over_read': score_s / read_s,
+            'score_lowpass_s': lowpass_s, 'kalman_over_lowpass': score_s / lowpass_s,
             'score_csv_s': csv_s, 'score_csv_realtime_factor': args.seconds / csv_s,
             'score_csv_over_read': csv_s / read_s,
             'batch_copies': args.copies,
@@ -145,6 +151,8 @@ def main() -> None:
              args.seconds / read_s),
             ('scoring (one core)', score_s, states / score_s, 'states/s',
              args.seconds / score_s),
+            ('scoring, low-pass estimator (one core)', lowpass_s, states / lowpass_s,
+             'states/s', args.seconds / lowpass_s),
             ('scoring + timeseries.csv (one core)', csv_s, states / csv_s, 'states/s',
              args.seconds / csv_s),
             (f'{args.copies} bags, --jobs 1', batch_s[1], args.copies * states / batch_s[1],
@@ -157,7 +165,8 @@ def main() -> None:
             print(f'{label:<40}{seconds:>10.3f}{rate:>14.0f}{unit:>10}{realtime:>13.1f}')
         print(f"scoring / baseline = {figures['score_over_read']:.2f} "
               f"({figures['score_csv_over_read']:.2f} with the CSV); "
-              f"--jobs 2 speed-up = {figures['jobs2_speedup']:.2f}")
+              f"--jobs 2 speed-up = {figures['jobs2_speedup']:.2f}; Kalman / low-pass "
+              f"estimator = {figures['kalman_over_lowpass']:.2f}")
         for name, met in targets.items():
             print(f"target {name}: {'met' if met else 'NOT met'}")
         print(json.dumps({'benchmark': 'replay', **figures, 'targets': targets}))

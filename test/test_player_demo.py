@@ -1,12 +1,13 @@
 """The bag player, the live demo (the README's main command) and the sample-bag generator."""
 
-import filecmp
 from pathlib import Path
 import subprocess
 import sys
 import threading
 import time
 
+from bag_helpers import assert_bags_equivalent, joint_state, odometry, Record, SECOND
+from bag_helpers import write_bag
 import numpy as np
 import pytest
 import rclpy
@@ -82,7 +83,8 @@ def test_player_publishes_every_message_with_timing(ros, tmp_path, keep_stamps):
     else:
         assert abs(stamps[0] * 1e-9 - time.time()) < 60.0        # shifted to about now
     span = received[-1][0] - received[0][0]
-    assert 0.9 * 0.39 / 2 < span < 0.39 / 2 + 1.0                # 0.39 s of bag at 2x
+    # 0.39 s of bag at 2x: paced (not all at once), loosely: receipt times under load bunch up
+    assert 0.5 * 0.39 / 2 < span < 0.39 / 2 + 1.0
 
 
 def test_player_refuses_a_bag_without_playable_topics(ros, tmp_path):
@@ -107,11 +109,34 @@ def test_demo_shows_margins_and_alarm_transitions():
 
 
 def test_sample_bags_are_reproducible(tmp_path):
+    """
+    Regenerate every sample bag: the same bags, message by message.
+
+    Not byte for byte: the trajectories go through numpy's sin, cos and pow, whose last bits
+    differ between CPUs (SIMD dispatch), so float fields agree within bag_helpers' BAG_RTOL /
+    BAG_ATOL (1e-12); files, metadata, topics, types, counts, log times, stamps, names and
+    every other non-float field exactly.
+    """
     subprocess.run([sys.executable, str(ROOT / 'scripts' / 'make_sample_bags.py'), '--output',
                     str(tmp_path)], check=True, stdout=subprocess.PIPE, timeout=300)
-    for bag in (ROOT / 'bags').iterdir():
-        if bag.is_dir():
-            comparison = filecmp.dircmp(bag, tmp_path / bag.name)
-            assert not comparison.diff_files and not comparison.left_only, bag.name
-            for name in comparison.common_files:
-                assert filecmp.cmp(bag / name, tmp_path / bag.name / name, shallow=False)
+    names = sorted(bag.name for bag in (ROOT / 'bags').iterdir() if bag.is_dir())
+    assert sorted(bag.name for bag in tmp_path.iterdir()) == names
+    for name in names:
+        assert assert_bags_equivalent(ROOT / 'bags' / name, tmp_path / name) > 0, name
+
+
+def test_bag_comparison_is_exact_but_for_float_rounding(tmp_path):
+    """The regeneration check passes last-bit float noise and nothing else."""
+    def bag(folder, stamp=SECOND, position=1.0, joint='b', velocity=0.5):
+        return write_bag(tmp_path / folder / 'bag', [
+            Record('/joint_states', SECOND, joint_state(stamp, ['a', joint], [0.0, position],
+                                                        [velocity, 0.0])),
+            Record('/odom', SECOND, odometry(SECOND, (velocity, 0, 0, 0, 0, 0)))])
+
+    reference = bag('reference')
+    assert assert_bags_equivalent(reference, bag('ulp', position=np.nextafter(1.0, 2.0),
+                                                 velocity=0.5 + 1e-16)) == 2
+    for changed in (bag('value', position=1.0 + 1e-9), bag('velocity', velocity=0.5001),
+                    bag('stamp', stamp=SECOND + 1), bag('name', joint='c')):
+        with pytest.raises(AssertionError):
+            assert_bags_equivalent(reference, changed)

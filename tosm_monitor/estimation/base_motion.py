@@ -92,13 +92,14 @@ def _transition(t: float) -> np.ndarray:
     return np.array([[1.0, t, t * t / 2.0], [0.0, 1.0, t], [0.0, 0.0, 1.0]])
 
 
+# Q_ij = S t^(5-i-j) / ((5-i-j) (2-i)! (2-j)!): the exponents and the constant factors.
+_Q_POWER = np.array([[5 - i - j for j in range(3)] for i in range(3)], dtype=float)
+_Q_FACTOR = 1.0 / np.array([[(5 - i - j) * math.factorial(2 - i) * math.factorial(2 - j)
+                             for j in range(3)] for i in range(3)])
+
+
 def _process_noise(t: float, psd: float) -> np.ndarray:
-    q = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            power = 5 - i - j
-            q[i, j] = psd * t ** power / (power * math.factorial(2 - i) * math.factorial(2 - j))
-    return q
+    return (psd * _Q_FACTOR) * t ** _Q_POWER
 
 
 class _Group:
@@ -125,19 +126,22 @@ class _Group:
 
     def predict(self, t: float) -> None:
         if t > 0.0:
-            f = np.eye(self.n)
-            f[:3, :3] = _transition(t)
-            q = np.zeros((self.n, self.n))
-            q[:3, :3] = _process_noise(t, self.psd)
-            if self.bias:
-                q[3, 3] = self.bias[1] * t
+            f = _transition(t)
+            q = _process_noise(t, self.psd)
+            if self.bias:                  # the bias block: identity, a random walk
+                f4 = np.eye(4)
+                f4[:3, :3] = f
+                q4 = np.zeros((4, 4))
+                q4[:3, :3] = q
+                q4[3, 3] = self.bias[1] * t
+                f, q = f4, q4
             self.x = f @ self.x
             self.p = f @ self.p @ f.T + q
         self.prior = self.p
 
-    def update(self, h: Tuple[float, ...], z: np.ndarray, sigma: float) -> None:
-        """Measure h·x of all three components (h over the state rows), noise σ."""
-        h = np.array(h[:self.n], dtype=float)
+    def update(self, h: np.ndarray, z: np.ndarray, sigma: float) -> None:
+        """Measure h·x of all the components (h over the state rows), noise σ."""
+        h = h[:self.n]
         if not self.started:               # the first odometry sample sets ν
             if h[0] == 1.0 and not h[1:].any():
                 self.x = np.zeros((self.n, self.columns))
@@ -148,9 +152,13 @@ class _Group:
         p = self.p
         ph = p @ h
         gain = ph / (h @ ph + sigma * sigma)
-        self.x = self.x + np.outer(gain, z - h @ self.x)
-        i_kh = np.eye(self.n) - np.outer(gain, h)
-        self.p = i_kh @ p @ i_kh.T + sigma * sigma * np.outer(gain, gain)
+        self.x = self.x + gain[:, None] * (z - h @ self.x)[None, :]
+        p = p - gain[:, None] * ph[None, :]     # (I - K h) P, kept symmetric
+        self.p = 0.5 * (p + p.T)
+
+
+_VELOCITY = np.array([1.0, 0.0, 0.0, 0.0])       # h of a velocity measurement
+_ACCELERATION_AND_BIAS = np.array([0.0, 1.0, 0.0, 1.0])   # h of the accelerometer's
 
 
 class _Angular:
@@ -172,7 +180,7 @@ class _Angular:
         self.tilt.predict(t)
         self.yaw.predict(t)
 
-    def update(self, h: Tuple[float, ...], z: np.ndarray, sigma: float) -> None:
+    def update(self, h: np.ndarray, z: np.ndarray, sigma: float) -> None:
         self.tilt.update(h, z[:2], sigma)
         self.yaw.update(h, z[2:], sigma)
 
@@ -234,8 +242,8 @@ class PlatformEstimator:
         """Measure the twist [v; ω] in B [m/s, rad/s] at ``ns`` (after the previous sample)."""
         twist = np.asarray(twist, dtype=float)
         self._advance(ns)
-        self._linear.update((1.0, 0.0, 0.0, 0.0), twist[:3], self.noise.odom_linear)
-        self._angular.update((1.0, 0.0, 0.0), twist[3:], self.noise.odom_angular)
+        self._linear.update(_VELOCITY, twist[:3], self.noise.odom_linear)
+        self._angular.update(_VELOCITY, twist[3:], self.noise.odom_angular)
         if self._first_odom is None:
             self._first_odom = ns
         self._odom_count += 1
@@ -277,12 +285,12 @@ class PlatformEstimator:
             return                        # no state to measure into before odometry
         self._advance(ns)
         if gyro is not None:
-            self._angular.update((1.0, 0.0, 0.0), rotation @ gyro, noise.gyro)
+            self._angular.update(_VELOCITY, rotation @ gyro, noise.gyro)
         omega, alpha = self._angular.x[0], self._angular.x[1]
         v = self._linear.x[0]
         measured = (rotation @ specific_force + g_b - np.cross(alpha, position)
                     - np.cross(omega, np.cross(omega, position)) - np.cross(omega, v))
-        self._linear.update((0.0, 1.0, 0.0, 1.0), measured, noise.accel)
+        self._linear.update(_ACCELERATION_AND_BIAS, measured, noise.accel)
 
     @property
     def bias(self) -> np.ndarray:
