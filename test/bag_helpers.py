@@ -4,14 +4,17 @@ Small bags for the replay tests, written into a test's tmp_path with rosbags.
 Messages are built and serialised with the rosbags Jazzy typestore, as in
 ``scripts/make_sample_bags.py``; a bag is a list of ``Record`` (topic, log time, CDR bytes).
 Also: copying a bag into another storage, cutting and corrupting MCAP files at known record
-offsets, and reading a replay's ``timeseries.csv``.
+offsets, reading a replay's ``timeseries.csv``, and comparing two bags message by message
+(``assert_bags_equivalent``: floats within a tolerance, everything else exactly).
 """
 
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, is_dataclass
+from itertools import zip_longest
 import json
+import math
 from pathlib import Path
 import shutil
 import struct
@@ -19,10 +22,11 @@ from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tupl
 
 import numpy as np
 from rosbags.highlevel import AnyReader
-from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
 from tosm_monitor.check import robot_config_path
 from tosm_monitor.robot import RobotModel
+import yaml
 
 ROOT = Path(__file__).resolve().parent.parent
 BAGS = ROOT / 'bags'
@@ -32,6 +36,38 @@ ODOMETRY = 'nav_msgs/msg/Odometry'
 DEFAULT_TOPICS = {'/joint_states': JOINT_STATE, '/odom': ODOMETRY}
 SECOND = 1_000_000_000
 OP_MESSAGE, OP_CHUNK = 0x05, 0x06
+# Floating-point fields of two bags agree when |actual - expected| <= BAG_ATOL +
+# BAG_RTOL |expected|.  The sample bags' floats (joint angles <= ~π rad, speeds <= a few
+# rad/s or m/s, odometry positions <= ~10 m) are a few operations away from sin, cos, pow and
+# a cumulative sum over <= 1200 samples, whose last bits differ between CPUs (numpy's SIMD
+# paths, e.g. SVML on AVX-512); measured: <= 9e-16 absolute (1.7e-11 relative on values near
+# 0).  A cumulative sum of n ulp-level errors stays below n * 2e-16 * |x| ~ 3e-12 at worst,
+# so 1e-12 + 1e-12 |x| leaves a margin for that, and any real change (>= 1e-9) still fails.
+BAG_RTOL = 1e-12
+BAG_ATOL = 1e-12
+# Two replays of the same data (another storage, a salvaged part, --jobs, output options, the
+# online path): φ, φ_i [-] and the ZMP [m] within TS_ATOL + TS_RTOL |x|, TOM_i [N·m] within
+# TS_TOM_ATOL + TS_RTOL |x|.  The same arithmetic on either side gives equal bits today; where
+# the order of operations differs (the prefix scan against the step-by-step filters, batches
+# of other sizes, whose BLAS kernels may differ by CPU) φ differs by ~1e-15, and the filters'
+# 1/Δt² amplification of last-bit differences in q keeps it below ~1e-13.  A real change of the
+# computation moves φ by >= 1e-9.
+TS_RTOL = 1e-12
+TS_ATOL = 1e-12
+TS_TOM_ATOL = 1e-9
+# The prediction (Kalman estimator): φ at the horizon extrapolates the estimated jerk, so
+# last-bit differences grow more; within 1e-10, as online against deferred
+# (test_monitor_deferred).  The time to critical divides by the margin's fall over the horizon
+# and is ill-conditioned where that fall is tiny (values up to 1e13 s): where the expected one
+# is below TS_T_CRITICAL_NEAR (a fall of > ~5e-3 over 0.2 s) within 1e-6 relative, beyond
+# both above half of it (or infinite).
+TS_PREDICTED_ATOL = 1e-10
+TS_T_CRITICAL_NEAR = 60.0
+TS_T_CRITICAL_RTOL = 1e-6
+# summary.json / index.csv floats: margins within 1e-12; times are epoch stamps (~1.7e9 s),
+# for which 1e-13 relative is 0.2 ms, less than any sample interval.
+SUMMARY_RTOL = 1e-13
+SUMMARY_ATOL = 1e-12
 
 
 @dataclass(frozen=True)
@@ -246,7 +282,207 @@ def read_timeseries(path: Path) -> Dict[str, Any]:
     return columns
 
 
+def assert_timeseries_equivalent(actual: Path, expected: Path,
+                                 rows: Optional[Sequence[int]] = None,
+                                 prefix: bool = False) -> None:
+    """
+    Assert that the replay time series ``actual`` holds the rows of ``expected``.
+
+    ``rows``: the indices of the rows of ``expected`` that ``actual`` must hold, in order;
+    ``prefix``: its first rows, as many as ``actual`` has; default: all of them.  Compared
+    exactly: the header, the time column as written (stamps), the alarm levels and the input
+    ages (differences of integer-nanosecond stamps); within TS_RTOL / TS_ATOL (TOM_i:
+    TS_TOM_ATOL, predicted margins: TS_PREDICTED_ATOL, time to critical: see
+    TS_T_CRITICAL_NEAR): every other column; the critical axis by its value, since a tie
+    between two axes may be broken either way: the axis ``actual`` names must be a minimal
+    axis of the ``expected`` row.
+    """
+    got, want = read_timeseries(actual), read_timeseries(expected)
+    with open(actual) as a, open(expected) as b:
+        header = a.readline().strip().split(',')
+        assert header == b.readline().strip().split(','), (actual, expected)
+    count = len(got['time_text'])
+    if prefix:
+        assert count <= len(want['time_text'])
+        rows = range(count)
+    index = np.arange(len(want['time_text'])) if rows is None else np.asarray(rows, dtype=int)
+    assert count == len(index), (count, len(index))
+    want = {name: column[index] for name, column in want.items()}
+    for name in ('time_text', 'alarm', 'joint_age', 'odom_age'):
+        if name in want:
+            np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+    for name in header:
+        if name in ('time', 'alarm', 'critical_axis', 'joint_age', 'odom_age'):
+            continue
+        if name == 'time_to_critical':
+            near = want[name] < TS_T_CRITICAL_NEAR
+            np.testing.assert_allclose(got[name][near], want[name][near],
+                                       rtol=TS_T_CRITICAL_RTOL, err_msg=name)
+            assert np.all(got[name][~near] > TS_T_CRITICAL_NEAR / 2), name
+            continue
+        rtol, atol = TS_RTOL, TS_TOM_ATOL if name.startswith('tom_') else TS_ATOL
+        if name.startswith('predicted_margin'):
+            rtol, atol = 0.0, TS_PREDICTED_ATOL
+        np.testing.assert_allclose(got[name], want[name], rtol=rtol, atol=atol,
+                                   equal_nan=True, err_msg=name)
+    if 'critical_axis' in header:
+        axes = [name for name in header if name.startswith('margin_')]
+        margins = np.column_stack([want[name] for name in axes])
+        chosen = got['critical_axis'].astype(int)
+        assert np.all((chosen >= 1) & (chosen <= len(axes))), chosen
+        np.testing.assert_allclose(margins[np.arange(count), chosen - 1], want['margin'],
+                                   rtol=TS_RTOL, atol=TS_ATOL, err_msg='critical_axis')
+
+
+def assert_summaries_equivalent(actual: Dict[str, Any], expected: Dict[str, Any],
+                                ignore: Sequence[str] = ('seconds_to_score',)) -> None:
+    """
+    Assert that two replay summaries (summary.json) of the same data agree.
+
+    Floats within SUMMARY_RTOL / SUMMARY_ATOL (the prediction's: TS_PREDICTED_ATOL),
+    everything else (counts, levels, axis numbers, the critical-axis histogram, texts)
+    exactly; keys in ``ignore`` (timings) are left out.
+    The axis numbers and the histogram can be exact because the summary's axes are decided by
+    gaps between margins of >= 3.7e-12 in the bundled bags (the smallest: two axes of the home
+    posture), far above the ~1e-15 by which two replays of one bag differ.
+    """
+    def kept(summary: Dict[str, Any]) -> Dict[str, Any]:
+        return {k: v for k, v in summary.items() if k not in ignore and k != 'prediction'}
+
+    problems = list(value_differences(kept(expected), kept(actual), 'summary', SUMMARY_RTOL,
+                                      SUMMARY_ATOL))
+    # the prediction's margins (and times): TS_PREDICTED_ATOL, as in the time series
+    problems += value_differences(expected.get('prediction'), actual.get('prediction'),
+                                  'summary.prediction', SUMMARY_RTOL, TS_PREDICTED_ATOL)
+    assert not problems, '\n'.join(problems[:10])
+
+
+def assert_index_equivalent(actual: Path, expected: Path) -> None:
+    """Assert that two index.csv files agree: numbers as in a summary, text exactly."""
+    def rows(path: Path) -> List[Dict[str, Any]]:
+        def value(text: str) -> Any:
+            try:
+                return float(text)
+            except ValueError:
+                return text
+
+        with open(path, newline='') as stream:
+            return [{k: value(v) for k, v in row.items()} for row in csv.DictReader(stream)]
+
+    problems = list(value_differences(rows(expected), rows(actual), 'index', SUMMARY_RTOL,
+                                      SUMMARY_ATOL))
+    assert not problems, '\n'.join(problems[:10])
+
+
 def read_summary(output: Path, name: str) -> Dict[str, Any]:
     """Return ``output/<name>/summary.json``."""
     with open(output / name / 'summary.json') as stream:
         return json.load(stream)
+
+
+def _close(expected: float, actual: float, rtol: float, atol: float) -> bool:
+    if math.isnan(expected) or math.isnan(actual):
+        return math.isnan(expected) and math.isnan(actual)
+    if not (math.isfinite(expected) and math.isfinite(actual)):
+        return expected == actual
+    return abs(actual - expected) <= atol + rtol * abs(expected)
+
+
+def value_differences(expected: Any, actual: Any, where: str = '', rtol: float = BAG_RTOL,
+                      atol: float = BAG_ATOL) -> Iterator[str]:
+    """
+    Yield a description of every difference between two deserialised message values.
+
+    Floating-point values (Python floats, float arrays) must agree within ``atol + rtol
+    |expected|`` (NaN only with NaN, inf only with the same inf); everything else — message
+    types, array shapes and dtypes, lengths, dict keys, integers (stamps, counts), booleans,
+    strings (names, frame ids), bytes — exactly.
+    """
+    if is_dataclass(expected) and not isinstance(expected, type):
+        if type(actual) is not type(expected):
+            yield f'{where}: type {type(actual).__name__} != {type(expected).__name__}'
+            return
+        for field in fields(expected):
+            name = field.name
+            yield from value_differences(getattr(expected, name), getattr(actual, name),
+                                         f'{where}.{name}', rtol, atol)
+    elif isinstance(expected, np.ndarray):
+        if not isinstance(actual, np.ndarray) or actual.dtype != expected.dtype \
+                or actual.shape != expected.shape:
+            yield (f'{where}: {getattr(actual, "dtype", type(actual))}'
+                   f'{getattr(actual, "shape", "")} != {expected.dtype}{expected.shape}')
+        elif expected.dtype.kind in 'fc':
+            close = np.isclose(actual, expected, rtol=rtol, atol=atol, equal_nan=True)
+            for index in np.argwhere(~close)[:3]:
+                k = tuple(index)
+                yield f'{where}{list(k)}: {actual[k]!r} != {expected[k]!r}'
+        elif not np.array_equal(actual, expected):
+            k = tuple(np.argwhere(actual != expected)[0])
+            yield f'{where}{list(k)}: {actual[k]!r} != {expected[k]!r}'
+    elif isinstance(expected, dict):
+        if not isinstance(actual, dict) or sorted(actual) != sorted(expected):
+            yield f'{where}: keys {sorted(actual) if isinstance(actual, dict) else actual!r}' \
+                f' != {sorted(expected)}'
+            return
+        for key in expected:
+            yield from value_differences(expected[key], actual[key], f'{where}[{key!r}]', rtol,
+                                         atol)
+    elif isinstance(expected, (list, tuple)):
+        if type(actual) is not type(expected) or len(actual) != len(expected):
+            yield f'{where}: {actual!r} != {expected!r}'
+            return
+        for k, (e, a) in enumerate(zip(expected, actual)):
+            yield from value_differences(e, a, f'{where}[{k}]', rtol, atol)
+    elif isinstance(expected, (float, np.floating)):
+        if not isinstance(actual, (float, np.floating)) \
+                or not _close(float(expected), float(actual), rtol, atol):
+            yield f'{where}: {actual!r} != {expected!r}'
+    elif type(actual) is not type(expected) or actual != expected:
+        yield f'{where}: {actual!r} != {expected!r}'
+
+
+def assert_bags_equivalent(expected: Path, actual: Path, rtol: float = BAG_RTOL,
+                           atol: float = BAG_ATOL) -> int:
+    """
+    Assert that two rosbag2 bag folders hold the same recording; return the message count.
+
+    Compared exactly: the folders' file names, metadata.yaml (counts, times, topics, QoS,
+    type hashes), every connection (topic, type, message definition, hash, count,
+    serialisation format, QoS) and, message by message in storage order, the topic and log
+    time and every non-float field.  Float fields of the deserialised messages agree within
+    ``atol + rtol |expected|`` (``BAG_ATOL``, ``BAG_RTOL``): computed floats differ in the
+    last bits between CPUs, so a byte compare of the files would not be portable.
+    """
+    expected, actual = Path(expected), Path(actual)
+    names = sorted(p.name for p in actual.iterdir())
+    assert names == sorted(p.name for p in expected.iterdir()), (expected.name, names)
+    with open(expected / 'metadata.yaml') as a, open(actual / 'metadata.yaml') as b:
+        assert yaml.safe_load(b) == yaml.safe_load(a), f'{expected.name}: metadata.yaml'
+    problems: List[str] = []
+    count = 0
+    with Reader(expected) as want, Reader(actual) as got:
+
+        def description(connection: Any) -> Tuple[Any, ...]:
+            return (connection.id, connection.topic, connection.msgtype, connection.msgdef,
+                    connection.digest, connection.msgcount, connection.ext)
+
+        assert [description(c) for c in got.connections] == \
+            [description(c) for c in want.connections], f'{expected.name}: connections'
+        assert got.message_count == want.message_count
+        missing = object()
+        pairs = zip_longest(want.messages(), got.messages(), fillvalue=missing)
+        for count, (wanted, found) in enumerate(pairs, 1):
+            assert wanted is not missing and found is not missing, \
+                f'{expected.name}: message counts differ at message {count}'
+            (c_want, t_want, raw_want), (c_got, t_got, raw_got) = wanted, found
+            where = f'{expected.name} message {count} ({c_want.topic} at {t_want} ns)'
+            if (c_got.id, c_got.topic, t_got) != (c_want.id, c_want.topic, t_want):
+                problems.append(f'{where}: found {c_got.topic} at {t_got} ns')
+            else:
+                problems.extend(value_differences(
+                    TYPESTORE.deserialize_cdr(raw_want, c_want.msgtype),
+                    TYPESTORE.deserialize_cdr(raw_got, c_got.msgtype), where, rtol, atol))
+            if len(problems) >= 10:
+                break
+    assert not problems, '\n'.join(problems)
+    return count

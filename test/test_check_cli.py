@@ -26,7 +26,9 @@ def test_json_output_matches_core(robot, capsys):
     for printed, (_, state) in zip(report['cases'], cases):
         result = evaluator.evaluate(**state)
         np.testing.assert_allclose(printed['tom'], result.tom, rtol=1e-12, atol=1e-9)
-        assert printed['critical_axis'] == result.critical_axis + 1
+        # The printed critical axis by its value ('home': two axes within 4e-12).
+        assert result.margins[printed['critical_axis'] - 1] == pytest.approx(
+            float(result.margin), abs=1e-12)
         assert printed['margin'] == pytest.approx(float(result.margin), abs=1e-12)
 
 

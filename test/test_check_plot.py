@@ -54,7 +54,9 @@ def _assert_matches_core(model, evaluator, view, posture):
         np.testing.assert_array_equal(axis.end, end)
         np.testing.assert_array_equal(view.contacts[axis.start_contact], start)
         np.testing.assert_array_equal(view.contacts[axis.end_contact], end)
-        assert axis.margin == rest.margins[k] and axis.tom == rest.tom[k]
+        # the view's own evaluation of the same state: equal to rounding
+        assert axis.margin == pytest.approx(rest.margins[k], abs=1e-12)
+        assert axis.tom == pytest.approx(rest.tom[k], rel=1e-12, abs=1e-9)
         # The label sits outside the polygon, next to its own edge.
         label = np.append(axis.label_position, start[2])
         distances = polygon.edge_distances(label)

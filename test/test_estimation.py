@@ -182,8 +182,9 @@ def test_out_of_order_sample_raises_and_is_ignored(bad_time):
         if expected is None:
             assert got is None
         else:
-            np.testing.assert_array_equal(got[0], expected[0])
-            np.testing.assert_array_equal(got[1], expected[1])
+            # the same samples through the same filters: equal to rounding
+            np.testing.assert_allclose(got[0], expected[0], rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(got[1], expected[1], rtol=1e-12, atol=1e-12)
         if k == 2:
             with pytest.raises(ValueError, match='not after'):
                 tested.update(bad_time, np.array([100.0, 100.0]))

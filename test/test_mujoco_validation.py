@@ -272,7 +272,8 @@ def test_tip_over_is_predicted_no_later_than_the_wheels_lift():
               f'φ_{i} <= {TOLERANCE} since t = {samples.time[alarm] - t0:.4f} s; then φ = '
               f'{result.margin[j]:.2e}, critical axis {result.critical_axis[j]}')
         assert result.margin[j] <= TOLERANCE
-        assert tipped[j, result.critical_axis[j]]
+        # an axis it rocks about is critical: by value, so that a tie may go either way
+        assert result.margins[j, tipped[j]].min() <= result.margin[j] + 1e-12
 
     # While the robot is still nearly level (tilt <= 0.02 rad) Σ N·d is the ground's moment and
     # the 2 % criterion holds at every sample; beyond, friction, now out of the base plane, has

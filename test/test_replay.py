@@ -22,7 +22,9 @@ import subprocess
 import sys
 from typing import Any, Dict, List
 
-from bag_helpers import BAGS, copy_bag, copy_with_mcap, JOINT_STATE, joint_state, mcap_file
+from bag_helpers import assert_index_equivalent, assert_summaries_equivalent
+from bag_helpers import assert_timeseries_equivalent, BAGS, copy_bag, copy_with_mcap
+from bag_helpers import JOINT_STATE, joint_state, mcap_file, TS_ATOL, TS_RTOL
 from bag_helpers import message_offsets, OP_CHUNK, read_summary, read_timeseries, Record
 from bag_helpers import robot_model, ROOT, synthetic_records, top_level_records, TYPESTORE
 from bag_helpers import write_bag
@@ -74,6 +76,10 @@ class Run:
     def csv_lines(self, name: str) -> List[str]:
         """Return a bag's timeseries.csv lines, header first."""
         return (self.output / name / 'timeseries.csv').read_text().splitlines()
+
+    def csv(self, name: str) -> Path:
+        """Return the path of a bag's timeseries.csv."""
+        return self.output / name / 'timeseries.csv'
 
     def index(self) -> List[Dict[str, str]]:
         """Return the rows of index.csv."""
@@ -179,9 +185,11 @@ def test_summary_is_consistent_with_the_timeseries(bundled, name):
     assert np.all(np.diff(t) > 0)
     assert s['start'] == pytest.approx(t[0], abs=1e-6)
     assert s['end'] == pytest.approx(t[-1], abs=1e-6)
-    # φ = min φ_i on the critical axis, every row.
+    # φ = min φ_i on the critical axis, every row: exactly, φ is a copy of one φ_i (and the
+    # csv's 17 digits round-trip); the axis by its value, as ties may be broken either way.
     np.testing.assert_array_equal(margin, per_axis.min(axis=1))
-    np.testing.assert_array_equal(ts['critical_axis'], per_axis.argmin(axis=1) + 1)
+    np.testing.assert_array_equal(per_axis[np.arange(rows), ts['critical_axis'].astype(int) - 1],
+                                  margin)
     # The minimum: value, time and axis of the csv's smallest φ.
     worst = int(np.argmin(margin))
     assert s['min_margin'] == margin[worst]
@@ -235,14 +243,20 @@ def test_margins_equal_the_single_state_path(bundled, name):
     for i in range(n_axes):
         np.testing.assert_allclose([o.result.margins[i] for o in outputs],
                                    ts[f'margin_{i + 1}'], **close)
+        # TOM [N·m]: 1e-12 of TOM_norm (~100-400 N·m), as the margins
         np.testing.assert_allclose([o.result.tom[i] for o in outputs], ts[f'tom_{i + 1}'],
-                                   **close)
+                                   rtol=1e-12, atol=1e-10)
     for k, axis in enumerate('xyz'):
         np.testing.assert_allclose([o.result.zmp[k] for o in outputs], ts[f'zmp_{axis}'],
                                    **close)
     np.testing.assert_allclose([o.result.zmp_distance for o in outputs], ts['zmp_distance'],
                                **close)
-    assert [int(o.result.critical_axis) + 1 for o in outputs] == list(ts['critical_axis'])
+    # The critical axis by its value (the home posture has two axes 3.7e-12 apart).
+    per_axis = np.column_stack([ts[f'margin_{i + 1}'] for i in range(n_axes)])
+    np.testing.assert_allclose(per_axis[np.arange(len(outputs)),
+                                        [int(o.result.critical_axis) for o in outputs]],
+                               ts['margin'], **close)
+    # Levels exactly: no margin of a bundled bag is within 8e-5 of a threshold.
     assert [o.level.name for o in outputs] == list(ts['alarm'])
     np.testing.assert_array_equal([o.joint_age for o in outputs], ts['joint_age'])
     np.testing.assert_array_equal([o.odom_age for o in outputs], ts['odom_age'])
@@ -321,10 +335,10 @@ def test_params_file_round_trip(tmp_path, bundled):
     run = run_replay(tmp_path / 'file', BRAKE, '--params-file', params)
     assert run.code == replay.EXIT_FAIL_LEVEL
     assert run.summary(BRAKE.name)['robot'] == 'reference_dual_arm'    # robot_config
-    assert run.csv_lines(BRAKE.name) == bundled.csv_lines(BRAKE.name)  # = the defaults
+    assert_timeseries_equivalent(run.csv(BRAKE.name), bundled.csv(BRAKE.name))  # = defaults
     tiago = BAGS / 'tiago_reach_brake'
     run = run_replay(tmp_path / 'tiago', tiago, '--params-file', PARAMS / 'tiago_dual.yaml')
-    assert run.csv_lines(tiago.name) == bundled.csv_lines(tiago.name)
+    assert_timeseries_equivalent(run.csv(tiago.name), bundled.csv(tiago.name))
     # A higher warn threshold than the bag's minimum (+0.644) makes it WARN, not fail.
     static = BAGS / 'reference_static_reach'
     assert bundled.summary(static.name)['max_level'] == 'OK'
@@ -337,7 +351,8 @@ def test_params_file_round_trip(tmp_path, bundled):
                       'warn_threshold:=0.8', '--fail-on', 'WARN').code == 1
     # The margins themselves do not depend on the thresholds.
     margins = run.timeseries(static.name)['margin']
-    np.testing.assert_array_equal(margins, bundled.timeseries(static.name)['margin'])
+    np.testing.assert_allclose(margins, bundled.timeseries(static.name)['margin'],
+                               rtol=TS_RTOL, atol=TS_ATOL)
 
 
 def test_payload_parameter_changes_the_margins(tmp_path, monkeypatch, bundled):
@@ -354,7 +369,7 @@ def test_repeated_calls_do_not_share_parameters(tmp_path, monkeypatch, bundled):
     first = run_replay(tmp_path / 'a', tip, '-p', 'platform_inertia:=false')
     second = run_replay(tmp_path / 'b', tip)
     assert first.summary(tip.name)['min_margin'] != second.summary(tip.name)['min_margin']
-    assert second.csv_lines(tip.name) == bundled.csv_lines(tip.name)
+    assert_timeseries_equivalent(second.csv(tip.name), bundled.csv(tip.name))
 
 
 # -- robots ----------------------------------------------------------------------------------
@@ -548,15 +563,15 @@ def test_truncated_mcap_scores_every_message_before_the_cut(tmp_path, bundled, b
     joints_read = s['messages_read']['/joint_states']
     read = {f'{t:.9f}' for t in _joint_stamps(BRAKE)[:joints_read]}
     intact = bundled.csv_lines(BRAKE.name)
-    expected = [line for line in intact[1:] if line.split(',')[0] in read]
+    expected = [k for k, line in enumerate(intact[1:]) if line.split(',')[0] in read]
     if expected:
-        assert run.csv_lines('cut') == intact[:1] + expected
+        assert_timeseries_equivalent(run.csv('cut'), bundled.csv(BRAKE.name), rows=expected)
         assert s['samples_evaluated'] == len(expected)
     else:
         assert s['samples_evaluated'] == 0
         assert not (tmp_path / 'out' / 'cut' / 'timeseries.csv').exists()
     if where == 'in the summary section':
-        assert run.csv_lines('cut') == intact
+        assert_timeseries_equivalent(run.csv('cut'), bundled.csv(BRAKE.name))
 
 
 def test_truncated_mcap_with_auto_robot(tmp_path, bundled, brake_layout):
@@ -568,8 +583,8 @@ def test_truncated_mcap_with_auto_robot(tmp_path, bundled, brake_layout):
     s = run.summary('half')
     assert s['robot'] == 'reference_dual_arm' and s['salvaged']
     assert 'damaged' in _error_text(run, 'half')
-    lines = run.csv_lines('half')
-    assert len(lines) > 500 and lines == bundled.csv_lines(BRAKE.name)[:len(lines)]
+    assert len(run.csv_lines('half')) > 500
+    assert_timeseries_equivalent(run.csv('half'), bundled.csv(BRAKE.name), prefix=True)
 
 
 @pytest.mark.parametrize('size', [0, 5])
@@ -634,9 +649,8 @@ def test_corrupt_record_in_a_chunk_scores_the_messages_before_it(tmp_path, bundl
     text = _error_text(run, bag.name)
     assert 'damaged' in text and re.search(r'byte \d+', text), text
     assert sum(s['messages_read'].values()) == damaged_message
-    lines = run.csv_lines(bag.name)
-    assert len(lines) > damaged_message * 0.7
-    assert lines == bundled.csv_lines(BRAKE.name)[:len(lines)]
+    assert len(run.csv_lines(bag.name)) > damaged_message * 0.7
+    assert_timeseries_equivalent(run.csv(bag.name), bundled.csv(BRAKE.name), prefix=True)
 
 
 FLIPS = [(fraction, delta) for fraction in (0.001, 0.3, 0.7, 0.999) for delta in (3, 40, 300)]
@@ -732,17 +746,13 @@ def test_batch_with_broken_bags_scores_the_others(tmp_path, bundled, brake_layou
     assert [row['bag'] for row in index] == [str(p) for p in inputs]
     assert [row['status'] for row in index] == ['ok', 'error', 'error', 'error', 'critical']
     for bag in good:
-        assert run.csv_lines(bag.name) == bundled.csv_lines(bag.name)
+        assert_timeseries_equivalent(run.csv(bag.name), bundled.csv(bag.name))
     for bag in (junk, cut, missing):
         row = index[inputs.index(bag)]
         assert str(bag) in row['errors'], row
         assert str(bag) in run.out
     with open(tmp_path / 'out' / 'index.json') as stream:
         assert [r['status'] for r in json.load(stream)] == [r['status'] for r in index]
-
-
-def _comparable(summary: Dict[str, Any]) -> Dict[str, Any]:
-    return {k: v for k, v in summary.items() if k != 'seconds_to_score'}
 
 
 def test_jobs_2_gives_the_same_results_as_jobs_1(tmp_path, brake_layout):
@@ -757,13 +767,11 @@ def test_jobs_2_gives_the_same_results_as_jobs_1(tmp_path, brake_layout):
     assert one.code == two.returncode == replay.EXIT_ERROR, two.stdout + two.stderr
     for path in inputs:
         name = Path(path).name
-        assert _comparable(one.summary(name)) == _comparable(read_summary(tmp_path / 'two',
-                                                                          name))
+        assert_summaries_equivalent(read_summary(tmp_path / 'two', name), one.summary(name))
         if name != 'broken' or (tmp_path / 'one' / name / 'timeseries.csv').exists():
-            assert one.csv_lines(name) == (tmp_path / 'two' / name / 'timeseries.csv') \
-                .read_text().splitlines()
-    assert (tmp_path / 'one' / 'index.csv').read_text() == \
-        (tmp_path / 'two' / 'index.csv').read_text()
+            assert_timeseries_equivalent(tmp_path / 'two' / name / 'timeseries.csv',
+                                         one.csv(name))
+    assert_index_equivalent(tmp_path / 'two' / 'index.csv', tmp_path / 'one' / 'index.csv')
 
 
 def _scored_messages(scored: Path) -> Dict[str, list]:
@@ -800,6 +808,7 @@ def test_write_bag_adds_the_node_topics(tmp_path):
         copied = [(c.topic, t, bytes(d)) for c, t, d in reader.messages(connections=kept)]
     assert copied == original
     found = _scored_messages(scored)
+    # The outputs are copies of the numbers the csv holds (17 digits: exact): bit for bit.
     margins = [m.data for _, m in found['/tosm_monitor/margin']]
     np.testing.assert_array_equal(margins, ts['margin'])
     axis = np.array([list(m.data) for _, m in found['/tosm_monitor/axis_margins']])
@@ -851,9 +860,9 @@ def test_sqlite3_bag_gives_the_same_scores(tmp_path, bundled):
     assert list(bag.glob('*.db3')) and not list(bag.glob('*.mcap'))
     run = run_replay(tmp_path / 'out', bag)
     assert run.code == replay.EXIT_OK
-    assert run.csv_lines(name) == bundled.csv_lines(name)
+    assert_timeseries_equivalent(run.csv(name), bundled.csv(name))
     s = run.summary(name)
-    assert _comparable({**s, 'bag': ''}) == _comparable({**bundled.summary(name), 'bag': ''})
+    assert_summaries_equivalent({**s, 'bag': ''}, {**bundled.summary(name), 'bag': ''})
 
 
 def test_bare_mcap_file(tmp_path, bundled):
@@ -862,7 +871,7 @@ def test_bare_mcap_file(tmp_path, bundled):
     run = run_replay(tmp_path / 'out', loose)
     assert run.code == replay.EXIT_FAIL_LEVEL
     assert run.summary('loose')['robot'] == 'tiago_dual'
-    assert run.csv_lines('loose') == bundled.csv_lines('tiago_tip_over')
+    assert_timeseries_equivalent(run.csv('loose'), bundled.csv('tiago_tip_over'))
 
 
 def test_folders_and_globs_expand_to_bags(tmp_path):
@@ -903,7 +912,7 @@ def test_no_timeseries_gives_the_same_summary(tmp_path):
     assert full.code == bare.code == replay.EXIT_FAIL_LEVEL
     assert (tmp_path / 'full' / BRAKE.name / 'timeseries.csv').exists()
     assert not (tmp_path / 'bare' / BRAKE.name / 'timeseries.csv').exists()
-    assert _comparable(full.summary(BRAKE.name)) == _comparable(bare.summary(BRAKE.name))
+    assert_summaries_equivalent(bare.summary(BRAKE.name), full.summary(BRAKE.name))
 
 
 def test_filter_overflow_falls_back_to_the_online_monitor(tmp_path):

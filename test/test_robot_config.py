@@ -496,7 +496,9 @@ def test_base_frame_other_than_urdf_root(tmp_path):
         np.testing.assert_allclose(result_root.tom, result_fp.tom, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(result_root.margins, result_fp.margins, rtol=1e-9,
                                    atol=1e-12)
-        assert result_root.critical_axis == result_fp.critical_axis
+        # the critical axis by its value (another frame: ties may be broken either way)
+        assert result_fp.margins[result_root.critical_axis] == pytest.approx(
+            result_fp.margin, rel=1e-9, abs=1e-12)
         np.testing.assert_allclose(result_root.contact_wrench,
                                    root_m_fp.act(pin.Force(result_fp.contact_wrench)).vector,
                                    rtol=1e-9, atol=1e-9)

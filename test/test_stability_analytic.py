@@ -262,10 +262,10 @@ def test_rest_tom_is_weight_times_distance(pm, q):
     expected = weight_tom(masses)
     np.testing.assert_allclose(result.tom, expected, rtol=1e-10, atol=1e-9)
     np.testing.assert_allclose(result.margins, expected / ev.tom_norm, rtol=1e-10, atol=1e-12)
-    assert result.critical_axis == int(np.argmin(expected))
+    # The critical axis by its value: symmetric postures (q_1 = 0) tie two axes exactly.
+    assert expected[result.critical_axis] == pytest.approx(expected.min(), rel=1e-10, abs=1e-9)
     assert result.margin == pytest.approx(expected.min() / ev.tom_norm, rel=1e-10, abs=1e-12)
-    np.testing.assert_allclose(result.critical_edge,
-                               ev.polygon.edge(int(np.argmin(expected))))
+    np.testing.assert_allclose(result.critical_edge, ev.polygon.edge(result.critical_axis))
     mass, com = com_of(masses)
     np.testing.assert_allclose(result.contact_wrench[:3], [0.0, 0.0, mass * G], atol=1e-9)
     np.testing.assert_allclose(result.zmp, [com[0], com[1], 0.0], atol=1e-12)
@@ -437,7 +437,8 @@ def test_tom_is_normal_force_times_zmp_distance(pm, q, dq, ddq, twist, accel, gr
         gap = np.maximum([zmp[0] - 0.5, -0.4 - zmp[0]], 0.0).max(), \
             np.maximum([zmp[1] - 0.4, -0.4 - zmp[1]], 0.0).max()
         assert result.zmp_distance == pytest.approx(-math.hypot(*gap), abs=1e-12)
-    assert np.sign(result.margin) == np.sign(result.zmp_distance) or result.margin == 0.0
+    assert np.sign(result.margin) == np.sign(result.zmp_distance) \
+        or max(abs(result.margin), abs(result.zmp_distance)) <= 1e-12   # 0 within rounding
 
 
 # -- the sign of the moment term -------------------------------------------------------------
@@ -594,8 +595,15 @@ def _same_result(a, b, rtol=1e-12, atol=1e-12):
                  'zmp_distance'):
         np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=rtol, atol=atol,
                                    equal_nan=True, err_msg=name)
-    np.testing.assert_array_equal(a.critical_axis, b.critical_axis)
     np.testing.assert_array_equal(a.valid, b.valid)
+    # The critical axis by its value (a tie, e.g. of a symmetric state, may go either way):
+    # each result's axis is a minimal axis of the other's margins.
+    for x, y in ((a, b), (b, a)):
+        axis, valid = np.atleast_1d(x.critical_axis), np.atleast_1d(x.valid)
+        np.testing.assert_array_equal(axis < 0, ~valid)
+        chosen = np.take_along_axis(np.atleast_2d(y.margins), np.maximum(axis, 0)[:, None], 1)
+        np.testing.assert_allclose(chosen[valid, 0], np.atleast_1d(y.margin)[valid],
+                                   rtol=rtol, atol=atol, err_msg='critical_axis')
 
 
 @SETTINGS
@@ -843,7 +851,9 @@ def test_reference_robot_half_turn_symmetry():
                                    atol=1e-10 * scale)
         np.testing.assert_allclose(turned.contact_wrench, turn_screw(result.contact_wrench),
                                    rtol=1e-10, atol=1e-10 * scale)
-        assert turned.critical_axis == mapping[result.critical_axis]
+        # the turned critical axis by its value: the image of a minimal axis
+        original = list(mapping).index(turned.critical_axis)
+        assert result.margins[original] == pytest.approx(result.margin, rel=1e-10, abs=1e-12)
         np.testing.assert_allclose(turned.zmp, half_turn @ result.zmp, atol=1e-9,
                                    equal_nan=True)
 

@@ -538,11 +538,24 @@ def test_left_and_right_maps_are_symmetric(ref, ref_ev, solvers, grid, left_maps
     np.testing.assert_array_equal(np.isfinite(right.psi), np.isfinite(left.psi))
     np.testing.assert_allclose(right.psi, left.psi, atol=PSI_TOL)
     np.testing.assert_array_equal(right.reachable, left.reachable)
-    np.testing.assert_array_equal(right.worst_pose, left.worst_pose)
-    hit = np.isfinite(left.psi)
-    difference = right.worst_q[hit] - left.worst_q[hit]
-    difference[:, 0] -= math.pi
-    np.testing.assert_allclose(_wrap(difference), 0.0, atol=1e-9)
+    # The worst pose and configuration, by value: where two poses (or IK solutions) give the
+    # same φ to rounding, either map may pick either one (at some points the spiral's two pole
+    # orientations, tool z down and up, tie to 4e-16).  Each side's worst configuration,
+    # carried to the other arm (joint 1 ∓ π), must reach that side's pose with its ψ.
+    rotations = pose_rotations(N_P)
+    sides = (('left', hold, grid.points, rotations, left, right, -math.pi),
+             ('right', hold_right, mirrored.points, S @ rotations, right, left, math.pi))
+    for arm, arm_hold, points, arm_rotations, own, other, shift in sides:
+        dq, ddq = _motion(ref, arm, case)
+        for b in np.flatnonzero(np.isfinite(left.psi)):
+            q_arm = other.worst_q[b].copy()
+            q_arm[0] += shift
+            target = np.eye(4)
+            target[:3, :3], target[:3, 3] = arm_rotations[other.worst_pose[b]], points[b]
+            np.testing.assert_allclose(_tool_poses(ref, arm, arm_hold, q_arm[None])[0], target,
+                                       atol=POSE_TOL)
+            assert _phi(ref_ev, ref, arm, arm_hold, q_arm, dq, ddq) == pytest.approx(
+                own.psi[b], abs=PSI_TOL), (arm, b)
 
 
 def test_speed_sweep_is_even(ref, ref_ev):
@@ -614,12 +627,24 @@ def test_run_outputs(ref, ref_ev, run_output):
         saved = np.load(out / f'map_{case}.npz')
         np.testing.assert_allclose(saved['points'], grid.points, atol=1e-12)
         np.testing.assert_array_equal(saved['index'], grid.index)
-        # The run's 8 slices, merged, equal one map of the whole grid.
+        # The run's 8 slices, merged, equal one map of the whole grid: ψ to rounding (the
+        # same evaluations in other batches), the counts exactly, the worst pose by value
+        # (a tie may be broken either way): its saved configuration reaches it with ψ.
         direct = map_workspace(ref, ref_ev, 'left', case, ref.posture('zero'), grid, solver,
                                RUN_RESOLUTION['n_p'])
-        np.testing.assert_array_equal(saved['psi'], direct.psi)
+        np.testing.assert_allclose(saved['psi'], direct.psi, rtol=0, atol=1e-12)
         np.testing.assert_array_equal(saved['reachable'], direct.reachable)
-        np.testing.assert_array_equal(saved['worst_pose'], direct.worst_pose)
+        np.testing.assert_array_equal(saved['worst_pose'] < 0, direct.worst_pose < 0)
+        dq, ddq = _motion(ref, 'left', case)
+        rotations = pose_rotations(RUN_RESOLUTION['n_p'])
+        for b in np.flatnonzero(saved['worst_pose'] >= 0):
+            target = np.eye(4)
+            target[:3, :3], target[:3, 3] = rotations[saved['worst_pose'][b]], grid.points[b]
+            np.testing.assert_allclose(_tool_poses(ref, 'left', ref.posture('zero'),
+                                                   saved['worst_q'][b][None])[0], target,
+                                       atol=POSE_TOL)
+            assert _phi(ref_ev, ref, 'left', ref.posture('zero'), saved['worst_q'][b], dq,
+                        ddq) == pytest.approx(direct.psi[b], abs=PSI_TOL), (case, b)
         psi = saved['psi'][np.isfinite(saved['psi'])]
         stats = summary['cases'][case]
         assert stats['points'] == len(psi) > 0
