@@ -843,10 +843,13 @@ class StabilityMonitor:
             record.current = True
             record.last_stamp, record.last_deviation = stamp, float(deviation[k])
 
-    def joint_state(self, sample: JointStateSample, source: str = 'joint_states'
-                    ) -> Optional[MonitorOutput]:
+    def joint_state(self, sample: JointStateSample, source: str = 'joint_states',
+                    predict: bool = True) -> Optional[MonitorOutput]:
         """
         Feed one joint-state sample; return the evaluated state when one can be given.
+
+        ``predict``: also the predicted margin (Kalman estimator; the node asks for it only
+        while its outputs have subscribers).
 
         Returns None, with ``problem`` set, while joints are missing or stale, the filters
         warm up, odometry is missing or stale; also when the sample is rejected (counted in
@@ -858,7 +861,7 @@ class StabilityMonitor:
         try:
             result = self.evaluator.evaluate(prepared.q, prepared.dq, prepared.ddq,
                                              prepared.twist, prepared.accel, prepared.gravity)
-            prediction = self.predict(prepared, result)
+            prediction = self.predict(prepared, result) if predict else None
         except ValueError as error:
             self.problem = f'no margin: {error}'
             return None

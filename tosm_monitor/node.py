@@ -263,7 +263,11 @@ class TosmMonitorNode(Node):
         received = self._received(topic)
         start = time.perf_counter()
         try:        # _guarded inline, without a closure per input
-            output = self.monitor.joint_state(joint_state_sample(msg), topic)
+            # The prediction is lazy too: only while ~/predicted_margin or ~/time_to_critical
+            # has a subscriber (the alarm does not use it).
+            predict = (self._pub_predicted.get_subscription_count() > 0
+                       or self._pub_time_to_critical.get_subscription_count() > 0)
+            output = self.monitor.joint_state(joint_state_sample(msg), topic, predict)
         except Exception as error:  # a monitor must outlive any single message
             self._reject(topic, error)
             return

@@ -55,6 +55,8 @@ REGULAR_RHO = (-0.35, -0.25)  # ρ below the first: a regular clock; above the s
 _STEADY_RTOL = 1e-12         # covariance change below which the gains are steady
 _PRIOR_STD = (10.0, 100.0, 1.0e4)   # prior std of q̇, q̈, q⃛ at a run's first sample
 VELOCITY_GATE = 6.0          # [σ] a measured velocity farther from the prediction is not used
+_SETTLE_STEPS = 100          # samples of a run with gains made sample by sample
+_SETTLE_ITERATIONS = 5000    # at most, to the fixed point of one interval's covariance
 
 
 @dataclass(frozen=True)
@@ -236,48 +238,83 @@ class _GainSchedule:
         self._p = self._p0
         self._interval: Optional[int] = None
         self._is_steady = False
+        self._steps = 0
 
     def start(self) -> int:
         """Return the gain index of a run's first sample (state set from the measurement)."""
         self._p = self._p0
         self._interval = None
         self._is_steady = False
+        self._steps = 0
         return 0
 
-    def step(self, interval: float) -> int:
-        """
-        Return the gain index for the next sample, ``interval`` [s] after the previous.
-
-        The covariance runs on the interval rounded to a relative ``GAIN_QUANTUM``.
-        """
-        key = round(math.log(max(interval, 1e-9)) / _LOG_STEP)
-        if self._is_steady and key == self._interval:
-            return self._steady[key][0]
-        cached = self._steady.get(key)
-        if cached is not None and self._is_steady:
-            self._steady.move_to_end(key)
-            self._p = cached[1]
-            self._interval = key
-            return cached[0]
+    def _model(self, key: int) -> Tuple[np.ndarray, np.ndarray]:
         model = self._models.get(key)
         if model is None:
             t = math.exp(key * _LOG_STEP)
             model = self._models[key] = (_transition(t), _process_noise(t, self.psd))
             if len(self._models) > 4 * self.CACHE:
                 self._models.clear()
-        f, q = model
-        prior = f @ self._p @ f.T + q
+        return model
+
+    def _recursion(self, f: np.ndarray, q: np.ndarray, p: np.ndarray) -> tuple:
+        """Return (prior, innovation covariance, gain, I - K H, posterior) after P."""
+        prior = f @ p @ f.T + q
         s = self.h @ prior @ self.h.T + self.r
         k = np.linalg.solve(s, self.h @ prior).T      # P Hᵀ S⁻¹ (S, P symmetric)
         i_kh = np.eye(4) - k @ self.h
-        p = i_kh @ prior @ i_kh.T + k @ self.r @ k.T  # Joseph form: stays symmetric, > 0
-        converged = key == self._interval and np.all(
-            np.abs(p - self._p) <= _STEADY_RTOL * np.abs(p))
+        return prior, s, k, i_kh, i_kh @ prior @ i_kh.T + k @ self.r @ k.T   # Joseph form
+
+    def _entry(self, f: np.ndarray, p_before: np.ndarray, prior: np.ndarray, s: np.ndarray,
+               k: np.ndarray, i_kh: np.ndarray) -> int:
         self.gains.append((i_kh, k))
         self.gates.append(VELOCITY_GATE * math.sqrt(s[1, 1]) if self.measured else math.inf)
         # RTS smoother gain of the previous sample: P_{k-1} Fᵀ (P⁻_k)⁻¹ (``recorded(smooth)``)
-        self.smoother_gains.append(np.linalg.solve(prior, f @ self._p).T)
-        index = len(self.gains) - 1
+        self.smoother_gains.append(np.linalg.solve(prior, f @ p_before).T)
+        return len(self.gains) - 1
+
+    def _settle(self, key: int) -> Tuple[int, np.ndarray]:
+        """Return the steady gains of one interval: the covariance iterated to its fixed point."""
+        f, q = self._model(key)
+        p = self._p
+        for _ in range(_SETTLE_ITERATIONS):
+            prior, s, k, i_kh, after = self._recursion(f, q, p)
+            done = np.all(np.abs(after - p) <= _STEADY_RTOL * np.abs(after))
+            p = after
+            if done:
+                break
+        prior, s, k, i_kh, p = self._recursion(f, q, p)
+        entry = (self._entry(f, p, prior, s, k, i_kh), p)
+        self._steady[key] = entry
+        if len(self._steady) > self.CACHE:
+            self._steady.popitem(last=False)
+        return entry
+
+    def step(self, interval: float) -> int:
+        """
+        Return the gain index for the next sample, ``interval`` [s] after the previous.
+
+        The covariance runs on the interval rounded to a relative ``GAIN_QUANTUM``: sample by
+        sample while a run starts, then (or as soon as it has converged) the steady gains of
+        that interval, made once and reused (irregular streams cost a look-up, too).
+        """
+        key = round(math.log(max(interval, 1e-9)) / _LOG_STEP)
+        if self._is_steady and key == self._interval:
+            return self._steady[key][0]
+        self._steps += 1
+        if self._is_steady or self._steps > _SETTLE_STEPS:
+            entry = self._steady.get(key)
+            if entry is None:
+                entry = self._settle(key)
+            else:
+                self._steady.move_to_end(key)
+            self._p, self._interval, self._is_steady = entry[1], key, True
+            return entry[0]
+        f, q = self._model(key)
+        prior, s, k, i_kh, p = self._recursion(f, q, self._p)
+        converged = key == self._interval and np.all(
+            np.abs(p - self._p) <= _STEADY_RTOL * np.abs(p))
+        index = self._entry(f, self._p, prior, s, k, i_kh)
         self._is_steady = bool(converged)
         if converged:
             self._steady[key] = (index, p)
