@@ -305,7 +305,9 @@ class PlatformEstimator:
     @property
     def finite(self) -> bool:
         """Return False if the state overflowed (finite inputs, non-finite estimates)."""
-        return math.isfinite(float(self._linear.x.sum() + self._angular.x.sum()))
+        angular = self._angular
+        return math.isfinite(float(self._linear.x.sum() + angular.tilt.x.sum()
+                                   + angular.yaw.x.sum()))
 
     def snapshot(self, covariances: bool = False) -> np.ndarray:
         """
@@ -403,8 +405,6 @@ class PlatformEstimator:
         Predicted from the latest measurement, without changing the filter.
         """
         dt = 0.0 if self._ns is None else (ns - self._ns) * 1e-9
-        f = _transition(dt)
-        linear, angular = f @ self._linear.x[:3], f @ self._angular.x
-        return (np.concatenate([linear[0], angular[0]]),
-                np.concatenate([linear[1], angular[1]]),
-                np.concatenate([linear[2], angular[2]]))
+        x = np.hstack([self._linear.x[:3], self._angular.tilt.x, self._angular.yaw.x])
+        # F(dt) x written out: the same as the matrix product, one pass over (3, 6)
+        return (x[0] + dt * (x[1] + 0.5 * dt * x[2]), x[1] + dt * x[2], x[2].copy())

@@ -57,6 +57,7 @@ _PRIOR_STD = (10.0, 100.0, 1.0e4)   # prior std of q̇, q̈, q⃛ at a run's fir
 VELOCITY_GATE = 6.0          # [σ] a measured velocity farther from the prediction is not used
 _SETTLE_STEPS = 100          # samples of a run with gains made sample by sample
 _SETTLE_ITERATIONS = 5000    # at most, to the fixed point of one interval's covariance
+_SETTLE_RTOL = 1e-6          # close enough to it (the gains then agree to about as much)
 
 
 @dataclass(frozen=True)
@@ -215,7 +216,7 @@ class _GainSchedule:
     (the first sample's entry sets x from the measurement).
     """
 
-    CACHE = 64
+    CACHE = 512              # steady gains kept (intervals within ±GAIN_QUANTUM share one)
 
     def __init__(self, noise: JointNoise, measured: bool):
         self.measured = measured
@@ -279,7 +280,7 @@ class _GainSchedule:
         p = self._p
         for _ in range(_SETTLE_ITERATIONS):
             prior, s, k, i_kh, after = self._recursion(f, q, p)
-            done = np.all(np.abs(after - p) <= _STEADY_RTOL * np.abs(after))
+            done = np.all(np.abs(after - p) <= _SETTLE_RTOL * np.abs(after))
             p = after
             if done:
                 break
