@@ -363,3 +363,38 @@ def test_absurd_imu_values_give_no_margin_in_both_modes(evaluator):
     np.testing.assert_array_equal(series.stamp, expected.stamp)
     np.testing.assert_allclose(series.result.margin, expected.result.margin, rtol=1e-11,
                                atol=1e-11)
+
+
+def test_velocities_that_contradict_the_positions_are_not_used(evaluator):
+    """
+    Kalman: joints that stand still while JointState.velocity says 0.3 rad/s (a driver's bug).
+
+    The velocities are not used (counted, in both modes alike), and the estimate follows the
+    positions: the margin stays the one at rest, no acceleration is made up.
+    """
+    names = tuple(evaluator.robot.joint_names)
+    home = evaluator.robot.posture('home')
+    base = evaluator.robot.config.base_frame
+    settings = _settings(evaluator, False, 'kalman')
+    rest = float(evaluator.evaluate(home).margin)
+    counts = []
+    for deferred in (False, True):
+        monitor = StabilityMonitor(evaluator, settings, deferred)
+        margins = []
+        for k in range(300):
+            ns = EPOCH_NS + k * 2_000_000
+            if k % 5 == 0:
+                monitor.odometry(OdometrySample(ns * 1e-9, base, np.zeros(6), ns))
+            sample = JointStateSample(ns * 1e-9, names, home, np.full(12, 0.3), ns)
+            if deferred:
+                monitor.record_joint_state(sample)
+            else:
+                output = monitor.joint_state(sample)
+                if output is not None:
+                    margins.append(float(output.result.margin))
+        if deferred:
+            margins = monitor.score_batch(monitor.resolve()).result.margin.tolist()
+        counts.append(monitor.velocities_unused)
+        assert len(margins) > 250
+        assert abs(margins[-1] - rest) < 1e-3 and min(margins[50:]) > rest - 0.05
+    assert counts[0] == counts[1] > 250 * 12

@@ -300,6 +300,7 @@ class _JointFilter:
     last_ns: Optional[int] = None  # its last sample [ns], for the gap rule
     rows: List[int] = field(default_factory=list)   # deferred: sample id of each row
     locked: Optional[_LockedLayout] = None   # locked joints the messages report
+    gated: int = 0                 # its estimator's velocity rejections already counted
 
 
 @dataclass
@@ -447,6 +448,7 @@ class InputStats:
     last_reason: str = ''
     time_resets: int = 0
     backwards_run: int = 0
+    velocities_unused: int = 0     # measured joint velocities the Kalman filter did not use
 
 
 class _Period:
@@ -508,6 +510,7 @@ class StabilityMonitor:
         self._lockable = {joint.name: (joint, allowed / joint.sensitivity)
                           for joint in self.robot.locked_joints if joint.sensitivity > 0.0}
         self.locked_motion: Dict[str, LockedMotion] = {}
+        self.velocities_unused = 0      # measured velocities not used (Kalman; all sources)
         self._layouts: Dict[Tuple[str, ...], Tuple[np.ndarray, np.ndarray]] = {}
         self._q = np.zeros(n)
         self._dq = np.zeros(n)
@@ -986,6 +989,12 @@ class StabilityMonitor:
             self._q[index] = q
             motion = joint_filter.estimator.update(ns, q, dq)
             ready = motion is not None
+            if measured and self._platform is not None:
+                gated = joint_filter.estimator.velocity_rejections
+                if gated != joint_filter.gated:    # velocities that contradict positions
+                    stats.velocities_unused += gated - joint_filter.gated
+                    self.velocities_unused += gated - joint_filter.gated
+                    joint_filter.gated = gated
             if ready:
                 self._dq[index], self._ddq[index] = motion
                 if self._platform is not None:
@@ -1109,6 +1118,7 @@ class StabilityMonitor:
                 continue
             if isinstance(joint_filter.estimator, KalmanJointEstimator):
                 q, dq, ddq, ready = joint_filter.estimator.recorded(self.settings.smoother)
+                self.velocities_unused += joint_filter.estimator.velocity_rejections
             else:
                 q, dq, ddq, ready = joint_filter.estimator.recorded()
             if not (np.isfinite(dq[ready]).all() and np.isfinite(ddq[ready]).all()):

@@ -401,6 +401,9 @@ class TosmMonitorNode(Node):
                 values.append((f'{topic}: rejected {reason}', count))
             if stats.time_resets:
                 values.append((f'{topic}: time resets', stats.time_resets))
+            if stats.velocities_unused:
+                values.append((f'{topic}: velocities not used (contradict the positions)',
+                               stats.velocities_unused))
             if stats.last_reason:
                 values.append((f'{topic}: last rejection', stats.last_reason))
         if self._compute_us:

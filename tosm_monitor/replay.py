@@ -419,6 +419,12 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
             f'off by up to {m.moment_bound:.3g} N·m '
             f'({100 * m.moment_bound / evaluator.tom_norm:.1f}% of TOM_norm); monitor it '
             '(arms or extra_joints) or lock it at its real value')
+    report['velocities_unused'] = monitor.velocities_unused
+    if monitor.velocities_unused:
+        report['warnings'].append(
+            f'{monitor.velocities_unused} measured joint velocities were not used: more than 6 '
+            'σ from what the positions say (JointState.velocity inconsistent with '
+            'JointState.position, e.g. zeros while moving); the estimate follows the positions')
     report['rejected'] = {topic: dict(stats.rejected) for topic, stats
                           in sorted(monitor.stats.items()) if stats.rejected}
     report['accepted'] = {topic: stats.accepted for topic, stats

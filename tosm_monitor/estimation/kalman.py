@@ -537,8 +537,9 @@ class KalmanJointEstimator:
                 gain, len(self._schedules[True][c].gates) - 1)]
             gates = np.where(measured, gates, np.inf)
             a[start] = 0.0
-            states[:, :, index] = _linear_recursion(a, transition, b, q[:, index],
-                                                    v[:, index], gates)
+            states[:, :, index], gated = _linear_recursion(a, transition, b, q[:, index],
+                                                           v[:, index], gates)
+            self.velocity_rejections += gated
             if smooth:
                 smoother = [np.array(self._schedules[m][c].smoother_gains) for m in (0, 1)]
                 c_rows = np.where(measured[:, None, None],
@@ -579,7 +580,9 @@ def _transitions(intervals: np.ndarray) -> np.ndarray:
 def _linear_recursion(a: np.ndarray, f: np.ndarray, b: np.ndarray, q: np.ndarray,
                       v: np.ndarray, gates: np.ndarray) -> np.ndarray:
     """
-    Return x_k = A_k P_k + B_k [q_k; v_k] with P_k = F_k x_{k-1}, every row: (n, 4, m).
+    Return (x, velocities not used): x_k = A_k P_k + B_k [q_k; v_k], P_k = F_k x_{k-1}.
+
+    x is (n, 4, m), every row.
 
     v_k is replaced by the prediction P_k[1] for a joint where it is off by more than
     ``gates[k]`` (inf: never; no velocity measured: B's second column is 0).  Step by step
@@ -591,15 +594,17 @@ def _linear_recursion(a: np.ndarray, f: np.ndarray, b: np.ndarray, q: np.ndarray
     x = np.zeros((4, m))
     inputs = b[:, :, :1] * q[:, None, :] + b[:, :, 1:] * v[:, None, :]
     gated = np.isfinite(gates)
+    rejected = 0
     for k in range(n):
         prior = f[k] @ x
         if gated[k]:
             off = np.abs(v[k] - prior[1]) > gates[k]
             if off.any():
+                rejected += int(off.sum())
                 velocity = np.where(off, prior[1], v[k])
                 x = a[k] @ prior + (b[k][:, :1] * q[k] + b[k][:, 1:] * velocity)
                 out[k] = x
                 continue
         x = a[k] @ prior + inputs[k]
         out[k] = x
-    return out
+    return out, rejected
