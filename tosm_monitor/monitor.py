@@ -654,13 +654,13 @@ class StabilityMonitor:
 
     def _platform_gap(self, kind: str, ns: int, last_ns: int) -> bool:
         """Return True if ``ns`` follows ``last_ns`` by more than the gap rule for ``kind``."""
-        period = self._periods[kind].update(ns)
-        gap = max(self._max_gap_ns, self.settings.rate_timeouts * period * 1e9)
+        gap = max(self._max_gap_ns, self.settings.rate_timeouts * self._periods[kind].period * 1e9)
         return ns - last_ns > gap
 
     def _platform_odometry(self, sample: OdometrySample, ns: int) -> None:
         """Kalman estimator: measure the odometry twist (see ``odometry``)."""
         platform = self._platform
+        self._periods['odom'].update(ns)
         if self._odom is not None and self._platform_gap('odom', ns, self._odom_ns):
             platform.reset()
         platform.odometry(ns, sample.twist)

@@ -325,11 +325,6 @@ class _GainSchedule:
         self._interval = key
         return index
 
-    @property
-    def covariance(self) -> np.ndarray:
-        """Return the posterior covariance of one joint of the class, (4, 4)."""
-        return self._p
-
 
 class KalmanJointEstimator:
     """
