@@ -33,7 +33,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import math
-from typing import Optional, Tuple
+from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
 
@@ -78,13 +78,20 @@ class PlatformNoise:
     bias_walk: float = 1e-6
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Return a × b of two 3-vectors (np.cross costs ~10-30 µs a call on 3-vectors)."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
 def _rotate(vector: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """Rotate ``vector`` by the rotation vector ``angle`` [rad] (Rodrigues)."""
-    theta = float(np.linalg.norm(angle))
+    theta = math.sqrt(float(angle @ angle))
     if theta < 1e-12:
-        return vector + np.cross(angle, vector)
+        return vector + _cross(angle, vector)
     axis = angle / theta
-    return (vector * math.cos(theta) + np.cross(axis, vector) * math.sin(theta)
+    return (vector * math.cos(theta) + _cross(axis, vector) * math.sin(theta)
             + axis * float(axis @ vector) * (1.0 - math.cos(theta)))
 
 
@@ -102,87 +109,108 @@ def _process_noise(t: float, psd: float) -> np.ndarray:
     return (psd * _Q_FACTOR) * t ** _Q_POWER
 
 
-class _Group:
-    """
-    Components that share a covariance (the linear ones; tilt; yaw).
+# The twist's components in three groups that share a covariance: linear (v_x, v_y, v_z),
+# tilt (ω_x, ω_y), yaw (ω_z).
+_GROUP_OF = np.array([0, 0, 0, 1, 1, 2])
+_LINEAR = 0
 
-    State rows ν, ν̇, ν̈ (and the bias b for the linear group), columns the components.
+
+class _Groups:
+    """
+    The filter's state and covariances, all components at once.
+
+    State ``x`` (4, 6): rows ν, ν̇, ν̈ and the accelerometer bias b, columns the twist's
+    components [v; ω].  Covariance ``p`` (3, 4, 4), one per group of ``_GROUP_OF``; the
+    angular groups have no bias: their fourth row stays zero, its variance 1 and uncoupled
+    (no measurement or transition touches it), so one batched product serves every group.
+    Written for speed: the three groups were three filters (~3× the numpy calls).
     """
 
-    def __init__(self, psd: float, bias: Optional[Tuple[float, float]] = None,
-                 columns: int = 3):
-        self.psd = psd
-        self.bias = bias                   # (prior σ, walk density) or None
-        self.n = 3 if bias is None else 4
-        self.columns = columns
-        self.x = np.zeros((self.n, columns))
-        self.p = self._p0(1e2)
-        self.prior = self.p                # the covariance before the latest sample's update
+    def __init__(self, noise: 'PlatformNoise'):
+        self.psd = np.array([noise.linear_psd, noise.tilt_psd, noise.angular_psd])
+        self.bias_prior = noise.bias_prior
+        # Q(t) = factor · t^power per group; the bias's random walk: bias_walk · t
+        self._q_factor = np.zeros((3, 4, 4))
+        self._q_factor[:, :3, :3] = self.psd[:, None, None] * _Q_FACTOR
+        self._q_factor[_LINEAR, 3, 3] = noise.bias_walk
+        self._q_power = np.zeros((3, 4, 4))
+        self._q_power[:, :3, :3] = _Q_POWER
+        self._q_power[_LINEAR, 3, 3] = 1.0
+        self.x = np.zeros((4, 6))
+        self.p = self._p0(np.array([1e2, 1e2, 1e2]))
+        self.prior = self.p               # the covariances before the latest sample's update
         self.started = False
 
-    def _p0(self, sigma: float) -> np.ndarray:
-        variances = [sigma * sigma, 1e4, 1e6] + ([self.bias[0] ** 2] if self.bias else [])
-        return np.diag(variances)
+    def _p0(self, sigma: np.ndarray) -> np.ndarray:
+        p = np.zeros((3, 4, 4))
+        p[:, 0, 0] = sigma * sigma
+        p[:, 1, 1], p[:, 2, 2], p[:, 3, 3] = 1e4, 1e6, 1.0
+        p[_LINEAR, 3, 3] = self.bias_prior ** 2
+        return p
 
     def predict(self, t: float) -> None:
         if t > 0.0:
-            f = _transition(t)
-            q = _process_noise(t, self.psd)
-            if self.bias:                  # the bias block: identity, a random walk
-                f4 = np.eye(4)
-                f4[:3, :3] = f
-                q4 = np.zeros((4, 4))
-                q4[:3, :3] = q
-                q4[3, 3] = self.bias[1] * t
-                f, q = f4, q4
+            half = t * t / 2.0               # F: constant jerk; the bias stays
+            f = np.array([[1.0, t, half, 0.0], [0.0, 1.0, t, 0.0], [0.0, 0.0, 1.0, 0.0],
+                          [0.0, 0.0, 0.0, 1.0]])
             self.x = f @ self.x
-            self.p = f @ self.p @ f.T + q
+            self.p = f @ self.p @ f.T + self._q_factor * t ** self._q_power
         self.prior = self.p
 
-    def update(self, h: np.ndarray, z: np.ndarray, sigma: float) -> None:
-        """Measure h·x of all the components (h over the state rows), noise σ."""
-        h = h[:self.n]
+    def update(self, kind: '_Measurement', z: np.ndarray) -> None:
+        """Measure ``z``: the sum of the state rows ``kind.rows`` of ``kind``'s components."""
         if not self.started:               # the first odometry sample sets ν
-            if h[0] == 1.0 and not h[1:].any():
-                self.x = np.zeros((self.n, self.columns))
+            if kind.rows == (0,) and kind.first == 0 and kind.last == 3:
+                self.x = np.zeros((4, 6))
                 self.x[0] = z
-                self.p = self._p0(sigma)
+                self.p = self._p0(np.sqrt(kind.variance))
                 self.started = True
             return
-        p = self.p
-        ph = p @ h
-        gain = ph / (h @ ph + sigma * sigma)
-        self.x = self.x + gain[:, None] * (z - h @ self.x)[None, :]
-        p = p - gain[:, None] * ph[None, :]     # (I - K h) P, kept symmetric
-        self.p = 0.5 * (p + p.T)
+        p = self.p[kind.first:kind.last]
+        x = self.x[:, kind.columns]
+        if len(kind.rows) == 1:                         # h = e_r: P h, h·x without products
+            r = kind.rows[0]
+            ph, hx = p[:, :, r], x[r]
+            s = ph[:, r] + kind.variance
+        else:
+            ph, hx = p[:, :, kind.rows].sum(axis=2), x[kind.rows, :].sum(axis=0)
+            s = ph[:, kind.rows].sum(axis=1) + kind.variance
+        gain = ph / s[:, None]                           # (groups, 4)
+        x = x + gain[kind.groups].T * (z - hx)
+        p = p - gain[:, :, None] * ph[:, None, :]        # (I - K h) P, kept symmetric
+        p = 0.5 * (p + p.transpose(0, 2, 1))
+        if kind.first == 0 and kind.last == 3:
+            self.x, self.p = x, p
+        else:
+            self.x = self.x.copy()
+            self.x[:, kind.columns] = x
+            self.p = self.p.copy()
+            self.p[kind.first:kind.last] = p
 
 
-_VELOCITY = np.array([1.0, 0.0, 0.0, 0.0])       # h of a velocity measurement
-_ACCELERATION_AND_BIAS = np.array([0.0, 1.0, 0.0, 1.0])   # h of the accelerometer's
+class _Measurement(NamedTuple):
+    """
+    What one kind of measurement sees.
 
+    h = Σ e_r over ``rows`` of the state, for the twist components ``columns`` (whole groups
+    ``first`` to ``last`` - 1; ``groups`` each column's group from ``first``), noise
+    ``variance`` per group [(m/s)², (m/s²)² or (rad/s)²].
+    """
 
-class _Angular:
-    """The angular components: tilt (ω_x, ω_y) and yaw (ω_z), each with its process noise."""
+    rows: Tuple[int, ...]
+    columns: slice
+    first: int
+    last: int
+    groups: np.ndarray
+    variance: np.ndarray
 
-    def __init__(self, tilt_psd: float, yaw_psd: float):
-        self.tilt = _Group(tilt_psd, columns=2)
-        self.yaw = _Group(yaw_psd, columns=1)
-
-    @property
-    def x(self) -> np.ndarray:
-        return np.hstack([self.tilt.x, self.yaw.x])
-
-    @property
-    def started(self) -> bool:
-        return self.yaw.started
-
-    def predict(self, t: float) -> None:
-        self.tilt.predict(t)
-        self.yaw.predict(t)
-
-    def update(self, h: np.ndarray, z: np.ndarray, sigma: float) -> None:
-        self.tilt.update(h, z[:2], sigma)
-        self.yaw.update(h, z[2:], sigma)
+    @classmethod
+    def of(cls, rows: Tuple[int, ...], columns: slice, sigma: Tuple[float, ...]
+           ) -> '_Measurement':
+        groups = _GROUP_OF[columns]
+        first, last = int(groups[0]), int(groups[-1]) + 1
+        return cls(rows, columns, first, last, groups - first,
+                   np.array(sigma, dtype=float)[first:last] ** 2)
 
 
 class PlatformEstimator:
@@ -202,6 +230,11 @@ class PlatformEstimator:
 
     def __init__(self, noise: PlatformNoise, gravity: np.ndarray, warmup: float = 0.05):
         self.noise = noise
+        # h, components and σ per group (linear, tilt, yaw) of each kind of measurement
+        self._odom_kind = _Measurement.of((0,), slice(0, 6), (
+            noise.odom_linear, noise.odom_angular, noise.odom_angular))
+        self._gyro_kind = _Measurement.of((0,), slice(3, 6), (0.0, noise.gyro, noise.gyro))
+        self._accel_kind = _Measurement.of((1, 3), slice(0, 3), (noise.accel, 0.0, 0.0))
         self.default_gravity = np.array(gravity, dtype=float)
         self.warmup = float(warmup)
         self.origin: Optional[int] = None     # [ns] the first sample's stamp: snapshot times
@@ -209,9 +242,7 @@ class PlatformEstimator:
 
     def reset(self) -> None:
         """Forget everything (the next odometry sample starts afresh)."""
-        self._linear = _Group(self.noise.linear_psd,
-                              (self.noise.bias_prior, self.noise.bias_walk))
-        self._angular = _Angular(self.noise.tilt_psd, self.noise.angular_psd)
+        self._state = _Groups(self.noise)
         self._ns: Optional[int] = None
         self._first_odom: Optional[int] = None
         self._odom_count = 0
@@ -234,16 +265,14 @@ class PlatformEstimator:
             dt = (ns - self._ns) * 1e-9
             if dt <= 0.0:
                 return
-            self._linear.predict(dt)
-            self._angular.predict(dt)
+            self._state.predict(dt)
         self._ns = ns
 
     def odometry(self, ns: int, twist: np.ndarray) -> None:
         """Measure the twist [v; ω] in B [m/s, rad/s] at ``ns`` (after the previous sample)."""
         twist = np.asarray(twist, dtype=float)
         self._advance(ns)
-        self._linear.update(_VELOCITY, twist[:3], self.noise.odom_linear)
-        self._angular.update(_VELOCITY, twist[3:], self.noise.odom_angular)
+        self._state.update(self._odom_kind, twist)
         if self._first_odom is None:
             self._first_odom = ns
         self._odom_count += 1
@@ -274,7 +303,7 @@ class PlatformEstimator:
                 dt = max((ns - self._gravity_ns) * 1e-9, 0.0)
                 # Gravity is fixed in the world: in B it turns at -ω (the gyro's rotation,
                 # no lag); the orientation corrects it slowly (its noise averages out).
-                rate = rotation @ gyro if gyro is not None else self._angular.x[0]
+                rate = rotation @ gyro if gyro is not None else self._state.x[0, 3:]
                 turned = _rotate(self.gravity, -rate * dt)
                 blend = -math.expm1(-dt / noise.gravity_time_constant)
                 self.gravity = turned + blend * (gravity - turned)
@@ -284,18 +313,18 @@ class PlatformEstimator:
             self._ns = ns if self._ns is None else max(self._ns, ns)
             return                        # no state to measure into before odometry
         self._advance(ns)
+        state = self._state
         if gyro is not None:
-            self._angular.update(_VELOCITY, rotation @ gyro, noise.gyro)
-        omega, alpha = self._angular.x[0], self._angular.x[1]
-        v = self._linear.x[0]
-        measured = (rotation @ specific_force + g_b - np.cross(alpha, position)
-                    - np.cross(omega, np.cross(omega, position)) - np.cross(omega, v))
-        self._linear.update(_ACCELERATION_AND_BIAS, measured, noise.accel)
+            state.update(self._gyro_kind, rotation @ gyro)
+        omega, alpha, v = state.x[0, 3:], state.x[1, 3:], state.x[0, :3]
+        measured = (rotation @ specific_force + g_b - _cross(alpha, position)
+                    - _cross(omega, _cross(omega, position)) - _cross(omega, v))
+        state.update(self._accel_kind, measured)
 
     @property
     def bias(self) -> np.ndarray:
         """Return the estimated accelerometer bias in B [m/s²]."""
-        return self._linear.x[3].copy()
+        return self._state.x[3, :3].copy()
 
     SNAPSHOT_SIZE = 23
     """Floats in a ``snapshot``: time [ns], linear and angular states, gravity, run start."""
@@ -305,9 +334,7 @@ class PlatformEstimator:
     @property
     def finite(self) -> bool:
         """Return False if the state overflowed (finite inputs, non-finite estimates)."""
-        angular = self._angular
-        return math.isfinite(float(self._linear.x.sum() + angular.tilt.x.sum()
-                                   + angular.yaw.x.sum()))
+        return math.isfinite(float(self._state.x.sum()))
 
     def snapshot(self, covariances: bool = False) -> np.ndarray:
         """
@@ -317,15 +344,13 @@ class PlatformEstimator:
         """
         gravity = self.gravity if self.gravity is not None else self.default_gravity
         starts = float(self._snapshots == 0 or not self._started_before)
-        self._started_before = self._linear.started
+        state = self._state
+        self._started_before = state.started
         self._snapshots += 1
-        linear = self._linear
-        parts = [[float(self._ns - self.origin)], linear.x[:3].ravel(),
-                 self._angular.x.ravel(), gravity, [starts]]
+        parts = [[float(self._ns - self.origin)], state.x[:3, :3].ravel(),
+                 state.x[:3, 3:].ravel(), gravity, [starts]]
         if covariances:     # of ν, ν̇, ν̈ (the bias is a near-constant the smoother leaves)
-            tilt, yaw = self._angular.tilt, self._angular.yaw
-            parts += [linear.p[:3, :3].ravel(), tilt.p.ravel(), yaw.p.ravel(),
-                      linear.prior[:3, :3].ravel(), tilt.prior.ravel(), yaw.prior.ravel()]
+            parts += [state.p[:, :3, :3].ravel(), state.prior[:, :3, :3].ravel()]
         return np.concatenate(parts)
 
     @staticmethod
@@ -405,6 +430,6 @@ class PlatformEstimator:
         Predicted from the latest measurement, without changing the filter.
         """
         dt = 0.0 if self._ns is None else (ns - self._ns) * 1e-9
-        x = np.hstack([self._linear.x[:3], self._angular.tilt.x, self._angular.yaw.x])
+        x = self._state.x
         # F(dt) x written out: the same as the matrix product, one pass over (3, 6)
         return (x[0] + dt * (x[1] + 0.5 * dt * x[2]), x[1] + dt * x[2], x[2].copy())

@@ -27,6 +27,16 @@ dropped samples are accepted); otherwise, and until enough intervals are seen, t
 are the sampling instants.  A stamp more than ``RESYNC`` periods off resyncs the clock (a rate
 change, a pause).  ``clock='stamps'`` always uses the stamps.
 
+The intervals alone cannot tell a regular sampler with jittering stamps from a sampler that
+itself jitters and stamps each reading when it is taken (a control loop stamping its read;
+ros2_control does): both give ρ = -1/2, and the regular clock would then add the error the
+stamps did not have.  The positions tell them apart (``TimingTest``): each is extrapolated
+from the three before it on either timing, and the timing with the clearly smaller residuals
+(q̇ δt on the wrong one) is used; without motion the ρ rule stands.  What is learned of the
+clock survives a gap (a new run resyncs its phase).  Measured velocities that the gate drops
+while the clock of jittering stamps is still learned (the first ``CLOCK_WINDOW`` intervals of
+a stream) are not counted as inconsistent: they are the clock's, not the driver's, fault.
+
 Gains: every joint of one noise class shares its covariance and gains, which depend only on
 the intervals.  The covariance recursion runs on intervals rounded to a relative
 ``GAIN_QUANTUM``, so a regular stream soon reaches steady gains that are reused; the state is
@@ -45,13 +55,15 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 from tosm_monitor.estimation.lowpass import RowBuffer
 
-__all__ = ['JointNoise', 'KalmanJointEstimator', 'SampleClock']
+__all__ = ['JointNoise', 'KalmanJointEstimator', 'SampleClock', 'TimingTest']
 
 GAIN_QUANTUM = 0.005        # [-] relative resolution of the intervals the gains are made for
 _LOG_STEP = math.log1p(GAIN_QUANTUM)
 RESYNC = 0.3                 # [periods] a stamp farther from the clock resyncs it
 CLOCK_WINDOW = 200           # [samples] window of the clock's noise statistics
 REGULAR_RHO = (-0.35, -0.25)  # ρ below the first: a regular clock; above the second: stamps
+JITTER_VISIBLE = 1e-3        # [periods] interval deviations that show stamp jitter
+TIMING_RATIO = 2.0           # TimingTest: how much better one timing must fit to be chosen
 _STEADY_RTOL = 1e-12         # covariance change below which the gains are steady
 _PRIOR_STD = (10.0, 100.0, 1.0e4)   # prior std of q̇, q̈, q⃛ at a run's first sample
 VELOCITY_GATE = 6.0          # [σ] a measured velocity farther from the prediction is not used
@@ -90,6 +102,11 @@ class SampleClock:
     """
     The sampling instants behind the stamps of one stream (see the module docstring).
 
+    Two clocks run side by side: the stamps as they are, and a regular clock fitted to
+    them (α-β).  ``update`` returns the regular clock's time while ``regular`` (the stamps'
+    intervals look like a regular clock with jitter) and the caller has not found that the
+    stamps fit the data better (``prefer_stamps``, see ``TimingTest``); else the stamp.
+
     Parameters
     ----------
     gain
@@ -98,11 +115,14 @@ class SampleClock:
     Attributes
     ----------
     regular
-        True while the stamps look like a regular clock with jitter.
+        True while the stamps' intervals look like a regular clock with jitter.
     period
         Estimated sample period [s].
     resyncs
         How often the stamps left the clock.
+    stamp_time, clock_time
+        The latest sample's time by the stamps and by the regular clock [s from the first
+        stamp].
 
     """
 
@@ -112,16 +132,32 @@ class SampleClock:
         self.reset()
 
     def reset(self) -> None:
-        """Start afresh at the next stamp."""
-        self._origin: Optional[int] = None
-        self._t = 0.0
-        self._stamp = 0.0
-        self.period: Optional[float] = None
+        """Start afresh at the next stamp: forget the clock and its statistics."""
+        self.period: Optional[float] = None     # the regular clock's
         self.regular = False
         self.resyncs = 0
         self._c0 = self._c1 = self._mean = 0.0
         self._last_d: Optional[float] = None
         self._samples = 0
+        self.restart()
+
+    def restart(self) -> None:
+        """Start a new run at the next stamp (after a gap): keep what is known of the clock."""
+        self._origin: Optional[int] = None
+        self._t = 0.0                     # the latest time returned
+        self.stamp_time = self.clock_time = 0.0
+        self._on_clock = False            # the latest time returned was the clock's
+
+    @property
+    def learning(self) -> bool:
+        """
+        Return True while the clock of jittering stamps is learned (estimated clock).
+
+        That is: fewer than ``CLOCK_WINDOW`` intervals judged, and their deviations larger
+        than ``JITTER_VISIBLE`` periods (exact stamps need no clock).
+        """
+        return (self._samples < CLOCK_WINDOW and self.alpha < 1.0 and self.period is not None
+                and self._c0 > (JITTER_VISIBLE * self.period) ** 2)
 
     @property
     def autocorrelation(self) -> float:
@@ -143,50 +179,117 @@ class SampleClock:
             self.regular = False
         elif not self.regular and rho < REGULAR_RHO[0]:
             self.regular = True
-            self._t = self._stamp             # the clock starts from the latest stamp
 
-    def update(self, ns: int) -> Tuple[float, float]:
+    def update(self, ns: int, prefer_stamps: bool = False) -> Tuple[float, float]:
         """
-        Return (estimated sample time, interval from the previous one) [s] of stamp ``ns``.
+        Return (sample time, interval from the previous one) [s] of stamp ``ns``.
 
         Times are seconds from the run's first stamp; the first interval is 0.
+        ``prefer_stamps``: return the stamp's time even while ``regular``.
         """
         if self._origin is None:
             self._origin = ns
-            self._t = self._stamp = 0.0
             return 0.0, 0.0
         stamp = (ns - self._origin) * 1e-9
-        previous = self._t
+        previous, last_stamp = self._t, self.stamp_time
+        self.stamp_time = stamp
         if self.period is None:
-            self.period = self._mean = stamp - self._stamp
-            self._t = self._stamp = stamp
+            self.period = self._mean = stamp - last_stamp
+            self._t = self.clock_time = stamp
             return stamp, stamp - previous
-        periods = max(1.0, round((stamp - self._t) / self.period))
-        predicted = self._t + periods * self.period
+        periods = max(1.0, round((stamp - self.clock_time) / self.period))
+        predicted = self.clock_time + periods * self.period
         residual = stamp - predicted
-        if abs(residual) > RESYNC * self.period:
+        if abs(residual) > RESYNC * self.period:       # a rate change, a pause: start over
             self.resyncs += 1
             if periods == 1.0:
-                self.period = stamp - self._stamp
+                self.period = stamp - last_stamp
+            self.clock_time = stamp
             self._t = max(stamp, previous + 1e-9)
-            self._stamp = stamp
+            self._on_clock = False
             return self._t, self._t - previous
-        was_regular = self.regular
-        raw = (stamp - self._stamp) / periods
+        raw = (stamp - last_stamp) / periods
         self._judge(raw - self._mean)
         self._mean += (raw - self._mean) / min(self._samples, CLOCK_WINDOW)
-        if was_regular:
+        if self._samples < CLOCK_WINDOW:
+            self.period = self._mean             # until the tracker has a good start
+            self.clock_time = stamp
+        else:
+            self.clock_time = predicted + self.alpha * residual
             self.period += self.beta * residual / periods
-        else:
-            self.period = self._mean           # the stamps' mean period
-        if was_regular and self.regular:
+        on_clock = self.regular and not prefer_stamps
+        if on_clock and self._on_clock:
+            # On the clock: the interval is the period; the phase correction α r moves the
+            # clock's time but is not read as motion (it is the stamps' noise, filtered).
             interval = periods * self.period
-            self._t = previous + interval + self.alpha * residual
+            self._t = self.clock_time
         else:
-            self._t = max(stamp, previous + 1e-9)
+            self._t = max(self.clock_time if on_clock else stamp, previous + 1e-9)
             interval = self._t - previous
-        self._stamp = stamp
+        self._on_clock = on_clock
         return self._t, interval
+
+
+class TimingTest:
+    """
+    Which times fit the positions better: the stamps or the regular clock (``SampleClock``).
+
+    A regular sampler whose stamps jitter (a stamp taken when the message is built) and a
+    sampler that itself jitters but stamps each reading when it is taken (a control loop's
+    read) give the same stamps; only the positions tell them apart.  Each sample's position
+    is extrapolated from the three before it by the quadratic through them, once on the
+    stamps' times and once on the clock's: with the wrong times the residual holds q̇ δt
+    (δt the difference of the two times), with the right ones the positions' own noise and
+    q⃛ T³.  The sums of the squared residuals over all joints, exponentially weighted over
+    ``CLOCK_WINDOW`` samples, decide with a factor ``TIMING_RATIO`` of hysteresis; without
+    motion the two are alike and nothing changes.
+
+    Attributes
+    ----------
+    prefer_stamps
+        True once the stamps fit the positions clearly better than the clock.
+
+    """
+
+    def __init__(self, size: int):
+        self._q = np.zeros((3, size))       # the last three positions, oldest first
+        self.prefer_stamps = False
+        self.energy = [0.0, 0.0]            # weighted Σ r² on (stamp, clock) times [rad²]
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the history (a new run); the decision stays (it is the driver's)."""
+        self._times: List[Tuple[float, float]] = []
+
+    @staticmethod
+    def _weights(t: Sequence[float], at: float) -> Tuple[float, float, float]:
+        """Return the Lagrange weights of the quadratic through times ``t`` at ``at``."""
+        t0, t1, t2 = t
+        return ((at - t1) * (at - t2) / ((t0 - t1) * (t0 - t2)),
+                (at - t0) * (at - t2) / ((t1 - t0) * (t1 - t2)),
+                (at - t0) * (at - t1) / ((t2 - t0) * (t2 - t1)))
+
+    def add(self, stamp_time: float, clock_time: float, q: np.ndarray) -> None:
+        """Add one sample: its times by the stamps and by the clock [s], positions."""
+        times = self._times
+        if len(times) == 3:
+            s, c = zip(*times)
+            if min(s[1] - s[0], s[2] - s[1], c[1] - c[0], c[2] - c[1]) > 0.0:
+                weights = np.array([self._weights(s, stamp_time),
+                                    self._weights(c, clock_time)])
+                residual = q - weights @ self._q
+                energy = (residual * residual).sum(axis=1).tolist()
+                keep = 1.0 - 1.0 / CLOCK_WINDOW
+                self.energy = [keep * e + r for e, r in zip(self.energy, energy)]
+                stamps, clock = self.energy
+                if self.prefer_stamps and clock * TIMING_RATIO < stamps:
+                    self.prefer_stamps = False
+                elif not self.prefer_stamps and stamps * TIMING_RATIO < clock:
+                    self.prefer_stamps = True
+            times.pop(0)
+        times.append((stamp_time, clock_time))
+        self._q[:-1] = self._q[1:]
+        self._q[-1] = q
 
 
 def _transition(interval: float) -> np.ndarray:
@@ -232,6 +335,9 @@ class _GainSchedule:
         if measured:
             init[1, 1] = 1.0
         self.gains: List[Tuple[np.ndarray, np.ndarray]] = [(np.zeros((4, 4)), init)]
+        # [I - K H | K] per entry, K padded to two columns: x_k = that @ [F x_{k-1}; q; q̇]
+        # in one product (update and recorded alike; q̇ = 0 without measured velocities)
+        self.combined: List[np.ndarray] = [_combined(*self.gains[0])]
         self.smoother_gains: List[np.ndarray] = [np.zeros((4, 4))]
         self.gates: List[float] = [math.inf]     # velocity innovation bound per gain entry
         self._steady: 'OrderedDict[int, Tuple[int, np.ndarray]]' = OrderedDict()
@@ -269,6 +375,7 @@ class _GainSchedule:
     def _entry(self, f: np.ndarray, p_before: np.ndarray, prior: np.ndarray, s: np.ndarray,
                k: np.ndarray, i_kh: np.ndarray) -> int:
         self.gains.append((i_kh, k))
+        self.combined.append(_combined(i_kh, k))
         self.gates.append(VELOCITY_GATE * math.sqrt(s[1, 1]) if self.measured else math.inf)
         # RTS smoother gain of the previous sample: P_{k-1} Fᵀ (P⁻_k)⁻¹ (``recorded(smooth)``)
         self.smoother_gains.append(np.linalg.solve(prior, f @ p_before).T)
@@ -363,6 +470,7 @@ class KalmanJointEstimator:
         self.time_unit = float(time_unit)
         self.warmup = float(warmup)
         self.clock = SampleClock(clock_gain if clock == 'estimated' else 1.0)
+        self._timing = TimingTest(self.size) if clock == 'estimated' else None
         classes: Dict[JointNoise, List[int]] = {}
         for k, noise in enumerate(noises):
             classes.setdefault(noise, []).append(k)
@@ -372,6 +480,8 @@ class KalmanJointEstimator:
             measured: [_GainSchedule(noise, measured) for noise in classes]
             for measured in (False, True)}
         self._x = np.zeros((4, self.size))
+        # update()'s work space: the prior F x, then z = [q; q̇]
+        self._stacked = np.empty((6, self.size))
         self.jerk: Optional[np.ndarray] = None
         self.velocity_rejections = 0      # measured velocities not used (inconsistent)
         self._last_t: Optional[float] = None
@@ -385,15 +495,18 @@ class KalmanJointEstimator:
         self._rec_interval: List[float] = []
         self._rec_keys: list = []
         self._rec_ready: List[bool] = []
+        self._rec_counted: List[bool] = []      # velocities not used are counted
 
     def reset(self) -> None:
-        """Forget all samples (the next estimates need a fresh run)."""
-        self.clock.reset()
+        """Forget all samples (the next estimates need a fresh run; the clock stays known)."""
+        self.clock.restart()
+        if self._timing is not None:
+            self._timing.reset()
         self._last_t = None
         self._count = 0
         self.jerk = None
 
-    def _advance(self, t: float, measured: bool) -> Tuple[int, float, float]:
+    def _advance(self, t: float, measured: bool, q: np.ndarray) -> Tuple[int, float, float]:
         """Apply the stamp order, gap and mode rules; return (index in run, time, interval)."""
         if self._last_t is not None:
             if not t > self._last_t:
@@ -404,7 +517,12 @@ class KalmanJointEstimator:
         ns = int(t) if self.time_unit == 1e-9 else int(round(t * self.time_unit * 1e9))
         self._last_t, self._measured = t, measured
         self._count += 1
-        return (self._count - 1,) + self.clock.update(ns)
+        clock = self.clock
+        if self._timing is None:
+            return (self._count - 1,) + clock.update(ns)
+        timed = clock.update(ns, self._timing.prefer_stamps)
+        self._timing.add(clock.stamp_time, clock.clock_time, q)
+        return (self._count - 1,) + timed
 
     def _gain_ids(self, run_index: int, interval: float, measured: bool) -> List[int]:
         schedules = self._schedules[measured]
@@ -429,18 +547,30 @@ class KalmanJointEstimator:
 
         """
         measured = dq is not None
-        run_index, sample_time, interval = self._advance(t, measured)
-        ids = self._gain_ids(run_index, interval, measured)
+        run_index, sample_time, interval = self._advance(t, measured, q)
         schedules = self._schedules[measured]
-        prior = _transition(interval) @ self._x if run_index else self._x
-        if self._whole:
-            a, b = schedules[0].gains[ids[0]]
-            if measured:
-                dq = self._gated(dq, prior[1], schedules[0].gates[ids[0]])
-                x = a @ prior + (b[:, :1] * q + b[:, 1:] * dq)
+        if self._whole:        # one noise class: [F x; q; q̇] and one product (the common case)
+            schedule = schedules[0]
+            gain = schedule.step(interval) if run_index else schedule.start()
+            stacked = self._stacked
+            if run_index:
+                np.matmul(_transition(interval), self._x, out=stacked[:4])
             else:
-                x = a @ prior + b * q
+                stacked[:4] = self._x
+            stacked[4] = q
+            if measured:
+                stacked[5] = dq
+                off = np.abs(dq - stacked[1]) > schedule.gates[gain]
+                if off.any():           # the velocities that contradict the positions
+                    if not self.clock.learning:
+                        self.velocity_rejections += int(off.sum())
+                    stacked[5, off] = stacked[1, off]
+            else:
+                stacked[5] = 0.0
+            x = schedule.combined[gain] @ stacked
         else:
+            ids = self._gain_ids(run_index, interval, measured)
+            prior = _transition(interval) @ self._x if run_index else self._x
             x = np.empty_like(prior)
             for index, schedule, gain in zip(self._classes, schedules, ids):
                 a, b = schedule.gains[gain]
@@ -465,7 +595,8 @@ class KalmanJointEstimator:
         off = np.abs(measured - predicted) > gate
         if not off.any():
             return measured
-        self.velocity_rejections += int(off.sum())
+        if not self.clock.learning:
+            self.velocity_rejections += int(off.sum())
         return np.where(off, predicted, measured)
 
     def record(self, t: float, q: np.ndarray, dq: Optional[np.ndarray] = None) -> bool:
@@ -479,7 +610,7 @@ class KalmanJointEstimator:
 
         """
         measured = dq is not None
-        run_index, sample_time, interval = self._advance(t, measured)
+        run_index, sample_time, interval = self._advance(t, measured, q)
         ids = self._gain_ids(run_index, interval, measured)
         ready = self._ready(run_index, sample_time, measured)
         self._rec_q.append(q)
@@ -488,6 +619,7 @@ class KalmanJointEstimator:
         self._rec_keys.append(2 * ids[0] + measured if self._whole
                               else tuple(2 * i + measured for i in ids))
         self._rec_ready.append(ready)
+        self._rec_counted.append(not self.clock.learning)
         return ready
 
     def recorded(self, smooth: bool = False
@@ -510,30 +642,23 @@ class KalmanJointEstimator:
         interval = np.array(self._rec_interval)
         start = interval < 0.0
         transition = _transitions(np.where(start, 0.0, interval))
+        counted = np.array(self._rec_counted, dtype=bool)
         keys = np.array(self._rec_keys, dtype=np.int64).reshape(rows, len(self._classes))
         states = np.zeros((rows, 4, self.size))
         for c, index in enumerate(self._classes):
-            tables = []
-            for measured in (False, True):
-                gains = self._schedules[measured][c].gains
-                tables.append((np.array([g[0] for g in gains]),
-                               np.array([np.pad(g[1], ((0, 0), (0, 2 - g[1].shape[1])))
-                                         for g in gains])))
+            tables = [np.array(self._schedules[m][c].combined) for m in (False, True)]
             key = keys[:, c]
             measured = (key & 1).astype(bool)
             gain = key >> 1
-            a = np.where(measured[:, None, None], tables[1][0][np.minimum(
-                gain, len(tables[1][0]) - 1)], tables[0][0][np.minimum(
-                    gain, len(tables[0][0]) - 1)])
-            b = np.where(measured[:, None, None], tables[1][1][np.minimum(
-                gain, len(tables[1][1]) - 1)], tables[0][1][np.minimum(
-                    gain, len(tables[0][1]) - 1)])
+            combined = np.where(measured[:, None, None],
+                                tables[1][np.minimum(gain, len(tables[1]) - 1)],
+                                tables[0][np.minimum(gain, len(tables[0]) - 1)])
             gates = np.array(self._schedules[True][c].gates)[np.minimum(
                 gain, len(self._schedules[True][c].gates) - 1)]
             gates = np.where(measured, gates, np.inf)
-            a[start] = 0.0
-            states[:, :, index], gated = _linear_recursion(a, transition, b, q[:, index],
-                                                           v[:, index], gates)
+            combined[start, :, :4] = 0.0
+            states[:, :, index], gated = _linear_recursion(combined, transition, q[:, index],
+                                                           v[:, index], gates, counted)
             self.velocity_rejections += gated
             if smooth:
                 smoother = [np.array(self._schedules[m][c].smoother_gains) for m in (0, 1)]
@@ -543,6 +668,11 @@ class KalmanJointEstimator:
                 states[:, :, index] = _rts(states[:, :, index], c_rows, transition, start)
         self.recorded_jerk = states[:, 3]
         return q, states[:, 1], states[:, 2], np.array(self._rec_ready, dtype=bool)
+
+
+def _combined(i_kh: np.ndarray, gain: np.ndarray) -> np.ndarray:
+    """Return [I - K H | K] with K padded to two columns (4, 6)."""
+    return np.hstack((i_kh, gain, np.zeros((4, 2 - gain.shape[1]))))
 
 
 def _rts(filtered: np.ndarray, gains: np.ndarray, f: np.ndarray, start: np.ndarray
@@ -572,34 +702,34 @@ def _transitions(intervals: np.ndarray) -> np.ndarray:
     return f
 
 
-def _linear_recursion(a: np.ndarray, f: np.ndarray, b: np.ndarray, q: np.ndarray,
-                      v: np.ndarray, gates: np.ndarray) -> np.ndarray:
+def _linear_recursion(combined: np.ndarray, f: np.ndarray, q: np.ndarray, v: np.ndarray,
+                      gates: np.ndarray, counted: np.ndarray) -> Tuple[np.ndarray, int]:
     """
-    Return (x, velocities not used): x_k = A_k P_k + B_k [q_k; v_k], P_k = F_k x_{k-1}.
+    Return (x, velocities not used): x_k = M_k [F_k x_{k-1}; q_k; v_k], M_k = [A_k | B_k].
 
     x is (n, 4, m), every row.
 
-    v_k is replaced by the prediction P_k[1] for a joint where it is off by more than
-    ``gates[k]`` (inf: never; no velocity measured: B's second column is 0).  Step by step
-    with the matrices made beforehand: the same products, in the same order, as the online
-    filter (numpy has no linear recurrence with matrix coefficients).
+    v_k is replaced by the prediction (F_k x_{k-1})[1] for a joint where it is off by more
+    than ``gates[k]`` (inf: never; no velocity measured: v_k = 0 and B's second column is 0),
+    counted where ``counted[k]``.
+    Step by step with the matrices made beforehand: the same products, in the same order, as
+    the online filter (numpy has no linear recurrence with matrix coefficients).
     """
     n, m = q.shape
     out = np.empty((n, 4, m))
+    stacked = np.empty((6, m))
     x = np.zeros((4, m))
-    inputs = b[:, :, :1] * q[:, None, :] + b[:, :, 1:] * v[:, None, :]
     gated = np.isfinite(gates)
     rejected = 0
     for k in range(n):
-        prior = f[k] @ x
+        np.matmul(f[k], x, out=stacked[:4])
+        stacked[4] = q[k]
+        stacked[5] = v[k]
         if gated[k]:
-            off = np.abs(v[k] - prior[1]) > gates[k]
+            off = np.abs(v[k] - stacked[1]) > gates[k]
             if off.any():
-                rejected += int(off.sum())
-                velocity = np.where(off, prior[1], v[k])
-                x = a[k] @ prior + (b[k][:, :1] * q[k] + b[k][:, 1:] * velocity)
-                out[k] = x
-                continue
-        x = a[k] @ prior + inputs[k]
-        out[k] = x
+                if counted[k]:
+                    rejected += int(off.sum())
+                stacked[5, off] = stacked[1, off]
+        x = out[k] = combined[k] @ stacked
     return out, rejected

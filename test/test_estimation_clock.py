@@ -1,0 +1,133 @@
+"""
+The Kalman estimator's sampling clock: which times the samples are taken at.
+
+Two samplers give the same stamps (a regular grid plus ±0.1 ms of jitter, lag-1
+autocorrelation of the intervals −½): a regular sampler whose stamps jitter (a stamp taken
+when the message is built), and a sampler that itself jitters but stamps each reading when
+it takes it (a control loop stamping its read, as ros2_control does).  On the first the
+regular clock must be used, on the second the stamps: the wrong choice puts q̇ δt into the
+positions, which reads as acceleration noise (here ~12× the right choice's error) and as
+"velocities not used" (the measured velocities disagree with the shifted positions).
+Signals: 12 joints swinging at 0.5–1.6 Hz, 19-bit encoders, velocity noise 0.01 rad/s,
+sampling at 500 Hz; errors against the exact acceleration after 1 s.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from tosm_monitor.estimation import JointNoise, KalmanJointEstimator, SampleClock
+
+STEP = 2.0 * math.pi / 2 ** 19          # 19-bit encoder [rad]
+PERIOD = 0.002                          # [s]
+JITTER = 1e-4                           # σ of the stamps' (or the sampler's) jitter [s]
+JOINTS = 12
+OMEGA = 2.0 * math.pi * (0.5 + 0.1 * np.arange(JOINTS))
+PHASE = np.arange(JOINTS, dtype=float)
+
+
+def _stream(sampler_jitters: bool, seed: int, samples: int = 4000, moving: bool = True):
+    """Return [(stamp ns, positions, velocities, exact accelerations)] of one stream."""
+    rng = np.random.default_rng(seed)
+    amplitude = 0.3 if moving else 0.0
+    out = []
+    for k in range(samples):
+        jitter = JITTER * rng.normal()
+        grid = 100.0 + k * PERIOD
+        t = grid + jitter if sampler_jitters else grid        # when the reading is taken
+        stamp = grid + jitter
+        q = 0.5 + amplitude * np.sin(OMEGA * t + PHASE)
+        dq = amplitude * OMEGA * np.cos(OMEGA * t + PHASE)
+        ddq = -amplitude * OMEGA ** 2 * np.sin(OMEGA * t + PHASE)
+        out.append((round(stamp * 1e9), np.round(q / STEP) * STEP,
+                    dq + 0.01 * rng.normal(size=JOINTS), ddq))
+    return out
+
+
+def _run(stream, measured: bool, clock: str = 'estimated', timing_test: bool = True):
+    estimator = KalmanJointEstimator([JointNoise(STEP, 0.01, 1e4)] * JOINTS, clock=clock)
+    if not timing_test:
+        estimator._timing = None             # the interval rule alone (the earlier clock)
+    errors = []
+    for k, (ns, q, dq, ddq) in enumerate(stream):
+        out = estimator.update(ns, q, dq if measured else None)
+        if out is not None and k * PERIOD >= 1.0:
+            errors.append(float(np.abs(out[1] - ddq).max()))
+    return estimator, np.array(errors)
+
+
+@pytest.mark.parametrize('measured', [True, False])
+@pytest.mark.parametrize('seed', [0, 1])
+def test_the_times_that_fit_the_positions_are_used(seed, measured):
+    right = {}
+    for sampler_jitters in (False, True):
+        stream = _stream(sampler_jitters, seed)
+        estimator, errors = _run(stream, measured)
+        truth = 'stamps' if sampler_jitters else 'estimated'
+        _, best = _run(stream, measured, clock=truth)       # told the right timing
+        if sampler_jitters:       # the regular clock the intervals suggest
+            _, worst = _run(stream, measured, timing_test=False)
+        else:
+            _, worst = _run(stream, measured, clock='stamps')
+        clock = estimator.clock
+        assert clock.regular                                 # the intervals alone: a clock
+        assert estimator._timing.prefer_stamps == sampler_jitters
+        # as good as being told (within 5%), far better than the wrong timing
+        assert np.median(errors) <= 1.05 * np.median(best)
+        assert np.median(worst) > 5.0 * np.median(errors)
+        assert errors.max() <= 1.05 * best.max() + 1e-9
+        if measured:
+            assert estimator.velocity_rejections <= 5        # learning the clock: not counted
+        right[sampler_jitters] = float(np.median(errors))
+    # the two samplers are estimated equally well
+    assert right[True] == pytest.approx(right[False], rel=0.1)
+
+
+def test_without_motion_the_interval_rule_stands():
+    estimator, _ = _run(_stream(True, 3, samples=3000, moving=False), measured=True)
+    assert estimator.clock.regular
+    assert not estimator._timing.prefer_stamps              # nothing to tell them apart
+    assert estimator.velocity_rejections == 0
+
+
+def test_record_and_update_choose_the_same_times():
+    stream = _stream(True, 4, samples=2500)
+    online = KalmanJointEstimator([JointNoise(STEP, 0.01, 1e4)] * JOINTS)
+    deferred = KalmanJointEstimator([JointNoise(STEP, 0.01, 1e4)] * JOINTS)
+    rows = []
+    for ns, q, dq, _ in stream:
+        out = online.update(ns, q, dq)
+        rows.append(None if out is None else out[1].copy())
+        deferred.record(ns, q, dq)
+    _, _, ddq, ready = deferred.recorded()
+    assert online._timing.prefer_stamps and deferred._timing.prefer_stamps
+    for k, row in enumerate(rows):
+        assert (row is not None) == bool(ready[k])
+        if row is not None:
+            np.testing.assert_allclose(ddq[k], row, rtol=1e-9, atol=1e-9)
+    assert online.velocity_rejections == deferred.velocity_rejections
+
+
+def test_a_gap_keeps_the_clock_and_resyncs_its_phase():
+    clock = SampleClock(0.02)
+    rng = np.random.default_rng(5)
+    for k in range(400):
+        clock.update(round((100.0 + k * PERIOD + JITTER * rng.normal()) * 1e9))
+    assert clock.regular and not clock.learning
+    period = clock.period
+    clock.restart()                                          # the estimator's gap rule
+    start = 100.0 + 1.0                                      # 0.6 s later
+    times = [clock.update(round((start + k * PERIOD + JITTER * rng.normal()) * 1e9))[0]
+             for k in range(50)]
+    assert clock.regular and clock.period == pytest.approx(period, rel=1e-3)
+    # on the clock from the new run's first stamp: within the jitter of the true grid
+    grid = np.arange(50) * PERIOD
+    assert np.abs(np.array(times) - grid).max() < 5 * JITTER
+    clock.reset()
+    assert clock.period is None and not clock.regular          # forgotten
+
+
+def test_stamps_clock_is_never_regular():
+    estimator, errors = _run(_stream(False, 6, samples=1500), measured=False, clock='stamps')
+    assert not estimator.clock.regular and estimator._timing is None
+    assert len(errors) > 0
