@@ -21,7 +21,8 @@ of ``kalman`` one order down.  Measurements, each at its own rate:
 Gravity in B, g_B = R_BI R_WI^T (0, 0, -|g|), comes from the IMU's orientation through a
 complementary filter: between samples it turns with the gyro's rate (ġ_B = -ω × g_B: no lag
 when the robot turns on a slope), and the orientation pulls it back with the time constant
-``gravity_time_constant`` (its noise averages out).
+``gravity_time_constant`` (its noise averages out; until its weight exceeds 1/n, gravity is the
+mean of the n orientations so far, not the first alone).
 
 Between measurements the state is predicted: the estimate at a joint state's stamp is
 F(t - t_e) x_e from the latest measurement t_e, so odometry at 10 Hz and an IMU at 30 Hz
@@ -248,6 +249,7 @@ class PlatformEstimator:
         self._odom_count = 0
         self.gravity: Optional[np.ndarray] = None
         self._gravity_ns = 0
+        self._gravity_count = 0           # orientations since the first
         self._snapshots = 0
         self._started_before = False
 
@@ -299,13 +301,18 @@ class PlatformEstimator:
         if gravity is not None:
             if self.gravity is None:
                 self.gravity = np.array(gravity, dtype=float)
+                self._gravity_count = 1
             else:
                 dt = max((ns - self._gravity_ns) * 1e-9, 0.0)
                 # Gravity is fixed in the world: in B it turns at -ω (the gyro's rotation,
                 # no lag); the orientation corrects it slowly (its noise averages out).
                 rate = rotation @ gyro if gyro is not None else self._state.x[0, 3:]
                 turned = _rotate(self.gravity, -rate * dt)
-                blend = -math.expm1(-dt / noise.gravity_time_constant)
+                # at first the mean of the orientations so far, until the time constant's
+                # low-pass weighs a sample more (one noisy sample would set gravity for τ)
+                self._gravity_count += 1
+                blend = max(-math.expm1(-dt / noise.gravity_time_constant),
+                            1.0 / self._gravity_count)
                 self.gravity = turned + blend * (gravity - turned)
             self._gravity_ns = ns
         g_b = self.gravity if self.gravity is not None else self.default_gravity
