@@ -398,3 +398,23 @@ def test_velocities_that_contradict_the_positions_are_not_used(evaluator):
         assert len(margins) > 250
         assert abs(margins[-1] - rest) < 1e-3 and min(margins[50:]) > rest - 0.05
     assert counts[0] == counts[1] > 250 * 12
+
+
+@pytest.mark.parametrize('estimator', ['lowpass', 'kalman'])
+def test_imu_samples_before_the_first_odometry(evaluator, estimator):
+    """Recorders start topics in any order: IMU samples before any odometry (real bags do)."""
+    stream = []
+    for k in range(60):
+        ns = EPOCH_NS + k * 2_000_000
+        if k >= 3:
+            stream.append(_odom_at(evaluator, ns))
+        stream += [('imu', ImuSample(ns * 1e-9, evaluator.robot.config.base_frame,
+                                     np.array([0.0, 0.0, 0.0, 1.0]),
+                                     np.array([0.1, 0.0, 9.81]), ns)),
+                   _joints_at(evaluator, ns)]
+    problems, expected, deferred_problems, series, online, deferred = _both(
+        evaluator, stream, use_imu=True, estimator=estimator)
+    assert deferred_problems == problems
+    assert len(series) == len(expected) > 40
+    np.testing.assert_allclose(series.result.margin, expected.result.margin, rtol=1e-11,
+                               atol=1e-11)

@@ -317,6 +317,8 @@ class PlatformEstimator:
             self._gravity_ns = ns
         g_b = self.gravity if self.gravity is not None else self.default_gravity
         if self._first_odom is None:
+            if self.origin is None:
+                self.origin = ns
             self._ns = ns if self._ns is None else max(self._ns, ns)
             return                        # no state to measure into before odometry
         self._advance(ns)
