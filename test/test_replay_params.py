@@ -144,7 +144,8 @@ def test_the_node_and_the_replay_share_one_table():
             assert declared[name] == spec.default, name
         assert descriptors[name].read_only == spec.read_only, name
         if spec.limits is not None:
-            (low_high,) = descriptors[name].floating_point_range
+            (low_high,) = (descriptors[name].integer_range if spec.type_name == 'integer'
+                           else descriptors[name].floating_point_range)
             assert (low_high.from_value, low_high.to_value) == spec.limits, name
 
 

@@ -468,6 +468,7 @@ class _Period:
 
 
 _SNAPSHOT = PlatformEstimator.SNAPSHOT_SIZE
+IMU_VIBRATION_FACTOR = 3.0     # measured IMU noise over the configured σ reported as vibration
 
 
 class StabilityMonitor:
@@ -603,6 +604,28 @@ class StabilityMonitor:
                                 f'{last:.6f}')
         stats.time_resets += 1
         stats.backwards_run = 0
+
+    def imu_noise(self) -> Optional[Dict[str, float]]:
+        """
+        Return the IMU's noise as its samples show it, beside the configured (Kalman; or None).
+
+        σ of the accelerometer [m/s²] and gyro [rad/s] from their second differences (the
+        larger of that and the configured σ is what the filter uses); ``vibration`` is True
+        when either exceeds ``IMU_VIBRATION_FACTOR`` times its configured σ: the mount
+        vibrates, and the margins follow what the IMU measures (see README R9k, tuning).
+        """
+        if self._platform is None:
+            return None
+        accel, gyro = self._platform.measured_noise()
+        if accel is None and gyro is None:
+            return None
+        noise = self.settings.platform
+        report = {'accel_sigma': accel, 'accel_configured': noise.accel,
+                  'gyro_sigma': gyro, 'gyro_configured': noise.gyro}
+        report['vibration'] = bool(
+            (accel is not None and accel > IMU_VIBRATION_FACTOR * noise.accel)
+            or (gyro is not None and gyro > IMU_VIBRATION_FACTOR * noise.gyro))
+        return report
 
     def reject(self, source: str, error: InputRejected) -> None:
         """Count a message that failed conversion (see ``conversions``)."""

@@ -41,7 +41,8 @@ from typing import Any, Callable, Dict, List, Optional, Set, Tuple
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry
 import numpy as np
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
@@ -76,9 +77,11 @@ LIVE_PARAMETERS = ('warn_threshold', 'critical_threshold', 'hysteresis', 'min_dw
 
 
 def _descriptor(description: str, read_only: bool = False, low: Optional[float] = None,
-                high: Optional[float] = None) -> ParameterDescriptor:
+                high: Optional[float] = None, integer: bool = False) -> ParameterDescriptor:
     descriptor = ParameterDescriptor(description=description, read_only=read_only)
-    if low is not None:
+    if low is not None and integer:
+        descriptor.integer_range = [IntegerRange(from_value=int(low), to_value=int(high))]
+    elif low is not None:
         descriptor.floating_point_range = [FloatingPointRange(from_value=low, to_value=high)]
     return descriptor
 
@@ -191,7 +194,8 @@ class TosmMonitorNode(Node):
                 continue                      # declared first: it names the robot
             low, high = spec.limits or (None, None)
             self.declare_parameter(name, spec.default,
-                                   _descriptor(spec.description, spec.read_only, low, high))
+                                   _descriptor(spec.description, spec.read_only, low, high,
+                                               spec.type_name == 'integer'))
 
     def _params(self) -> Dict[str, Any]:
         names = self.list_parameters([], 0).names
@@ -406,6 +410,14 @@ class TosmMonitorNode(Node):
                                stats.velocities_unused))
             if stats.last_reason:
                 values.append((f'{topic}: last rejection', stats.last_reason))
+        imu_noise = self.monitor.imu_noise()
+        if imu_noise is not None:
+            for key, label, unit in (('accel', 'accelerometer', 'm/s²'),
+                                     ('gyro', 'gyro', 'rad/s')):
+                if imu_noise[f'{key}_sigma'] is not None:
+                    values.append((f'IMU {label} noise measured [{unit}]',
+                                   f"{imu_noise[f'{key}_sigma']:.4g} (configured "
+                                   f"{imu_noise[f'{key}_configured']:g})"))
         if self._compute_us:
             values += [('compute mean [µs]', f'{np.mean(self._compute_us):.1f}'),
                        ('compute max [µs]', f'{np.max(self._compute_us):.1f}')]
@@ -420,6 +432,10 @@ class TosmMonitorNode(Node):
             message = (f'{last.level.name}: φ = {float(last.result.margin):+.3f} on axis '
                        f'{int(last.result.critical_axis) + 1}')
         level, message = self._locked_joint_report(level, message, values)
+        if imu_noise is not None and imu_noise['vibration'] and level == DiagnosticStatus.OK:
+            level = DiagnosticStatus.WARN
+            message += (' (IMU noisier than configured: vibration? see '
+                        "'IMU ... noise measured')")
         rejected_recently = [f'{topic}: {stats.last_reason}' for topic, stats in
                              sorted(self.monitor.stats.items()) if stats.last_reason]
         if rejected_recently and level == DiagnosticStatus.OK:

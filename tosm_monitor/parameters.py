@@ -150,6 +150,14 @@ PARAMETERS: Dict[str, ParameterSpec] = {
         0.1, 'σ of the accelerometer bias before it is estimated [m/s²]', True, (1e-6, 100.0)),
     'kalman.imu_bias_walk': ParameterSpec(
         1e-6, 'spectral density of the accelerometer bias drift [m²/s⁵]', True, (0.0, 1.0)),
+    'kalman.imu_gyro_bias_prior': ParameterSpec(
+        0.05, 'σ of the gyro bias before it is estimated [rad/s]', True, (1e-6, 10.0)),
+    'kalman.imu_gyro_bias_walk': ParameterSpec(
+        1e-8, 'spectral density of the gyro bias drift [rad²/s³]', True, (0.0, 1.0)),
+    'kalman.imu_noise_window': ParameterSpec(
+        100, "IMU samples over which the IMU's noise is measured from its second differences "
+        '(vibration): the larger of that and the datasheet σ is used; 0 = the datasheet σ '
+        'only [-]', True, (0, 100000)),
     'kalman.rate_timeouts': ParameterSpec(
         2.5, 'odometry and IMU are stale after max(timeout, this many of their periods); a '
         'gap over max(max_gap, this many periods) restarts the platform filter [-]', True,
@@ -439,6 +447,9 @@ def monitor_settings(values: Mapping[str, Any], base_frame: str, warn: float,
             tilt_psd=float(v['kalman.platform_tilt_psd']),
             gravity_time_constant=float(v['kalman.gravity_time_constant']),
             bias_prior=float(v['kalman.imu_bias_prior']),
-            bias_walk=float(v['kalman.imu_bias_walk'])),
+            bias_walk=float(v['kalman.imu_bias_walk']),
+            gyro_bias_prior=float(v['kalman.imu_gyro_bias_prior']),
+            gyro_bias_walk=float(v['kalman.imu_gyro_bias_walk']),
+            imu_noise_window=int(v['kalman.imu_noise_window'])),
         rate_timeouts=float(v['kalman.rate_timeouts']),
         prediction_horizon=float(v['prediction_horizon']))

@@ -419,6 +419,20 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
             f'off by up to {m.moment_bound:.3g} N·m '
             f'({100 * m.moment_bound / evaluator.tom_norm:.1f}% of TOM_norm); monitor it '
             '(arms or extra_joints) or lock it at its real value')
+    imu_noise = monitor.imu_noise()
+    report['imu_noise'] = imu_noise
+    if imu_noise is not None and imu_noise['vibration']:
+        measured = ', '.join(
+            f"{what} σ {imu_noise[f'{key}_sigma']:.3g} {unit} (configured "
+            f"{imu_noise[f'{key}_configured']:g})" for key, what, unit in
+            (('accel', 'accelerometer', 'm/s²'), ('gyro', 'gyro', 'rad/s'))
+            if imu_noise[f'{key}_sigma'] is not None)
+        report['warnings'].append(
+            f'the IMU is noisier than configured: {measured}, from the second differences of '
+            'its samples, i.e. the mount vibrates; the filter weighs the IMU by the measured '
+            'noise, but the margins still follow accelerations the platform may not have: '
+            'lower kalman.platform_linear_psd and kalman.platform_tilt_psd, or use_imu:=false '
+            '(README R9k, tuning)')
     report['velocities_unused'] = monitor.velocities_unused
     if monitor.velocities_unused:
         report['warnings'].append(

@@ -9,7 +9,8 @@ of ``kalman`` one order down.  Measurements, each at its own rate:
 
 * odometry twist: ν (all six components; σ ``odom_linear``, ``odom_angular``), never
   differentiated raw;
-* IMU gyro: ω_B = R_BI ω_I (σ ``gyro``);
+* IMU gyro: ω_B + b_g = R_BI ω_I (σ ``gyro``), b_g its bias, a fourth state of each angular
+  component (prior σ ``gyro_bias_prior``, random walk ``gyro_bias_walk``);
 * IMU accelerometer: the specific force f_I at the IMU point p gives the spatial linear
   acceleration of B's origin plus the accelerometer bias b (in B),
   v̇ + b = R_BI f_I + g_B - ω̇ × p - ω × (ω × p) - ω × v
@@ -40,6 +41,8 @@ import numpy as np
 
 __all__ = ['PlatformEstimator', 'PlatformNoise']
 
+READY_SIGMA = 1.0       # [m/s², rad/s²] σ of ν̇ below which the priors no longer rule it
+
 
 @dataclass(frozen=True)
 class PlatformNoise:
@@ -64,6 +67,16 @@ class PlatformNoise:
         σ of the accelerometer bias before any sample [m/s²].
     bias_walk
         Spectral density of the bias's random walk [m²/s⁵].
+    gyro_bias_prior, gyro_bias_walk
+        The same of the gyro's bias [rad/s, rad²/s³]: odometry's angular velocity and the
+        gyro's disagree by it (a MEMS gyro's turn-on bias is ~0.01-0.05 rad/s; without
+        it, the odometry and the gyro pulling the rates apart would read as angular
+        acceleration at each odometry sample).
+    imu_noise_window
+        Samples over which the IMU's noise is matched to its innovations [-]: the variance
+        used is the datasheet's (``accel``, ``gyro``) or what the innovations show beyond
+        the filter's own uncertainty, whichever is larger (vibration, a loose mount); 0
+        uses the datasheet's alone.
 
     """
 
@@ -77,6 +90,9 @@ class PlatformNoise:
     gravity_time_constant: float = 0.5
     bias_prior: float = 0.1
     bias_walk: float = 1e-6
+    gyro_bias_prior: float = 0.05
+    gyro_bias_walk: float = 1e-8
+    imu_noise_window: int = 100
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -120,23 +136,24 @@ class _Groups:
     """
     The filter's state and covariances, all components at once.
 
-    State ``x`` (4, 6): rows ν, ν̇, ν̈ and the accelerometer bias b, columns the twist's
-    components [v; ω].  Covariance ``p`` (3, 4, 4), one per group of ``_GROUP_OF``; the
-    angular groups have no bias: their fourth row stays zero, its variance 1 and uncoupled
-    (no measurement or transition touches it), so one batched product serves every group.
-    Written for speed: the three groups were three filters (~3× the numpy calls).
+    State ``x`` (4, 6): rows ν, ν̇, ν̈ and the bias of the sensor that measures the
+    component (the accelerometer's for v, the gyro's for ω), columns the twist's components
+    [v; ω].  Covariance ``p`` (3, 4, 4), one per group of ``_GROUP_OF``, so one batched
+    product serves every group (written for speed: the three groups were three filters,
+    ~3× the numpy calls).
     """
 
     def __init__(self, noise: 'PlatformNoise'):
         self.psd = np.array([noise.linear_psd, noise.tilt_psd, noise.angular_psd])
-        self.bias_prior = noise.bias_prior
-        # Q(t) = factor · t^power per group; the bias's random walk: bias_walk · t
+        # the bias of each group's sensor: accelerometer (linear), gyro (tilt, yaw)
+        self.bias_prior = np.array([noise.bias_prior] + [noise.gyro_bias_prior] * 2)
+        # Q(t) = factor · t^power per group; the biases' random walk: walk · t
         self._q_factor = np.zeros((3, 4, 4))
         self._q_factor[:, :3, :3] = self.psd[:, None, None] * _Q_FACTOR
-        self._q_factor[_LINEAR, 3, 3] = noise.bias_walk
+        self._q_factor[:, 3, 3] = [noise.bias_walk] + [noise.gyro_bias_walk] * 2
         self._q_power = np.zeros((3, 4, 4))
         self._q_power[:, :3, :3] = _Q_POWER
-        self._q_power[_LINEAR, 3, 3] = 1.0
+        self._q_power[:, 3, 3] = 1.0
         self.x = np.zeros((4, 6))
         self.p = self._p0(np.array([1e2, 1e2, 1e2]))
         self.prior = self.p               # the covariances before the latest sample's update
@@ -145,8 +162,8 @@ class _Groups:
     def _p0(self, sigma: np.ndarray) -> np.ndarray:
         p = np.zeros((3, 4, 4))
         p[:, 0, 0] = sigma * sigma
-        p[:, 1, 1], p[:, 2, 2], p[:, 3, 3] = 1e4, 1e6, 1.0
-        p[_LINEAR, 3, 3] = self.bias_prior ** 2
+        p[:, 1, 1], p[:, 2, 2] = 1e4, 1e6
+        p[:, 3, 3] = self.bias_prior ** 2
         return p
 
     def predict(self, t: float) -> None:
@@ -158,8 +175,13 @@ class _Groups:
             self.p = f @ self.p @ f.T + self._q_factor * t ** self._q_power
         self.prior = self.p
 
-    def update(self, kind: '_Measurement', z: np.ndarray) -> None:
-        """Measure ``z``: the sum of the state rows ``kind.rows`` of ``kind``'s components."""
+    def update(self, kind: '_Measurement', z: np.ndarray,
+               variance: Optional[np.ndarray] = None) -> None:
+        """
+        Measure ``z``: the sum of the state rows ``kind.rows`` of ``kind``'s components.
+
+        ``variance``: the noise per group if not ``kind.variance``.
+        """
         if not self.started:               # the first odometry sample sets ν
             if kind.rows == (0,) and kind.first == 0 and kind.last == 3:
                 self.x = np.zeros((4, 6))
@@ -172,11 +194,13 @@ class _Groups:
         if len(kind.rows) == 1:                         # h = e_r: P h, h·x without products
             r = kind.rows[0]
             ph, hx = p[:, :, r], x[r]
-            s = ph[:, r] + kind.variance
+            s = ph[:, r]
         else:
             ph, hx = p[:, :, kind.rows].sum(axis=2), x[kind.rows, :].sum(axis=0)
-            s = ph[:, kind.rows].sum(axis=1) + kind.variance
-        gain = ph / s[:, None]                           # (groups, 4)
+            s = ph[:, kind.rows].sum(axis=1)
+        if variance is None:
+            variance = kind.variance
+        gain = ph / (s + variance)[:, None]              # (groups, 4)
         x = x + gain[kind.groups].T * (z - hx)
         p = p - gain[:, :, None] * ph[:, None, :]        # (I - K h) P, kept symmetric
         p = 0.5 * (p + p.transpose(0, 2, 1))
@@ -204,14 +228,59 @@ class _Measurement(NamedTuple):
     last: int
     groups: np.ndarray
     variance: np.ndarray
+    starts: np.ndarray        # each group's first column
+    counts: np.ndarray        # and its number of columns
 
     @classmethod
     def of(cls, rows: Tuple[int, ...], columns: slice, sigma: Tuple[float, ...]
            ) -> '_Measurement':
-        groups = _GROUP_OF[columns]
-        first, last = int(groups[0]), int(groups[-1]) + 1
-        return cls(rows, columns, first, last, groups - first,
-                   np.array(sigma, dtype=float)[first:last] ** 2)
+        groups = _GROUP_OF[columns] - _GROUP_OF[columns][0]
+        first, last = int(_GROUP_OF[columns][0]), int(_GROUP_OF[columns][-1]) + 1
+        starts = np.flatnonzero(np.r_[True, groups[1:] != groups[:-1]])
+        counts = np.diff(np.r_[starts, len(groups)]).astype(float)
+        return cls(rows, columns, first, last, groups,
+                   np.array(sigma, dtype=float)[first:last] ** 2, starts, counts)
+
+
+class _NoiseFloor:
+    """
+    The noise of a sensor as its samples show it: from their second differences.
+
+    A rigid body's acceleration and rate change smoothly from one IMU sample to the next,
+    so the second difference u_k - 2 u_{k-1} + u_{k-2} of a measured vector is its noise
+    (variance 6 σ² for white noise) plus vibration of the mount: whatever changes faster
+    than the platform can.  Its exponential mean over ``window`` samples, / 6, per group of
+    the measurement (``kind``), is the variance used when larger than the datasheet's.
+    Independent of the filter's estimate, so the filter cannot explain vibration away by
+    following it.
+    """
+
+    def __init__(self, kind: _Measurement, window: int):
+        self.kind = kind
+        self.window = max(int(window), 0)
+        self.level: Optional[np.ndarray] = None       # mean squared 2nd difference / 6
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the latest samples (after a gap); the level learned stays."""
+        self._last: list = []
+
+    def variance(self, sample: np.ndarray) -> np.ndarray:
+        """Add a sample (in B); return the variance per group to use with it."""
+        kind = self.kind
+        if not self.window:
+            return kind.variance
+        last = self._last
+        if len(last) == 2:
+            d2 = sample - 2.0 * last[1] + last[0]
+            shown = np.add.reduceat(d2 * d2, kind.starts) / (6.0 * kind.counts)
+            self.level = shown if self.level is None else (
+                self.level + (shown - self.level) / self.window)
+            last.pop(0)
+        last.append(sample)
+        if self.level is None:
+            return kind.variance
+        return np.maximum(kind.variance, self.level)
 
 
 class PlatformEstimator:
@@ -234,8 +303,10 @@ class PlatformEstimator:
         # h, components and σ per group (linear, tilt, yaw) of each kind of measurement
         self._odom_kind = _Measurement.of((0,), slice(0, 6), (
             noise.odom_linear, noise.odom_angular, noise.odom_angular))
-        self._gyro_kind = _Measurement.of((0,), slice(3, 6), (0.0, noise.gyro, noise.gyro))
-        self._accel_kind = _Measurement.of((1, 3), slice(0, 3), (noise.accel, 0.0, 0.0))
+        self._gyro_noise = _NoiseFloor(_Measurement.of((0, 3), slice(3, 6), (
+            0.0, noise.gyro, noise.gyro)), noise.imu_noise_window)
+        self._accel_noise = _NoiseFloor(_Measurement.of((1, 3), slice(0, 3), (
+            noise.accel, 0.0, 0.0)), noise.imu_noise_window)
         self.default_gravity = np.array(gravity, dtype=float)
         self.warmup = float(warmup)
         self.origin: Optional[int] = None     # [ns] the first sample's stamp: snapshot times
@@ -244,6 +315,8 @@ class PlatformEstimator:
     def reset(self) -> None:
         """Forget everything (the next odometry sample starts afresh)."""
         self._state = _Groups(self.noise)
+        self._gyro_noise.reset()
+        self._accel_noise.reset()
         self._ns: Optional[int] = None
         self._first_odom: Optional[int] = None
         self._odom_count = 0
@@ -252,12 +325,24 @@ class PlatformEstimator:
         self._gravity_count = 0           # orientations since the first
         self._snapshots = 0
         self._started_before = False
+        self._converged = False
 
     @property
     def ready(self) -> bool:
-        """Return True once odometry has warmed the filter up."""
-        return (self._odom_count >= 2 and self._ns is not None
-                and (self._ns - self._first_odom) * 1e-9 >= self.warmup - 1e-12)
+        """
+        Return True once odometry has warmed the filter up.
+
+        Two odometry samples, ``warmup`` since the first, and the accelerations known to
+        ``READY_SIGMA`` (1 σ of every group's ν̇): a run's first estimates, from a few samples
+        and the priors, are not margins.
+        """
+        if not (self._odom_count >= 2 and self._ns is not None
+                and (self._ns - self._first_odom) * 1e-9 >= self.warmup - 1e-12):
+            return False
+        if self._converged:
+            return True
+        self._converged = bool((self._state.p[:, 1, 1] <= READY_SIGMA ** 2).all())
+        return self._converged
 
     def _advance(self, ns: int) -> None:
         """Predict to ``ns``; a sample stamped before the latest one is applied there."""
@@ -306,7 +391,8 @@ class PlatformEstimator:
                 dt = max((ns - self._gravity_ns) * 1e-9, 0.0)
                 # Gravity is fixed in the world: in B it turns at -ω (the gyro's rotation,
                 # no lag); the orientation corrects it slowly (its noise averages out).
-                rate = rotation @ gyro if gyro is not None else self._state.x[0, 3:]
+                rate = (rotation @ gyro - self._state.x[3, 3:] if gyro is not None
+                        else self._state.x[0, 3:])
                 turned = _rotate(self.gravity, -rate * dt)
                 # at first the mean of the orientations so far, until the time constant's
                 # low-pass weighs a sample more (one noisy sample would set gravity for τ)
@@ -323,17 +409,42 @@ class PlatformEstimator:
             return                        # no state to measure into before odometry
         self._advance(ns)
         state = self._state
+        force = rotation @ specific_force
+        accel_variance = self._accel_noise.variance(force)
         if gyro is not None:
-            state.update(self._gyro_kind, rotation @ gyro)
+            rate = rotation @ gyro
+            state.update(self._gyro_noise.kind, rate, self._gyro_noise.variance(rate))
         omega, alpha, v = state.x[0, 3:], state.x[1, 3:], state.x[0, :3]
-        measured = (rotation @ specific_force + g_b - _cross(alpha, position)
+        measured = (force + g_b - _cross(alpha, position)
                     - _cross(omega, _cross(omega, position)) - _cross(omega, v))
-        state.update(self._accel_kind, measured)
+        # α × p is taken from the estimate: its uncertainty adds to the accelerometer's
+        # (var (α × p)_i = Σ_j C_ij² var α_j, C = -[p]×; the largest component: the three
+        # share one covariance), so an uncertain α (a run's start) is not read as v̇.
+        tilt, yaw = float(state.p[1, 1, 1]), float(state.p[2, 1, 1])
+        px, py, pz = (position * position).tolist()
+        lever = max(pz * tilt + py * yaw, pz * tilt + px * yaw, (px + py) * tilt)
+        state.update(self._accel_noise.kind, measured, accel_variance + lever)
 
     @property
     def bias(self) -> np.ndarray:
         """Return the estimated accelerometer bias in B [m/s²]."""
         return self._state.x[3, :3].copy()
+
+    def measured_noise(self) -> Tuple[Optional[float], Optional[float]]:
+        """
+        Return σ of the accelerometer and of the gyro as their samples show it (or None).
+
+        [m/s², rad/s]: from the second differences (``_NoiseFloor``), the gyro's the larger
+        of tilt and yaw; None before three IMU samples or with ``imu_noise_window`` 0.
+        """
+        accel, gyro = self._accel_noise.level, self._gyro_noise.level
+        return (None if accel is None else math.sqrt(max(float(accel[0]), 0.0)),
+                None if gyro is None else math.sqrt(max(float(gyro.max()), 0.0)))
+
+    @property
+    def gyro_bias(self) -> np.ndarray:
+        """Return the estimated gyro bias in B [rad/s]."""
+        return self._state.x[3, 3:].copy()
 
     SNAPSHOT_SIZE = 23
     """Floats in a ``snapshot``: time [ns], linear and angular states, gravity, run start."""
