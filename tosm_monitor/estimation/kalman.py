@@ -63,6 +63,7 @@ RESYNC = 0.3                 # [periods] a stamp farther from the clock resyncs 
 CLOCK_WINDOW = 200           # [samples] window of the clock's noise statistics
 REGULAR_RHO = (-0.35, -0.25)  # ρ below the first: a regular clock; above the second: stamps
 JITTER_VISIBLE = 1e-3        # [periods] interval deviations that show stamp jitter
+TIMING_DECIDED = 20.0        # TimingTest: how much better, over a window, to decide for good
 TIMING_RATIO = 2.0           # TimingTest: how much better one timing must fit to be chosen
 _STEADY_RTOL = 1e-12         # covariance change below which the gains are steady
 _PRIOR_STD = (10.0, 100.0, 1.0e4)   # prior std of q̇, q̈, q⃛ at a run's first sample
@@ -149,15 +150,22 @@ class SampleClock:
         self._on_clock = False            # the latest time returned was the clock's
 
     @property
+    def jitter_visible(self) -> bool:
+        """
+        Return True if the intervals deviate by more than ``JITTER_VISIBLE`` periods (rms).
+
+        Stamps more exact than that (a clock's own, rounded to nanoseconds) need no clock.
+        """
+        return self.period is not None and self._c0 > (JITTER_VISIBLE * self.period) ** 2
+
+    @property
     def learning(self) -> bool:
         """
         Return True while the clock of jittering stamps is learned (estimated clock).
 
-        That is: fewer than ``CLOCK_WINDOW`` intervals judged, and their deviations larger
-        than ``JITTER_VISIBLE`` periods (exact stamps need no clock).
+        That is: fewer than ``CLOCK_WINDOW`` intervals judged, and their jitter visible.
         """
-        return (self._samples < CLOCK_WINDOW and self.alpha < 1.0 and self.period is not None
-                and self._c0 > (JITTER_VISIBLE * self.period) ** 2)
+        return self._samples < CLOCK_WINDOW and self.alpha < 1.0 and self.jitter_visible
 
     @property
     def autocorrelation(self) -> float:
@@ -175,9 +183,9 @@ class SampleClock:
         if self._samples < CLOCK_WINDOW or self.alpha >= 1.0:
             return
         rho = self.autocorrelation
-        if self.regular and rho > REGULAR_RHO[1]:
+        if self.regular and (rho > REGULAR_RHO[1] or not self.jitter_visible):
             self.regular = False
-        elif not self.regular and rho < REGULAR_RHO[0]:
+        elif not self.regular and rho < REGULAR_RHO[0] and self.jitter_visible:
             self.regular = True
 
     def update(self, ns: int, prefer_stamps: bool = False) -> Tuple[float, float]:
@@ -244,17 +252,26 @@ class TimingTest:
     ``CLOCK_WINDOW`` samples, decide with a factor ``TIMING_RATIO`` of hysteresis; without
     motion the two are alike and nothing changes.
 
+    Once one timing fits ``TIMING_DECIDED`` times better over ``CLOCK_WINDOW`` samples the
+    choice is final (it is the driver's; the test then costs nothing).  It runs only while the
+    intervals look regular or the clock is still learned: otherwise the stamps are used and
+    there is nothing to choose.
+
     Attributes
     ----------
     prefer_stamps
         True once the stamps fit the positions clearly better than the clock.
+    decided
+        True once the choice is final.
 
     """
 
     def __init__(self, size: int):
         self._q = np.zeros((3, size))       # the last three positions, oldest first
         self.prefer_stamps = False
+        self.decided = False
         self.energy = [0.0, 0.0]            # weighted Σ r² on (stamp, clock) times [rad²]
+        self._samples = 0
         self.reset()
 
     def reset(self) -> None:
@@ -286,6 +303,9 @@ class TimingTest:
                     self.prefer_stamps = False
                 elif not self.prefer_stamps and stamps * TIMING_RATIO < clock:
                     self.prefer_stamps = True
+                self._samples += 1
+                self.decided = self._samples >= CLOCK_WINDOW and (
+                    min(stamps, clock) * TIMING_DECIDED < max(stamps, clock))
             times.pop(0)
         times.append((stamp_time, clock_time))
         self._q[:-1] = self._q[1:]
@@ -521,7 +541,9 @@ class KalmanJointEstimator:
         if self._timing is None:
             return (self._count - 1,) + clock.update(ns)
         timed = clock.update(ns, self._timing.prefer_stamps)
-        self._timing.add(clock.stamp_time, clock.clock_time, q)
+        # only while the choice can matter: the intervals look regular, or may come to
+        if (clock.regular or clock.learning) and not self._timing.decided:
+            self._timing.add(clock.stamp_time, clock.clock_time, q)
         return (self._count - 1,) + timed
 
     def _gain_ids(self, run_index: int, interval: float, measured: bool) -> List[int]:
@@ -711,21 +733,39 @@ def _linear_recursion(combined: np.ndarray, f: np.ndarray, q: np.ndarray, v: np.
 
     v_k is replaced by the prediction (F_k x_{k-1})[1] for a joint where it is off by more
     than ``gates[k]`` (inf: never; no velocity measured: v_k = 0 and B's second column is 0),
-    counted where ``counted[k]``.
-    Step by step with the matrices made beforehand: the same products, in the same order, as
-    the online filter (numpy has no linear recurrence with matrix coefficients).
+    counted where ``counted[k]``.  Step by step with the matrices made beforehand: the same
+    products, in the same order, as the online filter (numpy has no linear recurrence with
+    matrix coefficients).  The gates are checked for all rows at once afterwards (velocities
+    that contradict the positions are rare); from the first row that fails, the rows are made
+    again one by one with the check.
     """
     n, m = q.shape
     out = np.empty((n, 4, m))
+    if n == 0:
+        return out, 0
     stacked = np.empty((6, m))
     x = np.zeros((4, m))
-    gated = np.isfinite(gates)
-    rejected = 0
     for k in range(n):
         np.matmul(f[k], x, out=stacked[:4])
         stacked[4] = q[k]
         stacked[5] = v[k]
-        if gated[k]:
+        x = out[k] = combined[k] @ stacked
+    gated = np.flatnonzero(np.isfinite(gates))
+    if len(gated) == 0:
+        return out, 0
+    previous = np.concatenate([np.zeros((1, 4, m)), out[:-1]])
+    predicted = np.einsum('kj,kjm->km', f[gated, 1], previous[gated])
+    failed = (np.abs(v[gated] - predicted) > gates[gated][:, None]).any(axis=1)
+    if not failed.any():
+        return out, 0
+    first = int(gated[np.argmax(failed)])
+    x = previous[first].copy()
+    rejected = 0
+    for k in range(first, n):
+        np.matmul(f[k], x, out=stacked[:4])
+        stacked[4] = q[k]
+        stacked[5] = v[k]
+        if np.isfinite(gates[k]):
             off = np.abs(v[k] - stacked[1]) > gates[k]
             if off.any():
                 if counted[k]:
