@@ -326,6 +326,8 @@ class PlatformEstimator:
         self._snapshots = 0
         self._started_before = False
         self._converged = False
+        self._mean_interval = 0.0         # [s] between measurements (20 samples)
+        self._intervals = 0
 
     @property
     def ready(self) -> bool:
@@ -353,6 +355,8 @@ class PlatformEstimator:
             if dt <= 0.0:
                 return
             self._state.predict(dt)
+            self._intervals = min(self._intervals + 1, 20)
+            self._mean_interval += (dt - self._mean_interval) / self._intervals
         self._ns = ns
 
     def odometry(self, ns: int, twist: np.ndarray) -> None:
@@ -442,12 +446,18 @@ class PlatformEstimator:
                 None if gyro is None else math.sqrt(max(float(gyro.max()), 0.0)))
 
     @property
+    def jerk_horizon(self) -> float:
+        """Return how long ``state_at`` extrapolates the jerk [s] (inf until measured)."""
+        return self._mean_interval if self._intervals else math.inf
+
+    @property
     def gyro_bias(self) -> np.ndarray:
         """Return the estimated gyro bias in B [rad/s]."""
         return self._state.x[3, 3:].copy()
 
-    SNAPSHOT_SIZE = 23
-    """Floats in a ``snapshot``: time [ns], linear and angular states, gravity, run start."""
+    SNAPSHOT_SIZE = 24
+    """Floats in a ``snapshot``: time [ns], linear and angular states, gravity, run start,
+    the jerk's horizon [s] (``state_at``)."""
     COVARIANCE_SIZE = 54
     """Floats added by ``snapshot(covariances=True)``: P and prior P of the three groups."""
 
@@ -468,7 +478,7 @@ class PlatformEstimator:
         self._started_before = state.started
         self._snapshots += 1
         parts = [[float(self._ns - self.origin)], state.x[:3, :3].ravel(),
-                 state.x[:3, 3:].ravel(), gravity, [starts]]
+                 state.x[:3, 3:].ravel(), gravity, [starts, self.jerk_horizon]]
         if covariances:     # of ν, ν̇, ν̈ (the bias is a near-constant the smoother leaves)
             parts += [state.p[:, :3, :3].ravel(), state.prior[:, :3, :3].ravel()]
         return np.concatenate(parts)
@@ -494,9 +504,9 @@ class PlatformEstimator:
         count = len(rows)
         out = np.zeros((3, count, 6))
         t_query = np.asarray(ns, dtype=float) * 1e-9
-        for columns, cov, psd in ((slice(0, 3), 23, noise.linear_psd),
-                                  (slice(3, 5), 32, noise.tilt_psd),
-                                  (slice(5, 6), 41, noise.angular_psd)):
+        for columns, cov, psd in ((slice(0, 3), 24, noise.linear_psd),
+                                  (slice(3, 5), 33, noise.tilt_psd),
+                                  (slice(5, 6), 42, noise.angular_psd)):
             x = x_all[:, :, columns]
             p = snapshots[:, cov:cov + 9].reshape(n, 3, 3)
             p_prior = snapshots[:, cov + 27:cov + 36].reshape(n, 3, 3)
@@ -533,12 +543,15 @@ class PlatformEstimator:
         ``ns`` [ns] counts from ``origin`` (exact in float64 for 104 days).
         """
         dt = (np.asarray(ns, dtype=float) - snapshots[:, 0]) * 1e-9
+        h = np.minimum(dt, snapshots[:, 23])
+        jerk_term = h * dt - 0.5 * h * h
+        held = (dt > snapshots[:, 23])[:, None]
         linear = snapshots[:, 1:10].reshape(-1, 3, 3)
         angular = snapshots[:, 10:19].reshape(-1, 3, 3)
         out = []
         for x in (linear, angular):
-            out.append((x[:, 0] + dt[:, None] * x[:, 1] + (dt * dt / 2.0)[:, None] * x[:, 2],
-                        x[:, 1] + dt[:, None] * x[:, 2], x[:, 2]))
+            out.append((x[:, 0] + dt[:, None] * x[:, 1] + jerk_term[:, None] * x[:, 2],
+                        x[:, 1] + h[:, None] * x[:, 2], np.where(held, 0.0, x[:, 2])))
         (v, a, j), (w, alpha, jerk) = out
         return (np.hstack([v, w]), np.hstack([a, alpha]), np.hstack([j, jerk]),
                 snapshots[:, 19:22])
@@ -547,9 +560,14 @@ class PlatformEstimator:
         """
         Return (twist, acceleration, jerk) in B at ``ns``, each (6,).
 
-        Predicted from the latest measurement, without changing the filter.
+        Predicted from the latest measurement, without changing the filter: at constant
+        jerk for up to ``jerk_horizon`` (the mean interval between the platform's
+        measurements), then at constant acceleration.  The jerk is the noisiest state; carried
+        on over a gap (a 10 Hz odometry sample late) it would make up accelerations.
         """
         dt = 0.0 if self._ns is None else (ns - self._ns) * 1e-9
         x = self._state.x
-        # F(dt) x written out: the same as the matrix product, one pass over (3, 6)
-        return (x[0] + dt * (x[1] + 0.5 * dt * x[2]), x[1] + dt * x[2], x[2].copy())
+        h = min(dt, self.jerk_horizon)
+        # F(dt) x written out (the same as the matrix product while dt <= the horizon)
+        return (x[0] + dt * x[1] + (h * dt - 0.5 * h * h) * x[2], x[1] + h * x[2],
+                x[2].copy() if dt <= self.jerk_horizon else np.zeros(6))
