@@ -569,6 +569,25 @@ def test_imu_input(harness):
     assert h.node.monitor.stats['imu'].rejected == {'unknown_frame': 1}
 
 
+def test_imu_vibration_is_measured_and_reported(harness):
+    """Kalman: an IMU noisier than configured (a vibrating mount) is measured, WARN."""
+    h = harness({'use_imu': True, 'estimator': 'kalman'})
+    g = float(np.linalg.norm(core().default_gravity))
+    still = (0.0,) * 6
+    rng = np.random.default_rng(0)
+    for k in range(80):
+        shake = 0.2 * rng.normal(size=2)                 # 10× the configured 0.02 m/s²
+        h.send('odom', odometry(tick(k), still))
+        h.send('imu', imu(tick(k), (shake[0], shake[1], g)))
+        h.send_joints(joint_state(tick(k), NAMES, HOME, DQ))
+    key = 'IMU accelerometer noise measured [m/s²]'
+    diag = h.wait_status('diagnostics', lambda s: key in s.values, after=len(h.diagnostics))
+    measured = float(diag.values[key].split()[0])
+    assert 0.1 < measured < 0.3                          # 0.2 in x and y, 0 in z: ~0.16
+    assert '(configured 0.02)' in diag.values[key]
+    assert diag.level == WARN and 'IMU noisier than configured' in diag.message
+
+
 def test_use_sim_time(harness):
     """Staleness and every output stamp follow /clock, not the wall clock."""
     h = harness({'use_sim_time': True})
