@@ -300,3 +300,34 @@ def test_kalman_settings_are_stated(tmp_path):
     assert "RTS smoother (post-analysis, not the node's computation)" in smoothed.out
     refused = run_replay(tmp_path / 'x', NOWHERE, '--smoother', '-p', 'estimator:=lowpass')
     assert refused.code == replay.EXIT_ERROR and 'needs the Kalman estimator' in refused.err
+
+
+def test_a_vibrating_imu_is_reported(tmp_path):
+    """The IMU's noise as its samples show it, in the summary; a warning beyond 3× configured."""
+    import bag_helpers as bags
+    names = tuple(bags.robot_model().joint_names)
+    home = bags.robot_model().posture('home')
+    rng = np.random.default_rng(0)
+    records = []
+    for k in range(300):
+        ns = 100 * 10 ** 9 + k * 5_000_000
+        records.append(bags.Record('/joint_states', ns, bags.joint_state(
+            ns, names, home, np.zeros(len(names)))))
+        if k % 2 == 0:
+            records.append(bags.Record('/odom', ns, bags.odometry(ns)))
+        shake = 0.2 * rng.normal(size=2)                   # 10× the configured 0.02 m/s²
+        records.append(bags.Record('/imu', ns, bags.imu(ns, (shake[0], shake[1], 9.81))))
+    bag = bags.write_bag(tmp_path / 'shaking', records, {
+        '/joint_states': bags.JOINT_STATE, '/odom': bags.ODOMETRY, '/imu': 'sensor_msgs/msg/Imu'})
+    run = run_replay(tmp_path / 'out', bag, '--robot', 'reference_dual_arm', '-p',
+                     'use_imu:=true', '-p', 'imu_topic:=/imu', '--no-plot')
+    s = summary(run, 'shaking')
+    noise = s['imu_noise']
+    assert 0.1 < noise['accel_sigma'] < 0.3 and noise['accel_configured'] == 0.02
+    assert noise['vibration'] is True
+    assert any('IMU is noisier than configured' in w for w in s['warnings'])
+    assert 'IMU is noisier than configured' in run.out + run.err
+    quiet = run_replay(tmp_path / 'out_lowpass', bag, '--robot', 'reference_dual_arm', '-p',
+                       'use_imu:=true', '-p', 'imu_topic:=/imu', '-p', 'estimator:=lowpass',
+                       '--no-plot')
+    assert summary(quiet, 'shaking')['imu_noise'] is None     # the low-pass filter has none
