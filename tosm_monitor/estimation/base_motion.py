@@ -14,21 +14,27 @@ of ``kalman`` one order down.  Measurements, each at its own rate:
 * IMU accelerometer: the specific force f_I at the IMU point p gives the spatial linear
   acceleration of B's origin plus the accelerometer bias b (in B),
   v̇ + b = R_BI f_I + g_B - ω̇ × p - ω × (ω × p) - ω × v
-  (σ ``accel``), with ω, ω̇, v the filter's current estimates (after the gyro update).  The
-  bias is a fourth state of each linear component (prior σ ``bias_prior``, a random walk of
-  density ``bias_walk``): odometry's velocity and the integrated accelerations disagree by
-  exactly it, so it is estimated all the time, moving or still.
+  (σ ``accel``, plus the uncertainty of the estimate's ω̇ × p), with ω, ω̇, v the filter's
+  current estimates (after the gyro update).  The bias is a fourth state of each linear
+  component (prior σ ``bias_prior``, a random walk of density ``bias_walk``): odometry's
+  velocity and the integrated accelerations disagree by exactly it, so it is estimated all
+  the time, moving or still.
+
+The IMU's noise is also measured from its samples (``_NoiseFloor``: vibration of its mount)
+and used where larger than the datasheet's ``accel`` / ``gyro``.
 
 Gravity in B, g_B = R_BI R_WI^T (0, 0, -|g|), comes from the IMU's orientation through a
-complementary filter: between samples it turns with the gyro's rate (ġ_B = -ω × g_B: no lag
-when the robot turns on a slope), and the orientation pulls it back with the time constant
+complementary filter: between samples it turns with the gyro's rate (ġ_B = -ω × g_B, ω the
+gyro's less its bias: no lag when the robot turns on a slope), and the orientation pulls it
+back with the time constant
 ``gravity_time_constant`` (its noise averages out; until its weight exceeds 1/n, gravity is the
 mean of the n orientations so far, not the first alone).
 
 Between measurements the state is predicted: the estimate at a joint state's stamp is
-F(t - t_e) x_e from the latest measurement t_e, so odometry at 10 Hz and an IMU at 30 Hz
-still give a platform state for every joint state.  The three linear (and the three angular)
-components share their covariance and gains.
+F(t - t_e) x_e from the latest measurement t_e (the jerk carried for at most the mean interval
+between measurements), so odometry at 10 Hz and an IMU at 30 Hz still give a platform state
+for every joint state.  The three linear components share their covariance and gains, as do
+the two tilt rates; yaw has its own.
 """
 
 from __future__ import annotations
