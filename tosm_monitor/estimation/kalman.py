@@ -53,7 +53,7 @@ import math
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
-from tosm_monitor.estimation.lowpass import RowBuffer
+from tosm_monitor.estimation.lowpass import JointRuns, RowBuffer
 
 __all__ = ['JointNoise', 'KalmanJointEstimator', 'SampleClock', 'TimingTest']
 
@@ -453,7 +453,7 @@ class _GainSchedule:
         return index
 
 
-class KalmanJointEstimator:
+class KalmanJointEstimator(JointRuns):
     """
     Joint velocities, accelerations and jerks from JointState-like samples.
 
@@ -527,24 +527,17 @@ class KalmanJointEstimator:
         self.jerk = None
 
     def _advance(self, t: float, measured: bool, q: np.ndarray) -> Tuple[int, float, float]:
-        """Apply the stamp order, gap and mode rules; return (index in run, time, interval)."""
-        if self._last_t is not None:
-            if not t > self._last_t:
-                raise ValueError(f'sample time {t} not after the previous one {self._last_t}')
-            if ((t - self._last_t) * self.time_unit > self.max_gap
-                    or measured != self._measured):
-                self.reset()
+        """Apply the run rules (``JointRuns``); return (index in run, time, interval)."""
+        run_index = self._next_in_run(t, measured)
         ns = int(t) if self.time_unit == 1e-9 else int(round(t * self.time_unit * 1e9))
-        self._last_t, self._measured = t, measured
-        self._count += 1
         clock = self.clock
         if self._timing is None:
-            return (self._count - 1,) + clock.update(ns)
+            return (run_index,) + clock.update(ns)
         timed = clock.update(ns, self._timing.prefer_stamps)
         # only while the choice can matter: the intervals look regular, or may come to
         if (clock.regular or clock.learning) and not self._timing.decided:
             self._timing.add(clock.stamp_time, clock.clock_time, q)
-        return (self._count - 1,) + timed
+        return (run_index,) + timed
 
     def _gain_ids(self, run_index: int, interval: float, measured: bool) -> List[int]:
         schedules = self._schedules[measured]
@@ -580,15 +573,8 @@ class KalmanJointEstimator:
             else:
                 stacked[:4] = self._x
             stacked[4] = q
-            if measured:
-                stacked[5] = dq
-                off = np.abs(dq - stacked[1]) > schedule.gates[gain]
-                if off.any():           # the velocities that contradict the positions
-                    if not self.clock.learning:
-                        self.velocity_rejections += int(off.sum())
-                    stacked[5, off] = stacked[1, off]
-            else:
-                stacked[5] = 0.0
+            stacked[5] = (self._gated(dq, stacked[1], schedule.gates[gain]) if measured
+                          else 0.0)
             x = schedule.combined[gain] @ stacked
         else:
             ids = self._gain_ids(run_index, interval, measured)
@@ -613,13 +599,11 @@ class KalmanJointEstimator:
         return x[1], x[2]
 
     def _gated(self, measured: np.ndarray, predicted: np.ndarray, gate: float) -> np.ndarray:
-        """Return the measured velocities, the prediction where one is off by over ``gate``."""
-        off = np.abs(measured - predicted) > gate
-        if not off.any():
-            return measured
-        if not self.clock.learning:
-            self.velocity_rejections += int(off.sum())
-        return np.where(off, predicted, measured)
+        """Return ``_gate``'s velocities; count those not used (unless the clock learns)."""
+        velocities, off = _gate(measured, predicted, gate)
+        if off and not self.clock.learning:
+            self.velocity_rejections += off
+        return velocities
 
     def record(self, t: float, q: np.ndarray, dq: Optional[np.ndarray] = None) -> bool:
         """
@@ -690,6 +674,19 @@ class KalmanJointEstimator:
                 states[:, :, index] = _rts(states[:, :, index], c_rows, transition, start)
         self.recorded_jerk = states[:, 3]
         return q, states[:, 1], states[:, 2], np.array(self._rec_ready, dtype=bool)
+
+
+def _gate(measured: np.ndarray, predicted: np.ndarray, gate: float) -> Tuple[np.ndarray, int]:
+    """
+    Return (velocities to use, how many measured ones were not).
+
+    The measured velocities, the prediction where one is off by more than ``gate``
+    [rad/s or m/s; inf: never].
+    """
+    off = np.abs(measured - predicted) > gate
+    if not off.any():
+        return measured, 0
+    return np.where(off, predicted, measured), int(off.sum())
 
 
 def _combined(i_kh: np.ndarray, gain: np.ndarray) -> np.ndarray:
@@ -764,12 +761,8 @@ def _linear_recursion(combined: np.ndarray, f: np.ndarray, q: np.ndarray, v: np.
     for k in range(first, n):
         np.matmul(f[k], x, out=stacked[:4])
         stacked[4] = q[k]
-        stacked[5] = v[k]
-        if np.isfinite(gates[k]):
-            off = np.abs(v[k] - stacked[1]) > gates[k]
-            if off.any():
-                if counted[k]:
-                    rejected += int(off.sum())
-                stacked[5, off] = stacked[1, off]
+        stacked[5], off = _gate(v[k], stacked[1], gates[k])
+        if counted[k]:
+            rejected += off
         x = out[k] = combined[k] @ stacked
     return out, rejected

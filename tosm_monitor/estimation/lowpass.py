@@ -304,7 +304,29 @@ class Differentiator:
 _FIRST_ESTIMATE = {True: 1, False: 2}
 
 
-class JointMotionEstimator:
+class JointRuns:
+    """
+    The run rules of a joint estimator (both of them): stamp order, gaps, velocity mode.
+
+    A mixin: the estimator has ``max_gap`` [s], ``time_unit`` [s per unit of t],
+    ``_last_t``, ``_measured``, ``_count`` and a ``reset()`` that sets ``_last_t`` to None and
+    ``_count`` to 0.
+    """
+
+    def _next_in_run(self, t: float, measured: bool) -> int:
+        """Apply the stamp order, gap and mode rules; return the sample's index in its run."""
+        if self._last_t is not None:
+            if not t > self._last_t:
+                raise ValueError(f'sample time {t} not after the previous one {self._last_t}')
+            if ((t - self._last_t) * self.time_unit > self.max_gap
+                    or measured != self._measured):
+                self.reset()
+        self._last_t, self._measured = t, measured
+        self._count += 1
+        return self._count - 1
+
+
+class JointMotionEstimator(JointRuns):
     """
     Joint velocities and accelerations from JointState-like samples.
 
@@ -353,18 +375,6 @@ class JointMotionEstimator:
         self._last_t = None
         self._count = 0
 
-    def _advance(self, t: float, measured: bool) -> int:
-        """Apply the stamp order, gap and mode rules; return the sample's index in its run."""
-        if self._last_t is not None:
-            if not t > self._last_t:
-                raise ValueError(f'sample time {t} not after the previous one {self._last_t}')
-            if ((t - self._last_t) * self.time_unit > self.max_gap
-                    or measured != self._measured):
-                self.reset()
-        self._last_t, self._measured = t, measured
-        self._count += 1
-        return self._count - 1
-
     def update(self, t: float, q: np.ndarray, dq: Optional[np.ndarray] = None
                ) -> Optional[Tuple[np.ndarray, np.ndarray]]:
         """
@@ -385,7 +395,7 @@ class JointMotionEstimator:
             If ``t`` is not after the previous sample's time (the sample is ignored).
 
         """
-        self._advance(t, dq is not None)
+        self._next_in_run(t, dq is not None)
         velocity = np.array(dq, dtype=float) if dq is not None else self._velocity.update(t, q)
         if velocity is None:
             return None
@@ -412,7 +422,7 @@ class JointMotionEstimator:
 
         """
         measured = dq is not None
-        run_index = self._advance(t, measured)
+        run_index = self._next_in_run(t, measured)
         self._recorder.add(t, q, run_index)
         self._measured_velocities.append(0.0 if dq is None else dq)
         self._measured_rows.append(measured)
