@@ -30,7 +30,8 @@ from tosm_monitor.conversions import (ImuSample, InputRejected, JointStateSample
                                       OdometrySample)
 from tosm_monitor.estimation import (Differentiator, JointMotionEstimator, JointNoise,
                                      KalmanJointEstimator, LowPass, RowBuffer)
-from tosm_monitor.estimation.base_motion import PlatformEstimator, PlatformNoise
+from tosm_monitor.estimation.base_motion import (PlatformEstimator, PlatformNoise,
+                                                 SamplePeriod)
 from tosm_monitor.prediction import extrapolate, time_to_critical as _time_to_critical
 from tosm_monitor.stability import StabilityEvaluator, StabilityResult
 
@@ -451,22 +452,6 @@ class InputStats:
     velocities_unused: int = 0     # measured joint velocities the Kalman filter did not use
 
 
-class _Period:
-    """An input's sample period: the running mean of its intervals [s] (20 samples)."""
-
-    def __init__(self):
-        self.period = 0.0
-        self._last: Optional[int] = None
-        self._count = 0
-
-    def update(self, ns: int) -> float:
-        if self._last is not None and ns > self._last:
-            self._count = min(self._count + 1, 20)
-            self.period += ((ns - self._last) * 1e-9 - self.period) / self._count
-        self._last = ns
-        return self.period
-
-
 _SNAPSHOT = PlatformEstimator.SNAPSHOT_SIZE
 IMU_VIBRATION_FACTOR = 3.0     # measured IMU noise over the configured σ reported as vibration
 
@@ -544,7 +529,7 @@ class StabilityMonitor:
         if settings.estimator == 'kalman':
             self._platform = PlatformEstimator(settings.platform, evaluator.default_gravity,
                                                settings.kalman_warmup)
-        self._periods = {'odom': _Period(), 'imu': _Period()}
+        self._periods = {'odom': SamplePeriod(), 'imu': SamplePeriod()}
         self._platform_rows = RowBuffer(   # deferred: the filter after each sample
             _SNAPSHOT + (PlatformEstimator.COVARIANCE_SIZE if settings.smoother else 0))
         self._platform_jerk = np.zeros(6)

@@ -45,7 +45,7 @@ from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
 
-__all__ = ['PlatformEstimator', 'PlatformNoise']
+__all__ = ['PlatformEstimator', 'PlatformNoise', 'SamplePeriod']
 
 READY_SIGMA = 1.0       # [m/s², rad/s²] σ of ν̇ below which the priors no longer rule it
 
@@ -289,6 +289,28 @@ class _NoiseFloor:
         return np.maximum(kind.variance, self.level)
 
 
+class SamplePeriod:
+    """A stream's sample period: the running mean of its intervals [s] (20 samples)."""
+
+    def __init__(self):
+        self.period = 0.0
+        self.count = 0
+        self._last: Optional[int] = None
+
+    def add(self, interval: float) -> float:
+        """Add one interval [s]; return the period [s]."""
+        self.count = min(self.count + 1, 20)
+        self.period += (interval - self.period) / self.count
+        return self.period
+
+    def update(self, ns: int) -> float:
+        """Add the interval from the previous stamp to ``ns`` (if after it); return the period."""
+        if self._last is not None and ns > self._last:
+            self.add((ns - self._last) * 1e-9)
+        self._last = ns
+        return self.period
+
+
 class PlatformEstimator:
     """
     The platform's twist, acceleration and jerk in B from odometry and IMU samples.
@@ -332,8 +354,7 @@ class PlatformEstimator:
         self._snapshots = 0
         self._started_before = False
         self._converged = False
-        self._mean_interval = 0.0         # [s] between measurements (20 samples)
-        self._intervals = 0
+        self._intervals = SamplePeriod()  # between measurements
 
     @property
     def ready(self) -> bool:
@@ -361,8 +382,7 @@ class PlatformEstimator:
             if dt <= 0.0:
                 return
             self._state.predict(dt)
-            self._intervals = min(self._intervals + 1, 20)
-            self._mean_interval += (dt - self._mean_interval) / self._intervals
+            self._intervals.add(dt)
         self._ns = ns
 
     def odometry(self, ns: int, twist: np.ndarray) -> None:
@@ -454,7 +474,7 @@ class PlatformEstimator:
     @property
     def jerk_horizon(self) -> float:
         """Return how long ``state_at`` extrapolates the jerk [s] (inf until measured)."""
-        return self._mean_interval if self._intervals else math.inf
+        return self._intervals.period if self._intervals.count else math.inf
 
     @property
     def gyro_bias(self) -> np.ndarray:
