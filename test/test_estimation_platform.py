@@ -69,3 +69,69 @@ def test_a_gyro_bias_is_estimated_not_read_as_rotation():
     unestimated, _ = _drive(10.0, 0.02, gyro_bias=bias,
                             noise=PlatformNoise(gyro_bias_prior=1e-6))
     assert np.abs(unestimated.state_at(unestimated._ns)[0][3:]).max() > 0.015
+
+
+def _turn(gyro_sigma: float, noise: PlatformNoise = PlatformNoise(), jerk: float = 20.0,
+          start: float = 2.0, seed: int = 0) -> np.ndarray:
+    """
+    Stand still, then turn from rest at a constant yaw jerk from ``start`` [s].
+
+    Returns rows (t, true α_z, estimated α_z) at every IMU sample once the filter is ready;
+    odometry at 50 Hz (σ 0.005), an accelerometer of σ 0.02 at rest.
+    """
+    rng = np.random.default_rng(seed)
+    estimator = PlatformEstimator(noise, G)
+    rows = []
+    for k in range(int((start + 0.5) * 200)):
+        ns = 10 ** 9 + k * 5_000_000
+        t = k * 0.005
+        s = max(t - start, 0.0)
+        rate, alpha = jerk * s * s / 2.0, jerk * s
+        if k % 4 == 0:
+            estimator.odometry(ns, np.array([0, 0, 0, 0, 0, rate]) + 0.005 * rng.normal(size=6))
+        gyro = np.array([0.0, 0.0, rate]) + gyro_sigma * rng.normal(size=3)
+        estimator.imu(ns, EYE, ORIGIN, G, gyro, -G + 0.02 * rng.normal(size=3))
+        if estimator.ready:
+            rows.append((t, alpha, estimator.state_at(ns)[1][5]))
+    return np.array(rows)
+
+
+def _still_and_turning(rows: np.ndarray, start: float = 2.0) -> tuple:
+    """Return (rms α_z estimate standing still, max |error| from 50 ms into the turn)."""
+    t = rows[:, 0]
+    still = rows[(t > 1.0) & (t < start), 2]
+    turning = rows[t > start + 0.05]
+    return (float(np.sqrt((still ** 2).mean())),
+            float(np.abs(turning[:, 2] - turning[:, 1]).max()))
+
+
+def test_the_cruising_model_quiets_a_still_platform_without_slowing_a_turn():
+    # one model with the manoeuvring process noise alone (quiet_ratio 1): the gyro's noise
+    # reads as angular acceleration while the base stands still
+    still, turning = _still_and_turning(_turn(0.002))
+    one_still, one_turning = _still_and_turning(_turn(0.002, PlatformNoise(quiet_ratio=1.0)))
+    assert still < 0.5 * one_still                  # measured: 0.015 vs 0.058 rad/s²
+    assert turning < 1.2 * one_turning              # measured: the same 0.33 rad/s²
+
+
+def test_a_gyro_better_than_its_datasheet_is_weighed_by_its_measured_noise():
+    # a simulated (noise-free) gyro: weighed by the datasheet's σ it lags a turn's onset
+    _, measured = _still_and_turning(_turn(0.0))
+    _, datasheet = _still_and_turning(_turn(0.0, PlatformNoise(imu_noise_window=0)))
+    assert measured < 0.25 * datasheet              # measured: 0.001 vs 0.21 rad/s²
+
+
+def test_without_an_imu_the_manoeuvring_model_runs_alone():
+    # odometry alone cannot tell the models apart: the estimate is the manoeuvring model's
+    def brake(noise: PlatformNoise) -> np.ndarray:
+        estimator = PlatformEstimator(noise, G)
+        out = []
+        for k in range(150):
+            t = k * 0.02
+            speed = 1.0 - 0.5 * max(t - 1.0, 0.0) ** 2 if t < 2.0 else 0.5
+            estimator.odometry(10 ** 9 + k * 20_000_000, np.array([speed, 0, 0, 0, 0, 0]))
+            out.append(estimator.state_at(10 ** 9 + k * 20_000_000)[1])
+        return np.array(out)
+
+    np.testing.assert_allclose(brake(PlatformNoise()), brake(PlatformNoise(quiet_ratio=1.0)),
+                               rtol=1e-9, atol=1e-9)

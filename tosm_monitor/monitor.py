@@ -1181,8 +1181,7 @@ class StabilityMonitor:
         used = rows >= 0
         if used.any() and self.settings.smoother:
             twist[used], accel[used], jerk[used], g = PlatformEstimator.smoothed_batch(
-                snapshots, rows[used], stamps_ns[used] - self._platform.origin,
-                self.settings.platform)
+                snapshots, rows[used], stamps_ns[used] - self._platform.origin)
         elif used.any():
             twist[used], accel[used], jerk[used], g = PlatformEstimator.batch_state(
                 snapshots[rows[used]], stamps_ns[used] - self._platform.origin)

@@ -136,13 +136,26 @@ PARAMETERS: Dict[str, ParameterSpec] = {
     'kalman.imu_gyro_noise': ParameterSpec(
         0.002, 'σ of one IMU angular-velocity sample [rad/s]', True, (1e-9, 100.0)),
     'kalman.platform_linear_psd': ParameterSpec(
-        1e4, "process noise of the platform's linear jerk rate [m²/s⁷]", True,
-        (1e-9, 1e15)),
+        1e4, "process noise of the platform's linear jerk rate while it manoeuvres [m²/s⁷]",
+        True, (1e-9, 1e15)),
     'kalman.platform_angular_psd': ParameterSpec(
-        3e2, "process noise of the platform's yaw jerk rate [rad²/s⁷]", True, (1e-9, 1e15)),
+        3e2, "process noise of the platform's yaw jerk rate while it manoeuvres [rad²/s⁷]",
+        True, (1e-9, 1e15)),
     'kalman.platform_tilt_psd': ParameterSpec(
-        10.0, "process noise of the platform's roll and pitch jerk rates [rad²/s⁷]: a robot on "
-        'its wheels does not roll or pitch until it tips', True, (1e-9, 1e15)),
+        10.0, "process noise of the platform's roll and pitch jerk rates while it manoeuvres "
+        '[rad²/s⁷]: a robot on its wheels does not roll or pitch until it tips', True,
+        (1e-9, 1e15)),
+    'kalman.platform_quiet_ratio': ParameterSpec(
+        1e-3, "the platform's process noise while it cruises, as a fraction of the "
+        'manoeuvring one: with an IMU the filter mixes both models by how well each predicts '
+        '(IMM) [-]',
+        True, (1e-9, 1.0)),
+    'kalman.platform_quiet_time': ParameterSpec(
+        2.0, 'mean time the platform cruises between manoeuvres (model switching rate) [s]',
+        True, (1e-3, 1e6)),
+    'kalman.platform_manoeuvre_time': ParameterSpec(
+        0.5, 'mean time a manoeuvre of the platform lasts (model switching rate) [s]', True,
+        (1e-3, 1e6)),
     'kalman.gravity_time_constant': ParameterSpec(
         0.5, 'low-pass of the gravity direction from the IMU orientation [s]', True,
         (1e-3, 100.0)),
@@ -156,8 +169,9 @@ PARAMETERS: Dict[str, ParameterSpec] = {
         1e-8, 'spectral density of the gyro bias drift [rad²/s³]', True, (0.0, 1.0)),
     'kalman.imu_noise_window': ParameterSpec(
         100, "IMU samples over which the IMU's noise is measured from its second differences "
-        '(vibration): the larger of that and the datasheet σ is used; 0 = the datasheet σ '
-        'only [-]', True, (0, 100000)),
+        '(vibration, or a sensor better than its datasheet): the filter weighs the IMU by '
+        'it, down to 1% of the datasheet σ; 0 = the datasheet σ only [-]', True,
+        (0, 100000)),
     'kalman.rate_timeouts': ParameterSpec(
         2.5, 'odometry and IMU are stale after max(timeout, this many of their periods); a '
         'gap over max(max_gap, this many periods) restarts the platform filter [-]', True,
@@ -445,6 +459,9 @@ def monitor_settings(values: Mapping[str, Any], base_frame: str, warn: float,
             linear_psd=float(v['kalman.platform_linear_psd']),
             angular_psd=float(v['kalman.platform_angular_psd']),
             tilt_psd=float(v['kalman.platform_tilt_psd']),
+            quiet_ratio=float(v['kalman.platform_quiet_ratio']),
+            quiet_time=float(v['kalman.platform_quiet_time']),
+            manoeuvre_time=float(v['kalman.platform_manoeuvre_time']),
             gravity_time_constant=float(v['kalman.gravity_time_constant']),
             bias_prior=float(v['kalman.imu_bias_prior']),
             bias_walk=float(v['kalman.imu_bias_walk']),

@@ -4,8 +4,11 @@ Platform motion from wheel odometry and an IMU: a Kalman filter on the base twis
 Model (README R9k).  State, per component c of the twist [v; ω] in the base frame B
 (REP-103; Pinocchio's convention: the spatial acceleration is the time derivative of these
 components), x_c = [ν, ν̇, ν̈] [m/s, m/s², m/s³ or rad/s, rad/s², rad/s³], driven by white
-noise of spectral density S on ν⃛ (``linear_psd``, ``angular_psd``) — the constant-jerk model
-of ``kalman`` one order down.  Measurements, each at its own rate:
+noise of spectral density S on ν⃛ — the constant-jerk model of ``kalman`` one order down —
+in two models mixed by an interacting multiple model filter (``_Modes``): manoeuvring
+(S = ``linear_psd``, ``angular_psd``, ``tilt_psd``) and cruising (``quiet_ratio`` × S), each
+component weighed between them by how well each predicted its samples.  Measurements, each
+at its own rate:
 
 * odometry twist: ν (all six components; σ ``odom_linear``, ``odom_angular``), never
   differentiated raw;
@@ -20,8 +23,9 @@ of ``kalman`` one order down.  Measurements, each at its own rate:
   velocity and the integrated accelerations disagree by exactly it, so it is estimated all
   the time, moving or still.
 
-The IMU's noise is also measured from its samples (``_NoiseFloor``: vibration of its mount)
-and used where larger than the datasheet's ``accel`` / ``gyro``.
+The IMU's noise is measured from its samples (``_MeasuredNoise``: vibration of its mount, or a
+sensor better than its datasheet) and weighs it instead of the datasheet's ``accel`` /
+``gyro``.
 
 Gravity in B, g_B = R_BI R_WI^T (0, 0, -|g|), comes from the IMU's orientation through a
 complementary filter: between samples it turns with the gyro's rate (ġ_B = -ω × g_B, ω the
@@ -33,8 +37,7 @@ mean of the n orientations so far, not the first alone).
 Between measurements the state is predicted: the estimate at a joint state's stamp is
 F(t - t_e) x_e from the latest measurement t_e (the jerk carried for at most the mean interval
 between measurements), so odometry at 10 Hz and an IMU at 30 Hz still give a platform state
-for every joint state.  The three linear components share their covariance and gains, as do
-the two tilt rates; yaw has its own.
+for every joint state.  Each component has its own covariance and model probabilities.
 """
 
 from __future__ import annotations
@@ -48,6 +51,7 @@ import numpy as np
 __all__ = ['PlatformEstimator', 'PlatformNoise', 'SamplePeriod']
 
 READY_SIGMA = 1.0       # [m/s², rad/s²] σ of ν̇ below which the priors no longer rule it
+MEASURED_NOISE_FLOOR = 0.01   # [-] the IMU's measured σ is used down to this × the datasheet's
 
 
 @dataclass(frozen=True)
@@ -63,10 +67,18 @@ class PlatformNoise:
         σ of one IMU sample: specific force [m/s²], angular velocity [rad/s].
     linear_psd, angular_psd, tilt_psd
         Process noise on the jerk's rate [m²/s⁷, rad²/s⁷] of the linear components, the yaw
-        rate ω_z and the tilt rates ω_x, ω_y.  A robot on its wheels cannot roll or pitch
-        until it tips (or its suspension gives), so tilt is modelled much stiffer than yaw:
-        gyro noise on ω_x, ω_y would otherwise read as angular accelerations about the
-        tip-over axes, where the robot's inertia is largest.
+        rate ω_z and the tilt rates ω_x, ω_y while the platform manoeuvres.  A robot on its
+        wheels cannot roll or pitch until it tips (or its suspension gives), so tilt is
+        modelled much stiffer than yaw: gyro noise on ω_x, ω_y would otherwise read as
+        angular accelerations about the tip-over axes, where the robot's inertia is largest.
+    quiet_ratio
+        The same while it cruises, as a fraction of the manoeuvring PSD [-].  With an IMU
+        the filter runs both models and weighs them by how well each predicts the samples
+        (``_Modes``): quiet while the platform's acceleration changes slowly, agile at once
+        when it changes fast; from odometry alone the manoeuvring model runs alone.
+    quiet_time, manoeuvre_time
+        Mean time the platform stays cruising, manoeuvring [s]: the switching probability
+        between the two models (1 - exp(-dt / time) over a step dt).
     gravity_time_constant
         Low-pass of the gravity direction [s].
     bias_prior
@@ -79,10 +91,10 @@ class PlatformNoise:
         it, the odometry and the gyro pulling the rates apart would read as angular
         acceleration at each odometry sample).
     imu_noise_window
-        Samples over which the IMU's noise is matched to its innovations [-]: the variance
-        used is the datasheet's (``accel``, ``gyro``) or what the innovations show beyond
-        the filter's own uncertainty, whichever is larger (vibration, a loose mount); 0
-        uses the datasheet's alone.
+        Samples over which the IMU's noise is measured from its second differences [-]
+        (``_MeasuredNoise``): the filter weighs the IMU by the measured noise, above the
+        datasheet's ``accel`` / ``gyro`` when the mount vibrates, below it (down to
+        ``MEASURED_NOISE_FLOOR`` of it) when the sensor is better; 0 uses the datasheet's.
 
     """
 
@@ -99,6 +111,9 @@ class PlatformNoise:
     gyro_bias_prior: float = 0.05
     gyro_bias_walk: float = 1e-8
     imu_noise_window: int = 100
+    quiet_ratio: float = 1e-3
+    quiet_time: float = 2.0
+    manoeuvre_time: float = 0.5
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -138,48 +153,138 @@ _GROUP_OF = np.array([0, 0, 0, 1, 1, 2])
 _LINEAR = 0
 
 
-class _Groups:
+class _Modes:
     """
-    The filter's state and covariances, all components at once.
+    The filter's state and covariances: two motion models per component, mixed (IMM).
 
-    State ``x`` (4, 6): rows ν, ν̇, ν̈ and the bias of the sensor that measures the
-    component (the accelerometer's for v, the gyro's for ω), columns the twist's components
-    [v; ω].  Covariance ``p`` (3, 4, 4), one per group of ``_GROUP_OF``, so one batched
-    product serves every group (written for speed: the three groups were three filters,
-    ~3× the numpy calls).
+    Every component c of the twist has a state in each model m: ``xs`` (2, 4, 6), rows ν, ν̇,
+    ν̈ and the bias of the sensor that measures the component (the accelerometer's for v,
+    the gyro's for ω), and a covariance ``ps`` (2, 6, 4, 4).  Model 0 is the platform
+    cruising (its jerk changes slowly: ``quiet_ratio`` × the PSD), model 1 manoeuvring
+    (the full PSD).  The interacting multiple model filter (Blom & Bar-Shalom 1988) mixes
+    them before each sample by the Markov switching probabilities (mean stays
+    ``quiet_time``, ``manoeuvre_time``), runs both, and weighs them by how well each
+    predicted the sample (``mu`` (2, 6)).  ``x`` (4, 6) is the combined estimate, ``p``
+    (6, 4, 4) its covariance and ``prior`` the covariance before the latest sample.
+
+    Until ``unpin`` (the first IMU sample) the manoeuvring model alone runs: odometry's
+    velocities at 10-50 Hz, with their noise, hardly tell the models apart (a braking
+    onset's lag in acceleration shows as millimetres per second), so the cruising model's
+    narrower prediction would win and lag every manoeuvre; the IMU's accelerometer and gyro
+    see the difference within samples.
+    Written out for two models and all components at once: no maintained numpy library
+    offers an IMM of many small filters (filterpy's runs one filter object per model and
+    component, ~20 numpy calls per filter and sample).
     """
 
     def __init__(self, noise: 'PlatformNoise'):
-        self.psd = np.array([noise.linear_psd, noise.tilt_psd, noise.angular_psd])
-        # the bias of each group's sensor: accelerometer (linear), gyro (tilt, yaw)
-        self.bias_prior = np.array([noise.bias_prior] + [noise.gyro_bias_prior] * 2)
-        # Q(t) = factor · t^power per group; the biases' random walk: walk · t
-        self._q_factor = np.zeros((3, 4, 4))
-        self._q_factor[:, :3, :3] = self.psd[:, None, None] * _Q_FACTOR
-        self._q_factor[:, 3, 3] = [noise.bias_walk] + [noise.gyro_bias_walk] * 2
-        self._q_power = np.zeros((3, 4, 4))
-        self._q_power[:, :3, :3] = _Q_POWER
-        self._q_power[:, 3, 3] = 1.0
-        self.x = np.zeros((4, 6))
-        self.p = self._p0(np.array([1e2, 1e2, 1e2]))
-        self.prior = self.p               # the covariances before the latest sample's update
+        group_psd = np.array([noise.linear_psd, noise.tilt_psd, noise.angular_psd])
+        psd = group_psd[_GROUP_OF]
+        self.psd = np.stack([psd * noise.quiet_ratio, psd])                     # (2, 6)
+        self.bias_prior = np.array([noise.bias_prior] * 3 + [noise.gyro_bias_prior] * 3)
+        walk = np.array([noise.bias_walk] * 3 + [noise.gyro_bias_walk] * 3)
+        # Q(t) = factor · t^power per model and component; the biases' random walk: walk · t
+        self._q_factor = np.zeros((2, 6, 4, 4))
+        self._q_factor[:, :, :3, :3] = self.psd[:, :, None, None] * _Q_FACTOR
+        self._q_factor[:, :, 3, 3] = walk
+        self._q_power = np.zeros((4, 4))
+        self._q_power[:3, :3] = _Q_POWER
+        self._q_power[3, 3] = 1.0
+        self._rates = (1.0 / noise.quiet_time, 1.0 / noise.manoeuvre_time)
+        self.xs = np.zeros((2, 4, 6))
+        self.ps = np.stack([self._p0(np.full(6, 1e2))] * 2)
+        self.mu = np.array([np.zeros(6), np.ones(6)])
+        self.pinned = True
+        self._prior: Optional[tuple] = None            # (xs, ps, mu) before the latest sample
+        self._cached_t = -1.0
+        self._cached: Tuple[np.ndarray, np.ndarray] = (np.eye(4), np.zeros((2, 6, 4, 4)))
         self.started = False
 
     def _p0(self, sigma: np.ndarray) -> np.ndarray:
-        p = np.zeros((3, 4, 4))
+        p = np.zeros((6, 4, 4))
         p[:, 0, 0] = sigma * sigma
         p[:, 1, 1], p[:, 2, 2] = 1e4, 1e6
         p[:, 3, 3] = self.bias_prior ** 2
         return p
 
+    @staticmethod
+    def _mixture(xs: np.ndarray, ps: np.ndarray, mu: np.ndarray) -> np.ndarray:
+        """Return the covariance (6, 4, 4) of the models' mixture (moment matched)."""
+        d = (xs[0] - xs[1]).T                                      # (6, 4)
+        w0, w1 = mu[:, :, None, None]
+        return w0 * ps[0] + w1 * ps[1] + (w0 * w1) * (d[:, :, None] * d[:, None, :])
+
+    @property
+    def x(self) -> np.ndarray:
+        """Return the combined estimate (4, 6)."""
+        return self.mu[0] * self.xs[0] + self.mu[1] * self.xs[1]
+
+    @property
+    def p(self) -> np.ndarray:
+        """Return the combined estimate's covariance (6, 4, 4)."""
+        return self._mixture(self.xs, self.ps, self.mu)
+
+    @property
+    def prior(self) -> np.ndarray:
+        """Return the combined covariance before the latest sample (6, 4, 4)."""
+        return self.p if self._prior is None else self._mixture(*self._prior)
+
+    def rate_variance(self) -> np.ndarray:
+        """Return the combined variance of each component's ν̇ (6,), the diagonal of ``p``."""
+        d = self.xs[0, 1] - self.xs[1, 1]
+        mu0, mu1 = self.mu
+        return mu0 * self.ps[0, :, 1, 1] + mu1 * self.ps[1, :, 1, 1] + mu0 * mu1 * d * d
+
+    @property
+    def effective_psd(self) -> np.ndarray:
+        """Return the models' process noise weighed by their probabilities, per component."""
+        return (self.mu * self.psd).sum(axis=0)
+
+    def unpin(self) -> None:
+        """Let the cruising model take part (from a sample that sees accelerations)."""
+        if self.pinned:
+            self.pinned = False
+            self.mu = np.full((2, 6), 0.5)
+
     def predict(self, t: float) -> None:
-        if t > 0.0:
-            half = t * t / 2.0               # F: constant jerk; the bias stays
-            f = np.array([[1.0, t, half, 0.0], [0.0, 1.0, t, 0.0], [0.0, 0.0, 1.0, 0.0],
-                          [0.0, 0.0, 0.0, 1.0]])
-            self.x = f @ self.x
-            self.p = f @ self.p @ f.T + self._q_factor * t ** self._q_power
-        self.prior = self.p
+        if t > 0.0 and self.started and self.pinned:
+            f, q = self._propagation(t)
+            self.xs = f @ self.xs
+            self.ps = f @ self.ps @ f.T + q
+        elif t > 0.0 and self.started:
+            # mixing: P(model j now | model i before) over t, Markov switching
+            a = -math.expm1(-t * self._rates[0])          # cruise -> manoeuvre
+            b = -math.expm1(-t * self._rates[1])          # manoeuvre -> cruise
+            mu0, mu1 = self.mu
+            c0 = (1.0 - a) * mu0 + b * mu1                # predicted model probabilities
+            c1 = 1.0 - c0
+            w00 = (1.0 - a) * mu0 / c0                    # weight of model 0 in model 0's mix
+            w01 = a * mu0 / c1                            # and in model 1's
+            w = np.empty((2, 6))
+            w[0], w[1] = w00, w01
+            mu = np.empty((2, 6))
+            mu[0], mu[1] = c0, c1
+            x1 = self.xs[1]
+            d = self.xs[0] - x1                           # (4, 6)
+            xs = x1 + w[:, None, :] * d                   # x_j = x1 + w_0j (x0 - x1)
+            dt = d.T
+            w4 = w[:, :, None, None]
+            ps = (self.ps[1] + w4 * (self.ps[0] - self.ps[1])
+                  + (w4 * (1.0 - w4)) * (dt[:, :, None] * dt[:, None, :]))
+            f, q = self._propagation(t)
+            self.xs = f @ xs
+            self.ps = f @ ps @ f.T + q
+            self.mu = mu
+        self._prior = (self.xs, self.ps, self.mu)
+
+    def _propagation(self, t: float) -> Tuple[np.ndarray, np.ndarray]:
+        """Return F(t) (constant jerk; the bias stays) and Q(t) (2, 6, 4, 4), cached by t."""
+        if t != self._cached_t:
+            f = np.array([[1.0, t, t * t / 2.0, 0.0], [0.0, 1.0, t, 0.0],
+                          [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+            self._cached = (f, self._q_factor * t ** self._q_power)
+            self._cached_t = t
+        return self._cached
 
     def update(self, kind: '_Measurement', z: np.ndarray,
                variance: Optional[np.ndarray] = None) -> None:
@@ -190,42 +295,48 @@ class _Groups:
         """
         if not self.started:               # the first odometry sample sets ν
             if kind.rows == (0,) and kind.first == 0 and kind.last == 3:
-                self.x = np.zeros((4, 6))
-                self.x[0] = z
-                self.p = self._p0(np.sqrt(kind.variance))
+                x = np.zeros((4, 6))
+                x[0] = z
+                p = self._p0(np.sqrt(kind.variance[_GROUP_OF]))
+                self.xs = np.stack([x, x])
+                self.ps = np.stack([p, p])
+                self._prior = None
                 self.started = True
             return
-        p = self.p[kind.first:kind.last]
-        x = self.x[:, kind.columns]
-        if len(kind.rows) == 1:                         # h = e_r: P h, h·x without products
-            r = kind.rows[0]
-            ph, hx = p[:, :, r], x[r]
-            s = ph[:, r]
-        else:
-            ph, hx = p[:, :, kind.rows].sum(axis=2), x[kind.rows, :].sum(axis=0)
-            s = ph[:, kind.rows].sum(axis=1)
-        if variance is None:
-            variance = kind.variance
-        gain = ph / (s + variance)[:, None]              # (groups, 4)
-        x = x + gain[kind.groups].T * (z - hx)
-        p = p - gain[:, :, None] * ph[:, None, :]        # (I - K h) P, kept symmetric
-        p = 0.5 * (p + p.transpose(0, 2, 1))
-        if kind.first == 0 and kind.last == 3:
-            self.x, self.p = x, p
-        else:
-            self.x = self.x.copy()
-            self.x[:, kind.columns] = x
-            self.p = self.p.copy()
-            self.p[kind.first:kind.last] = p
+        cols = kind.columns
+        r = (kind.variance if variance is None else variance)[kind.groups]   # per component
+        p = self.ps[:, cols]                             # (2, k, 4, 4)
+        x = self.xs[:, :, cols]                          # (2, 4, k)
+        if len(kind.rows) == 1:
+            row = kind.rows[0]
+            ph, hx = p[:, :, :, row], x[:, row]
+            s = ph[:, :, row] + r
+        else:                                            # h = Σ e_r over the rows
+            ph = p @ kind.h                              # (2, k, 4)
+            hx = kind.h @ x                              # (2, k)
+            s = ph @ kind.h + r
+        innovation = z - hx                              # (2, k)
+        xs, ps, mu = self.xs.copy(), self.ps.copy(), self.mu.copy()
+        xs[:, :, cols] = x + (ph * (innovation / s)[:, :, None]).transpose(0, 2, 1)
+        # (I - K h) P = P - (P h)(P h)ᵀ / s: the product commutes, so P stays symmetric
+        ps[:, cols] = p - (ph[:, :, :, None] * ph[:, :, None, :]) / s[:, :, None, None]
+        if self.pinned:
+            self.xs, self.ps = xs, ps
+            return
+        # model probabilities: each model's likelihood of the innovation
+        log_like = -0.5 * (innovation * innovation / s + np.log(s))
+        weighted = mu[:, cols] * np.exp(log_like - log_like.max(axis=0))
+        mu[:, cols] = weighted / weighted.sum(axis=0)
+        self.xs, self.ps, self.mu = xs, ps, mu
 
 
 class _Measurement(NamedTuple):
     """
     What one kind of measurement sees.
 
-    h = Σ e_r over ``rows`` of the state, for the twist components ``columns`` (whole groups
-    ``first`` to ``last`` - 1; ``groups`` each column's group from ``first``), noise
-    ``variance`` per group [(m/s)², (m/s²)² or (rad/s)²].
+    h = Σ e_r over ``rows`` of the state (``h``, (4,)), for the twist components ``columns``
+    (whole groups ``first`` to ``last`` - 1; ``groups`` each column's group from ``first``),
+    noise ``variance`` per group [(m/s)², (m/s²)² or (rad/s)²].
     """
 
     rows: Tuple[int, ...]
@@ -236,6 +347,7 @@ class _Measurement(NamedTuple):
     variance: np.ndarray
     starts: np.ndarray        # each group's first column
     counts: np.ndarray        # and its number of columns
+    h: np.ndarray
 
     @classmethod
     def of(cls, rows: Tuple[int, ...], columns: slice, sigma: Tuple[float, ...]
@@ -244,11 +356,13 @@ class _Measurement(NamedTuple):
         first, last = int(_GROUP_OF[columns][0]), int(_GROUP_OF[columns][-1]) + 1
         starts = np.flatnonzero(np.r_[True, groups[1:] != groups[:-1]])
         counts = np.diff(np.r_[starts, len(groups)]).astype(float)
+        h = np.zeros(4)
+        h[list(rows)] = 1.0
         return cls(rows, columns, first, last, groups,
-                   np.array(sigma, dtype=float)[first:last] ** 2, starts, counts)
+                   np.array(sigma, dtype=float)[first:last] ** 2, starts, counts, h)
 
 
-class _NoiseFloor:
+class _MeasuredNoise:
     """
     The noise of a sensor as its samples show it: from their second differences.
 
@@ -256,7 +370,9 @@ class _NoiseFloor:
     so the second difference u_k - 2 u_{k-1} + u_{k-2} of a measured vector is its noise
     (variance 6 σ² for white noise) plus vibration of the mount: whatever changes faster
     than the platform can.  Its exponential mean over ``window`` samples, / 6, per group of
-    the measurement (``kind``), is the variance used when larger than the datasheet's.
+    the measurement (``kind``), is the variance the filter uses: larger than the datasheet's
+    when the mount vibrates, smaller when the sensor is better than its datasheet (or
+    simulated without noise), but never below ``MEASURED_NOISE_FLOOR``² of it.
     Independent of the filter's estimate, so the filter cannot explain vibration away by
     following it.
     """
@@ -265,6 +381,7 @@ class _NoiseFloor:
         self.kind = kind
         self.window = max(int(window), 0)
         self.level: Optional[np.ndarray] = None       # mean squared 2nd difference / 6
+        self._floor = kind.variance * MEASURED_NOISE_FLOOR ** 2
         self.reset()
 
     def reset(self) -> None:
@@ -286,7 +403,7 @@ class _NoiseFloor:
         last.append(sample)
         if self.level is None:
             return kind.variance
-        return np.maximum(kind.variance, self.level)
+        return np.maximum(self._floor, self.level)
 
 
 class SamplePeriod:
@@ -331,9 +448,9 @@ class PlatformEstimator:
         # h, components and σ per group (linear, tilt, yaw) of each kind of measurement
         self._odom_kind = _Measurement.of((0,), slice(0, 6), (
             noise.odom_linear, noise.odom_angular, noise.odom_angular))
-        self._gyro_noise = _NoiseFloor(_Measurement.of((0, 3), slice(3, 6), (
+        self._gyro_noise = _MeasuredNoise(_Measurement.of((0, 3), slice(3, 6), (
             0.0, noise.gyro, noise.gyro)), noise.imu_noise_window)
-        self._accel_noise = _NoiseFloor(_Measurement.of((1, 3), slice(0, 3), (
+        self._accel_noise = _MeasuredNoise(_Measurement.of((1, 3), slice(0, 3), (
             noise.accel, 0.0, 0.0)), noise.imu_noise_window)
         self.default_gravity = np.array(gravity, dtype=float)
         self.warmup = float(warmup)
@@ -342,7 +459,7 @@ class PlatformEstimator:
 
     def reset(self) -> None:
         """Forget everything (the next odometry sample starts afresh)."""
-        self._state = _Groups(self.noise)
+        self._state = _Modes(self.noise)
         self._gyro_noise.reset()
         self._accel_noise.reset()
         self._ns: Optional[int] = None
@@ -370,7 +487,7 @@ class PlatformEstimator:
             return False
         if self._converged:
             return True
-        self._converged = bool((self._state.p[:, 1, 1] <= READY_SIGMA ** 2).all())
+        self._converged = bool((self._state.rate_variance() <= READY_SIGMA ** 2).all())
         return self._converged
 
     def _advance(self, ns: int) -> None:
@@ -439,18 +556,21 @@ class PlatformEstimator:
             return                        # no state to measure into before odometry
         self._advance(ns)
         state = self._state
+        state.unpin()
         force = rotation @ specific_force
         accel_variance = self._accel_noise.variance(force)
         if gyro is not None:
             rate = rotation @ gyro
             state.update(self._gyro_noise.kind, rate, self._gyro_noise.variance(rate))
-        omega, alpha, v = state.x[0, 3:], state.x[1, 3:], state.x[0, :3]
+        x = state.x
+        omega, alpha, v = x[0, 3:], x[1, 3:], x[0, :3]
         measured = (force + g_b - _cross(alpha, position)
                     - _cross(omega, _cross(omega, position)) - _cross(omega, v))
         # α × p is taken from the estimate: its uncertainty adds to the accelerometer's
         # (var (α × p)_i = Σ_j C_ij² var α_j, C = -[p]×; the largest component: the three
         # share one covariance), so an uncertain α (a run's start) is not read as v̇.
-        tilt, yaw = float(state.p[1, 1, 1]), float(state.p[2, 1, 1])
+        rate_variance = state.rate_variance()
+        tilt, yaw = float(rate_variance[3:5].max()), float(rate_variance[5])
         px, py, pz = (position * position).tolist()
         lever = max(pz * tilt + py * yaw, pz * tilt + px * yaw, (px + py) * tilt)
         state.update(self._accel_noise.kind, measured, accel_variance + lever)
@@ -464,7 +584,7 @@ class PlatformEstimator:
         """
         Return σ of the accelerometer and of the gyro as their samples show it (or None).
 
-        [m/s², rad/s]: from the second differences (``_NoiseFloor``), the gyro's the larger
+        [m/s², rad/s]: from the second differences (``_MeasuredNoise``), the gyro's the larger
         of tilt and yaw; None before three IMU samples or with ``imu_noise_window`` 0.
         """
         accel, gyro = self._accel_noise.level, self._gyro_noise.level
@@ -484,8 +604,9 @@ class PlatformEstimator:
     SNAPSHOT_SIZE = 24
     """Floats in a ``snapshot``: time [ns], linear and angular states, gravity, run start,
     the jerk's horizon [s] (``state_at``)."""
-    COVARIANCE_SIZE = 54
-    """Floats added by ``snapshot(covariances=True)``: P and prior P of the three groups."""
+    COVARIANCE_SIZE = 114
+    """Floats added by ``snapshot(covariances=True)``: P and prior P of the six components,
+    and their models' mixed process noise."""
 
     @property
     def finite(self) -> bool:
@@ -503,15 +624,16 @@ class PlatformEstimator:
         state = self._state
         self._started_before = state.started
         self._snapshots += 1
-        parts = [[float(self._ns - self.origin)], state.x[:3, :3].ravel(),
-                 state.x[:3, 3:].ravel(), gravity, [starts, self.jerk_horizon]]
+        x = state.x
+        parts = [[float(self._ns - self.origin)], x[:3, :3].ravel(), x[:3, 3:].ravel(),
+                 gravity, [starts, self.jerk_horizon]]
         if covariances:     # of ν, ν̇, ν̈ (the bias is a near-constant the smoother leaves)
-            parts += [state.p[:, :3, :3].ravel(), state.prior[:, :3, :3].ravel()]
+            parts += [state.p[:, :3, :3].ravel(), state.prior[:, :3, :3].ravel(),
+                      state.effective_psd]
         return np.concatenate(parts)
 
     @staticmethod
-    def smoothed_batch(snapshots: np.ndarray, rows: np.ndarray, ns: np.ndarray,
-                       noise: PlatformNoise
+    def smoothed_batch(snapshots: np.ndarray, rows: np.ndarray, ns: np.ndarray
                        ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """
         Return the Rauch-Tung-Striebel estimates (twist, rate, jerk, gravity) at ``ns``.
@@ -519,8 +641,8 @@ class PlatformEstimator:
         ``snapshots`` are every sample's (with covariances), ``rows[k]`` the latest one
         before query k, ``ns`` [ns] counts from ``origin``.  Each query between samples e and
         e + 1 of one run gets F x_e + C (x̂_{e+1} - x⁻_{e+1}), C = P(t|e) F(t_{e+1} - t)ᵀ
-        (P⁻_{e+1})⁻¹; after a run's last sample, the smoothed state predicted.  Not causal:
-        for post-analysis only.
+        (P⁻_{e+1})⁻¹ (P and P⁻ the models' mixture, Q(t) at their mixed process noise); after a
+        run's last sample, the smoothed state predicted.  Not causal: for post-analysis only.
         """
         n = len(snapshots)
         times = snapshots[:, 0] * 1e-9
@@ -530,12 +652,14 @@ class PlatformEstimator:
         count = len(rows)
         out = np.zeros((3, count, 6))
         t_query = np.asarray(ns, dtype=float) * 1e-9
-        for columns, cov, psd in ((slice(0, 3), 24, noise.linear_psd),
-                                  (slice(3, 5), 33, noise.tilt_psd),
-                                  (slice(5, 6), 42, noise.angular_psd)):
+        size = PlatformEstimator.SNAPSHOT_SIZE
+        for c in range(6):
+            columns = slice(c, c + 1)
+            cov = size + 9 * c
+            psd = snapshots[:, size + 108 + c]
             x = x_all[:, :, columns]
             p = snapshots[:, cov:cov + 9].reshape(n, 3, 3)
-            p_prior = snapshots[:, cov + 27:cov + 36].reshape(n, 3, 3)
+            p_prior = snapshots[:, cov + 54:cov + 63].reshape(n, 3, 3)
             smoothed = x.copy()
             for e in range(n - 2, -1, -1):
                 if starts[e + 1]:
@@ -552,7 +676,7 @@ class PlatformEstimator:
                     out[:, k, columns] = _transition(dt) @ smoothed[e]
                     continue
                 f = _transition(dt)
-                p_t = f @ p[e] @ f.T + _process_noise(dt, psd)
+                p_t = f @ p[e] @ f.T + _process_noise(dt, float(psd[e]))
                 f_next = _transition(times[e + 1] - t_query[k])
                 gain = np.linalg.solve(p_prior[e + 1], f_next @ p_t).T
                 predicted = f @ x[e]
