@@ -37,6 +37,7 @@ from tosm_monitor.replay import main as replay_main, ReplayConfig, score_bag  # 
 
 TARGET_REALTIME = 50.0          # x real time, one core
 TARGET_OVER_READ = 2.0          # scoring time / read-and-deserialise time
+TARGET_KALMAN_OVER_LOWPASS = 1.5  # issue 10: the Kalman replay's cost per state
 
 
 def _joints(robot, t):
@@ -66,6 +67,22 @@ def median_time(function, repeats: int) -> float:
         function()
         samples.append(time.perf_counter() - start)
     return statistics.median(samples)
+
+
+def paired_minima(first, second, repeats: int) -> tuple:
+    """
+    Return the least wall times of ``first()`` and ``second()`` run alternately [s].
+
+    For a ratio of two costs on a shared, noisy host: alternating exposes both to the same
+    load, and the least of several runs is the one the load disturbed least.
+    """
+    times = ([], [])
+    for _ in range(repeats):
+        for function, samples in zip((first, second), times):
+            start = time.perf_counter()
+            function()
+            samples.append(time.perf_counter() - start)
+    return min(times[0]), min(times[1])
 
 
 def read_and_deserialise(path: Path) -> int:
@@ -105,6 +122,8 @@ def main() -> None:
                                plot=False, timeseries=False,
                                parameters={'estimator': 'lowpass'})
         lowpass_s = median_time(lambda: score_bag(bag, lowpass), args.repeats)
+        paired = paired_minima(lambda: score_bag(bag, config), lambda: score_bag(bag, lowpass),
+                               max(args.repeats, 5))
         config.timeseries = True
         csv_s = median_time(lambda: score_bag(bag, config), args.repeats)
         batch = work / 'batch'
@@ -132,6 +151,8 @@ def main() -> None:
             'score_realtime_factor': args.seconds / score_s,
             'score_over_read': score_s / read_s,
             'score_lowpass_s': lowpass_s, 'kalman_over_lowpass': score_s / lowpass_s,
+            'paired_min_kalman_s': paired[0], 'paired_min_lowpass_s': paired[1],
+            'kalman_over_lowpass_paired': paired[0] / paired[1],
             'score_csv_s': csv_s, 'score_csv_realtime_factor': args.seconds / csv_s,
             'score_csv_over_read': csv_s / read_s,
             'batch_copies': args.copies,
@@ -142,7 +163,9 @@ def main() -> None:
         }
         targets = {  # real time: end to end, time series included; cost: the scoring
             'realtime_factor_ge_50': figures['score_csv_realtime_factor'] >= TARGET_REALTIME,
-            'score_over_read_le_2': figures['score_over_read'] <= TARGET_OVER_READ}
+            'score_over_read_le_2': figures['score_over_read'] <= TARGET_OVER_READ,
+            'kalman_over_lowpass_le_1_5':
+                figures['kalman_over_lowpass_paired'] <= TARGET_KALMAN_OVER_LOWPASS}
         print(f'tosm_replay vs rosbags read+deserialise: {args.seconds:g} s bag, '
               f'{args.rate:g} Hz JointState + 50 Hz odometry, {messages} messages, '
               f'{size_mb:.1f} MB; median of {args.repeats} runs')
@@ -166,7 +189,9 @@ def main() -> None:
         print(f"scoring / baseline = {figures['score_over_read']:.2f} "
               f"({figures['score_csv_over_read']:.2f} with the CSV); "
               f"--jobs 2 speed-up = {figures['jobs2_speedup']:.2f}; Kalman / low-pass "
-              f"estimator = {figures['kalman_over_lowpass']:.2f}")
+              f"estimator = {figures['kalman_over_lowpass']:.2f} (medians), "
+              f"{figures['kalman_over_lowpass_paired']:.2f} (alternating runs, least of "
+              f'{max(args.repeats, 5)} each)')
         for name, met in targets.items():
             print(f"target {name}: {'met' if met else 'NOT met'}")
         print(json.dumps({'benchmark': 'replay', **figures, 'targets': targets}))

@@ -217,20 +217,28 @@ class _Modes:
     @property
     def x(self) -> np.ndarray:
         """Return the combined estimate (4, 6)."""
+        if self.pinned:
+            return self.xs[1]
         return self.mu[0] * self.xs[0] + self.mu[1] * self.xs[1]
 
     @property
     def p(self) -> np.ndarray:
         """Return the combined estimate's covariance (6, 4, 4)."""
+        if self.pinned:
+            return self.ps[1]
         return self._mixture(self.xs, self.ps, self.mu)
 
     @property
     def prior(self) -> np.ndarray:
         """Return the combined covariance before the latest sample (6, 4, 4)."""
-        return self.p if self._prior is None else self._mixture(*self._prior)
+        if self._prior is None:
+            return self.p
+        return self._prior[1][1] if self.pinned else self._mixture(*self._prior)
 
     def rate_variance(self) -> np.ndarray:
         """Return the combined variance of each component's ν̇ (6,), the diagonal of ``p``."""
+        if self.pinned:
+            return self.ps[1, :, 1, 1]
         d = self.xs[0, 1] - self.xs[1, 1]
         mu0, mu1 = self.mu
         return mu0 * self.ps[0, :, 1, 1] + mu1 * self.ps[1, :, 1, 1] + mu0 * mu1 * d * d
@@ -242,15 +250,19 @@ class _Modes:
 
     def unpin(self) -> None:
         """Let the cruising model take part (from a sample that sees accelerations)."""
-        if self.pinned:
+        if self.pinned:                   # the cruising model starts from the estimate so far
             self.pinned = False
             self.mu = np.full((2, 6), 0.5)
+            self.xs = np.stack([self.xs[1], self.xs[1]])
+            self.ps = np.stack([self.ps[1], self.ps[1]])
 
     def predict(self, t: float) -> None:
-        if t > 0.0 and self.started and self.pinned:
+        if t > 0.0 and self.started and self.pinned:      # the manoeuvring model alone
             f, q = self._propagation(t)
-            self.xs = f @ self.xs
-            self.ps = f @ self.ps @ f.T + q
+            xs, ps = self.xs.copy(), self.ps.copy()
+            xs[1] = f @ xs[1]
+            ps[1] = f @ ps[1] @ f.T + q[1]
+            self.xs, self.ps = xs, ps
         elif t > 0.0 and self.started:
             # mixing: P(model j now | model i before) over t, Markov switching
             a = -math.expm1(-t * self._rates[0])          # cruise -> manoeuvre
@@ -305,8 +317,9 @@ class _Modes:
             return
         cols = kind.columns
         r = (kind.variance if variance is None else variance)[kind.groups]   # per component
-        p = self.ps[:, cols]                             # (2, k, 4, 4)
-        x = self.xs[:, :, cols]                          # (2, 4, k)
+        models = slice(1, 2) if self.pinned else slice(0, 2)   # pinned: the manoeuvring one
+        p = self.ps[models, cols]                        # (models, k, 4, 4)
+        x = self.xs[models][:, :, cols]                  # (models, 4, k)
         if len(kind.rows) == 1:
             row = kind.rows[0]
             ph, hx = p[:, :, :, row], x[:, row]
@@ -317,9 +330,9 @@ class _Modes:
             s = ph @ kind.h + r
         innovation = z - hx                              # (2, k)
         xs, ps, mu = self.xs.copy(), self.ps.copy(), self.mu.copy()
-        xs[:, :, cols] = x + (ph * (innovation / s)[:, :, None]).transpose(0, 2, 1)
+        xs[models, :, cols] = x + (ph * (innovation / s)[:, :, None]).transpose(0, 2, 1)
         # (I - K h) P = P - (P h)(P h)ᵀ / s: the product commutes, so P stays symmetric
-        ps[:, cols] = p - (ph[:, :, :, None] * ph[:, :, None, :]) / s[:, :, None, None]
+        ps[models, cols] = p - (ph[:, :, :, None] * ph[:, :, None, :]) / s[:, :, None, None]
         if self.pinned:
             self.xs, self.ps = xs, ps
             return
