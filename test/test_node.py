@@ -752,7 +752,7 @@ def _flatten(prefix, tree):
 
 def _file_parameters(path):
     with open(path) as stream:
-        return dict(_flatten('', yaml.safe_load(stream)['tosm_monitor']['ros__parameters']))
+        return dict(_flatten('', yaml.safe_load(stream)['/**']['ros__parameters']))
 
 
 def _launch(command, tmp_path, name):
@@ -936,3 +936,50 @@ def test_invalid_start_up_parameter_exits_with_code_2(override):
         capture_output=True, text=True, timeout=60.0, stdin=subprocess.DEVNULL)
     assert result.returncode == 2
     assert 'Traceback' not in result.stderr
+
+
+def test_params_file_applies_under_a_namespace_and_another_node_name(tmp_path):
+    """
+    Issue 11.1: the bundled params files ('/**') apply under any namespace and node name.
+
+    A file keyed by one node name that does not apply, and the default robot it leaves, are
+    both named in the log.
+    """
+    fqn = '/robot1/my_monitor'
+    process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
+                       '--params-file', str(PARAMS / 'tiago_dual.yaml'),
+                       '-r', '__ns:=/robot1', '-r', '__node:=my_monitor'], tmp_path, 'ns')
+    probe = None
+    try:
+        probe = Probe(qos=RELIABLE, node=fqn, joint_topics=(), odom_topic='')
+        client = AsyncParameterClient(probe.probe, fqn)
+        assert client.wait_for_services(timeout_sec=30.0)
+        expected = _file_parameters(PARAMS / 'tiago_dual.yaml')
+        _assert_round_trip(_remote_parameters(probe, client, list(expected)), expected)
+        alarm = []
+        probe.probe.create_subscription(DiagnosticArray, f'{fqn}/alarm', alarm.append, LATCHED)
+        assert probe.spin_until(lambda: alarm, 10.0)
+        assert alarm[0].status[0].hardware_id == 'tiago_dual'
+    finally:
+        if probe is not None:
+            probe.close()
+        code, stderr = _stop(process, tmp_path, 'ns')
+    assert code == 0, stderr
+    assert 'none of its sections' not in stderr and 'robot_config is not set' not in stderr
+    # the same file keyed by the default node name: skipped by rcl under a namespace
+    old = tmp_path / 'keyed_by_name.yaml'
+    data = yaml.safe_load((PARAMS / 'tiago_dual.yaml').read_text())
+    old.write_text(yaml.safe_dump({'tosm_monitor': data['/**']}))
+    process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
+                       '--params-file', str(old), '-r', '__ns:=/robot1'], tmp_path, 'old')
+    deadline = time.monotonic() + 30.0
+    stderr = ''
+    while time.monotonic() < deadline and 'monitoring' not in stderr:
+        time.sleep(0.2)
+        stderr = (tmp_path / 'old.stderr').read_text()
+    code, stderr = _stop(process, tmp_path, 'old')
+    assert code == 0, stderr
+    assert (f"params file {old}: none of its sections ['tosm_monitor'] applies to "
+            '/robot1/tosm_monitor') in stderr
+    assert ('robot_config is not set for /robot1/tosm_monitor: monitoring the default robot '
+            "'reference_dual_arm'") in stderr

@@ -22,8 +22,9 @@ from bag_helpers import BAGS, ROOT
 import numpy as np
 import pytest
 from tosm_monitor import replay
-from tosm_monitor.parameters import (parameter_table, ParameterValueError, parse_override,
-                                     validate_parameters)
+from tosm_monitor.parameters import (load_params_file, parameter_table, ParameterValueError,
+                                     params_files, parse_override, section_applies,
+                                     unused_params_files, validate_parameters)
 from tosm_monitor.robot import load_robot_config
 import yaml
 
@@ -92,14 +93,14 @@ def test_bad_override_for_a_given_robot_names_its_arms(tmp_path):
 
 def test_bad_params_file_is_refused_naming_the_file(tmp_path):
     source = yaml.safe_load(open(ROOT / 'config' / 'params' / 'tiago_dual.yaml'))
-    source['tosm_monitor']['ros__parameters']['cutof_hz'] = 5.0
+    source['/**']['ros__parameters']['cutof_hz'] = 5.0
     path = tmp_path / 'params.yaml'
     path.write_text(yaml.safe_dump(source))
     run = run_replay(tmp_path / 'out', NOWHERE, '--params-file', path)
     assert run.code == replay.EXIT_ERROR
     assert f'cutof_hz = 5.0: unknown parameter (in {path})' in run.err
-    source['tosm_monitor']['ros__parameters'].pop('cutof_hz')
-    source['tosm_monitor']['ros__parameters']['cutoff_hz'] = 25    # the node refuses it too
+    source['/**']['ros__parameters'].pop('cutof_hz')
+    source['/**']['ros__parameters']['cutoff_hz'] = 25    # the node refuses it too
     path.write_text(yaml.safe_dump(source))
     run = run_replay(tmp_path / 'out', NOWHERE, '--params-file', path)
     assert run.code == replay.EXIT_ERROR
@@ -331,3 +332,27 @@ def test_a_vibrating_imu_is_reported(tmp_path):
                        'use_imu:=true', '-p', 'imu_topic:=/imu', '-p', 'estimator:=lowpass',
                        '--no-plot')
     assert summary(quiet, 'shaking')['imu_noise'] is None     # the low-pass filter has none
+
+
+@pytest.mark.parametrize('key, node, applies', [
+    ('/**', '/robot1/tosm_monitor', True), ('tosm_monitor', '/tosm_monitor', True),
+    ('tosm_monitor', '/robot1/tosm_monitor', False),
+    ('/**/tosm_monitor', '/a/b/tosm_monitor', True),
+    ('/**/tosm_monitor', '/robot1/my_monitor', False), ('/robot1/*', '/robot1/my_monitor', True),
+    ('/robot1/*', '/robot2/my_monitor', False), ('/robot1/tosm_*', '/robot1/tosm_monitor', True),
+])
+def test_params_file_sections_apply_by_rcl_rules(key, node, applies):
+    assert section_applies(key, node) is applies
+
+
+def test_params_files_that_give_the_node_nothing_are_found(tmp_path):
+    keyed = tmp_path / 'keyed.yaml'
+    keyed.write_text('tosm_monitor:\n  ros__parameters: {cutoff_hz: 5.0}\n')
+    wild = tmp_path / 'wild.yaml'
+    wild.write_text('/**/tosm_monitor:\n  ros__parameters: {cutoff_hz: 5.0}\n')
+    argv = ['node', '--ros-args', '--params-file', str(keyed), '--params-file', str(wild),
+            '--', '--params-file', 'not_a_ros_argument.yaml']
+    assert params_files(argv) == [str(keyed), str(wild)]
+    assert unused_params_files(argv, '/robot1/tosm_monitor') == [(str(keyed), ['tosm_monitor'])]
+    assert unused_params_files(argv, '/tosm_monitor') == []
+    assert load_params_file(wild) == {'cutoff_hz': 5.0}        # the replay reads it as rcl does

@@ -59,7 +59,7 @@ from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sam
                                       odometry_sample)
 from tosm_monitor.monitor import MonitorOutput, StabilityMonitor
 from tosm_monitor.parameters import (check_together, monitor_settings, parameter_table,
-                                     ParameterValueError, ROBOT_CONFIG)
+                                     ParameterValueError, ROBOT_CONFIG, unused_params_files)
 from tosm_monitor.robot import ConfigError, Payload, RobotModel
 from tosm_monitor.stability import StabilityEvaluator
 from visualization_msgs.msg import Marker, MarkerArray
@@ -108,6 +108,7 @@ class TosmMonitorNode(Node):
         robot_name = self.declare_parameter(
             'robot_config', ROBOT_CONFIG.default,
             _descriptor(ROBOT_CONFIG.description, read_only=True)).value
+        self._say_what_applies(robot_name, kwargs)
         self.robot = RobotModel.load(robot_config_path(robot_name))
         config = self.robot.config
         self._declare_parameters(config)
@@ -186,6 +187,29 @@ class TosmMonitorNode(Node):
             f'{p["odom_topic"] or "no odometry (platform at rest)"}')
 
     # -- parameters ----------------------------------------------------------------------------
+
+    def _say_what_applies(self, robot_name: str, options: Dict[str, Any]) -> None:
+        """
+        Warn of params files with nothing for this node, and of the default robot.
+
+        rcl applies a params file's sections by the node's fully qualified name and skips the
+        others in silence: a file keyed ``tosm_monitor:`` under ``-r __ns:=/robot1`` would
+        leave this node on the default robot and thresholds.
+        """
+        node = self.get_fully_qualified_name()
+        argv = list(options.get('cli_args') or [])
+        if options.get('use_global_arguments', True):
+            argv = list(sys.argv) + argv
+        logger = self.get_logger()
+        for path, sections in unused_params_files(argv, node):
+            logger.warning(f'params file {path}: none of its sections {sections} applies to '
+                           f"{node}, so none of its values is used; key them '/**:' (any "
+                           f"namespace and node name) or '{node}:'")
+        # rclpy has no public view of the start-up overrides (params files and -p)
+        if 'robot_config' not in getattr(self, '_parameter_overrides', {'robot_config': 0}):
+            logger.warning(f'robot_config is not set for {node}: monitoring the default robot '
+                           f"{robot_name!r} (set robot_config in a params file keyed '/**:', "
+                           'or -p robot_config:=NAME)')
 
     def _declare_parameters(self, config) -> None:
         """Declare every entry of the robot's parameter table (shared with the replay)."""

@@ -16,7 +16,9 @@ from dataclasses import dataclass
 import difflib
 import math
 from pathlib import Path
-from typing import Any, Dict, Iterable, Mapping, Optional, Tuple, Union
+import re
+from typing import (Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple,
+                    Union)
 
 from tosm_monitor.estimation.base_motion import PlatformNoise
 from tosm_monitor.monitor import MonitorSettings
@@ -24,7 +26,8 @@ import yaml
 
 __all__ = ['NODE_NAME', 'ParameterSpec', 'ParameterValueError', 'PARAMETERS', 'ROBOT_CONFIG',
            'check_together', 'defaults', 'load_params_file', 'monitor_settings',
-           'parameter_table', 'parse_override', 'validate_parameters']
+           'parameter_table', 'params_files', 'parse_override', 'section_applies',
+           'unused_params_files', 'validate_parameters']
 
 NODE_NAME = 'tosm_monitor'
 
@@ -384,9 +387,62 @@ def _flatten(values: Mapping[str, Any], prefix: str = '') -> Dict[str, Any]:
     return out
 
 
+def section_applies(key: str, node: str) -> bool:
+    """
+    Return True if a parameters YAML section ``key`` applies to the node ``node``.
+
+    ``node`` is the fully qualified name (``/robot1/tosm_monitor``).  rcl's rules: a key is
+    a node's fully qualified name, relative ones from the root (``tosm_monitor`` is
+    ``/tosm_monitor``); ``*`` stands for one name or part of one, ``**`` for any number of
+    namespaces (``/**`` applies to every node, ``/**/tosm_monitor`` to that name anywhere).
+    """
+    pattern = ''
+    for token in str(key).strip('/').split('/'):
+        pattern += ('(/[^/]+)*' if token == '**'
+                    else '/' + re.escape(token).replace(r'\*', '[^/]*'))
+    return re.fullmatch(pattern or '/', node) is not None
+
+
+def params_files(argv: Sequence[str]) -> List[str]:
+    """Return the ``--params-file`` paths of the ``--ros-args`` sections of a command line."""
+    files: List[str] = []
+    inside = False
+    for k, token in enumerate(argv):
+        if token == '--ros-args':
+            inside = True
+        elif token == '--':
+            inside = False
+        elif inside and token == '--params-file' and k + 1 < len(argv):
+            files.append(argv[k + 1])
+    return files
+
+
+def unused_params_files(argv: Sequence[str], node: str) -> List[Tuple[str, List[str]]]:
+    """
+    Return (path, its sections) of each params file in ``argv`` with none for ``node``.
+
+    rclpy skips such a file without a word: a file keyed ``tosm_monitor:`` under
+    ``-r __ns:=/robot1``, or under another node name.  Files that cannot be read are left
+    to rcl, which refuses them at start-up.
+    """
+    unused = []
+    for path in params_files(argv):
+        try:
+            with open(path) as stream:
+                data = yaml.safe_load(stream)
+        except (OSError, yaml.YAMLError):
+            continue
+        if isinstance(data, Mapping) and not any(section_applies(key, node) for key in data):
+            unused.append((path, [str(key) for key in data]))
+    return unused
+
+
 def load_params_file(path: Union[str, Path], node_name: str = NODE_NAME) -> Dict[str, Any]:
     """
-    Read a ROS 2 parameters YAML (``node: ros__parameters: …``, ``/**`` wildcard too).
+    Read a ROS 2 parameters YAML: the sections (``key: ros__parameters: …``) for the node.
+
+    Every section that applies to ``/node_name`` by ``section_applies`` (``/**`` too), in
+    file order.
 
     Nested keys are joined with dots (``payload: left: mass`` -> ``payload.left.mass``).
 
@@ -404,9 +460,9 @@ def load_params_file(path: Union[str, Path], node_name: str = NODE_NAME) -> Dict
     if not isinstance(data, Mapping):
         raise ValueError(f'{path}: not a parameters file')
     found: Dict[str, Any] = {}
-    for key in ('/**', node_name, f'/{node_name}'):
-        section = data.get(key)
-        if isinstance(section, Mapping) and isinstance(section.get('ros__parameters'), Mapping):
+    for key, section in data.items():       # in file order, as rcl applies them
+        if (section_applies(key, f'/{node_name}') and isinstance(section, Mapping)
+                and isinstance(section.get('ros__parameters'), Mapping)):
             found.update(_flatten(section['ros__parameters']))
     if not found:
         raise ValueError(f'{path}: no ros__parameters for {node_name!r} or /**')

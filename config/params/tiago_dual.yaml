@@ -1,7 +1,9 @@
 # Parameters of tosm_monitor_node for the tiago_dual robot:
 #   ros2 run tosm_monitor tosm_monitor_node --ros-args --params-file config/params/tiago_dual.yaml
 # (or the stand-alone console script tosm_monitor_node with the same arguments).
-tosm_monitor:
+# '/**' (any namespace, any node name): the values apply under `-r __ns:=/robot1` and
+# `-r __node:=my_monitor` too; a section keyed by one node name would be skipped there.
+/**:
   ros__parameters:
     robot_config: tiago_dual          # bundled robot name or a robot YAML path (read-only)
     joint_state_topics: [joint_states]  # merged by joint name (read-only)
