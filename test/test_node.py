@@ -959,7 +959,7 @@ def test_params_file_applies_under_a_namespace_and_another_node_name(tmp_path):
         alarm = []
         probe.probe.create_subscription(DiagnosticArray, f'{fqn}/alarm', alarm.append, LATCHED)
         assert probe.spin_until(lambda: alarm, 10.0)
-        assert alarm[0].status[0].hardware_id == 'tiago_dual'
+        assert alarm[0].status[0].hardware_id == 'robot1/tiago_dual'
     finally:
         if probe is not None:
             probe.close()
@@ -983,3 +983,66 @@ def test_params_file_applies_under_a_namespace_and_another_node_name(tmp_path):
             '/robot1/tosm_monitor') in stderr
     assert ('robot_config is not set for /robot1/tosm_monitor: monitoring the default robot '
             "'reference_dual_arm'") in stderr
+
+
+def test_two_monitors_in_two_namespaces_are_told_apart(tmp_path):
+    """Issue 11.8: status names and hardware ids carry the node's namespace."""
+    processes = [_launch([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
+                          '--params-file', str(PARAMS / 'reference_dual_arm.yaml'),
+                          '-r', f'__ns:=/{ns}', '-p', 'diagnostics_period:=0.2'],
+                         tmp_path, ns) for ns in ('robot1', 'robot2')]
+    probe = None
+    seen = set()
+    try:
+        probe = Probe(qos=RELIABLE, joint_topics=(), odom_topic='')
+        probe.probe.create_subscription(
+            DiagnosticArray, '/diagnostics',
+            lambda msg: seen.update((s.name, s.hardware_id) for s in msg.status), RECORD)
+        for ns in ('robot1', 'robot2'):
+            probe.probe.create_subscription(
+                DiagnosticArray, f'/{ns}/tosm_monitor/alarm',
+                lambda msg: seen.update((s.name, s.hardware_id) for s in msg.status), LATCHED)
+        expected = {(f'{ns}/tosm_monitor: {task}', f'{ns}/reference_dual_arm')
+                    for ns in ('robot1', 'robot2')
+                    for task in ('tip-over stability', 'tip-over alarm')}
+        assert probe.spin_until(lambda: expected <= seen, 30.0), seen
+    finally:
+        if probe is not None:
+            probe.close()
+        results = [_stop(p, tmp_path, ns) for p, ns in zip(processes, ('robot1', 'robot2'))]
+    for code, stderr in results:
+        assert code == 0, stderr
+
+
+def _readme_qos():
+    """Return {topic: (reliability, durability, depth)} from the README's node topic table."""
+    text = (ROOT / 'README.md').read_text()
+    table = text[text.index('| topic | type | QoS | |'):]
+    found = {}
+    for row in table.split('\n')[2:]:
+        if not row.startswith('|'):
+            break
+        cells = [c.strip() for c in row.strip('|').split('|')]
+        topic = cells[0].split('`')[1]
+        reliability, durability, depth = (part.strip() for part in cells[2].split(','))
+        found[topic] = (reliability, durability, int(depth.split()[1]))
+    return found
+
+
+def test_readme_states_the_qos_of_every_topic(harness):
+    """Issue 11.9: the README's QoS column is what the node's endpoints offer."""
+    h = harness({'use_imu': True})
+    reliabilities = {ReliabilityPolicy.RELIABLE: 'reliable',
+                     ReliabilityPolicy.BEST_EFFORT: 'best effort'}
+    durabilities = {DurabilityPolicy.VOLATILE: 'volatile',
+                    DurabilityPolicy.TRANSIENT_LOCAL: 'transient local'}
+    documented = _readme_qos()
+    endpoints = {e.topic_name: e for e in h.node.publishers} | {
+        e.topic_name: e for e in h.node.subscriptions}
+    assert len(documented) == 13
+    for topic, (reliability, durability, depth) in documented.items():
+        full = (topic.replace('~', '/tosm_monitor') if topic.startswith('~')
+                else '/' + topic.lstrip('/'))
+        qos = endpoints[full].qos_profile
+        assert (reliabilities[qos.reliability], durabilities[qos.durability], qos.depth) == \
+            (reliability, durability, depth), topic

@@ -172,6 +172,10 @@ class TosmMonitorNode(Node):
         if p['log_period'] > 0.0:
             self.create_timer(p['log_period'], self._on_log_timer)
 
+        node = self.get_fully_qualified_name()
+        self._alarm_name = outputs.status_name(node, outputs.ALARM_TASK)
+        self._diagnostic_name = outputs.status_name(node, outputs.DIAGNOSTIC_TASK)
+        self._hardware_id = outputs.hardware_id(config.name, self.get_namespace())
         self._header = Header(frame_id=config.base_frame)
         self._messages = outputs.CycleMessages(config.base_frame, self.robot.polygon.n_axes)
         self._published_alarm: Optional[object] = ()   # () = nothing published yet
@@ -400,7 +404,7 @@ class TosmMonitorNode(Node):
         self._published_alarm = level
         self._pub_alarm.publish(outputs.alarm_message(
             stamp if stamp is not None else self.get_clock().now().to_msg(), level, margin,
-            axis, text, self.robot.config.name))
+            axis, text, self._hardware_id, self._alarm_name))
 
     def _fresh(self) -> bool:
         stale_timeout = self.get_parameter('stale_timeout').value
@@ -467,7 +471,8 @@ class TosmMonitorNode(Node):
         for stats in self.monitor.stats.values():
             stats.last_reason = ''
         self._pub_diagnostics.publish(outputs.diagnostic_array(
-            self.get_clock().now().to_msg(), level, message, self.robot.config.name, values))
+            self.get_clock().now().to_msg(), level, message, self._hardware_id, values,
+            self._diagnostic_name))
 
     def _locked_joint_report(self, level: bytes, message: str, values: list
                              ) -> Tuple[bytes, str]:

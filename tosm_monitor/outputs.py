@@ -34,11 +34,33 @@ from tosm_monitor.polygon import SupportPolygon
 from tosm_monitor.stability import StabilityResult
 from visualization_msgs.msg import Marker, MarkerArray
 
-__all__ = ['ALARM_NAME', 'DIAGNOSTIC_NAME', 'CycleMessages', 'Time', 'alarm_message', 'axis_array',
-           'critical_axis_marker', 'diagnostic_array', 'markers', 'seconds_to_stamp']
+__all__ = ['ALARM_NAME', 'ALARM_TASK', 'DIAGNOSTIC_NAME', 'DIAGNOSTIC_TASK', 'CycleMessages',
+           'Time', 'alarm_message', 'axis_array', 'critical_axis_marker', 'diagnostic_array',
+           'hardware_id', 'markers', 'seconds_to_stamp', 'status_name']
 
-ALARM_NAME = 'tosm_monitor: tip-over alarm'
-DIAGNOSTIC_NAME = 'tosm_monitor: tip-over stability'
+ALARM_TASK = 'tip-over alarm'
+DIAGNOSTIC_TASK = 'tip-over stability'
+ALARM_NAME = f'tosm_monitor: {ALARM_TASK}'            # the names of /tosm_monitor's statuses
+DIAGNOSTIC_NAME = f'tosm_monitor: {DIAGNOSTIC_TASK}'
+
+
+def status_name(node: str, task: str) -> str:
+    """
+    Return a status name ``node: task`` (diagnostic_updater's), node = its qualified name.
+
+    ``node`` is the fully qualified node name (``/robot1/tosm_monitor`` gives
+    ``robot1/tosm_monitor: tip-over stability``): two monitors in two namespaces publish to
+    one ``/diagnostics`` and must be told apart.
+    """
+    return f'{node.lstrip("/")}: {task}'
+
+
+def hardware_id(robot: str, namespace: str) -> str:
+    """Return the statuses' hardware id: the robot's name, under its namespace if any."""
+    prefix = namespace.strip('/')
+    return f'{prefix}/{robot}' if prefix else robot
+
+
 _LEVEL_BYTES = {AlarmLevel.OK: DiagnosticStatus.OK, AlarmLevel.WARN: DiagnosticStatus.WARN,
                 AlarmLevel.CRITICAL: DiagnosticStatus.ERROR}
 
@@ -175,7 +197,7 @@ def _values(pairs: Iterable[Tuple[str, object]]) -> List[KeyValue]:
 
 
 def alarm_message(stamp: Time, level: Optional[AlarmLevel], margin: float, axis: int,
-                  text: str, hardware_id: str) -> DiagnosticArray:
+                  text: str, hardware_id: str, name: str = ALARM_NAME) -> DiagnosticArray:
     """
     Return the alarm state (``level`` None = STALE: no fresh margin).
 
@@ -183,16 +205,17 @@ def alarm_message(stamp: Time, level: Optional[AlarmLevel], margin: float, axis:
     """
     status = DiagnosticStatus(
         level=DiagnosticStatus.STALE if level is None else _LEVEL_BYTES[level],
-        name=ALARM_NAME, message=text, hardware_id=hardware_id)
+        name=name, message=text, hardware_id=hardware_id)
     status.values = _values([('alarm', 'STALE' if level is None else level.name),
                              ('margin', f'{margin:.6f}'), ('critical_axis', axis + 1)])
     return DiagnosticArray(header=Header(stamp=stamp), status=[status])
 
 
 def diagnostic_array(stamp: Time, level: bytes, message: str, hardware_id: str,
-                     values: Iterable[Tuple[str, object]]) -> DiagnosticArray:
+                     values: Iterable[Tuple[str, object]], name: str = DIAGNOSTIC_NAME
+                     ) -> DiagnosticArray:
     """Return the node's /diagnostics message with one status."""
-    status = DiagnosticStatus(level=level, name=DIAGNOSTIC_NAME, message=message,
+    status = DiagnosticStatus(level=level, name=name, message=message,
                               hardware_id=hardware_id)
     status.values = _values(values)
     return DiagnosticArray(header=Header(stamp=stamp), status=[status])
