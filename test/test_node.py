@@ -1046,3 +1046,55 @@ def test_readme_states_the_qos_of_every_topic(harness):
         qos = endpoints[full].qos_profile
         assert (reliabilities[qos.reliability], durabilities[qos.durability], qos.depth) == \
             (reliability, durability, depth), topic
+
+
+def test_stale_exactly_stale_timeout_after_the_last_margin(tmp_path):
+    """
+    Issue 11.6: the alarm goes STALE stale_timeout after the last margin.
+
+    With /diagnostics every 5 s: a 0.2 s gap stays fresh, a 0.8 s outage between two ticks
+    and the inputs' end both give STALE 0.5 s after the last margin.
+    """
+    process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
+                       '--params-file', str(PARAMS / 'reference_dual_arm.yaml'),
+                       '-p', 'stale_timeout:=0.5', '-p', 'diagnostics_period:=5.0',
+                       '-p', 'estimator:=lowpass'], tmp_path, 'stale')
+    probe = None
+    k = 0
+    try:
+        probe = Probe(qos=RELIABLE)
+        probe.wait_connected(timeout=30.0)
+
+        def feed(seconds):
+            nonlocal k
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                probe.publishers['odom'].publish(odometry(tick(k)))
+                probe.publishers['joint_states'].publish(joint_state(tick(k), NAMES, HOME, DQ))
+                k += 1
+                probe.spin_for(0.01)
+            return time.monotonic()
+
+        def states(since):
+            return [(s.received, s.values['alarm']) for s in probe.alarms if s.received > since]
+
+        feed(1.0)
+        assert probe.spin_until(lambda: probe.alarms and probe.alarms[-1].values['alarm'] == 'OK',
+                                10.0)
+        start = time.monotonic()
+        feed(0.5)
+        probe.spin_for(0.2)                                   # a 0.2 s gap
+        feed(0.5)
+        assert all(level == 'OK' for _, level in states(start)), states(start)
+        for _ in range(2):                                    # an outage, then the end
+            last = feed(0.3)
+            assert probe.spin_until(lambda: any(level == 'STALE' for _, level in states(last)),
+                                    3.0), 'no STALE'
+            went = next(t for t, level in states(last) if level == 'STALE') - last
+            assert 0.35 < went < 0.9, went                    # 0.5 s, not the 5 s tick
+            probe.spin_for(0.8 - went)
+    finally:
+        if probe is not None:
+            probe.close()
+        code, stderr = _stop(process, tmp_path, 'stale')
+    assert code == 0, stderr

@@ -167,6 +167,10 @@ class TosmMonitorNode(Node):
             self.create_subscription(Imu, p['imu_topic'], self._on_imu, INPUT_QOS,
                                      event_callbacks=inputs)
         self.create_timer(p['diagnostics_period'], self._on_diagnostics_timer)
+        # STALE exactly stale_timeout after the last margin, whatever the diagnostics period:
+        # each margin restarts this timer; it fires only when none came for that long.
+        self._stale_timer = self.create_timer(p['stale_timeout'], self._on_stale_timer)
+        self._stale_timer.cancel()
         if p['markers_period'] > 0.0:
             self.create_timer(p['markers_period'], self._on_markers_timer)
         if p['log_period'] > 0.0:
@@ -306,6 +310,7 @@ class TosmMonitorNode(Node):
         if output is not None:
             self._compute_us.append((time.perf_counter() - start) * 1e6)
             self._last_output_receipt = received
+            self._stale_timer.reset()
             self._publish(output, msg.header.stamp)
 
     def _on_odometry(self, msg: Odometry) -> None:
@@ -408,8 +413,14 @@ class TosmMonitorNode(Node):
 
     def _fresh(self) -> bool:
         stale_timeout = self.get_parameter('stale_timeout').value
-        return (self._last_output_receipt is not None and self.monitor.problem is None
-                and self._now() - self._last_output_receipt <= stale_timeout)
+        return (self._last_output_receipt is not None
+                and self._now() - self._last_output_receipt < stale_timeout)
+
+    def _on_stale_timer(self) -> None:
+        """No margin for ``stale_timeout``: the alarm goes STALE, naming the cause."""
+        self._stale_timer.cancel()        # until the next margin restarts it
+        if self._published_alarm is not None:
+            self._publish_alarm(None, self._stale_reason(self._now()))
 
     def _on_diagnostics_timer(self) -> None:
         now = self._now()
