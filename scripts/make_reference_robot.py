@@ -12,13 +12,16 @@ upright, joint-1 axes vertical) and the Universal Robots UR5 kinematic and inert
 parameters, read from ``ur5_robot.urdf`` of the PyPI package example-robot-data.  The
 platform's rotational inertia is not published either; we take that of a solid cylinder
 of radius 0.45 m and height 0.30 m with the platform's mass (it only matters under platform
-angular acceleration).
+angular acceleration).  Every arm joint's position limits are ±2π (the UR5's elbow has ±π):
+the paper's speed case turns joints 1-3 by a whole turn, and the monitor rejects positions
+beyond a joint's limits.
 
 Run ``python scripts/make_reference_robot.py`` to rewrite
 ``config/robots/reference_dual_arm.urdf``; the output is deterministic.
 """
 
 import argparse
+import math
 from pathlib import Path
 import sys
 import xml.etree.ElementTree as ET
@@ -95,7 +98,11 @@ def build(ur5_path: Path) -> ET.ElementTree:
                 for child in element:
                     if child.tag in ('parent', 'child'):
                         ET.SubElement(joint, child.tag, link=prefix + child.get('link'))
-                    elif child.tag in ('origin', 'axis', 'limit', 'dynamics'):
+                    elif child.tag == 'limit':          # ±2π: see the docstring
+                        child.set('lower', f'{-2 * math.pi:.11f}')
+                        child.set('upper', f'{2 * math.pi:.11f}')
+                        joint.append(child)
+                    elif child.tag in ('origin', 'axis', 'dynamics'):
                         joint.append(child)
     tree = ET.ElementTree(robot)
     ET.indent(tree, space='  ')

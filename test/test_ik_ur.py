@@ -75,8 +75,8 @@ def test_parameters_and_frames(kinematics):
         params = kinematics[arm].params
         for name, value in expected.items():
             assert params[name] == pytest.approx(value, abs=1e-12), (arm, name)
-    np.testing.assert_allclose(kin.lower, [-2 * math.pi] * 2 + [-math.pi] + [-2 * math.pi] * 3,
-                               atol=1e-9)
+    # the reference robot's limits: ±2π on every joint (scripts/make_reference_robot.py)
+    np.testing.assert_allclose(kin.lower, [-2 * math.pi] * 6, atol=1e-9)
     np.testing.assert_allclose(kin.upper, -kin.lower)
 
 

@@ -171,8 +171,8 @@ def test_overflow_is_left_to_the_online_monitor(evaluator):
     for k in range(6):
         t = 1.0 + 0.002 * k
         deferred.odometry(OdometrySample(t, base, np.zeros(6)))
-        q = np.full(12, 1e308 * (-1) ** k)                     # finite, differences are not
-        deferred.record_joint_state(JointStateSample(t, names, q, None))
+        dq = np.full(12, 1e308 * (-1) ** k)                    # finite, differences are not
+        deferred.record_joint_state(JointStateSample(t, names, np.zeros(12), dq))
     with np.errstate(over='ignore', invalid='ignore'), pytest.raises(DeferredOverflow):
         deferred.resolve()
 

@@ -1098,3 +1098,92 @@ def test_stale_exactly_stale_timeout_after_the_last_margin(tmp_path):
             probe.close()
         code, stderr = _stop(process, tmp_path, 'stale')
     assert code == 0, stderr
+
+
+def test_positions_beyond_the_urdf_limits_are_rejected_and_counted(tmp_path):
+    """Issue 11.4: 1e308 rad, and 100 rad on a ±2π joint: rejected, counted, nothing lost."""
+    process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
+                       '--params-file', str(PARAMS / 'reference_dual_arm.yaml'),
+                       '-p', 'estimator:=lowpass', '-p', 'diagnostics_period:=0.2'],
+                      tmp_path, 'limits')
+    probe = None
+    try:
+        probe = Probe(qos=RELIABLE)
+        probe.wait_connected(timeout=30.0)
+        k = 0
+        while not probe.zmp:                         # warm up until margins flow
+            assert k < 300, 'no margin'
+            probe.publishers['odom'].publish(odometry(tick(k)))
+            probe.publishers['joint_states'].publish(joint_state(tick(k), NAMES, HOME, DQ))
+            probe.spin_until(lambda: probe.zmp, 0.02)
+            k += 1
+        bad = {}
+        for j in range(k, k + 30):
+            q = HOME.copy()
+            if j == k + 10:
+                q[0] = 1e308
+            elif j == k + 11:
+                q[NAMES.index('left_elbow_joint')] = 100.0      # limits ±2π
+            if not np.array_equal(q, HOME):
+                bad[tick(j)] = q
+            probe.publishers['odom'].publish(odometry(tick(j)))
+            probe.publishers['joint_states'].publish(joint_state(tick(j), NAMES, q, DQ))
+            probe.spin_for(0.01)
+        last = tick(k + 29)
+        assert probe.spin_until(lambda: last in probe.zmp_stamps(), 10.0)
+        stamps = set(probe.zmp_stamps())
+        assert not stamps & set(bad)                                 # no margin from them
+        assert {tick(j) for j in range(k + 12, k + 30)} <= stamps    # the good ones after: all
+        status = probe.wait_status(
+            'diagnostics', lambda s: s.values.get('joint_states: rejected limit_exceeded') == '2')
+        assert 'beyond its URDF limits' in status.text()
+    finally:
+        if probe is not None:
+            probe.close()
+        code, stderr = _stop(process, tmp_path, 'limits')
+    assert code == 0, stderr
+
+
+def test_a_message_stamped_far_ahead_is_rejected_not_the_good_ones_after_it(tmp_path):
+    """Issue 11.5: a stamp 1000 s after the node clock is counted; the next ones all score."""
+    process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
+                       '--params-file', str(PARAMS / 'reference_dual_arm.yaml'),
+                       '-p', 'estimator:=lowpass', '-p', 'diagnostics_period:=0.2'],
+                      tmp_path, 'ahead')
+    probe = None
+    try:
+        probe = Probe(qos=RELIABLE)
+        probe.wait_connected(timeout=30.0)
+        base = time.time_ns()                       # the node's clock: system time
+        k = 0
+        while not probe.zmp:
+            assert k < 300, 'no margin'
+            ns = base + k * STEP
+            probe.publishers['odom'].publish(odometry(ns))
+            probe.publishers['joint_states'].publish(joint_state(ns, NAMES, HOME, DQ))
+            probe.spin_until(lambda: probe.zmp, 0.02)
+            k += 1
+        ahead = base + k * STEP + 1000 * 10 ** 9
+        probe.publishers['joint_states'].publish(joint_state(ahead, NAMES, HOME, DQ))
+        good = []
+        for j in range(k + 1, k + 21):
+            ns = base + j * STEP
+            good.append(ns)
+            probe.publishers['odom'].publish(odometry(ns))
+            probe.publishers['joint_states'].publish(joint_state(ns, NAMES, HOME, DQ))
+            probe.spin_for(0.01)
+        assert probe.spin_until(lambda: set(good) <= set(probe.zmp_stamps()), 10.0), \
+            'good messages after the far-ahead one were lost'
+        assert ahead not in probe.zmp_stamps()
+        status = probe.wait_status(
+            'diagnostics', lambda s: s.values.get('joint_states: rejected future_stamp') == '1')
+        assert 'after the node clock' in status.text()
+        assert status.values.get('joint_states: rejected out_of_order') is None
+    finally:
+        if probe is not None:
+            probe.close()
+        code, stderr = _stop(process, tmp_path, 'ahead')
+    assert code == 0, stderr
+
+
+STEP = 10_000_000           # [ns] 100 Hz inputs stamped on the system clock

@@ -45,7 +45,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 from tosm_monitor.check import robot_config_path
-from tosm_monitor.monitor import StabilityMonitor, TIME_RESET_SAMPLES
+from tosm_monitor.monitor import MonitorSettings, StabilityMonitor, TIME_RESET_SAMPLES
 from tosm_monitor.node import TosmMonitorNode
 from tosm_monitor.outputs import seconds_to_stamp
 from tosm_monitor.robot import RobotModel
@@ -229,7 +229,24 @@ class Oracle:
                                            self.joint_last)
         if reasons:
             return reasons, None, False
+        if self.beyond_limits(msg):          # judged after the stamp order, as the node does
+            if reset:                        # time went back all the same
+                self.backwards[JOINT_TOPIC] = 0
+                for dropped in self.filters:
+                    self.fresh[[NAMES.index(name) for name in dropped]] = -np.inf
+                self.filters.clear()
+            return {'limit_exceeded'}, None, reset
         return reasons, self._accept_joint(msg, _seconds(msg.header.stamp), reset), reset
+
+    def beyond_limits(self, msg: JointState) -> bool:
+        """Return True if a monitored position is beyond its URDF limits and the tolerance."""
+        lower, upper = self.evaluator.robot.position_limits
+        tolerance = MonitorSettings().joint_limit_tolerance      # the node's default
+        for name, value in zip(msg.name, msg.position):
+            k = NAMES.index(name)
+            if not lower[k] - tolerance <= value <= upper[k] + tolerance:
+                return True
+        return False
 
     @staticmethod
     def joint_defects(msg: JointState) -> set:

@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import argparse
 import os
+from pathlib import Path
 import signal
 import subprocess
 import sys
 import time
 from typing import List, Optional
 
+from rosbags.highlevel import AnyReader
 from tosm_monitor.resources import PACKAGE_NAME, package_share
 
 __all__ = ['main']
@@ -27,6 +29,12 @@ def _share_file(relative: str) -> str:
     if found is None:
         raise FileNotFoundError(f'{relative} not found in the {PACKAGE_NAME} share folder')
     return str(found)
+
+
+def _bag_seconds(bag: str) -> float:
+    """Return a bag's recorded length [s] (rosbags reads its metadata)."""
+    with AnyReader([Path(bag)]) as reader:
+        return reader.duration * 1e-9
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -48,9 +56,17 @@ def main(argv: Optional[List[str]] = None) -> int:
     except FileNotFoundError as error:
         print(f'tosm_demo: error: {error}', file=sys.stderr)
         return 2
+    extra = []
+    if args.rate > 1.0:
+        # Played faster than real time, the bag's stamps run ahead of the node clock by
+        # (1 - 1/rate) of the time played; the node would reject them (max_stamp_ahead).
+        ahead = _bag_seconds(bag) * (1.0 - 1.0 / args.rate) + 1.0
+        extra = ['-p', f'max_stamp_ahead:={ahead:.1f}']
+        print(f'tosm_demo: playing at {args.rate:g}x: max_stamp_ahead raised to {ahead:.1f} s',
+              flush=True)
     node = subprocess.Popen(
         [sys.executable, '-m', 'tosm_monitor.node', '--ros-args', '--params-file', params,
-         '-p', f'log_period:={args.log_period}'], env=env)
+         '-p', f'log_period:={args.log_period}'] + extra, env=env)
     try:
         time.sleep(1.0)            # let the node load the model and subscribe
         if node.poll() is not None:

@@ -84,6 +84,11 @@ class MonitorSettings:
         A joint that the model locks but a JointState reports is reported when its deviation
         from the lock value could change a tip-over moment by more than this fraction of
         TOM_norm [-] (``LockedMotion``; the bound is ``LockedJoint.sensitivity``).
+    joint_limit_tolerance, prismatic_limit_tolerance
+        A JointState position beyond its joint's URDF limits by more than this [rad, m] is
+        rejected (``limit_exceeded``): a fault (an overflow, degrees sent as radians), not a
+        pose.  Half a turn by default: URDF limits are not always the robot's (the bundled
+        TIAGo++'s home posture is 0.16 rad beyond its URDF's ``arm_*_2_joint`` limit).
     estimator
         'kalman' (``estimation.kalman``) or 'lowpass' (``estimation.lowpass``, R9).
     joint_resolution, prismatic_resolution
@@ -126,6 +131,8 @@ class MonitorSettings:
     hysteresis: float = 0.02
     min_dwell: float = 0.5
     locked_joint_tolerance: float = 0.005
+    joint_limit_tolerance: float = math.pi
+    prismatic_limit_tolerance: float = 0.1
     estimator: str = 'kalman'
     joint_resolution: float = 2.0 * math.pi / 2 ** 19
     prismatic_resolution: float = 1e-6
@@ -302,6 +309,8 @@ class _JointFilter:
     rows: List[int] = field(default_factory=list)   # deferred: sample id of each row
     locked: Optional[_LockedLayout] = None   # locked joints the messages report
     gated: int = 0                 # its estimator's velocity rejections already counted
+    low: Optional[np.ndarray] = None     # its joints' limits less the tolerance [rad or m]
+    high: Optional[np.ndarray] = None
 
 
 @dataclass
@@ -491,6 +500,10 @@ class StabilityMonitor:
         self.deferred = deferred
         n = self.robot.n_joints
         self._index = {name: k for k, name in enumerate(self.robot.joint_names)}
+        lower, upper = self.robot.position_limits
+        tolerance = np.where(self.robot.prismatic, settings.prismatic_limit_tolerance,
+                             settings.joint_limit_tolerance)
+        self._q_low, self._q_high = lower - tolerance, upper + tolerance
         self._known = set(self.robot.urdf_joint_names)
         allowed = settings.locked_joint_tolerance * evaluator.tom_norm     # [N·m]
         self._lockable = {joint.name: (joint, allowed / joint.sensitivity)
@@ -795,7 +808,8 @@ class StabilityMonitor:
         created = _JointFilter(names, measured, message_index, state_index,
                                self._joint_estimator(state_index),
                                len(state_index) == self.robot.n_joints,
-                               locked=self._locked_layout(names))
+                               locked=self._locked_layout(names),
+                               low=self._q_low[state_index], high=self._q_high[state_index])
         topic.filters[key] = created
         if len(topic.filters) > self.FILTERS_PER_TOPIC:
             topic.filters.popitem(last=False)
@@ -943,6 +957,17 @@ class StabilityMonitor:
                              0.0 if odom_age is None else odom_age))
         return True
 
+    def _beyond_limits(self, joint_filter: _JointFilter, q: np.ndarray) -> InputRejected:
+        """Return the rejection of positions beyond their limits (the worst joint named)."""
+        excess = np.maximum(joint_filter.low - q, q - joint_filter.high)
+        k = int(np.argmax(excess))
+        joint = int(joint_filter.state_index[k])
+        lower, upper = (limit[joint] for limit in self.robot.position_limits)
+        return InputRejected('limit_exceeded', f'JointState position of '
+                             f'{self.robot.joint_names[joint]} = {q[k]:.6g} is beyond its URDF '
+                             f'limits [{lower:.6g}, {upper:.6g}] by more than '
+                             f'{lower - self._q_low[joint]:g}')
+
     def _joint_sample(self, sample: JointStateSample, source: str) -> bool:
         """Accept (True) or reject (False, counted) a joint sample and run its filter."""
         topic = self._topics.get(source)
@@ -969,6 +994,11 @@ class StabilityMonitor:
             return False
         if joint_filter is None:
             joint_filter = topic.last_filter = self._filter_for(topic, names, measured)
+        message_index = joint_filter.message_index
+        q = sample.positions if message_index is None else sample.positions[message_index]
+        if (q < joint_filter.low).any() or (q > joint_filter.high).any():
+            self._reject(source, self._beyond_limits(joint_filter, q))
+            return False
         stats = self.stats.get(source)            # self._accept(), inlined: once per message
         if stats is None:
             stats = self.stats[source] = InputStats()
@@ -980,8 +1010,7 @@ class StabilityMonitor:
         topic.last_stamp, topic.last_ns = stamp, ns
         if joint_filter.locked is not None:
             self._check_locked(joint_filter.locked, sample.positions, stamp)
-        index, message_index = joint_filter.state_index, joint_filter.message_index
-        q = sample.positions if message_index is None else sample.positions[message_index]
+        index = joint_filter.state_index
         dq = sample.velocities
         if measured and message_index is not None:
             dq = dq[message_index]

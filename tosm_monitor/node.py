@@ -154,6 +154,7 @@ class TosmMonitorNode(Node):
                                   'predicted_margin': self._pub_predicted,
                                   'time_to_critical': self._pub_time_to_critical}
         self._odom_topic, self._imu_topic = p['odom_topic'], p['imu_topic']
+        self._max_ahead = p['max_stamp_ahead']
         # Best-effort, volatile inputs match any publisher: no QoS event to report.
         inputs = SubscriptionEventCallbacks(use_default_callbacks=False)
         for topic in p['joint_state_topics']:
@@ -295,8 +296,26 @@ class TosmMonitorNode(Node):
         self.get_logger().error(f'{topic}: message not processed: {error!r}',
                                 throttle_duration_sec=1.0)
 
+    def _ahead(self, topic: str, stamp, received: float) -> bool:
+        """
+        Reject (and count) a message stamped more than ``max_stamp_ahead`` after the node clock.
+
+        Accepted, such a stamp would set its topic's order, and every good message after it
+        would be rejected as out of order until time caught up.  Not judged while the clock
+        has not started (simulated time before the first /clock message).
+        """
+        ahead = stamp.sec + stamp.nanosec * 1e-9 - received
+        if ahead <= self._max_ahead or received <= 0.0:
+            return False
+        self.monitor.reject(topic, InputRejected(
+            'future_stamp', f'stamp {ahead:.3f} s after the node clock (max_stamp_ahead '
+            f'{self._max_ahead:g} s)'))
+        return True
+
     def _on_joint_state(self, msg: JointState, topic: str) -> None:
         received = self._received(topic)
+        if self._ahead(topic, msg.header.stamp, received):
+            return
         start = time.perf_counter()
         try:        # _guarded inline, without a closure per input
             # The prediction is lazy too: only while ~/predicted_margin or ~/time_to_critical
@@ -314,12 +333,14 @@ class TosmMonitorNode(Node):
             self._publish(output, msg.header.stamp)
 
     def _on_odometry(self, msg: Odometry) -> None:
-        self._received(self._odom_topic)
+        if self._ahead(self._odom_topic, msg.header.stamp, self._received(self._odom_topic)):
+            return
         self._guarded(self._odom_topic,
                       lambda: self.monitor.odometry(odometry_sample(msg), self._odom_topic))
 
     def _on_imu(self, msg: Imu) -> None:
-        self._received(self._imu_topic)
+        if self._ahead(self._imu_topic, msg.header.stamp, self._received(self._imu_topic)):
+            return
         self._guarded(self._imu_topic,
                       lambda: self.monitor.imu(imu_sample(msg), self._imu_topic))
 

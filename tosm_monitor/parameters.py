@@ -179,6 +179,14 @@ PARAMETERS: Dict[str, ParameterSpec] = {
         2.5, 'odometry and IMU are stale after max(timeout, this many of their periods); a '
         'gap over max(max_gap, this many periods) restarts the platform filter [-]', True,
         (1.0, 100.0)),
+    'max_stamp_ahead': ParameterSpec(
+        1.0, 'node: an input stamped more than this after the node clock is rejected '
+        '(future_stamp) [s]', True, (0.0, 1e9)),
+    'joint_limit_tolerance': ParameterSpec(
+        math.pi, 'a JointState position beyond its URDF limits by more than this is rejected '
+        '(limit_exceeded: an overflow, degrees sent as radians) [rad]', True, (0.0, 1e3)),
+    'prismatic_limit_tolerance': ParameterSpec(
+        0.1, 'the same for a prismatic joint [m]', True, (0.0, 1e3)),
     'locked_joint_tolerance': ParameterSpec(
         0.005, 'a joint the robot config locks but JointStates move is reported (diagnostics '
         'WARN, replay summary) when its deviation could change a tip-over moment by more than '
@@ -499,6 +507,8 @@ def monitor_settings(values: Mapping[str, Any], base_frame: str, warn: float,
         critical=float(v.get('critical_threshold', critical)),
         hysteresis=float(v['hysteresis']), min_dwell=float(v['min_dwell']),
         locked_joint_tolerance=float(v['locked_joint_tolerance']),
+        joint_limit_tolerance=float(v['joint_limit_tolerance']),
+        prismatic_limit_tolerance=float(v['prismatic_limit_tolerance']),
         estimator=str(v['estimator']),
         joint_resolution=float(v['kalman.joint_resolution']),
         prismatic_resolution=float(v['kalman.prismatic_resolution']),

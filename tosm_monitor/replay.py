@@ -475,7 +475,7 @@ def _settings_report(config: ReplayConfig, robot: RobotModel, evaluator: Stabili
                 for arm, load in robot.payloads.items()}
     names = ['estimator', 'cutoff_hz', 'max_gap', 'joint_timeout', 'odom_timeout', 'use_imu',
              'imu_timeout', 'odom_topic', 'odom_child_frame', 'joint_state_topics',
-             'locked_joint_tolerance']
+             'locked_joint_tolerance', 'joint_limit_tolerance', 'prismatic_limit_tolerance']
     if settings.estimator == 'kalman':
         names = [n for n in names if n != 'cutoff_hz'] + ['prediction_horizon'] + sorted(
             n for n in defaults() if n.startswith('kalman.'))

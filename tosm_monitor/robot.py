@@ -33,6 +33,9 @@ __all__ = ['ArmGroup', 'ConfigError', 'LockedJoint', 'Payload', 'RobotConfig', '
            'load_robot_config', 'STANDARD_GRAVITY']
 
 STANDARD_GRAVITY = 9.80665   # [m/s²]
+UNBOUNDED_POSITION = 1e6
+"""[rad or m] Bound of a joint without URDF limits (continuous): beyond, a float64 angle keeps
+less than 1e-10 rad of its fraction of a turn, and a value is a fault, not a position."""
 LOCKED_REFERENCE_ACCELERATION = 3.0
 """Horizontal platform acceleration [m/s²] (hard braking, as ``tosm_check``'s braking case)
 at which a locked joint's motion along gravity is judged (``LockedJoint.sensitivity``)."""
@@ -447,6 +450,13 @@ class RobotModel:
         self._continuous = np.array([model.joints[j].nq == 2 for j in ids], dtype=bool)
         self.prismatic = np.array([model.joints[j].shortname().startswith(
             ('JointModelP', 'JointModelPrismatic')) for j in ids], dtype=bool)
+        lower = model.lowerPositionLimit[self._q_index].astype(float)
+        upper = model.upperPositionLimit[self._q_index].astype(float)
+        # a continuous joint has no limit; a URDF without one (lower >= upper) states none
+        unbounded = self._continuous | ~(lower < upper)
+        self.position_limits = (np.where(unbounded, -UNBOUNDED_POSITION, lower),
+                                np.where(unbounded, UNBOUNDED_POSITION, upper))
+        """(lower, upper) of each monitored joint from the URDF [rad or m]."""
         self.q_neutral = pin.neutral(model)
         self.mount_joint_ids = {arm.name: model.getJointId(arm.mount_joint)
                                 for arm in config.arms}

@@ -85,7 +85,7 @@
     <child link="left_forearm_link" />
     <origin rpy="0.0 0.0 0.0" xyz="0.0 -0.1197 0.425" />
     <axis xyz="0 1 0" />
-    <limit effort="150.0" lower="-3.14159265359" upper="3.14159265359" velocity="3.15" />
+    <limit effort="150.0" lower="-6.28318530718" upper="6.28318530718" velocity="3.15" />
     <dynamics damping="0.0" friction="0.0" />
   </joint>
   <link name="left_forearm_link">
@@ -199,7 +199,7 @@
     <child link="right_forearm_link" />
     <origin rpy="0.0 0.0 0.0" xyz="0.0 -0.1197 0.425" />
     <axis xyz="0 1 0" />
-    <limit effort="150.0" lower="-3.14159265359" upper="3.14159265359" velocity="3.15" />
+    <limit effort="150.0" lower="-6.28318530718" upper="6.28318530718" velocity="3.15" />
     <dynamics damping="0.0" friction="0.0" />
   </joint>
   <link name="right_forearm_link">
