@@ -10,6 +10,7 @@ timing.  The cross-process tests start ``python -m tosm_monitor.node`` (and the 
 script) with the bundled parameter files.
 """
 
+import contextlib
 import math
 import os
 from pathlib import Path
@@ -1100,90 +1101,106 @@ def test_stale_exactly_stale_timeout_after_the_last_margin(tmp_path):
     assert code == 0, stderr
 
 
-def test_positions_beyond_the_urdf_limits_are_rejected_and_counted(tmp_path):
-    """Issue 11.4: 1e308 rad, and 100 rad on a ±2π joint: rejected, counted, nothing lost."""
+@contextlib.contextmanager
+def _node_and_probe(tmp_path, name: str, *parameters: str):
+    """
+    Run the node as its own process (reference params file plus ``-p`` ``parameters``).
+
+    Yields a connected probe; afterwards the node must exit with code 0 on Ctrl-C and
+    without a RuntimeWarning (numpy's, from an overflow).
+    """
+    overrides = [item for p in parameters for item in ('-p', p)]
     process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
-                       '--params-file', str(PARAMS / 'reference_dual_arm.yaml'),
-                       '-p', 'estimator:=lowpass', '-p', 'diagnostics_period:=0.2'],
-                      tmp_path, 'limits')
+                       '--params-file', str(PARAMS / 'reference_dual_arm.yaml'), *overrides],
+                      tmp_path, name)
     probe = None
     try:
         probe = Probe(qos=RELIABLE)
         probe.wait_connected(timeout=30.0)
-        k = 0
-        while not probe.zmp:                         # warm up until margins flow
-            assert k < 300, 'no margin'
-            probe.publishers['odom'].publish(odometry(tick(k)))
-            probe.publishers['joint_states'].publish(joint_state(tick(k), NAMES, HOME, DQ))
-            probe.spin_until(lambda: probe.zmp, 0.02)
-            k += 1
-        bad = {}
-        for j in range(k, k + 30):
-            q = HOME.copy()
-            if j == k + 10:
-                q[0] = 1e308
-            elif j == k + 11:
-                q[NAMES.index('left_elbow_joint')] = 100.0      # limits ±2π
-            if not np.array_equal(q, HOME):
-                bad[tick(j)] = q
-            probe.publishers['odom'].publish(odometry(tick(j)))
-            probe.publishers['joint_states'].publish(joint_state(tick(j), NAMES, q, DQ))
-            probe.spin_for(0.01)
-        last = tick(k + 29)
-        assert probe.spin_until(lambda: last in probe.zmp_stamps(), 10.0)
-        stamps = set(probe.zmp_stamps())
-        assert not stamps & set(bad)                                 # no margin from them
-        assert {tick(j) for j in range(k + 12, k + 30)} <= stamps    # the good ones after: all
-        status = probe.wait_status(
-            'diagnostics', lambda s: s.values.get('joint_states: rejected limit_exceeded') == '2')
-        assert 'beyond its URDF limits' in status.text()
+        yield probe
     finally:
         if probe is not None:
             probe.close()
-        code, stderr = _stop(process, tmp_path, 'limits')
+        code, stderr = _stop(process, tmp_path, name)
     assert code == 0, stderr
+    assert 'RuntimeWarning' not in stderr
+
+
+def _stream(probe, stamps, joint_states=None, odometries=None) -> None:
+    """Publish odometry and a joint state at each stamp, 10 ms apart (home, DQ unless given)."""
+    for k, ns in enumerate(stamps):
+        probe.publishers['odom'].publish((odometries or {}).get(ns, odometry(ns)))
+        probe.publishers['joint_states'].publish(
+            (joint_states or {}).get(ns, joint_state(ns, NAMES, HOME, DQ)))
+        probe.spin_for(0.01)
+
+
+def _warm_up(probe, stamp) -> int:
+    """Publish good inputs at ``stamp(k)`` until margins flow; return the next k."""
+    k = 0
+    while not probe.zmp:
+        assert k < 300, 'no margin'
+        _stream(probe, [stamp(k)])
+        k += 1
+    return k
+
+
+def _assert_kept(probe, good) -> None:
+    """Every one of the ``good`` stamps gets its margin."""
+    assert probe.spin_until(lambda: set(good) <= set(probe.zmp_stamps()), 10.0), \
+        'good inputs after the bad ones were lost'
+
+
+def test_positions_beyond_the_urdf_limits_are_rejected_and_counted(tmp_path):
+    """Issue 11.4: 1e308 rad, and 100 rad on a ±2π joint: rejected, counted, nothing lost."""
+    with _node_and_probe(tmp_path, 'limits', 'estimator:=lowpass',
+                         'diagnostics_period:=0.2') as probe:
+        k = _warm_up(probe, tick)
+        wild, elbow = HOME.copy(), HOME.copy()
+        wild[0] = 1e308
+        elbow[NAMES.index('left_elbow_joint')] = 100.0              # limits ±2π
+        bad = {tick(k): joint_state(tick(k), NAMES, wild, DQ),
+               tick(k + 1): joint_state(tick(k + 1), NAMES, elbow, DQ)}
+        good = [tick(j) for j in range(k + 2, k + 22)]
+        _stream(probe, list(bad) + good, joint_states=bad)
+        _assert_kept(probe, good)
+        assert not set(probe.zmp_stamps()) & set(bad)                # no margin from them
+        status = probe.wait_status(
+            'diagnostics', lambda s: s.values.get('joint_states: rejected limit_exceeded') == '2')
+        assert 'beyond its URDF limits' in status.text()
 
 
 def test_a_message_stamped_far_ahead_is_rejected_not_the_good_ones_after_it(tmp_path):
     """Issue 11.5: a stamp 1000 s after the node clock is counted; the next ones all score."""
-    process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
-                       '--params-file', str(PARAMS / 'reference_dual_arm.yaml'),
-                       '-p', 'estimator:=lowpass', '-p', 'diagnostics_period:=0.2'],
-                      tmp_path, 'ahead')
-    probe = None
-    try:
-        probe = Probe(qos=RELIABLE)
-        probe.wait_connected(timeout=30.0)
+    with _node_and_probe(tmp_path, 'ahead', 'estimator:=lowpass',
+                         'diagnostics_period:=0.2') as probe:
         base = time.time_ns()                       # the node's clock: system time
-        k = 0
-        while not probe.zmp:
-            assert k < 300, 'no margin'
-            ns = base + k * STEP
-            probe.publishers['odom'].publish(odometry(ns))
-            probe.publishers['joint_states'].publish(joint_state(ns, NAMES, HOME, DQ))
-            probe.spin_until(lambda: probe.zmp, 0.02)
-            k += 1
-        ahead = base + k * STEP + 1000 * 10 ** 9
+
+        def stamp(k):
+            return base + k * 10_000_000
+        k = _warm_up(probe, stamp)
+        ahead = stamp(k) + 1000 * 10 ** 9
         probe.publishers['joint_states'].publish(joint_state(ahead, NAMES, HOME, DQ))
-        good = []
-        for j in range(k + 1, k + 21):
-            ns = base + j * STEP
-            good.append(ns)
-            probe.publishers['odom'].publish(odometry(ns))
-            probe.publishers['joint_states'].publish(joint_state(ns, NAMES, HOME, DQ))
-            probe.spin_for(0.01)
-        assert probe.spin_until(lambda: set(good) <= set(probe.zmp_stamps()), 10.0), \
-            'good messages after the far-ahead one were lost'
+        good = [stamp(j) for j in range(k + 1, k + 21)]
+        _stream(probe, good)
+        _assert_kept(probe, good)
         assert ahead not in probe.zmp_stamps()
         status = probe.wait_status(
             'diagnostics', lambda s: s.values.get('joint_states: rejected future_stamp') == '1')
         assert 'after the node clock' in status.text()
         assert status.values.get('joint_states: rejected out_of_order') is None
-    finally:
-        if probe is not None:
-            probe.close()
-        code, stderr = _stop(process, tmp_path, 'ahead')
-    assert code == 0, stderr
 
 
-STEP = 10_000_000           # [ns] 100 Hz inputs stamped on the system clock
+def test_overflowing_inputs_are_counted_and_lose_no_good_input(tmp_path):
+    """Issue 11.7: a 1e308 velocity and a 1e308 twist are rejected, counted, not warned of."""
+    with _node_and_probe(tmp_path, 'overflow', 'diagnostics_period:=0.2') as probe:
+        k = _warm_up(probe, tick)
+        huge = np.full(len(NAMES), 1e308)
+        good = [tick(j) for j in range(k + 1, k + 21)]
+        _stream(probe, [tick(k)] + good,
+                joint_states={tick(k): joint_state(tick(k), NAMES, HOME, huge)},
+                odometries={tick(k): odometry(tick(k), [1e308, 0, 0, 0, 0, 0])})
+        _assert_kept(probe, good)
+        probe.wait_status('diagnostics', lambda s: (
+            s.values.get('joint_states: rejected implausible') == '1'
+            and s.values.get('odom: rejected implausible') == '1'))

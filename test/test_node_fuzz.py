@@ -45,6 +45,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 from tosm_monitor.check import robot_config_path
+from tosm_monitor.conversions import MAX_RATE
 from tosm_monitor.monitor import MonitorSettings, StabilityMonitor, TIME_RESET_SAMPLES
 from tosm_monitor.node import TosmMonitorNode
 from tosm_monitor.outputs import seconds_to_stamp
@@ -261,6 +262,8 @@ class Oracle:
             reasons.add('duplicate_joint')
         if not all(math.isfinite(v) for v in positions + velocities):
             reasons.add('non_finite')
+        elif any(abs(v) > MAX_RATE for v in velocities):
+            reasons.add('implausible')
         if any(name not in NAMES for name in names):
             reasons.add('unknown_joint')
         if names and not any(name in NAMES for name in names):
@@ -314,8 +317,11 @@ class Oracle:
         """Return the defects of ``msg`` that do not depend on earlier messages."""
         reasons = set()
         lin, ang = msg.twist.twist.linear, msg.twist.twist.angular
-        if not all(math.isfinite(v) for v in (lin.x, lin.y, lin.z, ang.x, ang.y, ang.z)):
+        twist = (lin.x, lin.y, lin.z, ang.x, ang.y, ang.z)
+        if not all(math.isfinite(v) for v in twist):
             reasons.add('non_finite')
+        elif any(abs(v) > MAX_RATE for v in twist):
+            reasons.add('implausible')
         if msg.child_frame_id != BASE_FRAME:
             reasons.add('wrong_frame')
         return reasons

@@ -34,7 +34,8 @@ from rosbags.highlevel import AnyReader
 from tosm_monitor import replay
 from tosm_monitor.alarms import AlarmLevel
 from tosm_monitor.bag_reading import open_bag
-from tosm_monitor.conversions import joint_state_sample, odometry_sample, stamp_to_seconds
+from tosm_monitor.conversions import (InputRejected, joint_state_sample, odometry_sample,
+                                      stamp_to_seconds)
 from tosm_monitor.monitor import StabilityMonitor
 from tosm_monitor.parameters import defaults, monitor_settings
 from tosm_monitor.stability import StabilityEvaluator
@@ -116,7 +117,11 @@ def _single_state_outputs(bag: Path, robot: str) -> list:
         for connection, _, data in reader.messages():
             msg = reader.deserialize(data, connection.msgtype)
             if connection.msgtype == JOINT_STATE:
-                output = monitor.joint_state(joint_state_sample(msg), connection.topic)
+                try:
+                    sample = joint_state_sample(msg)
+                except InputRejected:
+                    continue              # counted by the node and the replay alike
+                output = monitor.joint_state(sample, connection.topic)
                 if output is not None:
                     outputs.append(output)
             else:
@@ -915,8 +920,14 @@ def test_no_timeseries_gives_the_same_summary(tmp_path):
     assert_summaries_equivalent(bare.summary(BRAKE.name), full.summary(BRAKE.name))
 
 
-def test_filter_overflow_falls_back_to_the_online_monitor(tmp_path):
-    """Finite velocities whose differences overflow: the node restarts the filter there."""
+def test_overflowing_velocities_are_rejected_as_the_node_rejects_them(tmp_path):
+    """
+    Finite velocities whose differences would overflow: rejected (``implausible``), counted.
+
+    The replay scores the rest as the node does.  (Before this rejection they overflowed the
+    deferred filters and the replay fell back to the online monitor: the fallback is tested
+    in ``test_monitor_deferred.test_overflow_is_left_to_the_online_monitor``.)
+    """
     records = synthetic_records(count=300)
     names = list(robot_model().joint_names)
     joints = [k for k, r in enumerate(records) if r.topic == '/joint_states']
@@ -929,6 +940,7 @@ def test_filter_overflow_falls_back_to_the_online_monitor(tmp_path):
         run = run_replay(tmp_path / 'out', bag)
         outputs = _single_state_outputs(bag, 'reference_dual_arm')
     ts = run.timeseries(bag.name)
+    assert run.summary(bag.name)['rejected']['/joint_states'] == {'implausible': 4}
     assert len(outputs) == len(ts['time']) > 250
     assert [f'{o.stamp:.9f}' for o in outputs] == list(ts['time_text'])
     np.testing.assert_allclose([float(o.result.margin) for o in outputs], ts['margin'],

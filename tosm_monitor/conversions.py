@@ -87,6 +87,17 @@ def stamp_to_nanoseconds(stamp: Any) -> int:
 
 
 _FLOAT64 = np.dtype(float)
+MAX_RATE = 1e3
+"""[rad/s, m/s] A joint velocity, twist component or gyro rate beyond this is no robot's
+(``implausible``): finite, but its differences would overflow the estimators."""
+MAX_ACCELERATION = 1e4
+"""[m/s²] The same of an accelerometer (1000 g; shocks of a dropped IMU reach ~100 g)."""
+
+
+def _bounded(values: np.ndarray, bound: float, what: str) -> None:
+    """Raise ``implausible`` if a finite value of ``values`` exceeds ``bound`` in size."""
+    if len(values) and float(np.abs(values).max()) > bound:
+        raise InputRejected('implausible', f'{what} {values.tolist()} exceeds ±{bound:g}')
 
 
 def _floats(values: Any) -> np.ndarray:
@@ -112,7 +123,7 @@ def joint_state_sample(msg: Any) -> JointStateSample:
     InputRejected
         ``length_mismatch`` (position or velocity length differs from name's),
         ``duplicate_joint``, ``non_finite`` (NaN or inf in a position or velocity),
-        ``empty``.
+        ``empty``, ``implausible`` (a velocity beyond ``MAX_RATE``).
 
     """
     names = tuple(msg.name)
@@ -136,6 +147,7 @@ def joint_state_sample(msg: Any) -> JointStateSample:
                 joint = names[int(np.argmax(bad))]
                 raise InputRejected('non_finite', f'JointState {label} of {joint!r} is '
                                     f'{values[bad][0]}')
+    _bounded(velocities, MAX_RATE, 'JointState velocity')
     stamp = msg.header.stamp
     sec, nanosec = int(stamp.sec), int(stamp.nanosec)     # stamp_to_*, inlined: per message
     return JointStateSample(sec + nanosec * 1e-9, names, positions,
@@ -150,7 +162,8 @@ def odometry_sample(msg: Any) -> OdometrySample:
     Raises
     ------
     InputRejected
-        ``non_finite`` if a twist component is NaN or inf.
+        ``non_finite`` if a twist component is NaN or inf, ``implausible`` beyond
+        ``MAX_RATE``.
 
     """
     linear, angular = msg.twist.twist.linear, msg.twist.twist.angular
@@ -158,6 +171,7 @@ def odometry_sample(msg: Any) -> OdometrySample:
                      dtype=float)
     if not np.isfinite(twist).all():
         raise InputRejected('non_finite', f'Odometry twist is not finite: {twist.tolist()}')
+    _bounded(twist, MAX_RATE, 'Odometry twist')
     stamp = msg.header.stamp
     return OdometrySample(stamp_to_seconds(stamp), str(msg.child_frame_id), twist,
                           stamp_to_nanoseconds(stamp))
@@ -172,13 +186,15 @@ def imu_sample(msg: Any) -> ImuSample:
     Raises
     ------
     InputRejected
-        ``non_finite`` if the acceleration or a used orientation or rate is NaN or inf.
+        ``non_finite`` if the acceleration or a used orientation or rate is NaN or inf,
+        ``implausible`` beyond ``MAX_ACCELERATION`` or ``MAX_RATE``.
 
     """
     acc = msg.linear_acceleration
     accel = np.array([acc.x, acc.y, acc.z], dtype=float)
     if not np.isfinite(accel).all():
         raise InputRejected('non_finite', f'Imu acceleration is not finite: {accel.tolist()}')
+    _bounded(accel, MAX_ACCELERATION, 'Imu acceleration')
     orientation = None
     if float(msg.orientation_covariance[0]) != -1.0:
         o = msg.orientation
@@ -195,6 +211,7 @@ def imu_sample(msg: Any) -> ImuSample:
         if not np.isfinite(rate).all():
             raise InputRejected('non_finite', f'Imu angular velocity is not finite: '
                                 f'{rate.tolist()}')
+        _bounded(rate, MAX_RATE, 'Imu angular velocity')
     stamp = msg.header.stamp
     return ImuSample(stamp_to_seconds(stamp), str(msg.header.frame_id), orientation, accel,
                      stamp_to_nanoseconds(stamp), rate)
