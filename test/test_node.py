@@ -1204,3 +1204,34 @@ def test_overflowing_inputs_are_counted_and_lose_no_good_input(tmp_path):
         probe.wait_status('diagnostics', lambda s: (
             s.values.get('joint_states: rejected implausible') == '1'
             and s.values.get('odom: rejected implausible') == '1'))
+
+
+def test_sigterm_under_load_exits_cleanly(tmp_path):
+    """Issue 11.3: SIGTERM while 1 kHz inputs flow and outputs are subscribed: exit 0, quiet."""
+    for trial in range(6):
+        process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
+                           '--params-file', str(PARAMS / 'reference_dual_arm.yaml')],
+                          tmp_path, f'term{trial}')
+        probe = None
+        try:
+            probe = Probe(qos=RELIABLE)
+            probe.wait_connected(timeout=30.0)
+            end = time.monotonic() + 1.0 + 0.1 * trial      # stop at different phases
+            k = 0
+            while time.monotonic() < end:
+                probe.publishers['odom'].publish(odometry(tick(k)))
+                probe.publishers['joint_states'].publish(joint_state(tick(k), NAMES, HOME, DQ))
+                k += 1
+                probe.spin_for(0.001)
+            process.send_signal(signal.SIGTERM)             # while the inputs still flow
+            stop = time.monotonic() + 0.3
+            while time.monotonic() < stop:
+                probe.publishers['joint_states'].publish(joint_state(tick(k), NAMES, HOME, DQ))
+                k += 1
+                probe.spin_for(0.001)
+        finally:
+            if probe is not None:
+                probe.close()
+            code, stderr = _stop(process, tmp_path, f'term{trial}', signal.SIGTERM)
+        assert code == 0, (trial, stderr)
+        assert 'Traceback' not in stderr and 'Failed to publish' not in stderr, (trial, stderr)

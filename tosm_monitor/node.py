@@ -47,6 +47,7 @@ import rclpy
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -292,6 +293,8 @@ class TosmMonitorNode(Node):
         if isinstance(error, InputRejected):
             self.monitor.reject(topic, error)
             return
+        if not self.context.ok():
+            return                   # shutting down: rcl calls fail, the message does not
         self.monitor.reject(topic, InputRejected('internal_error', repr(error)))
         self.get_logger().error(f'{topic}: message not processed: {error!r}',
                                 throttle_duration_sec=1.0)
@@ -583,6 +586,12 @@ def main(args: Optional[List[str]] = None) -> int:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except _rclpy.RCLError:
+        # SIGINT / SIGTERM shut the context down while a callback published or counted
+        # subscribers: rcl then fails that call ("context is invalid").  That is the
+        # shutdown asked for, not an error; any other RCLError is one.
+        if rclpy.ok():
+            raise
     except (ConfigError, ParameterError, ParameterException) as error:
         print(f'tosm_monitor_node: configuration error: {error}', file=sys.stderr)
         code = 2
