@@ -32,7 +32,7 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-    ] + config_data_files('config') + config_data_files('bags'),
+    ] + config_data_files('config') + config_data_files('bags') + config_data_files('launch'),
     install_requires=['setuptools'],
     zip_safe=True,
     maintainer='tosm_monitor developers',

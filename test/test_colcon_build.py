@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parent.parent
 PKG = 'tosm_monitor'
 # What an ament_python build reads: the manifest, setup files, the marker, code and config.
 SOURCES = ['package.xml', 'setup.py', 'setup.cfg', 'resource', PKG, 'config', 'bags',
-           'README.md', 'LICENSE']
+           'launch', 'README.md', 'LICENSE']
 
 
 def _colcon_cmd():
@@ -75,6 +75,7 @@ def test_colcon_build_and_ros2_run(tmp_path):
     assert (share / 'config' / 'robots').is_dir()
     assert (share / 'config' / 'params' / 'reference_dual_arm.yaml').is_file()
     assert (share / 'bags' / 'reference_reach_brake' / 'metadata.yaml').is_file()
+    assert (share / 'launch' / 'tosm_monitor.launch.py').is_file()
     for executable in ('tosm_monitor_node', 'tosm_player', 'tosm_demo'):
         assert os.access(prefix / 'lib' / PKG / executable, os.X_OK), executable
     assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / PKG).is_file()

@@ -1,0 +1,77 @@
+"""
+The launch file, without ``launch`` (not on PyPI): everything it names exists.
+
+Read with ``ast``: its arguments, the node's package, executable and name, the params files
+its default names for every bundled robot, and its installation by ``setup.py``.
+"""
+
+import ast
+from pathlib import Path
+import re
+
+from tosm_monitor.parameters import load_params_file, parameter_table
+from tosm_monitor.replay import bundled_robots
+from tosm_monitor.robot import load_robot_config
+
+ROOT = Path(__file__).resolve().parent.parent
+LAUNCH = ROOT / 'launch' / 'tosm_monitor.launch.py'
+
+
+def _calls(name: str) -> list:
+    """Return the keyword arguments (literal values, or the source text) of calls to ``name``."""
+    source = LAUNCH.read_text()
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Call) and getattr(node.func, 'id', None) == name:
+            args = {}
+            for keyword in node.keywords:
+                try:
+                    args[keyword.arg] = ast.literal_eval(keyword.value)
+                except ValueError:
+                    args[keyword.arg] = ast.get_source_segment(source, keyword.value)
+            args['_positional'] = [ast.literal_eval(a) for a in node.args
+                                   if isinstance(a, ast.Constant)]
+            found.append(args)
+    return found
+
+
+def test_the_node_it_starts_is_installed():
+    (node,) = _calls('Node')
+    assert node['package'] == 'tosm_monitor' == re.search(
+        r'<name>(\w+)</name>', (ROOT / 'package.xml').read_text()).group(1)
+    scripts = re.findall(r"'(\w+) = tosm_monitor\.[\w.]+:main'", (ROOT / 'setup.py').read_text())
+    assert node['executable'] in scripts
+    assert node['name'] == 'tosm_monitor'
+    assert "LaunchConfiguration('namespace')" in node['namespace']
+    assert "LaunchConfiguration('params_file')" in node['parameters']
+    assert "'use_sim_time'" in node['parameters']
+
+
+def test_its_arguments_are_declared_and_used():
+    declared = {call['_positional'][0]: call for call in _calls('DeclareLaunchArgument')}
+    assert set(declared) == {'robot', 'params_file', 'namespace', 'use_sim_time'}
+    used = set(re.findall(r"LaunchConfiguration\('(\w+)'\)", LAUNCH.read_text()))
+    assert used == set(declared)
+    assert declared['robot']['default_value'] in bundled_robots()
+    assert declared['use_sim_time']['default_value'] == 'false'
+
+
+def test_the_default_params_file_of_every_bundled_robot_applies():
+    source = LAUNCH.read_text()
+    assert "'config', 'params', [robot, '.yaml']" in source
+    for robot in bundled_robots():
+        path = ROOT / 'config' / 'params' / f'{robot}.yaml'
+        if not path.exists():
+            continue
+        values = load_params_file(path)                 # '/**' applies to the node
+        assert values['robot_config'] == robot
+        table = parameter_table(load_robot_config(
+            ROOT / 'config' / 'robots' / f'{robot}.yaml'))
+        assert set(values) <= set(table) | {'use_sim_time'}, robot
+    assert (ROOT / 'config' / 'params' / 'reference_dual_arm.yaml').exists()
+
+
+def test_it_is_installed_into_the_share_folder():
+    assert "config_data_files('launch')" in (ROOT / 'setup.py').read_text()
+    package = (ROOT / 'package.xml').read_text()
+    assert '<exec_depend>launch_ros</exec_depend>' in package
