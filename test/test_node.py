@@ -48,6 +48,12 @@ HOME = core().robot.posture('home')
 DQ = np.linspace(-0.3, 0.3, len(NAMES))           # constant measured joint velocities
 
 
+def _marker_axis(marker: Marker) -> int:
+    """Return the critical axis (0-based) a ~/critical_axis marker names in its text."""
+    assert marker.id == 0                 # one id: RViz replaces it, never leaves it behind
+    return int(marker.text.split()[1].rstrip(':')) - 1
+
+
 @pytest.fixture
 def harness():
     """Return a factory of harnesses; every one made is closed after the test."""
@@ -98,9 +104,10 @@ def _assert_outputs_match(h, states, evaluator=None):
         marker = h.critical[i]
         assert key(marker.header.stamp) == ns and marker.header.frame_id == 'base_link'
         # The critical axis by its value (HOME has two axes within 4e-12 of each other).
-        assert result.margins[marker.id] == pytest.approx(float(result.margin), abs=1e-12)
+        axis = _marker_axis(marker)
+        assert result.margins[axis] == pytest.approx(float(result.margin), abs=1e-12)
         np.testing.assert_allclose([[p.x, p.y, p.z] for p in marker.points],
-                                   (evaluator or core()).polygon.edge(marker.id), rtol=0,
+                                   (evaluator or core()).polygon.edge(axis), rtol=0,
                                    atol=1e-12)
         point = h.zmp[i].point
         np.testing.assert_allclose([point.x, point.y, point.z], result.zmp, rtol=1e-12,
@@ -350,9 +357,10 @@ def test_lazy_outputs(harness, monkeypatch):
         result = expected_result(*states[key(marker.header.stamp)])
         np.testing.assert_allclose(axis_margins, result.margins, rtol=1e-12, atol=1e-12)
         # the critical axis by its value (HOME: two axes within 4e-12)
-        assert result.margins[marker.id] == pytest.approx(float(result.margin), abs=1e-12)
+        axis = _marker_axis(marker)
+        assert result.margins[axis] == pytest.approx(float(result.margin), abs=1e-12)
         np.testing.assert_allclose([[p.x, p.y, p.z] for p in marker.points],
-                                   core().polygon.edge(marker.id), rtol=0, atol=1e-12)
+                                   core().polygon.edge(axis), rtol=0, atol=1e-12)
     assert published['tip_over_moments'] == [] and built['tip_over_moments'] == []
 
     # Phase 3: they leave; the node stops building them with the next cycle.

@@ -824,7 +824,8 @@ def test_write_bag_adds_the_node_topics(tmp_path):
                                        found['/tosm_monitor/tip_over_moments']],
                                       ts[f'tom_{i + 1}'])
     markers = found['/tosm_monitor/critical_axis']
-    assert [m.id + 1 for _, m in markers] == list(ts['critical_axis'])
+    assert {m.id for _, m in markers} == {0}           # one id: viewers replace it
+    assert [int(m.text.split()[1].rstrip(':')) for _, m in markers] == list(ts['critical_axis'])
     assert [f'{stamp_to_seconds(m.header.stamp):.9f}' for _, m in markers] == \
         list(ts['time_text'])
     zmp = found['/tosm_monitor/zmp']

@@ -274,7 +274,8 @@ def _node_arrays(node_run) -> Dict[str, np.ndarray]:
     return {'margin': np.array([m.data for m in messages['margin']]),
             'margins': np.array([list(m.data) for m in messages['axis_margins']]),
             'tom': np.array([list(m.data) for m in messages['tip_over_moments']]),
-            'axis': np.array([m.id for m in messages['critical_axis']]),
+            'axis': np.array([int(m.text.split()[1].rstrip(':')) - 1
+                              for m in messages['critical_axis']]),
             'zmp': np.array([[m.point.x, m.point.y, m.point.z] for m in messages['zmp']])}
 
 

@@ -88,10 +88,14 @@ def _point(p: Iterable[float]) -> Point:
 
 
 def critical_axis_marker(result: StabilityResult, header: Header) -> Marker:
-    """Return the critical axis as a LINE_STRIP marker; ``id`` is its 0-based index."""
+    """
+    Return the critical axis as a LINE_STRIP marker.
+
+    Always ``id`` 0, so that RViz and Foxglove replace it each cycle (an id per axis would
+    leave old axes drawn); the axis (1-based) and φ are in ``text``.
+    """
     i = int(result.critical_axis)
     marker = critical_axis_marker_template(header)
-    marker.id = i
     marker.points = [_point(p) for p in result.critical_edge]
     marker.text = f'axis {i + 1}: φ = {float(result.margin):+.3f}'
     return marker
@@ -167,11 +171,10 @@ class CycleMessages:
         self._tip_over_moments[:] = result.tom
 
     def fill_critical_axis(self, result: StabilityResult, stamp: Time) -> None:
-        """Write the critical axis (index, endpoints, label) into ``critical_axis``."""
+        """Write the critical axis (endpoints, label; one id) into ``critical_axis``."""
         i = int(result.critical_axis)
         marker = self.critical_axis
         marker.header.stamp = stamp
-        marker.id = i
         for point, end in zip(self._ends, result.critical_edge.tolist()):
             point.x, point.y, point.z = end
         marker.text = f'axis {i + 1}: φ = {float(result.margin):+.3f}'
