@@ -1,8 +1,10 @@
 """
-The launch file, without ``launch`` (not on PyPI): everything it names exists.
+The launch file and the RViz config, without ``launch`` or RViz (not on PyPI).
 
-Read with ``ast``: its arguments, the node's package, executable and name, the params files
-its default names for every bundled robot, and its installation by ``setup.py``.
+The launch file read with ``ast``: its arguments, the node's package, executable and name,
+the params files its default names for every bundled robot, and its installation by
+``setup.py``.  The RViz config: its displays draw the node's outputs, of their types, with
+their QoS (the README's topic table).
 """
 
 import ast
@@ -12,6 +14,7 @@ import re
 from tosm_monitor.parameters import load_params_file, parameter_table
 from tosm_monitor.replay import bundled_robots
 from tosm_monitor.robot import load_robot_config
+import yaml
 
 ROOT = Path(__file__).resolve().parent.parent
 LAUNCH = ROOT / 'launch' / 'tosm_monitor.launch.py'
@@ -75,3 +78,43 @@ def test_it_is_installed_into_the_share_folder():
     assert "config_data_files('launch')" in (ROOT / 'setup.py').read_text()
     package = (ROOT / 'package.xml').read_text()
     assert '<exec_depend>launch_ros</exec_depend>' in package
+
+
+# RViz2 display classes and the message types they draw
+RVIZ_TYPES = {'rviz_default_plugins/MarkerArray': 'visualization_msgs/MarkerArray',
+              'rviz_default_plugins/Marker': 'visualization_msgs/Marker',
+              'rviz_default_plugins/PointStamped': 'geometry_msgs/PointStamped'}
+
+
+def _readme_topics() -> dict:
+    """Return {topic: (type, QoS)} of the README's node topic table (``~`` = /tosm_monitor)."""
+    text = (ROOT / 'README.md').read_text()
+    table = text[text.index('| topic | type | QoS | |'):]
+    found = {}
+    for row in table.split('\n')[2:]:
+        if not row.startswith('|'):
+            break
+        cells = [c.strip() for c in row.strip('|').split('|')]
+        topic = cells[0].split('`')[1].replace('~', '/tosm_monitor')
+        found[topic] = (cells[1], cells[2])
+    return found
+
+
+def test_the_rviz_config_draws_the_node_outputs_with_their_qos():
+    config = yaml.safe_load((ROOT / 'config' / 'rviz' / 'tosm_monitor.rviz').read_text())
+    displays = config['Visualization Manager']['Displays']
+    outputs = _readme_topics()
+    drawn = {}
+    for display in displays:
+        if display['Class'] not in RVIZ_TYPES:
+            continue
+        topic = display['Topic']
+        kind, qos = outputs[topic['Value']]
+        assert kind == RVIZ_TYPES[display['Class']], topic['Value']
+        assert topic['Reliability Policy'].lower() in qos and \
+            topic['Durability Policy'].lower() in qos, topic['Value']
+        drawn[display['Name']] = topic['Value']
+    assert set(drawn.values()) == {'/tosm_monitor/markers', '/tosm_monitor/critical_axis',
+                                   '/tosm_monitor/zmp'}
+    assert config['Visualization Manager']['Global Options']['Fixed Frame'] == \
+        load_robot_config(ROOT / 'config' / 'robots' / 'reference_dual_arm.yaml').base_frame
