@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import functools
+from pathlib import Path
 import time
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -63,6 +64,19 @@ FAST = {'diagnostics_period': 0.05, 'stale_timeout': 0.3, 'markers_period': 0.05
 def core(robot: str = ROBOT) -> StabilityEvaluator:
     """Return a reference evaluator with the robot's configured payloads (do not mutate)."""
     return StabilityEvaluator(RobotModel.load(robot_config_path(robot)))
+
+
+def readme_topic_table() -> Dict[str, Tuple[str, str]]:
+    """Return {topic as written (``~/margin``): (type, QoS)} of the README's node topic table."""
+    text = (Path(__file__).resolve().parent.parent / 'README.md').read_text()
+    table = text[text.index('| topic | type | QoS | |'):]
+    found = {}
+    for row in table.split('\n')[2:]:
+        if not row.startswith('|'):
+            break
+        cells = [c.strip() for c in row.strip('|').split('|')]
+        found[cells[0].split('`')[1]] = (cells[1], cells[2])
+    return found
 
 
 def joint_names(robot: str = ROBOT) -> Tuple[str, ...]:

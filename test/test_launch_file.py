@@ -11,6 +11,7 @@ import ast
 from pathlib import Path
 import re
 
+from node_helpers import readme_topic_table
 from tosm_monitor.parameters import load_params_file, parameter_table
 from tosm_monitor.replay import bundled_robots
 from tosm_monitor.robot import load_robot_config
@@ -88,16 +89,8 @@ RVIZ_TYPES = {'rviz_default_plugins/MarkerArray': 'visualization_msgs/MarkerArra
 
 def _readme_topics() -> dict:
     """Return {topic: (type, QoS)} of the README's node topic table (``~`` = /tosm_monitor)."""
-    text = (ROOT / 'README.md').read_text()
-    table = text[text.index('| topic | type | QoS | |'):]
-    found = {}
-    for row in table.split('\n')[2:]:
-        if not row.startswith('|'):
-            break
-        cells = [c.strip() for c in row.strip('|').split('|')]
-        topic = cells[0].split('`')[1].replace('~', '/tosm_monitor')
-        found[topic] = (cells[1], cells[2])
-    return found
+    return {topic.replace('~', '/tosm_monitor'): row
+            for topic, row in readme_topic_table().items()}
 
 
 def test_the_rviz_config_draws_the_node_outputs_with_their_qos():

@@ -23,7 +23,7 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from node_helpers import BEST_EFFORT, core, expected_result, Harness, imu, joint_names
 from node_helpers import joint_state, key, LATCHED, odometry, Probe, RECORD, RELIABLE, stamp
-from node_helpers import tick
+from node_helpers import readme_topic_table, tick
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter, parameter_value_to_python
@@ -1025,15 +1025,9 @@ def test_two_monitors_in_two_namespaces_are_told_apart(tmp_path):
 
 def _readme_qos():
     """Return {topic: (reliability, durability, depth)} from the README's node topic table."""
-    text = (ROOT / 'README.md').read_text()
-    table = text[text.index('| topic | type | QoS | |'):]
     found = {}
-    for row in table.split('\n')[2:]:
-        if not row.startswith('|'):
-            break
-        cells = [c.strip() for c in row.strip('|').split('|')]
-        topic = cells[0].split('`')[1]
-        reliability, durability, depth = (part.strip() for part in cells[2].split(','))
+    for topic, (_, qos) in readme_topic_table().items():
+        reliability, durability, depth = (part.strip() for part in qos.split(','))
         found[topic] = (reliability, durability, int(depth.split()[1]))
     return found
 
@@ -1064,24 +1058,16 @@ def test_stale_exactly_stale_timeout_after_the_last_margin(tmp_path):
     With /diagnostics every 5 s: a 0.2 s gap stays fresh, a 0.8 s outage between two ticks
     and the inputs' end both give STALE 0.5 s after the last margin.
     """
-    process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
-                       '--params-file', str(PARAMS / 'reference_dual_arm.yaml'),
-                       '-p', 'stale_timeout:=0.5', '-p', 'diagnostics_period:=5.0',
-                       '-p', 'estimator:=lowpass'], tmp_path, 'stale')
-    probe = None
-    k = 0
-    try:
-        probe = Probe(qos=RELIABLE)
-        probe.wait_connected(timeout=30.0)
+    with _node_and_probe(tmp_path, 'stale', 'stale_timeout:=0.5', 'diagnostics_period:=5.0',
+                         'estimator:=lowpass') as probe:
+        k = 0
 
         def feed(seconds):
+            """Stream good inputs for about ``seconds``; return when the last was sent."""
             nonlocal k
-            end = time.monotonic() + seconds
-            while time.monotonic() < end:
-                probe.publishers['odom'].publish(odometry(tick(k)))
-                probe.publishers['joint_states'].publish(joint_state(tick(k), NAMES, HOME, DQ))
-                k += 1
-                probe.spin_for(0.01)
+            count = int(round(seconds / 0.01))
+            _stream(probe, [tick(j) for j in range(k, k + count)])
+            k += count
             return time.monotonic()
 
         def states(since):
@@ -1102,11 +1088,6 @@ def test_stale_exactly_stale_timeout_after_the_last_margin(tmp_path):
             went = next(t for t, level in states(last) if level == 'STALE') - last
             assert 0.35 < went < 0.9, went                    # 0.5 s, not the 5 s tick
             probe.spin_for(0.8 - went)
-    finally:
-        if probe is not None:
-            probe.close()
-        code, stderr = _stop(process, tmp_path, 'stale')
-    assert code == 0, stderr
 
 
 @contextlib.contextmanager

@@ -147,10 +147,9 @@ def _process_noise(t: float, psd: float) -> np.ndarray:
     return (psd * _Q_FACTOR) * t ** _Q_POWER
 
 
-# The twist's components in three groups that share a covariance: linear (v_x, v_y, v_z),
-# tilt (ω_x, ω_y), yaw (ω_z).
+# The twist's components in three groups that share their noise parameters (process noise,
+# sensor σ): linear (v_x, v_y, v_z), tilt (ω_x, ω_y), yaw (ω_z).
 _GROUP_OF = np.array([0, 0, 0, 1, 1, 2])
-_LINEAR = 0
 
 
 class _Modes:
