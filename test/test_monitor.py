@@ -598,6 +598,24 @@ def _imu(t, acceleration, orientation=(0.0, 0.0, 0.0, 1.0), frame='base_link'):
                      np.array(acceleration, dtype=float))
 
 
+@pytest.mark.parametrize('estimator', ['kalman', 'lowpass'])
+def test_imu_samples_are_ignored_without_use_imu(evaluator, estimator):
+    # A harness may feed every stream; without use_imu no IMU sample may reach a filter
+    # (the Kalman platform filter once fused them, so "without IMU" measured it with one).
+    names = _names(evaluator)
+    fed, plain = (_monitor(evaluator, estimator=estimator) for _ in range(2))
+    for k in range(300):
+        t = 1.0 + k * DT
+        for monitor in (fed, plain):
+            monitor.odometry(_odom(t))
+        fed.imu(_imu(t, (3.0, -2.0, 9.81)))                  # far from the odometry's motion
+        outputs = [m.joint_state(_joints(t, names, _posture(evaluator, t))) for m in (fed, plain)]
+        assert (outputs[0] is None) == (outputs[1] is None)
+        if outputs[0] is not None:
+            _assert_same_result(outputs[0], outputs[1].result)
+    assert outputs[0] is not None
+
+
 def _roll(theta):
     """Return (quaternion x, y, z, w, rotation matrix) of a roll ``theta`` about x."""
     c, s = np.cos(theta), np.sin(theta)

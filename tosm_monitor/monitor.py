@@ -607,8 +607,8 @@ class StabilityMonitor:
         """
         Return the IMU's noise as its samples show it, beside the configured (Kalman; or None).
 
-        σ of the accelerometer [m/s²] and gyro [rad/s] from their second differences (the
-        larger of that and the configured σ is what the filter uses); ``vibration`` is True
+        σ of the accelerometer [m/s²] and gyro [rad/s] from their second differences (what
+        the filter weighs the IMU by, down to 1% of the configured σ); ``vibration`` is True
         when either exceeds ``IMU_VIBRATION_FACTOR`` times its configured σ: the mount
         vibrates, and the margins follow what the IMU measures (see README R9k, tuning).
         """
@@ -718,8 +718,11 @@ class StabilityMonitor:
         With orientation q_WI (REP-145: relative to a z-up, gravity-aligned frame), the
         gravity in the base frame is g_B = R_BI R_WI^T (0, 0, -|g|); the measured specific
         force f_I gives the IMU point's acceleration a_B = R_BI f_I + g_B, low-passed.
-        Rejected: unknown frame, stamp not after the previous one.
+        Rejected: unknown frame, stamp not after the previous one.  Without ``use_imu`` the
+        sample is ignored: the Kalman platform filter would otherwise fuse it.
         """
+        if not self.settings.use_imu:
+            return
         ns = _nanoseconds(sample.stamp, sample.stamp_ns)
         try:
             frame = self.settings.imu_frame or sample.frame_id
