@@ -1224,3 +1224,22 @@ def test_sigterm_under_load_exits_cleanly(tmp_path):
             code, stderr = _stop(process, tmp_path, f'term{trial}', signal.SIGTERM)
         assert code == 0, (trial, stderr)
         assert 'Traceback' not in stderr and 'Failed to publish' not in stderr, (trial, stderr)
+
+
+def test_start_up_values_for_parameters_the_robot_lacks_are_named(tmp_path):
+    """Issue 11.1: rclpy drops values for undeclared parameters; the node says which."""
+    process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
+                       '--params-file', str(PARAMS / 'reference_dual_arm.yaml'),
+                       '-p', 'cutof_hz:=5.0', '-p', 'payload.torso.mass:=1.0'], tmp_path, 'unused')
+    deadline = time.monotonic() + 30.0
+    stderr = ''
+    while time.monotonic() < deadline and 'monitoring' not in stderr:
+        time.sleep(0.2)
+        stderr = (tmp_path / 'unused.stderr').read_text()
+    code, stderr = _stop(process, tmp_path, 'unused')
+    assert code == 0, stderr
+    assert ('not used by reference_dual_arm: parameter cutof_hz = 5.0: unknown parameter; '
+            "did you mean 'cutoff_hz'?") in stderr
+    assert ('not used by reference_dual_arm: parameter payload.torso.mass = 1.0: unknown '
+            "parameter; did you mean 'payload.left.mass'?; arms with a payload: "
+            "['left', 'right']") in stderr

@@ -60,7 +60,8 @@ from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sam
                                       odometry_sample)
 from tosm_monitor.monitor import MonitorOutput, StabilityMonitor
 from tosm_monitor.parameters import (check_together, monitor_settings, parameter_table,
-                                     ParameterValueError, ROBOT_CONFIG, unused_params_files)
+                                     ParameterValueError, ROBOT_CONFIG, unused_params_files,
+                                     validate_parameters)
 from tosm_monitor.robot import ConfigError, Payload, RobotModel
 from tosm_monitor.stability import StabilityEvaluator
 from visualization_msgs.msg import Marker, MarkerArray
@@ -113,6 +114,7 @@ class TosmMonitorNode(Node):
         self.robot = RobotModel.load(robot_config_path(robot_name))
         config = self.robot.config
         self._declare_parameters(config)
+        self._say_unused_parameters(config)
         p = self._params()
         checked = self._validate_parameters(self.get_parameters(list(p)))
         if not checked.successful:   # values from --params-file / -p get the live-update checks
@@ -220,6 +222,24 @@ class TosmMonitorNode(Node):
             logger.warning(f'robot_config is not set for {node}: monitoring the default robot '
                            f"{robot_name!r} (set robot_config in a params file keyed '/**:', "
                            'or -p robot_config:=NAME)')
+
+    def _say_unused_parameters(self, config) -> None:
+        """
+        Warn of start-up values (params files, ``-p``) for parameters this node does not have.
+
+        rclpy drops them in silence.  The replay refuses them (``validate_parameters``, whose
+        message, with its "did you mean", is used here); the node only warns, since a params
+        file keyed ``/**`` may carry other nodes' parameters too.
+        """
+        overrides = getattr(self, '_parameter_overrides', {})   # no public view in rclpy
+        unused = {name: override.value for name, override in overrides.items()
+                  if not self.has_parameter(name) and not name.startswith('qos_overrides.')}
+        for name, value in sorted(unused.items()):
+            try:
+                validate_parameters({name: value}, parameter_table(config))
+            except ParameterValueError as error:
+                self.get_logger().warning(f'not used by {config.name}: {error}'.split(
+                    '; known: ')[0])
 
     def _declare_parameters(self, config) -> None:
         """Declare every entry of the robot's parameter table (shared with the replay)."""
