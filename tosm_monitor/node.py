@@ -53,7 +53,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64, Float64MultiArray, Header
-from tosm_monitor import outputs
+from tosm_monitor import outputs, ros_context
 from tosm_monitor.alarms import AlarmLevel
 from tosm_monitor.check import robot_config_path
 from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
@@ -618,7 +618,7 @@ def main(args: Optional[List[str]] = None) -> int:
     finally:
         if node is not None:
             node.destroy_node()
-        rclpy.try_shutdown()
+        ros_context.try_shutdown()
     return code
 
 

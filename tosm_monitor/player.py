@@ -23,6 +23,7 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import get_typestore, Stores
+from tosm_monitor import ros_context
 
 __all__ = ['BagPlayer', 'main']
 
@@ -153,7 +154,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         if player is not None:
             player.close()
             player.destroy_node()
-        rclpy.try_shutdown()
+        ros_context.try_shutdown()
     return code
 
 
