@@ -15,9 +15,10 @@ never delays publishing).  Targets, each a separate process started by the bench
 
 The node's per-cycle outputs are lazy (built and published only with a subscriber): the bench
 subscribes to ``~/margin`` and ``~/zmp``, so the node publishes those two.  With
-``--all-outputs`` it also subscribes to ``~/axis_margins``, ``~/tip_over_moments`` and
-``~/critical_axis`` (counted only), so the node publishes all five, as before lazy outputs
-or with RViz and a recorder attached; the bench's receiving thread then takes five messages
+``--all-outputs`` it also subscribes to ``~/state``, ``~/axis_margins``,
+``~/tip_over_moments`` and ``~/critical_axis`` (counted only), so the node publishes all six
+(with the Kalman estimator ``~/state`` also makes it compute the prediction), as with RViz,
+a controller and a recorder attached; the bench's receiving thread then takes six messages
 per input instead of two.
 
 Matching: ``~/margin`` (std_msgs/Float64) has no stamp.  Per evaluated input the target
@@ -83,8 +84,8 @@ JOINTS = tuple(f'{arm}_{joint}' for arm in ARMS for joint in (
     'wrist_2_joint', 'wrist_3_joint'))
 ODOM_HZ = 100.0
 # The per-cycle outputs besides ~/margin and ~/zmp, subscribed with --all-outputs.
-OTHER_OUTPUTS = (('axis_margins', Float64MultiArray), ('tip_over_moments', Float64MultiArray),
-                 ('critical_axis', Marker))
+OTHER_OUTPUTS = (('state', JointState), ('axis_margins', Float64MultiArray),
+                 ('tip_over_moments', Float64MultiArray), ('critical_axis', Marker))
 WARMUP_S = 1.0
 DRAIN_S = 0.5
 TARGET_P99_MS = 2.0            # margin latency at 1 kHz

@@ -158,8 +158,8 @@ def test_output_qos(harness):
         return found
 
     pubs = h.probe.get_publishers_info_by_topic
-    for topic in ('margin', 'axis_margins', 'tip_over_moments', 'critical_axis', 'zmp',
-                  'markers', 'alarm'):
+    for topic in ('state', 'margin', 'axis_margins', 'tip_over_moments', 'critical_axis',
+                  'zmp', 'markers', 'alarm'):
         for endpoint in endpoints(pubs, f'/tosm_monitor/{topic}'):
             assert endpoint.qos_profile.reliability == ReliabilityPolicy.RELIABLE, topic
     for endpoint in endpoints(pubs, '/tosm_monitor/alarm'):
@@ -260,7 +260,8 @@ def test_live_thresholds(harness):
 
 # -- lazy outputs -------------------------------------------------------------------------------
 
-CYCLE_OUTPUTS = ('margin', 'axis_margins', 'tip_over_moments', 'critical_axis', 'zmp')
+CYCLE_OUTPUTS = ('state', 'margin', 'axis_margins', 'tip_over_moments', 'critical_axis',
+                 'zmp')
 PREDICTION_OUTPUTS = ('predicted_margin', 'time_to_critical')      # Kalman estimator only
 
 
@@ -301,7 +302,9 @@ def test_lazy_outputs(harness, monkeypatch):
     assert node.subscribed_outputs() == {name: name in ('margin', 'zmp')
                                          for name in CYCLE_OUTPUTS + PREDICTION_OUTPUTS}
     published = {name: _record_calls(monkeypatch, publishers[name], 'publish')
-                 for name in CYCLE_OUTPUTS[1:] + ('markers', 'alarm', 'diagnostics')}
+                 for name in CYCLE_OUTPUTS if name != 'margin'}
+    published.update({name: _record_calls(monkeypatch, publishers[name], 'publish')
+                      for name in ('markers', 'alarm', 'diagnostics')})
     published['margin'] = _record_calls(monkeypatch, publishers['margin'], 'publish',
                                         lambda msg: msg.data)
     built = {name: _record_calls(monkeypatch, node._messages, f'fill_{name}')
@@ -326,8 +329,8 @@ def test_lazy_outputs(harness, monkeypatch):
     produced = sum(send(k) for k in range(10))
     assert produced == 9
     h.spin_for(0.15)                     # markers and diagnostics ticks, data still fresh
-    assert [len(published[name]) for name in CYCLE_OUTPUTS] == [9, 0, 0, 0, 9]
-    assert [len(built[name]) for name in CYCLE_OUTPUTS] == [9, 0, 0, 0, 9]
+    assert [len(published[name]) for name in CYCLE_OUTPUTS] == [0, 9, 0, 0, 0, 9]
+    assert [len(built[name]) for name in CYCLE_OUTPUTS] == [0, 9, 0, 0, 0, 9]
     assert published['markers'] == [] and built['markers'] == []
     # Unconditional: the alarm's change at the first margin, diagnostics every period.
     assert len(published['alarm']) >= 1 and len(published['diagnostics']) >= 2
@@ -344,7 +347,7 @@ def test_lazy_outputs(harness, monkeypatch):
     assert h.spin_until(lambda: all(publishers[name].get_subscription_count() > 0
                                     for name in ('axis_margins', 'critical_axis', 'markers')))
     assert node.subscribed_outputs() == {
-        name: name in CYCLE_OUTPUTS and name != 'tip_over_moments'
+        name: name in CYCLE_OUTPUTS and name not in ('state', 'tip_over_moments')
         for name in CYCLE_OUTPUTS + PREDICTION_OUTPUTS}
     first = 10
     for k in range(first, first + 10):
@@ -361,7 +364,8 @@ def test_lazy_outputs(harness, monkeypatch):
         assert result.margins[axis] == pytest.approx(float(result.margin), abs=1e-12)
         np.testing.assert_allclose([[p.x, p.y, p.z] for p in marker.points],
                                    core().polygon.edge(axis), rtol=0, atol=1e-12)
-    assert published['tip_over_moments'] == [] and built['tip_over_moments'] == []
+    for name in ('state', 'tip_over_moments'):
+        assert published[name] == [] and built[name] == []
 
     # Phase 3: they leave; the node stops building them with the next cycle.
     for subscription in late:
@@ -372,7 +376,7 @@ def test_lazy_outputs(harness, monkeypatch):
     for k in range(first + 10, first + 15):
         assert send(k)
     h.spin_for(0.15)
-    for name in ('axis_margins', 'tip_over_moments', 'critical_axis', 'markers'):
+    for name in ('state', 'axis_margins', 'tip_over_moments', 'critical_axis', 'markers'):
         assert len(published[name]) == counts[name], name
     assert len(published['diagnostics']) > counts['diagnostics']
 
@@ -1042,13 +1046,17 @@ def test_readme_states_the_qos_of_every_topic(harness):
     documented = _readme_qos()
     endpoints = {e.topic_name: e for e in h.node.publishers} | {
         e.topic_name: e for e in h.node.subscriptions}
-    assert len(documented) == 13
+    assert len(documented) == 14
+    named = set()
     for topic, (reliability, durability, depth) in documented.items():
         full = (topic.replace('~', '/tosm_monitor') if topic.startswith('~')
                 else '/' + topic.lstrip('/'))
+        named.add(full)
         qos = endpoints[full].qos_profile
         assert (reliabilities[qos.reliability], durabilities[qos.durability], qos.depth) == \
             (reliability, durability, depth), topic
+    # and every topic of the node is in the table (rclpy's own aside)
+    assert set(endpoints) - named <= {'/rosout', '/parameter_events'}
 
 
 def test_stale_exactly_stale_timeout_after_the_last_margin(tmp_path):

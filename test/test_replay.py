@@ -31,7 +31,7 @@ from bag_helpers import write_bag
 import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
-from tosm_monitor import replay
+from tosm_monitor import outputs, replay
 from tosm_monitor.alarms import AlarmLevel
 from tosm_monitor.bag_reading import open_bag
 from tosm_monitor.conversions import (InputRejected, joint_state_sample, odometry_sample,
@@ -798,6 +798,7 @@ def test_write_bag_adds_the_node_topics(tmp_path):
         types = {c.topic: c.msgtype for c in reader.connections}
     assert types == {
         '/joint_states': 'sensor_msgs/msg/JointState', '/odom': 'nav_msgs/msg/Odometry',
+        '/tosm_monitor/state': 'sensor_msgs/msg/JointState',
         '/tosm_monitor/margin': 'std_msgs/msg/Float64',
         '/tosm_monitor/axis_margins': 'std_msgs/msg/Float64MultiArray',
         '/tosm_monitor/tip_over_moments': 'std_msgs/msg/Float64MultiArray',
@@ -831,6 +832,28 @@ def test_write_bag_adds_the_node_topics(tmp_path):
     zmp = found['/tosm_monitor/zmp']
     np.testing.assert_array_equal([m.point.x for _, m in zmp], ts['zmp_x'])
     np.testing.assert_array_equal([m.point.y for _, m in zmp], ts['zmp_y'])
+    # ~/state: the whole cycle in one message, the csv's numbers, numbered 1, 2, ...
+    states = found['/tosm_monitor/state']
+    assert [f'{stamp_to_seconds(m.header.stamp):.9f}' for _, m in states] == \
+        list(ts['time_text'])
+    names = outputs.state_names(4)
+    values = np.array([list(m.position) for _, m in states])
+    assert all(list(m.name) == names for _, m in states)
+    column = {name: values[:, k] for k, name in enumerate(names)}
+    np.testing.assert_array_equal(column['sequence'], np.arange(1, rows + 1))
+    for name, ts_name in (('margin', 'margin'), ('critical_axis', 'critical_axis'),
+                          ('zmp.x', 'zmp_x'), ('zmp.y', 'zmp_y'),
+                          ('zmp.distance', 'zmp_distance'),
+                          ('predicted.margin', 'predicted_margin'),
+                          ('predicted.time_to_critical', 'time_to_critical')):
+        np.testing.assert_array_equal(column[name], ts[ts_name], err_msg=name)
+    for i in range(1, 5):
+        np.testing.assert_array_equal(column[f'axis_{i}.margin'], ts[f'margin_{i}'])
+        np.testing.assert_array_equal(column[f'axis_{i}.tip_over_moment'], ts[f'tom_{i}'])
+        np.testing.assert_array_equal(column[f'axis_{i}.predicted_margin'],
+                                      ts[f'predicted_margin_{i}'])
+    level = {'OK': 0, 'WARN': 1, 'CRITICAL': 2}
+    np.testing.assert_array_equal(column['alarm_level'], [level[a] for a in ts['alarm']])
     # ~/alarm on every change of the alarm column, with the level's name.
     alarm = ts['alarm']
     changes = [k for k in range(rows) if k == 0 or alarm[k] != alarm[k - 1]]

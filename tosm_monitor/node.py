@@ -6,11 +6,12 @@ nav_msgs/Odometry, runs the shared ``StabilityMonitor`` (estimator, core, alarms
 joint state and publishes, stamped with the joint state's time (see ``outputs`` for the
 message choices):
 
-``~/margin``, ``~/axis_margins``, ``~/tip_over_moments``, ``~/critical_axis``, ``~/zmp``,
-``~/alarm`` (latched, on change), ``~/markers`` (at ``markers_period``) and ``/diagnostics``
-(at ``diagnostics_period``).
+``~/state`` (all of one cycle in one message), ``~/margin``, ``~/axis_margins``,
+``~/tip_over_moments``, ``~/critical_axis``, ``~/zmp``, ``~/predicted_margin``,
+``~/time_to_critical``, ``~/alarm`` (latched, on change), ``~/markers`` (at
+``markers_period``) and ``/diagnostics`` (at ``diagnostics_period``).
 
-Lazy outputs: the five per-cycle outputs and ``~/markers`` are built and published only
+Lazy outputs: the per-cycle outputs and ``~/markers`` are built and published only
 while they have at least one subscriber, like image_transport's lazy publishers.  Each cycle
 asks every per-cycle publisher for its count (``Publisher.get_subscription_count``, a
 counter the middleware keeps: ~0.7 µs), so there is no cache to refresh and no delay: a
@@ -21,7 +22,7 @@ executor cycle, and would delay a new subscriber; matched-event callbacks would 
 per publisher to every executor cycle: ``bench/latency.py --executor-overhead``.)  Nothing
 else changes: the evaluation, the alarm and ``/diagnostics`` run for every input whoever
 listens, ``~/alarm`` (latched) and ``/diagnostics`` are always published, and a subscribed
-output carries exactly the values it would carry with all five subscribed.
+output carries exactly the values it would carry with all subscribed.
 
 Inputs are subscribed best-effort (which matches reliable and best-effort publishers);
 outputs are reliable.  All logic runs on message stamps and the node clock, so
@@ -131,6 +132,7 @@ class TosmMonitorNode(Node):
         # No publisher has rclpy's default QoS-event handlers: each one is added to every
         # wait set, and at 1 kHz they cost a third of the node's CPU (bench/latency.py).
         quiet = {'event_callbacks': PublisherEventCallbacks(use_default_callbacks=False)}
+        self._pub_state = self.create_publisher(JointState, '~/state', OUTPUT_QOS, **quiet)
         self._pub_margin = self.create_publisher(Float64, '~/margin', OUTPUT_QOS, **quiet)
         self._pub_axis_margins = self.create_publisher(Float64MultiArray, '~/axis_margins',
                                                        OUTPUT_QOS, **quiet)
@@ -150,7 +152,7 @@ class TosmMonitorNode(Node):
                                                   **quiet)
         self._pub_diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
                                                       OUTPUT_QOS, **quiet)
-        self._cycle_publishers = {'margin': self._pub_margin,
+        self._cycle_publishers = {'state': self._pub_state, 'margin': self._pub_margin,
                                   'axis_margins': self._pub_axis_margins,
                                   'tip_over_moments': self._pub_moments,
                                   'critical_axis': self._pub_critical, 'zmp': self._pub_zmp,
@@ -186,6 +188,7 @@ class TosmMonitorNode(Node):
         self._hardware_id = outputs.hardware_id(config.name, self.get_namespace())
         self._header = Header(frame_id=config.base_frame)
         self._messages = outputs.CycleMessages(config.base_frame, self.robot.polygon.n_axes)
+        self._sequence = 0
         self._published_alarm: Optional[object] = ()   # () = nothing published yet
         self._last_output_receipt: Optional[float] = None
         self._receipts: Dict[str, List[float]] = {}
@@ -344,7 +347,8 @@ class TosmMonitorNode(Node):
             # The prediction is lazy too: only while ~/predicted_margin or ~/time_to_critical
             # has a subscriber (the alarm does not use it).
             predict = (self._pub_predicted.get_subscription_count() > 0
-                       or self._pub_time_to_critical.get_subscription_count() > 0)
+                       or self._pub_time_to_critical.get_subscription_count() > 0
+                       or self._pub_state.get_subscription_count() > 0)
             output = self.monitor.joint_state(joint_state_sample(msg), topic, predict)
         except Exception as error:  # a monitor must outlive any single message
             self._reject(topic, error)
@@ -376,9 +380,9 @@ class TosmMonitorNode(Node):
         Returns
         -------
         dict
-            Output name (``margin``, ``axis_margins``, ``tip_over_moments``,
-            ``critical_axis``, ``zmp``) to whether it has a subscriber now (lazy outputs,
-            see the module docstring).
+            Output name (``state``, ``margin``, ``axis_margins``, ``tip_over_moments``,
+            ``critical_axis``, ``zmp``, ``predicted_margin``, ``time_to_critical``) to
+            whether it has a subscriber now (lazy outputs, see the module docstring).
 
         """
         return {name: publisher.get_subscription_count() > 0
@@ -398,6 +402,10 @@ class TosmMonitorNode(Node):
         """
         result = output.result
         messages = self._messages
+        self._sequence += 1         # every cycle, published or not: a gap = a lost message
+        if self._pub_state.get_subscription_count():    # first: the controller's message
+            messages.fill_state(result, output.level, self._sequence, stamp, output.prediction)
+            self._pub_state.publish(messages.state)
         # Lazy outputs, in the fixed order margin ... zmp (bench/latency.py relies on it).
         if self._pub_margin.get_subscription_count():
             messages.fill_margin(result)

@@ -14,6 +14,9 @@ Message choices:
   frame; ``id`` = the critical axis index (0-based), ``points`` = its endpoints p_i, p_{i+1},
   ``text`` = a readable label.  A LINE_STRIP, so RViz draws it as is.
 * ``~/zmp`` geometry_msgs/PointStamped: the ZMP in the base frame (NaN when undefined).
+* ``~/state`` sensor_msgs/JointState used as a stamped list of named float64 values: the
+  whole cycle in one message (``state_names`` gives the layout; README "One state per
+  cycle" says why a standard type).
 * ``~/alarm`` diagnostic_msgs/DiagnosticArray with one status: level OK / WARN / ERROR
   (= CRITICAL) / STALE (no fresh margin), message, and values ``alarm`` (OK, WARN, CRITICAL,
   STALE), ``margin``, ``critical_axis``.
@@ -28,6 +31,7 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PointStamped
 import numpy as np
+from sensor_msgs.msg import JointState
 from std_msgs.msg import ColorRGBA, Float64, Float64MultiArray, Header, MultiArrayDimension
 from tosm_monitor.alarms import AlarmLevel
 from tosm_monitor.polygon import SupportPolygon
@@ -36,7 +40,8 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 __all__ = ['ALARM_NAME', 'ALARM_TASK', 'DIAGNOSTIC_NAME', 'DIAGNOSTIC_TASK', 'CycleMessages',
            'Time', 'alarm_message', 'axis_array', 'critical_axis_marker', 'diagnostic_array',
-           'hardware_id', 'markers', 'seconds_to_stamp', 'status_name']
+           'STATE_SCALARS', 'hardware_id', 'markers', 'seconds_to_stamp', 'state_names',
+           'status_name']
 
 ALARM_TASK = 'tip-over alarm'
 DIAGNOSTIC_TASK = 'tip-over stability'
@@ -59,6 +64,27 @@ def hardware_id(robot: str, namespace: str) -> str:
     """Return the statuses' hardware id: the robot's name, under its namespace if any."""
     prefix = namespace.strip('/')
     return f'{prefix}/{robot}' if prefix else robot
+
+
+# ~/state: the scalars first, in this order, then three blocks of n per-axis values.
+STATE_SCALARS = ('sequence', 'margin', 'alarm_level', 'critical_axis',
+                 'critical_axis.start_x', 'critical_axis.start_y',
+                 'critical_axis.end_x', 'critical_axis.end_y',
+                 'zmp.x', 'zmp.y', 'zmp.z', 'zmp.distance',
+                 'predicted.horizon', 'predicted.margin', 'predicted.time_to_critical')
+STATE_AXIS_BLOCKS = ('margin', 'tip_over_moment', 'predicted_margin')
+
+
+def state_names(n_axes: int) -> List[str]:
+    """
+    Return the names of ``~/state``'s values, in the order of ``position``.
+
+    The scalars of ``STATE_SCALARS`` (indices 0-14), then ``axis_i.margin`` for i = 1..n,
+    ``axis_i.tip_over_moment`` [N·m] and ``axis_i.predicted_margin``: the per-axis block b
+    (0, 1, 2) starts at index 15 + b·n, axes in polygon order.
+    """
+    return list(STATE_SCALARS) + [f'axis_{i}.{block}' for block in STATE_AXIS_BLOCKS
+                                  for i in range(1, n_axes + 1)]
 
 
 _LEVEL_BYTES = {AlarmLevel.OK: DiagnosticStatus.OK, AlarmLevel.WARN: DiagnosticStatus.WARN,
@@ -138,6 +164,50 @@ class CycleMessages:
         self.predicted_margin.data = [0.0] * (n_axes + 1)
         self._predicted = np.frombuffer(self.predicted_margin.data, dtype=np.float64)
         self.time_to_critical = Float64()
+        self.state = JointState(header=Header(frame_id=frame_id), name=state_names(n_axes),
+                                position=[math.nan] * (len(STATE_SCALARS) + 3 * n_axes))
+        self._state = np.frombuffer(self.state.position, dtype=np.float64)
+        self._n_axes = n_axes
+
+    def fill_state(self, result: StabilityResult, level: AlarmLevel, sequence: int,
+                   stamp: Time, prediction=None) -> None:
+        """
+        Write one cycle into ``state`` (layout: ``state_names``), stamped ``stamp``.
+
+        Parameters
+        ----------
+        result
+            The core's result.
+        level
+            Alarm level after this cycle (``alarm_level`` 0 OK, 1 WARN, 2 CRITICAL).
+        sequence
+            Number of this cycle, counted from 1 for every evaluated joint state whether
+            published or not: a gap tells a consumer that it lost messages.
+        stamp
+            The joint state's stamp.
+        prediction
+            A ``monitor.Prediction`` (Kalman estimator), or None: the ``predicted.*`` and
+            ``axis_i.predicted_margin`` values are then NaN.
+
+        """
+        values = self._state
+        n = self._n_axes
+        (start_x, start_y, _), (end_x, end_y, _) = result.critical_edge.tolist()
+        zmp_x, zmp_y, zmp_z = result.zmp.tolist()
+        values[:12] = (sequence, result.margin, int(level), int(result.critical_axis) + 1,
+                       start_x, start_y, end_x, end_y, zmp_x, zmp_y, zmp_z,
+                       result.zmp_distance)
+        base = len(STATE_SCALARS)
+        values[base:base + n] = result.margins
+        values[base + n:base + 2 * n] = result.tom
+        if prediction is None:
+            values[12:15] = math.nan
+            values[base + 2 * n:] = math.nan
+        else:
+            values[12:15] = (prediction.horizon, prediction.result.margin,
+                             prediction.time_to_critical)
+            values[base + 2 * n:] = prediction.result.margins
+        self.state.header.stamp = stamp
 
     def fill_prediction(self, prediction) -> None:
         """

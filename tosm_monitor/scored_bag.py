@@ -3,6 +3,7 @@ A copy of a bag with the online node's output topics added, for RViz or Foxglove
 
 The computed messages are built by ``outputs`` (the node's own builders) and serialised by
 rclpy, so they are byte for byte what the node would publish, under the node's topic names.
+``~/state`` is the exception (``_state_cdr``).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 import shutil
 
+import numpy as np
 from rclpy.serialization import serialize_message
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
@@ -22,12 +24,35 @@ from tosm_monitor.stability import StabilityEvaluator
 
 __all__ = ['write_scored_bag']
 
-_TYPES = {'margin': 'std_msgs/msg/Float64', 'axis_margins': 'std_msgs/msg/Float64MultiArray',
+_TYPES = {'state': 'sensor_msgs/msg/JointState', 'margin': 'std_msgs/msg/Float64',
+          'axis_margins': 'std_msgs/msg/Float64MultiArray',
           'tip_over_moments': 'std_msgs/msg/Float64MultiArray',
           'critical_axis': 'visualization_msgs/msg/Marker',
           'zmp': 'geometry_msgs/msg/PointStamped',
           'alarm': 'diagnostic_msgs/msg/DiagnosticArray',
           'markers': 'visualization_msgs/msg/MarkerArray'}
+
+
+def _state_cdr(state, typestore) -> bytes:
+    """
+    Serialise a ``~/state`` JointState with rosbags rather than rclpy.
+
+    rclpy's ``serialize_message`` returns rmw_fastrtps' *estimated* size, which reserves
+    alignment for every empty float64 sequence (``velocity``, ``effort``: 4-8 bytes each) and
+    leaves those bytes uninitialised at the end; rosbags (and other strict readers) then
+    refuse the message ("CDR message size mismatch").  On the wire the node's messages have
+    their exact size; rosbags writes that exact size.
+    """
+    t = typestore.types
+    header = t['std_msgs/msg/Header'](
+        stamp=t['builtin_interfaces/msg/Time'](sec=state.header.stamp.sec,
+                                               nanosec=state.header.stamp.nanosec),
+        frame_id=state.header.frame_id)
+    empty = np.empty(0)
+    message = t['sensor_msgs/msg/JointState'](
+        header=header, name=list(state.name), position=np.array(state.position),
+        velocity=empty, effort=empty)
+    return typestore.serialize_cdr(message, 'sensor_msgs/msg/JointState')
 
 
 def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
@@ -63,6 +88,9 @@ def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
                 stamp = outputs.Time(sec=time_ns // 1_000_000_000,
                                      nanosec=time_ns % 1_000_000_000)
                 messages.fill(output.result, stamp)
+                messages.fill_state(output.result, output.level, k + 1, stamp,
+                                    output.prediction)
+                writer.write(added['state'], time_ns, _state_cdr(messages.state, jazzy))
                 for name, msg in (('margin', messages.margin),
                                   ('axis_margins', messages.axis_margins),
                                   ('tip_over_moments', messages.tip_over_moments),
