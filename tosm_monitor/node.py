@@ -49,9 +49,12 @@ from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallba
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.subscription import Subscription
+from rclpy.timer import Timer
 from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64, Float64MultiArray, Header
 from tosm_monitor import outputs, ros_context
@@ -67,7 +70,7 @@ from tosm_monitor.robot import ConfigError, Payload, RobotModel
 from tosm_monitor.stability import StabilityEvaluator
 from visualization_msgs.msg import Marker, MarkerArray
 
-__all__ = ['TosmMonitorNode', 'main']
+__all__ = ['TosmMonitorLifecycleNode', 'TosmMonitorNode', 'main', 'main_lifecycle']
 
 INPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                        reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -106,20 +109,45 @@ class TosmMonitorNode(Node):
 
     """
 
+    MANAGED = False      # TosmMonitorLifecycleNode: configure / activate on request
+
     def __init__(self, **kwargs: Any):
         super().__init__('tosm_monitor', **kwargs)
-        robot_name = self.declare_parameter(
-            'robot_config', ROBOT_CONFIG.default,
-            _descriptor(ROBOT_CONFIG.description, read_only=True)).value
-        self._say_what_applies(robot_name, kwargs)
-        self.robot = RobotModel.load(robot_config_path(robot_name))
-        config = self.robot.config
+        self._options = kwargs
+        self.robot: Optional[RobotModel] = None
+        self._entities: List[Any] = []          # publishers, subscriptions, timers (activate)
+        if not self.MANAGED:
+            self._configure()
+            self._activate()
+
+    def _configure(self) -> None:
+        """
+        Declare the parameters, load and validate the robot model, build the monitor.
+
+        Raises
+        ------
+        ConfigError
+            If the robot configuration cannot be used.
+        ParameterError, rclpy.exceptions.ParameterException
+            For invalid or out-of-range parameters.
+
+        """
+        if self.has_parameter('robot_config'):      # configured before (lifecycle cleanup)
+            robot_name = self.get_parameter('robot_config').value
+        else:
+            robot_name = self.declare_parameter(
+                'robot_config', ROBOT_CONFIG.default,
+                _descriptor(ROBOT_CONFIG.description, read_only=True)).value
+            self._say_what_applies(robot_name, self._options)
+        robot = RobotModel.load(robot_config_path(robot_name))
+        config = robot.config
         self._declare_parameters(config)
         self._say_unused_parameters(config)
         p = self._params()
         checked = self._validate_parameters(self.get_parameters(list(p)))
         if not checked.successful:   # values from --params-file / -p get the live-update checks
             raise ParameterError(f'invalid parameters: {checked.reason}')
+        self.robot = robot
         self.evaluator = StabilityEvaluator(self.robot, platform_inertia=p['platform_inertia'])
         settings = monitor_settings(p, config.base_frame, config.warn_threshold,
                                     config.critical_threshold)
@@ -128,30 +156,41 @@ class TosmMonitorNode(Node):
             self._apply_payload(arm)
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
+        node = self.get_fully_qualified_name()
+        self._alarm_name = outputs.status_name(node, outputs.ALARM_TASK)
+        self._diagnostic_name = outputs.status_name(node, outputs.DIAGNOSTIC_TASK)
+        self._hardware_id = outputs.hardware_id(config.name, self.get_namespace())
+        self._header = Header(frame_id=config.base_frame)
+        self._messages = outputs.CycleMessages(config.base_frame, self.robot.polygon.n_axes)
+        self._sequence = 0
+        self._locked_logged: Set[str] = set()
+        self.get_logger().info(
+            f'monitoring {config.name} ({self.robot.n_joints} joints, '
+            f'{self.robot.polygon.n_axes} tip-over axes, TOM_norm '
+            f'{self.evaluator.tom_norm:.1f} N·m) from {p["joint_state_topics"]} and '
+            f'{p["odom_topic"] or "no odometry (platform at rest)"}')
 
+    def _activate(self) -> None:
+        """Create the publishers, subscriptions and timers; publish the start-up alarm."""
+        p = self._params()
         # No publisher has rclpy's default QoS-event handlers: each one is added to every
         # wait set, and at 1 kHz they cost a third of the node's CPU (bench/latency.py).
         quiet = {'event_callbacks': PublisherEventCallbacks(use_default_callbacks=False)}
-        self._pub_state = self.create_publisher(JointState, '~/state', OUTPUT_QOS, **quiet)
-        self._pub_margin = self.create_publisher(Float64, '~/margin', OUTPUT_QOS, **quiet)
-        self._pub_axis_margins = self.create_publisher(Float64MultiArray, '~/axis_margins',
-                                                       OUTPUT_QOS, **quiet)
-        self._pub_moments = self.create_publisher(Float64MultiArray, '~/tip_over_moments',
-                                                  OUTPUT_QOS, **quiet)
-        self._pub_critical = self.create_publisher(Marker, '~/critical_axis', OUTPUT_QOS,
-                                                   **quiet)
-        self._pub_zmp = self.create_publisher(outputs.PointStamped, '~/zmp', OUTPUT_QOS,
-                                              **quiet)
-        self._pub_predicted = self.create_publisher(Float64MultiArray, '~/predicted_margin',
-                                                    OUTPUT_QOS, **quiet)
-        self._pub_time_to_critical = self.create_publisher(Float64, '~/time_to_critical',
-                                                           OUTPUT_QOS, **quiet)
-        self._pub_alarm = self.create_publisher(DiagnosticArray, '~/alarm', LATCHED_QOS,
-                                                **quiet)
-        self._pub_markers = self.create_publisher(MarkerArray, '~/markers', OUTPUT_QOS,
-                                                  **quiet)
-        self._pub_diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
-                                                      OUTPUT_QOS, **quiet)
+
+        def publisher(msg_type, topic, qos=OUTPUT_QOS):
+            self._entities.append(self.create_publisher(msg_type, topic, qos, **quiet))
+            return self._entities[-1]
+        self._pub_state = publisher(JointState, '~/state')
+        self._pub_margin = publisher(Float64, '~/margin')
+        self._pub_axis_margins = publisher(Float64MultiArray, '~/axis_margins')
+        self._pub_moments = publisher(Float64MultiArray, '~/tip_over_moments')
+        self._pub_critical = publisher(Marker, '~/critical_axis')
+        self._pub_zmp = publisher(outputs.PointStamped, '~/zmp')
+        self._pub_predicted = publisher(Float64MultiArray, '~/predicted_margin')
+        self._pub_time_to_critical = publisher(Float64, '~/time_to_critical')
+        self._pub_alarm = publisher(DiagnosticArray, '~/alarm', LATCHED_QOS)
+        self._pub_markers = publisher(MarkerArray, '~/markers')
+        self._pub_diagnostics = publisher(DiagnosticArray, '/diagnostics')
         self._cycle_publishers = {'state': self._pub_state, 'margin': self._pub_margin,
                                   'axis_margins': self._pub_axis_margins,
                                   'tip_over_moments': self._pub_moments,
@@ -160,46 +199,59 @@ class TosmMonitorNode(Node):
                                   'time_to_critical': self._pub_time_to_critical}
         self._odom_topic, self._imu_topic = p['odom_topic'], p['imu_topic']
         self._max_ahead = p['max_stamp_ahead']
-        # Best-effort, volatile inputs match any publisher: no QoS event to report.
-        inputs = SubscriptionEventCallbacks(use_default_callbacks=False)
-        for topic in p['joint_state_topics']:
-            self.create_subscription(JointState, topic,
-                                     lambda msg, t=topic: self._on_joint_state(msg, t),
-                                     INPUT_QOS, event_callbacks=inputs)
-        if p['odom_topic']:
-            self.create_subscription(Odometry, p['odom_topic'], self._on_odometry, INPUT_QOS,
-                                     event_callbacks=inputs)
-        if p['use_imu']:
-            self.create_subscription(Imu, p['imu_topic'], self._on_imu, INPUT_QOS,
-                                     event_callbacks=inputs)
-        self.create_timer(p['diagnostics_period'], self._on_diagnostics_timer)
-        # STALE exactly stale_timeout after the last margin, whatever the diagnostics period:
-        # each margin restarts this timer; it fires only when none came for that long.
-        self._stale_timer = self.create_timer(p['stale_timeout'], self._on_stale_timer)
-        self._stale_timer.cancel()
-        if p['markers_period'] > 0.0:
-            self.create_timer(p['markers_period'], self._on_markers_timer)
-        if p['log_period'] > 0.0:
-            self.create_timer(p['log_period'], self._on_log_timer)
-
-        node = self.get_fully_qualified_name()
-        self._alarm_name = outputs.status_name(node, outputs.ALARM_TASK)
-        self._diagnostic_name = outputs.status_name(node, outputs.DIAGNOSTIC_TASK)
-        self._hardware_id = outputs.hardware_id(config.name, self.get_namespace())
-        self._header = Header(frame_id=config.base_frame)
-        self._messages = outputs.CycleMessages(config.base_frame, self.robot.polygon.n_axes)
-        self._sequence = 0
         self._published_alarm: Optional[object] = ()   # () = nothing published yet
         self._last_output_receipt: Optional[float] = None
         self._receipts: Dict[str, List[float]] = {}
         self._compute_us: List[float] = []
-        self._locked_logged: Set[str] = set()
+        # Best-effort, volatile inputs match any publisher: no QoS event to report.
+        inputs = SubscriptionEventCallbacks(use_default_callbacks=False)
+
+        def subscribe(msg_type, topic, callback):
+            self._entities.append(self.create_subscription(
+                msg_type, topic, callback, INPUT_QOS, event_callbacks=inputs))
+        for topic in p['joint_state_topics']:
+            subscribe(JointState, topic, lambda msg, t=topic: self._on_joint_state(msg, t))
+        if p['odom_topic']:
+            subscribe(Odometry, p['odom_topic'], self._on_odometry)
+        if p['use_imu']:
+            subscribe(Imu, p['imu_topic'], self._on_imu)
+
+        def timer(period, callback):
+            self._entities.append(self.create_timer(period, callback))
+            return self._entities[-1]
+        timer(p['diagnostics_period'], self._on_diagnostics_timer)
+        # STALE exactly stale_timeout after the last margin, whatever the diagnostics period:
+        # each margin restarts this timer; it fires only when none came for that long.
+        self._stale_timer = timer(p['stale_timeout'], self._on_stale_timer)
+        self._stale_timer.cancel()
+        if p['markers_period'] > 0.0:
+            timer(p['markers_period'], self._on_markers_timer)
+        if p['log_period'] > 0.0:
+            timer(p['log_period'], self._on_log_timer)
         self._publish_alarm(None, 'starting: ' + str(self.monitor.problem))
-        self.get_logger().info(
-            f'monitoring {config.name} ({self.robot.n_joints} joints, '
-            f'{self.robot.polygon.n_axes} tip-over axes, TOM_norm '
-            f'{self.evaluator.tom_norm:.1f} N·m) from {p["joint_state_topics"]} and '
-            f'{p["odom_topic"] or "no odometry (platform at rest)"}')
+
+    def _deactivate(self, reason: str) -> None:
+        """Publish a STALE alarm naming ``reason``; destroy what ``_activate`` created."""
+        if not self._entities:
+            return
+        if self.context.ok():
+            self._publish_alarm(None, reason)
+        for entity in reversed(self._entities):
+            if isinstance(entity, Timer):
+                self.destroy_timer(entity)
+            elif isinstance(entity, Subscription):
+                self.destroy_subscription(entity)
+            else:
+                self.destroy_publisher(entity)
+        self._entities = []
+
+    def _cleanup(self) -> None:
+        """Release the model and the monitor (the parameters stay declared)."""
+        if self.robot is None:
+            return
+        self.remove_on_set_parameters_callback(self._validate_parameters)
+        self.remove_post_set_parameters_callback(self._apply_parameters)
+        self.robot = self.evaluator = self.monitor = None
 
     # -- parameters ----------------------------------------------------------------------------
 
@@ -247,8 +299,8 @@ class TosmMonitorNode(Node):
     def _declare_parameters(self, config) -> None:
         """Declare every entry of the robot's parameter table (shared with the replay)."""
         for name, spec in parameter_table(config).items():
-            if name == 'robot_config':
-                continue                      # declared first: it names the robot
+            if name == 'robot_config' or self.has_parameter(name):
+                continue          # declared first (it names the robot), or configured before
             low, high = spec.limits or (None, None)
             self.declare_parameter(name, spec.default,
                                    _descriptor(spec.description, spec.read_only, low, high,
@@ -603,13 +655,61 @@ class TosmMonitorNode(Node):
             f'({end[0]:+.2f}, {end[1]:+.2f}) m, ZMP margin {last.result.zmp_distance:+.3f} m')
 
 
-def main(args: Optional[List[str]] = None) -> int:
-    """Run the node until Ctrl-C or shutdown; return the exit code (2: bad configuration)."""
+class TosmMonitorLifecycleNode(TosmMonitorNode, LifecycleNode):
+    """
+    The monitor as a managed (lifecycle) node: ``tosm_monitor_lifecycle_node``.
+
+    Starts unconfigured, with only the lifecycle services.  *configure* declares the
+    parameters and loads and validates the robot model (a bad model or parameter fails the
+    transition, logged with its cause, and the node stays unconfigured); *activate* creates
+    the publishers, subscriptions and timers and publishes the start-up alarm; *deactivate*
+    publishes a STALE alarm naming the transition and destroys them, so an inactive monitor
+    neither takes input nor leaves a fresh-looking margin behind; *cleanup* releases the
+    model.  The parameters stay declared across cleanup, and the read-only ones (the robot
+    among them) keep their values: to monitor another robot, start another node.
+    """
+
+    MANAGED = True
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Load and validate the robot model and parameters; build the monitor."""
+        try:
+            self._configure()
+        except (ConfigError, ParameterError, ParameterException) as error:
+            self.get_logger().error(f'configure failed: {error}')
+            self._cleanup()
+            return TransitionCallbackReturn.FAILURE
+        return super().on_configure(state)
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Subscribe to the inputs and publish the outputs."""
+        self._activate()
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Stop: a STALE alarm, then no subscriptions, publishers or timers."""
+        self._deactivate('inactive: the node was deactivated (lifecycle)')
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Release the model and the monitor."""
+        self._cleanup()
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Undo whatever the node's state holds."""
+        self._deactivate('shutting down (lifecycle)')
+        self._cleanup()
+        return super().on_shutdown(state)
+
+
+def _run(node_class: type, args: Optional[List[str]]) -> int:
+    """Run ``node_class`` until Ctrl-C or shutdown; return the exit code (2: bad configuration)."""
     rclpy.init(args=args)
     node = None
     code = 0
     try:
-        node = TosmMonitorNode()
+        node = node_class()
         gc.freeze()     # the model and messages built so far never need collecting again
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -628,6 +728,16 @@ def main(args: Optional[List[str]] = None) -> int:
             node.destroy_node()
         ros_context.try_shutdown()
     return code
+
+
+def main(args: Optional[List[str]] = None) -> int:
+    """Run the node until Ctrl-C or shutdown; return the exit code (2: bad configuration)."""
+    return _run(TosmMonitorNode, args)
+
+
+def main_lifecycle(args: Optional[List[str]] = None) -> int:
+    """Run the managed node (``TosmMonitorLifecycleNode``) until Ctrl-C or shutdown."""
+    return _run(TosmMonitorLifecycleNode, args)
 
 
 if __name__ == '__main__':
