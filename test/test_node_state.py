@@ -91,6 +91,7 @@ def test_state_carries_the_whole_cycle_low_pass():
             sent[tick(k)] = q
             h.send_state(k, q, dq)
         assert h.spin_until(lambda: len(states) == len(h.zmp))
+        thresholds = (h.node.monitor.alarm.warn, h.node.monitor.alarm.critical)
     finally:
         h.close()
     assert len(states) == 14                        # the first joint state warms the filter
@@ -104,6 +105,7 @@ def test_state_carries_the_whole_cycle_low_pass():
         assert list(msg.position[SCALARS:SCALARS + N_AXES]) == h.axis_margins[i]
         assert v['sequence'] == i + 1                  # counted from the first margin
         assert v['alarm_level'] == int(AlarmLevel.OK)
+        assert (v['warn_threshold'], v['critical_threshold']) == thresholds
         predicted = [v['predicted.horizon'], v['predicted.margin'],
                      v['predicted.time_to_critical']]
         assert all(math.isnan(x) for x in predicted)  # the low-pass estimator predicts nothing

@@ -854,6 +854,9 @@ def test_write_bag_adds_the_node_topics(tmp_path):
                                       ts[f'predicted_margin_{i}'])
     level = {'OK': 0, 'WARN': 1, 'CRITICAL': 2}
     np.testing.assert_array_equal(column['alarm_level'], [level[a] for a in ts['alarm']])
+    summary = json.loads((tmp_path / BRAKE.name / 'summary.json').read_text())
+    assert set(column['warn_threshold']) == {summary['settings']['warn_threshold']}
+    assert set(column['critical_threshold']) == {summary['settings']['critical_threshold']}
     # ~/alarm on every change of the alarm column, with the level's name.
     alarm = ts['alarm']
     changes = [k for k in range(rows) if k == 0 or alarm[k] != alarm[k - 1]]

@@ -456,7 +456,9 @@ class TosmMonitorNode(Node):
         messages = self._messages
         self._sequence += 1         # every cycle, published or not: a gap = a lost message
         if self._pub_state.get_subscription_count():    # first: the controller's message
-            messages.fill_state(result, output.level, self._sequence, stamp, output.prediction)
+            alarm = self.monitor.alarm
+            messages.fill_state(result, output.level, (alarm.warn, alarm.critical),
+                                self._sequence, stamp, output.prediction)
             self._pub_state.publish(messages.state)
         # Lazy outputs, in the fixed order margin ... zmp (bench/latency.py relies on it).
         if self._pub_margin.get_subscription_count():

@@ -67,7 +67,8 @@ def hardware_id(robot: str, namespace: str) -> str:
 
 
 # ~/state: the scalars first, in this order, then three blocks of n per-axis values.
-STATE_SCALARS = ('sequence', 'margin', 'alarm_level', 'critical_axis',
+STATE_SCALARS = ('sequence', 'margin', 'alarm_level', 'warn_threshold', 'critical_threshold',
+                 'critical_axis',
                  'critical_axis.start_x', 'critical_axis.start_y',
                  'critical_axis.end_x', 'critical_axis.end_y',
                  'zmp.x', 'zmp.y', 'zmp.z', 'zmp.distance',
@@ -79,9 +80,9 @@ def state_names(n_axes: int) -> List[str]:
     """
     Return the names of ``~/state``'s values, in the order of ``position``.
 
-    The scalars of ``STATE_SCALARS`` (indices 0-14), then ``axis_i.margin`` for i = 1..n,
+    The scalars of ``STATE_SCALARS`` (indices 0-16), then ``axis_i.margin`` for i = 1..n,
     ``axis_i.tip_over_moment`` [N·m] and ``axis_i.predicted_margin``: the per-axis block b
-    (0, 1, 2) starts at index 15 + b·n, axes in polygon order.
+    (0, 1, 2) starts at index 17 + b·n, axes in polygon order.
     """
     return list(STATE_SCALARS) + [f'axis_{i}.{block}' for block in STATE_AXIS_BLOCKS
                                   for i in range(1, n_axes + 1)]
@@ -169,8 +170,9 @@ class CycleMessages:
         self._state = np.frombuffer(self.state.position, dtype=np.float64)
         self._n_axes = n_axes
 
-    def fill_state(self, result: StabilityResult, level: AlarmLevel, sequence: int,
-                   stamp: Time, prediction=None) -> None:
+    def fill_state(self, result: StabilityResult, level: AlarmLevel,
+                   thresholds: Tuple[float, float], sequence: int, stamp: Time,
+                   prediction=None) -> None:
         """
         Write one cycle into ``state`` (layout: ``state_names``), stamped ``stamp``.
 
@@ -180,6 +182,8 @@ class CycleMessages:
             The core's result.
         level
             Alarm level after this cycle (``alarm_level`` 0 OK, 1 WARN, 2 CRITICAL).
+        thresholds
+            The alarm's (warn, critical) thresholds of this cycle (live parameters).
         sequence
             Number of this cycle, counted from 1 for every evaluated joint state whether
             published or not: a gap tells a consumer that it lost messages.
@@ -194,17 +198,17 @@ class CycleMessages:
         n = self._n_axes
         (start_x, start_y, _), (end_x, end_y, _) = result.critical_edge.tolist()
         zmp_x, zmp_y, zmp_z = result.zmp.tolist()
-        values[:12] = (sequence, result.margin, int(level), int(result.critical_axis) + 1,
-                       start_x, start_y, end_x, end_y, zmp_x, zmp_y, zmp_z,
-                       result.zmp_distance)
+        values[:14] = (sequence, result.margin, int(level), thresholds[0], thresholds[1],
+                       int(result.critical_axis) + 1, start_x, start_y, end_x, end_y,
+                       zmp_x, zmp_y, zmp_z, result.zmp_distance)
         base = len(STATE_SCALARS)
         values[base:base + n] = result.margins
         values[base + n:base + 2 * n] = result.tom
         if prediction is None:
-            values[12:15] = math.nan
+            values[14:17] = math.nan
             values[base + 2 * n:] = math.nan
         else:
-            values[12:15] = (prediction.horizon, prediction.result.margin,
+            values[14:17] = (prediction.horizon, prediction.result.margin,
                              prediction.time_to_critical)
             values[base + 2 * n:] = prediction.result.margins
         self.state.header.stamp = stamp

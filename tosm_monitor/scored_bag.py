@@ -88,7 +88,8 @@ def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
                 stamp = outputs.Time(sec=time_ns // 1_000_000_000,
                                      nanosec=time_ns % 1_000_000_000)
                 messages.fill(output.result, stamp)
-                messages.fill_state(output.result, output.level, k + 1, stamp,
+                messages.fill_state(output.result, output.level,
+                                    (settings.warn, settings.critical), k + 1, stamp,
                                     output.prediction)
                 writer.write(added['state'], time_ns, _state_cdr(messages.state, jazzy))
                 for name, msg in (('margin', messages.margin),
