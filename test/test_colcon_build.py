@@ -76,6 +76,7 @@ def test_colcon_build_and_ros2_run(tmp_path):
     assert (share / 'config' / 'params' / 'reference_dual_arm.yaml').is_file()
     assert (share / 'bags' / 'reference_reach_brake' / 'metadata.yaml').is_file()
     assert (share / 'launch' / 'tosm_monitor.launch.py').is_file()
+    assert (share / 'config' / 'foxglove' / 'tosm_monitor.json').is_file()
     for executable in ('tosm_monitor_node', 'tosm_monitor_lifecycle_node', 'tosm_player',
                        'tosm_demo'):
         assert os.access(prefix / 'lib' / PKG / executable, os.X_OK), executable

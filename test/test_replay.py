@@ -805,12 +805,14 @@ def test_write_bag_adds_the_node_topics(tmp_path):
         '/tosm_monitor/critical_axis': 'visualization_msgs/msg/Marker',
         '/tosm_monitor/zmp': 'geometry_msgs/msg/PointStamped',
         '/tosm_monitor/alarm': 'diagnostic_msgs/msg/DiagnosticArray',
+        '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
         '/tosm_monitor/markers': 'visualization_msgs/msg/MarkerArray'}
     # The original messages, byte for byte.
     with AnyReader([BRAKE], default_typestore=TYPESTORE) as reader:
         original = [(c.topic, t, bytes(d)) for c, t, d in reader.messages()]
     with AnyReader([scored], default_typestore=TYPESTORE) as reader:
-        kept = [c for c in reader.connections if not c.topic.startswith('/tosm_monitor')]
+        kept = [c for c in reader.connections
+                if not c.topic.startswith('/tosm_monitor') and c.topic != '/diagnostics']
         copied = [(c.topic, t, bytes(d)) for c, t, d in reader.messages(connections=kept)]
     assert copied == original
     found = _scored_messages(scored)
@@ -871,6 +873,18 @@ def test_write_bag_adds_the_node_topics(tmp_path):
                              for _, m in found['/tosm_monitor/markers']])
     assert len(marker_times) == pytest.approx((ts['time'][-1] - ts['time'][0]) / 0.1, abs=2)
     assert np.all(np.diff(marker_times) >= 0.1 - 1e-6)
+    # /diagnostics every diagnostics_period (1 s): the node's status name, level and message
+    diagnostics = [m.status[0] for _, m in found['/diagnostics']]
+    assert len(diagnostics) == pytest.approx(ts['time'][-1] - ts['time'][0], abs=1.5)
+    levels = {'OK': 0, 'WARN': 1, 'CRITICAL': 2}
+    for status in diagnostics:
+        values = {kv.key: kv.value for kv in status.values}
+        assert status.name == 'tosm_monitor: tip-over stability'
+        assert status.hardware_id == 'reference_dual_arm'
+        assert status.level == levels[values['alarm']]
+        k = int(np.argmin(np.abs(ts['time'] - float(values['stamp']))))
+        assert float(values['margin']) == pytest.approx(ts['margin'][k], abs=1e-4)
+    assert len({s.level for s in diagnostics}) >= 2           # OK and an alarm
 
 
 def test_write_bag_outputs_carry_the_input_stamps(tmp_path):
@@ -884,6 +898,22 @@ def test_write_bag_outputs_carry_the_input_stamps(tmp_path):
     outputs = [m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec
                for _, m in found['/tosm_monitor/zmp']]
     assert outputs and set(outputs) <= inputs
+
+
+def test_write_bag_diagnostics_go_stale_across_a_gap(tmp_path):
+    """A 2 s hole in the data: /diagnostics STALE stale_timeout after the last margin."""
+    records = [r for r in synthetic_records(count=400)
+               if not 101 * 10 ** 9 <= r.log_ns < 103 * 10 ** 9]
+    bag = write_bag(tmp_path / 'gap', records)
+    run_replay(tmp_path / 'out', bag, '--write-bag')
+    found = _scored_messages(tmp_path / 'out' / 'gap' / 'scored')
+    stale = [(t, m.status[0]) for t, m in found['/diagnostics'] if m.status[0].level == 3]
+    assert len(stale) == 1
+    t, status = stale[0]
+    margins = [t for t, _ in found['/tosm_monitor/margin']]
+    last = max(m for m in margins if m < 101 * 10 ** 9)
+    assert t == last + 500_000_000                         # stale_timeout 0.5 s
+    assert status.message.startswith('no margin for 2.0') and 'gap' in status.message
 
 
 def test_sqlite3_bag_gives_the_same_scores(tmp_path, bundled):

@@ -33,6 +33,7 @@ still reported on its own side.
 
 from __future__ import annotations
 
+import argparse
 import gc
 from pathlib import Path
 import sys
@@ -55,6 +56,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.subscription import Subscription
 from rclpy.timer import Timer
+from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64, Float64MultiArray, Header
 from tosm_monitor import outputs, ros_context
@@ -111,9 +113,11 @@ class TosmMonitorNode(Node):
 
     MANAGED = False      # TosmMonitorLifecycleNode: configure / activate on request
 
-    def __init__(self, **kwargs: Any):
+    def __init__(self, foxglove: Optional[Tuple[str, int]] = None, **kwargs: Any):
         super().__init__('tosm_monitor', **kwargs)
         self._options = kwargs
+        self._foxglove = foxglove                # (host, port) of the live view, or None
+        self._live = None
         self.robot: Optional[RobotModel] = None
         self._entities: List[Any] = []          # publishers, subscriptions, timers (activate)
         if not self.MANAGED:
@@ -228,7 +232,23 @@ class TosmMonitorNode(Node):
             timer(p['markers_period'], self._on_markers_timer)
         if p['log_period'] > 0.0:
             timer(p['log_period'], self._on_log_timer)
+        self._alarm_message = None
+        if self._foxglove is not None:
+            self._start_live_view(*self._foxglove)
         self._publish_alarm(None, 'starting: ' + str(self.monitor.problem))
+
+    def _start_live_view(self, host: str, port: int) -> None:
+        """Serve the outputs over the Foxglove WebSocket protocol (``foxglove_view``)."""
+        try:
+            from tosm_monitor.foxglove_view import LiveView, OUTPUT_TYPES
+            topics = {name: (name if name.startswith('/') else
+                             self.resolve_topic_name(f'~/{name}')) for name in OUTPUT_TYPES}
+            self._live = LiveView(topics, port, host, self.get_fully_qualified_name())
+        except Exception as error:     # foxglove-sdk missing, port taken, bad address
+            raise ParameterError(f'--foxglove: cannot serve on {host}:{port}: {error}') from None
+        self.get_logger().info(
+            f'Foxglove live view on ws://{host}:{self._live.port} (open it in the Foxglove '
+            'app; layout: share/tosm_monitor/config/foxglove/tosm_monitor.json)')
 
     def _deactivate(self, reason: str) -> None:
         """Publish a STALE alarm naming ``reason``; destroy what ``_activate`` created."""
@@ -244,6 +264,16 @@ class TosmMonitorNode(Node):
             else:
                 self.destroy_publisher(entity)
         self._entities = []
+        if self._live is not None:
+            self._live.close()
+            self._live = None
+
+    def destroy_node(self) -> None:
+        """Stop the live view, if any, then destroy the node."""
+        if self._live is not None:
+            self._live.close()
+            self._live = None
+        super().destroy_node()
 
     def _cleanup(self) -> None:
         """Release the model and the monitor (the parameters stay declared)."""
@@ -400,7 +430,8 @@ class TosmMonitorNode(Node):
             # has a subscriber (the alarm does not use it).
             predict = (self._pub_predicted.get_subscription_count() > 0
                        or self._pub_time_to_critical.get_subscription_count() > 0
-                       or self._pub_state.get_subscription_count() > 0)
+                       or self._pub_state.get_subscription_count() > 0
+                       or (self._live is not None and self._live.predicts()))
             output = self.monitor.joint_state(joint_state_sample(msg), topic, predict)
         except Exception as error:  # a monitor must outlive any single message
             self._reject(topic, error)
@@ -486,12 +517,44 @@ class TosmMonitorNode(Node):
                 self._pub_predicted.publish(messages.predicted_margin)
             if time_left:
                 self._pub_time_to_critical.publish(messages.time_to_critical)
+        if self._live is not None:
+            try:
+                self._log_live(output, stamp)
+            except Exception as error:  # a side view must never stop the monitor
+                self.get_logger().error(f'Foxglove live view: {error!r}',
+                                        throttle_duration_sec=5.0)
         if output.transition is not None:
             self._log_transition(output)
         if output.level != self._published_alarm:
             self._publish_alarm(output.level, f'{output.level.name}: φ = '
                                 f'{float(result.margin):+.3f} on axis '
                                 f'{int(result.critical_axis) + 1}', stamp)
+
+    def _log_live(self, output: MonitorOutput, stamp) -> None:
+        """Send the per-cycle outputs that a Foxglove client subscribes to (``--foxglove``)."""
+        live, messages, result = self._live, self._messages, output.result
+        time_ns = stamp.sec * 1_000_000_000 + stamp.nanosec
+        if live.wants('state'):
+            alarm = self.monitor.alarm
+            messages.fill_state(result, output.level, (alarm.warn, alarm.critical),
+                                self._sequence, stamp, output.prediction)
+            live.log('state', messages.state, time_ns, outputs.state_cdr(messages.state))
+        for name, fill in (('margin', messages.fill_margin),
+                           ('axis_margins', messages.fill_axis_margins),
+                           ('tip_over_moments', messages.fill_tip_over_moments)):
+            if live.wants(name):
+                fill(result)
+                live.log(name, getattr(messages, name), time_ns)
+        for name, fill in (('critical_axis', messages.fill_critical_axis),
+                           ('zmp', messages.fill_zmp)):
+            if live.wants(name):
+                fill(result, stamp)
+                live.log(name, getattr(messages, name), time_ns)
+        if output.prediction is not None and (live.wants('predicted_margin')
+                                              or live.wants('time_to_critical')):
+            messages.fill_prediction(output.prediction)
+            live.log('predicted_margin', messages.predicted_margin, time_ns)
+            live.log('time_to_critical', messages.time_to_critical, time_ns)
 
     def _log_transition(self, output: MonitorOutput) -> None:
         tr = output.transition
@@ -513,9 +576,21 @@ class TosmMonitorNode(Node):
         if level is None and isinstance(self._published_alarm, AlarmLevel):
             self.get_logger().warning(f'alarm {self._published_alarm.name} -> STALE: {text}')
         self._published_alarm = level
-        self._pub_alarm.publish(outputs.alarm_message(
+        self._alarm_message = outputs.alarm_message(
             stamp if stamp is not None else self.get_clock().now().to_msg(), level, margin,
-            axis, text, self._hardware_id, self._alarm_name))
+            axis, text, self._hardware_id, self._alarm_name)
+        self._pub_alarm.publish(self._alarm_message)
+        self._log_live_now('alarm', self._alarm_message)
+
+    def _log_live_now(self, name: str, message, time_ns: Optional[int] = None) -> None:
+        """Send ``message`` to a Foxglove client of ``name`` (default log time: now)."""
+        if self._live is None:
+            return
+        try:
+            self._live.log(name, message, self.get_clock().now().nanoseconds
+                           if time_ns is None else time_ns)
+        except Exception as error:  # a side view must never stop the monitor
+            self.get_logger().error(f'Foxglove live view: {error!r}', throttle_duration_sec=5.0)
 
     def _fresh(self) -> bool:
         stale_timeout = self.get_parameter('stale_timeout').value
@@ -569,13 +644,9 @@ class TosmMonitorNode(Node):
             self._compute_us.clear()
         if not fresh:
             level, message = DiagnosticStatus.STALE, self._stale_reason(now)
-        elif last.level is AlarmLevel.OK:
-            level, message = DiagnosticStatus.OK, f'φ = {float(last.result.margin):+.3f}'
         else:
-            level = (DiagnosticStatus.WARN if last.level is AlarmLevel.WARN
-                     else DiagnosticStatus.ERROR)
-            message = (f'{last.level.name}: φ = {float(last.result.margin):+.3f} on axis '
-                       f'{int(last.result.critical_axis) + 1}')
+            level, message = outputs.margin_status(last.level, float(last.result.margin),
+                                                   int(last.result.critical_axis))
         level, message = self._locked_joint_report(level, message, values)
         if imu_noise is not None and imu_noise['vibration'] and level == DiagnosticStatus.OK:
             level = DiagnosticStatus.WARN
@@ -587,9 +658,13 @@ class TosmMonitorNode(Node):
             message += f' (inputs rejected: {rejected_recently[-1]})'
         for stats in self.monitor.stats.values():
             stats.last_reason = ''
-        self._pub_diagnostics.publish(outputs.diagnostic_array(
+        diagnostics = outputs.diagnostic_array(
             self.get_clock().now().to_msg(), level, message, self._hardware_id, values,
-            self._diagnostic_name))
+            self._diagnostic_name)
+        self._pub_diagnostics.publish(diagnostics)
+        self._log_live_now('/diagnostics', diagnostics)
+        if self._alarm_message is not None:      # the WebSocket protocol has no latching:
+            self._log_live_now('alarm', self._alarm_message)   # a late client gets it here
 
     def _locked_joint_report(self, level: bytes, message: str, values: list
                              ) -> Tuple[bytes, str]:
@@ -635,15 +710,19 @@ class TosmMonitorNode(Node):
 
     def _on_markers_timer(self) -> None:
         last = self.monitor.last_output
-        if (last is None or self._pub_markers.get_subscription_count() == 0
-                or not self._fresh()):
+        live = self._live is not None and self._live.wants('markers')
+        if (last is None or not self._fresh()
+                or not (live or self._pub_markers.get_subscription_count())):
             return            # lazy: nobody to draw for, or nothing fresh to draw
         header = Header(stamp=outputs.seconds_to_stamp(last.stamp),
                         frame_id=self._header.frame_id)
         v = self._params()
         com = self.evaluator.center_of_mass(last.q)
-        self._pub_markers.publish(outputs.markers(last.result, self.robot.polygon, com, header,
-                                                  v['warn_threshold'], v['critical_threshold']))
+        markers = outputs.markers(last.result, self.robot.polygon, com, header,
+                                  v['warn_threshold'], v['critical_threshold'])
+        self._pub_markers.publish(markers)
+        if live:
+            self._log_live_now('markers', markers, last.stamp_ns or round(last.stamp * 1e9))
 
     def _on_log_timer(self) -> None:
         last = self.monitor.last_output
@@ -705,13 +784,32 @@ class TosmMonitorLifecycleNode(TosmMonitorNode, LifecycleNode):
         return super().on_shutdown(state)
 
 
-def _run(node_class: type, args: Optional[List[str]]) -> int:
+def build_parser(program: str) -> argparse.ArgumentParser:
+    """Return the parser of the node's own options (everything else goes to ROS)."""
+    parser = argparse.ArgumentParser(
+        prog=program, description='Tip-over stability monitor (ROS 2 node). ROS arguments '
+        'follow --ros-args: --params-file FILE, -p NAME:=VALUE, -r __ns:=/robot1.')
+    parser.add_argument('--foxglove', nargs='?', type=int, const=8765, default=None,
+                        metavar='PORT', help='also serve the outputs live over the Foxglove '
+                        'WebSocket protocol on PORT (default 8765; 0: any free port), for a '
+                        'Foxglove app without ROS')
+    parser.add_argument('--foxglove-host', default='0.0.0.0', metavar='HOST',
+                        help='address the live view listens on (default 0.0.0.0: every '
+                        'interface, as foxglove_bridge; 127.0.0.1: this machine only)')
+    return parser
+
+
+def _run(node_class: type, args: Optional[List[str]], program: str) -> int:
     """Run ``node_class`` until Ctrl-C or shutdown; return the exit code (2: bad configuration)."""
-    rclpy.init(args=args)
+    argv = list(sys.argv if args is None else args)
+    options = build_parser(program).parse_args(remove_ros_args(argv)[1:])
+    rclpy.init(args=argv)
     node = None
     code = 0
     try:
-        node = node_class()
+        foxglove = (None if options.foxglove is None
+                    else (options.foxglove_host, options.foxglove))
+        node = node_class(foxglove=foxglove)
         gc.freeze()     # the model and messages built so far never need collecting again
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -734,12 +832,12 @@ def _run(node_class: type, args: Optional[List[str]]) -> int:
 
 def main(args: Optional[List[str]] = None) -> int:
     """Run the node until Ctrl-C or shutdown; return the exit code (2: bad configuration)."""
-    return _run(TosmMonitorNode, args)
+    return _run(TosmMonitorNode, args, 'tosm_monitor_node')
 
 
 def main_lifecycle(args: Optional[List[str]] = None) -> int:
     """Run the managed node (``TosmMonitorLifecycleNode``) until Ctrl-C or shutdown."""
-    return _run(TosmMonitorLifecycleNode, args)
+    return _run(TosmMonitorLifecycleNode, args, 'tosm_monitor_lifecycle_node')
 
 
 if __name__ == '__main__':

@@ -24,6 +24,7 @@ Message choices:
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Iterable, List, Optional, Sequence, Tuple
 
@@ -40,7 +41,8 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 __all__ = ['ALARM_NAME', 'ALARM_TASK', 'DIAGNOSTIC_NAME', 'DIAGNOSTIC_TASK', 'CycleMessages',
            'Time', 'alarm_message', 'axis_array', 'critical_axis_marker', 'diagnostic_array',
-           'STATE_SCALARS', 'hardware_id', 'markers', 'seconds_to_stamp', 'state_names',
+           'STATE_SCALARS', 'hardware_id', 'margin_status', 'markers', 'seconds_to_stamp',
+           'state_cdr', 'state_names',
            'status_name']
 
 ALARM_TASK = 'tip-over alarm'
@@ -74,6 +76,34 @@ STATE_SCALARS = ('sequence', 'margin', 'alarm_level', 'warn_threshold', 'critica
                  'zmp.x', 'zmp.y', 'zmp.z', 'zmp.distance',
                  'predicted.horizon', 'predicted.margin', 'predicted.time_to_critical')
 STATE_AXIS_BLOCKS = ('margin', 'tip_over_moment', 'predicted_margin')
+
+
+def state_cdr(state: JointState) -> bytes:
+    """
+    Serialise a ``~/state`` message (CDR) with rosbags rather than rclpy.
+
+    rclpy's ``serialize_message`` returns rmw_fastrtps' *estimated* size, which reserves
+    alignment for every empty float64 sequence (``velocity``, ``effort``: 4-8 bytes each) and
+    leaves those bytes uninitialised at the end; rosbags (and other strict readers) then
+    refuse the message ("CDR message size mismatch").  On the wire the node's messages have
+    their exact size; rosbags writes that exact size.  For the scored bag and the live view.
+    """
+    t = _jazzy().types
+    header = t['std_msgs/msg/Header'](
+        stamp=t['builtin_interfaces/msg/Time'](sec=state.header.stamp.sec,
+                                               nanosec=state.header.stamp.nanosec),
+        frame_id=state.header.frame_id)
+    empty = np.empty(0)
+    message = t['sensor_msgs/msg/JointState'](
+        header=header, name=list(state.name), position=np.array(state.position),
+        velocity=empty, effort=empty)
+    return _jazzy().serialize_cdr(message, 'sensor_msgs/msg/JointState')
+
+
+@functools.lru_cache(maxsize=1)
+def _jazzy():
+    from rosbags.typesys import get_typestore, Stores
+    return get_typestore(Stores.ROS2_JAZZY)
 
 
 def state_names(n_axes: int) -> List[str]:
@@ -286,6 +316,18 @@ def alarm_message(stamp: Time, level: Optional[AlarmLevel], margin: float, axis:
     status.values = _values([('alarm', 'STALE' if level is None else level.name),
                              ('margin', f'{margin:.6f}'), ('critical_axis', axis + 1)])
     return DiagnosticArray(header=Header(stamp=stamp), status=[status])
+
+
+def margin_status(level: AlarmLevel, margin: float, axis: int) -> Tuple[bytes, str]:
+    """
+    Return the /diagnostics level and message of a fresh margin.
+
+    OK: ``φ = +0.512``; WARN / ERROR (= CRITICAL): ``WARN: φ = +0.213 on axis 3`` (``axis``
+    0-based, printed 1-based).
+    """
+    if level is AlarmLevel.OK:
+        return DiagnosticStatus.OK, f'φ = {margin:+.3f}'
+    return _LEVEL_BYTES[level], f'{level.name}: φ = {margin:+.3f} on axis {axis + 1}'
 
 
 def diagnostic_array(stamp: Time, level: bytes, message: str, hardware_id: str,

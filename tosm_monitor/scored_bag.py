@@ -3,7 +3,7 @@ A copy of a bag with the online node's output topics added, for RViz or Foxglove
 
 The computed messages are built by ``outputs`` (the node's own builders) and serialised by
 rclpy, so they are byte for byte what the node would publish, under the node's topic names.
-``~/state`` is the exception (``_state_cdr``).
+``~/state`` is the exception (``outputs.state_cdr``).
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 import shutil
 
-import numpy as np
+from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.serialization import serialize_message
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
@@ -30,44 +30,32 @@ _TYPES = {'state': 'sensor_msgs/msg/JointState', 'margin': 'std_msgs/msg/Float64
           'critical_axis': 'visualization_msgs/msg/Marker',
           'zmp': 'geometry_msgs/msg/PointStamped',
           'alarm': 'diagnostic_msgs/msg/DiagnosticArray',
+          'diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
           'markers': 'visualization_msgs/msg/MarkerArray'}
 
 
-def _state_cdr(state, typestore) -> bytes:
-    """
-    Serialise a ``~/state`` JointState with rosbags rather than rclpy.
-
-    rclpy's ``serialize_message`` returns rmw_fastrtps' *estimated* size, which reserves
-    alignment for every empty float64 sequence (``velocity``, ``effort``: 4-8 bytes each) and
-    leaves those bytes uninitialised at the end; rosbags (and other strict readers) then
-    refuse the message ("CDR message size mismatch").  On the wire the node's messages have
-    their exact size; rosbags writes that exact size.
-    """
-    t = typestore.types
-    header = t['std_msgs/msg/Header'](
-        stamp=t['builtin_interfaces/msg/Time'](sec=state.header.stamp.sec,
-                                               nanosec=state.header.stamp.nanosec),
-        frame_id=state.header.frame_id)
-    empty = np.empty(0)
-    message = t['sensor_msgs/msg/JointState'](
-        header=header, name=list(state.name), position=np.array(state.position),
-        velocity=empty, effort=empty)
-    return typestore.serialize_cdr(message, 'sensor_msgs/msg/JointState')
+def _stamp(time_ns: int) -> outputs.Time:
+    return outputs.Time(sec=time_ns // 1_000_000_000, nanosec=time_ns % 1_000_000_000)
 
 
 def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
                      evaluator: StabilityEvaluator, settings: MonitorSettings,
-                     markers_period: float = 0.1) -> None:
+                     markers_period: float = 0.1, diagnostics_period: float = 1.0,
+                     stale_timeout: float = 0.5) -> None:
     """
     Write ``target`` (rosbag2, MCAP): every message of ``source`` plus the node's outputs.
 
     ``~/markers`` is written every ``markers_period`` [s] of stamps (0: never), ``~/alarm`` on
-    each change of level, the other topics for every evaluated state.
+    each change of level, ``/diagnostics`` every ``diagnostics_period`` [s] (the node's status
+    name, level and message, with its summary values; STALE ``stale_timeout`` after the last
+    margin before a gap in the data), the other topics for every evaluated state.
     """
     bag = open_bag(source)
     if target.exists():
         shutil.rmtree(target)
     frame = evaluator.robot.config.base_frame
+    robot = evaluator.robot.config.name
+    diagnostic_name = outputs.status_name(f'/{NODE_NAME}', outputs.DIAGNOSTIC_TASK)
     messages = outputs.CycleMessages(frame, evaluator.polygon.n_axes)
     try:
         with Writer(target, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
@@ -76,22 +64,22 @@ def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
             for message in bag.messages(list(bag.topics)):
                 writer.write(original[message.topic], message.log_time, message.data)
             jazzy = get_typestore(Stores.ROS2_JAZZY)
-            added = {name: writer.add_connection(f'/{NODE_NAME}/{name}', msgtype,
-                                                 typestore=jazzy)
-                     for name, msgtype in _TYPES.items()}
+            added = {name: writer.add_connection(
+                '/diagnostics' if name == 'diagnostics' else f'/{NODE_NAME}/{name}', msgtype,
+                typestore=jazzy) for name, msgtype in _TYPES.items()}
             level = None
-            next_markers = None
+            next_markers = next_diagnostics = None
+            previous_ns = None
             for k in range(len(series)):
                 output = series.output(k)
                 time_ns = (output.stamp_ns if output.stamp_ns is not None
                            else round(output.stamp * 1e9))
-                stamp = outputs.Time(sec=time_ns // 1_000_000_000,
-                                     nanosec=time_ns % 1_000_000_000)
+                stamp = _stamp(time_ns)
                 messages.fill(output.result, stamp)
                 messages.fill_state(output.result, output.level,
                                     (settings.warn, settings.critical), k + 1, stamp,
                                     output.prediction)
-                writer.write(added['state'], time_ns, _state_cdr(messages.state, jazzy))
+                writer.write(added['state'], time_ns, outputs.state_cdr(messages.state))
                 for name, msg in (('margin', messages.margin),
                                   ('axis_margins', messages.axis_margins),
                                   ('tip_over_moments', messages.tip_over_moments),
@@ -113,5 +101,27 @@ def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
                                               evaluator.center_of_mass(output.q), header,
                                               settings.warn, settings.critical)
                     writer.write(added['markers'], time_ns, serialize_message(markers))
+                stale_ns = round(stale_timeout * 1e9)
+                if previous_ns is not None and time_ns - previous_ns > stale_ns:
+                    gap = (time_ns - previous_ns) * 1e-9      # the node went STALE here
+                    writer.write(added['diagnostics'], previous_ns + stale_ns, serialize_message(
+                        outputs.diagnostic_array(
+                            _stamp(previous_ns + stale_ns), DiagnosticStatus.STALE,
+                            f'no margin for {gap:.2f} s: a gap in the data', robot, [],
+                            diagnostic_name)))
+                    next_diagnostics = None
+                previous_ns = time_ns
+                if diagnostics_period > 0 and (next_diagnostics is None
+                                               or output.stamp >= next_diagnostics):
+                    next_diagnostics = output.stamp + diagnostics_period
+                    margin, axis = float(output.result.margin), int(output.result.critical_axis)
+                    status, text = outputs.margin_status(output.level, margin, axis)
+                    writer.write(added['diagnostics'], time_ns, serialize_message(
+                        outputs.diagnostic_array(
+                            stamp, status, text, robot,
+                            [('margin', f'{margin:.4f}'), ('critical_axis', axis + 1),
+                             ('alarm', output.level.name), ('stamp', f'{output.stamp:.6f}'),
+                             ('source', 'tosm_replay: the per-input statistics are the '
+                              "node's only")], diagnostic_name)))
     finally:
         bag.close()
