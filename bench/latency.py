@@ -624,8 +624,8 @@ def main(argv=None) -> int:
     parser.add_argument('--soak-seconds', type=float, default=600.0, help=argparse.SUPPRESS)
     parser.add_argument('--json-only', action='store_true', help='print only the JSON line')
     parser.add_argument('--all-outputs', action='store_true',
-                        help='subscribe to all five per-cycle outputs of the node, not only '
-                        '~/margin and ~/zmp (the node publishes only subscribed outputs)')
+                        help='subscribe to six per-cycle outputs of the node (~/state too), '
+                        'not only ~/margin and ~/zmp (the node publishes only subscribed outputs)')
     parser.add_argument('--executor-overhead', action='store_true',
                         help="measure rclpy's executor cost per extra wait-set entry and of "
                         'get_subscription_count in this process, instead of the latency')
@@ -697,7 +697,8 @@ def main(argv=None) -> int:
         print('-' * len(header))
         for r in rows:
             print(_row(r) + ('  (soak)' if r.get('soak') else '')
-                  + ('  (all 5 outputs subscribed)' if r['other_outputs_received'] else ''))
+                  + ('  (six outputs subscribed, ~/state too)'
+                     if r['other_outputs_received'] else ''))
             if not r['margin_zmp_paired']:
                 print('  margin/zmp counts differ: margin latency not paired')
         for r in rows:

@@ -76,6 +76,30 @@ def test_state_layout_names_every_value():
     assert len(set(names)) == len(names)
 
 
+def test_state_bytes_decode_alike_in_rclpy_and_rosbags():
+    """The pre-serialised ~/state: exact CDR, the filled stamp and values, nothing else."""
+    from rclpy.serialization import deserialize_message
+    from rosbags.typesys import get_typestore, Stores
+    messages = outputs.CycleMessages('base_link', N_AXES)
+    result = expected_result(HOME + 0.1, np.full(len(NAMES), 0.2))
+    stamp = outputs.Time(sec=1_700_000_123, nanosec=987_654_321)
+    messages.fill_state(result, AlarmLevel.WARN, (0.3, 0.1), 42, stamp)
+    data = messages.state
+    via_rclpy = deserialize_message(data, JointState)
+    via_rosbags = get_typestore(Stores.ROS2_JAZZY).deserialize_cdr(
+        data, 'sensor_msgs/msg/JointState')            # strict: refuses stray bytes
+    for msg in (via_rclpy, via_rosbags):
+        assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (1_700_000_123, 987_654_321)
+        assert msg.header.frame_id == 'base_link'
+        assert list(msg.name) == outputs.state_names(N_AXES)
+        assert len(msg.velocity) == len(msg.effort) == 0
+        v = dict(zip(msg.name, msg.position))
+        assert (v['sequence'], v['alarm_level'], v['warn_threshold']) == (42, 1, 0.3)
+        assert v['margin'] == float(result.margin)
+        np.testing.assert_array_equal(msg.position[SCALARS:SCALARS + N_AXES], result.margins)
+        assert math.isnan(v['predicted.margin'])
+
+
 def test_state_carries_the_whole_cycle_low_pass():
     h = Harness()                       # FAST: the low-pass estimator, no prediction
     states = []

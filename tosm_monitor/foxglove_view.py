@@ -153,7 +153,8 @@ class LiveView:
         Send ``message`` (an rclpy message) on ``output``'s channel, if a client subscribes.
 
         ``cdr`` gives its serialisation when the caller has it (``~/state``:
-        ``outputs.state_cdr``); otherwise rclpy serialises it.  ``time_ns`` is its log time.
+        ``outputs.CycleMessages.state``); otherwise rclpy serialises it.  ``time_ns`` is its
+        log time.
         """
         channel = self._channels.get(output)
         if channel is None or not channel.has_sinks():

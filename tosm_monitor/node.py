@@ -538,7 +538,7 @@ class TosmMonitorNode(Node):
             alarm = self.monitor.alarm
             messages.fill_state(result, output.level, (alarm.warn, alarm.critical),
                                 self._sequence, stamp, output.prediction)
-            live.log('state', messages.state, time_ns, outputs.state_cdr(messages.state))
+            live.log('state', None, time_ns, messages.state)
         for name, fill in (('margin', messages.fill_margin),
                            ('axis_margins', messages.fill_axis_margins),
                            ('tip_over_moments', messages.fill_tip_over_moments)):

@@ -26,13 +26,13 @@ from __future__ import annotations
 
 import functools
 import math
+import struct
 from typing import Iterable, List, Optional, Sequence, Tuple
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PointStamped
 import numpy as np
-from sensor_msgs.msg import JointState
 from std_msgs.msg import ColorRGBA, Float64, Float64MultiArray, Header, MultiArrayDimension
 from tosm_monitor.alarms import AlarmLevel
 from tosm_monitor.polygon import SupportPolygon
@@ -42,7 +42,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 __all__ = ['ALARM_NAME', 'ALARM_TASK', 'DIAGNOSTIC_NAME', 'DIAGNOSTIC_TASK', 'CycleMessages',
            'Time', 'alarm_message', 'axis_array', 'critical_axis_marker', 'diagnostic_array',
            'STATE_SCALARS', 'hardware_id', 'margin_status', 'markers', 'seconds_to_stamp',
-           'state_cdr', 'state_names',
+           'state_names',
            'status_name']
 
 ALARM_TASK = 'tip-over alarm'
@@ -68,6 +68,7 @@ def hardware_id(robot: str, namespace: str) -> str:
     return f'{prefix}/{robot}' if prefix else robot
 
 
+_STAMP = struct.Struct('<iI')             # builtin_interfaces/Time in little-endian CDR
 # ~/state: the scalars first, in this order, then three blocks of n per-axis values.
 STATE_SCALARS = ('sequence', 'margin', 'alarm_level', 'warn_threshold', 'critical_threshold',
                  'critical_axis',
@@ -78,26 +79,28 @@ STATE_SCALARS = ('sequence', 'margin', 'alarm_level', 'warn_threshold', 'critica
 STATE_AXIS_BLOCKS = ('margin', 'tip_over_moment', 'predicted_margin')
 
 
-def state_cdr(state: JointState) -> bytes:
+def _state_template(frame_id: str, names: List[str]) -> Tuple[bytearray, int]:
     """
-    Serialise a ``~/state`` message (CDR) with rosbags rather than rclpy.
+    Return ``~/state``'s CDR bytes with NaN values, and the offset of its first value.
 
-    rclpy's ``serialize_message`` returns rmw_fastrtps' *estimated* size, which reserves
-    alignment for every empty float64 sequence (``velocity``, ``effort``: 4-8 bytes each) and
-    leaves those bytes uninitialised at the end; rosbags (and other strict readers) then
-    refuse the message ("CDR message size mismatch").  On the wire the node's messages have
-    their exact size; rosbags writes that exact size.  For the scored bag and the live view.
+    The names and the frame never change, so the node serialises the message once (with
+    rosbags: the exact size) and then writes only the stamp (bytes 4-11, after the CDR
+    encapsulation header) and the float64 values (``position``, followed only by the empty
+    ``velocity`` and ``effort``: two 4-byte counts) into these bytes, which rclpy publishes
+    as they are.  rclpy would convert every name of every message (~25 µs with 29 names)
+    and, serialising, return rmw_fastrtps' *estimated* size, with uninitialised bytes after
+    the empty float64 sequences that strict readers (rosbags) refuse.
     """
     t = _jazzy().types
-    header = t['std_msgs/msg/Header'](
-        stamp=t['builtin_interfaces/msg/Time'](sec=state.header.stamp.sec,
-                                               nanosec=state.header.stamp.nanosec),
-        frame_id=state.header.frame_id)
+    header = t['std_msgs/msg/Header'](stamp=t['builtin_interfaces/msg/Time'](sec=0, nanosec=0),
+                                      frame_id=frame_id)
     empty = np.empty(0)
     message = t['sensor_msgs/msg/JointState'](
-        header=header, name=list(state.name), position=np.array(state.position),
+        header=header, name=list(names), position=np.full(len(names), np.nan),
         velocity=empty, effort=empty)
-    return _jazzy().serialize_cdr(message, 'sensor_msgs/msg/JointState')
+    data = bytearray(_jazzy().serialize_cdr(message, 'sensor_msgs/msg/JointState'))
+    assert data[:2] == b'\x00\x01'                  # CDR, little endian
+    return data, len(data) - 8 - 8 * len(names)
 
 
 @functools.lru_cache(maxsize=1)
@@ -195,10 +198,15 @@ class CycleMessages:
         self.predicted_margin.data = [0.0] * (n_axes + 1)
         self._predicted = np.frombuffer(self.predicted_margin.data, dtype=np.float64)
         self.time_to_critical = Float64()
-        self.state = JointState(header=Header(frame_id=frame_id), name=state_names(n_axes),
-                                position=[math.nan] * (len(STATE_SCALARS) + 3 * n_axes))
-        self._state = np.frombuffer(self.state.position, dtype=np.float64)
+        self._state_cdr, offset = _state_template(frame_id, state_names(n_axes))
+        self._state = np.frombuffer(self._state_cdr, dtype='<f8',
+                                    count=len(STATE_SCALARS) + 3 * n_axes, offset=offset)
         self._n_axes = n_axes
+
+    @property
+    def state(self) -> bytes:
+        """``~/state`` as serialised CDR (sensor_msgs/JointState), for publish or a bag."""
+        return bytes(self._state_cdr)
 
     def fill_state(self, result: StabilityResult, level: AlarmLevel,
                    thresholds: Tuple[float, float], sequence: int, stamp: Time,
@@ -241,7 +249,7 @@ class CycleMessages:
             values[14:17] = (prediction.horizon, prediction.result.margin,
                              prediction.time_to_critical)
             values[base + 2 * n:] = prediction.result.margins
-        self.state.header.stamp = stamp
+        _STAMP.pack_into(self._state_cdr, 4, stamp.sec, stamp.nanosec)
 
     def fill_prediction(self, prediction) -> None:
         """

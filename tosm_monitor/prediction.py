@@ -15,6 +15,7 @@ is not falling.  Works on single states (1-D arrays) and batches (leading dimens
 
 from __future__ import annotations
 
+import math
 from typing import Tuple
 
 import numpy as np
@@ -45,6 +46,14 @@ def time_to_critical(margin, predicted, horizon: float, critical: float):
 
     ``margin`` and ``predicted`` are φ now and ``horizon`` [s] ahead (scalars or arrays).
     """
+    if np.ndim(margin) == 0 and np.ndim(predicted) == 0:
+        # One state (the node, every cycle): plain floats, the same IEEE operations as the
+        # array form below, without its ~20 µs of array set-up and errstate.
+        m, p = float(margin), float(predicted)
+        if m <= critical:
+            return 0.0
+        slope = (m - p) / float(horizon)
+        return (m - critical) / slope if slope > 0.0 else math.inf
     margin = np.asarray(margin, dtype=float)
     predicted = np.asarray(predicted, dtype=float)
     rate = (margin - predicted) / float(horizon)          # > 0: φ falling

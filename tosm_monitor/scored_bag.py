@@ -3,7 +3,7 @@ A copy of a bag with the online node's output topics added, for RViz or Foxglove
 
 The computed messages are built by ``outputs`` (the node's own builders) and serialised by
 rclpy, so they are byte for byte what the node would publish, under the node's topic names.
-``~/state`` is the exception (``outputs.state_cdr``).
+``~/state`` is serialised once and refilled in place (``outputs.CycleMessages.state``).
 """
 
 from __future__ import annotations
@@ -79,7 +79,7 @@ def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
                 messages.fill_state(output.result, output.level,
                                     (settings.warn, settings.critical), k + 1, stamp,
                                     output.prediction)
-                writer.write(added['state'], time_ns, outputs.state_cdr(messages.state))
+                writer.write(added['state'], time_ns, messages.state)
                 for name, msg in (('margin', messages.margin),
                                   ('axis_margins', messages.axis_margins),
                                   ('tip_over_moments', messages.tip_over_moments),
