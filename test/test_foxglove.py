@@ -116,15 +116,8 @@ def test_every_topic_and_path_of_the_layout_is_in_the_scored_bag(scored):
     assert (values['warn_threshold'], values['critical_threshold']) == (0.3, 0.1)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(('127.0.0.1', 0))
-        return s.getsockname()[1]
-
-
 def test_live_view_serves_the_outputs_over_the_foxglove_protocol(tmp_path):
-    port = _free_port()
-    process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--foxglove', str(port),
+    process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--foxglove', '0',
                        '--foxglove-host', '127.0.0.1', '--ros-args', '--params-file',
                        str(PARAMS / 'reference_dual_arm.yaml'), '-p', 'estimator:=lowpass',
                        '-p', 'diagnostics_period:=0.2'], tmp_path, 'live')
@@ -136,9 +129,13 @@ def test_live_view_serves_the_outputs_over_the_foxglove_protocol(tmp_path):
         probe = Probe(qos=RELIABLE)
         probe.wait_connected(timeout=30.0)
         deadline = time.monotonic() + 20.0
-        while f':{port}' not in (tmp_path / 'live.stderr').read_text():
+        found = None
+        while found is None:                 # port 0: the one the server took, from its log
             assert time.monotonic() < deadline, 'no live view'
+            found = re.search(r'Foxglove live view on ws://127\.0\.0\.1:(\d+)',
+                              (tmp_path / 'live.stderr').read_text())
             time.sleep(0.1)
+        port = int(found.group(1))
         with connect(f'ws://127.0.0.1:{port}', subprotocols=['foxglove.sdk.v1'],
                      open_timeout=10) as client:
             channels = {}
@@ -160,7 +157,10 @@ def test_live_view_serves_the_outputs_over_the_foxglove_protocol(tmp_path):
                 TYPESTORE.generate_msgdef(channel['schemaName'], ros_version=2)
             client.send(json.dumps({'op': 'subscribe', 'subscriptions': [
                 {'id': k, 'channelId': channels[t]['id']} for k, t in enumerate(wanted)]}))
-            time.sleep(0.5)                  # the server takes the subscription
+            # the subscriptions are taken once a /diagnostics message (every 0.2 s) comes
+            while not (isinstance(frame := client.recv(timeout=10), bytes) and frame[0] == 1
+                       and int.from_bytes(frame[1:5], 'little') == 2):
+                pass
             for k in range(60):
                 probe.publishers['odom'].publish(odometry(tick(k)))
                 probe.publishers['joint_states'].publish(joint_state(tick(k), names, home, dq))

@@ -6,12 +6,14 @@ every state what the node offers: unconfigured, no parameters of the robot and n
 configured (inactive), the robot's parameters but still no input taken and no output;
 active, margins equal to the core's; deactivated, a STALE alarm naming the transition and no
 margin from the inputs that keep coming; active again, margins again; cleaned up and
-configured again. A robot model that cannot be loaded fails *configure*, logged with its
-cause, and the node stays unconfigured and alive.
+configured again, and the shutdown transition. A robot model that cannot be loaded fails
+*configure*, and a live-view port that is taken fails *activate*: logged with the cause, the
+transition undone, the node alive.
 """
 
 from __future__ import annotations
 
+import socket
 import sys
 
 from lifecycle_msgs.msg import State, Transition
@@ -121,9 +123,8 @@ def test_lifecycle_transitions_create_and_destroy_the_monitor(tmp_path):
         alarms = len(probe.alarms)
         assert life.transition(Transition.TRANSITION_DEACTIVATE)
         assert life.state() == State.PRIMARY_STATE_INACTIVE
-        stale = probe.wait_status('alarm', lambda s: s.values['alarm'] == 'STALE',
-                                  after=alarms)
-        assert 'deactivated' in stale.message
+        probe.wait_status('alarm', lambda s: s.values['alarm'] == 'STALE'
+                          and 'deactivated' in s.message, after=alarms)
         assert probe.spin_until(lambda: _subscribers(probe, '/joint_states') == 0
                                 and _publishers(probe, f'{NODE}/margin') == 0)
         outputs = len(probe.zmp)
@@ -141,13 +142,27 @@ def test_lifecycle_transitions_create_and_destroy_the_monitor(tmp_path):
             _stream(probe, [k], home)
             k += 1
 
-        # cleaned up, configured again, and shut down from the active state at the end
-        for transition in (Transition.TRANSITION_DEACTIVATE, Transition.TRANSITION_CLEANUP):
-            assert life.transition(transition)
+        # an inactive node's latched alarm tells a late subscriber why it is STALE
+        assert life.transition(Transition.TRANSITION_DEACTIVATE)
+        late = Probe(qos=RELIABLE, context=probe.context)
+        try:
+            late.wait_status('alarm', lambda s: s.values['alarm'] == 'STALE'
+                             and 'deactivated' in s.message, timeout=20.0)
+        finally:
+            late.probe.destroy_node()
+        # cleaned up, configured again, then the shutdown transition from the active state
+        assert life.transition(Transition.TRANSITION_CLEANUP)
         assert life.state() == State.PRIMARY_STATE_UNCONFIGURED
+        assert probe.spin_until(lambda: _publishers(probe, f'{NODE}/alarm') == 0)
         assert life.transition(Transition.TRANSITION_CONFIGURE)
         assert life.transition(Transition.TRANSITION_ACTIVATE)
         assert life.state() == State.PRIMARY_STATE_ACTIVE
+        alarms = len(probe.alarms)
+        assert life.transition(Transition.TRANSITION_ACTIVE_SHUTDOWN)
+        assert life.state() == State.PRIMARY_STATE_FINALIZED
+        assert probe.spin_until(lambda: _subscribers(probe, '/joint_states') == 0
+                                and _publishers(probe, f'{NODE}/alarm') == 0)
+        assert any('shutting down' in s.message for s in probe.alarms[alarms:])
     finally:
         if probe is not None:
             probe.close()
@@ -172,4 +187,35 @@ def test_a_robot_model_that_cannot_be_loaded_fails_configure(tmp_path):
         code, stderr = _stop(process, tmp_path, 'bad')
     assert code == 0, stderr
     assert 'configure failed: ' in stderr and 'no_such_robot' in stderr
+    assert 'Traceback' not in stderr
+
+
+def test_an_activation_that_fails_is_undone(tmp_path):
+    """The --foxglove port is taken: activate fails, nothing of it is left, the node lives."""
+    with socket.socket() as taken:
+        taken.bind(('127.0.0.1', 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        process = _launch([sys.executable, *LIFECYCLE, '--foxglove', str(port),
+                           '--foxglove-host', '127.0.0.1', '--ros-args', '--params-file',
+                           str(PARAMS / 'reference_dual_arm.yaml')], tmp_path, 'port')
+        probe = None
+        try:
+            probe = Probe(qos=RELIABLE)
+            life = _Lifecycle(probe)
+            assert life.transition(Transition.TRANSITION_CONFIGURE)
+            assert not life.transition(Transition.TRANSITION_ACTIVATE)
+            assert life.state() == State.PRIMARY_STATE_INACTIVE
+            probe.spin_for(0.5)
+            assert _subscribers(probe, '/joint_states') == 0
+            assert _publishers(probe, f'{NODE}/margin') == 0
+            probe.wait_status('alarm', lambda s: s.values['alarm'] == 'STALE'
+                              and 'activation failed' in s.message)
+            assert process.poll() is None
+        finally:
+            if probe is not None:
+                probe.close()
+            code, stderr = _stop(process, tmp_path, 'port')
+    assert code == 0, stderr
+    assert f'activate failed: --foxglove: cannot serve on 127.0.0.1:{port}' in stderr
     assert 'Traceback' not in stderr

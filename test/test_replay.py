@@ -916,6 +916,43 @@ def test_write_bag_diagnostics_go_stale_across_a_gap(tmp_path):
     assert status.message.startswith('no margin for 2.0') and 'gap' in status.message
 
 
+def test_write_bag_of_a_bag_recorded_beside_the_node(tmp_path):
+    """
+    Recorded /diagnostics and node outputs: the copy keeps the other nodes' statuses.
+
+    The replay's statuses join the recorded /diagnostics on one connection; the recorded
+    /tosm_monitor/margin is replaced by the replay's (not both on one topic), and said so.
+    """
+    types = TYPESTORE.types
+    other = types['diagnostic_msgs/msg/DiagnosticArray'](
+        header=types['std_msgs/msg/Header'](
+            stamp=types['builtin_interfaces/msg/Time'](sec=100, nanosec=0), frame_id=''),
+        status=[types['diagnostic_msgs/msg/DiagnosticStatus'](
+            level=0, name='battery', message='ok', hardware_id='bms', values=[])])
+    recorded = TYPESTORE.serialize_cdr(types['std_msgs/msg/Float64'](data=-7.0),
+                                       'std_msgs/msg/Float64')
+    records = synthetic_records(count=300) + [
+        Record('/diagnostics', 100 * 10 ** 9 + k * 10 ** 9,
+               bytes(TYPESTORE.serialize_cdr(other, 'diagnostic_msgs/msg/DiagnosticArray')))
+        for k in range(3)] + [Record('/tosm_monitor/margin', 100 * 10 ** 9 + k * 10 ** 7,
+                                     bytes(recorded)) for k in range(300)]
+    records.sort(key=lambda r: r.log_ns)
+    topics = {'/joint_states': JOINT_STATE, '/odom': 'nav_msgs/msg/Odometry',
+              '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
+              '/tosm_monitor/margin': 'std_msgs/msg/Float64'}
+    bag = write_bag(tmp_path / 'beside', records, topics)
+    run = run_replay(tmp_path / 'out', bag, '--write-bag')
+    found = _scored_messages(tmp_path / 'out' / 'beside' / 'scored')
+    names = [m.status[0].name for _, m in found['/diagnostics']]
+    assert names.count('battery') == 3
+    assert names.count('tosm_monitor: tip-over stability') >= 2
+    margins = [m.data for _, m in found['/tosm_monitor/margin']]
+    assert -7.0 not in margins
+    assert margins == list(run.timeseries('beside')['margin'])
+    summary = json.loads((tmp_path / 'out' / 'beside' / 'summary.json').read_text())
+    assert any('recorded /tosm_monitor/margin replaced' in w for w in summary['warnings'])
+
+
 def test_sqlite3_bag_gives_the_same_scores(tmp_path, bundled):
     name = 'reference_static_reach'
     bag = copy_bag(BAGS / name, tmp_path / name, storage='sqlite3')

@@ -17,12 +17,19 @@ RACE = textwrap.dedent("""
     rclpy.init()
     handle = rclpy.get_default_context()._Context__context
 
+    real, raced = rclpy.try_shutdown, []
+
     def signal_handler_wins():
+        if raced:
+            return real()
+        raced.append(True)
         handle.shutdown()      # the signal handler's rcl_shutdown
         handle.shutdown()      # try_shutdown's, after its ok() test passed
 
     rclpy.try_shutdown = signal_handler_wins
     ros_context.try_shutdown()
+    rclpy.init()               # rclpy's default context was reset: a new one starts
+    rclpy.shutdown()
     print('clean')
 """)
 

@@ -12,7 +12,8 @@ message choices):
 ``markers_period``) and ``/diagnostics`` (at ``diagnostics_period``).
 
 Lazy outputs: the per-cycle outputs and ``~/markers`` are built and published only
-while they have at least one subscriber, like image_transport's lazy publishers.  Each cycle
+while they have at least one subscriber (over DDS, or a client of the ``--foxglove`` live
+view, which ``foxglove_view`` serves), like image_transport's lazy publishers.  Each cycle
 asks every per-cycle publisher for its count (``Publisher.get_subscription_count``, a
 counter the middleware keeps: ~0.7 µs), so there is no cache to refresh and no delay: a
 subscriber receives from the first cycle after the middleware has matched it, and one that
@@ -120,6 +121,8 @@ class TosmMonitorNode(Node):
         self._live = None
         self.robot: Optional[RobotModel] = None
         self._entities: List[Any] = []          # publishers, subscriptions, timers (activate)
+        self._callbacks_added = False
+        self._pub_alarm = None
         if not self.MANAGED:
             self._configure()
             self._activate()
@@ -160,6 +163,7 @@ class TosmMonitorNode(Node):
             self._apply_payload(arm)
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
+        self._callbacks_added = True
         node = self.get_fully_qualified_name()
         self._alarm_name = outputs.status_name(node, outputs.ALARM_TASK)
         self._diagnostic_name = outputs.status_name(node, outputs.DIAGNOSTIC_TASK)
@@ -168,6 +172,13 @@ class TosmMonitorNode(Node):
         self._messages = outputs.CycleMessages(config.base_frame, self.robot.polygon.n_axes)
         self._sequence = 0
         self._locked_logged: Set[str] = set()
+        # ~/alarm lives from configure to cleanup: latched, it tells a late subscriber that an
+        # inactive (lifecycle) monitor is STALE, and why, rather than nothing.
+        self._pub_alarm = self.create_publisher(
+            DiagnosticArray, '~/alarm', LATCHED_QOS,
+            event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
+        self._published_alarm: Optional[object] = ()   # () = nothing published yet
+        self._alarm_message = None
         self.get_logger().info(
             f'monitoring {config.name} ({self.robot.n_joints} joints, '
             f'{self.robot.polygon.n_axes} tip-over axes, TOM_norm '
@@ -192,7 +203,6 @@ class TosmMonitorNode(Node):
         self._pub_zmp = publisher(outputs.PointStamped, '~/zmp')
         self._pub_predicted = publisher(Float64MultiArray, '~/predicted_margin')
         self._pub_time_to_critical = publisher(Float64, '~/time_to_critical')
-        self._pub_alarm = publisher(DiagnosticArray, '~/alarm', LATCHED_QOS)
         self._pub_markers = publisher(MarkerArray, '~/markers')
         self._pub_diagnostics = publisher(DiagnosticArray, '/diagnostics')
         self._cycle_publishers = {'state': self._pub_state, 'margin': self._pub_margin,
@@ -203,7 +213,6 @@ class TosmMonitorNode(Node):
                                   'time_to_critical': self._pub_time_to_critical}
         self._odom_topic, self._imu_topic = p['odom_topic'], p['imu_topic']
         self._max_ahead = p['max_stamp_ahead']
-        self._published_alarm: Optional[object] = ()   # () = nothing published yet
         self._last_output_receipt: Optional[float] = None
         self._receipts: Dict[str, List[float]] = {}
         self._compute_us: List[float] = []
@@ -232,7 +241,6 @@ class TosmMonitorNode(Node):
             timer(p['markers_period'], self._on_markers_timer)
         if p['log_period'] > 0.0:
             timer(p['log_period'], self._on_log_timer)
-        self._alarm_message = None
         if self._foxglove is not None:
             self._start_live_view(*self._foxglove)
         self._publish_alarm(None, 'starting: ' + str(self.monitor.problem))
@@ -252,9 +260,8 @@ class TosmMonitorNode(Node):
 
     def _deactivate(self, reason: str) -> None:
         """Publish a STALE alarm naming ``reason``; destroy what ``_activate`` created."""
-        if not self._entities:
-            return
-        if self.context.ok():
+        if self._pub_alarm is not None and self.context.ok() and (
+                self._entities or self._published_alarm is not None):
             self._publish_alarm(None, reason)
         for entity in reversed(self._entities):
             if isinstance(entity, Timer):
@@ -277,10 +284,13 @@ class TosmMonitorNode(Node):
 
     def _cleanup(self) -> None:
         """Release the model and the monitor (the parameters stay declared)."""
-        if self.robot is None:
-            return
-        self.remove_on_set_parameters_callback(self._validate_parameters)
-        self.remove_post_set_parameters_callback(self._apply_parameters)
+        if self._callbacks_added:
+            self.remove_on_set_parameters_callback(self._validate_parameters)
+            self.remove_post_set_parameters_callback(self._apply_parameters)
+            self._callbacks_added = False
+        if self._pub_alarm is not None:
+            self.destroy_publisher(self._pub_alarm)
+            self._pub_alarm = None
         self.robot = self.evaluator = self.monitor = None
 
     # -- parameters ----------------------------------------------------------------------------
@@ -426,8 +436,8 @@ class TosmMonitorNode(Node):
             return
         start = time.perf_counter()
         try:        # _guarded inline, without a closure per input
-            # The prediction is lazy too: only while ~/predicted_margin or ~/time_to_critical
-            # has a subscriber (the alarm does not use it).
+            # The prediction is lazy too: only while ~/predicted_margin, ~/time_to_critical or
+            # ~/state has a subscriber, here or in the live view (the alarm does not use it).
             predict = (self._pub_predicted.get_subscription_count() > 0
                        or self._pub_time_to_critical.get_subscription_count() > 0
                        or self._pub_state.get_subscription_count() > 0
@@ -756,7 +766,7 @@ class TosmMonitorLifecycleNode(TosmMonitorNode, LifecycleNode):
         """Load and validate the robot model and parameters; build the monitor."""
         try:
             self._configure()
-        except (ConfigError, ParameterError, ParameterException) as error:
+        except Exception as error:   # rclpy would turn it into ERROR without a word
             self.get_logger().error(f'configure failed: {error}')
             self._cleanup()
             return TransitionCallbackReturn.FAILURE
@@ -764,7 +774,12 @@ class TosmMonitorLifecycleNode(TosmMonitorNode, LifecycleNode):
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Subscribe to the inputs and publish the outputs."""
-        self._activate()
+        try:
+            self._activate()
+        except Exception as error:   # e.g. the --foxglove port is taken: undo, stay inactive
+            self.get_logger().error(f'activate failed: {error}')
+            self._deactivate(f'inactive: activation failed: {error}')
+            return TransitionCallbackReturn.FAILURE
         return super().on_activate(state)
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -782,6 +797,13 @@ class TosmMonitorLifecycleNode(TosmMonitorNode, LifecycleNode):
         self._deactivate('shutting down (lifecycle)')
         self._cleanup()
         return super().on_shutdown(state)
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Log a transition that raised, undo everything, go back to unconfigured."""
+        self.get_logger().error(f'lifecycle error in {state.label}: undoing everything')
+        self._deactivate('error (lifecycle): the node was reset')
+        self._cleanup()
+        return TransitionCallbackReturn.SUCCESS
 
 
 def build_parser(program: str) -> argparse.ArgumentParser:
@@ -810,7 +832,7 @@ def _run(node_class: type, args: Optional[List[str]], program: str) -> int:
         foxglove = (None if options.foxglove is None
                     else (options.foxglove_host, options.foxglove))
         node = node_class(foxglove=foxglove)
-        gc.freeze()     # the model and messages built so far never need collecting again
+        gc.freeze()     # what was built so far (the plain node: model, messages) stays
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

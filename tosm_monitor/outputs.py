@@ -98,8 +98,10 @@ def _state_template(frame_id: str, names: List[str]) -> Tuple[bytearray, int]:
     message = t['sensor_msgs/msg/JointState'](
         header=header, name=list(names), position=np.full(len(names), np.nan),
         velocity=empty, effort=empty)
-    data = bytearray(_jazzy().serialize_cdr(message, 'sensor_msgs/msg/JointState'))
-    assert data[:2] == b'\x00\x01'                  # CDR, little endian
+    data = bytearray(_jazzy().serialize_cdr(message, 'sensor_msgs/msg/JointState',
+                                            little_endian=True))
+    if data[:2] != b'\x00\x01':                     # CDR, little endian: what is written
+        raise RuntimeError('~/state template: not little-endian CDR')
     return data, len(data) - 8 - 8 * len(names)
 
 

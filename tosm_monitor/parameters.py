@@ -106,8 +106,8 @@ PARAMETERS: Dict[str, ParameterSpec] = {
     'estimator': ParameterSpec(
         'kalman', "joint and platform estimator: 'kalman' (README R9k) or 'lowpass' (R9)"),
     'prediction_horizon': ParameterSpec(
-        0.2, 'horizon of ~/predicted_margin and ~/time_to_critical [s] (Kalman estimator; 0 = '
-        'off)', True, (0.0, 5.0)),
+        0.2, 'horizon of ~/predicted_margin, ~/time_to_critical and the predicted values of '
+        '~/state [s] (Kalman estimator; 0 = off)', True, (0.0, 5.0)),
     'kalman.joint_resolution': ParameterSpec(
         2.0 * math.pi / 2 ** 19, 'encoder resolution of revolute joints [rad] (19 bits per '
         'revolution); position noise = resolution / √12', True, (1e-9, 0.1)),

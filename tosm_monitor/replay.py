@@ -460,10 +460,10 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
         if config.write_bag:
             from tosm_monitor.scored_bag import write_scored_bag
             p = config.parameters
-            write_scored_bag(path, out / 'scored', series, evaluator, settings,
-                             float(p.get('markers_period', 0.1)),
-                             float(p.get('diagnostics_period', 1.0)),
-                             float(p.get('stale_timeout', 0.5)))
+            report['warnings'] += write_scored_bag(
+                path, out / 'scored', series, evaluator, settings,
+                float(p.get('markers_period', 0.1)), float(p.get('diagnostics_period', 1.0)),
+                float(p.get('stale_timeout', 0.5)))
     return _finish_report(report, out)
 
 

@@ -18,3 +18,4 @@ def try_shutdown() -> None:
     except _rclpy.RCLError:
         if rclpy.ok():
             raise
+        rclpy.try_shutdown()      # now a no-op shutdown that resets rclpy's default context

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 import shutil
+from typing import List
 
 from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.serialization import serialize_message
@@ -41,7 +42,7 @@ def _stamp(time_ns: int) -> outputs.Time:
 def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
                      evaluator: StabilityEvaluator, settings: MonitorSettings,
                      markers_period: float = 0.1, diagnostics_period: float = 1.0,
-                     stale_timeout: float = 0.5) -> None:
+                     stale_timeout: float = 0.5) -> List[str]:
     """
     Write ``target`` (rosbag2, MCAP): every message of ``source`` plus the node's outputs.
 
@@ -49,6 +50,12 @@ def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
     each change of level, ``/diagnostics`` every ``diagnostics_period`` [s] (the node's status
     name, level and message, with its summary values; STALE ``stale_timeout`` after the last
     margin before a gap in the data), the other topics for every evaluated state.
+
+    Returns
+    -------
+    list of str
+        Warnings: the recorded outputs of a node that the copy holds the replay's of.
+
     """
     bag = open_bag(source)
     if target.exists():
@@ -59,14 +66,24 @@ def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
     messages = outputs.CycleMessages(frame, evaluator.polygon.n_axes)
     try:
         with Writer(target, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
-            original = {topic: writer.add_connection(topic, msgtype, typestore=bag.typestore)
-                        for topic, msgtype in bag.topics.items()}
-            for message in bag.messages(list(bag.topics)):
+            names = {name: '/diagnostics' if name == 'diagnostics' else f'/{NODE_NAME}/{name}'
+                     for name in _TYPES}
+            # A bag recorded beside the node holds its outputs: the scored copy has the
+            # replay's instead (not both on one topic); /diagnostics is shared by every node,
+            # so the replay's statuses join the recorded ones on its connection.
+            replaced = sorted(topic for topic in bag.topics
+                              if topic in names.values() and topic != '/diagnostics')
+            copied = [topic for topic in bag.topics if topic not in replaced]
+            original = {topic: writer.add_connection(topic, bag.topics[topic],
+                                                     typestore=bag.typestore)
+                        for topic in copied}
+            for message in bag.messages(copied):
                 writer.write(original[message.topic], message.log_time, message.data)
             jazzy = get_typestore(Stores.ROS2_JAZZY)
-            added = {name: writer.add_connection(
-                '/diagnostics' if name == 'diagnostics' else f'/{NODE_NAME}/{name}', msgtype,
-                typestore=jazzy) for name, msgtype in _TYPES.items()}
+            added = {name: original[topic] if topic in original and bag.topics[topic]
+                     == _TYPES[name] else writer.add_connection(topic, _TYPES[name],
+                                                                typestore=jazzy)
+                     for name, topic in names.items()}
             level = None
             next_markers = next_diagnostics = None
             previous_ns = None
@@ -125,3 +142,5 @@ def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
                               "node's only")], diagnostic_name)))
     finally:
         bag.close()
+    return [f'scored bag: the recorded {", ".join(replaced)} replaced by the replay\'s'] \
+        if replaced else []
