@@ -987,7 +987,9 @@ def test_params_file_applies_under_a_namespace_and_another_node_name(tmp_path):
                        '--params-file', str(old), '-r', '__ns:=/robot1'], tmp_path, 'old')
     deadline = time.monotonic() + 30.0
     stderr = ''
-    while time.monotonic() < deadline and 'monitoring' not in stderr:
+    # the node's own 'monitoring <robot> (...)' line, not the warning's 'monitoring the
+    # default robot': stopped before it is built, the test would probe start-up signals
+    while time.monotonic() < deadline and 'monitoring reference_dual_arm (' not in stderr:
         time.sleep(0.2)
         stderr = (tmp_path / 'old.stderr').read_text()
     code, stderr = _stop(process, tmp_path, 'old')

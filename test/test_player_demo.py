@@ -96,7 +96,9 @@ def test_player_refuses_a_bag_without_playable_topics(ros, tmp_path):
 
 
 def test_demo_shows_margins_and_alarm_transitions():
-    run = subprocess.run([sys.executable, '-m', 'tosm_monitor.demo', '--rate', '4'],
+    # 2x: the node takes 1 kHz of joint states; at 4x (2 kHz) a loaded CI host left it
+    # behind the odometry and the brake's alarms unscored (CI, 2026-12-23)
+    run = subprocess.run([sys.executable, '-m', 'tosm_monitor.demo', '--rate', '2'],
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                          timeout=120)
     assert run.returncode == 0, run.stdout

@@ -849,6 +849,7 @@ def _run(node_class: type, args: Optional[List[str]], program: str) -> int:
         if node is not None:
             node.destroy_node()
         ros_context.try_shutdown()
+        ros_context.ignore_late_signals()
     return code
 
 

@@ -1,5 +1,7 @@
 """Shutting the rclpy context down once, whoever gets there first."""
 
+import signal
+
 import rclpy
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
@@ -19,3 +21,17 @@ def try_shutdown() -> None:
         if rclpy.ok():
             raise
         rclpy.try_shutdown()      # now a no-op shutdown that resets rclpy's default context
+
+
+def ignore_late_signals() -> None:
+    """
+    Ignore SIGINT and SIGTERM from here on: the process is shutting down.
+
+    Measured: a SIGINT while the node was being built (after ``rclpy.init``) was handled,
+    ``main`` returned 0, and yet the process then died of SIGINT at interpreter exit (exit
+    -2, no traceback) in 4 of 6 trials; with the signals ignored once the context is shut
+    down, in 1 of 6.  The rest happens inside rclpy's signal handling or CPython's
+    finalisation and is not explained here.  Ignoring is safe: nothing is left to stop.
+    """
+    for number in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(number, signal.SIG_IGN)
