@@ -567,6 +567,8 @@ class TosmMonitorNode(Node):
             live.log('time_to_critical', messages.time_to_critical, time_ns)
 
     def _log_transition(self, output: MonitorOutput) -> None:
+        if not self.context.ok():
+            return        # shutting down: rcl fails every log line ("context is invalid")
         tr = output.transition
         text = (f'alarm {tr.previous.name} -> {tr.level.name} at t = '
                 f'{tr.time - self.monitor.first_stamp:+.3f} s: '
@@ -609,11 +611,15 @@ class TosmMonitorNode(Node):
 
     def _on_stale_timer(self) -> None:
         """No margin for ``stale_timeout``: the alarm goes STALE, naming the cause."""
+        if not self.context.ok():
+            return        # shutting down: rcl fails every log line ("context is invalid")
         self._stale_timer.cancel()        # until the next margin restarts it
         if self._published_alarm is not None:
             self._publish_alarm(None, self._stale_reason(self._now()))
 
     def _on_diagnostics_timer(self) -> None:
+        if not self.context.ok():
+            return        # shutting down: rcl fails every log line ("context is invalid")
         now = self._now()
         fresh = self._fresh()
         if not fresh and self._published_alarm is not None:
@@ -719,6 +725,8 @@ class TosmMonitorNode(Node):
         return f'no margin for {now - self._last_output_receipt:.2f} s: {problem}'
 
     def _on_markers_timer(self) -> None:
+        if not self.context.ok():
+            return        # shutting down: rcl fails every log line ("context is invalid")
         last = self.monitor.last_output
         live = self._live is not None and self._live.wants('markers')
         if (last is None or not self._fresh()
@@ -735,6 +743,8 @@ class TosmMonitorNode(Node):
             self._log_live_now('markers', markers, last.stamp_ns or round(last.stamp * 1e9))
 
     def _on_log_timer(self) -> None:
+        if not self.context.ok():
+            return        # shutting down: rcl fails every log line ("context is invalid")
         last = self.monitor.last_output
         if last is None or not self._fresh():
             self.get_logger().info(f'no margin: {self._stale_reason(self._now())}')
