@@ -40,24 +40,34 @@ def _calls(name: str) -> list:
 
 
 def test_the_node_it_starts_is_installed():
-    (node,) = _calls('Node')
-    assert node['package'] == 'tosm_monitor' == re.search(
-        r'<name>(\w+)</name>', (ROOT / 'package.xml').read_text()).group(1)
-    scripts = re.findall(r"'(\w+) = tosm_monitor\.[\w.]+:main'", (ROOT / 'setup.py').read_text())
-    assert node['executable'] in scripts
-    assert node['name'] == 'tosm_monitor'
-    assert "LaunchConfiguration('namespace')" in node['namespace']
-    assert "LaunchConfiguration('params_file')" in node['parameters']
-    assert "'use_sim_time'" in node['parameters']
+    """The plain node unless ``lifecycle``, the managed one if it: both installed."""
+    scripts = re.findall(r"'(\w+) = tosm_monitor\.[\w.]+:main\w*'",
+                         (ROOT / 'setup.py').read_text())
+    source = LAUNCH.read_text()
+    assert "parameters = [LaunchConfiguration('params_file')" in source
+    assert "'use_sim_time'" in source
+    for call, executable, condition in (
+            ('Node', 'tosm_monitor_node', "UnlessCondition(LaunchConfiguration('lifecycle'))"),
+            ('LifecycleNode', 'tosm_monitor_lifecycle_node',
+             "IfCondition(LaunchConfiguration('lifecycle'))")):
+        (node,) = _calls(call)
+        assert node['package'] == 'tosm_monitor' == re.search(
+            r'<name>(\w+)</name>', (ROOT / 'package.xml').read_text()).group(1)
+        assert node['executable'] == executable and executable in scripts
+        assert node['name'] == 'tosm_monitor'
+        assert "LaunchConfiguration('namespace')" in node['namespace']
+        assert node['parameters'] == 'parameters'
+        assert node['condition'] == condition
 
 
 def test_its_arguments_are_declared_and_used():
     declared = {call['_positional'][0]: call for call in _calls('DeclareLaunchArgument')}
-    assert set(declared) == {'robot', 'params_file', 'namespace', 'use_sim_time'}
+    assert set(declared) == {'robot', 'params_file', 'namespace', 'use_sim_time', 'lifecycle'}
     used = set(re.findall(r"LaunchConfiguration\('(\w+)'\)", LAUNCH.read_text()))
     assert used == set(declared)
     assert declared['robot']['default_value'] in bundled_robots()
     assert declared['use_sim_time']['default_value'] == 'false'
+    assert declared['lifecycle']['default_value'] == 'false'
 
 
 def test_the_default_params_file_of_every_bundled_robot_applies():
