@@ -271,15 +271,16 @@ class TosmMonitorNode(Node):
             else:
                 self.destroy_publisher(entity)
         self._entities = []
+        self._stop_live_view()
+
+    def _stop_live_view(self) -> None:
         if self._live is not None:
             self._live.close()
             self._live = None
 
     def destroy_node(self) -> None:
         """Stop the live view, if any, then destroy the node."""
-        if self._live is not None:
-            self._live.close()
-            self._live = None
+        self._stop_live_view()
         super().destroy_node()
 
     def _cleanup(self) -> None:
@@ -528,11 +529,7 @@ class TosmMonitorNode(Node):
             if time_left:
                 self._pub_time_to_critical.publish(messages.time_to_critical)
         if self._live is not None:
-            try:
-                self._log_live(output, stamp)
-            except Exception as error:  # a side view must never stop the monitor
-                self.get_logger().error(f'Foxglove live view: {error!r}',
-                                        throttle_duration_sec=5.0)
+            self._live_guarded(self._log_live, output, stamp)
         if output.transition is not None:
             self._log_transition(output)
         if output.level != self._published_alarm:
@@ -596,11 +593,14 @@ class TosmMonitorNode(Node):
 
     def _log_live_now(self, name: str, message, time_ns: Optional[int] = None) -> None:
         """Send ``message`` to a Foxglove client of ``name`` (default log time: now)."""
-        if self._live is None:
-            return
+        if self._live is not None:
+            self._live_guarded(self._live.log, name, message, self.get_clock().now().nanoseconds
+                               if time_ns is None else time_ns)
+
+    def _live_guarded(self, send: Callable[..., None], *args: Any) -> None:
+        """Run ``send(*args)`` for the live view; log, never raise: it must not stop the node."""
         try:
-            self._live.log(name, message, self.get_clock().now().nanoseconds
-                           if time_ns is None else time_ns)
+            send(*args)
         except Exception as error:  # a side view must never stop the monitor
             self.get_logger().error(f'Foxglove live view: {error!r}', throttle_duration_sec=5.0)
 
@@ -627,9 +627,8 @@ class TosmMonitorNode(Node):
         values = []
         last = self.monitor.last_output
         if last is not None:
-            values += [('margin', f'{float(last.result.margin):.4f}'),
-                       ('critical_axis', int(last.result.critical_axis) + 1),
-                       ('alarm', last.level.name), ('stamp', f'{last.stamp:.6f}')]
+            values += outputs.margin_values(last.level, float(last.result.margin),
+                                            int(last.result.critical_axis), last.stamp)
         for topic, stats in sorted(self.monitor.stats.items()):
             times = self._receipts.get(topic, [])
             recent = [t for t in times if now - t <= 1.0]

@@ -41,8 +41,8 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 __all__ = ['ALARM_NAME', 'ALARM_TASK', 'DIAGNOSTIC_NAME', 'DIAGNOSTIC_TASK', 'CycleMessages',
            'Time', 'alarm_message', 'axis_array', 'critical_axis_marker', 'diagnostic_array',
-           'STATE_SCALARS', 'hardware_id', 'margin_status', 'markers', 'seconds_to_stamp',
-           'state_names',
+           'STATE_SCALARS', 'hardware_id', 'margin_status', 'margin_values', 'markers',
+           'nanoseconds_to_stamp', 'seconds_to_stamp', 'state_names',
            'status_name']
 
 ALARM_TASK = 'tip-over alarm'
@@ -87,7 +87,7 @@ def _state_template(frame_id: str, names: List[str]) -> Tuple[bytearray, int]:
     rosbags: the exact size) and then writes only the stamp (bytes 4-11, after the CDR
     encapsulation header) and the float64 values (``position``, followed only by the empty
     ``velocity`` and ``effort``: two 4-byte counts) into these bytes, which rclpy publishes
-    as they are.  rclpy would convert every name of every message (~25 µs with 29 names)
+    as they are.  rclpy would convert every name of every message (~31 µs with 29 names)
     and, serialising, return rmw_fastrtps' *estimated* size, with uninitialised bytes after
     the empty float64 sequences that strict readers (rosbags) refuse.
     """
@@ -134,6 +134,11 @@ def seconds_to_stamp(seconds: float) -> Time:
     if nanosec >= 1_000_000_000:
         sec, nanosec = sec + 1, nanosec - 1_000_000_000
     return Time(sec=int(sec), nanosec=nanosec)
+
+
+def nanoseconds_to_stamp(nanoseconds: int) -> Time:
+    """Return a builtin_interfaces/Time for a time in integer nanoseconds (exact)."""
+    return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
 
 
 def axis_array(values: Sequence[float]) -> Float64MultiArray:
@@ -326,6 +331,13 @@ def alarm_message(stamp: Time, level: Optional[AlarmLevel], margin: float, axis:
     status.values = _values([('alarm', 'STALE' if level is None else level.name),
                              ('margin', f'{margin:.6f}'), ('critical_axis', axis + 1)])
     return DiagnosticArray(header=Header(stamp=stamp), status=[status])
+
+
+def margin_values(level: AlarmLevel, margin: float, axis: int, stamp: float
+                  ) -> List[Tuple[str, object]]:
+    """Return the /diagnostics summary values of a margin (``axis`` 0-based; stamp [s])."""
+    return [('margin', f'{margin:.4f}'), ('critical_axis', axis + 1), ('alarm', level.name),
+            ('stamp', f'{stamp:.6f}')]
 
 
 def margin_status(level: AlarmLevel, margin: float, axis: int) -> Tuple[bytes, str]:

@@ -35,10 +35,6 @@ _TYPES = {'state': 'sensor_msgs/msg/JointState', 'margin': 'std_msgs/msg/Float64
           'markers': 'visualization_msgs/msg/MarkerArray'}
 
 
-def _stamp(time_ns: int) -> outputs.Time:
-    return outputs.Time(sec=time_ns // 1_000_000_000, nanosec=time_ns % 1_000_000_000)
-
-
 def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
                      evaluator: StabilityEvaluator, settings: MonitorSettings,
                      markers_period: float = 0.1, diagnostics_period: float = 1.0,
@@ -87,11 +83,12 @@ def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
             level = None
             next_markers = next_diagnostics = None
             previous_ns = None
+            stale_ns = round(stale_timeout * 1e9)
             for k in range(len(series)):
                 output = series.output(k)
                 time_ns = (output.stamp_ns if output.stamp_ns is not None
                            else round(output.stamp * 1e9))
-                stamp = _stamp(time_ns)
+                stamp = outputs.nanoseconds_to_stamp(time_ns)
                 messages.fill(output.result, stamp)
                 messages.fill_state(output.result, output.level,
                                     (settings.warn, settings.critical), k + 1, stamp,
@@ -118,12 +115,12 @@ def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
                                               evaluator.center_of_mass(output.q), header,
                                               settings.warn, settings.critical)
                     writer.write(added['markers'], time_ns, serialize_message(markers))
-                stale_ns = round(stale_timeout * 1e9)
                 if previous_ns is not None and time_ns - previous_ns > stale_ns:
-                    gap = (time_ns - previous_ns) * 1e-9      # the node went STALE here
-                    writer.write(added['diagnostics'], previous_ns + stale_ns, serialize_message(
+                    gap = (time_ns - previous_ns) * 1e-9
+                    stale_at = previous_ns + stale_ns             # the node went STALE here
+                    writer.write(added['diagnostics'], stale_at, serialize_message(
                         outputs.diagnostic_array(
-                            _stamp(previous_ns + stale_ns), DiagnosticStatus.STALE,
+                            outputs.nanoseconds_to_stamp(stale_at), DiagnosticStatus.STALE,
                             f'no margin for {gap:.2f} s: a gap in the data', robot, [],
                             diagnostic_name)))
                     next_diagnostics = None
@@ -136,10 +133,9 @@ def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
                     writer.write(added['diagnostics'], time_ns, serialize_message(
                         outputs.diagnostic_array(
                             stamp, status, text, robot,
-                            [('margin', f'{margin:.4f}'), ('critical_axis', axis + 1),
-                             ('alarm', output.level.name), ('stamp', f'{output.stamp:.6f}'),
-                             ('source', 'tosm_replay: the per-input statistics are the '
-                              "node's only")], diagnostic_name)))
+                            outputs.margin_values(output.level, margin, axis, output.stamp)
+                            + [('source', 'tosm_replay: the per-input statistics are the '
+                                "node's only")], diagnostic_name)))
     finally:
         bag.close()
     return [f'scored bag: the recorded {", ".join(replaced)} replaced by the replay\'s'] \
