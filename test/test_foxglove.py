@@ -20,12 +20,11 @@ import sys
 import time
 
 from bag_helpers import BAGS, TYPESTORE
-from node_helpers import expected_result, joint_names, joint_state, odometry, Probe
-from node_helpers import RELIABLE, tick
+from node_helpers import expected_result, joint_names, joint_state, odometry, tick
 import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
-from test_node import _launch, _stop, PARAMS
+from test_node import _launch, _process_and_probe, PARAMS
 from test_replay import run_replay
 from tosm_monitor import outputs
 from tosm_monitor.check import robot_config_path
@@ -117,17 +116,13 @@ def test_every_topic_and_path_of_the_layout_is_in_the_scored_bag(scored):
 
 
 def test_live_view_serves_the_outputs_over_the_foxglove_protocol(tmp_path):
-    process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--foxglove', '0',
-                       '--foxglove-host', '127.0.0.1', '--ros-args', '--params-file',
-                       str(PARAMS / 'reference_dual_arm.yaml'), '-p', 'estimator:=lowpass',
-                       '-p', 'diagnostics_period:=0.2'], tmp_path, 'live')
-    probe = None
     names = joint_names()
     home = RobotModel.load(robot_config_path('reference_dual_arm')).posture('home')
     dq = np.linspace(-0.3, 0.3, len(names))
-    try:
-        probe = Probe(qos=RELIABLE)
-        probe.wait_connected(timeout=30.0)
+    with _process_and_probe([sys.executable, '-m', 'tosm_monitor.node', '--foxglove', '0',
+                             '--foxglove-host', '127.0.0.1', '--ros-args', '--params-file',
+                             str(PARAMS / 'reference_dual_arm.yaml'), '-p', 'estimator:=lowpass',
+                             '-p', 'diagnostics_period:=0.2'], tmp_path, 'live') as (_, probe):
         deadline = time.monotonic() + 20.0
         found = None
         while found is None:                 # port 0: the one the server took, from its log
@@ -177,11 +172,6 @@ def test_live_view_serves_the_outputs_over_the_foxglove_protocol(tmp_path):
                 topic = wanted[subscription]
                 received[topic].append(TYPESTORE.deserialize_cdr(
                     bytes(frame[13:]), channels[topic]['schemaName']))
-    finally:
-        if probe is not None:
-            probe.close()
-        code, stderr = _stop(process, tmp_path, 'live')
-    assert code == 0, stderr
     states = received['/tosm_monitor/state']
     assert len(states) >= 50
     margin = float(expected_result(home, dq).margin)

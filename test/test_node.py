@@ -1101,28 +1101,37 @@ def test_stale_exactly_stale_timeout_after_the_last_margin(tmp_path):
 
 
 @contextlib.contextmanager
-def _node_and_probe(tmp_path, name: str, *parameters: str):
+def _process_and_probe(command, tmp_path, name: str, connect: bool = True):
     """
-    Run the node as its own process (reference params file plus ``-p`` ``parameters``).
+    Run ``command`` (a node) as its own process, with a probe in this one.
 
-    Yields a connected probe; afterwards the node must exit with code 0 on Ctrl-C and
-    without a RuntimeWarning (numpy's, from an overflow).
+    Yields (process, probe), the probe connected to the node's topics if ``connect``;
+    afterwards the node must exit with code 0 on Ctrl-C, without a traceback or a
+    RuntimeWarning (numpy's, from an overflow).  Its stderr is ``tmp_path/<name>.stderr``.
     """
-    overrides = [item for p in parameters for item in ('-p', p)]
-    process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
-                       '--params-file', str(PARAMS / 'reference_dual_arm.yaml'), *overrides],
-                      tmp_path, name)
+    process = _launch(command, tmp_path, name)
     probe = None
     try:
         probe = Probe(qos=RELIABLE)
-        probe.wait_connected(timeout=30.0)
-        yield probe
+        if connect:
+            probe.wait_connected(timeout=30.0)
+        yield process, probe
     finally:
         if probe is not None:
             probe.close()
         code, stderr = _stop(process, tmp_path, name)
     assert code == 0, stderr
-    assert 'RuntimeWarning' not in stderr
+    assert 'Traceback' not in stderr and 'RuntimeWarning' not in stderr, stderr
+
+
+@contextlib.contextmanager
+def _node_and_probe(tmp_path, name: str, *parameters: str):
+    """Run the node (reference params file plus ``-p`` ``parameters``); yield a probe."""
+    overrides = [item for p in parameters for item in ('-p', p)]
+    with _process_and_probe([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
+                             '--params-file', str(PARAMS / 'reference_dual_arm.yaml'),
+                             *overrides], tmp_path, name) as (_, probe):
+        yield probe
 
 
 def _stream(probe, stamps, joint_states=None, odometries=None) -> None:

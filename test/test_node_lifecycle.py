@@ -23,7 +23,7 @@ from node_helpers import RELIABLE, tick
 import numpy as np
 import pytest
 from rcl_interfaces.srv import ListParameters
-from test_node import _launch, _stop, PARAMS
+from test_node import _process_and_probe, PARAMS
 from tosm_monitor.check import robot_config_path
 from tosm_monitor.robot import RobotModel
 
@@ -81,12 +81,10 @@ def _stream(probe: Probe, ticks, q) -> None:
 
 
 def test_lifecycle_transitions_create_and_destroy_the_monitor(tmp_path):
-    process = _launch([sys.executable, *LIFECYCLE, '--ros-args', '--params-file',
-                       str(PARAMS / 'reference_dual_arm.yaml'), '-p', 'estimator:=lowpass',
-                       '-p', 'stale_timeout:=0.5'], tmp_path, 'managed')
-    probe = None
-    try:
-        probe = Probe(qos=RELIABLE)
+    with _process_and_probe([sys.executable, *LIFECYCLE, '--ros-args', '--params-file',
+                             str(PARAMS / 'reference_dual_arm.yaml'), '-p', 'estimator:=lowpass',
+                             '-p', 'stale_timeout:=0.5'], tmp_path, 'managed',
+                            connect=False) as (_, probe):
         life = _Lifecycle(probe)
         home = RobotModel.load(robot_config_path('reference_dual_arm')).posture('home')
         # unconfigured: the lifecycle services only
@@ -163,31 +161,18 @@ def test_lifecycle_transitions_create_and_destroy_the_monitor(tmp_path):
         assert probe.spin_until(lambda: _subscribers(probe, '/joint_states') == 0
                                 and _publishers(probe, f'{NODE}/alarm') == 0)
         assert any('shutting down' in s.message for s in probe.alarms[alarms:])
-    finally:
-        if probe is not None:
-            probe.close()
-        code, stderr = _stop(process, tmp_path, 'managed')
-    assert code == 0, stderr
-    assert 'Traceback' not in stderr
 
 
 def test_a_robot_model_that_cannot_be_loaded_fails_configure(tmp_path):
-    process = _launch([sys.executable, *LIFECYCLE, '--ros-args', '-p',
-                       'robot_config:=no_such_robot'], tmp_path, 'bad')
-    probe = None
-    try:
-        probe = Probe(qos=RELIABLE)
+    with _process_and_probe([sys.executable, *LIFECYCLE, '--ros-args', '-p',
+                             'robot_config:=no_such_robot'], tmp_path, 'bad',
+                            connect=False) as (process, probe):
         life = _Lifecycle(probe)
         assert not life.transition(Transition.TRANSITION_CONFIGURE)
         assert life.state() == State.PRIMARY_STATE_UNCONFIGURED
         assert process.poll() is None                 # alive, still managed
-    finally:
-        if probe is not None:
-            probe.close()
-        code, stderr = _stop(process, tmp_path, 'bad')
-    assert code == 0, stderr
+    stderr = (tmp_path / 'bad.stderr').read_text()
     assert 'configure failed: ' in stderr and 'no_such_robot' in stderr
-    assert 'Traceback' not in stderr
 
 
 def test_an_activation_that_fails_is_undone(tmp_path):
@@ -196,12 +181,10 @@ def test_an_activation_that_fails_is_undone(tmp_path):
         taken.bind(('127.0.0.1', 0))
         taken.listen()
         port = taken.getsockname()[1]
-        process = _launch([sys.executable, *LIFECYCLE, '--foxglove', str(port),
-                           '--foxglove-host', '127.0.0.1', '--ros-args', '--params-file',
-                           str(PARAMS / 'reference_dual_arm.yaml')], tmp_path, 'port')
-        probe = None
-        try:
-            probe = Probe(qos=RELIABLE)
+        with _process_and_probe([sys.executable, *LIFECYCLE, '--foxglove', str(port),
+                                 '--foxglove-host', '127.0.0.1', '--ros-args',
+                                 '--params-file', str(PARAMS / 'reference_dual_arm.yaml')],
+                                tmp_path, 'port', connect=False) as (process, probe):
             life = _Lifecycle(probe)
             assert life.transition(Transition.TRANSITION_CONFIGURE)
             assert not life.transition(Transition.TRANSITION_ACTIVATE)
@@ -212,10 +195,5 @@ def test_an_activation_that_fails_is_undone(tmp_path):
             probe.wait_status('alarm', lambda s: s.values['alarm'] == 'STALE'
                               and 'activation failed' in s.message)
             assert process.poll() is None
-        finally:
-            if probe is not None:
-                probe.close()
-            code, stderr = _stop(process, tmp_path, 'port')
-    assert code == 0, stderr
+    stderr = (tmp_path / 'port.stderr').read_text()
     assert f'activate failed: --foxglove: cannot serve on 127.0.0.1:{port}' in stderr
-    assert 'Traceback' not in stderr

@@ -17,13 +17,13 @@ import sys
 import time
 
 from node_helpers import core, expected_result, Harness, joint_names, joint_state, key
-from node_helpers import odometry, Probe, RECORD, RELIABLE, tick
+from node_helpers import odometry, RECORD, tick
 import numpy as np
 import pytest
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
-from test_node import _launch, _stop, PARAMS
+from test_node import _process_and_probe, PARAMS
 from tosm_monitor import outputs
 from tosm_monitor.alarms import AlarmLevel
 
@@ -176,12 +176,10 @@ def test_a_consumer_gets_each_cycle_whole_and_counts_what_it_missed(tmp_path):
     Every message it gets is one whole cycle (all values the core's for its stamp), and the
     jumps of ``sequence`` add up to the cycles it missed.
     """
-    process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
-                       '--params-file', str(PARAMS / 'reference_dual_arm.yaml'),
-                       '-p', 'estimator:=lowpass'], tmp_path, 'state')
-    probe = None
-    try:
-        probe = Probe(qos=RELIABLE)
+    with _process_and_probe([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
+                             '--params-file', str(PARAMS / 'reference_dual_arm.yaml'),
+                             '-p', 'estimator:=lowpass'], tmp_path, 'state',
+                            connect=False) as (_, probe):
         newest = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                             reliability=ReliabilityPolicy.RELIABLE)
         states = []
@@ -211,11 +209,6 @@ def test_a_consumer_gets_each_cycle_whole_and_counts_what_it_missed(tmp_path):
         last_tick = tick(k + 199)
         assert probe.spin_until(lambda: states and key(states[-1].header.stamp) == last_tick
                                 and key(probe.zmp[-1].header.stamp) == last_tick, 20.0)
-    finally:
-        if probe is not None:
-            probe.close()
-        code, stderr = _stop(process, tmp_path, 'state')
-    assert code == 0, stderr
     got = states[first:]
     assert len(got) >= 2
     for msg in got:
