@@ -7,7 +7,7 @@ import threading
 import time
 
 from bag_helpers import assert_bags_equivalent, joint_state, odometry, Record, SECOND
-from bag_helpers import write_bag
+from bag_helpers import BAGS, write_bag
 import numpy as np
 import pytest
 import rclpy
@@ -93,6 +93,20 @@ def test_player_refuses_a_bag_without_playable_topics(ros, tmp_path):
         writer.add_connection('/chatter', 'std_msgs/msg/String', typestore=TYPESTORE)
     with pytest.raises(ValueError, match='no JointState'):
         BagPlayer([bag])
+
+
+def test_player_publishes_with_the_history_depth_asked_for(ros):
+    player = BagPlayer([BAGS / 'reference_reach_brake'], depth=5000)
+    try:
+        played = {c.topic for c in player.connections}
+        depths = {p.topic_name: p.qos_profile.depth for p in player.publishers
+                  if p.topic_name in played}
+        assert depths == {'/joint_states': 5000, '/odom': 5000}
+    finally:
+        player.close()
+        player.destroy_node()
+    with pytest.raises(ValueError, match='depth'):
+        BagPlayer([BAGS / 'reference_reach_brake'], depth=0)
 
 
 def test_demo_shows_margins_and_alarm_transitions():

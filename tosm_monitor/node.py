@@ -35,6 +35,7 @@ still reported on its own side.
 from __future__ import annotations
 
 import argparse
+import copy
 import gc
 from pathlib import Path
 import sys
@@ -55,6 +56,7 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.subscription import Subscription
 from rclpy.timer import Timer
 from rclpy.utilities import remove_ros_args
@@ -175,8 +177,9 @@ class TosmMonitorNode(Node):
         # ~/alarm lives from configure to cleanup: latched, it tells a late subscriber that an
         # inactive (lifecycle) monitor is STALE, and why, rather than nothing.
         self._pub_alarm = self.create_publisher(
-            DiagnosticArray, '~/alarm', LATCHED_QOS,
-            event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
+            DiagnosticArray, '~/alarm', copy.copy(LATCHED_QOS),
+            event_callbacks=PublisherEventCallbacks(use_default_callbacks=False),
+            qos_overriding_options=QoSOverridingOptions.with_default_policies())
         self._published_alarm: Optional[object] = ()   # () = nothing published yet
         self._alarm_message = None
         self.get_logger().info(
@@ -193,7 +196,11 @@ class TosmMonitorNode(Node):
         quiet = {'event_callbacks': PublisherEventCallbacks(use_default_callbacks=False)}
 
         def publisher(msg_type, topic, qos=OUTPUT_QOS):
-            self._entities.append(self.create_publisher(msg_type, topic, qos, **quiet))
+            # qos_overrides.<topic>.publisher.{history,depth,reliability}: e.g. a deeper
+            # queue for a recorder on a loaded machine.
+            self._entities.append(self.create_publisher(
+                msg_type, topic, copy.copy(qos), **quiet,
+                qos_overriding_options=QoSOverridingOptions.with_default_policies()))
             return self._entities[-1]
         self._pub_state = publisher(JointState, '~/state')
         self._pub_margin = publisher(Float64, '~/margin')
@@ -216,12 +223,15 @@ class TosmMonitorNode(Node):
         self._last_output_receipt: Optional[float] = None
         self._receipts: Dict[str, List[float]] = {}
         self._compute_us: List[float] = []
-        # Best-effort, volatile inputs match any publisher: no QoS event to report.
+        # Best-effort, volatile inputs match any publisher: no QoS event to report.  A user
+        # may still ask for reliable inputs or a deeper queue, the ROS 2 way: the read-only
+        # parameters qos_overrides.<topic>.subscription.{history,depth,reliability}.
         inputs = SubscriptionEventCallbacks(use_default_callbacks=False)
 
         def subscribe(msg_type, topic, callback):
             self._entities.append(self.create_subscription(
-                msg_type, topic, callback, INPUT_QOS, event_callbacks=inputs))
+                msg_type, topic, callback, copy.copy(INPUT_QOS), event_callbacks=inputs,
+                qos_overriding_options=QoSOverridingOptions.with_default_policies()))
         for topic in p['joint_state_topics']:
             subscribe(JointState, topic, lambda msg, t=topic: self._on_joint_state(msg, t))
         if p['odom_topic']:

@@ -30,8 +30,7 @@ __all__ = ['BagPlayer', 'main']
 PLAYED_TYPES = {'sensor_msgs/msg/JointState': ('sensor_msgs.msg', 'JointState'),
                 'nav_msgs/msg/Odometry': ('nav_msgs.msg', 'Odometry'),
                 'sensor_msgs/msg/Imu': ('sensor_msgs.msg', 'Imu')}
-QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                 reliability=ReliabilityPolicy.RELIABLE)
+DEPTH = 100
 
 
 def _message_class(msgtype: str):
@@ -51,14 +50,24 @@ class BagPlayer(Node):
         Playback speed factor (2 = twice as fast).
     topics
         Topics to play (default: every JointState, Odometry and Imu topic).
+    keep_stamps
+        Publish the recorded header stamps (default: shifted to now).
+    depth
+        History depth of the reliable publishers [messages]: how far a subscriber may fall
+        behind before it loses messages.
 
     """
 
     def __init__(self, paths: Sequence[Path], rate: float = 1.0,
-                 topics: Optional[Sequence[str]] = None, keep_stamps: bool = False):
-        super().__init__('tosm_player')
+                 topics: Optional[Sequence[str]] = None, keep_stamps: bool = False,
+                 depth: int = DEPTH):
         if not rate > 0.0:
             raise ValueError(f'rate must be > 0, got {rate}')
+        if depth < 1:
+            raise ValueError(f'depth must be >= 1, got {depth}')
+        super().__init__('tosm_player')
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                         reliability=ReliabilityPolicy.RELIABLE)
         self.rate = rate
         self.keep_stamps = keep_stamps
         self._reader = AnyReader([Path(p) for p in paths],
@@ -72,7 +81,7 @@ class BagPlayer(Node):
         for connection in self.connections:
             if connection.topic not in self._topic_publishers:
                 self._topic_publishers[connection.topic] = self.create_publisher(
-                    _message_class(connection.msgtype), connection.topic, QOS)
+                    _message_class(connection.msgtype), connection.topic, qos)
         self.start_ns = self._reader.start_time
         self.duration_ns = max(1, self._reader.end_time - self._reader.start_time)
         self.published = 0
@@ -123,6 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--topics', nargs='*', help='topics to play (default: all supported)')
     parser.add_argument('--keep-stamps', action='store_true',
                         help='publish the recorded header stamps unchanged')
+    parser.add_argument('--qos-depth', type=int, default=DEPTH,
+                        help='history depth of the reliable publishers (default %(default)s)')
     return parser
 
 
@@ -133,7 +144,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     player = None
     code = 0
     try:
-        player = BagPlayer(args.bags, args.rate, args.topics, args.keep_stamps)
+        player = BagPlayer(args.bags, args.rate, args.topics, args.keep_stamps,
+                           args.qos_depth)
         topics = sorted({c.topic for c in player.connections})
         player.get_logger().info(f'playing {[str(b) for b in args.bags]} '
                                  f'({player.duration_ns * 1e-9:.1f} s, topics {topics}) '
