@@ -23,8 +23,9 @@ import numpy as np
 import pytest
 from tosm_monitor import replay
 from tosm_monitor.parameters import (load_params_file, parameter_table, ParameterValueError,
-                                     params_files, parse_override, section_applies,
-                                     unused_params_files, validate_parameters)
+                                     params_files, parse_override, QOS_OVERRIDES,
+                                     section_applies, unused_params_files,
+                                     validate_parameters)
 from tosm_monitor.robot import load_robot_config
 import yaml
 
@@ -115,6 +116,13 @@ def test_bundled_params_files_validate():
         assert validate_parameters(values, parameter_table(config), str(path)) == values
 
 
+def test_the_replay_accepts_and_ignores_the_nodes_qos_overrides():
+    table = parameter_table(load_robot_config(replay.robot_config_path('tiago_dual')))
+    values = {'warn_threshold': 0.4,
+              'qos_overrides./joint_states.subscription.reliability': 'reliable'}
+    assert validate_parameters(values, table) == {'warn_threshold': 0.4}
+
+
 def test_the_node_and_the_replay_share_one_table():
     """The node declares exactly the table the replay checks, with its defaults."""
     import rclpy
@@ -138,7 +146,9 @@ def test_the_node_and_the_replay_share_one_table():
             node.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
-    assert set(declared) - {'use_sim_time', 'start_type_description_service'} == set(table)
+    qos = {name for name in declared if name.startswith(QOS_OVERRIDES)}
+    assert set(declared) - {'use_sim_time', 'start_type_description_service'} - qos == set(table)
+    assert 'qos_overrides./joint_states.subscription.reliability' in qos
     assert declared['robot_config'] == 'tiago_dual'
     for name, spec in table.items():
         if name != 'robot_config':

@@ -69,8 +69,8 @@ from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sam
                                       odometry_sample)
 from tosm_monitor.monitor import MonitorOutput, StabilityMonitor
 from tosm_monitor.parameters import (check_together, monitor_settings, parameter_table,
-                                     ParameterValueError, ROBOT_CONFIG, unused_params_files,
-                                     validate_parameters)
+                                     ParameterValueError, QOS_OVERRIDES, ROBOT_CONFIG,
+                                     unused_params_files, validate_parameters)
 from tosm_monitor.robot import ConfigError, Payload, RobotModel
 from tosm_monitor.stability import StabilityEvaluator
 from visualization_msgs.msg import Marker, MarkerArray
@@ -339,7 +339,7 @@ class TosmMonitorNode(Node):
         """
         overrides = getattr(self, '_parameter_overrides', {})   # no public view in rclpy
         unused = {name: override.value for name, override in overrides.items()
-                  if not self.has_parameter(name) and not name.startswith('qos_overrides.')}
+                  if not self.has_parameter(name) and not name.startswith(QOS_OVERRIDES)}
         for name, value in sorted(unused.items()):
             try:
                 validate_parameters({name: value}, parameter_table(config))

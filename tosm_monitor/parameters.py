@@ -199,6 +199,8 @@ ROBOT_CONFIG = ParameterSpec('reference_dual_arm', 'bundled robot name or robot 
 ROS_PARAMETERS = {'use_sim_time': ParameterSpec(False, "ROS's own: the node clock follows "
                                                 '/clock (the replay uses message stamps)')}
 """Parameters every rclpy node has; accepted in files, not used by the replay."""
+QOS_OVERRIDES = 'qos_overrides.'
+"""Prefix of the node's QoS override parameters (rclpy's); accepted, not used by the replay."""
 
 
 def parameter_table(config: Any = None, arms: Optional[Iterable[str]] = None
@@ -310,7 +312,8 @@ def validate_parameters(values: Mapping[str, Any], table: Mapping[str, Parameter
     Parameters
     ----------
     values
-        Parameter values by name (from a params file and ``-p`` overrides).
+        Parameter values by name (from a params file and ``-p`` overrides); the node's
+        ``qos_overrides.*`` are left out of the result.
     table
         ``parameter_table`` of the robot.
     source
@@ -326,6 +329,9 @@ def validate_parameters(values: Mapping[str, Any], table: Mapping[str, Parameter
     known = dict(table)
     known.update(ROS_PARAMETERS)
     where = f' (in {source})' if source else ''
+    # QoS overrides (any topic name) change how the node talks, not what it computes.
+    values = {name: value for name, value in values.items()
+              if not name.startswith(QOS_OVERRIDES)}
     for name, value in values.items():
         spec = known.get(name)
         if spec is None:
