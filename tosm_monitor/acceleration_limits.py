@@ -1,0 +1,287 @@
+"""
+Admissible planar base accelerations: the exact set that keeps every φ_i >= φ_min (R13).
+
+Pure numpy + Pinocchio, no ROS; the node, the governor and the replay share it.
+
+Derivation (README R13).  For a fixed configuration, velocity and joint accelerations, the
+ground wrench is affine in the platform's spatial acceleration a_0 (the time derivative of
+the twist's components in B, as everywhere in the core):
+
+    W_c(a_0) = RNEA(q, v, [a_0 - g; ddq]) = W_c(0) + M_00(q) a_0,
+
+M_00 the upper-left 6 × 6 block of the joint-space inertia matrix (CRBA): the composite
+spatial inertia of the whole robot about B's origin (without the platform's own inertia
+when ``platform_inertia`` is off, R6).  So every margin is affine in a_0 (R4, R5):
+
+    φ_i(a_0) = φ_i(0) + G_i a_0,    G_i = L_i^T M_00 / TOM_norm.
+
+Over the planar accelerations u = (a_x, a_y, α_z) (accel components 0, 1 and 5; the others
+held at the state's values), {u : φ_i(u) >= φ_min for every i} is a convex polygon (prism):
+the intersection of the half-spaces -G_i,u u <= φ_i(u = 0) - φ_min.  Along any direction w
+the admissible scalings s w form one interval [low, high]; the braking that keeps the
+path's curvature (v and ω scaled together, as a velocity smoother with ``scale_velocities``
+does) is the direction w = -(v_x, v_y, ω_z), and s is then the rate at which the twist's
+scale falls from 1 to 0 [1/s].  The velocity terms of W_c(0) shrink as the robot slows, so
+the braking rate is the smallest over twists λ (v_x, v_y, ω_z), λ from 1 to 0 (exact at those
+samples; between them the margins are smooth in λ).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+from typing import NamedTuple, Optional, Sequence
+
+import numpy as np
+import pinocchio as pin
+
+from tosm_monitor.stability import StabilityEvaluator
+
+__all__ = ['AccelerationLimits', 'AdmissibleSet', 'Braking', 'Interval', 'PLANAR']
+
+PLANAR = (0, 1, 5)
+"""Indices of (a_x, a_y, α_z) in the core's 6-vector accel."""
+_TINY_GAIN = 1e-12      # [1/(m/s²)] a gain below this does not bound a direction
+BRAKING_SAMPLES = 5     # twist scales λ in [0, 1] at which the braking rate is checked
+
+
+class Interval(NamedTuple):
+    """Admissible scalings s of a direction: [low, high] (NaN, NaN when empty) [-]."""
+
+    low: float
+    high: float
+
+    @property
+    def empty(self) -> bool:
+        """Return True when no scaling is admissible."""
+        return math.isnan(self.low)
+
+
+@dataclass(frozen=True)
+class AdmissibleSet:
+    """
+    The planar base accelerations u = (a_x, a_y, α_z) that keep every φ_i >= φ_min.
+
+    Attributes
+    ----------
+    gains
+        (n, 3) dφ_i/du [1/(m/s²), 1/(m/s²), 1/(rad/s²)].
+    margins0
+        (n,) φ_i at u = 0, the other accel components as in the state [-].
+    phi_min
+        The threshold [-].
+    current
+        (3,) the state's own u [m/s², m/s², rad/s²].
+
+    Notes
+    -----
+    Half-spaces A u <= b with A = -gains, b = margins0 - phi_min (``halfspaces``).
+
+    """
+
+    gains: np.ndarray
+    margins0: np.ndarray
+    phi_min: float
+    current: np.ndarray
+
+    def halfspaces(self) -> tuple:
+        """Return (A, b): the set is {u : A u <= b}, A (n, 3), b (n,)."""
+        return -self.gains, self.margins0 - self.phi_min
+
+    def margins(self, u: Sequence[float]) -> np.ndarray:
+        """Return φ_i at planar acceleration(s) ``u`` (..., 3) [-], exactly (affine)."""
+        return self.margins0 + np.asarray(u, dtype=float) @ self.gains.T
+
+    def contains(self, u: Sequence[float]) -> bool:
+        """Return True if ``u`` keeps every φ_i >= φ_min."""
+        return bool(np.all(self.margins(u) >= self.phi_min))
+
+    def interval(self, direction: Sequence[float]) -> Interval:
+        """
+        Return the scalings s >= 0 for which s · direction is admissible.
+
+        ``direction`` (3,) [m/s², m/s², rad/s² per unit s].  ``high`` is inf when nothing
+        bounds it; ``low`` > 0 when even u = 0 is not admissible but enough of this
+        acceleration would be (NaN, NaN: none is).
+        """
+        rate = self.gains @ np.asarray(direction, dtype=float)    # dφ_i/ds
+        slack = self.margins0 - self.phi_min                      # φ_i(0) - φ_min
+        low, high = 0.0, math.inf
+        for r, b in zip(rate.tolist(), slack.tolist()):
+            if r > _TINY_GAIN:                 # φ_i rises with s: s >= -b / r
+                low = max(low, -b / r)
+            elif r < -_TINY_GAIN:              # φ_i falls with s: s <= b / -r
+                high = min(high, b / -r)
+            elif b < 0.0:                      # below φ_min whatever s
+                return Interval(math.nan, math.nan)
+        if low > high:
+            return Interval(math.nan, math.nan)
+        return Interval(low, high)
+
+    def limit(self, direction: Sequence[float]) -> float:
+        """
+        Return the largest admissible s >= 0 along ``direction`` with [0, s] admissible.
+
+        0.0 when u = 0 itself is not admissible (no acceleration along it is safe to ask for).
+        """
+        interval = self.interval(direction)
+        if interval.empty or interval.low > 0.0:
+            return 0.0
+        return interval.high
+
+    def section(self, alpha: float = 0.0, bound: float = 100.0) -> np.ndarray:
+        """
+        Return the vertices (k, 2) [m/s²] of the set's section at α_z = ``alpha``.
+
+        Counter-clockwise; clipped to |a_x|, |a_y| <= ``bound`` where the set is unbounded;
+        empty (0, 2) when the section is.
+        """
+        a, b = self.halfspaces()
+        b = b - a[:, 2] * alpha
+        a = a[:, :2]
+        box = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+        a = np.vstack([a, box])
+        b = np.concatenate([b, np.full(4, bound)])
+        # A handful of half-planes: every pairwise intersection, kept if feasible (no
+        # polygon-clipping library is among the dependencies, and this is 10 lines).
+        points = []
+        for i in range(len(a)):
+            for j in range(i + 1, len(a)):
+                matrix = np.array([a[i], a[j]])
+                if abs(np.linalg.det(matrix)) < 1e-12:
+                    continue
+                point = np.linalg.solve(matrix, [b[i], b[j]])
+                if np.all(a @ point <= b + 1e-9 * (1.0 + np.abs(b))):
+                    points.append(point)
+        if not points:
+            return np.zeros((0, 2))
+        points = np.unique(np.round(np.array(points), 12), axis=0)
+        centre = points.mean(axis=0)
+        order = np.argsort(np.arctan2(points[:, 1] - centre[1], points[:, 0] - centre[0]))
+        return points[order]
+
+
+class Braking(NamedTuple):
+    """
+    A stop from the current twist with its curvature kept, at the admissible rate.
+
+    Attributes
+    ----------
+    rate
+        Fall rate of the twist's scale [1/s] (inf: nothing bounds it; 0: not admissible).
+    deceleration
+        Linear deceleration of B's origin [m/s²] (rate × |v|).
+    yaw_deceleration
+        Of the yaw rate [rad/s²] (rate × |ω_z|).
+    time
+        Time to stop [s] (0 at rest; inf when no braking is admissible).
+    distance
+        Path length of B's origin until it stops [m].
+
+    """
+
+    rate: float
+    deceleration: float
+    yaw_deceleration: float
+    time: float
+    distance: float
+
+
+class AccelerationLimits:
+    """
+    Admissible planar base accelerations of a configured robot (README R13).
+
+    Parameters
+    ----------
+    evaluator
+        The core evaluator (its robot, payloads, TOM_norm and ``platform_inertia``).
+
+    """
+
+    def __init__(self, evaluator: StabilityEvaluator):
+        self.evaluator = evaluator
+        self.model = evaluator.model
+        self.data = self.model.createData()
+        self._lines_t = np.ascontiguousarray(evaluator.polygon.plucker.T)     # (6, n)
+
+    def gains(self, q: Sequence[float]) -> np.ndarray:
+        """
+        Return G (n, 6) = L^T M_00(q) / TOM_norm: dφ_i / d accel [1/(m/s²), 1/(rad/s²)].
+
+        M_00 from Pinocchio's CRBA (upper triangle, made symmetric); without the
+        platform's inertia (R6) when the evaluator leaves it out.
+        """
+        evaluator = self.evaluator
+        mass = pin.crba(self.model, self.data, evaluator.robot.configuration(q))
+        block = np.triu(mass[:6, :6])
+        block = block + np.triu(block, 1).T
+        if not evaluator.platform_inertia:
+            block = block - self.model.inertias[1].matrix()
+        return (block @ self._lines_t).T * (1.0 / evaluator.tom_norm)
+
+    def admissible_set(self, q, dq=None, ddq=None, twist=None, accel=None, gravity=None,
+                       phi_min: float = 0.0, gains: Optional[np.ndarray] = None
+                       ) -> AdmissibleSet:
+        """
+        Return the admissible set of the state (core conventions) for ``phi_min`` [-].
+
+        ``gains`` (from ``gains(q)``) may be passed to save the CRBA when q is unchanged.
+
+        Raises
+        ------
+        ValueError
+            If the state is not finite.
+
+        """
+        accel = np.zeros(6) if accel is None else np.array(accel, dtype=float)
+        current = accel[list(PLANAR)].copy()
+        accel[list(PLANAR)] = 0.0
+        result = self.evaluator.evaluate(q, dq, ddq, twist, accel, gravity)
+        gains = self.gains(q) if gains is None else gains
+        return AdmissibleSet(np.ascontiguousarray(gains[:, list(PLANAR)]),
+                             np.array(result.margins, dtype=float), float(phi_min), current)
+
+    def braking(self, q, dq=None, ddq=None, twist=None, accel=None, gravity=None,
+                phi_min: float = 0.0, samples: int = BRAKING_SAMPLES) -> Braking:
+        """
+        Return the stop from ``twist`` with its curvature kept, at the admissible rate.
+
+        The rate is the smallest admissible one over the twists λ (v_x, v_y, ω_z), λ at
+        ``samples`` points from 1 to 0 (their other components scaled alike).
+        """
+        twist = np.zeros(6) if twist is None else np.asarray(twist, dtype=float)
+        planar = twist[list(PLANAR)]
+        speed, yaw = math.hypot(planar[0], planar[1]), abs(float(planar[2]))
+        if speed == 0.0 and yaw == 0.0:
+            return Braking(math.inf, 0.0, 0.0, 0.0, 0.0)
+        gains = self.gains(q)
+        rate = math.inf
+        for scale in np.linspace(1.0, 0.0, max(2, samples)):
+            admissible = self.admissible_set(q, dq, ddq, scale * twist, accel, gravity,
+                                             phi_min, gains)
+            rate = min(rate, admissible.limit(-planar))
+        if rate == 0.0:
+            return Braking(0.0, 0.0, 0.0, math.inf, math.inf)
+        stop = 1.0 / rate
+        return Braking(rate, rate * speed, rate * yaw, stop, 0.5 * speed * stop)
+
+    def emergency_stop_margins(self, q, dq=None, ddq=None, twist=None, accel=None,
+                               gravity=None, deceleration: float = 1.0) -> np.ndarray:
+        """
+        Return φ_i (n,) if the base braked now at ``deceleration`` [m/s²], curvature kept.
+
+        The planar acceleration is -(deceleration / |v|) (v_x, v_y, ω_z); at rest (|v| = 0)
+        the yaw rate is braked at ``deceleration`` [rad/s²] alone; standing still, φ_i with
+        no planar acceleration.
+        """
+        twist = np.zeros(6) if twist is None else np.asarray(twist, dtype=float)
+        planar = twist[list(PLANAR)]
+        speed = math.hypot(planar[0], planar[1])
+        admissible = self.admissible_set(q, dq, ddq, twist, accel, gravity)
+        if speed > 0.0:
+            u = -deceleration / speed * planar
+        elif planar[2] != 0.0:
+            u = np.array([0.0, 0.0, -math.copysign(deceleration, planar[2])])
+        else:
+            u = np.zeros(3)
+        return admissible.margins(u)
