@@ -18,7 +18,8 @@ from mujoco_sim import contact_distances, MujocoTwin
 import numpy as np
 import pytest
 
-from tosm_monitor.acceleration_limits import AccelerationLimits, PLANAR
+from tosm_monitor.acceleration_limits import (AccelerationLimits, emergency_stop, PLANAR,
+                                              summary, summary_batch)
 from tosm_monitor.robot import RobotModel
 from tosm_monitor.stability import StabilityEvaluator
 
@@ -68,6 +69,10 @@ def test_margins_are_affine_in_the_planar_acceleration_exactly(name, platform_in
             truth = evaluator.evaluate(q, dq, ddq, twist, _with_planar(accel, u)).margins
             np.testing.assert_allclose(admissible.margins(u), truth, atol=1e-12)
             assert admissible.contains(u) == bool(np.all(truth >= 0.2))
+        shortcut = limits.from_result(q, evaluator.evaluate(q, dq, ddq, twist, accel), accel,
+                                      phi_min=0.2)
+        np.testing.assert_allclose(shortcut.margins0, admissible.margins0, atol=1e-12)
+        np.testing.assert_allclose(shortcut.gains, admissible.gains, atol=1e-15)
         a, b = admissible.halfspaces()
         np.testing.assert_allclose(a @ admissible.current <= b,
                                    admissible.margins(admissible.current) >= 0.2)
@@ -284,3 +289,21 @@ def test_mujoco_accelerating_at_the_limit_gives_phi_min(name, posture, direction
     assert measured == pytest.approx(sign * peak, abs=0.02 * peak)
     assert samples.tilt.max() < 1e-3, 'the robot rocked'
     np.testing.assert_allclose(truth[steady].min(axis=1), phi_min, atol=0.005)
+
+
+def test_batch_summary_equals_the_single_state_one():
+    """The replay's vectorised summary (``summary_batch``) is the node's, state by state."""
+    robot, evaluator, limits = _load('tiago_dual')
+    rng = np.random.default_rng(8)
+    states = [_random_state(robot, rng) for _ in range(6)]
+    states.append((robot.posture('home'), np.zeros(robot.n_joints), np.zeros(robot.n_joints),
+                   np.zeros(6), np.zeros(6)))                   # at rest: no braking
+    q, dq, ddq, twist, accel = (np.array(column) for column in zip(*states))
+    margins = evaluator.evaluate_batch(q, dq, ddq, twist, accel).margins
+    batch = summary_batch(limits, q, dq, ddq, twist, accel, None, margins, 0.25, 2.5)
+    for k, state in enumerate(states):
+        admissible = limits.admissible_set(*state, phi_min=0.25)
+        braking = limits.braking(*state, phi_min=0.25)
+        emergency = float(admissible.margins(emergency_stop(state[3], 2.5)).min())
+        expected = summary(admissible, braking, 2.5, emergency)
+        np.testing.assert_allclose(batch[k], expected, rtol=1e-9, atol=1e-12)

@@ -32,6 +32,8 @@ import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
 from tosm_monitor import outputs, replay
+from tosm_monitor.acceleration_limits import (AccelerationLimits, emergency_stop, summary,
+                                              SUMMARY_NAMES)
 from tosm_monitor.alarms import AlarmLevel
 from tosm_monitor.bag_reading import open_bag
 from tosm_monitor.conversions import (InputRejected, joint_state_sample, odometry_sample,
@@ -105,10 +107,10 @@ def bundled(tmp_path_factory):
     return run_replay(tmp_path_factory.mktemp('bundled'), BAGS)
 
 
-def _single_state_outputs(bag: Path, robot: str) -> list:
+def _single_state_outputs(bag: Path, robot: str, evaluator=None) -> list:
     """Feed a bag's messages one by one to a fresh StabilityMonitor; return its outputs."""
-    model = robot_model(robot)
-    evaluator = StabilityEvaluator(model)
+    evaluator = evaluator or StabilityEvaluator(robot_model(robot))
+    model = evaluator.robot
     config = model.config
     monitor = StabilityMonitor(evaluator, monitor_settings(
         defaults(), config.base_frame, config.warn_threshold, config.critical_threshold))
@@ -265,6 +267,34 @@ def test_margins_equal_the_single_state_path(bundled, name):
     assert [o.level.name for o in outputs] == list(ts['alarm'])
     np.testing.assert_array_equal([o.joint_age for o in outputs], ts['joint_age'])
     np.testing.assert_array_equal([o.odom_age for o in outputs], ts['odom_age'])
+
+
+def test_limits_columns_equal_the_nodes_computation(tmp_path):
+    """``--limits``: each row's values are what the node's ~/acceleration_limits says (R13)."""
+    name = 'reference_reach_brake'
+    run = run_replay(tmp_path, BAGS / name, '-p', 'limits_margin:=0.1',
+                     '-p', 'emergency_deceleration:=4.0', '--limits')
+    assert run.code == replay.EXIT_FAIL_LEVEL
+    ts = run.timeseries(name)
+    assert json.loads((tmp_path / name / 'summary.json').read_text())['settings']['limits'] == {
+        'phi_min': pytest.approx(0.2), 'limits_margin': 0.1, 'emergency_deceleration': 4.0}
+    evaluator = StabilityEvaluator(robot_model(ROBOTS[name]))
+    outputs = _single_state_outputs(BAGS / name, ROBOTS[name], evaluator)
+    assert len(outputs) == len(ts['time'])
+    limits = AccelerationLimits(evaluator)
+    rows = np.linspace(0, len(outputs) - 1, 40).astype(int)
+    braked = 0
+    for k in rows.tolist():            # as TosmMonitorNode._publish_limits
+        output, state = outputs[k], outputs[k].state
+        admissible = limits.from_result(state.q, output.result, state.accel, 0.2)
+        braking = limits.braking(state.q, state.dq, state.ddq, state.twist, state.accel,
+                                 state.gravity, 0.2, current=admissible)
+        emergency = float(admissible.margins(emergency_stop(state.twist, 4.0)).min())
+        expected = summary(admissible, braking, 4.0, emergency)
+        got = [ts[f'limits.{n}'][k] for n in SUMMARY_NAMES]
+        np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-9)
+        braked += 0.0 < braking.time < math.inf
+    assert braked >= 10, 'the bag should drive: braking times to compare'
 
 
 def test_plot_is_a_png_of_reasonable_size(tmp_path):

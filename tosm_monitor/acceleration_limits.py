@@ -35,9 +35,10 @@ from typing import NamedTuple, Optional, Sequence
 import numpy as np
 import pinocchio as pin
 
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.stability import StabilityEvaluator, StabilityResult
 
-__all__ = ['AccelerationLimits', 'AdmissibleSet', 'Braking', 'Interval', 'PLANAR']
+__all__ = ['AccelerationLimits', 'AdmissibleSet', 'Braking', 'Interval', 'PLANAR',
+           'SUMMARY_NAMES', 'emergency_stop', 'limits_batch', 'summary', 'summary_batch']
 
 PLANAR = (0, 1, 5)
 """Indices of (a_x, a_y, α_z) in the core's 6-vector accel."""
@@ -208,16 +209,30 @@ class AccelerationLimits:
         """
         Return G (n, 6) = L^T M_00(q) / TOM_norm: dφ_i / d accel [1/(m/s²), 1/(rad/s²)].
 
-        M_00 from Pinocchio's CRBA (upper triangle, made symmetric); without the
-        platform's inertia (R6) when the evaluator leaves it out.
+        M_00 is the composite inertia of the free-flyer's subtree after Pinocchio's CRBA
+        (``Ycrb[1]``, in B at the identity); without the platform's inertia (R6) when the
+        evaluator leaves it out.
         """
         evaluator = self.evaluator
-        mass = pin.crba(self.model, self.data, evaluator.robot.configuration(q))
-        block = np.triu(mass[:6, :6])
-        block = block + np.triu(block, 1).T
+        pin.crba(self.model, self.data, evaluator.configuration(q))
+        block = self.data.Ycrb[1].matrix()
         if not evaluator.platform_inertia:
             block = block - self.model.inertias[1].matrix()
         return (block @ self._lines_t).T * (1.0 / evaluator.tom_norm)
+
+    def from_result(self, q, result: StabilityResult, accel=None, phi_min: float = 0.0
+                    ) -> AdmissibleSet:
+        """
+        Return the admissible set from the core's result of the state (no second RNEA).
+
+        ``accel`` is the state's (the one ``result`` was evaluated with): φ_i(u = 0) =
+        φ_i - G_i,u u_state, exact since φ_i is affine in u.
+        """
+        accel = np.zeros(6) if accel is None else np.asarray(accel, dtype=float)
+        current = accel[list(PLANAR)].copy()
+        gains = np.ascontiguousarray(self.gains(q)[:, list(PLANAR)])
+        margins0 = np.asarray(result.margins, dtype=float) - gains @ current
+        return AdmissibleSet(gains, margins0, float(phi_min), current)
 
     def admissible_set(self, q, dq=None, ddq=None, twist=None, accel=None, gravity=None,
                        phi_min: float = 0.0, gains: Optional[np.ndarray] = None
@@ -242,23 +257,30 @@ class AccelerationLimits:
                              np.array(result.margins, dtype=float), float(phi_min), current)
 
     def braking(self, q, dq=None, ddq=None, twist=None, accel=None, gravity=None,
-                phi_min: float = 0.0, samples: int = BRAKING_SAMPLES) -> Braking:
+                phi_min: float = 0.0, samples: int = BRAKING_SAMPLES,
+                current: Optional[AdmissibleSet] = None) -> Braking:
         """
         Return the stop from ``twist`` with its curvature kept, at the admissible rate.
 
         The rate is the smallest admissible one over the twists λ (v_x, v_y, ω_z), λ at
-        ``samples`` points from 1 to 0 (their other components scaled alike).
+        ``samples`` points from 1 to 0 (their other components scaled alike).  ``current``:
+        the state's own admissible set for ``phi_min`` (λ = 1), to save its evaluation.
         """
         twist = np.zeros(6) if twist is None else np.asarray(twist, dtype=float)
         planar = twist[list(PLANAR)]
         speed, yaw = math.hypot(planar[0], planar[1]), abs(float(planar[2]))
         if speed == 0.0 and yaw == 0.0:
             return Braking(math.inf, 0.0, 0.0, 0.0, 0.0)
-        gains = self.gains(q)
+        gains = self.gains(q) if current is None else None
         rate = math.inf
         for scale in np.linspace(1.0, 0.0, max(2, samples)):
-            admissible = self.admissible_set(q, dq, ddq, scale * twist, accel, gravity,
-                                             phi_min, gains)
+            if scale == 1.0 and current is not None:
+                admissible = current
+            else:
+                if gains is None:
+                    gains = self.gains(q)
+                admissible = self.admissible_set(q, dq, ddq, scale * twist, accel, gravity,
+                                                 phi_min, gains)
             rate = min(rate, admissible.limit(-planar))
         if rate == 0.0:
             return Braking(0.0, 0.0, 0.0, math.inf, math.inf)
@@ -267,21 +289,114 @@ class AccelerationLimits:
 
     def emergency_stop_margins(self, q, dq=None, ddq=None, twist=None, accel=None,
                                gravity=None, deceleration: float = 1.0) -> np.ndarray:
-        """
-        Return φ_i (n,) if the base braked now at ``deceleration`` [m/s²], curvature kept.
-
-        The planar acceleration is -(deceleration / |v|) (v_x, v_y, ω_z); at rest (|v| = 0)
-        the yaw rate is braked at ``deceleration`` [rad/s²] alone; standing still, φ_i with
-        no planar acceleration.
-        """
-        twist = np.zeros(6) if twist is None else np.asarray(twist, dtype=float)
-        planar = twist[list(PLANAR)]
-        speed = math.hypot(planar[0], planar[1])
+        """Return φ_i (n,) if the base braked now at ``deceleration`` (``emergency_stop``)."""
         admissible = self.admissible_set(q, dq, ddq, twist, accel, gravity)
-        if speed > 0.0:
-            u = -deceleration / speed * planar
-        elif planar[2] != 0.0:
-            u = np.array([0.0, 0.0, -math.copysign(deceleration, planar[2])])
-        else:
-            u = np.zeros(3)
-        return admissible.margins(u)
+        return admissible.margins(emergency_stop(twist, deceleration))
+
+
+def emergency_stop(twist: Optional[Sequence[float]], deceleration: float) -> np.ndarray:
+    """
+    Return the planar acceleration u (3,) of a stop at ``deceleration`` [m/s²], curvature kept.
+
+    u = -(deceleration / |v|) (v_x, v_y, ω_z); turning on the spot (|v| = 0), the yaw rate
+    braked at ``deceleration`` [rad/s²]; standing still, 0.
+    """
+    if twist is None:
+        return np.zeros(3)
+    planar = np.asarray(twist, dtype=float)[list(PLANAR)]
+    speed = math.hypot(planar[0], planar[1])
+    if speed > 0.0:
+        return -deceleration / speed * planar
+    if planar[2] != 0.0:
+        return np.array([0.0, 0.0, -math.copysign(deceleration, planar[2])])
+    return np.zeros(3)
+
+
+SUMMARY_NAMES = ('phi_min', 'admissible', 'current.a_x', 'current.a_y', 'current.alpha_z',
+                 'accel.forward', 'decel.forward', 'accel.left', 'accel.right', 'yaw.ccw',
+                 'yaw.cw', 'braking.rate', 'braking.deceleration', 'braking.time',
+                 'braking.distance', 'emergency.deceleration', 'emergency.margin')
+"""Names of ``summary``'s values, in order (the node's ``~/acceleration_limits``)."""
+
+
+def summary(admissible: AdmissibleSet, braking: Braking, emergency_deceleration: float,
+            emergency_margin: float) -> list:
+    """
+    Return the values named by ``SUMMARY_NAMES`` (README R13, units there).
+
+    φ_min [-]; 1.0 if the current planar acceleration is admissible, else 0.0; the current
+    (a_x, a_y, α_z); the largest accelerations along +x, -x (braking while driving
+    forward), +y, -y [m/s²] and +α_z, -α_z [rad/s²] (positive numbers; 0 when even no
+    acceleration is admissible, inf when unbounded); the braking with curvature kept (rate
+    [1/s], deceleration [m/s²], time [s], distance [m]); the emergency-stop deceleration
+    [m/s²] and φ if the base braked at it now [-].
+    """
+    along = [admissible.limit(d) for d in ((1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0),
+                                           (0.0, -1.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0))]
+    return ([admissible.phi_min, float(admissible.contains(admissible.current))]
+            + [float(v) for v in admissible.current] + along
+            + [braking.rate, braking.deceleration, braking.time, braking.distance,
+               float(emergency_deceleration), float(emergency_margin)])
+
+
+def limits_batch(gains: np.ndarray, slack: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """
+    Return ``AdmissibleSet.limit`` of N sets at once, (N,) [per unit of ``direction``].
+
+    ``gains`` (N, n, 3) dφ_i/du; ``slack`` (N, n) φ_i(u = 0) - φ_min; ``direction`` (3,)
+    or (N, 3).  The same rule as ``AdmissibleSet.interval`` row by row, vectorised.
+    """
+    rate = np.einsum('kij,kj->ki', gains, np.broadcast_to(direction, (len(gains), 3)))
+    rising, falling = rate > _TINY_GAIN, rate < -_TINY_GAIN
+    with np.errstate(divide='ignore', invalid='ignore'):
+        low = np.where(rising, -slack / np.where(rising, rate, 1.0), 0.0).max(axis=1)
+        high = np.where(falling, slack / np.where(falling, -rate, 1.0), np.inf).min(axis=1)
+    low = np.maximum(low, 0.0)
+    blocked = (~rising & ~falling & (slack < 0.0)).any(axis=1)
+    return np.where(blocked | (low > high) | (low > 0.0), 0.0, high)
+
+
+def summary_batch(limits: AccelerationLimits, q: np.ndarray, dq: np.ndarray,
+                  ddq: np.ndarray, twist: np.ndarray, accel: np.ndarray,
+                  gravity: Optional[np.ndarray], margins: np.ndarray, phi_min: float,
+                  emergency_deceleration: float, samples: int = BRAKING_SAMPLES
+                  ) -> np.ndarray:
+    """
+    Return ``summary`` of N states, (N, len(SUMMARY_NAMES)), as the node computes it.
+
+    ``margins`` (N, n): the core's φ_i of the states.  One CRBA per state (a Python loop),
+    the margins at the braking's twist scales from batched RNEA passes.
+    """
+    count = len(q)
+    gains = np.stack([limits.gains(q[k])[:, list(PLANAR)] for k in range(count)]) if count \
+        else np.zeros((0, len(margins[0]) if len(margins) else 0, 3))
+    current = accel[:, list(PLANAR)]
+    margins0 = margins - np.einsum('kij,kj->ki', gains, current)
+    slack = margins0 - phi_min
+    out = np.empty((count, len(SUMMARY_NAMES)))
+    out[:, 0] = phi_min
+    out[:, 1] = (margins0 + np.einsum('kij,kj->ki', gains, current) >= phi_min).all(axis=1)
+    out[:, 2:5] = current
+    for column, direction in enumerate(((1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0),
+                                        (0.0, -1.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0))):
+        out[:, 5 + column] = limits_batch(gains, slack, np.array(direction))
+    planar = twist[:, list(PLANAR)]
+    rate = limits_batch(gains, slack, -planar)
+    still = accel.copy()
+    still[:, list(PLANAR)] = 0.0
+    for scale in np.linspace(1.0, 0.0, max(2, samples))[1:]:
+        scaled = limits.evaluator.evaluate_batch(q, dq, ddq, scale * twist, still, gravity)
+        rate = np.minimum(rate, limits_batch(gains, scaled.margins - phi_min, -planar))
+    speed = np.hypot(planar[:, 0], planar[:, 1])
+    moving = (speed > 0.0) | (planar[:, 2] != 0.0)
+    rate = np.where(moving, rate, np.inf)
+    with np.errstate(divide='ignore', invalid='ignore'):
+        stop = np.where(moving, np.where(rate > 0.0, 1.0 / rate, np.inf), 0.0)
+        out[:, 11] = rate
+        out[:, 12] = np.where(moving, np.where(rate > 0.0, rate * speed, 0.0), 0.0)
+        out[:, 13] = stop
+        out[:, 14] = np.where(moving, np.where(rate > 0.0, 0.5 * speed * stop, np.inf), 0.0)
+    out[:, 15] = emergency_deceleration
+    braking = np.array([emergency_stop(t, emergency_deceleration) for t in twist]).reshape(-1, 3)
+    out[:, 16] = (margins0 + np.einsum('kij,kj->ki', gains, braking)).min(axis=1)
+    return out

@@ -258,6 +258,8 @@ class MonitorOutput:
         The joint sample's exact stamp [ns], when it came from a message.
     prediction
         The predicted margin (Kalman estimator), or None.
+    state
+        The state evaluated (online monitor), or None (a replay's series).
 
     """
 
@@ -270,6 +272,7 @@ class MonitorOutput:
     q: np.ndarray
     stamp_ns: Optional[int] = None
     prediction: Optional[Prediction] = None
+    state: Optional['PreparedState'] = None
 
 
 @dataclass(frozen=True)
@@ -351,6 +354,18 @@ class PreparedBatch:
         """Return the number of states."""
         return len(self.stamp)
 
+    def select(self, rows: np.ndarray) -> 'PreparedBatch':
+        """Return the states ``rows`` (indices) as a batch."""
+        def pick(array):
+            return None if array is None or array.ndim < 2 else array[rows]
+        gravity = self.gravity
+        if gravity is not None and gravity.ndim == 2:
+            gravity = gravity[rows]
+        return PreparedBatch(self.stamp[rows], [self.stamp_ns[k] for k in rows.tolist()],
+                             self.q[rows], self.dq[rows], self.ddq[rows], self.twist[rows],
+                             self.accel[rows], gravity, self.joint_age[rows],
+                             self.odom_age[rows], pick(self.dddq), pick(self.jerk))
+
 
 @dataclass
 class ScoredSeries:
@@ -377,6 +392,11 @@ class ScoredSeries:
         (M,) [s], or None.
     horizon
         Prediction horizon [s] (0: none).
+    states
+        The evaluated states, M rows (deferred mode), or None.
+    limits
+        (M, K) the acceleration limits (``acceleration_limits.summary_batch``) when the
+        replay was asked for them (``--limits``), or None.
 
     """
 
@@ -391,6 +411,8 @@ class ScoredSeries:
     predicted: Optional[StabilityResult] = None
     time_to_critical: Optional[np.ndarray] = None
     horizon: float = 0.0
+    states: Optional['PreparedBatch'] = None
+    limits: Optional[np.ndarray] = None
 
     def __len__(self) -> int:
         """Return the number of evaluated states."""
@@ -436,7 +458,31 @@ def series_from_outputs(outputs: List[MonitorOutput], n_joints: int, n_axes: int
                         np.array([o.joint_age for o in outputs], dtype=float),
                         np.array([o.odom_age for o in outputs], dtype=float),
                         np.array([o.q for o in outputs], dtype=float).reshape(-1, n_joints),
-                        predicted, time_left, horizon)
+                        predicted, time_left, horizon, _stacked_states(outputs, n_joints))
+
+
+def _stacked_states(outputs: List[MonitorOutput], n_joints: int) -> Optional[PreparedBatch]:
+    """Return the outputs' states as a batch (None unless every one has its state)."""
+    states = [o.state for o in outputs]
+    if not states or any(s is None for s in states):
+        return None
+    gravities = [s.gravity for s in states]
+    if all(g is None for g in gravities):
+        gravity = None
+    elif any(g is None for g in gravities):
+        return None                        # mixed: no batch gravity says it
+    else:
+        gravity = np.array(gravities, dtype=float)
+
+    def rows(name: str, width: int) -> np.ndarray:
+        return np.array([np.zeros(width) if getattr(s, name) is None else getattr(s, name)
+                         for s in states], dtype=float).reshape(-1, width)
+    return PreparedBatch(np.array([s.stamp for s in states], dtype=float),
+                         [s.stamp_ns for s in states], rows('q', n_joints),
+                         rows('dq', n_joints), rows('ddq', n_joints), rows('twist', 6),
+                         rows('accel', 6), gravity,
+                         np.array([s.joint_age for s in states], dtype=float),
+                         np.array([s.odom_age for s in states], dtype=float))
 
 
 class DeferredOverflow(ArithmeticError):
@@ -1058,7 +1104,7 @@ class StabilityMonitor:
         self._rejections_at_output = self._rejections
         output = MonitorOutput(prepared.stamp, result, self.alarm.level, transition,
                                prepared.joint_age, prepared.odom_age, prepared.q,
-                               prepared.stamp_ns, prediction)
+                               prepared.stamp_ns, prediction, prepared)
         self.last_output = output
         return output
 
@@ -1261,7 +1307,8 @@ class StabilityMonitor:
         return ScoredSeries(batch.stamp[keep], [batch.stamp_ns[k] for k in keep.tolist()],
                             result.select(keep), levels[keep], transitions,
                             batch.joint_age[keep], batch.odom_age[keep], batch.q[keep],
-                            predicted, time_left, horizon if predicted is not None else 0.0)
+                            predicted, time_left, horizon if predicted is not None else 0.0,
+                            batch.select(keep))
 
 
 def _imu_platform_accel(twist: np.ndarray, accel: np.ndarray, imu_accel: np.ndarray,

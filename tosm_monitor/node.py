@@ -63,6 +63,8 @@ from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64, Float64MultiArray, Header
 from tosm_monitor import outputs, ros_context
+from tosm_monitor.acceleration_limits import (AccelerationLimits, emergency_stop, summary,
+                                              SUMMARY_NAMES)
 from tosm_monitor.alarms import AlarmLevel
 from tosm_monitor.check import robot_config_path
 from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
@@ -161,6 +163,9 @@ class TosmMonitorNode(Node):
         settings = monitor_settings(p, config.base_frame, config.warn_threshold,
                                     config.critical_threshold)
         self.monitor = StabilityMonitor(self.evaluator, settings)
+        self._limits = AccelerationLimits(self.evaluator)
+        self._limits_margin = p['limits_margin']
+        self._emergency_deceleration = p['emergency_deceleration']
         for arm in self.robot.payloads:
             self._apply_payload(arm)
         self.add_on_set_parameters_callback(self._validate_parameters)
@@ -208,6 +213,10 @@ class TosmMonitorNode(Node):
         self._pub_moments = publisher(Float64MultiArray, '~/tip_over_moments')
         self._pub_critical = publisher(Marker, '~/critical_axis')
         self._pub_zmp = publisher(outputs.PointStamped, '~/zmp')
+        self._pub_limits = publisher(JointState, '~/acceleration_limits')
+        self._pub_emergency = publisher(Float64, '~/emergency_stop_margin')
+        self._limits_message = JointState(header=Header(frame_id=self._header.frame_id),
+                                          name=list(SUMMARY_NAMES))
         self._pub_predicted = publisher(Float64MultiArray, '~/predicted_margin')
         self._pub_time_to_critical = publisher(Float64, '~/time_to_critical')
         self._pub_markers = publisher(MarkerArray, '~/markers')
@@ -302,7 +311,7 @@ class TosmMonitorNode(Node):
         if self._pub_alarm is not None:
             self.destroy_publisher(self._pub_alarm)
             self._pub_alarm = None
-        self.robot = self.evaluator = self.monitor = None
+        self.robot = self.evaluator = self.monitor = self._limits = None
 
     # -- parameters ----------------------------------------------------------------------------
 
@@ -528,6 +537,9 @@ class TosmMonitorNode(Node):
         if self._pub_zmp.get_subscription_count():
             messages.fill_zmp(result, stamp)
             self._pub_zmp.publish(messages.zmp)
+        limits = self._pub_limits.get_subscription_count()
+        if (limits or self._pub_emergency.get_subscription_count()) and output.state is not None:
+            self._publish_limits(output, stamp, bool(limits))
         prediction = output.prediction
         if prediction is not None:      # Kalman estimator only
             predicted = self._pub_predicted.get_subscription_count()
@@ -546,6 +558,25 @@ class TosmMonitorNode(Node):
             self._publish_alarm(output.level, f'{output.level.name}: φ = '
                                 f'{float(result.margin):+.3f} on axis '
                                 f'{int(result.critical_axis) + 1}', stamp)
+
+    def _publish_limits(self, output: MonitorOutput, stamp, limits: bool) -> None:
+        """Publish ~/emergency_stop_margin and, if ``limits``, ~/acceleration_limits (R13)."""
+        state = output.state
+        phi_min = self.monitor.alarm.critical + self._limits_margin
+        admissible = self._limits.from_result(state.q, output.result, state.accel, phi_min)
+        emergency = float(admissible.margins(
+            emergency_stop(state.twist, self._emergency_deceleration)).min())
+        if self._pub_emergency.get_subscription_count():
+            self._pub_emergency.publish(Float64(data=emergency))
+        if limits:
+            braking = self._limits.braking(state.q, state.dq, state.ddq, state.twist,
+                                           state.accel, state.gravity, phi_min,
+                                           current=admissible)
+            message = self._limits_message
+            message.header.stamp = stamp
+            message.position = summary(admissible, braking, self._emergency_deceleration,
+                                       emergency)
+            self._pub_limits.publish(message)
 
     def _log_live(self, output: MonitorOutput, stamp) -> None:
         """Send the per-cycle outputs that a Foxglove client subscribes to (``--foxglove``)."""

@@ -179,6 +179,12 @@ PARAMETERS: Dict[str, ParameterSpec] = {
         2.5, 'odometry and IMU are stale after max(timeout, this many of their periods); a '
         'gap over max(max_gap, this many periods) restarts the platform filter [-]', True,
         (1.0, 100.0)),
+    'limits_margin': ParameterSpec(
+        0.05, 'node: ~/acceleration_limits keeps every φ_i >= critical_threshold + this '
+        '(R13) [-]', True, (-10.0, 10.0)),
+    'emergency_deceleration': ParameterSpec(
+        2.0, "node: the base's emergency-stop deceleration, for ~/emergency_stop_margin "
+        '(R13) [m/s²]', True, (0.0, 1e3)),
     'max_stamp_ahead': ParameterSpec(
         1.0, 'node: an input stamped more than this after the node clock is rejected '
         '(future_stamp) [s]', True, (0.0, 1e9)),

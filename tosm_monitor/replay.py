@@ -30,6 +30,7 @@ import time
 from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
+from tosm_monitor.acceleration_limits import AccelerationLimits, summary_batch, SUMMARY_NAMES
 from tosm_monitor.alarms import AlarmLevel, AlarmMonitor
 from tosm_monitor.bag_reading import BagMessages, open_bag
 from tosm_monitor.check import robot_config_path
@@ -69,6 +70,7 @@ class ReplayConfig:
     progress: bool = False
     params_file: Optional[str] = None
     smoother: bool = False
+    limits: bool = False
 
     def topic(self, name: str) -> str:
         """Return a parameter's topic name made absolute ('' stays '')."""
@@ -392,6 +394,8 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
         monitor, series = _evaluate(bag, path, config, evaluator, settings, report, progress)
     finally:
         progress.close()
+    if config.limits:
+        _add_limits(series, config, evaluator, settings, report)
     if bag.stopped:
         report['errors'].append(f'{path}: damaged: {bag.stopped}')
     for topic, read in report['messages_read'].items():
@@ -531,7 +535,15 @@ def _settings_lines(settings: Dict[str, Any]) -> List[str]:
             f"platform_inertia {str(settings['platform_inertia']).lower()}; TOM_norm "
             f"{settings['tom_norm']:.1f} N·m; {_estimator_text(est, settings.get('smoother'))}"
             ', max_gap '
-            f"{est['max_gap']:g} s; {odom}, {imu}"]
+            f"{est['max_gap']:g} s; {odom}, {imu}"] + _limits_text(settings.get('limits'))
+
+
+def _limits_text(limits: Optional[Dict[str, Any]]) -> List[str]:
+    if not limits:
+        return []
+    return [f"limits (R13): φ_min {limits['phi_min']:g} = critical + limits_margin "
+            f"{limits['limits_margin']:g}; emergency_deceleration "
+            f"{limits['emergency_deceleration']:g} m/s²"]
 
 
 def _estimator_text(est: Dict[str, Any], smoother: bool = False) -> str:
@@ -628,6 +640,24 @@ def _finish_report(report: Dict[str, Any], out: Path) -> Dict[str, Any]:
     return report
 
 
+def _add_limits(series: ScoredSeries, config: ReplayConfig, evaluator: StabilityEvaluator,
+                settings: MonitorSettings, report: Dict[str, Any]) -> None:
+    """Compute the node's ~/acceleration_limits values of every state (``--limits``)."""
+    p = dict(defaults())
+    p.update(config.parameters)
+    phi_min = settings.critical + float(p['limits_margin'])
+    deceleration = float(p['emergency_deceleration'])
+    report['settings']['limits'] = {'phi_min': phi_min, 'limits_margin': p['limits_margin'],
+                                    'emergency_deceleration': deceleration}
+    states = series.states
+    if states is None:
+        report['warnings'].append('--limits: the states were not kept; no limits columns')
+        return
+    series.limits = summary_batch(AccelerationLimits(evaluator), states.q, states.dq,
+                                  states.ddq, states.twist, states.accel, states.gravity,
+                                  series.result.margins, phi_min, deceleration)
+
+
 def _write_timeseries(out: Path, series: ScoredSeries, n_axes: int) -> None:
     columns = (['time', 'margin', 'critical_axis', 'alarm']
                + [f'margin_{i + 1}' for i in range(n_axes)]
@@ -640,6 +670,9 @@ def _write_timeseries(out: Path, series: ScoredSeries, n_axes: int) -> None:
         columns += (['predicted_margin'] + [f'predicted_margin_{i + 1}' for i in range(n_axes)]
                     + ['time_to_critical'])
         blocks += [series.predicted.margin, series.predicted.margins, series.time_to_critical]
+    if series.limits is not None:        # --limits: the node's ~/acceleration_limits (R13)
+        columns += [f'limits.{name}' for name in SUMMARY_NAMES]
+        blocks.append(series.limits)
     numbers = np.column_stack(blocks)
     axes = (result.critical_axis + 1).tolist()
     names = {int(level): level.name for level in AlarmLevel}
@@ -771,6 +804,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help='post-analysis: the Kalman estimator with its Rauch-Tung-Striebel '
                         'smoother (each state from the samples before and after it; not '
                         "causal, so not the node's computation; implies -p estimator:=kalman)")
+    parser.add_argument('--limits', action='store_true',
+                        help="add the node's ~/acceleration_limits values (README R13) to "
+                        'the time series, columns limits.<name> (several core passes per '
+                        'state: off by default)')
     parser.add_argument('--paper-form', action='store_true',
                         help="the paper's exact form: without the platform's own inertia "
                         '(= -p platform_inertia:=false)')
@@ -846,7 +883,8 @@ def _config_from_args(args: argparse.Namespace) -> ReplayConfig:
                         plot=not args.no_plot, timeseries=not args.no_timeseries,
                         progress=not args.quiet and sys.stderr.isatty(),
                         params_file=None if args.params_file is None
-                        else str(args.params_file), smoother=args.smoother)
+                        else str(args.params_file), smoother=args.smoother,
+                        limits=args.limits)
 
 
 def main(argv: Optional[List[str]] = None) -> int:

@@ -225,6 +225,10 @@ class StabilityEvaluator:
     # Reused buffers: RNEA keeps no reference to its inputs, and filling preallocated arrays
     # saves a few µs per state on the single-state path.
 
+    def configuration(self, q) -> np.ndarray:
+        """Return Pinocchio's configuration of monitored joints ``q`` (a reused buffer)."""
+        return self._configuration(q)
+
     def _configuration(self, q) -> np.ndarray:
         if self._plain_joints:
             self._q_buf[self._q_index] = q
