@@ -3,7 +3,8 @@
 
 In-process (``node_helpers.Harness``): every value of every message against the core's
 ``AccelerationLimits`` on the state of its stamp, with the node's φ_min (the critical
-threshold plus ``limits_margin``) and ``emergency_deceleration``, both stated in the message.
+threshold plus ``limits_margin``) and ``emergency_deceleration``, both stated in the message;
+the admissible set and the current acceleration in ``~/markers``.
 """
 
 from __future__ import annotations
@@ -14,9 +15,11 @@ from node_helpers import core, Harness, joint_names, key, RECORD, tick, TWIST
 import numpy as np
 import pytest
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64, Header
+from tosm_monitor import outputs
 from tosm_monitor.acceleration_limits import (AccelerationLimits, emergency_stop, summary,
                                               SUMMARY_NAMES)
+from visualization_msgs.msg import Marker
 
 NAMES = joint_names()
 HOME = core().robot.posture('home')
@@ -75,3 +78,37 @@ def test_limits_and_emergency_stop_margin_are_the_cores():
         accel[[0, 1, 5]] = emergency_stop(twist, 3.0)
         assert margin == pytest.approx(
             float(evaluator.evaluate(q, dq, np.zeros(len(q)), twist, accel).margin), abs=1e-12)
+
+
+def test_admissible_markers_draw_the_section_and_the_current_acceleration():
+    evaluator = core()
+    calculator = AccelerationLimits(evaluator)
+    origin = np.array([0.1, -0.2, 0.0])
+    for accel, inside in ((np.zeros(6), True), (np.array([30.0, 0, 0, 0, 0, 0]), False)):
+        admissible = calculator.admissible_set(HOME, accel=accel, phi_min=0.2)
+        outline, arrow = outputs.admissible_markers(admissible, origin, Header(frame_id='b'))
+        ring = np.array([[p.x, p.y, p.z] for p in outline.points])
+        vertices = admissible.section(bound=outputs.ACCELERATION_BOUND)
+        np.testing.assert_allclose(ring[:-1, :2], origin[:2] + outputs.ACCELERATION_SCALE
+                                   * vertices, atol=1e-12)
+        np.testing.assert_array_equal(ring[0], ring[-1])                    # closed
+        assert (ring[:, 2] == origin[2]).all()
+        tip = arrow.points[1]
+        assert (tip.x, tip.y) == pytest.approx(tuple(origin[:2] + outputs.ACCELERATION_SCALE
+                                                     * accel[:2]))
+        assert (arrow.color.g > arrow.color.r) == inside == admissible.contains(accel[[0, 1, 5]])
+
+
+def test_node_markers_include_the_admissible_accelerations():
+    h = Harness()
+    try:
+        dq = np.zeros(len(NAMES))
+        for k in range(6):
+            h.send_state(k, HOME, dq)
+        assert h.spin_until(lambda: any(
+            m.ns == 'admissible_accelerations' for array in h.markers for m in array.markers))
+    finally:
+        h.close()
+    drawn = [m for m in h.markers[-1].markers if m.ns == 'admissible_accelerations']
+    assert [(m.id, m.type) for m in drawn] == [(0, Marker.LINE_STRIP), (1, Marker.ARROW)]
+    assert len(drawn[0].points) >= 4 and drawn[0].action == Marker.ADD

@@ -776,8 +776,13 @@ class TosmMonitorNode(Node):
                         frame_id=self._header.frame_id)
         v = self._params()
         com = self.evaluator.center_of_mass(last.q)
+        admissible = None
+        if last.state is not None:
+            admissible = self._limits.from_result(
+                last.q, last.result, last.state.accel,
+                self.monitor.alarm.critical + self._limits_margin)
         markers = outputs.markers(last.result, self.robot.polygon, com, header,
-                                  v['warn_threshold'], v['critical_threshold'])
+                                  v['warn_threshold'], v['critical_threshold'], admissible)
         self._pub_markers.publish(markers)
         if live:
             self._log_live_now('markers', markers, last.stamp_ns or round(last.stamp * 1e9))

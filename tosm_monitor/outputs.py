@@ -34,6 +34,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PointStamped
 import numpy as np
 from std_msgs.msg import ColorRGBA, Float64, Float64MultiArray, Header, MultiArrayDimension
+from tosm_monitor.acceleration_limits import AdmissibleSet
 from tosm_monitor.alarms import AlarmLevel
 from tosm_monitor.polygon import SupportPolygon
 from tosm_monitor.stability import StabilityResult
@@ -372,13 +373,55 @@ def _margin_colour(margin: float, warn: float, critical: float) -> ColorRGBA:
     return ColorRGBA(r=1.0, g=float(s), b=0.0, a=1.0)
 
 
+ACCELERATION_SCALE = 0.05
+"""[m per m/s²] of the admissible-acceleration markers (1 m/s² is drawn 5 cm long)."""
+ACCELERATION_BOUND = 20.0
+"""[m/s²] an unbounded admissible set is drawn clipped to this."""
+
+
+def admissible_markers(admissible: AdmissibleSet, origin: np.ndarray, header: Header
+                       ) -> List[Marker]:
+    """
+    Return markers of the admissible planar accelerations (R13) at ``origin`` (B) [m].
+
+    The section at α_z = 0 of the set (a closed line on the ground, ACCELERATION_SCALE m per
+    m/s², clipped to ACCELERATION_BOUND) and the current (a_x, a_y) as an arrow from its
+    centre: green inside, red outside; namespace ``admissible_accelerations``.
+    """
+    outline = Marker(header=header, ns='admissible_accelerations', id=0,
+                     type=Marker.LINE_STRIP, action=Marker.ADD)
+    outline.pose.orientation.w = 1.0
+    outline.scale.x = 0.01
+    outline.color = ColorRGBA(r=0.2, g=0.6, b=1.0, a=1.0)
+    vertices = admissible.section(bound=ACCELERATION_BOUND)
+    if len(vertices):
+        ring = np.vstack([vertices, vertices[:1]]) * ACCELERATION_SCALE
+        outline.points = [_point((origin[0] + x, origin[1] + y, origin[2])) for x, y in ring]
+    else:
+        outline.action = Marker.DELETE          # no admissible acceleration at all
+    arrow = Marker(header=header, ns='admissible_accelerations', id=1, type=Marker.ARROW,
+                   action=Marker.ADD)
+    arrow.pose.orientation.w = 1.0
+    arrow.scale.x, arrow.scale.y, arrow.scale.z = 0.015, 0.03, 0.04    # shaft, head, length
+    inside = admissible.contains(admissible.current)
+    arrow.color = (ColorRGBA(r=0.1, g=0.8, b=0.1, a=1.0) if inside
+                   else ColorRGBA(r=1.0, g=0.0, b=0.0, a=1.0))
+    tip = origin + ACCELERATION_SCALE * np.array([admissible.current[0],
+                                                  admissible.current[1], 0.0])
+    arrow.points = [_point(origin), _point(tip)]
+    return [outline, arrow]
+
+
 def markers(result: StabilityResult, polygon: SupportPolygon, com: np.ndarray,
-            header: Header, warn: float, critical: float) -> MarkerArray:
+            header: Header, warn: float, critical: float,
+            admissible: Optional[AdmissibleSet] = None) -> MarkerArray:
     """
     Return the RViz markers.
 
     The support polygon's edges coloured by their margins, the critical axis highlighted,
-    the CoM and the ZMP projected on the ground (spheres), and a text with φ.
+    the CoM and the ZMP projected on the ground (spheres), a text with φ, and the
+    admissible planar accelerations with the current one (``admissible_markers``, on the
+    ground below the CoM) when ``admissible`` is given.
     """
     out = []
     edges = Marker(header=header, ns='support_polygon', id=0, type=Marker.LINE_LIST,
@@ -415,4 +458,6 @@ def markers(result: StabilityResult, polygon: SupportPolygon, com: np.ndarray,
     text.color = _margin_colour(float(result.margin), warn, critical)
     text.text = f'φ = {float(result.margin):+.3f}, axis {int(result.critical_axis) + 1}'
     out.append(text)
+    if admissible is not None:
+        out.extend(admissible_markers(admissible, com_ground, header))
     return MarkerArray(markers=out)
