@@ -47,6 +47,7 @@ setup(
             'tosm_check = tosm_monitor.check:main',
             'tosm_monitor_node = tosm_monitor.node:main',
             'tosm_monitor_lifecycle_node = tosm_monitor.node:main_lifecycle',
+            'tosm_governor_node = tosm_monitor.governor_node:main',
             'tosm_player = tosm_monitor.player:main',
             'tosm_demo = tosm_monitor.demo:main',
             'tosm_replay = tosm_monitor.replay:main',

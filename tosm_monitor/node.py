@@ -50,7 +50,7 @@ from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
@@ -69,6 +69,7 @@ from tosm_monitor.alarms import AlarmLevel
 from tosm_monitor.check import robot_config_path
 from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
                                       odometry_sample)
+from tosm_monitor.governor import GOVERNOR_PARAMETERS
 from tosm_monitor.monitor import MonitorOutput, StabilityMonitor
 from tosm_monitor.parameters import (check_together, monitor_settings, parameter_table,
                                      ParameterValueError, QOS_OVERRIDES, ROBOT_CONFIG,
@@ -77,7 +78,8 @@ from tosm_monitor.robot import ConfigError, Payload, RobotModel
 from tosm_monitor.stability import StabilityEvaluator
 from visualization_msgs.msg import Marker, MarkerArray
 
-__all__ = ['TosmMonitorLifecycleNode', 'TosmMonitorNode', 'main', 'main_lifecycle']
+__all__ = ['ParameterError', 'TosmMonitorLifecycleNode', 'TosmMonitorNode', 'main',
+           'main_lifecycle', 'run_nodes']
 
 INPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                        reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -348,7 +350,8 @@ class TosmMonitorNode(Node):
         """
         overrides = getattr(self, '_parameter_overrides', {})   # no public view in rclpy
         unused = {name: override.value for name, override in overrides.items()
-                  if not self.has_parameter(name) and not name.startswith(QOS_OVERRIDES)}
+                  if not self.has_parameter(name) and not name.startswith(QOS_OVERRIDES)
+                  and name not in GOVERNOR_PARAMETERS}     # tosm_governor's, beside it
         for name, value in sorted(unused.items()):
             try:
                 validate_parameters({name: value}, parameter_table(config))
@@ -645,6 +648,25 @@ class TosmMonitorNode(Node):
         except Exception as error:  # a side view must never stop the monitor
             self.get_logger().error(f'Foxglove live view: {error!r}', throttle_duration_sec=5.0)
 
+    @property
+    def acceleration_limits(self) -> AccelerationLimits:
+        """Return the admissible-acceleration calculator of the monitored robot (R13)."""
+        return self._limits
+
+    @property
+    def base_frame(self) -> str:
+        """Return the robot's base frame (the frame of every stamped output)."""
+        return self._header.frame_id
+
+    @property
+    def hardware_id(self) -> str:
+        """Return the hardware id of this monitor's /diagnostics statuses."""
+        return self._hardware_id
+
+    def is_fresh(self) -> bool:
+        """Return True while the latest margin is younger than ``stale_timeout``."""
+        return self._fresh()
+
     def _fresh(self) -> bool:
         stale_timeout = self.get_parameter('stale_timeout').value
         return (self._last_output_receipt is not None
@@ -876,19 +898,29 @@ def build_parser(program: str) -> argparse.ArgumentParser:
     return parser
 
 
-def _run(node_class: type, args: Optional[List[str]], program: str) -> int:
-    """Run ``node_class`` until Ctrl-C or shutdown; return the exit code (2: bad configuration)."""
+def run_nodes(node_class: type, args: Optional[List[str]], program: str,
+              extra: Optional[Callable[[Node], List[Node]]] = None) -> int:
+    """
+    Run ``node_class`` until Ctrl-C or shutdown; return the exit code (2: bad configuration).
+
+    ``extra(node)`` returns more nodes spun in the same executor (the governor).
+    """
     argv = list(sys.argv if args is None else args)
     options = build_parser(program).parse_args(remove_ros_args(argv)[1:])
     rclpy.init(args=argv)
     node = None
+    others: List[Node] = []
     code = 0
     try:
         foxglove = (None if options.foxglove is None
                     else (options.foxglove_host, options.foxglove))
         node = node_class(foxglove=foxglove)
+        others = extra(node) if extra is not None else []
         gc.freeze()     # what was built so far (the plain node: model, messages) stays
-        rclpy.spin(node)
+        executor = SingleThreadedExecutor()
+        for each in [node] + others:
+            executor.add_node(each)
+        executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except _rclpy.RCLError:
@@ -898,9 +930,11 @@ def _run(node_class: type, args: Optional[List[str]], program: str) -> int:
         if rclpy.ok():
             raise
     except (ConfigError, ParameterError, ParameterException) as error:
-        print(f'tosm_monitor_node: configuration error: {error}', file=sys.stderr)
+        print(f'{program}: configuration error: {error}', file=sys.stderr)
         code = 2
     finally:
+        for each in others:
+            each.destroy_node()
         if node is not None:
             node.destroy_node()
         ros_context.try_shutdown()
@@ -910,12 +944,12 @@ def _run(node_class: type, args: Optional[List[str]], program: str) -> int:
 
 def main(args: Optional[List[str]] = None) -> int:
     """Run the node until Ctrl-C or shutdown; return the exit code (2: bad configuration)."""
-    return _run(TosmMonitorNode, args, 'tosm_monitor_node')
+    return run_nodes(TosmMonitorNode, args, 'tosm_monitor_node')
 
 
 def main_lifecycle(args: Optional[List[str]] = None) -> int:
     """Run the managed node (``TosmMonitorLifecycleNode``) until Ctrl-C or shutdown."""
-    return _run(TosmMonitorLifecycleNode, args, 'tosm_monitor_lifecycle_node')
+    return run_nodes(TosmMonitorLifecycleNode, args, 'tosm_monitor_lifecycle_node')
 
 
 if __name__ == '__main__':
