@@ -19,7 +19,8 @@ loop) towards the command c over the step dt [s]:
 3. the speed cap, applied to the target of step 1 before step 2: the target scaled by the
    largest λ <= 1 (v and ω together, the path kept) from which a stop with its curvature
    kept at the admissible rate (R13) takes no longer than ``stopping_time``, so that the
-   robot can always stop without φ dropping below φ_min.  With its arms out the admissible
+   robot can always stop without φ dropping below φ_min (judged with the joints' current
+   velocities, without the accelerations of the moment).  With its arms out the admissible
    deceleration falls, and so does the speed; step 2 then limits the change towards the
    capped target, so that a falling cap is approached at an admissible deceleration.
 
@@ -302,7 +303,15 @@ class VelocityGovernor:
 
     def _braking_rate(self, velocity: np.ndarray, state: PreparedState, phi_min: float
                       ) -> float:
+        """
+        Return the admissible braking rate from ``velocity`` (R13) [1/s].
+
+        A stop is judged with the joints' current velocities but without the accelerations
+        of the moment (the joints' and the platform's out-of-plane ones): they last for
+        milliseconds, the stop for a good part of a second, and with them the cap would
+        follow every servo transient.
+        """
         twist = np.zeros(6) if state.twist is None else np.array(state.twist, dtype=float)
         twist[list(PLANAR)] = velocity
-        return self.limits.braking(state.q, state.dq, state.ddq, twist, state.accel,
-                                   state.gravity, phi_min).rate
+        return self.limits.braking(state.q, state.dq, None, twist, None, state.gravity,
+                                   phi_min).rate
