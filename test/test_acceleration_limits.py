@@ -186,6 +186,7 @@ def test_half_turned_reference_robot_has_the_half_turned_limits():
 
 @pytest.mark.parametrize('name', ROBOTS)
 def test_braking_rate_is_the_largest_constant_rate_that_stays_admissible(name):
+    """Brute force: the core on a fine grid of the stop's twists, at the rate and 0.1 % more."""
     robot, evaluator, limits = _load(name)
     rng = np.random.default_rng(11)
     for _ in range(3):
@@ -194,18 +195,31 @@ def test_braking_rate_is_the_largest_constant_rate_that_stays_admissible(name):
         braking = limits.braking(q, dq, ddq, twist, accel, phi_min=phi_min)
         planar = twist[list(PLANAR)]
         assert braking.rate > 0.0 and math.isfinite(braking.rate)
+        scales = np.linspace(0.0, 1.0, 401)
 
         def worst(rate):
-            margins = [evaluator.evaluate(q, dq, ddq, scale * twist,
-                                          _with_planar(accel, -rate * planar)).margin
-                       for scale in np.linspace(1.0, 0.0, 5)]
-            return min(margins)
-        assert worst(braking.rate) == pytest.approx(phi_min, abs=1e-9)
+            braked = _with_planar(accel, -rate * planar)
+            return evaluator.evaluate_batch(
+                np.tile(q, (len(scales), 1)), np.tile(dq, (len(scales), 1)),
+                np.tile(ddq, (len(scales), 1)), scales[:, None] * twist,
+                np.tile(braked, (len(scales), 1))).margin.min()
+        assert worst(braking.rate) == pytest.approx(phi_min, abs=1e-6)
+        assert worst(braking.rate) >= phi_min - 1e-9
         assert worst(braking.rate * 1.001) < phi_min
         speed = math.hypot(*planar[:2])
         assert braking.time == pytest.approx(1.0 / braking.rate)
         assert braking.deceleration == pytest.approx(braking.rate * speed)
         assert braking.distance == pytest.approx(speed ** 2 / (2.0 * braking.deceleration))
+
+
+def test_margins_are_quadratic_in_the_twist_scale_exactly():
+    robot, evaluator, limits = _load('tiago_dual')
+    rng = np.random.default_rng(12)
+    q, dq, ddq, twist, accel = _random_state(robot, rng)
+    c = limits.twist_quadratic(q, dq, ddq, twist, accel)
+    for scale in (-2.0, 0.3, 0.77, 1.5):
+        truth = evaluator.evaluate(q, dq, ddq, scale * twist, _with_planar(accel, 0.0)).margins
+        np.testing.assert_allclose(c[0] + c[1] * scale + c[2] * scale ** 2, truth, atol=1e-11)
 
 
 def test_standing_still_needs_no_braking_and_an_emergency_stop_changes_nothing():

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from tosm_monitor.acceleration_limits import AccelerationLimits
-from tosm_monitor.governor import GovernorSettings, VelocityGovernor
+from tosm_monitor.governor import GovernorSettings, NAV2_FLOOR, nav2_limits, VelocityGovernor
 from tosm_monitor.monitor import PreparedState
 from tosm_monitor.robot import RobotModel
 from tosm_monitor.stability import StabilityEvaluator
@@ -213,3 +213,20 @@ def test_below_phi_min_at_rest_acceleration_it_brakes(tiago):
 def test_settings_are_checked(bad, message):
     with pytest.raises(ValueError, match=message):
         GovernorSettings(**bad)
+
+
+def test_nav2_limits_are_the_smaller_side_within_the_kinematic_ones(tiago):
+    robot, evaluator, limits = tiago
+    settings = GovernorSettings(max_accel=(2.0, 0.0, 3.0), max_decel=(-9.0, 0.0, -0.5))
+    governor = VelocityGovernor(limits, settings)
+    for posture in ('home', 'reach_out'):
+        state, result = _state(robot, evaluator, posture, (0.5, 0.0, 0.0))
+        admissible = governor.admissible(state, result, CRITICAL)
+        accel, decel = nav2_limits(admissible, settings)
+        x = min(admissible.limit([1.0, 0.0, 0.0]), admissible.limit([-1.0, 0.0, 0.0]))
+        yaw = min(admissible.limit([0.0, 0.0, 1.0]), admissible.limit([0.0, 0.0, -1.0]))
+        assert accel[0] == pytest.approx(max(NAV2_FLOOR, min(x, 2.0)))
+        assert decel[0] == pytest.approx(-max(NAV2_FLOOR, min(x, 9.0)))
+        assert accel[1] == decel[1] * -1 == NAV2_FLOOR        # y: the kinematic 0, floored
+        assert accel[2] == pytest.approx(max(NAV2_FLOOR, min(yaw, 3.0)))
+        assert decel[2] == pytest.approx(-max(NAV2_FLOOR, min(yaw, 0.5)))

@@ -17,8 +17,10 @@ from geometry_msgs.msg import Twist, TwistStamped
 from node_helpers import core, Harness, joint_names, odometry, RECORD, tick
 import numpy as np
 import pytest
+import rclpy
 from rclpy.parameter import Parameter
 from test_node import _process_and_probe, _stream, PARAMS
+from tosm_monitor.governor import nav2_limits
 from tosm_monitor.governor_node import TosmGovernor
 
 NAMES = joint_names()
@@ -119,6 +121,29 @@ def test_stale_monitor_ramps_to_a_stop():
                                         and 'fail-safe' in s.message for s in h.statuses))
     finally:
         h.close()
+
+
+def test_the_admissible_limits_are_pushed_into_a_nav2_smoother():
+    h = GovernorHarness(dict(FREE, nav2_smoother='/velocity_smoother', nav2_period=0.05))
+    smoother = rclpy.create_node('velocity_smoother', context=h.context)
+    try:
+        smoother.declare_parameter('max_accel', [2.5, 0.0, 3.2])
+        smoother.declare_parameter('max_decel', [-2.5, 0.0, -3.2])
+        h.executor.add_node(smoother)
+        h.drive(0, 5, (0.5, 0.0, 0.0, 0.0, 0.0, 0.0))
+        assert h.spin_until(lambda: h.governor.nav2_pushed is not None)
+        last = h.node.monitor.last_output
+        expected = nav2_limits(h.governor.governor.admissible(
+            last.state, last.result, h.node.monitor.alarm.critical), h.governor._settings)
+        pushed = (list(smoother.get_parameter('max_accel').value),
+                  list(smoother.get_parameter('max_decel').value))
+    finally:
+        smoother.destroy_node()
+        h.close()
+    np.testing.assert_allclose(pushed[0], expected[0], rtol=1e-9)
+    np.testing.assert_allclose(pushed[1], expected[1], rtol=1e-9)
+    assert all(a > 0.0 for a in pushed[0]) and all(d < 0.0 for d in pushed[1])
+    assert pushed[0][0] < 50.0, 'the tip-over limit, not the kinematic one'
 
 
 def test_invalid_parameters_are_refused():

@@ -22,8 +22,9 @@ the admissible scalings s w form one interval [low, high]; the braking that keep
 path's curvature (v and ω scaled together, as a velocity smoother with ``scale_velocities``
 does) is the direction w = -(v_x, v_y, ω_z), and s is then the rate at which the twist's
 scale falls from 1 to 0 [1/s].  The velocity terms of W_c(0) shrink as the robot slows, so
-the braking rate is the smallest over twists λ (v_x, v_y, ω_z), λ from 1 to 0 (exact at those
-samples; between them the margins are smooth in λ).
+the braking rate must be admissible at every twist λ (v_x, v_y, ω_z), λ from 1 to 0: those
+terms are quadratic in the velocity, so φ_i(λ) = c_0 + c_1 λ + c_2 λ² exactly (three core
+evaluations), and the least of each over [0, 1] gives the rate in closed form.
 """
 
 from __future__ import annotations
@@ -43,7 +44,6 @@ __all__ = ['AccelerationLimits', 'AdmissibleSet', 'Braking', 'Interval', 'PLANAR
 PLANAR = (0, 1, 5)
 """Indices of (a_x, a_y, α_z) in the core's 6-vector accel."""
 _TINY_GAIN = 1e-12      # [1/(m/s²)] a gain below this does not bound a direction
-BRAKING_SAMPLES = 5     # twist scales λ in [0, 1] at which the braking rate is checked
 
 
 class Interval(NamedTuple):
@@ -256,32 +256,50 @@ class AccelerationLimits:
         return AdmissibleSet(np.ascontiguousarray(gains[:, list(PLANAR)]),
                              np.array(result.margins, dtype=float), float(phi_min), current)
 
+    def margins(self, q, dq=None, ddq=None, twist=None, accel=None, gravity=None
+                ) -> np.ndarray:
+        """Return φ_i (n,) of a state: one RNEA, without the ZMP and the checks of ``evaluate``."""
+        wrench = self.evaluator.contact_wrench(q, dq, ddq, twist, accel, gravity)
+        return (wrench @ self._lines_t) * (1.0 / self.evaluator.tom_norm)
+
+    def twist_quadratic(self, q, dq=None, ddq=None, twist=None, accel=None, gravity=None,
+                        at_one: Optional[np.ndarray] = None) -> np.ndarray:
+        """
+        Return (3, n) c with φ_i(λ) = c_0 + c_1 λ + c_2 λ² at the twist λ · ``twist``.
+
+        With the planar acceleration zero (the other components of ``accel`` kept).  The
+        ground wrench's velocity terms are quadratic in the velocity [λ twist; q̇] (R2: RNEA's
+        bias forces, and the platform's v ×* I v): so three evaluations, λ = 0, 1, -1, give
+        it exactly.  ``at_one``: φ_i at λ = 1 if known (an admissible set's ``margins0``).
+        """
+        twist = np.zeros(6) if twist is None else np.asarray(twist, dtype=float)
+        still = np.zeros(6) if accel is None else np.array(accel, dtype=float)
+        still[list(PLANAR)] = 0.0
+        zero = self.margins(q, dq, ddq, 0.0 * twist, still, gravity)
+        one = (self.margins(q, dq, ddq, twist, still, gravity) if at_one is None
+               else np.asarray(at_one, dtype=float))
+        minus = self.margins(q, dq, ddq, -twist, still, gravity)
+        return np.array([zero, 0.5 * (one - minus), 0.5 * (one + minus) - zero])
+
     def braking(self, q, dq=None, ddq=None, twist=None, accel=None, gravity=None,
-                phi_min: float = 0.0, samples: int = BRAKING_SAMPLES,
-                current: Optional[AdmissibleSet] = None) -> Braking:
+                phi_min: float = 0.0, current: Optional[AdmissibleSet] = None) -> Braking:
         """
         Return the stop from ``twist`` with its curvature kept, at the admissible rate.
 
-        The rate is the smallest admissible one over the twists λ (v_x, v_y, ω_z), λ at
-        ``samples`` points from 1 to 0 (their other components scaled alike).  ``current``:
-        the state's own admissible set for ``phi_min`` (λ = 1), to save its evaluation.
+        The rate is the largest s for which s (-v_x, -v_y, -ω_z) is admissible at every twist
+        of the stop, λ (v_x, v_y, ω_z) for λ from 1 to 0 (their other components scaled
+        alike): exact, from ``twist_quadratic`` (``stop_rate``).  ``current``: the state's own
+        admissible set for ``phi_min``, to save its evaluation and its CRBA.
         """
         twist = np.zeros(6) if twist is None else np.asarray(twist, dtype=float)
         planar = twist[list(PLANAR)]
         speed, yaw = math.hypot(planar[0], planar[1]), abs(float(planar[2]))
         if speed == 0.0 and yaw == 0.0:
             return Braking(math.inf, 0.0, 0.0, 0.0, 0.0)
-        gains = self.gains(q) if current is None else None
-        rate = math.inf
-        for scale in np.linspace(1.0, 0.0, max(2, samples)):
-            if scale == 1.0 and current is not None:
-                admissible = current
-            else:
-                if gains is None:
-                    gains = self.gains(q)
-                admissible = self.admissible_set(q, dq, ddq, scale * twist, accel, gravity,
-                                                 phi_min, gains)
-            rate = min(rate, admissible.limit(-planar))
+        gains = (self.gains(q)[:, list(PLANAR)] if current is None else current.gains)
+        coefficients = self.twist_quadratic(q, dq, ddq, twist, accel, gravity,
+                                            None if current is None else current.margins0)
+        rate = stop_rate(coefficients, gains @ -planar, phi_min)
         if rate == 0.0:
             return Braking(0.0, 0.0, 0.0, math.inf, math.inf)
         stop = 1.0 / rate
@@ -310,6 +328,42 @@ def emergency_stop(twist: Optional[Sequence[float]], deceleration: float) -> np.
     if planar[2] != 0.0:
         return np.array([0.0, 0.0, -math.copysign(deceleration, planar[2])])
     return np.zeros(3)
+
+
+def _quadratic_min(c0: float, c1: float, c2: float, end: float) -> float:
+    """Return the least of c0 + c1 λ + c2 λ² over λ in [0, end]."""
+    least = min(c0, c0 + c1 * end + c2 * end * end)
+    if c2 > 0.0:
+        vertex = -c1 / (2.0 * c2)
+        if 0.0 < vertex < end:
+            least = min(least, c0 + c1 * vertex + c2 * vertex * vertex)
+    return least
+
+
+def stop_rate(coefficients: np.ndarray, rates: np.ndarray, phi_min: float,
+              end: float = 1.0) -> float:
+    """
+    Return the largest admissible braking rate s [1/s] over the twist scales λ in [0, end].
+
+    ``coefficients`` (3, n): φ_i(λ) (``twist_quadratic``); ``rates`` (n,): dφ_i/ds of the
+    braking acceleration s (-v_x, -v_y, -ω_z).  The interval rule of
+    ``AdmissibleSet.interval`` at every λ: an axis whose φ_i falls with s bounds s by
+    (φ_i(λ) - φ_min) / -rate_i, its least over λ; one whose φ_i rises needs s at least
+    (φ_min - φ_i(λ)) / rate_i, its most; 0 when even s = 0 is not admissible at some λ
+    (as ``AdmissibleSet.limit``), inf when nothing bounds it.
+    """
+    low, high = 0.0, math.inf
+    for c0, c1, c2, r in zip(*coefficients.tolist(), rates.tolist()):
+        least = _quadratic_min(c0 - phi_min, c1, c2, end)
+        if r > _TINY_GAIN:
+            low = max(low, -least / r)
+        elif r < -_TINY_GAIN:
+            high = min(high, least / -r)
+        elif least < 0.0:
+            return 0.0
+    if low > high or low > 0.0:
+        return 0.0
+    return high
 
 
 SUMMARY_NAMES = ('phi_min', 'admissible', 'current.a_x', 'current.a_y', 'current.alpha_z',
@@ -359,13 +413,13 @@ def limits_batch(gains: np.ndarray, slack: np.ndarray, direction: np.ndarray) ->
 def summary_batch(limits: AccelerationLimits, q: np.ndarray, dq: np.ndarray,
                   ddq: np.ndarray, twist: np.ndarray, accel: np.ndarray,
                   gravity: Optional[np.ndarray], margins: np.ndarray, phi_min: float,
-                  emergency_deceleration: float, samples: int = BRAKING_SAMPLES
-                  ) -> np.ndarray:
+                  emergency_deceleration: float) -> np.ndarray:
     """
     Return ``summary`` of N states, (N, len(SUMMARY_NAMES)), as the node computes it.
 
     ``margins`` (N, n): the core's φ_i of the states.  One CRBA per state (a Python loop),
-    the margins at the braking's twist scales from batched RNEA passes.
+    the braking's ``twist_quadratic`` from two batched RNEA passes (λ = 0, -1; λ = 1 is the
+    states' own, less their planar acceleration).
     """
     count = len(q)
     gains = np.stack([limits.gains(q[k])[:, list(PLANAR)] for k in range(count)]) if count \
@@ -375,18 +429,24 @@ def summary_batch(limits: AccelerationLimits, q: np.ndarray, dq: np.ndarray,
     slack = margins0 - phi_min
     out = np.empty((count, len(SUMMARY_NAMES)))
     out[:, 0] = phi_min
-    out[:, 1] = (margins0 + np.einsum('kij,kj->ki', gains, current) >= phi_min).all(axis=1)
+    out[:, 1] = (margins >= phi_min).all(axis=1)
     out[:, 2:5] = current
     for column, direction in enumerate(((1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0),
                                         (0.0, -1.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0))):
         out[:, 5 + column] = limits_batch(gains, slack, np.array(direction))
     planar = twist[:, list(PLANAR)]
-    rate = limits_batch(gains, slack, -planar)
     still = accel.copy()
     still[:, list(PLANAR)] = 0.0
-    for scale in np.linspace(1.0, 0.0, max(2, samples))[1:]:
-        scaled = limits.evaluator.evaluate_batch(q, dq, ddq, scale * twist, still, gravity)
-        rate = np.minimum(rate, limits_batch(gains, scaled.margins - phi_min, -planar))
+    evaluate = limits.evaluator.evaluate_batch
+    zero = evaluate(q, dq, ddq, 0.0 * twist, still, gravity).margins
+    minus = evaluate(q, dq, ddq, -twist, still, gravity).margins
+    c1, c2 = 0.5 * (margins0 - minus), 0.5 * (margins0 + minus) - zero
+    least = np.minimum(zero, zero + c1 + c2)              # φ_i(λ) at the ends of [0, 1] ...
+    with np.errstate(divide='ignore', invalid='ignore'):
+        vertex = np.where(c2 > 0.0, -c1 / np.where(c2 > 0.0, 2.0 * c2, 1.0), -1.0)
+    inside = (vertex > 0.0) & (vertex < 1.0)               # ... and at a minimum inside
+    least = np.where(inside, np.minimum(least, zero + c1 * vertex + c2 * vertex ** 2), least)
+    rate = limits_batch(gains, least - phi_min, -planar)
     speed = np.hypot(planar[:, 0], planar[:, 1])
     moving = (speed > 0.0) | (planar[:, 2] != 0.0)
     rate = np.where(moving, rate, np.inf)

@@ -34,19 +34,20 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import math
-from typing import NamedTuple, Optional, Sequence, Tuple
+from typing import List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
-from tosm_monitor.acceleration_limits import AccelerationLimits, AdmissibleSet, PLANAR
+from tosm_monitor.acceleration_limits import (AccelerationLimits, AdmissibleSet, PLANAR,
+                                              stop_rate)
 from tosm_monitor.monitor import PreparedState
 from tosm_monitor.stability import StabilityResult
 
-__all__ = ['GOVERNOR_PARAMETERS', 'GovernorSettings', 'GovernorStep', 'VelocityGovernor']
+__all__ = ['GOVERNOR_PARAMETERS', 'GovernorSettings', 'GovernorStep', 'VelocityGovernor',
+           'nav2_limits']
 
 FAILSAFE_MODES = ('stop', 'hold')
-CAP_ITERATIONS = 6        # fixed-point steps of the speed cap (exact in one when the braking
-#                           rate does not depend on the speed: straight driving)
+CAP_BISECTIONS = 14       # of the speed cap's λ (to 6e-5 of the target speed)
 
 
 GOVERNOR_PARAMETERS = {   # name: (default, description, read-only)
@@ -71,6 +72,10 @@ GOVERNOR_PARAMETERS = {   # name: (default, description, read-only)
     'failsafe_deceleration': (1.0, 'rate of the fail-safe stop [m/s², rad/s²]', False),
     'hold_time': (0.5, "'hold': how long the last limits are used [s]", False),
     'diagnostics_period': (1.0, 'period of the /diagnostics status [s]', True),
+    'nav2_smoother': ('', "a running nav2 velocity_smoother's node name: its max_accel / "
+                      "max_decel are set to the admissible limits (within this node's own) "
+                      "every nav2_period; '' = off", True),
+    'nav2_period': (0.2, 'period of the nav2 parameter push [s]', True),
 }
 """The parameters of the node ``tosm_governor`` (``governor_node``), with descriptors."""
 
@@ -231,17 +236,18 @@ class VelocityGovernor:
                   mode_if_free: str = 'free') -> GovernorStep:
         clipped = np.clip(command, self.settings.min_velocity, self.settings.max_velocity)
         target = self.kinematic(command, current, dt)
-        mode = mode_if_free if np.allclose(target, clipped, rtol=0.0, atol=1e-12) \
-            else 'kinematic'
+        # plain floats: numpy's allclose / any cost tens of µs on 3 values
+        passes = max(abs(a - b) for a, b in zip(target.tolist(), clipped.tolist())) <= 1e-12
+        mode = mode_if_free if passes else 'kinematic'
         # The speed cap on the target, then the admissible acceleration on the change: a
         # cap that falls (arms reaching out) is approached at an admissible deceleration.
-        scale = self._speed_scale(target, state, admissible.phi_min)
+        scale = self._speed_scale(target, state, admissible)
         if scale < 1.0:
             target = scale * target
             mode = 'speed_cap'
         change = target - current
         fraction = 1.0
-        if np.any(change != 0.0):
+        if any(change.tolist()):
             interval = admissible.interval(change)
             if interval.empty or interval.low * dt > 1.0:
                 return self._brake_below(current, dt, admissible)
@@ -255,7 +261,7 @@ class VelocityGovernor:
     def _brake_below(self, current: np.ndarray, dt: float, admissible: AdmissibleSet
                      ) -> GovernorStep:
         """Below φ_min at zero acceleration: brake along -w (curvature kept)."""
-        if not np.any(current != 0.0):
+        if not any(current.tolist()):
             return GovernorStep(np.zeros(3), 'braking', 0.0, 1.0)
         interval = admissible.interval(-current)
         if interval.empty:
@@ -284,34 +290,59 @@ class VelocityGovernor:
         velocity = current * max(0.0, 1.0 - rate * dt) if math.isfinite(rate) else np.zeros(3)
         return GovernorStep(velocity, 'failsafe_stop', 0.0, 1.0)
 
-    def _speed_scale(self, velocity: np.ndarray, state: PreparedState, phi_min: float
-                     ) -> float:
-        """Step 3: the largest λ <= 1 whose stop at the admissible rate is within time."""
-        if not math.isfinite(self.settings.stopping_time) or not np.any(velocity != 0.0):
+    def _speed_scale(self, target: np.ndarray, state: PreparedState,
+                     admissible: AdmissibleSet) -> float:
+        """
+        Step 3: the largest λ <= 1 from which a stop at the admissible rate takes <= T.
+
+        The stop from λ c (c the target, planar twist alone) brakes along -c at a rate s
+        and passes through the twists μ c, μ from λ to 0: admissible when s (-c) is at
+        every μ (``stop_rate`` over [0, λ], φ_i(μ) exact from ``twist_quadratic``).  It is
+        judged with the joints' current velocities but without the accelerations of the
+        moment (the joints' and the platform's out-of-plane ones): they last milliseconds,
+        a stop a good part of a second, and with them the cap would follow every servo
+        transient.  The rate falls as λ grows; bisection on λ, on the quadratics alone.
+        """
+        if not math.isfinite(self.settings.stopping_time) or not any(target.tolist()):
             return 1.0
-        scale = 1.0
-        for _ in range(CAP_ITERATIONS):
-            rate = self._braking_rate(scale * velocity, state, phi_min)
-            needed = 1.0 / self.settings.stopping_time           # [1/s]
-            if rate >= needed * (1.0 - 1e-9):
-                return scale
-            # straight driving: rate ∝ 1/λ, so λ rate / needed is exact in one step
-            scale *= max(0.0, min(1.0, rate / needed))
-            if scale == 0.0:
-                return 0.0
-        return scale * 0.9 if scale < 1.0 else scale   # not converged: stay on the safe side
+        twist = np.zeros(6)
+        twist[list(PLANAR)] = target
+        limits = self.limits
+        coefficients = limits.twist_quadratic(state.q, state.dq, None, twist, None,
+                                              state.gravity)
+        rates = admissible.gains @ -target
+        needed = 1.0 / self.settings.stopping_time            # [1/s]
 
-    def _braking_rate(self, velocity: np.ndarray, state: PreparedState, phi_min: float
-                      ) -> float:
-        """
-        Return the admissible braking rate from ``velocity`` (R13) [1/s].
+        def stoppable(scale: float) -> bool:
+            # braking from scale · c: its acceleration s (-scale c), so dφ_i/ds = scale rates_i
+            return stop_rate(coefficients, scale * rates, admissible.phi_min, scale) >= needed
+        if stoppable(1.0):
+            return 1.0
+        low, high = 0.0, 1.0
+        for _ in range(CAP_BISECTIONS):
+            middle = 0.5 * (low + high)
+            low, high = (middle, high) if stoppable(middle) else (low, middle)
+        return low
 
-        A stop is judged with the joints' current velocities but without the accelerations
-        of the moment (the joints' and the platform's out-of-plane ones): they last for
-        milliseconds, the stop for a good part of a second, and with them the cap would
-        follow every servo transient.
-        """
-        twist = np.zeros(6) if state.twist is None else np.array(state.twist, dtype=float)
-        twist[list(PLANAR)] = velocity
-        return self.limits.braking(state.q, state.dq, None, twist, None, state.gravity,
-                                   phi_min).rate
+
+NAV2_FLOOR = 0.01    # [m/s², rad/s²] nav2's smoother refuses a zero max_accel / max_decel
+
+
+def nav2_limits(admissible: AdmissibleSet, settings: GovernorSettings
+                ) -> Tuple[List[float], List[float]]:
+    """
+    Return nav2 velocity_smoother's (max_accel, max_decel) [x, y, θ] for an admissible set.
+
+    nav2 applies one acceleration and one deceleration per axis whatever the direction of
+    travel, so each is the smaller of the admissible limits along +axis and -axis (R13),
+    within the governor's own ``max_accel`` / ``max_decel``; at least NAV2_FLOOR (a
+    smoother cannot be told "no acceleration at all"; the governor itself can).
+    """
+    accel, decel = [], []
+    for axis in range(3):
+        direction = np.zeros(3)
+        direction[axis] = 1.0
+        both = min(admissible.limit(direction), admissible.limit(-direction))
+        accel.append(max(NAV2_FLOOR, min(both, settings.max_accel[axis])))
+        decel.append(-max(NAV2_FLOOR, min(both, -settings.max_decel[axis])))
+    return accel, decel

@@ -15,7 +15,10 @@ Parameters follow nav2_velocity_smoother where they mean the same: ``max_velocit
 ``min_velocity``, ``max_accel``, ``max_decel`` as [x, y, θ], ``feedback`` (OPEN_LOOP: the
 current velocity is the last output; CLOSED_LOOP: the monitor's odometry twist),
 ``velocity_timeout``, ``smoothing_frequency``, and ``stamped`` for
-nav2's ``enable_stamped_cmd_vel``.
+nav2's ``enable_stamped_cmd_vel``.  The other way round, for a robot that already has a
+nav2 smoother: with ``nav2_smoother`` set, every ``nav2_period`` the admissible limits
+(``governor.nav2_limits``) are set as that node's ``max_accel`` / ``max_decel`` through its
+parameter service.
 """
 
 from __future__ import annotations
@@ -27,11 +30,12 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Twist, TwistStamped
 import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.srv import SetParameters
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from tosm_monitor.governor import (GOVERNOR_PARAMETERS, GovernorSettings, GovernorStep,
-                                   VelocityGovernor)
+                                   nav2_limits, VelocityGovernor)
 from tosm_monitor.node import ParameterError, run_nodes, TosmMonitorNode
 
 __all__ = ['TosmGovernor', 'main']
@@ -72,6 +76,7 @@ class TosmGovernor(Node):
         self.add_on_set_parameters_callback(self._validate)
         self.add_post_set_parameters_callback(lambda _: self._apply())
         self.governor = VelocityGovernor(monitor.acceleration_limits, self._settings)
+        self._cache_parameters()
         self._stamped = self.get_parameter('stamped').value
         kind = TwistStamped if self._stamped else Twist
         self._pub = self.create_publisher(kind, 'cmd_vel_governed', COMMAND_QOS)
@@ -88,6 +93,14 @@ class TosmGovernor(Node):
         frequency = self.get_parameter('smoothing_frequency').value
         self.create_timer(1.0 / frequency, self._on_watchdog)
         self.create_timer(self.get_parameter('diagnostics_period').value, self._on_diagnostics)
+        smoother = self.get_parameter('nav2_smoother').value
+        self._nav2 = None
+        self._nav2_pending = None
+        self.nav2_pushed: Optional[tuple] = None
+        if smoother:
+            self._nav2 = self.create_client(SetParameters,
+                                            f'{smoother.rstrip("/")}/set_parameters')
+            self.create_timer(self.get_parameter('nav2_period').value, self._on_nav2)
         self._status_name = f'{self.get_fully_qualified_name().lstrip("/")}: governor'
 
     # -- parameters ----------------------------------------------------------------------------
@@ -118,6 +131,15 @@ class TosmGovernor(Node):
     def _apply(self) -> None:
         self._settings = self._read_settings()
         self.governor.settings = self._settings
+        self._cache_parameters()
+
+    def _cache_parameters(self) -> None:
+        """Keep the per-command parameters as attributes (get_parameter costs µs a call)."""
+        value = self.get_parameter
+        self._enabled = value('enabled').value
+        self._closed_loop = value('feedback').value == 'CLOSED_LOOP'
+        self._period = 1.0 / value('smoothing_frequency').value
+        self._velocity_timeout = value('velocity_timeout').value
 
     # -- commands ------------------------------------------------------------------------------
 
@@ -144,27 +166,27 @@ class TosmGovernor(Node):
         if self._timed_out or self._command_time is None:
             return
         now = self._now()
-        if now - self._command_time > self.get_parameter('velocity_timeout').value:
+        if now - self._command_time > self._velocity_timeout:
             output = self._governed(np.zeros(3), now)
             if not np.any(output != 0.0):
                 self._timed_out = True          # one zero command, then silence (nav2)
             self._publish(output)
-        elif not self.monitor_node.is_fresh() and self.get_parameter('enabled').value:
+        elif not self.monitor_node.is_fresh() and self._enabled:
             self._publish(self._governed(self._command, now))      # the fail-safe ramp
 
     def _governed(self, command: np.ndarray, now: float) -> np.ndarray:
         """Return the output velocity for ``command`` at time ``now`` [s]."""
-        if not self.get_parameter('enabled').value:
+        if not self._enabled:
             self._mode, self._last_step_time = 'disabled', now
             return command.copy()
-        period = 1.0 / self.get_parameter('smoothing_frequency').value
+        period = self._period
         dt = period if self._last_step_time is None else min(
             max(now - self._last_step_time, 1e-4), 2.0 * period)
         self._last_step_time = now
         monitor = self.monitor_node.monitor
         last = monitor.last_output
         current = self._output
-        if self.get_parameter('feedback').value == 'CLOSED_LOOP' and last is not None \
+        if self._closed_loop and last is not None \
                 and last.state is not None and last.state.twist is not None:
             current = np.asarray(last.state.twist, dtype=float)[[0, 1, 5]]
         step = self.governor.step(
@@ -186,6 +208,33 @@ class TosmGovernor(Node):
         else:
             self._pub.publish(twist)
 
+    # -- nav2 -----------------------------------------------------------------------------------
+
+    def _on_nav2(self) -> None:
+        """Push the admissible limits into nav2's velocity_smoother (``nav2_smoother``)."""
+        last = self.monitor_node.monitor.last_output
+        if (last is None or last.state is None or not self.monitor_node.is_fresh()
+                or not self._nav2.service_is_ready()
+                or (self._nav2_pending is not None and not self._nav2_pending.done())):
+            return          # stale: nav2's last limits stand (the governor itself fails safe)
+        admissible = self.governor.admissible(last.state, last.result,
+                                              self.monitor_node.monitor.alarm.critical)
+        accel, decel = nav2_limits(admissible, self._settings)
+        request = SetParameters.Request(parameters=[
+            Parameter('max_accel', Parameter.Type.DOUBLE_ARRAY, accel).to_parameter_msg(),
+            Parameter('max_decel', Parameter.Type.DOUBLE_ARRAY, decel).to_parameter_msg()])
+        self._nav2_pending = self._nav2.call_async(request)
+        self._nav2_pending.add_done_callback(lambda f: self._nav2_done(f, (accel, decel)))
+
+    def _nav2_done(self, future, limits: tuple) -> None:
+        response = future.result()
+        refused = [r.reason for r in (response.results if response else []) if not r.successful]
+        if response is None or refused:
+            self.get_logger().warning(f'nav2 velocity_smoother refused the limits {limits}: '
+                                      f'{refused}', throttle_duration_sec=10.0)
+            return
+        self.nav2_pushed = limits
+
     # -- diagnostics ---------------------------------------------------------------------------
 
     def _on_diagnostics(self) -> None:
@@ -204,6 +253,10 @@ class TosmGovernor(Node):
             values['speed_scale'] = f'{step.speed_scale:.3f}'
         if self._latency_us:
             values['latency p99 [us]'] = f'{np.percentile(self._latency_us, 99):.0f}'
+        if self._nav2 is not None:
+            values['nav2 limits'] = ('none pushed yet' if self.nav2_pushed is None else
+                                     f'max_accel {self.nav2_pushed[0]}, '
+                                     f'max_decel {self.nav2_pushed[1]}')
         messages = {'free': 'commands pass', 'kinematic': 'kinematic limits',
                     'tip_over': 'tip-over limit on the acceleration',
                     'speed_cap': 'speed capped: stop within stopping_time',
