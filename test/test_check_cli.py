@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+from tosm_monitor.acceleration_limits import AccelerationLimits
 from tosm_monitor.check import main, robot_config_path, standard_cases
 from tosm_monitor.robot import RobotModel
 from tosm_monitor.stability import StabilityEvaluator
@@ -44,6 +45,32 @@ def test_table_output(capsys):
 def test_errors_exit_2(args, capsys):
     assert main(args) == 2
     assert 'error' in capsys.readouterr().err
+
+
+def test_limits_are_the_cores_admissible_accelerations(capsys, tmp_path):
+    """``--limits``: every printed limit is AccelerationLimits' (R13); the figure is drawn."""
+    figure = tmp_path / 'limits.png'
+    assert main(['--robot', 'tiago_dual', '--json', '--limits', '0.2',
+                 '--plot-limits', str(figure)]) == 0
+    captured = capsys.readouterr()
+    report = json.loads(captured.out)
+    model = RobotModel.load(robot_config_path('tiago_dual'))
+    limits = AccelerationLimits(StabilityEvaluator(model))
+    for printed, (name, state) in zip(report['cases'], standard_cases(model)):
+        admissible = limits.admissible_set(phi_min=0.2, **state)
+        values = printed['limits']
+        assert values['phi_min'] == 0.2
+        assert values['accel.forward'] == pytest.approx(admissible.limit([1.0, 0.0, 0.0]))
+        assert values['decel.forward'] == pytest.approx(admissible.limit([-1.0, 0.0, 0.0]))
+        assert values['yaw.cw'] == pytest.approx(admissible.limit([0.0, 0.0, -1.0]))
+        if 'braking' in name:
+            braking = limits.braking(phi_min=0.2, **state)
+            assert values['braking.time'] == pytest.approx(braking.time)
+            assert values['admissible'] == float(admissible.contains(admissible.current))
+    assert figure.stat().st_size > 10_000 and 'wrote' in captured.err
+    assert main(['--posture', 'home', '--limits', '0.2']) == 0
+    assert capsys.readouterr().out.count('admissible (φ_i ≥ 0.2)') == 4
+    assert main(['--plot-limits', str(figure)]) == 2
 
 
 def test_paper_form_only_changes_platform_motion_cases(capsys):

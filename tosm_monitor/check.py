@@ -6,7 +6,10 @@ three motions: the paper's speed case (joints 1-3 of every arm at +π/2 rad/s), 
 acceleration case (joints 1-3 at -π/2 rad/s²) and a hard platform braking
 (-3 m/s² along x while driving forward at 1 m/s).  ``--plot [FILE.png]`` also draws the support
 polygon seen from above with its numbered tip-over axes, the projected centre of mass and the
-ZMPs (default file ``<robot>_axes.png``).  Exit code 0, or 2 on a configuration error.
+ZMPs (default file ``<robot>_axes.png``).  ``--limits PHI_MIN`` adds each state's admissible
+planar base accelerations (README R13): the largest along ±x, ±y, ±yaw and, moving, the stop
+with its curvature kept; ``--plot-limits FILE.png`` draws the admissible sets of the braking
+states with their accelerations.  Exit code 0, or 2 on a configuration error.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import sys
 from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
+from tosm_monitor.acceleration_limits import AccelerationLimits, summary, SUMMARY_NAMES
 from tosm_monitor.robot import ConfigError, RobotModel
 from tosm_monitor.stability import StabilityEvaluator, StabilityResult
 
@@ -111,6 +115,21 @@ def format_result(case: str, evaluator: StabilityEvaluator, result: StabilityRes
     return '\n'.join(lines)
 
 
+def format_limits(values: Dict[str, float]) -> str:
+    """Format a state's admissible accelerations (``case_limits``) as two lines."""
+    def text(value: float) -> str:
+        return 'unbounded' if math.isinf(value) else f'{value:.2f}'
+    lines = [f"  admissible (φ_i ≥ {values['phi_min']:g}): +x {text(values['accel.forward'])}, "
+             f"-x {text(values['decel.forward'])}, +y {text(values['accel.left'])}, "
+             f"-y {text(values['accel.right'])} m/s²; yaw ± {text(values['yaw.ccw'])} / "
+             f"{text(values['yaw.cw'])} rad/s²; now "
+             f"{'inside' if values['admissible'] else 'OUTSIDE'}"]
+    if values['braking.time'] > 0.0:
+        lines.append(f"  stop, curvature kept: {text(values['braking.deceleration'])} m/s², "
+                     f"{text(values['braking.time'])} s, {text(values['braking.distance'])} m")
+    return '\n'.join(lines)
+
+
 def _result_json(case: str, result: StabilityResult) -> dict:
     return {'case': case, 'margin': float(result.margin),
             'critical_axis': int(result.critical_axis) + 1,
@@ -138,6 +157,12 @@ def build_parser() -> argparse.ArgumentParser:
                              'axes with φ at rest, contacts, projected centre of mass and the '
                              'ZMPs, in the TOM_norm posture or the first --posture (default '
                              'file: <robot>_axes.png in the current folder)')
+    parser.add_argument('--limits', type=float, default=None, metavar='PHI_MIN',
+                        help='also print the admissible planar base accelerations that keep '
+                             'every φ_i >= PHI_MIN (README R13)')
+    parser.add_argument('--plot-limits', default=None, metavar='FILE.png',
+                        help='with --limits: draw the admissible sets of the braking states '
+                             '(one per posture), with their accelerations')
     return parser
 
 
@@ -157,15 +182,67 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except (ConfigError, ValueError, KeyError) as error:
         print(f'tosm_check: error: {error}', file=sys.stderr)
         return 2
+    if args.plot_limits is not None and args.limits is None:
+        print('tosm_check: error: --plot-limits needs --limits PHI_MIN', file=sys.stderr)
+        return 2
     cases = standard_cases(robot, args.posture)
     results = [(case, evaluator.evaluate(**state)) for case, state in cases]
+    limits = ([case_limits(evaluator, state, args.limits) for _, state in cases]
+              if args.limits is not None else None)
     if args.json:
+        report = [_result_json(c, r) for c, r in results]
+        for entry, values in zip(report, limits or ()):
+            entry['limits'] = values
         print(json.dumps({'robot': robot.config.name, 'tom_norm': evaluator.tom_norm,
-                          'cases': [_result_json(c, r) for c, r in results]}, indent=1))
+                          'cases': report}, indent=1))
     else:
-        _print_tables(robot, evaluator, results)
+        _print_tables(robot, evaluator, results, limits)
+    code = 0
     if args.plot is not None:
-        return _plot(args, robot, evaluator)
+        code = _plot(args, robot, evaluator)
+    if code == 0 and args.plot_limits is not None:
+        code = _plot_limits(args, robot, evaluator, cases)
+    return code
+
+
+def case_limits(evaluator: StabilityEvaluator, state: Dict[str, np.ndarray],
+                phi_min: float) -> Dict[str, float]:
+    """
+    Return a state's admissible-acceleration summary (``acceleration_limits.summary``).
+
+    Named as the node's ``~/acceleration_limits`` (SUMMARY_NAMES), without the e-stop
+    values (``tosm_check`` has no emergency deceleration).
+    """
+    calculator = AccelerationLimits(evaluator)
+    admissible = calculator.admissible_set(phi_min=phi_min, **state)
+    braking = calculator.braking(phi_min=phi_min, current=admissible, **state)
+    values = dict(zip(SUMMARY_NAMES, summary(admissible, braking, 0.0, math.nan)))
+    del values['emergency.deceleration'], values['emergency.margin']
+    return values
+
+
+def _plot_limits(args: argparse.Namespace, robot: RobotModel, evaluator: StabilityEvaluator,
+                 cases: Sequence[Tuple[str, Dict[str, np.ndarray]]]) -> int:
+    """Draw ``--plot-limits``: the admissible set of each posture's braking state."""
+    path = Path(args.plot_limits)
+    calculator = AccelerationLimits(evaluator)
+    sets = [(case.split(',')[0], calculator.admissible_set(phi_min=args.limits, **state))
+            for case, state in cases if 'braking' in case]
+    payloads = ', '.join(f'{arm} {p.mass:g} kg' for arm, p in robot.payloads.items())
+    title = (f'{robot.config.name} ({payloads}): admissible planar base accelerations at '
+             f'α_z = 0\nbraking {BRAKING:+.0f} m/s² at {DRIVING_SPEED:.0f} m/s (the arrow), '
+             'seen from above')
+    try:
+        from tosm_monitor.plots import plot_admissible
+        plot_admissible(path, title, sets)
+    except ImportError as error:
+        print(f'tosm_check: error: --plot-limits needs matplotlib ({error})', file=sys.stderr)
+        return 2
+    except OSError as error:
+        print(f'tosm_check: error: --plot-limits: cannot write {path}: {error}',
+              file=sys.stderr)
+        return 2
+    print(f'wrote {path}', file=sys.stderr if args.json else sys.stdout)
     return 0
 
 
@@ -188,7 +265,8 @@ def _plot(args: argparse.Namespace, robot: RobotModel, evaluator: StabilityEvalu
 
 
 def _print_tables(robot: RobotModel, evaluator: StabilityEvaluator,
-                  results: List[Tuple[str, StabilityResult]]) -> None:
+                  results: List[Tuple[str, StabilityResult]],
+                  limits: Optional[List[Dict[str, float]]] = None) -> None:
     payloads = ', '.join(f'{arm} {p.mass:g} kg' for arm, p in robot.payloads.items())
     print(f'{robot.config.name}: {robot.n_joints} monitored joints, {robot.total_mass:.1f} kg '
           f'with payloads ({payloads}); TOM_norm = {evaluator.tom_norm:.1f} N·m; platform '
@@ -196,8 +274,10 @@ def _print_tables(robot: RobotModel, evaluator: StabilityEvaluator,
     print(f'config: {robot.config.source}')
     print('TOM_i > 0 restores; φ_i = TOM_i / TOM_norm; φ = min φ_i; axes counter-clockwise '
           'seen from above.\n')
-    for case, result in results:
+    for k, (case, result) in enumerate(results):
         print(format_result(case, evaluator, result))
+        if limits is not None:
+            print(format_limits(limits[k]))
         print()
 
 

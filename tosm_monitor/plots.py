@@ -17,6 +17,7 @@ from typing import Any, Dict, Optional, Sequence, Tuple
 
 from matplotlib.figure import Figure
 import numpy as np
+from tosm_monitor.acceleration_limits import AdmissibleSet
 from tosm_monitor.monitor import ScoredSeries
 from tosm_monitor.robot import RobotModel
 from tosm_monitor.stability import StabilityEvaluator, StabilityResult
@@ -553,3 +554,48 @@ def _save_palette_png(fig: Figure, path: Path, dpi: float) -> None:
     image = Image.fromarray(np.asarray(canvas.buffer_rgba())).convert('RGB')
     image.quantize(colors=256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE).save(
         path, format='PNG', optimize=True)
+
+
+def plot_admissible(path: Path, title: str,
+                    sets: Sequence[Tuple[str, AdmissibleSet]], bound: float = 15.0) -> None:
+    """
+    Draw admissible planar base accelerations (README R13): sections at α_z = 0.
+
+    Axes a_x (forward, up the page) and a_y (left, to the left) [m/s²], as the support
+    polygon's view; one filled polygon per set with its label, and the set's current
+    acceleration as an arrow from the origin, a dot at its tip (outlined in red when it is
+    outside its set).  Unbounded sets are drawn clipped to ``bound``.
+    """
+    fig = Figure(figsize=(6.0, 6.0))
+    ax = fig.add_subplot(1, 1, 1)
+    colours = ('tab:blue', 'tab:orange', 'tab:green', 'tab:purple', 'tab:brown')
+    reach = 1.0
+    for k, (label, admissible) in enumerate(sets):
+        colour = colours[k % len(colours)]
+        vertices = admissible.section(bound=bound)
+        if len(vertices):
+            ring = np.vstack([vertices, vertices[:1]])
+            # seen from above: a_y to the left, a_x up
+            ax.fill(-ring[:, 1], ring[:, 0], color=colour, alpha=0.15)
+            ax.plot(-ring[:, 1], ring[:, 0], color=colour, lw=1.5,
+                    label=f'{label}: φ ≥ {admissible.phi_min:g}')
+            reach = max(reach, float(np.abs(vertices).max()))
+        a = admissible.current
+        if np.any(a[:2] != 0.0):
+            inside = admissible.contains(a)
+            ax.annotate('', xy=(-a[1], a[0]), xytext=(0.0, 0.0),
+                        arrowprops={'arrowstyle': '->', 'color': colour, 'lw': 1.5})
+            ax.plot([-a[1]], [a[0]], 'o', color=colour, mec='k' if inside else 'red',
+                    ms=6, label=f'{label}: current ({a[0]:+.2f}, {a[1]:+.2f}) m/s²'
+                    f"{'' if inside else ' — outside'}")
+    ax.axhline(0.0, color='0.7', lw=0.5)
+    ax.axvline(0.0, color='0.7', lw=0.5)
+    ax.set_xlim(1.1 * reach, -1.1 * reach)        # a_y grows to the left
+    ax.set_ylim(-1.1 * reach, 1.1 * reach)
+    ax.set_aspect('equal')
+    ax.set_xlabel('a_y [m/s²] (left ←)')
+    ax.set_ylabel('a_x [m/s²] (forward ↑)')
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, loc='lower left')
+    fig.tight_layout()
+    _save_palette_png(fig, path, dpi=110)
