@@ -1048,7 +1048,7 @@ def test_readme_states_the_qos_of_every_topic(harness):
     documented = _readme_qos()
     endpoints = {e.topic_name: e for e in h.node.publishers} | {
         e.topic_name: e for e in h.node.subscriptions}
-    assert len(documented) == 16
+    assert len(documented) == 17
     named = set()
     for topic, (reliability, durability, depth) in documented.items():
         full = (topic.replace('~', '/tosm_monitor') if topic.startswith('~')

@@ -147,7 +147,8 @@ def test_the_node_and_the_replay_share_one_table():
     finally:
         rclpy.try_shutdown(context=context)
     qos = {name for name in declared if name.startswith(QOS_OVERRIDES)}
-    assert set(declared) - {'use_sim_time', 'start_type_description_service'} - qos == set(table)
+    assert (set(declared) - {'use_sim_time', 'start_type_description_service', 'plan_topics'}
+            - qos == set(table))
     assert 'qos_overrides./joint_states.subscription.reliability' in qos
     assert declared['robot_config'] == 'tiago_dual'
     for name, spec in table.items():

@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import copy
 import gc
+import math
 from pathlib import Path
 import sys
 import time
@@ -68,14 +69,16 @@ from tosm_monitor.acceleration_limits import (AccelerationLimits, emergency_stop
 from tosm_monitor.alarms import AlarmLevel
 from tosm_monitor.check import robot_config_path
 from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
-                                      odometry_sample)
+                                      odometry_sample, stamp_to_seconds)
 from tosm_monitor.governor import GOVERNOR_PARAMETERS
 from tosm_monitor.monitor import MonitorOutput, StabilityMonitor
 from tosm_monitor.parameters import (check_together, monitor_settings, parameter_table,
                                      ParameterValueError, QOS_OVERRIDES, ROBOT_CONFIG,
                                      unused_params_files, validate_parameters)
+from tosm_monitor.plan_check import check_plan, PLAN_NAMES, PLAN_TOPICS, trajectory_arrays
 from tosm_monitor.robot import ConfigError, Payload, RobotModel
 from tosm_monitor.stability import StabilityEvaluator
+from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
 __all__ = ['ParameterError', 'TosmMonitorLifecycleNode', 'TosmMonitorNode', 'main',
@@ -217,6 +220,7 @@ class TosmMonitorNode(Node):
         self._pub_zmp = publisher(outputs.PointStamped, '~/zmp')
         self._pub_limits = publisher(JointState, '~/acceleration_limits')
         self._pub_emergency = publisher(Float64, '~/emergency_stop_margin')
+        self._pub_planned = publisher(JointState, '~/planned_margin')
         self._limits_message = JointState(header=Header(frame_id=self._header.frame_id),
                                           name=list(SUMMARY_NAMES))
         self._pub_predicted = publisher(Float64MultiArray, '~/predicted_margin')
@@ -249,6 +253,10 @@ class TosmMonitorNode(Node):
             subscribe(Odometry, p['odom_topic'], self._on_odometry)
         if p['use_imu']:
             subscribe(Imu, p['imu_topic'], self._on_imu)
+        for topic in p[PLAN_TOPICS]:      # plans: reliable, as a controller's command topic
+            self._entities.append(self.create_subscription(
+                JointTrajectory, topic, lambda msg, t=topic: self._on_plan(msg, t),
+                copy.copy(OUTPUT_QOS), event_callbacks=inputs))
 
         def timer(period, callback):
             self._entities.append(self.create_timer(period, callback))
@@ -361,6 +369,13 @@ class TosmMonitorNode(Node):
 
     def _declare_parameters(self, config) -> None:
         """Declare every entry of the robot's parameter table (shared with the replay)."""
+        if not self.has_parameter(PLAN_TOPICS):
+            # Node only (the replay has no plans).  Dynamically typed: rclpy types an empty
+            # list default BYTE_ARRAY and would then refuse the file's list of topic names.
+            self.declare_parameter(PLAN_TOPICS, [], ParameterDescriptor(
+                description='JointTrajectory topics of the arm controllers whose plans are '
+                            'checked before they run (R15); none by default',
+                read_only=True, dynamic_typing=True))
         for name, spec in parameter_table(config).items():
             if name == 'robot_config' or self.has_parameter(name):
                 continue          # declared first (it names the robot), or configured before
@@ -371,7 +386,14 @@ class TosmMonitorNode(Node):
 
     def _params(self) -> Dict[str, Any]:
         names = self.list_parameters([], 0).names
-        return {p.name: p.value for p in self.get_parameters(names)}
+        values = {p.name: p.value for p in self.get_parameters(names)}
+        if PLAN_TOPICS in values:
+            topics = values[PLAN_TOPICS]
+            if not all(isinstance(t, str) for t in topics):
+                raise ParameterError(f'{PLAN_TOPICS} must be a list of topic names, got '
+                                     f'{topics!r}')
+            values[PLAN_TOPICS] = [str(t) for t in topics]
+        return values
 
     def _validate_parameters(self, parameters: List[Parameter]) -> SetParametersResult:
         """Validate the changed parameters together with the current ones."""
@@ -561,6 +583,41 @@ class TosmMonitorNode(Node):
             self._publish_alarm(output.level, f'{output.level.name}: φ = '
                                 f'{float(result.margin):+.3f} on axis '
                                 f'{int(result.critical_axis) + 1}', stamp)
+
+    def _on_plan(self, msg: JointTrajectory, topic: str) -> None:
+        """Check a planned arm trajectory before it runs (R15): ~/planned_margin, a log."""
+        last = self.monitor.last_output
+        if last is None or last.state is None or not self._fresh():
+            self.get_logger().warning(f'plan on {topic} not checked: no fresh state of the '
+                                      'robot', throttle_duration_sec=5.0)
+            return
+        try:
+            plan = check_plan(self.evaluator, *trajectory_arrays(msg), current_q=last.q,
+                              twist=last.state.twist, accel=last.state.accel,
+                              gravity=last.state.gravity, critical=self.monitor.alarm.critical)
+        except (ValueError, IndexError) as error:
+            self._reject(topic, InputRejected('bad_plan', f'JointTrajectory: {error}'))
+            return
+        now = self.get_clock().now()
+        start = msg.header.stamp
+        started = (start.sec or start.nanosec) and (now.nanoseconds * 1e-9
+                                                    - stamp_to_seconds(start))
+        ahead = -float(started) if started else 0.0       # the plan's start from now [s]
+        message = JointState(name=list(PLAN_NAMES),
+                             position=[plan.margin, plan.time + ahead, float(plan.axis + 1),
+                                       plan.critical_time + ahead, plan.duration,
+                                       float(len(plan.times))])
+        message.header.stamp = start if started else now.to_msg()
+        message.header.frame_id = self._header.frame_id
+        self._pub_planned.publish(message)
+        if not math.isnan(plan.critical_time):
+            self.get_logger().warning(
+                f'plan on {topic} reaches CRITICAL in {plan.critical_time + ahead:.2f} s on '
+                f'axis {plan.axis + 1} (min φ {plan.margin:+.3f} at '
+                f'{plan.time + ahead:.2f} s)')
+        elif plan.margin <= self.monitor.alarm.warn:
+            self.get_logger().info(f'plan on {topic} reaches WARN: min φ {plan.margin:+.3f} in '
+                                   f'{plan.time + ahead:.2f} s on axis {plan.axis + 1}')
 
     def _publish_limits(self, output: MonitorOutput, stamp, limits: bool) -> None:
         """Publish ~/emergency_stop_margin and, if ``limits``, ~/acceleration_limits (R13)."""

@@ -335,9 +335,10 @@ def validate_parameters(values: Mapping[str, Any], table: Mapping[str, Parameter
     known = dict(table)
     known.update(ROS_PARAMETERS)
     where = f' (in {source})' if source else ''
-    # QoS overrides (any topic name) change how the node talks, not what it computes.
+    # QoS overrides (any topic name) change how the node talks, not what it computes; the
+    # plan topics (node only) what it checks beside the margins.
     values = {name: value for name, value in values.items()
-              if not name.startswith(QOS_OVERRIDES)}
+              if not name.startswith(QOS_OVERRIDES) and name != 'plan_topics'}
     for name, value in values.items():
         spec = known.get(name)
         if spec is None:
