@@ -95,3 +95,55 @@ def test_bench_prints_table_then_json():
     assert [r['robot'] for r in figures['results']] == ['reference_dual_arm', 'tiago_dual']
     for row in figures['results']:
         assert row['rnea_us'] > 0 and row['single_over_rnea'] > 0
+
+
+def test_trajectory_files_are_checked_like_the_node(capsys, tmp_path):
+    """``--trajectory``: YAML, CSV and a bag give check_plan's margins; exit 1 on critical."""
+    import yaml
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import get_typestore, Stores
+    from tosm_monitor.plan_check import check_plan
+
+    model = RobotModel.load(robot_config_path('tiago_dual'))
+    evaluator = StabilityEvaluator(model)
+    home, out = model.posture('home'), model.posture('reach_out')
+    arm = [n for n in model.joint_names if n.startswith('arm_left')]
+    columns = [model.joint_names.index(n) for n in arm]
+    slow = check_plan(evaluator, arm, [0.0, 3.0], [home[columns], out[columns]],
+                      current_q=home, critical=model.config.critical_threshold)
+    plan = {'joint_names': arm, 'points': [
+        {'time_from_start': 0.0, 'positions': home[columns].tolist()},
+        {'time_from_start': 3.0, 'positions': out[columns].tolist()}]}
+    (tmp_path / 'plan.yaml').write_text(yaml.safe_dump(plan))
+    rows = ['time,' + ','.join(arm), '0.0,' + ','.join(map(repr, home[columns].tolist())),
+            '3.0,' + ','.join(map(repr, out[columns].tolist()))]
+    (tmp_path / 'plan.csv').write_text('\n'.join(rows) + '\n')
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    Trajectory = typestore.types['trajectory_msgs/msg/JointTrajectory']
+    Point = typestore.types['trajectory_msgs/msg/JointTrajectoryPoint']
+    Header = typestore.types['std_msgs/msg/Header']
+    Time = typestore.types['builtin_interfaces/msg/Time']
+    Duration = typestore.types['builtin_interfaces/msg/Duration']
+    empty = np.zeros(0)
+    msg = Trajectory(Header(Time(0, 0), ''), arm, [
+        Point(home[columns], empty, empty, empty, Duration(0, 0)),
+        Point(out[columns], empty, empty, empty, Duration(3, 0))])
+    with Writer(tmp_path / 'bag', version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connection = writer.add_connection('/arm_left_controller/joint_trajectory',
+                                           'trajectory_msgs/msg/JointTrajectory',
+                                           typestore=typestore)
+        writer.write(connection, 1, typestore.serialize_cdr(msg, connection.msgtype))
+    for name in ('plan.yaml', 'plan.csv', 'bag'):
+        assert main(['--robot', 'tiago_dual', '--posture', 'home', '--json',
+                     '--trajectory', str(tmp_path / name)]) == 0
+        (printed,) = json.loads(capsys.readouterr().out)['plans']
+        assert printed['margin'] == pytest.approx(slow.margin, abs=1e-12), name
+        assert printed['critical_time'] is None and printed['duration'] == 3.0
+    last = dict(plan['points'][1], time_from_start=0.3)
+    fast = dict(plan, points=[dict(plan['points'][0]), last])
+    (tmp_path / 'fast.yaml').write_text(yaml.safe_dump(fast))
+    assert main(['--robot', 'tiago_dual', '--posture', 'home', '--payload', '2',
+                 '--trajectory', str(tmp_path / 'fast.yaml')]) == 1
+    assert 'reaches critical at' in capsys.readouterr().out
+    (tmp_path / 'bad.yaml').write_text('just: text\n')
+    assert main(['--trajectory', str(tmp_path / 'bad.yaml')]) == 2

@@ -160,6 +160,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--limits', type=float, default=None, metavar='PHI_MIN',
                         help='also print the admissible planar base accelerations that keep '
                              'every φ_i >= PHI_MIN (README R13)')
+    parser.add_argument('--trajectory', type=Path, default=None, metavar='FILE',
+                        help='check planned trajectories instead (README R15): a YAML like a '
+                             'JointTrajectory message, a CSV (time, then one column per joint), '
+                             'or a bag (every JointTrajectory in it); base at rest, the other '
+                             'joints in the first --posture (default: the TOM_norm posture); '
+                             'exit code 1 if a plan reaches the critical threshold')
     parser.add_argument('--plot-limits', default=None, metavar='FILE.png',
                         help='with --limits: draw the admissible sets of the braking states '
                              '(one per posture), with their accelerations')
@@ -182,6 +188,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except (ConfigError, ValueError, KeyError) as error:
         print(f'tosm_check: error: {error}', file=sys.stderr)
         return 2
+    if args.trajectory is not None:
+        return _check_trajectories(args, robot, evaluator)
     if args.plot_limits is not None and args.limits is None:
         print('tosm_check: error: --plot-limits needs --limits PHI_MIN', file=sys.stderr)
         return 2
@@ -203,6 +211,98 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if code == 0 and args.plot_limits is not None:
         code = _plot_limits(args, robot, evaluator, cases)
     return code
+
+
+def load_plans(path: Path) -> List[Tuple[str, tuple]]:
+    """
+    Return the plans in a file as (label, ``plan_check.trajectory_arrays``-like tuple) pairs.
+
+    YAML: ``joint_names`` and ``points`` (each ``time_from_start`` [s], ``positions`` and
+    optionally ``velocities``, ``accelerations``), as a JointTrajectory message; CSV: a
+    header ``time, <joint>...`` then one row per point (positions); a bag (folder or
+    ``.mcap``): every trajectory_msgs/JointTrajectory message, labelled topic and log time.
+
+    Raises
+    ------
+    ValueError
+        If the file cannot be read as any of these.
+
+    """
+    path = Path(path)
+    if path.suffix.lower() in ('.yaml', '.yml'):
+        import yaml
+        data = yaml.safe_load(path.read_text())
+        try:
+            points = data['points']
+
+            def rows(field):
+                values = [p.get(field) for p in points]
+                return None if any(v is None for v in values) else values
+            return [(path.name, (list(data['joint_names']),
+                                 [float(p['time_from_start']) for p in points],
+                                 rows('positions'), rows('velocities'), rows('accelerations')))]
+        except (KeyError, TypeError) as error:
+            raise ValueError(f'{path}: not a trajectory YAML (joint_names, points with '
+                             f'time_from_start and positions): {error!r}') from None
+    if path.suffix.lower() == '.csv':
+        import csv
+        with open(path, newline='') as stream:
+            table = list(csv.reader(stream))
+        if len(table) < 2 or table[0][0].strip() != 'time':
+            raise ValueError(f'{path}: a CSV plan needs a header "time,<joint>,..." and rows')
+        values = np.array([[float(v) for v in row] for row in table[1:]])
+        return [(path.name, ([name.strip() for name in table[0][1:]], values[:, 0].tolist(),
+                             values[:, 1:].tolist(), None, None))]
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import get_typestore, Stores
+    from tosm_monitor.plan_check import trajectory_arrays
+    plans = []
+    try:
+        with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+            wanted = [c for c in reader.connections
+                      if c.msgtype == 'trajectory_msgs/msg/JointTrajectory']
+            for connection, timestamp, data in reader.messages(connections=wanted):
+                msg = reader.deserialize(data, connection.msgtype)
+                plans.append((f'{connection.topic} at {timestamp * 1e-9:.3f} s',
+                              trajectory_arrays(msg)))
+    except Exception as error:       # rosbags raises its own types for unreadable bags
+        raise ValueError(f'{path}: not a readable bag: {error}') from None
+    if not plans:
+        raise ValueError(f'{path}: no trajectory_msgs/JointTrajectory message in the bag')
+    return plans
+
+
+def _check_trajectories(args: argparse.Namespace, robot: RobotModel,
+                        evaluator: StabilityEvaluator) -> int:
+    """``--trajectory``: check each plan of the file; exit 1 if one reaches critical."""
+    from tosm_monitor.plan_check import check_plan
+    posture = plot_posture(robot, args.posture)
+    current = robot.posture(posture) if posture is not None else np.zeros(robot.n_joints)
+    critical = robot.config.critical_threshold
+    try:
+        plans = load_plans(args.trajectory)
+        checked = [(label, check_plan(evaluator, *plan, current_q=current, critical=critical))
+                   for label, plan in plans]
+    except (OSError, ValueError) as error:
+        print(f'tosm_check: error: {error}', file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps({'robot': robot.config.name, 'posture': posture, 'critical': critical,
+                          'plans': [{'plan': label, 'margin': p.margin, 'time': p.time,
+                                     'critical_axis': p.axis + 1,
+                                     'critical_time': (None if math.isnan(p.critical_time)
+                                                       else p.critical_time),
+                                     'duration': p.duration, 'samples': len(p.times)}
+                                    for label, p in checked]}, indent=1))
+    else:
+        print(f'{robot.config.name}: plans of {args.trajectory}, other joints in '
+              f'{posture or "zero"}, base at rest; critical threshold {critical:g}')
+        for label, p in checked:
+            reach = ('never reaches critical' if math.isnan(p.critical_time)
+                     else f'reaches critical at {p.critical_time:.2f} s')
+            print(f'  {label}: min φ {p.margin:+.3f} at {p.time:.2f} s on axis {p.axis + 1} '
+                  f'({p.duration:.2f} s, {len(p.times)} samples); {reach}')
+    return 1 if any(not math.isnan(p.critical_time) for _, p in checked) else 0
 
 
 def case_limits(evaluator: StabilityEvaluator, state: Dict[str, np.ndarray],
