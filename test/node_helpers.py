@@ -353,6 +353,24 @@ class Harness(Probe):
             lambda: all(publishers[s.topic_name].get_subscription_count() > 0 for s in subs),
             timeout), 'the monitor node did not match the probe subscriptions'
 
+    def record(self, msg_type, name: str, convert: Optional[Callable] = None,
+               timeout: float = 20.0) -> list:
+        """
+        Subscribe to the node's output ``~/<name>``; return the list its messages go to.
+
+        Each message as it is, or ``convert(message)``.  Waits until the node's publisher
+        counts the subscription (lazy outputs: see ``wait_matched_by_node``).
+        """
+        received: list = []
+        topic = f'{NODE}/{name}'
+        self.probe.create_subscription(
+            msg_type, topic, received.append if convert is None
+            else (lambda msg: received.append(convert(msg))), RECORD)
+        publisher = next(p for p in self.node.publishers if p.topic_name == topic)
+        assert self.spin_until(lambda: publisher.get_subscription_count() > 0, timeout), \
+            f'the monitor node did not match the probe subscription to {topic}'
+        return received
+
     def processed(self, topic: str) -> int:
         """Return how many messages of ``topic`` the node has counted."""
         stats = self.node.monitor.stats.get(topic)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 
-from node_helpers import core, Harness, joint_names, key, RECORD, tick, TWIST
+from node_helpers import core, Harness, joint_names, key, tick, TWIST
 import numpy as np
 import pytest
 from sensor_msgs.msg import JointState
@@ -28,16 +28,9 @@ NODE = '/tosm_monitor'
 
 def test_limits_and_emergency_stop_margin_are_the_cores():
     h = Harness({'limits_margin': 0.1, 'emergency_deceleration': 3.0})
-    limits, emergency = [], []
     try:
-        h.probe.create_subscription(JointState, f'{NODE}/acceleration_limits', limits.append,
-                                    RECORD)
-        h.probe.create_subscription(Float64, f'{NODE}/emergency_stop_margin',
-                                    lambda m: emergency.append(m.data), RECORD)
-        publishers = {p.topic_name: p for p in h.node.publishers}
-        assert h.spin_until(lambda: all(
-            publishers[f'{NODE}/{name}'].get_subscription_count() > 0
-            for name in ('acceleration_limits', 'emergency_stop_margin')))
+        limits = h.record(JointState, 'acceleration_limits')
+        emergency = h.record(Float64, 'emergency_stop_margin', lambda m: m.data)
         rng = np.random.default_rng(4)
         sent = {}
         dq = np.linspace(-0.3, 0.3, len(NAMES))

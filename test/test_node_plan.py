@@ -35,10 +35,8 @@ def _plan(names, targets, seconds):
 
 def test_a_plan_is_checked_before_it_runs():
     h = Harness({'plan_topics': [TOPIC]})
-    planned = []
     try:
-        h.probe.create_subscription(JointState, f'{NODE}/planned_margin', planned.append,
-                                    RECORD)
+        planned = h.record(JointState, 'planned_margin')
         publisher = h.probe.create_publisher(JointTrajectory, TOPIC, RECORD)
         assert h.spin_until(lambda: publisher.get_subscription_count() > 0)
         for k in range(5):

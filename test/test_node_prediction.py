@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 
-from node_helpers import core, Harness, joint_names, joint_state, odometry, RECORD, tick
+from node_helpers import core, Harness, joint_names, joint_state, odometry, tick
 import numpy as np
 from std_msgs.msg import Float64, Float64MultiArray
 from tosm_monitor.prediction import extrapolate, time_to_critical
@@ -28,17 +28,10 @@ def _swing(k: int):
 
 def _run(estimator: str):
     h = Harness({'estimator': estimator, 'prediction_horizon': 0.3})
-    predicted, time_left, outputs = [], [], []
+    outputs = []
     try:
-        node = '/tosm_monitor'
-        h.probe.create_subscription(Float64MultiArray, f'{node}/predicted_margin',
-                                    lambda m: predicted.append(list(m.data)), RECORD)
-        h.probe.create_subscription(Float64, f'{node}/time_to_critical',
-                                    lambda m: time_left.append(m.data), RECORD)
-        publishers = {p.topic_name: p for p in h.node.publishers}
-        assert h.spin_until(lambda: all(
-            publishers[f'{node}/{name}'].get_subscription_count() > 0
-            for name in ('predicted_margin', 'time_to_critical')))
+        predicted = h.record(Float64MultiArray, 'predicted_margin', lambda m: list(m.data))
+        time_left = h.record(Float64, 'time_to_critical', lambda m: m.data)
         for k in range(40):
             q, dq = _swing(k)
             h.send('odom', odometry(tick(k)))

@@ -17,7 +17,7 @@ import sys
 import time
 
 from node_helpers import core, expected_result, Harness, joint_names, joint_state, key
-from node_helpers import odometry, RECORD, tick
+from node_helpers import odometry, tick
 import numpy as np
 import pytest
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -102,11 +102,8 @@ def test_state_bytes_decode_alike_in_rclpy_and_rosbags():
 
 def test_state_carries_the_whole_cycle_low_pass():
     h = Harness()                       # FAST: the low-pass estimator, no prediction
-    states = []
     try:
-        h.probe.create_subscription(JointState, f'{NODE}/state', states.append, RECORD)
-        publisher = next(p for p in h.node.publishers if p.topic_name == f'{NODE}/state')
-        assert h.spin_until(lambda: publisher.get_subscription_count() > 0)
+        states = h.record(JointState, 'state')
         rng = np.random.default_rng(3)
         sent = {}
         dq = np.linspace(-0.3, 0.3, len(NAMES))
@@ -138,17 +135,10 @@ def test_state_carries_the_whole_cycle_low_pass():
 
 def test_state_carries_the_prediction_of_its_cycle():
     h = Harness({'estimator': 'kalman', 'prediction_horizon': 0.3})
-    states, predicted, time_left = [], [], []
     try:
-        sub = h.probe.create_subscription
-        sub(JointState, f'{NODE}/state', states.append, RECORD)
-        sub(Float64MultiArray, f'{NODE}/predicted_margin',
-            lambda m: predicted.append(list(m.data)), RECORD)
-        sub(Float64, f'{NODE}/time_to_critical', lambda m: time_left.append(m.data), RECORD)
-        publishers = {p.topic_name: p for p in h.node.publishers}
-        assert h.spin_until(lambda: all(
-            publishers[f'{NODE}/{name}'].get_subscription_count() > 0
-            for name in ('state', 'predicted_margin', 'time_to_critical')))
+        states = h.record(JointState, 'state')
+        predicted = h.record(Float64MultiArray, 'predicted_margin', lambda m: list(m.data))
+        time_left = h.record(Float64, 'time_to_critical', lambda m: m.data)
         for k in range(30):
             t = k * 0.01
             phase = 2.0 * math.pi * 0.5 * t + np.arange(len(NAMES))
