@@ -34,6 +34,7 @@ from rcl_interfaces.srv import SetParameters
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from tosm_monitor.acceleration_limits import PLANAR
 from tosm_monitor.governor import (GOVERNOR_PARAMETERS, GovernorSettings, GovernorStep,
                                    nav2_limits, VelocityGovernor)
 from tosm_monitor.node import ParameterError, run_nodes, TosmMonitorNode
@@ -188,7 +189,7 @@ class TosmGovernor(Node):
         current = self._output
         if self._closed_loop and last is not None \
                 and last.state is not None and last.state.twist is not None:
-            current = np.asarray(last.state.twist, dtype=float)[[0, 1, 5]]
+            current = np.asarray(last.state.twist, dtype=float)[list(PLANAR)]
         step = self.governor.step(
             command, current, dt, None if last is None else last.state,
             None if last is None else last.result, monitor.alarm.critical, now,

@@ -64,8 +64,8 @@ from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64, Float64MultiArray, Header
 from tosm_monitor import outputs, ros_context
-from tosm_monitor.acceleration_limits import (AccelerationLimits, emergency_stop, summary,
-                                              SUMMARY_NAMES)
+from tosm_monitor.acceleration_limits import (AccelerationLimits, AdmissibleSet,
+                                              emergency_stop, summary, SUMMARY_NAMES)
 from tosm_monitor.alarms import AlarmLevel
 from tosm_monitor.check import robot_config_path
 from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
@@ -163,6 +163,9 @@ class TosmMonitorNode(Node):
         checked = self._validate_parameters(self.get_parameters(list(p)))
         if not checked.successful:   # values from --params-file / -p get the live-update checks
             raise ParameterError(f'invalid parameters: {checked.reason}')
+        if not all(isinstance(t, str) for t in p[PLAN_TOPICS]):   # dynamically typed
+            raise ParameterError(f'{PLAN_TOPICS} must be a list of topic names, got '
+                                 f'{p[PLAN_TOPICS]!r}')
         self.robot = robot
         self.evaluator = StabilityEvaluator(self.robot, platform_inertia=p['platform_inertia'])
         settings = monitor_settings(p, config.base_frame, config.warn_threshold,
@@ -386,14 +389,7 @@ class TosmMonitorNode(Node):
 
     def _params(self) -> Dict[str, Any]:
         names = self.list_parameters([], 0).names
-        values = {p.name: p.value for p in self.get_parameters(names)}
-        if PLAN_TOPICS in values:
-            topics = values[PLAN_TOPICS]
-            if not all(isinstance(t, str) for t in topics):
-                raise ParameterError(f'{PLAN_TOPICS} must be a list of topic names, got '
-                                     f'{topics!r}')
-            values[PLAN_TOPICS] = [str(t) for t in topics]
-        return values
+        return {p.name: p.value for p in self.get_parameters(names)}
 
     def _validate_parameters(self, parameters: List[Parameter]) -> SetParametersResult:
         """Validate the changed parameters together with the current ones."""
@@ -600,14 +596,14 @@ class TosmMonitorNode(Node):
             return
         now = self.get_clock().now()
         start = msg.header.stamp
-        started = (start.sec or start.nanosec) and (now.nanoseconds * 1e-9
-                                                    - stamp_to_seconds(start))
-        ahead = -float(started) if started else 0.0       # the plan's start from now [s]
+        stamped = bool(start.sec or start.nanosec)      # a zero stamp: "start now"
+        # the plan's start from now [s]
+        ahead = stamp_to_seconds(start) - now.nanoseconds * 1e-9 if stamped else 0.0
         message = JointState(name=list(PLAN_NAMES),
                              position=[plan.margin, plan.time + ahead, float(plan.axis + 1),
                                        plan.critical_time + ahead, plan.duration,
                                        float(len(plan.times))])
-        message.header.stamp = start if started else now.to_msg()
+        message.header.stamp = start if stamped else now.to_msg()
         message.header.frame_id = self._header.frame_id
         self._pub_planned.publish(message)
         if not math.isnan(plan.critical_time):
@@ -619,11 +615,16 @@ class TosmMonitorNode(Node):
             self.get_logger().info(f'plan on {topic} reaches WARN: min φ {plan.margin:+.3f} in '
                                    f'{plan.time + ahead:.2f} s on axis {plan.axis + 1}')
 
+    def _admissible(self, output: MonitorOutput) -> AdmissibleSet:
+        """Return an output's admissible set at φ_min = critical + ``limits_margin`` (R13)."""
+        return self._limits.from_result(output.q, output.result, output.state.accel,
+                                        self.monitor.alarm.critical + self._limits_margin)
+
     def _publish_limits(self, output: MonitorOutput, stamp, limits: bool) -> None:
         """Publish ~/emergency_stop_margin and, if ``limits``, ~/acceleration_limits (R13)."""
         state = output.state
-        phi_min = self.monitor.alarm.critical + self._limits_margin
-        admissible = self._limits.from_result(state.q, output.result, state.accel, phi_min)
+        admissible = self._admissible(output)
+        phi_min = admissible.phi_min
         emergency = float(admissible.margins(
             emergency_stop(state.twist, self._emergency_deceleration)).min())
         if self._pub_emergency.get_subscription_count():
@@ -855,11 +856,7 @@ class TosmMonitorNode(Node):
                         frame_id=self._header.frame_id)
         v = self._params()
         com = self.evaluator.center_of_mass(last.q)
-        admissible = None
-        if last.state is not None:
-            admissible = self._limits.from_result(
-                last.q, last.result, last.state.accel,
-                self.monitor.alarm.critical + self._limits_margin)
+        admissible = None if last.state is None else self._admissible(last)
         markers = outputs.markers(last.result, self.robot.polygon, com, header,
                                   v['warn_threshold'], v['critical_threshold'], admissible)
         self._pub_markers.publish(markers)
