@@ -57,13 +57,16 @@ def test_locked_joint_moved_is_a_diagnostics_warn(config):
 
         for k in range(5, 10):                   # 0.5 rad away from it
             assert send(k, LOCK_VALUE + 0.5)
-        warn = h.wait_status('diagnostics', lambda s: s.level == b'\x01',
-                             after=len(h.diagnostics))
+        # the WARN that has counted all five: one built by a diagnostics tick that ran
+        # between two of the five sends can still arrive after the last (in-process executor)
+        beyond = f'locked joint {LOCKED}: joint states beyond'
+        warn = h.wait_status('diagnostics', lambda s: s.level == b'\x01'
+                             and int(s.values.get(beyond, 0)) >= 5, after=len(h.diagnostics))
         assert f'locked joint {LOCKED} is +0.5 rad from its lock value 0.3' in warn.message
         assert 'reference_wrist_locked.yaml' in warn.message
         assert float(warn.values[f'locked joint {LOCKED}: deviation [rad]']) == \
             pytest.approx(0.5, abs=1e-3)
-        assert int(warn.values[f'locked joint {LOCKED}: joint states beyond']) == 5
+        assert int(warn.values[beyond]) == 5
         # the margin is still computed with the joint where the config locks it
         assert float(h.node.monitor.last_output.result.margin) == pytest.approx(margin,
                                                                                 abs=1e-9)
