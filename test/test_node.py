@@ -205,7 +205,9 @@ def test_alarm_hysteresis_and_dwell(harness):
 
 
 def test_latched_alarm_reaches_a_late_subscriber(harness):
-    h = harness({'warn_threshold': 1.2, 'critical_threshold': 0.5})
+    # stale_timeout well above the late subscriber's matching time: with FAST's 0.3 s the
+    # alarm could go STALE while it connects, and it then got two messages (CI, once).
+    h = harness({'warn_threshold': 1.2, 'critical_threshold': 0.5, 'stale_timeout': 5.0})
 
     def late_subscriber():
         received = []
