@@ -6,6 +6,7 @@ IMU at 200 Hz in the base frame: its true specific force is gravity's reaction a
 every estimated acceleration is error.
 """
 
+from dataclasses import replace
 import math
 
 import numpy as np
@@ -135,3 +136,75 @@ def test_without_an_imu_the_manoeuvring_model_runs_alone():
 
     np.testing.assert_allclose(brake(PlatformNoise()), brake(PlatformNoise(quiet_ratio=1.0)),
                                rtol=1e-9, atol=1e-9)
+
+
+def _bursts(noise: PlatformNoise, accel_noise: float = 0.4, seed: int = 1,
+            brake_at: float = None) -> np.ndarray:
+    """
+    Drive straight at 1 m/s; a 30 Hz IMU on a vibrating mount, 10 Hz odometry.
+
+    The mount adds white noise of σ ``accel_noise`` and, every 2 s from 5 s, a jolt: one
+    cycle of a 5 Hz oscillation of 3 m/s² in x and y, zero mean (the base's speed does not
+    change).  With ``brake_at`` the base brakes from then on, its deceleration ramping to
+    4 m/s² in 0.1 s (odometry at 50 Hz then).  Rows (t, true a_x, estimated a_x, a_y) at
+    every IMU sample once the filter is ready.
+    """
+    rng = np.random.default_rng(seed)
+    estimator = PlatformEstimator(noise, G)
+    period = 1.0 / 30.0
+    rows = []
+    odom_period = 0.02 if brake_at is not None else 0.1
+    next_odom = 0.0
+    for k in range(int(14.0 / period)):
+        t = k * period
+        while next_odom <= t + 1e-12:
+            s = 0.0 if brake_at is None else max(next_odom - brake_at, 0.0)
+            speed = 1.0 - (20.0 * s * s if s < 0.1 else 0.2 + 4.0 * (s - 0.1))
+            estimator.odometry(10 ** 9 + round(next_odom * 1e9),
+                               np.array([max(speed, 0.0), 0, 0, 0, 0, 0])
+                               + 0.01 * rng.normal(size=6))
+            next_odom += odom_period
+        ns = 10 ** 9 + round(t * 1e9)
+        s = 0.0 if brake_at is None else max(t - brake_at, 0.0)
+        true_a = -(40.0 * s if s < 0.1 else 4.0)
+        phase = (t - 5.0) % 2.0
+        jolt = 3.0 * math.sin(2 * math.pi * 5.0 * phase) if t >= 5.0 and phase < 0.2 else 0.0
+        force = -G + np.array([true_a + jolt, jolt, 0.0]) + accel_noise * rng.normal(size=3)
+        gyro = 0.002 * rng.normal(size=3)
+        estimator.imu(ns, EYE, ORIGIN, G, gyro, force)
+        if estimator.ready:
+            accel = estimator.state_at(ns)[1]
+            rows.append((t, true_a, accel[0], accel[1]))
+        if brake_at is not None and t > brake_at + 0.3:
+            break
+    return np.array(rows)
+
+
+def test_jolts_of_a_vibrating_mount_are_weighed_down_not_followed():
+    # noise beyond the datasheet's is the mount's, Student-t: a jolt is not followed
+    robust, gaussian = (_bursts(PlatformNoise(imu_outlier_dof=dof)) for dof in (4.0, 0.0))
+    jolts = (robust[:, 0] >= 5.0) & (((robust[:, 0] - 5.0) % 2.0) < 0.4)
+    peak = float(np.abs(robust[jolts, 2:]).max())
+    peak_gaussian = float(np.abs(gaussian[jolts, 2:]).max())
+    assert peak < 0.5 * peak_gaussian                    # measured: 1.56 vs 3.60 m/s²
+    assert peak < 2.0
+
+
+def test_an_imu_within_its_datasheet_is_weighed_as_gaussian():
+    # no noise beyond the datasheet's: the Student-t part is empty, the update the Kalman one
+    better = PlatformNoise(accel=0.5, gyro=0.005)
+    robust = _bursts(better, accel_noise=0.3)
+    gaussian = _bursts(replace(better, imu_outlier_dof=0.0), accel_noise=0.3)
+    np.testing.assert_allclose(robust, gaussian, rtol=0.0, atol=1e-12)
+
+
+def test_a_braking_onset_on_a_vibrating_imu_is_followed():
+    # a real deceleration: the wheels show it too, and the estimate follows it
+    def reached(noise: PlatformNoise) -> float:
+        rows = _bursts(noise, brake_at=3.0)
+        return float(rows[np.argmax(rows[:, 2] < -2.0), 0]) - 3.0
+
+    robust = reached(PlatformNoise())
+    gaussian = reached(PlatformNoise(imu_outlier_dof=0.0))
+    assert robust < 0.1                                  # truth: -2 m/s² at 0.05 s
+    assert robust <= gaussian + 0.035                    # measured: both at 0.067 s

@@ -739,3 +739,61 @@ def test_empty_child_frame_is_rejected_when_a_frame_is_required(evaluator):
     monitor = _monitor(evaluator)
     monitor.odometry(_odom(0.0, child=''))
     assert monitor.stats['odom'].rejected == {'wrong_frame': 1}
+
+
+def _platform_ahead_run(evaluator, lead: float, use_imu: bool, deferred: bool = False):
+    """
+    Feed 2 s of joint states (512 Hz), odometry (50 Hz) and IMU (200 Hz) to a Kalman monitor.
+
+    Each odometry and IMU sample is fed ``lead`` [s] before the joint state of its stamp:
+    a node that fell behind and takes the queued messages of each input in turn.  Returns
+    per joint state its output (or, deferred, the scored series).
+    """
+    names = _names(evaluator)
+    monitor = StabilityMonitor(evaluator, MonitorSettings(
+        odom_child_frame=evaluator.robot.config.base_frame, estimator='kalman',
+        use_imu=use_imu), deferred=deferred)
+    g = float(np.linalg.norm(evaluator.default_gravity))
+    platform = [(k / 50.0, 'odom') for k in range(100)]
+    platform += [(k / 200.0, 'imu') for k in range(400)] if use_imu else []
+    platform.sort()
+    outputs, fed = [], 0
+    for k in range(int(2.0 / DT)):
+        t = k * DT
+        while fed < len(platform) and platform[fed][0] <= t + lead:
+            stamp, kind = platform[fed]
+            twist = _twist(stamp)
+            if kind == 'odom':
+                monitor.odometry(_odom(stamp, twist))
+            else:
+                rate = 2.0 * np.pi * 0.5 * TWIST[:3] * np.cos(2.0 * np.pi * stamp)   # v̇
+                force = rate + np.cross(twist[3:], twist[:3]) + np.array([0.0, 0.0, g])
+                monitor.imu(ImuSample(stamp, 'base_link', np.array([0.0, 0.0, 0.0, 1.0]),
+                                      force, None, twist[3:].copy()))
+            fed += 1
+        sample = _joints(t, names, _posture(evaluator, t))._replace(stamp_ns=_ns(t))
+        outputs.append(monitor.record_joint_state(sample) if deferred
+                       else monitor.joint_state(sample))
+    if deferred:
+        return monitor.score_batch(monitor.resolve())
+    return outputs
+
+
+@pytest.mark.parametrize('use_imu', [False, True])
+def test_platform_inputs_ahead_of_the_joint_states_give_the_margins_at_their_stamps(
+        evaluator, use_imu):
+    # Odometry and IMU 0.3 s ahead (beyond odom_timeout): each joint state is evaluated with
+    # the platform filter as it was at its stamp, from the measurements up to it — the same
+    # margins as in stamp order, none lost (the filter's latest state would be 0.3 s off).
+    in_order = _platform_ahead_run(evaluator, 0.0, use_imu)
+    ahead = _platform_ahead_run(evaluator, 0.3, use_imu)
+    given = [k for k, out in enumerate(in_order) if out is not None]
+    assert len(given) > 0.95 * len(in_order)
+    assert [k for k, out in enumerate(ahead) if out is not None] == given
+    for k in given:
+        _assert_same_result(ahead[k], in_order[k].result)
+        assert ahead[k].odom_age == pytest.approx(in_order[k].odom_age, abs=1e-12)
+    # the replay (bag order with the platform's messages logged early) computes the same
+    series = _platform_ahead_run(evaluator, 0.3, use_imu, deferred=True)
+    np.testing.assert_allclose(series.result.margin, [in_order[k].result.margin for k in given],
+                               rtol=0, atol=1e-10)

@@ -19,10 +19,10 @@ that source starts afresh (its filters warm up again) and ``InputStats.time_rese
 
 from __future__ import annotations
 
-from collections import Counter, OrderedDict
+from collections import Counter, deque, OrderedDict
 from dataclasses import dataclass, field
 import math
-from typing import Dict, List, Optional, Tuple
+from typing import Deque, Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
 from tosm_monitor.alarms import AlarmLevel, AlarmMonitor, AlarmTransition
@@ -31,7 +31,7 @@ from tosm_monitor.conversions import (ImuSample, InputRejected, JointStateSample
 from tosm_monitor.estimation import (Differentiator, JointMotionEstimator, JointNoise,
                                      KalmanJointEstimator, LowPass, RowBuffer)
 from tosm_monitor.estimation.base_motion import (PlatformEstimator, PlatformNoise,
-                                                 SamplePeriod)
+                                                 SamplePeriod, VIBRATION_FACTOR)
 from tosm_monitor.prediction import extrapolate, time_to_critical as _time_to_critical
 from tosm_monitor.stability import StabilityEvaluator, StabilityResult
 
@@ -508,7 +508,19 @@ class InputStats:
 
 
 _SNAPSHOT = PlatformEstimator.SNAPSHOT_SIZE
-IMU_VIBRATION_FACTOR = 3.0     # measured IMU noise over the configured σ reported as vibration
+IMU_VIBRATION_FACTOR = VIBRATION_FACTOR   # measured IMU σ over the configured one: vibration
+PLATFORM_HISTORY = 1024        # platform measurements kept (~4 s of 50 Hz odometry + 200 Hz IMU)
+
+
+class _PlatformEntry(NamedTuple):
+    """The platform filter after one measurement (Kalman), for the joint states before the next."""
+
+    ns: int                            # the measurement's stamp [ns]
+    odom_stamp: Optional[float]        # the latest odometry's stamp then [s]
+    ready: bool                        # the filter was warmed up
+    imu_stamp: Optional[float]         # the latest IMU sample's stamp then [s]
+    gravity: Optional[np.ndarray]      # the gravity in B then [m/s²]
+    state: object                      # deferred: its row; online: ``state_row()``
 
 
 class StabilityMonitor:
@@ -592,12 +604,14 @@ class StabilityMonitor:
         self._platform_rows = RowBuffer(   # deferred: the filter after each sample
             _SNAPSHOT + (PlatformEstimator.COVARIANCE_SIZE if settings.smoother else 0))
         self._platform_jerk = np.zeros(6)
+        # Kalman: the platform filter after each of its latest measurements, by stamp
+        self._platform_log: Deque[_PlatformEntry] = deque(maxlen=PLATFORM_HISTORY)
         # Deferred mode: every joint filter made, the joint-sample count, the current
         # owner (sample id) of each joint's value, and per recorded state its columns.
         self._filters_made: List[_JointFilter] = []
         self._samples = 0
         self._owner = np.zeros(n, dtype=np.int64)
-        self._odom_row = self._imu_row = -1
+        self._odom_row = self._imu_row = self._entry_row = -1
         self._odom_rows = 0
         self._imu_gravities: List[np.ndarray] = []
         self._imu_positions: List[np.ndarray] = []
@@ -695,13 +709,14 @@ class StabilityMonitor:
                 self._odom_diff.reset()
                 self._odom_ready = False
                 if self._platform is not None:
-                    self._platform.reset()
+                    self._reset_platform()
         except InputRejected as error:
             self._reject(source, error)
             return
         if self._platform is not None:
             self._platform_odometry(sample, ns)
             self._odom, self._odom_ns = sample, ns
+            self._log_platform(ns)
             self._accept(source, sample.stamp)
             return
         if self._odom is not None and ns - self._odom_ns > self._max_gap_ns:
@@ -729,10 +744,10 @@ class StabilityMonitor:
         platform = self._platform
         self._periods['odom'].update(ns)
         if self._odom is not None and self._platform_gap('odom', ns, self._odom_ns):
-            platform.reset()
+            self._reset_platform()
         platform.odometry(ns, sample.twist)
         if not platform.finite:
-            platform.reset()                          # overflowed: restart the filter
+            self._reset_platform()                    # overflowed: restart the filter
         self._odom_ready = platform.ready
         self._snapshot()
 
@@ -741,6 +756,37 @@ class StabilityMonitor:
         if self.deferred:
             row = self._platform_rows.append(self._platform.snapshot(self.settings.smoother))
             self._odom_row = self._imu_row = row
+
+    def _reset_platform(self) -> None:
+        """Restart the platform filter; its history goes with it."""
+        self._platform.reset()
+        self._platform_log.clear()
+
+    def _log_platform(self, ns: int) -> None:
+        """Kalman: remember the platform filter after a measurement stamped ``ns``."""
+        self._platform_log.append(_PlatformEntry(
+            ns, self._odom.stamp if self._odom is not None else None, self._odom_ready,
+            self._imu_stamp, self._imu_gravity,
+            self._odom_row if self.deferred else self._platform.state_row()))
+
+    def _platform_entry(self, ns: int) -> Optional['_PlatformEntry']:
+        """
+        Return the platform filter as it was at ``ns``: after its latest measurement up to it.
+
+        None when the filter's latest measurement is at or before ``ns`` (the filter as it is
+        now is that state) or none of its history is.  A node that falls behind takes the
+        queued messages of each input in turn, so its odometry and IMU run ahead of the
+        joint states it has yet to evaluate; each joint state is still evaluated with the
+        platform's state at its own stamp, from the measurements up to that stamp, as the
+        replay, reading a bag in time order, does.
+        """
+        log = self._platform_log
+        if not log or log[-1].ns <= ns:
+            return None
+        for entry in reversed(log):
+            if entry.ns <= ns:
+                return entry
+        return None
 
     def _imu_placement(self, frame: str) -> Tuple[np.ndarray, np.ndarray]:
         """Return (R_BI, p_BI) of an IMU frame rigidly attached to the platform."""
@@ -778,7 +824,7 @@ class StabilityMonitor:
                 self._imu_stamp = None                 # time went back: start afresh
                 self._imu_filter.reset()
                 if self._platform is not None:
-                    self._platform.reset()
+                    self._reset_platform()
                     self._odom_ready = False
         except InputRejected as error:
             self._reject(source, error)
@@ -798,13 +844,14 @@ class StabilityMonitor:
                                None if sample.orientation is None else gravity,
                                sample.angular_velocity, sample.linear_acceleration)
             if not self._platform.finite:
-                self._platform.reset()
+                self._reset_platform()
                 self._odom_ready = False
             self._snapshot()
             self._imu_gravity = self._platform.gravity if self._platform.gravity is not None \
                 else gravity
             self._imu_position = position
             self._imu_stamp, self._imu_ns = sample.stamp, ns
+            self._log_platform(ns)
             self._accept(source, sample.stamp)
             return
         if self._imu_stamp is not None and ns - self._imu_ns > self._max_gap_ns:
@@ -1000,9 +1047,12 @@ class StabilityMonitor:
         joint_age, odom_age, _, _, gravity = inputs
         self.problem = None        # unless the core finds the state not finite (finish_batch)
         self._owners.append(self._owner)
+        odom_row, imu_row = self._odom_row, self._imu_row
+        if self._platform is not None:         # the platform as at the stamp (one row)
+            odom_row = imu_row = self._entry_row
         self._states.append((sample.stamp, sample.stamp_ns,
-                             -1 if odom_age is None else self._odom_row,
-                             -1 if gravity is None else self._imu_row, joint_age,
+                             -1 if odom_age is None else odom_row,
+                             -1 if gravity is None else imu_row, joint_age,
                              0.0 if odom_age is None else odom_age))
         return True
 
@@ -1134,32 +1184,38 @@ class StabilityMonitor:
                             f"{' …' if len(names) > 6 else ''}")
             return None
         twist = accel = odom_age = None
+        entry = self._platform_entry(ns) if self._platform is not None else None
+        odom_stamp = self._odom.stamp if self._odom is not None else None
+        odom_ready, imu_stamp, imu_gravity = self._odom_ready, self._imu_stamp, self._imu_gravity
+        if entry is not None:
+            odom_stamp, odom_ready = entry.odom_stamp, entry.ready
+            imu_stamp, imu_gravity = entry.imu_stamp, entry.gravity
         if self._odom is not None or settings.require_odometry:
-            if self._odom is None:
+            if odom_stamp is None:
                 self.problem = 'no odometry received yet'
                 return None
-            odom_age = stamp - self._odom.stamp
+            odom_age = stamp - odom_stamp
             timeout = self._timeout('odom', settings.odom_timeout)
             if abs(odom_age) > timeout:
                 self.problem = (f'odometry stale: {odom_age:.3f} s from the joint state '
                                 f'(timeout {timeout:.3f} s)')
                 return None
-            if not self._odom_ready:
+            if not odom_ready:
                 self.problem = 'odometry filter warming up'
                 return None
             if not self.deferred:
                 twist, accel = self._odom.twist, self._odom_accel
         gravity = None
         if settings.use_imu:
-            if self._imu_stamp is None:
+            if imu_stamp is None:
                 self.problem = 'no IMU sample received yet'
                 return None
             timeout = self._timeout('imu', settings.imu_timeout)
-            if abs(stamp - self._imu_stamp) > timeout:
-                self.problem = (f'IMU stale: {stamp - self._imu_stamp:.3f} s from the joint '
+            if abs(stamp - imu_stamp) > timeout:
+                self.problem = (f'IMU stale: {stamp - imu_stamp:.3f} s from the joint '
                                 f'state (timeout {timeout:.3f} s)')
                 return None
-            gravity = self._imu_gravity
+            gravity = imu_gravity
             if self._platform is None and not self.deferred:
                 if self._imu_accel is None:
                     self.problem = 'IMU filter restarting (its output overflowed)'
@@ -1167,8 +1223,14 @@ class StabilityMonitor:
                 accel = _imu_platform_accel(np.zeros(6) if twist is None else twist,
                                             np.zeros(6) if accel is None else accel,
                                             self._imu_accel, self._imu_position)
-        if self._platform is not None and not self.deferred:
-            if self._platform.ready:
+        if self._platform is not None and self.deferred:
+            self._entry_row = self._odom_row if entry is None else entry.state
+        elif self._platform is not None:
+            if entry is not None and entry.ready:
+                twist, accel, jerk, _ = PlatformEstimator.batch_state(
+                    entry.state[None], np.array([ns - self._platform.origin], dtype=float))
+                twist, accel, self._platform_jerk = twist[0], accel[0], jerk[0]
+            elif entry is None and self._platform.ready:
                 twist, accel, self._platform_jerk = self._platform.state_at(ns)
             else:
                 twist = accel = self._platform_jerk = np.zeros(6)

@@ -175,6 +175,10 @@ PARAMETERS: Dict[str, ParameterSpec] = {
         '(vibration, or a sensor better than its datasheet): the filter weighs the IMU by '
         'it, down to 1% of the datasheet σ; 0 = the datasheet σ only [-]', True,
         (0, 100000)),
+    'kalman.imu_outlier_dof': ParameterSpec(
+        4.0, "degrees of freedom ν of the IMU's Student-t noise: a sample far from the "
+        'prediction (a jolt of the mount) is weighed down by as much as it is off instead of '
+        'followed; 0 = Gaussian noise [-]', True, (0.0, 1e6)),
     'kalman.rate_timeouts': ParameterSpec(
         2.5, 'odometry and IMU are stale after max(timeout, this many of their periods); a '
         'gap over max(max_gap, this many periods) restarts the platform filter [-]', True,
@@ -546,6 +550,7 @@ def monitor_settings(values: Mapping[str, Any], base_frame: str, warn: float,
             bias_walk=float(v['kalman.imu_bias_walk']),
             gyro_bias_prior=float(v['kalman.imu_gyro_bias_prior']),
             gyro_bias_walk=float(v['kalman.imu_gyro_bias_walk']),
-            imu_noise_window=int(v['kalman.imu_noise_window'])),
+            imu_noise_window=int(v['kalman.imu_noise_window']),
+            imu_outlier_dof=float(v['kalman.imu_outlier_dof'])),
         rate_timeouts=float(v['kalman.rate_timeouts']),
         prediction_horizon=float(v['prediction_horizon']))

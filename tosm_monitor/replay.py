@@ -434,9 +434,10 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
         report['warnings'].append(
             f'the IMU is noisier than configured: {measured}, from the second differences of '
             'its samples, i.e. the mount vibrates; the filter weighs the IMU by the measured '
-            'noise, but the margins still follow accelerations the platform may not have: '
-            'lower kalman.platform_linear_psd and kalman.platform_tilt_psd, or use_imu:=false '
-            '(README R9k, tuning)')
+            'noise, the part beyond the configured as heavy-tailed (jolts weighed down, '
+            'kalman.imu_outlier_dof); if the margins still follow accelerations the platform '
+            'may not have, lower kalman.platform_linear_psd and kalman.platform_tilt_psd, or '
+            'use_imu:=false (README R9k, tuning)')
     report['velocities_unused'] = monitor.velocities_unused
     if monitor.velocities_unused:
         report['warnings'].append(

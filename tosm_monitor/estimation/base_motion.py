@@ -52,6 +52,8 @@ __all__ = ['PlatformEstimator', 'PlatformNoise', 'SamplePeriod']
 
 READY_SIGMA = 1.0       # [m/s², rad/s²] σ of ν̇ below which the priors no longer rule it
 MEASURED_NOISE_FLOOR = 0.01   # [-] the IMU's measured σ is used down to this × the datasheet's
+VIBRATION_FACTOR = 3.0  # [-] measured IMU σ beyond this × the datasheet's: the mount's
+ROBUST_ITERATIONS = 3   # variational Bayes steps of the Student-t update (``_robust_variance``)
 
 
 @dataclass(frozen=True)
@@ -95,6 +97,10 @@ class PlatformNoise:
         (``_MeasuredNoise``): the filter weighs the IMU by the measured noise, above the
         datasheet's ``accel`` / ``gyro`` when the mount vibrates, below it (down to
         ``MEASURED_NOISE_FLOOR`` of it) when the sensor is better; 0 uses the datasheet's.
+    imu_outlier_dof
+        The IMU's noise is Student-t with this many degrees of freedom ν [-]
+        (``_robust_variance``): samples far from the prediction — jolts of the mount — are
+        weighed down instead of followed; 0 = Gaussian noise (every sample weighed alike).
 
     """
 
@@ -111,6 +117,7 @@ class PlatformNoise:
     gyro_bias_prior: float = 0.05
     gyro_bias_walk: float = 1e-8
     imu_noise_window: int = 100
+    imu_outlier_dof: float = 4.0
     quiet_ratio: float = 1e-3
     quiet_time: float = 2.0
     manoeuvre_time: float = 0.5
@@ -298,11 +305,15 @@ class _Modes:
         return self._cached
 
     def update(self, kind: '_Measurement', z: np.ndarray,
-               variance: Optional[np.ndarray] = None) -> None:
+               variance: Optional[np.ndarray] = None, dof: float = 0.0,
+               extra: float = 0.0) -> None:
         """
         Measure ``z``: the sum of the state rows ``kind.rows`` of ``kind``'s components.
 
-        ``variance``: the noise per group if not ``kind.variance``.
+        ``variance``: the sensor's noise per group if not ``kind.variance``; ``extra`` a
+        Gaussian variance added to it.  ``dof`` > 0: the part of ``variance`` beyond
+        ``VIBRATION_FACTOR``² × ``kind.variance`` is Student-t with ``dof`` degrees of
+        freedom (``_robust_variance``); 0: all Gaussian.
         """
         if not self.started:               # the first odometry sample sets ν
             if kind.rows == (0,) and kind.first == 0 and kind.last == 3:
@@ -315,7 +326,7 @@ class _Modes:
                 self.started = True
             return
         cols = kind.columns
-        r = (kind.variance if variance is None else variance)[kind.groups]   # per component
+        r = (kind.variance if variance is None else variance)[kind.groups] + extra
         models = slice(1, 2) if self.pinned else slice(0, 2)   # pinned: the manoeuvring one
         p = self.ps[models, cols]                        # (models, k, 4, 4)
         x = self.xs[models][:, :, cols]                  # (models, 4, k)
@@ -328,6 +339,10 @@ class _Modes:
             hx = kind.h @ x                              # (2, k)
             s = ph @ kind.h + r
         innovation = z - hx                              # (2, k)
+        if dof > 0.0:              # the part beyond the sensor's own noise: Student-t
+            gaussian = np.minimum(r, VIBRATION_FACTOR ** 2 * kind.variance[kind.groups] + extra)
+            s = s - r + _robust_variance(innovation * innovation, s - r, gaussian,
+                                         r - gaussian, dof)
         xs, ps, mu = self.xs.copy(), self.ps.copy(), self.mu.copy()
         xs[models, :, cols] = x + (ph * (innovation / s)[:, :, None]).transpose(0, 2, 1)
         # (I - K h) P = P - (P h)(P h)ᵀ / s: the product commutes, so P stays symmetric
@@ -340,6 +355,45 @@ class _Modes:
         weighted = mu[:, cols] * np.exp(log_like - log_like.max(axis=0))
         mu[:, cols] = weighted / weighted.sum(axis=0)
         self.xs, self.ps, self.mu = xs, ps, mu
+
+
+def _robust_variance(e2: np.ndarray, a: np.ndarray, gaussian: np.ndarray,
+                     excess: np.ndarray, dof: float) -> np.ndarray:
+    """
+    Return the variance to weigh a measurement by whose noise is partly heavy-tailed.
+
+    The noise is the sensor's own, Gaussian of variance ``gaussian`` (the measured variance
+    up to ``VIBRATION_FACTOR``² × the datasheet's: datasheets are optimistic, and at a low
+    rate the second differences also hold some of the platform's own motion), plus what its
+    mount adds (vibration, jolts: the measured noise beyond that, ``excess``), which is not
+    Gaussian: Student-t of ``dof`` degrees of freedom ν, i.e.
+    Gaussian of variance excess / λ with λ ~ Gamma(ν/2, ν/2).  λ by the variational Bayes
+    update of Piché, Särkkä & Hartikainen (2012, "Recursive outlier-robust filtering and
+    smoothing for nonlinear systems using the multivariate Student-t distribution"), for a
+    scalar measurement: λ = (ν + 1) / (ν + E[n_x²] / excess), n_x the mount's part of the
+    residual under the posterior that the variance gaussian + excess / λ gives, iterated
+    ``ROBUST_ITERATIONS`` times from λ = 1.  A sample that agrees with the prediction keeps
+    λ ≈ 1 (the Kalman update with the measured noise); a jolt far off is weighed down by as
+    much as it is off, and not followed.  A sensor within ``VIBRATION_FACTOR`` of its
+    datasheet's noise (``excess`` 0) is weighed as Gaussian: a good IMU's samples are
+    believed, however far they are from a prediction (a manoeuvre the model did not
+    expect).  ``e2`` the squared innovation, ``a`` = h P hᵀ the prediction's variance, all
+    of one shape.  Written by hand: no maintained library offers it for many scalar filters
+    at once.
+    """
+    lam = np.ones_like(e2)
+    mount = excess > 0.0
+    scale = np.where(mount, excess, 1.0)
+    for _ in range(ROBUST_ITERATIONS):
+        part = excess / lam
+        noise = gaussian + part
+        s = a + noise
+        shrink = noise / s                   # the posterior residual: innovation · noise / s
+        residual2 = e2 * shrink * shrink + a * shrink
+        share = part / noise                 # the mount's share of the residual
+        mount2 = residual2 * share * share + gaussian * share
+        lam = np.where(mount, (dof + 1.0) / (dof + mount2 / scale), 1.0)
+    return gaussian + excess / lam
 
 
 class _Measurement(NamedTuple):
@@ -393,6 +447,7 @@ class _MeasuredNoise:
         self.kind = kind
         self.window = max(int(window), 0)
         self.level: Optional[np.ndarray] = None       # mean squared 2nd difference / 6
+        self.count = 0                                # second differences seen
         self._floor = kind.variance * MEASURED_NOISE_FLOOR ** 2
         self.reset()
 
@@ -411,11 +466,17 @@ class _MeasuredNoise:
             shown = np.add.reduceat(d2 * d2, kind.starts) / (6.0 * kind.counts)
             self.level = shown if self.level is None else (
                 self.level + (shown - self.level) / self.window)
+            self.count += 1
             last.pop(0)
         last.append(sample)
         if self.level is None:
             return kind.variance
         return np.maximum(self._floor, self.level)
+
+    @property
+    def settled(self) -> bool:
+        """Return True once ``window`` second differences are in the level (it is known)."""
+        return self.count >= self.window > 0
 
 
 class SamplePeriod:
@@ -573,7 +634,9 @@ class PlatformEstimator:
         accel_variance = self._accel_noise.variance(force)
         if gyro is not None:
             rate = rotation @ gyro
-            state.update(self._gyro_noise.kind, rate, self._gyro_noise.variance(rate))
+            gyro_variance = self._gyro_noise.variance(rate)     # (settled after it)
+            state.update(self._gyro_noise.kind, rate, gyro_variance,
+                         noise.imu_outlier_dof if self._gyro_noise.settled else 0.0)
         x = state.x
         omega, alpha, v = x[0, 3:], x[1, 3:], x[0, :3]
         measured = (force + g_b - _cross(alpha, position)
@@ -585,7 +648,8 @@ class PlatformEstimator:
         tilt, yaw = float(rate_variance[3:5].max()), float(rate_variance[5])
         px, py, pz = (position * position).tolist()
         lever = max(pz * tilt + py * yaw, pz * tilt + px * yaw, (px + py) * tilt)
-        state.update(self._accel_noise.kind, measured, accel_variance + lever)
+        state.update(self._accel_noise.kind, measured, accel_variance,
+                     noise.imu_outlier_dof if self._accel_noise.settled else 0.0, lever)
 
     @property
     def bias(self) -> np.ndarray:
@@ -624,6 +688,13 @@ class PlatformEstimator:
     def finite(self) -> bool:
         """Return False if the state overflowed (finite inputs, non-finite estimates)."""
         return math.isfinite(float(self._state.x.sum()))
+
+    def state_row(self) -> np.ndarray:
+        """Return the state after the latest sample as a ``snapshot`` row, without side effects."""
+        gravity = self.gravity if self.gravity is not None else self.default_gravity
+        x = self._state.x
+        return np.concatenate([[float(self._ns - self.origin)], x[:3, :3].ravel(),
+                               x[:3, 3:].ravel(), gravity, [0.0, self.jerk_horizon]])
 
     def snapshot(self, covariances: bool = False) -> np.ndarray:
         """
