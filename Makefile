@@ -102,6 +102,8 @@ bench: test-venv
 	$(PY) bench/replay.py
 	$(PY) bench/workspace.py
 	$(PY) bench/latency.py
+	$(PY) bench/governor.py
+	$(PY) bench/plan_check.py
 
 # Score every bundled bag (exit code 1: some bag reached CRITICAL, as several do on purpose).
 replay: venv

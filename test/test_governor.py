@@ -8,6 +8,7 @@ braking's time; with the arms reaching out the governor lowers the speed; stale 
 it ramp to a stop, or hold the last limits for ``hold_time``.
 """
 
+from dataclasses import replace
 import math
 from pathlib import Path
 
@@ -76,6 +77,10 @@ def test_kinematic_limits_are_nav2s(tiago):
     assert step.mode == 'kinematic'
     slowing = governor.kinematic(np.array([0.0, 0.0, 0.0]), np.array([0.8, 0.0, 0.0]), DT)
     np.testing.assert_allclose(slowing, [0.78, 0.0, 0.0], atol=1e-12)     # max_decel 2 m/s²
+    # scale_velocities: false (nav2's default): each axis limited on its own
+    apart = VelocityGovernor(limits, replace(settings, scale_velocities=False))
+    np.testing.assert_allclose(apart.kinematic(np.array([5.0, 0.0, 0.5]), np.zeros(3), DT),
+                               [0.01, 0.0, 0.02], atol=1e-12)             # θ at 2 rad/s²
 
 
 def test_tip_over_limit_is_exact_and_tight(tiago):
@@ -230,3 +235,54 @@ def test_nav2_limits_are_the_smaller_side_within_the_kinematic_ones(tiago):
         assert accel[1] == decel[1] * -1 == NAV2_FLOOR        # y: the kinematic 0, floored
         assert accel[2] == pytest.approx(max(NAV2_FLOOR, min(yaw, 3.0)))
         assert decel[2] == pytest.approx(-max(NAV2_FLOOR, min(yaw, 0.5)))
+
+
+@pytest.mark.parametrize('posture, speed', [('reach_out', 1.5), ('home', 3.0)])
+def test_the_speed_cap_is_the_largest_speed_that_stops_in_time(tiago, posture, speed):
+    # the cap's λ: a stop from λ c at the admissible rate takes <= stopping_time, from a
+    # speed 0.1 % higher it takes longer (the braking with the same quadratics, R13)
+    robot, evaluator, limits = tiago
+    settings = GovernorSettings(stopping_time=0.5, **FREE)
+    governor = VelocityGovernor(limits, settings)
+    state, result = _state(robot, evaluator, posture, (0.0, 0.0, 0.0))
+    admissible = governor.admissible(state, result, CRITICAL)
+    target = np.array([speed, 0.0, 0.0])
+    scale = governor._speed_scale(target, state, admissible)
+    assert 0.05 < scale < 1.0
+
+    def stop_time(factor: float) -> float:
+        twist = np.zeros(6)
+        twist[[0, 1, 5]] = factor * target
+        return limits.braking(state.q, state.dq, None, twist, None, state.gravity,
+                              phi_min=admissible.phi_min, current=admissible).time
+
+    assert stop_time(scale) <= settings.stopping_time * (1.0 + 1e-9)
+    assert stop_time(scale * 1.001) > settings.stopping_time
+
+
+def test_the_stoppable_scale_is_where_a_bisection_on_stop_rate_ends():
+    from tosm_monitor.acceleration_limits import stop_rate, stoppable_scale
+    rng = np.random.default_rng(7)
+    capped = 0
+    for trial in range(2000):
+        n = int(rng.integers(1, 8))
+        coefficients = rng.normal(size=(3, n)) * rng.choice([0.01, 0.1, 1.0])
+        coefficients[0] = np.abs(coefficients[0]) + 0.2        # φ_i(0) above φ_min (0.2)
+        if trial % 3 == 0:
+            coefficients[2] = np.abs(coefficients[2])          # convex: interior minima
+        rates = rng.normal(size=n) * rng.choice([1e-13, 0.1, 1.0], size=n)
+        needed = float(rng.choice([0.5, 2.0, 10.0]))
+
+        def stoppable(scale: float) -> bool:
+            return stop_rate(coefficients, scale * rates, 0.2, scale) >= needed
+        got = stoppable_scale(coefficients, rates, 0.2, needed)
+        if stoppable(1.0):
+            assert got == 1.0
+            continue
+        low, high = 0.0, 1.0
+        for _ in range(60):
+            middle = 0.5 * (low + high)
+            low, high = (middle, high) if stoppable(middle) else (low, middle)
+        assert got == pytest.approx(low, abs=1e-9)
+        capped += 1
+    assert capped > 500

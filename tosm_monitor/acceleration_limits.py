@@ -39,7 +39,8 @@ import pinocchio as pin
 from tosm_monitor.stability import StabilityEvaluator, StabilityResult
 
 __all__ = ['AccelerationLimits', 'AdmissibleSet', 'Braking', 'Interval', 'PLANAR',
-           'SUMMARY_NAMES', 'emergency_stop', 'limits_batch', 'summary', 'summary_batch']
+           'SUMMARY_NAMES', 'emergency_stop', 'limits_batch', 'stop_rate',
+           'stoppable_scale', 'summary', 'summary_batch']
 
 PLANAR = (0, 1, 5)
 """Indices of (a_x, a_y, α_z) in the core's 6-vector accel."""
@@ -275,10 +276,25 @@ class AccelerationLimits:
         twist = np.zeros(6) if twist is None else np.asarray(twist, dtype=float)
         still = np.zeros(6) if accel is None else np.array(accel, dtype=float)
         still[list(PLANAR)] = 0.0
-        zero = self.margins(q, dq, ddq, 0.0 * twist, still, gravity)
-        one = (self.margins(q, dq, ddq, twist, still, gravity) if at_one is None
-               else np.asarray(at_one, dtype=float))
-        minus = self.margins(q, dq, ddq, -twist, still, gravity)
+        evaluator = self.evaluator
+        # the three passes differ only in the twist: the configuration and the acceleration
+        # are made once, the velocity's first six entries set before each pass (the
+        # evaluator's reused buffers; RNEA keeps no reference to them)
+        config = evaluator.configuration(q)
+        acceleration = evaluator._acceleration(still, ddq, gravity)
+        velocity = evaluator._velocity(None, dq)
+        wrenches = np.empty((3, 6))
+        for row, sign in enumerate((0.0, 1.0, -1.0) if at_one is None else (0.0, -1.0)):
+            velocity[:6] = sign * twist
+            wrenches[row] = pin.rnea(self.model, evaluator.data, config, velocity,
+                                     acceleration)[:6]
+            if not evaluator.platform_inertia:
+                wrenches[row] -= evaluator._platform_inertial_wrench(sign * twist, still)
+        phi = (wrenches @ self._lines_t) * (1.0 / evaluator.tom_norm)
+        if at_one is None:
+            zero, one, minus = phi
+        else:
+            zero, minus, one = phi[0], phi[1], np.asarray(at_one, dtype=float)
         return np.array([zero, 0.5 * (one - minus), 0.5 * (one + minus) - zero])
 
     def braking(self, q, dq=None, ddq=None, twist=None, accel=None, gravity=None,
@@ -364,6 +380,53 @@ def stop_rate(coefficients: np.ndarray, rates: np.ndarray, phi_min: float,
     if low > high or low > 0.0:
         return 0.0
     return high
+
+
+def stoppable_scale(coefficients: np.ndarray, rates: np.ndarray, phi_min: float,
+                    needed: float) -> float:
+    """
+    Return the largest λ in [0, 1] with ``stop_rate(coefficients, λ rates, phi_min, λ)`` >= needed.
+
+    The governor's speed cap: braking from λ times a twist at the rate ``needed`` [1/s], its
+    acceleration -needed λ c, dφ_i/ds = λ rates_i, through the twist scales μ in [0, λ].
+    Per axis, with q_i(μ) = φ_i(μ) - φ_min and m_i(λ) its least over [0, λ] (non-increasing
+    in λ), ``stop_rate`` >= needed holds exactly when m_i(λ) >= k_i λ for every axis, k_i =
+    needed |rates_i| for an axis whose φ_i falls with the braking, else 0 (a gain below
+    1e-12 bounds nothing).  k_i λ does not fall, so the condition holds on [0, λ*_i] and
+    λ*_i is where g_i = m_i - k_i λ reaches 0: a root of q_i(λ) = k_i λ, or m_i's value at 0
+    or at the vertex of a convex q_i over k_i.  λ* = the largest such candidate (or 1) at
+    which g_i >= 0, the least over the axes: exact, where a bisection on ``stop_rate`` took
+    14 calls for 6e-5 of the target.  0 when even λ = 0 is not admissible.
+    """
+    scale = 1.0
+    for c0, c1, c2, rate in zip(*coefficients.tolist(), rates.tolist()):
+        c0 -= phi_min
+        k = needed * -rate if rate < -_TINY_GAIN else 0.0
+        if c0 < 0.0:
+            return 0.0
+        candidates = [1.0]
+        a, b = c2, c1 - k                          # q_i(λ) - k λ = a λ² + b λ + c0
+        disc = b * b - 4.0 * a * c0
+        if disc >= 0.0 and (a != 0.0 or b != 0.0):
+            # the stable pair (no cancellation when a is small): q / a and c0 / q
+            half = -0.5 * (b + math.copysign(math.sqrt(disc), b))
+            if a != 0.0:
+                candidates.append(half / a)
+            if half != 0.0:
+                candidates.append(c0 / half)
+        if k > 0.0:
+            candidates.append(c0 / k)
+            if c2 > 0.0:
+                vertex = -c1 / (2.0 * c2)
+                if vertex > 0.0:
+                    candidates.append((c0 + c1 * vertex + c2 * vertex * vertex) / k)
+        tolerance = 1e-12 * (1.0 + abs(c0) + abs(c1) + abs(c2) + k)
+        best = 0.0
+        for lam in candidates:
+            if best < lam <= 1.0 and _quadratic_min(c0, c1, c2, lam) - k * lam >= -tolerance:
+                best = lam
+        scale = min(scale, best)
+    return scale
 
 
 SUMMARY_NAMES = ('phi_min', 'admissible', 'current.a_x', 'current.a_y', 'current.alpha_z',

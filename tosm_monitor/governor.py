@@ -39,7 +39,7 @@ from typing import List, NamedTuple, Optional, Sequence, Tuple
 import numpy as np
 
 from tosm_monitor.acceleration_limits import (AccelerationLimits, AdmissibleSet, PLANAR,
-                                              stop_rate)
+                                              stoppable_scale)
 from tosm_monitor.monitor import PreparedState
 from tosm_monitor.stability import StabilityResult
 
@@ -47,7 +47,6 @@ __all__ = ['GOVERNOR_PARAMETERS', 'GovernorSettings', 'GovernorStep', 'VelocityG
            'nav2_limits']
 
 FAILSAFE_MODES = ('stop', 'hold')
-CAP_BISECTIONS = 14       # of the speed cap's λ (to 6e-5 of the target speed)
 
 
 GOVERNOR_PARAMETERS = {   # name: (default, description, read-only)
@@ -66,6 +65,10 @@ GOVERNOR_PARAMETERS = {   # name: (default, description, read-only)
     'max_decel': ([-2.5, 0.0, -3.2], '[x, y, θ] kinematic deceleration limits, negative '
                   '[m/s², rad/s²]', False),
     'velocity_timeout': (1.0, 'without a command for this, ramp to zero [s]', False),
+    'scale_velocities': (True, 'kinematic limits: scale every axis of a change by the most '
+                         "limited axis's factor (the path kept); false limits each axis on "
+                         "its own (nav2's default). The tip-over limit and the speed cap "
+                         'always scale v and ω together', False),
     'smoothing_frequency': (50.0, 'watchdog rate: fail-safe and timeout ramps [Hz]', True),
     'failsafe': ('stop', "stale monitor: 'stop' ramps to zero at failsafe_deceleration, "
                  "'hold' keeps the last limits for hold_time, then stops", False),
@@ -102,6 +105,9 @@ class GovernorSettings:
         Rate of the fail-safe stop [m/s²] (yaw: the same in rad/s²).
     hold_time
         'hold': how long the last admissible set is used [s].
+    scale_velocities
+        Kinematic limits: every axis of a change scaled by the most limited one's factor
+        (True, the path kept) or each axis limited on its own (False, nav2's default).
 
     """
 
@@ -114,6 +120,7 @@ class GovernorSettings:
     failsafe: str = 'stop'
     failsafe_deceleration: float = 1.0
     hold_time: float = 0.5
+    scale_velocities: bool = True
 
     def __post_init__(self):
         """Check the values (ValueError naming the culprit)."""
@@ -183,7 +190,7 @@ class VelocityGovernor:
         s = self.settings
         command = np.clip(command, s.min_velocity, s.max_velocity)
         change = command - current
-        eta = 1.0
+        factors = [1.0, 1.0, 1.0]
         for axis in range(3):
             if change[axis] == 0.0:
                 continue
@@ -192,8 +199,10 @@ class VelocityGovernor:
             rate = s.max_accel[axis] if speeding_up else -s.max_decel[axis]
             allowed = rate * dt
             if abs(change[axis]) > allowed:
-                eta = min(eta, allowed / abs(change[axis]))
-        return current + eta * change
+                factors[axis] = allowed / abs(change[axis])
+        if s.scale_velocities:
+            return current + min(factors) * change
+        return current + np.array(factors) * change
 
     def admissible(self, state: PreparedState, result: StabilityResult, critical: float
                    ) -> AdmissibleSet:
@@ -301,7 +310,8 @@ class VelocityGovernor:
         judged with the joints' current velocities but without the accelerations of the
         moment (the joints' and the platform's out-of-plane ones): they last milliseconds,
         a stop a good part of a second, and with them the cap would follow every servo
-        transient.  The rate falls as λ grows; bisection on λ, on the quadratics alone.
+        transient.  The rate falls as λ grows; the largest λ that still stops in time is
+        found in closed form on the quadratics (``stoppable_scale``).
         """
         if not math.isfinite(self.settings.stopping_time) or not any(target.tolist()):
             return 1.0
@@ -313,16 +323,7 @@ class VelocityGovernor:
         rates = admissible.gains @ -target
         needed = 1.0 / self.settings.stopping_time            # [1/s]
 
-        def stoppable(scale: float) -> bool:
-            # braking from scale · c: its acceleration s (-scale c), so dφ_i/ds = scale rates_i
-            return stop_rate(coefficients, scale * rates, admissible.phi_min, scale) >= needed
-        if stoppable(1.0):
-            return 1.0
-        low, high = 0.0, 1.0
-        for _ in range(CAP_BISECTIONS):
-            middle = 0.5 * (low + high)
-            low, high = (middle, high) if stoppable(middle) else (low, middle)
-        return low
+        return stoppable_scale(coefficients, rates, admissible.phi_min, needed)
 
 
 NAV2_FLOOR = 0.01    # [m/s², rad/s²] nav2's smoother refuses a zero max_accel / max_decel

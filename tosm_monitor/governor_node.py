@@ -120,7 +120,8 @@ class TosmGovernor(Node):
             min_velocity=tuple(values['min_velocity']), max_accel=tuple(values['max_accel']),
             max_decel=tuple(values['max_decel']), failsafe=values['failsafe'],
             failsafe_deceleration=float(values['failsafe_deceleration']),
-            hold_time=float(values['hold_time']))
+            hold_time=float(values['hold_time']),
+            scale_velocities=bool(values['scale_velocities']))
 
     def _validate(self, changes: List[Parameter]) -> SetParametersResult:
         try:
