@@ -1069,3 +1069,61 @@ def test_overflowing_velocities_are_rejected_as_the_node_rejects_them(tmp_path):
     assert [f'{o.stamp:.9f}' for o in outputs] == list(ts['time_text'])
     np.testing.assert_allclose([float(o.result.margin) for o in outputs], ts['margin'],
                                rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize('given', ['joint_data', '/joint_data'])
+def test_topics_recorded_without_a_leading_slash_can_be_selected(tmp_path, given):
+    # A recorder that stores relative names ('joint_data', 'odom'): they are the root
+    # namespace's topics, selected with or without the slash, and scored as the same bag
+    # recorded with absolute names is.
+    renamed = {'/joint_states': 'joint_data', '/odom': 'odom'}
+    records = synthetic_records()
+    relative = write_bag(tmp_path / 'relative', [
+        Record(renamed[r.topic], r.log_ns, r.data) for r in records],
+        {'joint_data': JOINT_STATE, 'odom': 'nav_msgs/msg/Odometry'})
+    absolute = write_bag(tmp_path / 'absolute', [
+        Record('/joint_data', r.log_ns, r.data) if r.topic == '/joint_states' else r
+        for r in records], {'/joint_data': JOINT_STATE, '/odom': 'nav_msgs/msg/Odometry'})
+    runs = [run_replay(tmp_path / f'out_{bag.name}', bag, '--joint-topics', given,
+                       '--odom-topic', 'odom') for bag in (relative, absolute)]
+    assert [run.code for run in runs] == [0, 0], runs[0].err
+    got, want = (read_summary(run.output, bag.name)
+                 for run, bag in zip(runs, (relative, absolute)))
+    assert got['samples_evaluated'] == want['samples_evaluated'] > 150
+    assert got['min_margin'] == pytest.approx(want['min_margin'], abs=1e-12)
+    assert got['messages_read'] == {'/joint_data': 200, '/odom': 100}
+
+
+SERVICE_EVENT = ('/add_two_ints/_service_event', 'example_interfaces/srv/AddTwoInts_Event',
+                 'int64 a\nint64 b\n---\nint64 sum\n')     # as Jazzy's recorder stores one
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_service_events_are_skipped_and_counted_the_data_scored(tmp_path, storage):
+    # Jazzy's recorder stores a service event's definition as its .srv text, which rosbags
+    # cannot parse: the bag is intact, its service events are left out and counted, and
+    # its data are scored as without them (an OK bag stays OK, exit 0).
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    records = synthetic_records()
+    plain = write_bag(tmp_path / 'plain', records, storage=storage)
+    bag = tmp_path / 'with_services'
+    plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
+    with Writer(bag, version=9, storage_plugin=plugin) as writer:
+        connections = {topic: writer.add_connection(topic, msgtype, typestore=TYPESTORE)
+                       for topic, msgtype in (('/joint_states', JOINT_STATE),
+                                              ('/odom', 'nav_msgs/msg/Odometry'))}
+        topic, msgtype, definition = SERVICE_EVENT
+        events = writer.add_connection(topic, msgtype, msgdef=definition,
+                                       rihs01='RIHS01_' + '0' * 64)
+        for k, record in enumerate(records):
+            writer.write(connections[record.topic], record.log_ns, record.data)
+            if k % 40 == 0:
+                writer.write(events, record.log_ns, bytes(4) + bytes(range(60)))
+    runs = [run_replay(tmp_path / f'out_{b.name}', b) for b in (bag, plain)]
+    assert [run.code for run in runs] == [0, 0], runs[0].out + runs[0].err
+    got, want = read_summary(runs[0].output, bag.name), read_summary(runs[1].output, 'plain')
+    assert got['status'] == want['status'] == 'ok' and not got['errors']
+    assert got['skipped_topics'] == {SERVICE_EVENT[0]: len(range(0, len(records), 40))}
+    assert any('service-event' in w for w in got['warnings'])
+    assert got['samples_evaluated'] == want['samples_evaluated']
+    assert got['min_margin'] == pytest.approx(want['min_margin'], abs=1e-12)

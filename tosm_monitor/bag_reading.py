@@ -4,20 +4,25 @@ Read recorded messages from rosbag2 bags and bare MCAP files, salvaging damaged 
 Intact bags are read with rosbags (``AnyReader``, the Jazzy typestore plus every message
 definition embedded in the bag).  A truncated or corrupt MCAP file that rosbags cannot open
 is read by ``salvage_mcap``, record by record, up to the first damaged record: every message
-before the damage is recovered, and where the reading stopped is reported.
+before the damage is recovered, and where the reading stopped is reported.  Service events
+(``*/_service_event``, which Jazzy's recorder can record) carry a ``.srv`` text as their
+definition, which rosbags cannot parse: such a bag is read without them
+(``_without_service_events``), their messages counted in ``BagMessages.skipped``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 import struct
 from typing import Callable, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tuple
 
 from rosbags.highlevel import AnyReader
-from rosbags.typesys import get_types_from_msg, get_typestore, Stores
+from rosbags.rosbag2 import Reader as Rosbag2Reader
+from rosbags.typesys import get_types_from_idl, get_types_from_msg, get_typestore, Stores
 
-__all__ = ['BagMessages', 'RawMessage', 'open_bag', 'salvage_mcap']
+__all__ = ['absolute_topic', 'BagMessages', 'is_service_event', 'open_bag', 'RawMessage',
+           'salvage_mcap']
 
 MCAP_MAGIC = b'\x89MCAP0\r\n'
 _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END = 0x03, 0x04, 0x05, 0x06, 0x0F
@@ -53,6 +58,8 @@ class BagMessages:
         True if the file was read by the salvage reader.
     typestore
         The rosbags typestore holding the bag's message definitions.
+    skipped
+        Topic -> messages of the topics left out, not scored: service events.
 
     """
 
@@ -64,6 +71,86 @@ class BagMessages:
     typestore: object = None
     stopped: Optional[str] = None
     salvaged: bool = False
+    skipped: Dict[str, int] = field(default_factory=dict)
+
+
+def absolute_topic(name: str) -> str:
+    """
+    Return a recorded topic's name made absolute.
+
+    A recorder may store a relative name (``joint_data``); in ROS it is the topic in the root
+    namespace, ``/joint_data``, as the node's relative topic parameters resolve, so that is how
+    the readers name it (``topics``, ``RawMessage.topic``) and how topics are selected.
+    """
+    return name if name.startswith('/') else '/' + name
+
+
+def is_service_event(topic: str, msgtype: str) -> bool:
+    """Return True for a service-event topic (rosbag2's rule: its name and its type)."""
+    return topic.endswith('/_service_event') or ('/srv/' in msgtype
+                                                 and msgtype.endswith('_Event'))
+
+
+def _without_service_events(path: Path, typestore) -> Optional[BagMessages]:
+    """
+    Open a bag that rosbags' AnyReader refuses because of its service events; or None.
+
+    rosbags' plain rosbag2 reader opens it (it parses no definition); the definitions of the
+    other topics are registered here as AnyReader would (one that fails leaves its messages
+    undecodable, counted by the replay), and the service events are left out and counted.
+    None if the bag cannot be opened so or has no service event (the refusal has another
+    cause).
+    """
+    try:
+        reader = Rosbag2Reader(path)
+        reader.open()
+    except Exception:  # noqa: BLE001 (any failure: the caller reports the first error)
+        return None
+    events = [c for c in reader.connections if is_service_event(c.topic, c.msgtype)]
+    if not events:
+        reader.close()
+        return None
+    kept = [c for c in reader.connections if c not in events]
+    for connection in kept:
+        if connection.msgtype in typestore.types:
+            continue
+        try:
+            definition = connection.msgdef
+            text = definition.data if hasattr(definition, 'data') else str(definition)
+            idl = getattr(getattr(definition, 'format', None), 'name', '') == 'IDL'
+            typestore.register(get_types_from_idl(text) if idl
+                               else get_types_from_msg(text, connection.msgtype))
+        except Exception:  # noqa: BLE001 (its messages fail to decode, and are counted)
+            pass
+    named = {c.topic: absolute_topic(c.topic) for c in reader.connections}
+    skipped: Dict[str, int] = {}
+    for connection in events:
+        skipped[named[connection.topic]] = (skipped.get(named[connection.topic], 0)
+                                            + connection.msgcount)
+    counts: Dict[str, Optional[int]] = {}
+    for connection in kept:
+        topic = named[connection.topic]
+        counts[topic] = (counts.get(topic) or 0) + connection.msgcount
+    result = BagMessages({named[c.topic]: c.msgtype for c in kept}, counts,
+                         lambda wanted: iter(()),
+                         lambda raw, msgtype: typestore.deserialize_cdr(raw, msgtype),
+                         reader.close, typestore, skipped=skipped)
+
+    def messages(wanted: Sequence[str]) -> Iterator[RawMessage]:
+        connections = [c for c in kept if named[c.topic] in wanted]
+        if not connections:
+            return
+        yielded = 0
+        try:
+            make = RawMessage._make
+            for connection, timestamp, data in reader.messages(connections=connections):
+                yield make((named[connection.topic], connection.msgtype, timestamp, data))
+                yielded += 1
+        except Exception as error:  # damaged storage: report where the reading stopped
+            result.stopped = f'reading stopped after {yielded} messages: {error}'
+
+    result.messages = messages
+    return result
 
 
 def _mcap_files(path: Path) -> List[Path]:
@@ -88,26 +175,31 @@ def open_bag(path: Path) -> BagMessages:
         reader = AnyReader([path], default_typestore=typestore)
         reader.open()
     except Exception as error:  # rosbags raises several types: report, then try to salvage
+        plain = _without_service_events(path, typestore)
+        if plain is not None:
+            return plain
         files = _mcap_files(path)
         if not files:
             raise ValueError(f'{path}: cannot open bag: {error}') from None
         return salvage_mcap(files[0], f'rosbags could not open it ({error})')
-    topics = {c.topic: c.msgtype for c in reader.connections}
+    named = {c.topic: absolute_topic(c.topic) for c in reader.connections}
+    topics = {named[c.topic]: c.msgtype for c in reader.connections}
     counts: Dict[str, Optional[int]] = {}
     for connection in reader.connections:
-        counts[connection.topic] = (counts.get(connection.topic) or 0) + connection.msgcount
+        topic = named[connection.topic]
+        counts[topic] = (counts.get(topic) or 0) + connection.msgcount
     result = BagMessages(topics, counts, lambda wanted: iter(()), reader.deserialize,
                          reader.close, reader.typestore)
 
     def messages(wanted: Sequence[str]) -> Iterator[RawMessage]:
-        connections = [c for c in reader.connections if c.topic in wanted]
+        connections = [c for c in reader.connections if named[c.topic] in wanted]
         if not connections:      # rosbags reads every topic for an empty list
             return
         yielded = 0
         try:
             make = RawMessage._make        # a little faster than RawMessage(...) per message
             for connection, timestamp, data in reader.messages(connections=connections):
-                yield make((connection.topic, connection.msgtype, timestamp, data))
+                yield make((named[connection.topic], connection.msgtype, timestamp, data))
                 yielded += 1
         except Exception as error:  # damaged storage: salvage the rest up to the damage
             files = _mcap_files(path)
@@ -195,7 +287,7 @@ def salvage_mcap(path: Path, why: str = '') -> BagMessages:
         elif opcode == _OP_CHANNEL:
             channel_id, schema_id = struct.unpack('<HH', content[:4])
             topic, _ = _string(content, 4)
-            channels[channel_id] = (topic, schemas.get(schema_id, ''))
+            channels[channel_id] = (absolute_topic(topic), schemas.get(schema_id, ''))
         elif opcode == _OP_MESSAGE:
             channel_id, _, log_time, _ = struct.unpack('<HIQQ', content[:22])
             topic, msgtype = channels.get(channel_id, ('', ''))

@@ -24,6 +24,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import get_typestore, Stores
 from tosm_monitor import ros_context
+from tosm_monitor.bag_reading import absolute_topic
 
 __all__ = ['BagPlayer', 'main']
 
@@ -73,8 +74,9 @@ class BagPlayer(Node):
         self._reader = AnyReader([Path(p) for p in paths],
                                  default_typestore=get_typestore(Stores.ROS2_JAZZY))
         self._reader.open()
-        self.connections = [c for c in self._reader.connections
-                            if c.msgtype in PLAYED_TYPES and (not topics or c.topic in topics)]
+        chosen = {absolute_topic(t) for t in topics or ()}
+        self.connections = [c for c in self._reader.connections if c.msgtype in PLAYED_TYPES
+                            and (not chosen or absolute_topic(c.topic) in chosen)]
         if not self.connections:
             raise ValueError(f'no JointState / Odometry / Imu topics to play in {list(paths)}')
         self._topic_publishers: Dict[str, object] = {}

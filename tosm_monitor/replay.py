@@ -352,6 +352,12 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
                                 else str(error))
         return _finish_report(report, out)
     report['salvaged'] = bag.salvaged
+    report['skipped_topics'] = dict(bag.skipped)
+    if bag.skipped:
+        report['warnings'].append(
+            f'{sum(bag.skipped.values())} service-event messages on {len(bag.skipped)} '
+            f'topic(s) not read (not tip-over data; their .srv definitions are not '
+            f'messages rosbags can parse): {sorted(bag.skipped)}')
     wanted = config.joint_topics + [config.topic('odom_topic')]
     missing = [t for t in wanted if t and t not in bag.topics]
     if missing:
