@@ -1127,3 +1127,52 @@ def test_service_events_are_skipped_and_counted_the_data_scored(tmp_path, storag
     assert any('service-event' in w for w in got['warnings'])
     assert got['samples_evaluated'] == want['samples_evaluated']
     assert got['min_margin'] == pytest.approx(want['min_margin'], abs=1e-12)
+
+
+def test_a_topic_whose_definition_does_not_parse_is_skipped_and_the_copy_is_written(tmp_path):
+    # An intact bag with a custom type whose recorded definition rosbags cannot parse: the
+    # rest is scored (exit 0), the topic named in a warning, and --write-bag writes a scored
+    # copy that can be read whole (the topic left out of it).
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    records = synthetic_records()
+    bag = tmp_path / 'custom'
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connections = {topic: writer.add_connection(topic, msgtype, typestore=TYPESTORE)
+                       for topic, msgtype in (('/joint_states', JOINT_STATE),
+                                              ('/odom', 'nav_msgs/msg/Odometry'))}
+        custom = writer.add_connection('/gripper', 'my_msgs/msg/Grip',
+                                       msgdef='float64 force\n=== not a definition ===\n',
+                                       rihs01='RIHS01_' + '0' * 64)
+        for record in records:
+            writer.write(connections[record.topic], record.log_ns, record.data)
+        writer.write(custom, records[0].log_ns, bytes(12))
+    run = run_replay(tmp_path / 'out', bag, '--write-bag')
+    assert run.code == 0, run.out + run.err
+    summary = read_summary(run.output, 'custom')
+    assert summary['skipped_topics'] == {'/gripper': 1} and not summary['errors']
+    assert any('cannot parse' in w and '/gripper' in w for w in summary['warnings'])
+    from rosbags.highlevel import AnyReader
+    with AnyReader([run.output / 'custom' / 'scored'], default_typestore=TYPESTORE) as reader:
+        topics = {c.topic for c in reader.connections}
+        assert '/gripper' not in topics and '/tosm_monitor/margin' in topics
+        assert sum(1 for _ in reader.messages()) > len(records)
+
+
+def test_a_scored_bag_that_cannot_be_written_keeps_the_scores(tmp_path, monkeypatch):
+    # writing the copy fails half-way: the summary keeps the scores and names the error,
+    # the partial copy is removed, the exit code says an output is missing (2)
+    import tosm_monitor.scored_bag as scored_bag
+
+    def broken(source, target, *args, **kwargs):
+        target.mkdir(parents=True)
+        (target / 'scored_0.mcap').write_bytes(b'\x89MCAP0\r\n' + bytes(35))
+        raise OSError('disk full')
+    monkeypatch.setattr(scored_bag, 'write_scored_bag', broken)
+    bag = write_bag(tmp_path / 'plain', synthetic_records())
+    run = run_replay(tmp_path / 'out', bag, '--write-bag')
+    assert run.code == 2
+    summary = read_summary(run.output, 'plain')
+    assert summary['samples_evaluated'] > 150 and 'min_margin' in summary
+    assert any('scored bag not written: OSError: disk full' in e for e in summary['errors'])
+    assert not (run.output / 'plain' / 'scored').exists()
+    assert (run.output / 'plain' / 'timeseries.csv').exists()

@@ -4,10 +4,11 @@ Read recorded messages from rosbag2 bags and bare MCAP files, salvaging damaged 
 Intact bags are read with rosbags (``AnyReader``, the Jazzy typestore plus every message
 definition embedded in the bag).  A truncated or corrupt MCAP file that rosbags cannot open
 is read by ``salvage_mcap``, record by record, up to the first damaged record: every message
-before the damage is recovered, and where the reading stopped is reported.  Service events
-(``*/_service_event``, which Jazzy's recorder can record) carry a ``.srv`` text as their
-definition, which rosbags cannot parse: such a bag is read without them
-(``_without_service_events``), their messages counted in ``BagMessages.skipped``.
+before the damage is recovered, and where the reading stopped is reported.  AnyReader
+refuses an intact bag whose definitions it cannot all parse — service events
+(``*/_service_event``, which Jazzy's recorder can record, carry a ``.srv`` text), a custom
+type's broken definition: such a bag is read without those topics (``_plain_reader``),
+their messages counted in ``BagMessages.skipped``.
 """
 
 from __future__ import annotations
@@ -59,7 +60,8 @@ class BagMessages:
     typestore
         The rosbags typestore holding the bag's message definitions.
     skipped
-        Topic -> messages of the topics left out, not scored: service events.
+        Topic -> messages of the topics left out, not scored: service events, and topics
+        whose definitions rosbags cannot parse.
 
     """
 
@@ -91,37 +93,41 @@ def is_service_event(topic: str, msgtype: str) -> bool:
                                                  and msgtype.endswith('_Event'))
 
 
-def _without_service_events(path: Path, typestore) -> Optional[BagMessages]:
-    """
-    Open a bag that rosbags' AnyReader refuses because of its service events; or None.
+def _registered(connection, typestore) -> bool:
+    """Register a connection's type from its definition (as AnyReader); False if it fails."""
+    if connection.msgtype in typestore.types:
+        return True
+    try:
+        definition = connection.msgdef
+        text = definition.data if hasattr(definition, 'data') else str(definition)
+        idl = getattr(getattr(definition, 'format', None), 'name', '') == 'IDL'
+        typestore.register(get_types_from_idl(text) if idl
+                           else get_types_from_msg(text, connection.msgtype))
+    except Exception:  # noqa: BLE001 (rosbags raises several types for a bad definition)
+        return False
+    return connection.msgtype in typestore.types
 
-    rosbags' plain rosbag2 reader opens it (it parses no definition); the definitions of the
-    other topics are registered here as AnyReader would (one that fails leaves its messages
-    undecodable, counted by the replay), and the service events are left out and counted.
-    None if the bag cannot be opened so or has no service event (the refusal has another
-    cause).
+
+def _plain_reader(path: Path, typestore) -> Optional[BagMessages]:
+    """
+    Open an intact bag that rosbags' AnyReader refuses for some definitions; or None.
+
+    rosbags' plain rosbag2 reader opens it (it parses no definition); the definitions are
+    registered here as AnyReader would, and the topics whose definitions do not parse, or
+    that are service events, are left out and counted.  None if the bag cannot be opened so
+    or no topic had to be left out (the refusal has another cause: damage).
     """
     try:
         reader = Rosbag2Reader(path)
         reader.open()
     except Exception:  # noqa: BLE001 (any failure: the caller reports the first error)
         return None
-    events = [c for c in reader.connections if is_service_event(c.topic, c.msgtype)]
+    events = [c for c in reader.connections if is_service_event(c.topic, c.msgtype)
+              or not _registered(c, typestore)]
     if not events:
         reader.close()
         return None
     kept = [c for c in reader.connections if c not in events]
-    for connection in kept:
-        if connection.msgtype in typestore.types:
-            continue
-        try:
-            definition = connection.msgdef
-            text = definition.data if hasattr(definition, 'data') else str(definition)
-            idl = getattr(getattr(definition, 'format', None), 'name', '') == 'IDL'
-            typestore.register(get_types_from_idl(text) if idl
-                               else get_types_from_msg(text, connection.msgtype))
-        except Exception:  # noqa: BLE001 (its messages fail to decode, and are counted)
-            pass
     named = {c.topic: absolute_topic(c.topic) for c in reader.connections}
     skipped: Dict[str, int] = {}
     for connection in events:
@@ -175,7 +181,7 @@ def open_bag(path: Path) -> BagMessages:
         reader = AnyReader([path], default_typestore=typestore)
         reader.open()
     except Exception as error:  # rosbags raises several types: report, then try to salvage
-        plain = _without_service_events(path, typestore)
+        plain = _plain_reader(path, typestore)
         if plain is not None:
             return plain
         files = _mcap_files(path)

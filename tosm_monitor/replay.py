@@ -25,6 +25,7 @@ import glob
 import json
 import os
 from pathlib import Path
+import shutil
 import sys
 import time
 from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
@@ -353,11 +354,17 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
         return _finish_report(report, out)
     report['salvaged'] = bag.salvaged
     report['skipped_topics'] = dict(bag.skipped)
-    if bag.skipped:
+    events = sorted(t for t in bag.skipped if t.endswith('/_service_event'))
+    unparsed = sorted(t for t in bag.skipped if t not in events)
+    if events:
         report['warnings'].append(
-            f'{sum(bag.skipped.values())} service-event messages on {len(bag.skipped)} '
-            f'topic(s) not read (not tip-over data; their .srv definitions are not '
-            f'messages rosbags can parse): {sorted(bag.skipped)}')
+            f'{sum(bag.skipped[t] for t in events)} service-event messages on {len(events)} '
+            f'topic(s) not read (not tip-over data; their .srv definitions are not messages '
+            f'rosbags can parse): {events}')
+    if unparsed:
+        report['warnings'].append(
+            f'{sum(bag.skipped[t] for t in unparsed)} messages on {len(unparsed)} topic(s) '
+            f'not read: rosbags cannot parse their recorded definitions: {unparsed}')
     wanted = config.joint_topics + [config.topic('odom_topic')]
     missing = [t for t in wanted if t and t not in bag.topics]
     if missing:
@@ -471,10 +478,15 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
         if config.write_bag:
             from tosm_monitor.scored_bag import write_scored_bag
             p = config.parameters
-            report['warnings'] += write_scored_bag(
-                path, out / 'scored', series, evaluator, settings,
-                float(p.get('markers_period', 0.1)), float(p.get('diagnostics_period', 1.0)),
-                float(p.get('stale_timeout', 0.5)))
+            try:
+                report['warnings'] += write_scored_bag(
+                    path, out / 'scored', series, evaluator, settings,
+                    float(p.get('markers_period', 0.1)),
+                    float(p.get('diagnostics_period', 1.0)), float(p.get('stale_timeout', 0.5)))
+            except Exception as error:  # noqa: BLE001 (the scores stand; the copy goes)
+                shutil.rmtree(out / 'scored', ignore_errors=True)
+                report['errors'].append(f'{path}: scored bag not written: '
+                                        f'{type(error).__name__}: {error}')
     return _finish_report(report, out)
 
 
