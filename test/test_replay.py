@@ -1176,3 +1176,34 @@ def test_a_scored_bag_that_cannot_be_written_keeps_the_scores(tmp_path, monkeypa
     assert any('scored bag not written: OSError: disk full' in e for e in summary['errors'])
     assert not (run.output / 'plain' / 'scored').exists()
     assert (run.output / 'plain' / 'timeseries.csv').exists()
+
+
+def test_the_scored_copy_keeps_the_recorded_qos_profiles(tmp_path):
+    # a latched /tf_static recorded transient-local stays so in the scored copy (RViz and
+    # ros2 bag play then latch it again)
+    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
+                                    QosReliability, QosTime)
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    never = QosTime(0, 0)
+    latched = Qos(QosHistory.KEEP_LAST, 1, QosReliability.RELIABLE,
+                  QosDurability.TRANSIENT_LOCAL, never, never, QosLiveliness.AUTOMATIC, never,
+                  False)
+    tf = 'tf2_msgs/msg/TFMessage'
+    records = synthetic_records()
+    bag = tmp_path / 'latched'
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connections = {topic: writer.add_connection(topic, msgtype, typestore=TYPESTORE)
+                       for topic, msgtype in (('/joint_states', JOINT_STATE),
+                                              ('/odom', 'nav_msgs/msg/Odometry'))}
+        static = writer.add_connection('/tf_static', tf, typestore=TYPESTORE,
+                                       offered_qos_profiles=[latched])
+        for record in records:
+            writer.write(connections[record.topic], record.log_ns, record.data)
+        writer.write(static, records[0].log_ns,
+                     TYPESTORE.serialize_cdr(TYPESTORE.types[tf](transforms=[]), tf))
+    run = run_replay(tmp_path / 'out', bag, '--write-bag')
+    assert run.code == 0, run.out + run.err
+    from rosbags.highlevel import AnyReader
+    with AnyReader([run.output / 'latched' / 'scored'], default_typestore=TYPESTORE) as reader:
+        profiles = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+    assert [p.durability for p in profiles['/tf_static']] == [QosDurability.TRANSIENT_LOCAL]

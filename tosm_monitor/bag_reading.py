@@ -62,6 +62,9 @@ class BagMessages:
     skipped
         Topic -> messages of the topics left out, not scored: service events, and topics
         whose definitions rosbags cannot parse.
+    qos
+        Topic -> its recorder's offered QoS profiles (rosbags ``Qos``; empty if unknown),
+        for a copy that keeps them (a latched ``/tf_static`` stays transient-local).
 
     """
 
@@ -74,6 +77,7 @@ class BagMessages:
     stopped: Optional[str] = None
     salvaged: bool = False
     skipped: Dict[str, int] = field(default_factory=dict)
+    qos: Dict[str, list] = field(default_factory=dict)
 
 
 def absolute_topic(name: str) -> str:
@@ -91,6 +95,15 @@ def is_service_event(topic: str, msgtype: str) -> bool:
     """Return True for a service-event topic (rosbag2's rule: its name and its type)."""
     return topic.endswith('/_service_event') or ('/srv/' in msgtype
                                                  and msgtype.endswith('_Event'))
+
+
+def _qos(connections, named: Dict[str, str]) -> Dict[str, list]:
+    """Return each topic's offered QoS profiles (its first connection's) from rosbags."""
+    profiles: Dict[str, list] = {}
+    for connection in connections:
+        offered = list(getattr(connection.ext, 'offered_qos_profiles', None) or [])
+        profiles.setdefault(named[connection.topic], offered)
+    return profiles
 
 
 def _registered(connection, typestore) -> bool:
@@ -140,7 +153,7 @@ def _plain_reader(path: Path, typestore) -> Optional[BagMessages]:
     result = BagMessages({named[c.topic]: c.msgtype for c in kept}, counts,
                          lambda wanted: iter(()),
                          lambda raw, msgtype: typestore.deserialize_cdr(raw, msgtype),
-                         reader.close, typestore, skipped=skipped)
+                         reader.close, typestore, skipped=skipped, qos=_qos(kept, named))
 
     def messages(wanted: Sequence[str]) -> Iterator[RawMessage]:
         connections = [c for c in kept if named[c.topic] in wanted]
@@ -195,7 +208,8 @@ def open_bag(path: Path) -> BagMessages:
         topic = named[connection.topic]
         counts[topic] = (counts.get(topic) or 0) + connection.msgcount
     result = BagMessages(topics, counts, lambda wanted: iter(()), reader.deserialize,
-                         reader.close, reader.typestore)
+                         reader.close, reader.typestore,
+                         qos=_qos(reader.connections, named))
 
     def messages(wanted: Sequence[str]) -> Iterator[RawMessage]:
         connections = [c for c in reader.connections if named[c.topic] in wanted]

@@ -70,9 +70,9 @@ def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
             replaced = sorted(topic for topic in bag.topics
                               if topic in names.values() and topic != '/diagnostics')
             copied = [topic for topic in bag.topics if topic not in replaced]
-            original = {topic: writer.add_connection(topic, bag.topics[topic],
-                                                     typestore=bag.typestore)
-                        for topic in copied}
+            original = {topic: writer.add_connection(
+                topic, bag.topics[topic], typestore=bag.typestore,
+                offered_qos_profiles=bag.qos.get(topic, [])) for topic in copied}
             for message in bag.messages(copied):
                 writer.write(original[message.topic], message.log_time, message.data)
             jazzy = get_typestore(Stores.ROS2_JAZZY)
