@@ -1094,6 +1094,31 @@ def test_topics_recorded_without_a_leading_slash_can_be_selected(tmp_path, given
     assert got['messages_read'] == {'/joint_data': 200, '/odom': 100}
 
 
+def _bag_with_extra_topic(path: Path, records, topic: str, msgtype: str, extra_every: int,
+                          data: bytes, storage: str = 'mcap', **connection) -> Path:
+    """
+    Write ``records`` (/joint_states, /odom) plus one more topic; return the bag.
+
+    The extra topic gets ``data`` with every ``extra_every``-th record; ``connection`` goes
+    to rosbags' ``add_connection`` (``msgdef`` for a definition the typestore has not, or
+    ``offered_qos_profiles``).
+    """
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
+    if 'msgdef' not in connection:
+        connection['typestore'] = TYPESTORE
+    with Writer(path, version=9, storage_plugin=plugin) as writer:
+        connections = {name: writer.add_connection(name, kind, typestore=TYPESTORE)
+                       for name, kind in (('/joint_states', JOINT_STATE),
+                                          ('/odom', 'nav_msgs/msg/Odometry'))}
+        extra = writer.add_connection(topic, msgtype, **connection)
+        for k, record in enumerate(records):
+            writer.write(connections[record.topic], record.log_ns, record.data)
+            if k % extra_every == 0:
+                writer.write(extra, record.log_ns, data)
+    return path
+
+
 SERVICE_EVENT = ('/add_two_ints/_service_event', 'example_interfaces/srv/AddTwoInts_Event',
                  'int64 a\nint64 b\n---\nint64 sum\n')     # as Jazzy's recorder stores one
 
@@ -1103,22 +1128,12 @@ def test_service_events_are_skipped_and_counted_the_data_scored(tmp_path, storag
     # Jazzy's recorder stores a service event's definition as its .srv text, which rosbags
     # cannot parse: the bag is intact, its service events are left out and counted, and
     # its data are scored as without them (an OK bag stays OK, exit 0).
-    from rosbags.rosbag2 import StoragePlugin, Writer
     records = synthetic_records()
     plain = write_bag(tmp_path / 'plain', records, storage=storage)
-    bag = tmp_path / 'with_services'
-    plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
-    with Writer(bag, version=9, storage_plugin=plugin) as writer:
-        connections = {topic: writer.add_connection(topic, msgtype, typestore=TYPESTORE)
-                       for topic, msgtype in (('/joint_states', JOINT_STATE),
-                                              ('/odom', 'nav_msgs/msg/Odometry'))}
-        topic, msgtype, definition = SERVICE_EVENT
-        events = writer.add_connection(topic, msgtype, msgdef=definition,
-                                       rihs01='RIHS01_' + '0' * 64)
-        for k, record in enumerate(records):
-            writer.write(connections[record.topic], record.log_ns, record.data)
-            if k % 40 == 0:
-                writer.write(events, record.log_ns, bytes(4) + bytes(range(60)))
+    topic, msgtype, definition = SERVICE_EVENT
+    bag = _bag_with_extra_topic(tmp_path / 'with_services', records, topic, msgtype, 40,
+                                bytes(4) + bytes(range(60)), storage, msgdef=definition,
+                                rihs01='RIHS01_' + '0' * 64)
     runs = [run_replay(tmp_path / f'out_{b.name}', b) for b in (bag, plain)]
     assert [run.code for run in runs] == [0, 0], runs[0].out + runs[0].err
     got, want = read_summary(runs[0].output, bag.name), read_summary(runs[1].output, 'plain')
@@ -1133,19 +1148,11 @@ def test_a_topic_whose_definition_does_not_parse_is_skipped_and_the_copy_is_writ
     # An intact bag with a custom type whose recorded definition rosbags cannot parse: the
     # rest is scored (exit 0), the topic named in a warning, and --write-bag writes a scored
     # copy that can be read whole (the topic left out of it).
-    from rosbags.rosbag2 import StoragePlugin, Writer
     records = synthetic_records()
-    bag = tmp_path / 'custom'
-    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
-        connections = {topic: writer.add_connection(topic, msgtype, typestore=TYPESTORE)
-                       for topic, msgtype in (('/joint_states', JOINT_STATE),
-                                              ('/odom', 'nav_msgs/msg/Odometry'))}
-        custom = writer.add_connection('/gripper', 'my_msgs/msg/Grip',
-                                       msgdef='float64 force\n=== not a definition ===\n',
-                                       rihs01='RIHS01_' + '0' * 64)
-        for record in records:
-            writer.write(connections[record.topic], record.log_ns, record.data)
-        writer.write(custom, records[0].log_ns, bytes(12))
+    bag = _bag_with_extra_topic(tmp_path / 'custom', records, '/gripper', 'my_msgs/msg/Grip',
+                                len(records), bytes(12),
+                                msgdef='float64 force\n=== not a definition ===\n',
+                                rihs01='RIHS01_' + '0' * 64)
     run = run_replay(tmp_path / 'out', bag, '--write-bag')
     assert run.code == 0, run.out + run.err
     summary = read_summary(run.output, 'custom')
@@ -1183,24 +1190,16 @@ def test_the_scored_copy_keeps_the_recorded_qos_profiles(tmp_path):
     # ros2 bag play then latch it again)
     from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
                                     QosReliability, QosTime)
-    from rosbags.rosbag2 import StoragePlugin, Writer
     never = QosTime(0, 0)
     latched = Qos(QosHistory.KEEP_LAST, 1, QosReliability.RELIABLE,
                   QosDurability.TRANSIENT_LOCAL, never, never, QosLiveliness.AUTOMATIC, never,
                   False)
     tf = 'tf2_msgs/msg/TFMessage'
     records = synthetic_records()
-    bag = tmp_path / 'latched'
-    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
-        connections = {topic: writer.add_connection(topic, msgtype, typestore=TYPESTORE)
-                       for topic, msgtype in (('/joint_states', JOINT_STATE),
-                                              ('/odom', 'nav_msgs/msg/Odometry'))}
-        static = writer.add_connection('/tf_static', tf, typestore=TYPESTORE,
-                                       offered_qos_profiles=[latched])
-        for record in records:
-            writer.write(connections[record.topic], record.log_ns, record.data)
-        writer.write(static, records[0].log_ns,
-                     TYPESTORE.serialize_cdr(TYPESTORE.types[tf](transforms=[]), tf))
+    bag = _bag_with_extra_topic(
+        tmp_path / 'latched', records, '/tf_static', tf, len(records),
+        TYPESTORE.serialize_cdr(TYPESTORE.types[tf](transforms=[]), tf),
+        offered_qos_profiles=[latched])
     run = run_replay(tmp_path / 'out', bag, '--write-bag')
     assert run.code == 0, run.out + run.err
     from rosbags.highlevel import AnyReader
