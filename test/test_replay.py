@@ -1021,7 +1021,8 @@ def test_folders_and_globs_expand_to_bags(tmp_path):
     nothing = str(tmp_path / 'nothing_*')
     assert replay.find_bags([nothing]) == [Path(nothing)]
     run = run_replay(tmp_path / 'out', nothing)
-    assert run.code == replay.EXIT_ERROR and nothing in run.out
+    assert run.code == replay.EXIT_ERROR and nothing in run.err
+    assert not (tmp_path / 'out').exists()               # no folder named nothing_*
 
 
 def test_bags_with_the_same_name_keep_separate_outputs(tmp_path):
@@ -1206,3 +1207,36 @@ def test_the_scored_copy_keeps_the_recorded_qos_profiles(tmp_path):
     with AnyReader([run.output / 'latched' / 'scored'], default_typestore=TYPESTORE) as reader:
         profiles = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
     assert [p.durability for p in profiles['/tf_static']] == [QosDurability.TRANSIENT_LOCAL]
+
+
+def test_a_configured_topic_of_the_wrong_type_is_named(tmp_path):
+    # --odom-topic pointing at the JointState topic: an error naming the topic and its
+    # type, not a raw AttributeError from reading a JointState as an Odometry
+    bag = write_bag(tmp_path / 'plain', synthetic_records())
+    run = run_replay(tmp_path / 'out', bag, '--odom-topic', '/joint_states')
+    assert run.code == replay.EXIT_ERROR
+    text = _error_text(run, 'plain')
+    assert ('configured topics of the wrong type: /joint_states is '
+            'sensor_msgs/msg/JointState, not nav_msgs/msg/Odometry') in text
+    assert 'AttributeError' not in text + run.out + run.err
+
+
+def test_index_csv_has_one_line_per_bag(tmp_path):
+    # an error with line breaks in it (a parser's dump, as rosbags gives) stays on its
+    # bag's line; index.json keeps the text as it is
+    reports = [{'bag': 'a', 'status': 'error', 'errors': ["could not parse:\n'int64 a\n---'",
+                                                          'second']},
+               {'bag': 'b', 'status': 'ok', 'errors': []}]
+    replay._write_index(reports, tmp_path)
+    lines = (tmp_path / 'index.csv').read_text().splitlines()
+    assert len(lines) == 3
+    assert "could not parse: 'int64 a ---'; second" in lines[1]
+    assert json.loads((tmp_path / 'index.json').read_text())[0]['errors'] == reports[0]['errors']
+
+
+def test_long_bag_names_are_printed_whole(tmp_path):
+    name = 'rosbag2_2026_12_24-03_00_00_robot_07_kitchen'
+    bag = write_bag(tmp_path / name, synthetic_records())
+    run = run_replay(tmp_path / 'out', bag)
+    row = next(line for line in run.out.splitlines() if line.startswith(name))
+    assert row.split()[1] == 'reference_dual_arm'

@@ -85,6 +85,11 @@ class ReplayConfig:
         return [t if t.startswith('/') else '/' + t for t in topics]
 
 
+_JOINT_STATE = 'sensor_msgs/msg/JointState'
+_ODOMETRY = 'nav_msgs/msg/Odometry'
+_IMU = 'sensor_msgs/msg/Imu'
+
+
 def bag_name(path: Path) -> str:
     """Return the name a bag's outputs are filed under (the folder or file stem)."""
     return path.stem if path.suffix == '.mcap' else path.name
@@ -370,6 +375,18 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
     if missing:
         report['errors'].append(f'{path}: configured topics missing: {missing}; the bag has '
                                 f'{sorted(bag.topics)}')
+    use_imu = bool(config.parameters.get('use_imu', defaults()['use_imu']))
+    expected = {**{t: _JOINT_STATE for t in config.joint_topics},
+                config.topic('odom_topic'): _ODOMETRY,
+                **({config.topic('imu_topic'): _IMU} if use_imu else {})}
+    wrong = {t: bag.topics[t] for t, kind in expected.items()
+             if t and t in bag.topics and bag.topics[t] != kind}
+    if wrong:
+        report['errors'].append(
+            f'{path}: configured topics of the wrong type: ' + ', '.join(
+                f'{t} is {kind}, not {expected[t]}' for t, kind in sorted(wrong.items())))
+        bag.close()
+        return _finish_report(report, out)
     if not any(t in bag.topics for t in config.joint_topics):
         if bag.stopped:
             report['errors'].append(f'{path}: damaged: {bag.stopped}')
@@ -754,10 +771,11 @@ def exit_code(reports: Iterable[Dict[str, Any]], fail_on: str) -> int:
 
 
 def _terminal_summary(reports: List[Dict[str, Any]], config: ReplayConfig) -> str:
-    lines = [f"{'bag':<26}{'robot':<20}{'length':>8}{'margins':>9}{'min φ':>8}{'at [s]':>8}"
-             f"{'axis':>5}{'WARN [s]':>9}{'CRIT [s]':>9}  status"]
+    width = max([26] + [len(Path(r['bag']).name) + 1 for r in reports])   # names whole
+    lines = [f"{'bag':<{width}}{'robot':<20}{'length':>8}{'margins':>9}{'min φ':>8}"
+             f"{'at [s]':>8}{'axis':>5}{'WARN [s]':>9}{'CRIT [s]':>9}  status"]
     for r in reports:
-        name = f"{Path(r['bag']).name[:25]:<26}{str(r.get('robot', ''))[:19]:<20}"
+        name = f"{Path(r['bag']).name:<{width}}{str(r.get('robot', ''))[:19]:<20}"
         if r.get('samples_evaluated'):
             lines.append(
                 f"{name}{r['duration']:>7.1f}s{r['samples_evaluated']:>9}"
@@ -797,8 +815,9 @@ def _write_index(reports: List[Dict[str, Any]], output: Path) -> None:
         writer = csv.writer(stream)
         writer.writerow(keys)
         for r in reports:
-            writer.writerow(['; '.join(r.get(k, [])) if k == 'errors' else r.get(k, '')
-                             for k in keys])
+            # one line per bag: an error's own line breaks (a parser's dump) become spaces
+            writer.writerow(['; '.join(' '.join(e.split()) for e in r.get(k, []))
+                             if k == 'errors' else r.get(k, '') for k in keys])
     with open(output / 'index.json', 'w') as stream:
         json.dump([{k: r.get(k) for k in keys} for r in reports], stream, indent=1,
                   default=float)
@@ -918,6 +937,10 @@ def main(argv: Optional[List[str]] = None) -> int:
         AlarmMonitor(settings.warn, settings.critical, settings.hysteresis, settings.min_dwell)
     except (ConfigError, ValueError) as error:   # ParameterValueError is a ValueError
         print(f'tosm_replay: configuration error: {error}', file=sys.stderr)
+        return EXIT_ERROR
+    unmatched = [item for item in args.bags if glob.has_magic(item) and not glob.glob(item)]
+    if unmatched:          # a pattern is not a bag: say so, and write nothing
+        print(f'tosm_replay: error: no file matches {unmatched}', file=sys.stderr)
         return EXIT_ERROR
     bags = find_bags(args.bags)
     jobs = list(zip(bags, [config] * len(bags), output_names(bags)))
