@@ -174,6 +174,15 @@ def _seconds(stamp) -> float:
     return stamp.sec + stamp.nanosec * 1e-9
 
 
+def _beyond(stamp: float, last: float, gap: float) -> bool:
+    """Return True if ``stamp`` follows ``last`` by more than ``gap``, in exact nanoseconds.
+
+    As the node's gap rule: two stamps exactly ``max_gap`` apart are not a gap, which float
+    seconds at epoch scale (1001.106 - 1001.006 = 0.1000000000000227) would call one.
+    """
+    return round(stamp * 1e9) - round(last * 1e9) > round(gap * 1e9)
+
+
 class Oracle:
     """
     Expected node behaviour, from the documented rules only (all stamps are message stamps).
@@ -293,7 +302,7 @@ class Oracle:
                 self.filters.popitem(last=False)
         else:
             self.filters.move_to_end(names)
-            if stamp - joint_filter[1] > self.max_gap:
+            if _beyond(stamp, joint_filter[1], self.max_gap):
                 joint_filter[0] = 0
         joint_filter[0] += 1
         joint_filter[1] = stamp
@@ -346,7 +355,7 @@ class Oracle:
         reasons, reset = self._stamp_order(ODOM_TOPIC, stamp, self.odom_last)
         if reasons:
             return reasons, None, False
-        if reset or (self.odom_last is not None and stamp - self.odom_last > self.max_gap):
+        if reset or (self.odom_last is not None and _beyond(stamp, self.odom_last, self.max_gap)):
             self.odom_count = 0
         self.odom_count += 1
         assert self.odom_count == 1 or np.array_equal(twist, self.twist), \
