@@ -175,7 +175,8 @@ def _seconds(stamp) -> float:
 
 
 def _beyond(stamp: float, last: float, gap: float) -> bool:
-    """Return True if ``stamp`` follows ``last`` by more than ``gap``, in exact nanoseconds.
+    """
+    Return True if ``stamp`` follows ``last`` by more than ``gap``, in exact nanoseconds.
 
     As the node's gap rule: two stamps exactly ``max_gap`` apart are not a gap, which float
     seconds at epoch scale (1001.106 - 1001.006 = 0.1000000000000227) would call one.
