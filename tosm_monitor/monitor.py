@@ -520,7 +520,7 @@ class _PlatformEntry(NamedTuple):
     ready: bool                        # the filter was warmed up
     imu_stamp: Optional[float]         # the latest IMU sample's stamp then [s]
     gravity: Optional[np.ndarray]      # the gravity in B then [m/s²]
-    state: object                      # deferred: its row; online: ``state_row()``
+    state: object                      # deferred: its row; online: ``saved()``
 
 
 class StabilityMonitor:
@@ -767,7 +767,7 @@ class StabilityMonitor:
         self._platform_log.append(_PlatformEntry(
             ns, self._odom.stamp if self._odom is not None else None, self._odom_ready,
             self._imu_stamp, self._imu_gravity,
-            self._odom_row if self.deferred else self._platform.state_row()))
+            self._odom_row if self.deferred else self._platform.saved()))
 
     def _platform_entry(self, ns: int) -> Optional['_PlatformEntry']:
         """
@@ -1227,9 +1227,7 @@ class StabilityMonitor:
             self._entry_row = self._odom_row if entry is None else entry.state
         elif self._platform is not None:
             if entry is not None and entry.ready:
-                twist, accel, jerk, _ = PlatformEstimator.batch_state(
-                    entry.state[None], np.array([ns - self._platform.origin], dtype=float))
-                twist, accel, self._platform_jerk = twist[0], accel[0], jerk[0]
+                twist, accel, self._platform_jerk = entry.state.at(ns)
             elif entry is None and self._platform.ready:
                 twist, accel, self._platform_jerk = self._platform.state_at(ns)
             else:

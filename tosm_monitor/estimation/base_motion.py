@@ -48,7 +48,7 @@ from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
 
-__all__ = ['PlatformEstimator', 'PlatformNoise', 'SamplePeriod']
+__all__ = ['PlatformEstimator', 'PlatformNoise', 'PlatformState', 'SamplePeriod']
 
 READY_SIGMA = 1.0       # [m/s², rad/s²] σ of ν̇ below which the priors no longer rule it
 MEASURED_NOISE_FLOOR = 0.01   # [-] the IMU's measured σ is used down to this × the datasheet's
@@ -479,6 +479,30 @@ class _MeasuredNoise:
         return self.count >= self.window > 0
 
 
+class PlatformState(NamedTuple):
+    """The platform filter's state after one measurement (``PlatformEstimator.saved``)."""
+
+    ns: Optional[int]          # the measurement's stamp [ns] (None: no measurement yet)
+    x: np.ndarray              # (4, 6) rows ν, ν̇, ν̈ and the sensor bias, per component
+    jerk_horizon: float        # how long the jerk is extrapolated [s]
+
+    def at(self, ns: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        Return (twist, acceleration, jerk) in B at ``ns``, each (6,).
+
+        Predicted from the measurement: at constant jerk for up to ``jerk_horizon`` (the
+        mean interval between the platform's measurements), then at constant acceleration.
+        The jerk is the noisiest state; carried on over a gap (a 10 Hz odometry sample late)
+        it would make up accelerations.
+        """
+        dt = 0.0 if self.ns is None else (ns - self.ns) * 1e-9
+        x = self.x
+        h = min(dt, self.jerk_horizon)
+        # F(dt) x written out (the same as the matrix product while dt <= the horizon)
+        return (x[0] + dt * x[1] + (h * dt - 0.5 * h * h) * x[2], x[1] + h * x[2],
+                x[2].copy() if dt <= self.jerk_horizon else np.zeros(6))
+
+
 class SamplePeriod:
     """A stream's sample period: the running mean of its intervals [s] (20 samples)."""
 
@@ -689,12 +713,9 @@ class PlatformEstimator:
         """Return False if the state overflowed (finite inputs, non-finite estimates)."""
         return math.isfinite(float(self._state.x.sum()))
 
-    def state_row(self) -> np.ndarray:
-        """Return the state after the latest sample as a ``snapshot`` row, without side effects."""
-        gravity = self.gravity if self.gravity is not None else self.default_gravity
-        x = self._state.x
-        return np.concatenate([[float(self._ns - self.origin)], x[:3, :3].ravel(),
-                               x[:3, 3:].ravel(), gravity, [0.0, self.jerk_horizon]])
+    def saved(self) -> PlatformState:
+        """Return the filter's state after its latest measurement (a copy; ``state_at``)."""
+        return PlatformState(self._ns, self._state.x.copy(), self.jerk_horizon)
 
     def snapshot(self, covariances: bool = False) -> np.ndarray:
         """
@@ -793,14 +814,7 @@ class PlatformEstimator:
         """
         Return (twist, acceleration, jerk) in B at ``ns``, each (6,).
 
-        Predicted from the latest measurement, without changing the filter: at constant
-        jerk for up to ``jerk_horizon`` (the mean interval between the platform's
-        measurements), then at constant acceleration.  The jerk is the noisiest state; carried
-        on over a gap (a 10 Hz odometry sample late) it would make up accelerations.
+        Predicted from the latest measurement, without changing the filter
+        (``PlatformState.at``).
         """
-        dt = 0.0 if self._ns is None else (ns - self._ns) * 1e-9
-        x = self._state.x
-        h = min(dt, self.jerk_horizon)
-        # F(dt) x written out (the same as the matrix product while dt <= the horizon)
-        return (x[0] + dt * x[1] + (h * dt - 0.5 * h * h) * x[2], x[1] + h * x[2],
-                x[2].copy() if dt <= self.jerk_horizon else np.zeros(6))
+        return PlatformState(self._ns, self._state.x, self.jerk_horizon).at(ns)
