@@ -121,6 +121,41 @@ def _registered(connection, typestore) -> bool:
     return connection.msgtype in typestore.types
 
 
+def _from_reader(reader, connections, deserialize, typestore, damaged, **fields
+                 ) -> BagMessages:
+    """
+    Return the BagMessages of an open rosbags reader's ``connections``, topics made absolute.
+
+    ``damaged(result, wanted, yielded, error)`` is what reading does when the storage fails
+    after ``yielded`` messages (an iterator of the messages it can still give); ``fields``
+    the other BagMessages fields (``skipped``).
+    """
+    named = {c.topic: absolute_topic(c.topic) for c in reader.connections}
+    counts: Dict[str, Optional[int]] = {}
+    for connection in connections:
+        topic = named[connection.topic]
+        counts[topic] = (counts.get(topic) or 0) + connection.msgcount
+    result = BagMessages({named[c.topic]: c.msgtype for c in connections}, counts,
+                         lambda wanted: iter(()), deserialize, reader.close, typestore,
+                         qos=_qos(connections, named), **fields)
+
+    def messages(wanted: Sequence[str]) -> Iterator[RawMessage]:
+        chosen = [c for c in connections if named[c.topic] in wanted]
+        if not chosen:           # rosbags reads every topic for an empty list
+            return
+        yielded = 0
+        try:
+            make = RawMessage._make        # a little faster than RawMessage(...) per message
+            for connection, timestamp, data in reader.messages(connections=chosen):
+                yield make((named[connection.topic], connection.msgtype, timestamp, data))
+                yielded += 1
+        except Exception as error:  # noqa: BLE001 (damaged storage: rosbags raises several)
+            yield from damaged(result, wanted, yielded, error)
+
+    result.messages = messages
+    return result
+
+
 def _plain_reader(path: Path, typestore) -> Optional[BagMessages]:
     """
     Open an intact bag that rosbags' AnyReader refuses for some definitions; or None.
@@ -140,36 +175,17 @@ def _plain_reader(path: Path, typestore) -> Optional[BagMessages]:
     if not events:
         reader.close()
         return None
-    kept = [c for c in reader.connections if c not in events]
-    named = {c.topic: absolute_topic(c.topic) for c in reader.connections}
     skipped: Dict[str, int] = {}
     for connection in events:
-        skipped[named[connection.topic]] = (skipped.get(named[connection.topic], 0)
-                                            + connection.msgcount)
-    counts: Dict[str, Optional[int]] = {}
-    for connection in kept:
-        topic = named[connection.topic]
-        counts[topic] = (counts.get(topic) or 0) + connection.msgcount
-    result = BagMessages({named[c.topic]: c.msgtype for c in kept}, counts,
-                         lambda wanted: iter(()),
-                         lambda raw, msgtype: typestore.deserialize_cdr(raw, msgtype),
-                         reader.close, typestore, skipped=skipped, qos=_qos(kept, named))
+        topic = absolute_topic(connection.topic)
+        skipped[topic] = skipped.get(topic, 0) + connection.msgcount
 
-    def messages(wanted: Sequence[str]) -> Iterator[RawMessage]:
-        connections = [c for c in kept if named[c.topic] in wanted]
-        if not connections:
-            return
-        yielded = 0
-        try:
-            make = RawMessage._make
-            for connection, timestamp, data in reader.messages(connections=connections):
-                yield make((named[connection.topic], connection.msgtype, timestamp, data))
-                yielded += 1
-        except Exception as error:  # damaged storage: report where the reading stopped
-            result.stopped = f'reading stopped after {yielded} messages: {error}'
-
-    result.messages = messages
-    return result
+    def damaged(result, wanted, yielded, error) -> Iterator[RawMessage]:
+        result.stopped = f'reading stopped after {yielded} messages: {error}'
+        return iter(())
+    return _from_reader(reader, [c for c in reader.connections if c not in events],
+                        lambda raw, msgtype: typestore.deserialize_cdr(raw, msgtype),
+                        typestore, damaged, skipped=skipped)
 
 
 def _mcap_files(path: Path) -> List[Path]:
@@ -201,42 +217,23 @@ def open_bag(path: Path) -> BagMessages:
         if not files:
             raise ValueError(f'{path}: cannot open bag: {error}') from None
         return salvage_mcap(files[0], f'rosbags could not open it ({error})')
-    named = {c.topic: absolute_topic(c.topic) for c in reader.connections}
-    topics = {named[c.topic]: c.msgtype for c in reader.connections}
-    counts: Dict[str, Optional[int]] = {}
-    for connection in reader.connections:
-        topic = named[connection.topic]
-        counts[topic] = (counts.get(topic) or 0) + connection.msgcount
-    result = BagMessages(topics, counts, lambda wanted: iter(()), reader.deserialize,
-                         reader.close, reader.typestore,
-                         qos=_qos(reader.connections, named))
 
-    def messages(wanted: Sequence[str]) -> Iterator[RawMessage]:
-        connections = [c for c in reader.connections if named[c.topic] in wanted]
-        if not connections:      # rosbags reads every topic for an empty list
+    def damaged(result, wanted, yielded, error) -> Iterator[RawMessage]:
+        # rosbags reads a chunk whole: the salvage reader recovers the messages of the
+        # damaged chunk that precede the damage (same order: a chunk stores them by time).
+        files = _mcap_files(path)
+        if not files:
+            result.stopped = f'reading stopped after {yielded} messages: {error}'
             return
-        yielded = 0
-        try:
-            make = RawMessage._make        # a little faster than RawMessage(...) per message
-            for connection, timestamp, data in reader.messages(connections=connections):
-                yield make((named[connection.topic], connection.msgtype, timestamp, data))
-                yielded += 1
-        except Exception as error:  # damaged storage: salvage the rest up to the damage
-            files = _mcap_files(path)
-            if not files:
-                result.stopped = f'reading stopped after {yielded} messages: {error}'
-                return
-            # rosbags reads a chunk whole: the salvage reader recovers the messages of the
-            # damaged chunk that precede the damage (same order: a chunk stores them by time).
-            salvaged = salvage_mcap(files[0])
-            for k, message in enumerate(salvaged.messages(wanted)):
-                if k >= yielded:
-                    yield message
-            result.stopped = (f'rosbags stopped after {yielded} messages ({error}); '
-                              f'{salvaged.stopped or "the salvage reader read the rest"}')
+        salvaged = salvage_mcap(files[0])
+        for k, message in enumerate(salvaged.messages(wanted)):
+            if k >= yielded:
+                yield message
+        result.stopped = (f'rosbags stopped after {yielded} messages ({error}); '
+                          f'{salvaged.stopped or "the salvage reader read the rest"}')
 
-    result.messages = messages
-    return result
+    return _from_reader(reader, reader.connections, reader.deserialize, reader.typestore,
+                        damaged)
 
 
 class _Truncated(Exception):
