@@ -257,12 +257,6 @@ class AccelerationLimits:
         return AdmissibleSet(np.ascontiguousarray(gains[:, list(PLANAR)]),
                              np.array(result.margins, dtype=float), float(phi_min), current)
 
-    def margins(self, q, dq=None, ddq=None, twist=None, accel=None, gravity=None
-                ) -> np.ndarray:
-        """Return φ_i (n,) of a state: one RNEA, without the ZMP and the checks of ``evaluate``."""
-        wrench = self.evaluator.contact_wrench(q, dq, ddq, twist, accel, gravity)
-        return (wrench @ self._lines_t) * (1.0 / self.evaluator.tom_norm)
-
     def twist_quadratic(self, q, dq=None, ddq=None, twist=None, accel=None, gravity=None,
                         at_one: Optional[np.ndarray] = None) -> np.ndarray:
         """

@@ -33,7 +33,7 @@ from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
 import numpy as np
 from tosm_monitor.acceleration_limits import AccelerationLimits, summary_batch, SUMMARY_NAMES
 from tosm_monitor.alarms import AlarmLevel, AlarmMonitor
-from tosm_monitor.bag_reading import BagMessages, open_bag
+from tosm_monitor.bag_reading import absolute_topic, BagMessages, open_bag
 from tosm_monitor.check import robot_config_path
 from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
                                       odometry_sample)
@@ -76,13 +76,13 @@ class ReplayConfig:
     def topic(self, name: str) -> str:
         """Return a parameter's topic name made absolute ('' stays '')."""
         value = str(self.parameters.get(name, defaults().get(name, '')))
-        return value if not value or value.startswith('/') else '/' + value
+        return absolute_topic(value) if value else value
 
     @property
     def joint_topics(self) -> List[str]:
         """Return the JointState topics, absolute."""
         topics = self.parameters.get('joint_state_topics', defaults()['joint_state_topics'])
-        return [t if t.startswith('/') else '/' + t for t in topics]
+        return [absolute_topic(t) for t in topics]
 
 
 _JOINT_STATE = 'sensor_msgs/msg/JointState'
