@@ -26,8 +26,8 @@ from bag_helpers import assert_index_equivalent, assert_summaries_equivalent
 from bag_helpers import assert_timeseries_equivalent, BAGS, copy_bag, copy_with_mcap
 from bag_helpers import JOINT_STATE, joint_state, mcap_file, TS_ATOL, TS_RTOL
 from bag_helpers import message_offsets, OP_CHUNK, read_summary, read_timeseries, Record
-from bag_helpers import robot_model, ROOT, synthetic_records, top_level_records, TYPESTORE
-from bag_helpers import write_bag
+from bag_helpers import robot_model, ROOT, SECOND, synthetic_records, top_level_records
+from bag_helpers import TYPESTORE, write_bag
 import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
@@ -190,8 +190,14 @@ def test_summary_is_consistent_with_the_timeseries(bundled, name):
     rows = len(t)
     assert rows == s['samples_evaluated'] > 100
     assert np.all(np.diff(t) > 0)
-    assert s['start'] == pytest.approx(t[0], abs=1e-6)
-    assert s['end'] == pytest.approx(t[-1], abs=1e-6)
+    # the bag's span is its joint states', from before the first margin (the warm-up)
+    assert s['first_margin'] == pytest.approx(t[0], abs=1e-6)
+    assert s['start'] < t[0] - 1e-3 and s['end'] == pytest.approx(t[-1], abs=1e-6)
+    assert s['duration'] == pytest.approx(s['end'] - s['start'], abs=1e-6)
+    cover = s['coverage']
+    assert cover['with_margin'] == rows and cover['joint_states'] > rows
+    assert cover['states_share'] == pytest.approx(rows / cover['joint_states'], abs=1e-12)
+    assert cover['time_share'] == 1.0 and cover['gaps'] == []
     # φ = min φ_i on the critical axis, every row: exactly, φ is a copy of one φ_i (and the
     # csv's 17 digits round-trip); the axis by its value, as ties may be broken either way.
     np.testing.assert_array_equal(margin, per_axis.min(axis=1))
@@ -930,6 +936,71 @@ def test_write_bag_outputs_carry_the_input_stamps(tmp_path):
     assert outputs and set(outputs) <= inputs
 
 
+@pytest.mark.parametrize('clock', ['trailing', 'simulation'])
+def test_write_bag_logs_each_output_at_its_input_log_time(tmp_path, clock):
+    """
+    Outputs are logged when their joint state was, never before it; headers keep the stamps.
+
+    Real bags: header stamps trail log time by milliseconds.  Simulation time: stamps from
+    0 in a bag logged at wall-clock time (the outputs then spanned a century).
+    """
+    def stamp_of(k, log_ns):
+        if clock == 'trailing':
+            return log_ns - 5_000_000 - (k % 3) * 1_000_000
+        return 10_000_000 * k + 1
+    bag = write_bag(tmp_path / clock, synthetic_records(count=120, stamp_of=stamp_of))
+    run_replay(tmp_path / 'out', bag, '--write-bag')
+    found = _scored_messages(tmp_path / 'out' / clock / 'scored')
+    logged = {}
+    for log_ns, msg in found['/joint_states']:
+        stamp = msg.header.stamp.sec * 10 ** 9 + msg.header.stamp.nanosec
+        logged[stamp] = max(logged.get(stamp, log_ns), log_ns)
+    for topic in ('/tosm_monitor/zmp', '/tosm_monitor/critical_axis', '/tosm_monitor/state'):
+        assert found[topic]
+        for log_ns, msg in found[topic]:
+            stamp = msg.header.stamp.sec * 10 ** 9 + msg.header.stamp.nanosec
+            assert log_ns == logged[stamp], topic
+    every = [t for messages in found.values() for t, _ in messages]
+    assert max(every) - min(every) < 2 * 10 ** 9          # 1.2 s of joint states
+
+
+def test_coverage_is_reported_and_below_min_coverage_an_error(tmp_path):
+    """
+    A bag whose joint states got a margin for only 89% of them is an error (exit 2).
+
+    0.94 s without odometry (odometry stale), then 1 s without any joint state (the filters
+    warm up again after it); the coverage, its gaps and their causes are in the summary and
+    the terminal, the span counts from the first joint state; --min-coverage lowers the bar.
+    """
+    records = [r for r in synthetic_records(count=1000)
+               if not (r.topic == '/odom' and 103 * SECOND <= r.log_ns < 103_940_000_000)
+               and not 106 * SECOND <= r.log_ns < 107 * SECOND]
+    bag = write_bag(tmp_path / 'holes', records)
+    run = run_replay(tmp_path / 'out', bag, plot=True)
+    assert run.code == replay.EXIT_ERROR
+    s = run.summary('holes')
+    assert s['status'] == 'error' and (tmp_path / 'out' / 'holes' / 'plot.png').exists()
+    assert any('coverage below --min-coverage 95%' in e for e in s['errors'])
+    cover = s['coverage']
+    assert cover['joint_states'] == 900
+    assert 0.85 < cover['states_share'] == s['coverage_states'] < 0.93
+    assert 0.75 < cover['time_share'] == s['coverage_time'] < 0.85
+    assert s['start'] == pytest.approx(100.0) and s['duration'] == pytest.approx(9.99)
+    assert s['first_margin'] > s['start']
+    stale, hole = cover['gaps']
+    assert stale['cause'].startswith('odometry') and 'stale' in stale['cause']
+    assert 103.0 < stale['start'] < 103.3 and 103.9 < stale['end'] < 104.1
+    assert stale['joint_states'] > 70
+    assert hole['cause'].startswith('no joint states for 1.0')
+    assert hole['start'] == pytest.approx(105.99) and hole['end'] > 107.0
+    assert 'coverage: margins for' in run.out and '2 gap(s) without a margin' in run.out
+    index = (tmp_path / 'out' / 'index.csv').read_text().splitlines()
+    assert 'coverage_states' in index[0]
+    lowered = run_replay(tmp_path / 'lowered', bag, '--min-coverage', '0.7')
+    assert lowered.code == replay.EXIT_OK and lowered.summary('holes')['status'] == 'ok'
+    assert run_replay(tmp_path / 'bad', bag, '--min-coverage', '95').code == replay.EXIT_ERROR
+
+
 def test_write_bag_diagnostics_go_stale_across_a_gap(tmp_path):
     """A 2 s hole in the data: /diagnostics STALE stale_timeout after the last margin."""
     records = [r for r in synthetic_records(count=400)
@@ -1037,12 +1108,23 @@ def test_bags_with_the_same_name_keep_separate_outputs(tmp_path):
 
 
 def test_no_timeseries_gives_the_same_summary(tmp_path):
-    full = run_replay(tmp_path / 'full', BRAKE)
-    bare = run_replay(tmp_path / 'bare', BRAKE, '--no-timeseries')
+    """--no-timeseries: summaries only (no plot either), and the footer lists only those."""
+    full = run_replay(tmp_path / 'full', BRAKE, plot=True)
+    bare = run_replay(tmp_path / 'bare', BRAKE, '--no-timeseries', plot=True)
     assert full.code == bare.code == replay.EXIT_FAIL_LEVEL
     assert (tmp_path / 'full' / BRAKE.name / 'timeseries.csv').exists()
     assert not (tmp_path / 'bare' / BRAKE.name / 'timeseries.csv').exists()
-    assert_summaries_equivalent(bare.summary(BRAKE.name), full.summary(BRAKE.name))
+    assert not (tmp_path / 'bare' / BRAKE.name / 'plot.png').exists()
+    full_summary = full.summary(BRAKE.name)
+    written = full_summary.pop('outputs')        # timeseries.parquet too, with pyarrow
+    assert {'timeseries.csv', 'plot.png'} <= set(written)
+    assert sorted(written + ['summary.json']) == sorted(
+        p.name for p in (tmp_path / 'full' / BRAKE.name).iterdir())
+    assert f"(per bag: {', '.join(['summary.json'] + written)})" in full.out
+    assert '(per bag: summary.json)' in bare.out
+    bare_summary = bare.summary(BRAKE.name)
+    assert bare_summary.pop('outputs') == []
+    assert_summaries_equivalent(bare_summary, full_summary)
 
 
 def test_overflowing_velocities_are_rejected_as_the_node_rejects_them(tmp_path):

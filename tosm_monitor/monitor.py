@@ -589,6 +589,7 @@ class StabilityMonitor:
         self.last_output: Optional[MonitorOutput] = None
         self.first_stamp: float = float('nan')
         self._last_rejection: Optional[str] = None
+        self.last_rejection_reason = ''     # the InputRejected.reason of the last rejection
         self._rejections = self._rejections_at_output = 0
         self._imu_filter = LowPass(settings.cutoff_hz, _NS)
         self._imu_stamp: Optional[float] = None
@@ -633,6 +634,7 @@ class StabilityMonitor:
         stats.rejected[error.reason] += 1
         stats.last_reason = str(error)
         self._last_rejection = f'{source}: {error}'
+        self.last_rejection_reason = error.reason
         self._rejections += 1
 
     @property

@@ -11,7 +11,8 @@ topics added).  Over all bags: ``index.csv`` and ``index.json``.
 
 Exit code: 0 every bag stayed above the fail level; 1 some bag reached it (``--fail-on``,
 default CRITICAL); 2 an input or configuration error (a bag that cannot be read, is damaged,
-lacks the configured topics or gives no margin at all) — 2 wins over 1.
+lacks the configured topics, gives margins for less than ``--min-coverage`` of its joint
+states or time, or none at all) — 2 wins over 1.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from tosm_monitor.bag_reading import absolute_topic, BagMessages, open_bag
 from tosm_monitor.check import robot_config_path
 from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
                                       odometry_sample)
+from tosm_monitor.coverage import CoverageRecorder, shortfall
 from tosm_monitor.monitor import (DeferredOverflow, MonitorOutput, MonitorSettings,
                                   ScoredSeries, series_from_outputs, StabilityMonitor)
 from tosm_monitor.parameters import (defaults, load_params_file, monitor_settings,
@@ -72,6 +74,7 @@ class ReplayConfig:
     params_file: Optional[str] = None
     smoother: bool = False
     limits: bool = False
+    min_coverage: float = 0.95
 
     def topic(self, name: str) -> str:
         """Return a parameter's topic name made absolute ('' stays '')."""
@@ -169,10 +172,20 @@ def _time_in(stamps: np.ndarray, levels: np.ndarray, level: AlarmLevel, cap: flo
     return float(dt[levels[:-1] == level].sum())
 
 
+def _header_ns(msg: Any) -> Optional[int]:
+    """Return a message's header stamp [ns], or None if it has none that reads."""
+    try:
+        stamp = msg.header.stamp
+        return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    except (AttributeError, TypeError, ValueError):
+        return None
+
+
 def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
-          report: Dict[str, Any], progress: _Progress) -> List[MonitorOutput]:
+          report: Dict[str, Any], progress: _Progress, joints: CoverageRecorder
+          ) -> List[MonitorOutput]:
     """
-    Feed the bag's messages to the monitor.
+    Feed the bag's messages to the monitor; add every joint state read to ``joints``.
 
     Deferred monitor: records the states (``resolve`` computes them), returns [].  Online
     monitor: returns every output.
@@ -189,17 +202,20 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
     max_gap = float(config.parameters.get('max_gap', defaults()['max_gap']))
     deserialize = bag.deserialize
     feed = monitor.record_joint_state if monitor.deferred else monitor.joint_state
-    for count, (topic, msgtype, _, data) in enumerate(bag.messages(wanted), 1):
+    for count, (topic, msgtype, log_time, data) in enumerate(bag.messages(wanted), 1):
         if not count & 1023:
             progress.show(count)
         read[topic] += 1
+        is_joint = topic in joint_topics
         try:
             msg = deserialize(data, msgtype)
         except Exception as error:  # a corrupt message inside an intact bag: count it
             monitor.reject(topic, InputRejected('undecodable', f'{error}'))
+            if is_joint:
+                joints.add(None, log_time, 'rejected: undecodable')
             continue
         try:
-            if topic in joint_topics:
+            if is_joint:
                 sample = joint_state_sample(msg)
                 rejections = monitor.rejection_count
                 state = feed(sample, topic)
@@ -210,18 +226,27 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
                     if stamp - last_joint > max_gap:
                         gaps.append({'start': last_joint, 'duration': stamp - last_joint})
                     last_joint = stamp
+                cause = ''
                 if not state:
-                    if monitor.problem and monitor.rejection_count == rejections:
-                        key = monitor.problem.split(':')[0]
-                        problems[key] = problems.get(key, 0) + 1
+                    if monitor.rejection_count != rejections:
+                        cause = f'rejected: {monitor.last_rejection_reason}'
+                    elif monitor.problem:
+                        cause = monitor.problem.split(':')[0]
+                        problems[cause] = problems.get(cause, 0) + 1
+                    else:
+                        cause = 'no margin'
                 elif state is not True:
                     outputs.append(state)
+                joints.add(sample.stamp_ns if sample.stamp_ns is not None
+                           else round(stamp * 1e9), log_time, cause)
             elif topic == odom:
                 monitor.odometry(odometry_sample(msg), topic)
             elif topic == imu:
                 monitor.imu(imu_sample(msg), topic)
         except InputRejected as error:
             monitor.reject(topic, error)
+            if is_joint:
+                joints.add(_header_ns(msg), log_time, f'rejected: {error.reason}')
     report['messages_read'] = read
     report['gaps'] = gaps
     report['no_margin_samples'] = problems
@@ -230,17 +255,18 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
 
 def _evaluate(bag: BagMessages, path: Path, config: ReplayConfig,
               evaluator: StabilityEvaluator, settings: MonitorSettings,
-              report: Dict[str, Any], progress: _Progress) -> Tuple[StabilityMonitor,
-                                                                    ScoredSeries]:
+              report: Dict[str, Any], progress: _Progress
+              ) -> Tuple[StabilityMonitor, ScoredSeries, CoverageRecorder]:
     """
-    Score the bag's states; return the monitor (for its statistics) and the series.
+    Score the bag's states; return the monitor (for its statistics), the series, the joints.
 
     Deferred first: every filter and the core run over the whole bag at once.  If a filter
     overflowed there (finite inputs whose differences are not), the bag is read again with
     the online monitor, which restarts that filter exactly where the node would.
     """
     monitor = StabilityMonitor(evaluator, settings, deferred=True)
-    _read(bag, config, monitor, report, progress)
+    joints = CoverageRecorder()
+    _read(bag, config, monitor, report, progress, joints)
     try:
         batch = monitor.resolve()
     except DeferredOverflow:
@@ -251,9 +277,10 @@ def _evaluate(bag: BagMessages, path: Path, config: ReplayConfig,
                                       'not): scored without the smoother, as the node would')
             settings = dataclasses.replace(settings, smoother=False)
         monitor = StabilityMonitor(evaluator, settings)
-        outputs = _read(bag, config, monitor, report, _Progress(False, '', None))
+        joints = CoverageRecorder()
+        outputs = _read(bag, config, monitor, report, _Progress(False, '', None), joints)
         return monitor, series_from_outputs(outputs, evaluator.robot.n_joints,
-                                            evaluator.polygon.n_axes)
+                                            evaluator.polygon.n_axes), joints
     finally:
         bag.close()
     series = monitor.score_batch(batch)
@@ -261,7 +288,7 @@ def _evaluate(bag: BagMessages, path: Path, config: ReplayConfig,
     if invalid:          # what the online monitor reports for each of them
         problems = report['no_margin_samples']
         problems['no margin'] = problems.get('no margin', 0) + invalid
-    return monitor, series
+    return monitor, series, joints
 
 
 _MODELS: Dict[str, tuple] = {}   # robot name -> (RobotModel, StabilityEvaluator), per process
@@ -421,7 +448,8 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
     total = sum(bag.counts.get(t) or 0 for t in wanted) or None
     progress = _Progress(config.progress, name, total)
     try:
-        monitor, series = _evaluate(bag, path, config, evaluator, settings, report, progress)
+        monitor, series, joints = _evaluate(bag, path, config, evaluator, settings, report,
+                                            progress)
     finally:
         progress.close()
     if config.limits:
@@ -483,15 +511,29 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
                                 f'{_why_no_margin(report, monitor)})')
     report['warn_threshold'], report['critical_threshold'] = settings.warn, settings.critical
     _summarise(report, series, robot, evaluator, settings.max_gap)
+    margin_ns = _stamps_ns(series)
+    coverage = joints.result(margin_ns, settings.max_gap)
+    coverage['min_coverage'] = config.min_coverage
+    report['coverage'] = coverage
+    report['coverage_states'] = coverage['states_share']
+    report['coverage_time'] = coverage['time_share']
+    if len(series):          # the bag's span, not from its first margin
+        report.update({'first_margin': report['start'], 'start': coverage['start'],
+                       'end': coverage['end'], 'duration': coverage['span']})
+        short = shortfall(coverage, config.min_coverage)
+        if short:
+            report['errors'].append(f'{path}: {short}')
     report['seconds_to_score'] = time.perf_counter() - started
     if len(series):
         config.output.mkdir(parents=True, exist_ok=True)
         out.mkdir(parents=True, exist_ok=True)
+        written = report.setdefault('outputs', [])
         if config.timeseries:
-            _write_timeseries(out, series, robot.polygon.n_axes)
+            written += _write_timeseries(out, series, robot.polygon.n_axes)
         if config.plot:
             from tosm_monitor.plots import plot_replay
             plot_replay(out / 'plot.png', series, report, evaluator)
+            written.append('plot.png')
         if config.write_bag:
             from tosm_monitor.scored_bag import write_scored_bag
             p = config.parameters
@@ -499,7 +541,9 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
                 report['warnings'] += write_scored_bag(
                     path, out / 'scored', series, evaluator, settings,
                     float(p.get('markers_period', 0.1)),
-                    float(p.get('diagnostics_period', 1.0)), float(p.get('stale_timeout', 0.5)))
+                    float(p.get('diagnostics_period', 1.0)), float(p.get('stale_timeout', 0.5)),
+                    joints.log_times(margin_ns))
+                written.append('scored/')
             except Exception as error:  # noqa: BLE001 (the scores stand; the copy goes)
                 shutil.rmtree(out / 'scored', ignore_errors=True)
                 report['errors'].append(f'{path}: scored bag not written: '
@@ -660,6 +704,12 @@ def _summarise(report: Dict[str, Any], series: ScoredSeries, robot: RobotModel,
             'min_time_to_critical': float(np.min(series.time_to_critical))}
 
 
+def _stamps_ns(series: ScoredSeries) -> np.ndarray:
+    """Return the series' stamps [ns] (exact where known)."""
+    return np.array([ns if ns is not None else round(t * 1e9)
+                     for t, ns in zip(series.stamp.tolist(), series.stamp_ns)], dtype=np.int64)
+
+
 def _first_at_or_below(stamps: np.ndarray, values: np.ndarray, level: float
                        ) -> Optional[float]:
     """Return the first stamp whose value is at or below ``level`` [s], or None."""
@@ -694,7 +744,8 @@ def _add_limits(series: ScoredSeries, config: ReplayConfig, evaluator: Stability
                                   series.result.margins, phi_min, deceleration)
 
 
-def _write_timeseries(out: Path, series: ScoredSeries, n_axes: int) -> None:
+def _write_timeseries(out: Path, series: ScoredSeries, n_axes: int) -> List[str]:
+    """Write ``timeseries.csv`` (and ``.parquet`` with pyarrow); return the names written."""
     columns = (['time', 'margin', 'critical_axis', 'alarm']
                + [f'margin_{i + 1}' for i in range(n_axes)]
                + [f'tom_{i + 1}' for i in range(n_axes)]
@@ -728,11 +779,12 @@ def _write_timeseries(out: Path, series: ScoredSeries, n_axes: int) -> None:
         import pyarrow
         import pyarrow.parquet
     except ImportError:
-        return
+        return ['timeseries.csv']
     data = {'time': series.stamp, 'margin': numbers[:, 0], 'critical_axis': axes,
             'alarm': levels}
     data.update({c: numbers[:, k + 1] for k, c in enumerate(columns[4:])})
     pyarrow.parquet.write_table(pyarrow.table(data), out / 'timeseries.parquet')
+    return ['timeseries.csv', 'timeseries.parquet']
 
 
 def output_names(bags: Sequence[Path]) -> List[str]:
@@ -772,20 +824,22 @@ def exit_code(reports: Iterable[Dict[str, Any]], fail_on: str) -> int:
 
 def _terminal_summary(reports: List[Dict[str, Any]], config: ReplayConfig) -> str:
     width = max([26] + [len(Path(r['bag']).name) + 1 for r in reports])   # names whole
-    lines = [f"{'bag':<{width}}{'robot':<20}{'length':>8}{'margins':>9}{'min φ':>8}"
+    lines = [f"{'bag':<{width}}{'robot':<20}{'length':>8}{'margins':>9}{'cover':>7}{'min φ':>8}"
              f"{'at [s]':>8}{'axis':>5}{'WARN [s]':>9}{'CRIT [s]':>9}  status"]
     for r in reports:
         name = f"{Path(r['bag']).name:<{width}}{str(r.get('robot', ''))[:19]:<20}"
         if r.get('samples_evaluated'):
+            cover = r.get('coverage') or {}
+            share = 100 * min(cover.get('states_share', 1.0), cover.get('time_share', 1.0))
             lines.append(
-                f"{name}{r['duration']:>7.1f}s{r['samples_evaluated']:>9}"
+                f"{name}{r['duration']:>7.1f}s{r['samples_evaluated']:>9}{share:>6.1f}%"
                 f"{r['min_margin']:>+8.3f}{r['min_margin_time'] - r['start']:>8.2f}"
                 f"{r['min_margin_axis']:>5}{r['time_in_warn']:>9.2f}"
                 f"{r['time_in_critical']:>9.2f}  {r['status'].upper()}")
         else:
             dash = '-'
-            lines.append(f'{name}{dash:>8}{0:>9}{dash:>8}{dash:>8}{dash:>5}{dash:>9}'
-                         f'{dash:>9}  ERROR')
+            lines.append(f'{name}{dash:>8}{0:>9}{dash:>7}{dash:>8}{dash:>8}{dash:>5}'
+                         f'{dash:>9}{dash:>9}  ERROR')
         for warning in r.get('warnings', []):
             if not warning.startswith(_AUTO):        # said once per settings group below
                 lines.append(f'    ! warning: {warning}')
@@ -798,19 +852,38 @@ def _terminal_summary(reports: List[Dict[str, Any]], config: ReplayConfig) -> st
             longest = max(g['duration'] for g in r['gaps'])
             lines.append(f"    ~ {len(r['gaps'])} time gap(s) in the joint states, longest "
                          f'{longest:.3f} s')
+        lines += _coverage_lines(r.get('coverage'), r.get('start'))
     lines += _settings_groups(reports)
-    per_bag = (['summary.json'] + (['timeseries.csv'] if config.timeseries else [])
-               + (['plot.png'] if config.plot else []) + (['scored/'] if config.write_bag else []))
+    per_bag = ['summary.json']            # and what some bag really has: not every bag scores
+    for r in reports:
+        per_bag += [name for name in r.get('outputs', []) if name not in per_bag]
     lines.append(f"outputs in {config.output}/ (per bag: {', '.join(per_bag)}); index.csv, "
                  'index.json')
     return '\n'.join(lines)
 
 
+def _coverage_lines(coverage: Optional[Dict[str, Any]], start: Optional[float]) -> List[str]:
+    """Return the terminal lines of a bag's gaps without a margin (none if it has none)."""
+    if not coverage or not coverage['gaps'] or start is None:
+        return []
+    gaps = coverage['gaps']
+    causes: Dict[str, float] = {}
+    for gap in gaps:
+        causes[gap['cause']] = causes.get(gap['cause'], 0.0) + gap['duration']
+    longest = max(gaps, key=lambda g: g['duration'])
+    listed = '; '.join(f'{cause}: {seconds:.2f} s' for cause, seconds
+                       in sorted(causes.items(), key=lambda item: -item[1]))
+    return [f"    ~ coverage: margins for {100 * coverage['states_share']:.1f}% of the "
+            f"{coverage['joint_states']} joint states, {100 * coverage['time_share']:.1f}% of "
+            f'the time; {len(gaps)} gap(s) without a margin ({listed}), longest '
+            f"{longest['duration']:.2f} s at {longest['start'] - start:.2f} s"]
+
+
 def _write_index(reports: List[Dict[str, Any]], output: Path) -> None:
     output.mkdir(parents=True, exist_ok=True)
-    keys = ['bag', 'status', 'robot', 'duration', 'samples_evaluated', 'min_margin',
-            'min_margin_time', 'min_margin_axis', 'time_in_warn', 'time_in_critical',
-            'max_level', 'errors']
+    keys = ['bag', 'status', 'robot', 'duration', 'samples_evaluated', 'coverage_states',
+            'coverage_time', 'min_margin', 'min_margin_time', 'min_margin_axis', 'time_in_warn',
+            'time_in_critical', 'max_level', 'errors']
     with open(output / 'index.csv', 'w', newline='') as stream:
         writer = csv.writer(stream)
         writer.writerow(keys)
@@ -859,7 +932,12 @@ def build_parser() -> argparse.ArgumentParser:
                         help="also write a copy of each bag with the node's output topics")
     parser.add_argument('--no-plot', action='store_true', help='skip plot.png')
     parser.add_argument('--no-timeseries', action='store_true',
-                        help='skip timeseries.csv/.parquet (summaries and exit code only)')
+                        help='skip timeseries.csv/.parquet and plot.png (summaries and exit '
+                        'code only)')
+    parser.add_argument('--min-coverage', type=float, default=0.95, metavar='SHARE',
+                        help='least share (0-1) of the joint states, and of the time they span, '
+                        'with a margin; below it the bag is an error, exit code 2 (default: '
+                        '%(default)s)')
     parser.add_argument('--jobs', type=int, default=os.cpu_count() or 1,
                         help='bags scored in parallel processes (default: one per core, '
                         '%(default)s here)')
@@ -918,16 +996,21 @@ def _config_from_args(args: argparse.Namespace) -> ReplayConfig:
     validate_parameters(parameters, table)         # file and -p together (warn > critical)
     return ReplayConfig(robot=str(robot), parameters=parameters, output=args.output,
                         fail_on=args.fail_on, write_bag=args.write_bag,
-                        plot=not args.no_plot, timeseries=not args.no_timeseries,
+                        plot=not (args.no_plot or args.no_timeseries),
+                        timeseries=not args.no_timeseries,
                         progress=not args.quiet and sys.stderr.isatty(),
                         params_file=None if args.params_file is None
                         else str(args.params_file), smoother=args.smoother,
-                        limits=args.limits)
+                        limits=args.limits, min_coverage=args.min_coverage)
 
 
 def main(argv: Optional[List[str]] = None) -> int:
     """Score the bags; print the summary; return the exit code."""
     args = build_parser().parse_args(argv)
+    if not 0.0 <= args.min_coverage <= 1.0:
+        print(f'tosm_replay: configuration error: --min-coverage {args.min_coverage:g} is not '
+              'a share between 0 and 1', file=sys.stderr)
+        return EXIT_ERROR
     try:
         config = _config_from_args(args)
         if config.robot != 'auto':

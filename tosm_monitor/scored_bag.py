@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 import shutil
-from typing import List
+from typing import List, Optional, Sequence
 
 from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.serialization import serialize_message
@@ -38,7 +38,8 @@ _TYPES = {'state': 'sensor_msgs/msg/JointState', 'margin': 'std_msgs/msg/Float64
 def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
                      evaluator: StabilityEvaluator, settings: MonitorSettings,
                      markers_period: float = 0.1, diagnostics_period: float = 1.0,
-                     stale_timeout: float = 0.5) -> List[str]:
+                     stale_timeout: float = 0.5, log_ns: Optional[Sequence[int]] = None
+                     ) -> List[str]:
     """
     Write ``target`` (rosbag2, MCAP): every message of ``source`` plus the node's outputs.
 
@@ -46,6 +47,10 @@ def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
     each change of level, ``/diagnostics`` every ``diagnostics_period`` [s] (the node's status
     name, level and message, with its summary values; STALE ``stale_timeout`` after the last
     margin before a gap in the data), the other topics for every evaluated state.
+
+    Each output is logged when its input was (``log_ns``, per state [ns]: the joint state's
+    log time), as a node beside the recorder publishes it, never before its input; its header
+    keeps the input's stamp.  Without ``log_ns`` the stamps are the log times.
 
     Returns
     -------
@@ -82,13 +87,14 @@ def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
                      for name, topic in names.items()}
             level = None
             next_markers = next_diagnostics = None
-            previous_ns = None
+            previous_ns = previous_log = None
             stale_ns = round(stale_timeout * 1e9)
             for k in range(len(series)):
                 output = series.output(k)
-                time_ns = (output.stamp_ns if output.stamp_ns is not None
-                           else round(output.stamp * 1e9))
-                stamp = outputs.nanoseconds_to_stamp(time_ns)
+                stamp_ns = (output.stamp_ns if output.stamp_ns is not None
+                            else round(output.stamp * 1e9))
+                time_ns = stamp_ns if log_ns is None else int(log_ns[k])
+                stamp = outputs.nanoseconds_to_stamp(stamp_ns)
                 messages.fill(output.result, stamp)
                 messages.fill_state(output.result, output.level,
                                     (settings.warn, settings.critical), k + 1, stamp,
@@ -115,16 +121,17 @@ def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
                                               evaluator.center_of_mass(output.q), header,
                                               settings.warn, settings.critical)
                     writer.write(added['markers'], time_ns, serialize_message(markers))
-                if previous_ns is not None and time_ns - previous_ns > stale_ns:
-                    gap = (time_ns - previous_ns) * 1e-9
+                if previous_ns is not None and stamp_ns - previous_ns > stale_ns:
+                    gap = (stamp_ns - previous_ns) * 1e-9
                     stale_at = previous_ns + stale_ns             # the node went STALE here
-                    writer.write(added['diagnostics'], stale_at, serialize_message(
-                        outputs.diagnostic_array(
-                            outputs.nanoseconds_to_stamp(stale_at), DiagnosticStatus.STALE,
-                            f'no margin for {gap:.2f} s: a gap in the data', robot, [],
-                            diagnostic_name)))
+                    writer.write(added['diagnostics'], previous_log + stale_ns,
+                                 serialize_message(outputs.diagnostic_array(
+                                     outputs.nanoseconds_to_stamp(stale_at),
+                                     DiagnosticStatus.STALE,
+                                     f'no margin for {gap:.2f} s: a gap in the data', robot,
+                                     [], diagnostic_name)))
                     next_diagnostics = None
-                previous_ns = time_ns
+                previous_ns, previous_log = stamp_ns, time_ns
                 if diagnostics_period > 0 and (next_diagnostics is None
                                                or output.stamp >= next_diagnostics):
                     next_diagnostics = output.stamp + diagnostics_period
