@@ -19,6 +19,7 @@ from pathlib import Path
 import shutil
 import struct
 from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple
+import zlib
 
 import numpy as np
 from rosbags.highlevel import AnyReader
@@ -260,6 +261,64 @@ def message_offsets(data: bytes) -> List[int]:
                 found.append(inner)
             inner += 9 + length
     return found
+
+
+def with_chunk_crcs(data: bytes) -> Tuple[bytes, List[Tuple[int, int, int]]]:
+    """
+    Return an MCAP file's bytes with each uncompressed chunk's CRC filled in, and its chunks.
+
+    rosbags' writer leaves the CRCs 0 (not checked); rosbag2's recorder writes them.  The
+    chunks are (file offset, first and last log time [ns]).
+    """
+    out = bytearray(data)
+    chunks = []
+    for opcode, offset, _ in top_level_records(data):
+        if opcode != OP_CHUNK:
+            continue
+        content = offset + 9
+        first, last = struct.unpack('<QQ', data[content:content + 16])
+        (name_length,) = struct.unpack('<I', data[content + 28:content + 32])
+        start = content + 32 + name_length + 8
+        (size,) = struct.unpack('<Q', data[start - 8:start])
+        out[content + 24:content + 28] = struct.pack('<I', zlib.crc32(data[start:start + size]))
+        chunks.append((offset, first, last))
+    return bytes(out), chunks
+
+
+def split_bag(folder: Path, records: Sequence[Record], parts: int = 3) -> Path:
+    """
+    Write ``records`` as a split rosbag2 bag: ``parts`` MCAP files listed in metadata.yaml.
+
+    Each file holds the next share of the records in log-time order (as a recorder's
+    ``--max-bag-duration`` splits them); returns the folder.
+    """
+    if folder.exists():
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True)
+    infos, names = [], []
+    for k in range(parts):
+        share = records[k * len(records) // parts:(k + 1) * len(records) // parts]
+        part = write_bag(folder.parent / f'{folder.name}.part{k}', share)
+        names.append(f'{folder.name}_{k}.mcap')
+        shutil.copy(mcap_file(part), folder / names[-1])
+        infos.append(yaml.safe_load((part / 'metadata.yaml').read_text())
+                     ['rosbag2_bagfile_information'])
+        shutil.rmtree(part)
+    info = infos[0]
+    info['relative_file_paths'] = names
+    info['files'] = [dict(i['files'][0], path=name) for i, name in zip(infos, names)]
+    info['message_count'] = sum(i['message_count'] for i in infos)
+    for topic in info['topics_with_message_count']:
+        name = topic['topic_metadata']['name']
+        topic['message_count'] = sum(t['message_count'] for i in infos
+                                     for t in i['topics_with_message_count']
+                                     if t['topic_metadata']['name'] == name)
+    end = infos[-1]['starting_time']['nanoseconds_since_epoch'] + \
+        infos[-1]['duration']['nanoseconds']
+    info['duration']['nanoseconds'] = end - info['starting_time']['nanoseconds_since_epoch']
+    (folder / 'metadata.yaml').write_text(
+        yaml.safe_dump({'rosbag2_bagfile_information': info}))
+    return folder
 
 
 def copy_with_mcap(source: Path, target: Path, data: bytes) -> Path:

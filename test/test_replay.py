@@ -27,7 +27,7 @@ from bag_helpers import assert_timeseries_equivalent, BAGS, copy_bag, copy_with_
 from bag_helpers import JOINT_STATE, joint_state, mcap_file, TS_ATOL, TS_RTOL
 from bag_helpers import message_offsets, OP_CHUNK, read_summary, read_timeseries, Record
 from bag_helpers import robot_model, ROOT, SECOND, synthetic_records, top_level_records
-from bag_helpers import TYPESTORE, write_bag
+from bag_helpers import split_bag, TYPESTORE, with_chunk_crcs, write_bag
 import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
@@ -692,6 +692,77 @@ def test_corrupt_record_in_a_chunk_scores_the_messages_before_it(tmp_path, bundl
     assert sum(s['messages_read'].values()) == damaged_message
     assert len(run.csv_lines(bag.name)) > damaged_message * 0.7
     assert_timeseries_equivalent(run.csv(bag.name), bundled.csv(BRAKE.name), prefix=True)
+
+
+@pytest.mark.parametrize('damaged_message', [500, 2500])
+def test_a_chunk_whose_crc_does_not_match_is_left_out_and_its_span_reported(
+        tmp_path, bundled, brake_layout, damaged_message):
+    """
+    One flipped bit in a message of a chunk whose CRC is recorded (rosbag2's recorder does).
+
+    rosbags refuses the chunk; the salvage reader must not score it either, but the chunks
+    after it (their channels from the summary section when the lost chunk held them).
+    """
+    data, messages, _ = brake_layout
+    checked, chunks = with_chunk_crcs(data)
+    intact = run_replay(tmp_path / 'intact', copy_with_mcap(BRAKE, tmp_path / 'crc', checked))
+    assert_timeseries_equivalent(intact.csv('crc'), bundled.csv(BRAKE.name))
+    damaged = bytearray(checked)
+    damaged[_name_length_offset(checked, messages[damaged_message]) + 24] ^= 0x40
+    bag = copy_with_mcap(BRAKE, tmp_path / 'bad_chunk', bytes(damaged))
+    run = run_replay(tmp_path / 'out', bag, '--robot', 'reference_dual_arm')
+    assert run.code == replay.EXIT_ERROR
+    s = run.summary(bag.name)
+    hit = max(k for k, (offset, _, _) in enumerate(chunks) if offset < messages[damaged_message])
+    _, first, last = chunks[hit]
+    assert s['lost_spans'] == [{'start': pytest.approx(first * 1e-9, abs=1e-9),
+                                'end': pytest.approx(last * 1e-9, abs=1e-9), 'clock': 'log time'}]
+    text = _error_text(run, bag.name)
+    assert 'CRC does not match' in text and f'{first * 1e-9:.3f} to {last * 1e-9:.3f}' in text
+    in_chunk = [k for k in range(len(messages)) if hit == max(
+        j for j, (offset, _, _) in enumerate(chunks) if offset < messages[k])]
+    assert sum(s['messages_read'].values()) == len(messages) - len(in_chunk)
+    t = run.timeseries(bag.name)['time']
+    assert len(t) > 500 and not np.any((t >= first * 1e-9 - 1e-6) & (t <= last * 1e-9 + 1e-6))
+    before = np.flatnonzero(bundled.timeseries(BRAKE.name)['time'] < first * 1e-9)
+    if len(before):           # what precedes the lost chunk is scored as in the intact bag
+        assert_timeseries_equivalent(run.csv(bag.name), bundled.csv(BRAKE.name), prefix=True)
+
+
+@pytest.mark.parametrize('damage', ['intact', 'last file cut short', 'last file missing'])
+def test_a_split_bag_is_read_file_by_file(tmp_path, damage):
+    """
+    A bag split in three files, as a recorder writes it; a crash cuts the last one short.
+
+    Every intact file is read (rosbags refused them all for one damaged file, and only the
+    first was salvaged), each damaged one is named with where it ends, and what is read is
+    scored as the same messages in one file.
+    """
+    records = synthetic_records(count=600)
+    whole = write_bag(tmp_path / 'whole', records)
+    bag = split_bag(tmp_path / 'split', records)
+    last = bag / 'split_2.mcap'
+    if damage == 'last file cut short':
+        last.write_bytes(last.read_bytes()[:last.stat().st_size // 2])
+    elif damage == 'last file missing':
+        last.unlink()
+    run = run_replay(tmp_path / 'out', bag)
+    s = run.summary('split')
+    read = sum(s['messages_read'].values())
+    reference = run_replay(tmp_path / 'reference', whole)
+    if damage == 'intact':
+        assert run.code == reference.code == replay.EXIT_OK and read == 900
+        assert_timeseries_equivalent(run.csv('split'), reference.csv('whole'))
+        return
+    assert run.code == replay.EXIT_ERROR
+    text = _error_text(run, 'split')
+    assert 'split_2.mcap' in text and 'split_0.mcap' not in text
+    if damage == 'last file missing':
+        assert read == 600 and 'listed in metadata.yaml but missing' in text
+    else:
+        assert 600 < read < 900 and f'byte {last.stat().st_size}, the end of the file' in text
+    assert_timeseries_equivalent(run.csv('split'), reference.csv('whole'), prefix=True)
+    assert len(run.csv_lines('split')) > read * 2 // 3 - 20
 
 
 FLIPS = [(fraction, delta) for fraction in (0.001, 0.3, 0.7, 0.999) for delta in (3, 40, 300)]

@@ -4,7 +4,10 @@ Read recorded messages from rosbag2 bags and bare MCAP files, salvaging damaged 
 Intact bags are read with rosbags (``AnyReader``, the Jazzy typestore plus every message
 definition embedded in the bag).  A truncated or corrupt MCAP file that rosbags cannot open
 is read by ``salvage_mcap``, record by record, up to the first damaged record: every message
-before the damage is recovered, and where the reading stopped is reported.  AnyReader
+before the damage is recovered, and where the reading stopped is reported; a chunk whose CRC
+does not match is left out whole (``BagMessages.lost``).  A split bag (several files) that
+rosbags refuses whole — a later file cut short by a recorder that crashed, or missing — is
+read file by file (``_split_bag``), and each file that could not be read is named.  AnyReader
 refuses an intact bag whose definitions it cannot all parse — service events
 (``*/_service_event``, which Jazzy's recorder can record, carry a ``.srv`` text), a custom
 type's broken definition: such a bag is read without those topics (``_plain_reader``),
@@ -14,9 +17,11 @@ their messages counted in ``BagMessages.skipped``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+import heapq
 from pathlib import Path
 import struct
 from typing import Callable, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tuple
+import zlib
 
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Reader as Rosbag2Reader
@@ -27,6 +32,7 @@ __all__ = ['absolute_topic', 'BagMessages', 'is_service_event', 'open_bag', 'Raw
 
 MCAP_MAGIC = b'\x89MCAP0\r\n'
 _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END = 0x03, 0x04, 0x05, 0x06, 0x0F
+_SALVAGED = 'the salvage reader read the rest'
 
 
 class RawMessage(NamedTuple):
@@ -65,6 +71,9 @@ class BagMessages:
     qos
         Topic -> its recorder's offered QoS profiles (rosbags ``Qos``; empty if unknown),
         for a copy that keeps them (a latched ``/tf_static`` stays transient-local).
+    lost
+        Spans of log time whose messages were left out as corrupt (a chunk whose CRC does
+        not match): ``(start, end)`` [ns], with ``stopped`` naming the cause.
 
     """
 
@@ -78,6 +87,7 @@ class BagMessages:
     salvaged: bool = False
     skipped: Dict[str, int] = field(default_factory=dict)
     qos: Dict[str, list] = field(default_factory=dict)
+    lost: List[Tuple[int, int]] = field(default_factory=list)
 
 
 def absolute_topic(name: str) -> str:
@@ -194,6 +204,104 @@ def _mcap_files(path: Path) -> List[Path]:
     return sorted(path.glob('*.mcap'))
 
 
+def _listed_files(path: Path) -> Tuple[List[Path], List[Path]]:
+    """
+    Return (present, missing) storage files of a bag folder, in the recorded order.
+
+    The order and the list are metadata.yaml's ``relative_file_paths`` when it reads, else
+    the folder's ``.mcap`` files.
+    """
+    if path.is_file():
+        return _mcap_files(path), []
+    try:
+        import yaml
+        info = yaml.safe_load((path / 'metadata.yaml').read_text())
+        listed = [path / name for name in
+                  info['rosbag2_bagfile_information']['relative_file_paths']]
+    except Exception:  # noqa: BLE001 (no or unreadable metadata: the files there are the bag)
+        return _mcap_files(path), []
+    return [f for f in listed if f.exists()], [f for f in listed if not f.exists()]
+
+
+def _reading_on(other: Callable[[], BagMessages], done: str) -> Callable:
+    """
+    Return what reading a bag that rosbags opened does when it fails after some messages.
+
+    rosbags reads a chunk whole: ``other()`` (the salvage reader, or the files read one by
+    one) gives the same messages in the same order, those of the damaged chunk that precede
+    the damage included, and reads on past a chunk whose CRC does not match; the messages
+    rosbags gave are skipped.  ``done`` is said when ``other`` read to the end.
+    """
+    def damaged(result, wanted, yielded, error) -> Iterator[RawMessage]:
+        rest = other()
+        for k, message in enumerate(rest.messages(wanted)):
+            if k >= yielded:
+                yield message
+        result.lost.extend(rest.lost)
+        result.stopped = (f'rosbags stopped after {yielded} messages ({error}); '
+                          f'{rest.stopped or done}')
+        rest.close()
+    return damaged
+
+
+def _open_file(file: Path) -> BagMessages:
+    """Open one MCAP file with rosbags, else with the salvage reader."""
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    try:
+        reader = AnyReader([file], default_typestore=typestore)
+        reader.open()
+    except Exception as error:  # noqa: BLE001 (rosbags raises several types)
+        return salvage_mcap(file, f'rosbags could not open it ({error})')
+    return _from_reader(reader, reader.connections, reader.deserialize, reader.typestore,
+                        _reading_on(lambda: salvage_mcap(file), _SALVAGED))
+
+
+def _split_bag(files: List[Path], missing: List[Path]) -> BagMessages:
+    """
+    Read a bag of several storage files one file at a time, merged by log time.
+
+    For a split bag that rosbags refuses whole (a later file truncated by a recorder that
+    crashed, or missing): every intact file is read by rosbags, a damaged one by the salvage
+    reader, and ``stopped`` names each file that could not be read to its end.
+    """
+    parts = [(file, _open_file(file)) for file in files]
+    topics: Dict[str, str] = {}
+    counts: Dict[str, Optional[int]] = {}
+    decoders: Dict[str, Callable[[bytes, str], object]] = {}
+    result = BagMessages(topics, counts, lambda wanted: iter(()), lambda raw, msgtype: None,
+                         lambda: [part.close() for _, part in parts],
+                         parts[0][1].typestore if parts else None,
+                         salvaged=any(part.salvaged for _, part in parts))
+    for _, part in parts:
+        for topic, msgtype in part.topics.items():
+            topics.setdefault(topic, msgtype)
+            decoders.setdefault(msgtype, part.deserialize)
+            known = counts.get(topic, 0)
+            counts[topic] = (None if known is None or part.counts.get(topic) is None
+                             else known + part.counts[topic])
+        for topic, count in part.skipped.items():
+            result.skipped[topic] = result.skipped.get(topic, 0) + count
+        for topic, profiles in part.qos.items():
+            result.qos.setdefault(topic, profiles)
+    result.deserialize = lambda raw, msgtype: decoders[msgtype](raw, msgtype)
+
+    def stopped() -> Optional[str]:
+        notes = [f'{file.name}: {part.stopped}' for file, part in parts if part.stopped]
+        notes += [f'{file.name}: listed in metadata.yaml but missing' for file in missing]
+        return '; '.join(notes) or None
+
+    def messages(wanted: Sequence[str]) -> Iterator[RawMessage]:
+        yield from heapq.merge(*(part.messages(wanted) for _, part in parts),
+                               key=lambda message: message.log_time)
+        result.stopped = stopped()
+        result.lost = [span for _, part in parts for span in part.lost]
+
+    result.messages = messages
+    result.stopped = stopped()
+    result.lost = [span for _, part in parts for span in part.lost]
+    return result
+
+
 def open_bag(path: Path) -> BagMessages:
     """
     Open a bag folder or a bare ``.mcap`` file.
@@ -213,25 +321,23 @@ def open_bag(path: Path) -> BagMessages:
         plain = _plain_reader(path, typestore)
         if plain is not None:
             return plain
-        files = _mcap_files(path)
-        if not files:
+        files, missing = _listed_files(path)
+        mcap = [f for f in files if f.suffix == '.mcap']
+        if len(mcap) > 1 or (mcap and missing):
+            return _split_bag(mcap, missing)
+        if not mcap:
             raise ValueError(f'{path}: cannot open bag: {error}') from None
-        return salvage_mcap(files[0], f'rosbags could not open it ({error})')
-
-    def damaged(result, wanted, yielded, error) -> Iterator[RawMessage]:
-        # rosbags reads a chunk whole: the salvage reader recovers the messages of the
-        # damaged chunk that precede the damage (same order: a chunk stores them by time).
-        files = _mcap_files(path)
-        if not files:
+        return salvage_mcap(mcap[0], f'rosbags could not open it ({error})')
+    files, _ = _listed_files(path)
+    mcap = [f for f in files if f.suffix == '.mcap']
+    if len(mcap) > 1:          # a split bag: where rosbags fails, read on file by file
+        damaged = _reading_on(lambda: _split_bag(mcap, []), 'read on file by file')
+    elif mcap:
+        damaged = _reading_on(lambda: salvage_mcap(mcap[0]), _SALVAGED)
+    else:
+        def damaged(result, wanted, yielded, error) -> Iterator[RawMessage]:
             result.stopped = f'reading stopped after {yielded} messages: {error}'
-            return
-        salvaged = salvage_mcap(files[0])
-        for k, message in enumerate(salvaged.messages(wanted)):
-            if k >= yielded:
-                yield message
-        result.stopped = (f'rosbags stopped after {yielded} messages ({error}); '
-                          f'{salvaged.stopped or "the salvage reader read the rest"}')
-
+            return iter(())
     return _from_reader(reader, reader.connections, reader.deserialize, reader.typestore,
                         damaged)
 
@@ -270,7 +376,8 @@ def salvage_mcap(path: Path, why: str = '') -> BagMessages:
     Written by hand because the mcap and rosbags readers refuse a file without a valid footer,
     and the mcap stream reader drops the whole chunk that the damage falls in: here every
     complete message of an uncompressed chunk before the damage is recovered (a damaged
-    compressed chunk is lost whole).
+    compressed chunk is lost whole).  A complete chunk whose CRC does not match is corrupt:
+    it is left out whole, its log-time span added to ``lost``, and reading goes on.
 
     Raises
     ------
@@ -284,8 +391,10 @@ def salvage_mcap(path: Path, why: str = '') -> BagMessages:
     typestore = get_typestore(Stores.ROS2_JAZZY)
     schemas: Dict[int, str] = {}
     channels: Dict[int, Tuple[str, str]] = {}
-    messages: List[RawMessage] = []
+    messages: List[Tuple[int, int, bytes]] = []     # (channel id, log time, CDR bytes)
     stopped = None
+    lost: List[Tuple[int, int]] = []         # log-time spans of corrupt chunks [ns]
+    notes: List[str] = []
 
     def handle(opcode: int, content: memoryview, where: str) -> None:
         nonlocal stopped
@@ -305,24 +414,32 @@ def salvage_mcap(path: Path, why: str = '') -> BagMessages:
             channel_id, schema_id = struct.unpack('<HH', content[:4])
             topic, _ = _string(content, 4)
             channels[channel_id] = (absolute_topic(topic), schemas.get(schema_id, ''))
-        elif opcode == _OP_MESSAGE:
+        elif opcode == _OP_MESSAGE:        # its channel is looked up when read (iterate)
             channel_id, _, log_time, _ = struct.unpack('<HIQQ', content[:22])
-            topic, msgtype = channels.get(channel_id, ('', ''))
-            messages.append(RawMessage(topic, msgtype, log_time, bytes(content[22:])))
+            messages.append((channel_id, log_time, bytes(content[22:])))
         elif opcode == _OP_CHUNK:
-            start = 8 + 8 + 8 + 4
-            compression, offset = _string(content, start)
+            head, offset = _take(content, 0, 28)
+            first, last, _, crc = struct.unpack('<QQQI', head)
+            compression, offset = _string(content, offset)
             raw, offset = _take(content, offset, 8)
             size = struct.unpack('<Q', raw)[0]
             if compression:
                 chunk = _decompress(compression, content[offset:offset + size])
             else:
                 chunk = content[offset:offset + size]
+            if crc and len(chunk) == size and zlib.crc32(chunk) != crc:
+                # corrupt, not cut short: none of it is trusted, the chunks after it are read
+                lost.append((first, last))
+                notes.append(f'{where}: a chunk whose CRC does not match (corrupt) left out: '
+                             f'the messages logged from {first * 1e-9:.3f} to '
+                             f'{last * 1e-9:.3f} s are lost')
+                return
             try:
                 for inner, inner_content, _ in _records(chunk):
                     handle(inner, inner_content, where)
             except _Truncated:
-                stopped = f'{where}: chunk cut short after {len(messages)} messages'
+                stopped = (f'byte {len(data)}, the end of the file, inside the chunk at '
+                           f'{where} (cut short after {len(messages)} messages)')
                 raise
 
     body = data[8:]
@@ -338,8 +455,8 @@ def salvage_mcap(path: Path, why: str = '') -> BagMessages:
             if len(available) < length:
                 if opcode == _OP_CHUNK:        # a cut-off uncompressed chunk: salvage inside
                     handle(opcode, available, where)
-                stopped = stopped or f'{where}: record cut short ({len(available)} of ' \
-                    f'{length} bytes)'
+                stopped = stopped or f'byte {len(data)}, the end of the file, inside the ' \
+                    f'record at {where} (cut short: {len(available)} of {length} bytes)'
                 break
             handle(opcode, available, where)
             offset = after + length
@@ -347,21 +464,42 @@ def salvage_mcap(path: Path, why: str = '') -> BagMessages:
         stopped = stopped or f'byte {offset + 8}: damaged record'
     except Exception as error:  # garbage where a record should be
         stopped = f'byte {offset + 8}: damaged record ({error})'
+    if lost:      # the channels of a corrupt chunk's: from the summary section, if it reads
+        for opcode, content in _summary_records(data):
+            if opcode in (_OP_SCHEMA, _OP_CHANNEL):
+                handle(opcode, content, 'summary')
     if stopped:
         stopped = f'{why}; read up to {stopped}' if why else f'read up to {stopped}'
     else:
         stopped = why or None
+    stopped = '; '.join(notes + ([stopped] if stopped else [])) or None
     topics = dict(channels.values())
     counts: Dict[str, Optional[int]] = dict.fromkeys(topics)
 
     def iterate(wanted: Sequence[str]) -> Iterator[RawMessage]:
-        for message in messages:
-            if message.topic in wanted:
-                yield message
+        for channel_id, log_time, raw in messages:
+            topic, msgtype = channels.get(channel_id, ('', ''))
+            if topic in wanted:
+                yield RawMessage(topic, msgtype, log_time, raw)
 
     return BagMessages(topics, counts, iterate,
                        lambda raw, msgtype: typestore.deserialize_cdr(raw, msgtype),
-                       lambda: None, typestore, stopped, True)
+                       lambda: None, typestore, stopped, True, lost=lost)
+
+
+def _summary_records(data: memoryview) -> Iterator[Tuple[int, memoryview]]:
+    """Yield (opcode, content) of the summary section's records; none without a footer."""
+    footer = len(data) - 8 - (9 + 20)            # Footer: opcode, length, 8 + 8 + 4 bytes
+    if footer < 8 or bytes(data[-8:]) != MCAP_MAGIC or data[footer] != 0x02:
+        return
+    start = struct.unpack('<Q', data[footer + 9:footer + 17])[0]
+    if not 8 <= start < footer:
+        return
+    try:
+        for opcode, content, _ in _records(data[start:footer]):
+            yield opcode, content
+    except _Truncated:
+        return
 
 
 def _decompress(compression: str, payload: memoryview) -> memoryview:

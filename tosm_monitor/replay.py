@@ -456,6 +456,8 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
         _add_limits(series, config, evaluator, settings, report)
     if bag.stopped:
         report['errors'].append(f'{path}: damaged: {bag.stopped}')
+    report['lost_spans'] = [{'start': start * 1e-9, 'end': end * 1e-9, 'clock': 'log time'}
+                            for start, end in bag.lost]
     for topic, read in report['messages_read'].items():
         announced = bag.counts.get(topic)
         if announced is not None and read < announced and not bag.stopped:
