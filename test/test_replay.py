@@ -424,6 +424,38 @@ def test_robot_is_detected_from_the_joint_names():
             bag.close()
 
 
+def test_robot_detection_reads_past_joint_states_that_name_some_joints(tmp_path):
+    """The right arm's publisher starts 1 s after the left's: 100 JointStates name half."""
+    names = list(robot_model().joint_names)
+    left = [n for n in names if n.startswith('left')]
+    records = [r for r in synthetic_records(count=100, names=left)
+               if r.topic == '/joint_states'] + synthetic_records(count=100,
+                                                                  start_ns=101 * SECOND)
+    bag = write_bag(tmp_path / 'late_arm', records)
+    opened = open_bag(bag)
+    try:
+        assert replay.detect_robot(opened, ['/joint_states']) == 'reference_dual_arm'
+    finally:
+        opened.close()
+    run = run_replay(tmp_path / 'out', bag, '--min-coverage', '0.4')
+    assert run.summary('late_arm')['robot'] == 'reference_dual_arm', run.out
+
+
+@pytest.mark.parametrize('given', ['folder', 'file'])
+def test_a_db3_without_its_metadata_is_found_and_scored(tmp_path, given):
+    """A .db3 copied out of its bag folder: found in a folder, or given, and read whole."""
+    bag = write_bag(tmp_path / 'bag', synthetic_records(count=150), storage='sqlite3')
+    loose = tmp_path / 'loose'
+    loose.mkdir()
+    shutil.copy(next(bag.glob('*.db3')), loose / 'robot_run.db3')
+    reference = run_replay(tmp_path / 'reference', bag)
+    run = run_replay(tmp_path / 'out', loose if given == 'folder' else loose / 'robot_run.db3')
+    assert run.code == reference.code == replay.EXIT_OK, run.out
+    s = run.summary('robot_run')
+    assert s['messages_read'] == {'/joint_states': 150, '/odom': 75}
+    assert_timeseries_equivalent(run.csv('robot_run'), reference.csv('bag'))
+
+
 @pytest.mark.parametrize('bag, robot', [(BRAKE, 'tiago_dual'),
                                         (BAGS / 'tiago_tip_over', 'reference_dual_arm')])
 def test_bag_from_another_robot_is_an_error(tmp_path, bag, robot):

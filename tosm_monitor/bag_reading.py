@@ -302,9 +302,74 @@ def _split_bag(files: List[Path], missing: List[Path]) -> BagMessages:
     return result
 
 
+def _bare_sqlite(path: Path) -> BagMessages:
+    """
+    Read a rosbag2 sqlite3 file (``.db3``) without its bag folder's metadata.yaml.
+
+    Written by hand (Python's sqlite3) because rosbags opens a sqlite3 bag only through its
+    metadata.yaml: the file's own tables hold the topics, the messages and (rosbag2 from
+    Iron on) the message definitions.  Service events and topics whose types are neither
+    Jazzy's nor defined in the file are left out and counted, as ``_plain_reader`` does.
+    """
+    import sqlite3
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    try:
+        db = sqlite3.connect(f'file:{path}?mode=ro', uri=True)
+        rows = db.execute('SELECT id, name, type FROM topics').fetchall()
+        counts_by_id = dict(db.execute('SELECT topic_id, COUNT(*) FROM messages '
+                                       'GROUP BY topic_id').fetchall())
+    except sqlite3.Error as error:
+        raise ValueError(f'{path}: cannot open bag: not a rosbag2 sqlite3 file ({error})'
+                         ) from None
+    try:
+        definitions = dict(db.execute('SELECT topic_type, encoded_message_definition FROM '
+                                      'message_definitions WHERE encoding = ?', ('ros2msg',)))
+    except sqlite3.Error:        # before Iron: no definitions in the file
+        definitions = {}
+    named: Dict[int, Tuple[str, str]] = {}
+    skipped: Dict[str, int] = {}
+    for topic_id, name, msgtype in rows:
+        topic = absolute_topic(name)
+        known = msgtype in typestore.types
+        if not known and not is_service_event(name, msgtype) and msgtype in definitions:
+            try:
+                typestore.register(get_types_from_msg(definitions[msgtype], msgtype))
+                known = True
+            except Exception:  # noqa: BLE001 (rosbags raises several types)
+                pass
+        if is_service_event(name, msgtype) or not known:
+            skipped[topic] = skipped.get(topic, 0) + counts_by_id.get(topic_id, 0)
+        else:
+            named[topic_id] = (topic, msgtype)
+    counts: Dict[str, Optional[int]] = {}
+    for topic_id, (topic, _) in named.items():
+        counts[topic] = (counts.get(topic) or 0) + counts_by_id.get(topic_id, 0)
+    result = BagMessages(dict(named.values()), counts,
+                         lambda wanted: iter(()),
+                         lambda raw, msgtype: typestore.deserialize_cdr(raw, msgtype),
+                         db.close, typestore, skipped=skipped)
+
+    def messages(wanted: Sequence[str]) -> Iterator[RawMessage]:
+        ids = [topic_id for topic_id, (topic, _) in named.items() if topic in wanted]
+        if not ids:
+            return
+        query = (f'SELECT topic_id, timestamp, data FROM messages WHERE topic_id IN '
+                 f'({",".join("?" * len(ids))}) ORDER BY timestamp, id')
+        yielded = 0
+        try:
+            for topic_id, timestamp, data in db.execute(query, ids):
+                yield RawMessage(*named[topic_id], timestamp, data)
+                yielded += 1
+        except sqlite3.Error as error:
+            result.stopped = f'reading stopped after {yielded} messages: {error}'
+
+    result.messages = messages
+    return result
+
+
 def open_bag(path: Path) -> BagMessages:
     """
-    Open a bag folder or a bare ``.mcap`` file.
+    Open a bag folder, a bare ``.mcap`` file or a bare ``.db3`` file.
 
     Raises
     ------
@@ -313,6 +378,8 @@ def open_bag(path: Path) -> BagMessages:
         reader; the message names the bag and the cause.
 
     """
+    if path.is_file() and path.suffix == '.db3':
+        return _bare_sqlite(path)
     typestore = get_typestore(Stores.ROS2_JAZZY)
     try:
         reader = AnyReader([path], default_typestore=typestore)

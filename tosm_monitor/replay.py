@@ -93,16 +93,20 @@ _ODOMETRY = 'nav_msgs/msg/Odometry'
 _IMU = 'sensor_msgs/msg/Imu'
 
 
+BARE_SUFFIXES = ('.mcap', '.db3')      # storage files read without a bag folder
+
+
 def bag_name(path: Path) -> str:
     """Return the name a bag's outputs are filed under (the folder or file stem)."""
-    return path.stem if path.suffix == '.mcap' else path.name
+    return path.stem if path.suffix in BARE_SUFFIXES else path.name
 
 
 def find_bags(inputs: Sequence[str]) -> List[Path]:
     """
-    Expand paths, folders and globs into bags: rosbag2 folders and bare ``.mcap`` files.
+    Expand paths, folders and globs into bags: rosbag2 folders, bare ``.mcap`` and ``.db3``.
 
-    A folder with ``metadata.yaml`` is one bag; another folder is searched for bags.
+    A folder with ``metadata.yaml`` is one bag; another folder is searched for bags (and for
+    storage files outside any bag folder).
     """
     found: List[Path] = []
     for item in inputs:
@@ -110,7 +114,7 @@ def find_bags(inputs: Sequence[str]) -> List[Path]:
         for path in matches:
             if path.is_dir() and not (path / 'metadata.yaml').exists():
                 inner = sorted({p.parent for p in path.rglob('metadata.yaml')})
-                inner += sorted(p for p in path.rglob('*.mcap')
+                inner += sorted(p for suffix in BARE_SUFFIXES for p in path.rglob(f'*{suffix}')
                                 if not (p.parent / 'metadata.yaml').exists())
                 found.extend(inner if inner else [path])
             else:
@@ -300,9 +304,14 @@ def bundled_robots() -> List[str]:
     return sorted(p.stem for p in folder.glob('*.yaml')) if folder else []
 
 
-def detect_robot(bag: BagMessages, joint_topics: Sequence[str], samples: int = 50) -> str:
+def detect_robot(bag: BagMessages, joint_topics: Sequence[str], settle: int = 200,
+                 limit: int = 20000) -> str:
     """
     Return the bundled robot whose monitored joints the bag's JointStates name.
+
+    JointStates are read until ``settle`` of them in a row name no new joint (per-arm
+    publishers, a gripper's slow topic: the first ones need not name every joint), at most
+    ``limit``.
 
     Raises
     ------
@@ -311,12 +320,15 @@ def detect_robot(bag: BagMessages, joint_topics: Sequence[str], samples: int = 5
 
     """
     names: set = set()
+    unchanged = 0
     for k, message in enumerate(bag.messages(list(joint_topics))):
+        before = len(names)
         try:
             names.update(bag.deserialize(message.data, message.msgtype).name)
         except Exception:  # an undecodable message says nothing about the robot
             pass
-        if k + 1 >= samples:
+        unchanged = unchanged + 1 if len(names) == before else 0
+        if unchanged >= settle or k + 1 >= limit:
             break
     matches = []
     for robot in bundled_robots():
