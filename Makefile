@@ -65,9 +65,13 @@ check-lock:
 # Python 3.11's venv seeds, 65.5, cannot be imported on Python 3.12+); the runtime set is then
 # installed with that lock as constraints and the same pip and setuptools, so that
 # requirements.lock is the runtime part of requirements-test.lock, with the same versions.
+# Packages pinned before keep their versions (the previous requirements-test.lock is a
+# constraint: adding a package moves nothing else); `make lock UPGRADE=1` re-resolves all.
 lock:
 	@set -e; tmp=$$(mktemp -d); trap 'rm -rf "$$tmp"' EXIT; \
-	digest=$$($(INPUTS_DIGEST)); \
+	digest=$$($(INPUTS_DIGEST)); keep=""; \
+	if [ -z "$(UPGRADE)" ] && [ -f $(TEST_LOCK) ]; then \
+	  grep -v '^#' $(TEST_LOCK) > $$tmp/previous.lock; keep="-c $$tmp/previous.lock"; fi; \
 	write() { env=$$1; out=$$2; how=$$3; \
 	  { echo "# $$out: the exact version of every package pip installed in a fresh venv"; \
 	    echo "# after $$how."; \
@@ -78,8 +82,8 @@ lock:
 	  } > $$out.tmp; mv $$out.tmp $$out; echo "wrote $$out"; }; \
 	echo "== resolving requirements-test.txt in a fresh venv ($$tmp/test)"; \
 	$(PYTHON) -m venv $$tmp/test; \
-	$$tmp/test/bin/python -m pip install --quiet --upgrade pip setuptools; \
-	$$tmp/test/bin/python -m pip install --quiet -r requirements-test.txt; \
+	$$tmp/test/bin/python -m pip install --quiet --upgrade pip setuptools $$keep; \
+	$$tmp/test/bin/python -m pip install --quiet -r requirements-test.txt $$keep; \
 	write $$tmp/test $(TEST_LOCK) "'pip install --upgrade pip setuptools' and 'pip install -r requirements-test.txt'"; \
 	pins="pip==$$(sed -n 's/^pip==//p' $(TEST_LOCK)) setuptools==$$(sed -n 's/^setuptools==//p' $(TEST_LOCK))"; \
 	echo "== installing requirements.txt in a fresh venv ($$tmp/run), constrained by $(TEST_LOCK)"; \
@@ -104,6 +108,7 @@ bench: test-venv
 	$(PY) bench/latency.py
 	$(PY) bench/governor.py
 	$(PY) bench/plan_check.py
+	$(PY) bench/fleet.py
 
 # Score every bundled bag (exit code 1: some bag reached CRITICAL, as several do on purpose).
 replay: venv

@@ -40,7 +40,7 @@ TARGET_OVER_READ = 2.0          # scoring time / read-and-deserialise time
 TARGET_KALMAN_OVER_LOWPASS = 1.5  # issue 10: the Kalman replay's cost per state
 
 
-def _joints(robot, t):
+def swinging_arms(robot, t):
     """Both arms' joints 1-3 swinging (0.5 Hz, ±0.6 rad) around the home posture."""
     q = np.repeat(robot.posture('home')[None, :], len(t), axis=0)
     dq = np.zeros_like(q)
@@ -53,7 +53,7 @@ def _joints(robot, t):
     return q, dq
 
 
-def _twist(t):
+def surging_base(t):
     out = np.zeros((len(t), 6))
     out[:, 0] = 0.8 * np.sin(2 * math.pi * 0.1 * t)
     return out
@@ -106,7 +106,7 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix='tosm_bench_replay_'))
     try:
         scenario = Scenario('bench_dual_arm', 'reference_dual_arm', args.seconds, args.rate,
-                            50.0, _joints, _twist, 'benchmark')
+                            50.0, swinging_arms, surging_base, 'benchmark')
         bag = write_bag(scenario, work)
         size_mb = sum(f.stat().st_size for f in bag.iterdir()) / 1e6
         messages = read_and_deserialise(bag)

@@ -1219,12 +1219,14 @@ def test_no_timeseries_gives_the_same_summary(tmp_path):
     assert not (tmp_path / 'bare' / BRAKE.name / 'timeseries.csv').exists()
     assert not (tmp_path / 'bare' / BRAKE.name / 'plot.png').exists()
     full_summary = full.summary(BRAKE.name)
-    written = full_summary.pop('outputs')        # timeseries.parquet too, with pyarrow
-    assert {'timeseries.csv', 'plot.png'} <= set(written)
-    assert sorted(written + ['summary.json']) == sorted(
+    written = full_summary.pop('outputs')        # the fleet dataset's partition too
+    assert {'timeseries.csv', 'plot.png', '../fleet/timeseries'} <= set(written)
+    here = [name for name in written if not name.startswith('..')]
+    assert sorted(here + ['summary.json']) == sorted(
         p.name for p in (tmp_path / 'full' / BRAKE.name).iterdir())
-    assert f"(per bag: {', '.join(['summary.json'] + written)})" in full.out
-    assert '(per bag: summary.json)' in bare.out
+    assert f"(per bag: {', '.join(['summary.json'] + here)}); index.csv, index.json, " \
+        'fleet/ (Parquet dataset)' in full.out
+    assert '(per bag: summary.json); index.csv' in bare.out
     bare_summary = bare.summary(BRAKE.name)
     assert bare_summary.pop('outputs') == []
     assert_summaries_equivalent(bare_summary, full_summary)

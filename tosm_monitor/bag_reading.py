@@ -395,16 +395,18 @@ def open_bag(path: Path) -> BagMessages:
         if not mcap:
             raise ValueError(f'{path}: cannot open bag: {error}') from None
         return salvage_mcap(mcap[0], f'rosbags could not open it ({error})')
-    files, _ = _listed_files(path)
-    mcap = [f for f in files if f.suffix == '.mcap']
-    if len(mcap) > 1:          # a split bag: where rosbags fails, read on file by file
-        damaged = _reading_on(lambda: _split_bag(mcap, []), 'read on file by file')
-    elif mcap:
-        damaged = _reading_on(lambda: salvage_mcap(mcap[0]), _SALVAGED)
-    else:
-        def damaged(result, wanted, yielded, error) -> Iterator[RawMessage]:
-            result.stopped = f'reading stopped after {yielded} messages: {error}'
-            return iter(())
+
+    def damaged(result, wanted, yielded, error) -> Iterator[RawMessage]:
+        files, _ = _listed_files(path)     # looked up only when reading fails
+        mcap = [f for f in files if f.suffix == '.mcap']
+        if len(mcap) > 1:          # a split bag: read on file by file
+            return _reading_on(lambda: _split_bag(mcap, []), 'read on file by file')(
+                result, wanted, yielded, error)
+        if mcap:
+            return _reading_on(lambda: salvage_mcap(mcap[0]), _SALVAGED)(
+                result, wanted, yielded, error)
+        result.stopped = f'reading stopped after {yielded} messages: {error}'
+        return iter(())
     return _from_reader(reader, reader.connections, reader.deserialize, reader.typestore,
                         damaged)
 

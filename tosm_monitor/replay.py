@@ -5,9 +5,11 @@ Every bag is read (``bag_reading``), its JointState / Odometry / Imu messages go
 same conversions, estimator, core and alarm logic as in ``tosm_monitor_node`` (the shared
 ``StabilityMonitor``; the core runs batched, which gives the same numbers), with the same
 parameters (``--params-file`` takes the node's file).  Per bag, into ``OUTPUT/<bag>/``:
-``timeseries.csv`` (and ``timeseries.parquet`` when pyarrow is installed), ``summary.json``,
-``plot.png`` and, with ``--write-bag``, ``scored/`` (a copy of the bag with the node's output
-topics added).  Over all bags: ``index.csv`` and ``index.json``.
+``timeseries.csv``, ``summary.json``, ``plot.png`` and, with ``--write-bag``, ``scored/`` (a
+copy of the bag with the node's output topics added).  Over all bags: ``index.csv``,
+``index.json`` and the fleet dataset ``OUTPUT/fleet/`` (``fleet``: the time series, alarm
+episodes and summaries in Parquet, partitioned by robot, day and bag).  Bags are scored in a
+process pool (``--jobs``) or one per Dask task (``--engine dask``, ``--scheduler``).
 
 Exit code: 0 every bag stayed above the fail level; 1 some bag reached it (``--fail-on``,
 default CRITICAL); 2 an input or configuration error (a bag that cannot be read, is damaged,
@@ -32,6 +34,7 @@ import time
 from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
+from tosm_monitor import fleet
 from tosm_monitor.acceleration_limits import AccelerationLimits, summary_batch, SUMMARY_NAMES
 from tosm_monitor.alarms import AlarmLevel, AlarmMonitor
 from tosm_monitor.bag_reading import absolute_topic, BagMessages, open_bag
@@ -543,7 +546,7 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
         out.mkdir(parents=True, exist_ok=True)
         written = report.setdefault('outputs', [])
         if config.timeseries:
-            written += _write_timeseries(out, series, robot.polygon.n_axes)
+            written += _write_timeseries(out, series, robot.polygon.n_axes, report)
         if config.plot:
             from tosm_monitor.plots import plot_replay
             plot_replay(out / 'plot.png', series, report, evaluator)
@@ -735,6 +738,12 @@ def _finish_report(report: Dict[str, Any], out: Path) -> Dict[str, Any]:
     if not report['errors']:
         report['status'] = (report.get('max_level') or 'error').lower()
     out.mkdir(parents=True, exist_ok=True)
+    if fleet.available():
+        try:
+            fleet.write_bag_tables(out.parent / fleet.FLEET_FOLDER, report, out.name)
+        except OSError as error:      # the summary still says what was scored
+            report['errors'].append(f"{report['bag']}: fleet dataset not written: {error}")
+            report['status'] = 'error'
     with open(out / 'summary.json', 'w') as stream:
         json.dump(report, stream, indent=1, default=float)
     return report
@@ -758,8 +767,13 @@ def _add_limits(series: ScoredSeries, config: ReplayConfig, evaluator: Stability
                                   series.result.margins, phi_min, deceleration)
 
 
-def _write_timeseries(out: Path, series: ScoredSeries, n_axes: int) -> List[str]:
-    """Write ``timeseries.csv`` (and ``.parquet`` with pyarrow); return the names written."""
+def _write_timeseries(out: Path, series: ScoredSeries, n_axes: int, report: Dict[str, Any]
+                      ) -> List[str]:
+    """
+    Write ``timeseries.csv`` and, with pyarrow, the bag's partition of the fleet dataset.
+
+    Returns the outputs written (relative to the bag's folder).
+    """
     columns = (['time', 'margin', 'critical_axis', 'alarm']
                + [f'margin_{i + 1}' for i in range(n_axes)]
                + [f'tom_{i + 1}' for i in range(n_axes)]
@@ -789,16 +803,11 @@ def _write_timeseries(out: Path, series: ScoredSeries, n_axes: int) -> List[str]
     with open(out / 'timeseries.csv', 'w') as stream:
         stream.write(','.join(columns) + '\n')
         stream.writelines(map(row.__mod__, zip(*values)))
-    try:
-        import pyarrow
-        import pyarrow.parquet
-    except ImportError:
+    if not fleet.available():
         return ['timeseries.csv']
-    data = {'time': series.stamp, 'margin': numbers[:, 0], 'critical_axis': axes,
-            'alarm': levels}
-    data.update({c: numbers[:, k + 1] for k, c in enumerate(columns[4:])})
-    pyarrow.parquet.write_table(pyarrow.table(data), out / 'timeseries.parquet')
-    return ['timeseries.csv', 'timeseries.parquet']
+    fleet.write_timeseries(out.parent / fleet.FLEET_FOLDER, report, out.name, _stamps_ns(series),
+                           columns, numbers, axes, levels)
+    return ['timeseries.csv', fleet.TIMESERIES_OUTPUT]
 
 
 def output_names(bags: Sequence[Path]) -> List[str]:
@@ -870,9 +879,11 @@ def _terminal_summary(reports: List[Dict[str, Any]], config: ReplayConfig) -> st
     lines += _settings_groups(reports)
     per_bag = ['summary.json']            # and what some bag really has: not every bag scores
     for r in reports:
-        per_bag += [name for name in r.get('outputs', []) if name not in per_bag]
+        per_bag += [name for name in r.get('outputs', [])
+                    if name not in per_bag and not name.startswith('..')]
+    dataset = f', {fleet.FLEET_FOLDER}/ (Parquet dataset)' if fleet.available() else ''
     lines.append(f"outputs in {config.output}/ (per bag: {', '.join(per_bag)}); index.csv, "
-                 'index.json')
+                 f'index.json{dataset}')
     return '\n'.join(lines)
 
 
@@ -953,8 +964,16 @@ def build_parser() -> argparse.ArgumentParser:
                         'with a margin; below it the bag is an error, exit code 2 (default: '
                         '%(default)s)')
     parser.add_argument('--jobs', type=int, default=os.cpu_count() or 1,
-                        help='bags scored in parallel processes (default: one per core, '
-                        '%(default)s here)')
+                        help='bags scored in parallel processes, or local Dask workers '
+                        '(default: one per core, %(default)s here)')
+    parser.add_argument('--engine', choices=('processes', 'dask'), default='processes',
+                        help="'processes': a process pool here; 'dask': one Dask task per "
+                        'bag, on a LocalCluster of --jobs workers or on --scheduler '
+                        '(default: %(default)s)')
+    parser.add_argument('--scheduler', default=None, metavar='tcp://HOST:PORT',
+                        help='a running Dask scheduler (implies --engine dask); its workers '
+                        'need tosm_monitor installed and the bags and --output at the same '
+                        'paths')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
     return parser
 
@@ -1041,7 +1060,10 @@ def main(argv: Optional[List[str]] = None) -> int:
         return EXIT_ERROR
     bags = find_bags(args.bags)
     jobs = list(zip(bags, [config] * len(bags), output_names(bags)))
-    if args.jobs > 1 and len(jobs) > 1:
+    if (args.engine == 'dask' or args.scheduler) and jobs:
+        config.progress = False
+        reports = fleet.score_with_dask(_score_safely, jobs, args.scheduler, max(args.jobs, 1))
+    elif args.jobs > 1 and len(jobs) > 1:
         config.progress = False
         with ProcessPoolExecutor(max_workers=args.jobs) as pool:
             reports = list(pool.map(_score_safely, jobs))

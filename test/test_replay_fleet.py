@@ -1,0 +1,159 @@
+"""
+``tosm_replay``'s fleet dataset and its Dask engine (``--engine dask``, ``--scheduler``).
+
+The dataset (robot / day / bag partitions of the time series, the alarm episodes and the bag
+summaries) must hold exactly what the per-bag outputs say; the Dask engine, on a LocalCluster
+of two workers or on a running scheduler, must give what the process pool gives; and the
+README's DuckDB queries must run on it.
+"""
+
+import os
+from pathlib import Path
+import re
+import time
+
+from bag_helpers import assert_summaries_equivalent, BAGS, read_summary, synthetic_records
+from bag_helpers import write_bag
+import duckdb
+import numpy as np
+import pyarrow.parquet
+import pytest
+from test_replay import run_replay
+from tosm_monitor import replay
+
+BRAKE = BAGS / 'reference_reach_brake'
+TIP = BAGS / 'tiago_tip_over'
+DAY = 24 * 3600 * 10 ** 9
+
+
+@pytest.fixture(scope='module')
+def bags(tmp_path_factory):
+    """Return two bundled bags with alarms, of two robots, and a synthetic one of a day ago."""
+    folder = tmp_path_factory.mktemp('fleet_bags')
+    recent = write_bag(folder / 'yesterday',
+                       synthetic_records(count=300, start_ns=time.time_ns() - DAY))
+    return [BRAKE, TIP, recent]
+
+
+@pytest.fixture(scope='module')
+def pooled(tmp_path_factory, bags):
+    """Return the run of the bags by the process pool (the default engine)."""
+    return run_replay(tmp_path_factory.mktemp('pooled'), *bags, '--jobs', '2')
+
+
+def _table(output: Path, name: str):
+    """Return a dataset table, its timestamps as int64 [ns] (Python datetimes stop at µs)."""
+    table = pyarrow.parquet.read_table(output / 'fleet' / name, partitioning='hive')
+    for k, column in enumerate(table.schema):
+        if pyarrow.types.is_timestamp(column.type):
+            table = table.set_column(k, column.name, table[column.name].cast('int64'))
+    return table
+
+
+def _sorted_rows(table, keys):
+    rows = table.to_pylist()
+    return sorted(rows, key=lambda row: tuple(str(row[k]) for k in keys))
+
+
+def test_the_dataset_holds_what_each_bag_s_outputs_say(pooled, bags):
+    assert pooled.code == replay.EXIT_FAIL_LEVEL
+    fleet = pooled.output / 'fleet'
+    for bag in bags:
+        s = pooled.summary(bag.name)
+        day = time.strftime('%Y-%m-%d', time.gmtime(s['start']))
+        for table in ('timeseries', 'events', 'bags'):
+            parts = list((fleet / table).glob(f'robot=*/day=*/bag={bag.name}/part-0.parquet'))
+            assert [p.parent.parent.parent.name for p in parts] == [f"robot={s['robot']}"]
+            assert parts[0].parent.parent.name == f'day={day}'
+        series = pyarrow.parquet.read_table(next((fleet / 'timeseries').glob(
+            f'*/*/bag={bag.name}/part-0.parquet')))
+        ts = pooled.timeseries(bag.name)
+        assert series.num_rows == s['samples_evaluated'] == len(ts['margin'])
+        np.testing.assert_array_equal(series['margin'].to_numpy(), ts['margin'])
+        stamps = series['time'].cast('int64').to_numpy() * 1e-9
+        np.testing.assert_allclose(stamps, ts['time'], rtol=0, atol=1e-6)
+        assert series['alarm'].to_pylist() == list(ts['alarm'])
+    events = _table(pooled.output, 'events')
+    expected = [(bag.name, e['level'], e['worst_margin']) for bag in bags
+                for e in pooled.summary(bag.name)['episodes']]
+    assert len(expected) >= 3
+    assert sorted(zip(events['bag'].to_pylist(), events['level'].to_pylist(),
+                      events['worst_margin'].to_pylist())) == sorted(expected)
+    rows = {row['bag']: row for row in _table(pooled.output, 'bags').to_pylist()}
+    for bag in bags:
+        s = pooled.summary(bag.name)
+        for key in ('status', 'min_margin', 'time_in_warn', 'coverage_states'):
+            assert rows[bag.name][key] == s[key], key
+
+
+def test_scoring_again_replaces_a_bag_s_partitions(tmp_path):
+    bag = write_bag(tmp_path / 'again', synthetic_records(count=200))
+    out = tmp_path / 'out'
+    run_replay(out, bag)
+    run_replay(out, bag, '-p', 'warn_threshold:=1.2', '-p', 'critical_threshold:=0.9')
+    assert len(_table(out, 'bags')) == 1 and len(_table(out, 'events')) >= 1
+    assert len(_table(out, 'timeseries')) == read_summary(out, 'again')['samples_evaluated']
+    run_replay(out, bag, '--no-timeseries')                 # the three tables: one run
+    assert not list((out / 'fleet' / 'timeseries').rglob('*.parquet'))
+    assert len(_table(out, 'events')) == 0
+
+
+def _equivalent_runs(a, b, bags):
+    assert a.code == b.code
+    for bag in bags:
+        one, other = a.summary(bag.name), b.summary(bag.name)
+        one.pop('seconds_to_score'), other.pop('seconds_to_score')
+        assert_summaries_equivalent(one, other)
+    for name, keys in (('events', ('bag', 'start')), ('bags', ('bag',)),
+                       ('timeseries', ('bag', 'time'))):
+        rows_a = _sorted_rows(_table(a.output, name), keys)
+        rows_b = _sorted_rows(_table(b.output, name), keys)
+        assert len(rows_a) == len(rows_b) > 0
+        skip = {'errors', 'source'}
+        for x, y in zip(rows_a, rows_b):
+            assert {k: v for k, v in x.items() if k not in skip} == \
+                {k: v for k, v in y.items() if k not in skip}
+
+
+def test_the_dask_engine_on_two_local_workers_gives_the_process_pool_s_results(
+        tmp_path, pooled, bags):
+    run = run_replay(tmp_path, *bags, '--engine', 'dask', '--jobs', '2')
+    assert 'Traceback' not in run.out + run.err
+    _equivalent_runs(run, pooled, bags)
+
+
+def test_the_dask_engine_on_a_running_scheduler(tmp_path, pooled, bags):
+    from dask.distributed import LocalCluster
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster:
+        run = run_replay(tmp_path, *bags, '--scheduler', cluster.scheduler_address)
+    _equivalent_runs(run, pooled, bags)
+
+
+def test_the_dask_engine_keeps_the_exit_code_rules(tmp_path, bags):
+    broken = tmp_path / 'broken.mcap'
+    broken.write_bytes(b'not a bag')
+    run = run_replay(tmp_path / 'out', bags[2], broken, '--engine', 'dask', '--jobs', '2')
+    assert run.code == replay.EXIT_ERROR
+    assert run.summary('broken')['status'] == 'error'
+    assert run.summary('yesterday')['status'] == 'ok'
+
+
+def test_the_readme_queries_run_on_the_dataset(tmp_path, bags):
+    """Every ```sql block of the README's fleet section, on a run into out/replay."""
+    text = (Path(__file__).resolve().parent.parent / 'README.md').read_text()
+    section = text[text.index('**Fleet scale**'):]
+    queries = re.findall(r'```sql\n(.*?)```', section[:section.index('\n## ')], flags=re.S)
+    assert len(queries) >= 2
+    here = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        run_replay(Path('out/replay'), bags[2], BRAKE, '-p', 'warn_threshold:=1.2',
+                   '-p', 'critical_threshold:=0.9')
+        results = [duckdb.sql(query).fetchall() for query in queries]
+    finally:
+        os.chdir(here)
+    worst, per_robot = results[0], results[1]
+    assert 1 <= len(worst) <= 10                  # this week: only the bag of yesterday
+    assert {row[1] for row in worst} == {'yesterday'}
+    assert sorted(row[0] for row in per_robot) == ['reference_dual_arm']
