@@ -66,3 +66,11 @@ def test_log_times_are_the_latest_of_equal_stamps():
     joints.add(20 * MS, 21 * MS)
     np.testing.assert_array_equal(joints.log_times(np.array([10, 20, 30]) * MS),
                                   np.array([15, 21, 30]) * MS)
+
+
+def test_joint_states_stamped_alike_count_once_per_margin():
+    """Per-arm publishers: two joint states per stamp; one of the last pair got no margin."""
+    stamps = [t for t in range(0, 100, 10) for _ in range(2)]
+    margins = stamps[:-1]
+    cover = _recorder(stamps).result(np.array(margins) * MS, 0.1)
+    assert cover['joint_states'] == 20 and cover['with_margin'] == 19

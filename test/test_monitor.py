@@ -198,6 +198,30 @@ def test_two_sources_each_with_one_arm_are_merged(evaluator):
     np.testing.assert_array_equal(monitor.joint_positions, q)
 
 
+@pytest.mark.parametrize('deferred', [False, True])
+def test_per_arm_messages_with_one_stamp_on_one_topic_are_all_used(evaluator, deferred):
+    # Two per-arm publishers on /joint_states stamping each cycle's messages alike: every
+    # message is accepted (equal stamps across joint sets are in order), a repeat of one arm
+    # at the same stamp is not, and the margins are those of the merged state.
+    left, right = _arms(evaluator)
+    monitor = StabilityMonitor(evaluator, MonitorSettings(
+        odom_child_frame=evaluator.robot.config.base_frame, estimator='lowpass'),
+        deferred=deferred)
+    feed = monitor.record_joint_state if deferred else monitor.joint_state
+    given = 0
+    for k in range(60):
+        t = 5.0 + k * DT
+        monitor.odometry(_odom(t)._replace(stamp_ns=_ns(t)))
+        full = _posture(evaluator, t)
+        for names, part in ((left, slice(0, 6)), (right, slice(6, 12))):
+            given += bool(feed(_joints(t, names, full[part])._replace(stamp_ns=_ns(t))))
+    assert monitor.stats['joint_states'].accepted == 120
+    assert not monitor.stats['joint_states'].rejected
+    assert given >= 110
+    feed(_joints(t, right, full[6:12])._replace(stamp_ns=_ns(t)))       # the same again
+    assert monitor.stats['joint_states'].rejected == {'out_of_order': 1}
+
+
 def test_joint_order_and_extra_known_joints_do_not_matter(tiago):
     names = _names(tiago)
     q = tiago.robot.posture(next(iter(tiago.robot.config.reference_postures)))

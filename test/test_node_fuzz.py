@@ -216,10 +216,19 @@ class Oracle:
         self.odom_count = 0
         self.twist = np.zeros(6)
 
-    def _stamp_order(self, topic: str, stamp: float, last) -> Tuple[set, bool]:
-        """Return (reasons, time reset) for a stamp against its source's last."""
+    def _stamp_order(self, topic: str, stamp: float, last, names=None) -> Tuple[set, bool]:
+        """
+        Return (reasons, time reset) for a stamp against its source's last.
+
+        ``names``: a JointState's joint set; at the last stamp, one that has no sample there
+        yet is in order (per-arm publishers stamping one cycle alike).
+        """
         if last is None or stamp > last:
             return set(), False
+        if names is not None and stamp == last:
+            existing = self.filters.get(names)
+            if existing is None or existing[1] < stamp:
+                return set(), False
         self.backwards[topic] += 1
         if self.backwards[topic] < TIME_RESET_SAMPLES:
             return {'out_of_order'}, False
@@ -237,7 +246,7 @@ class Oracle:
         if reasons:
             return reasons, None, False
         reasons, reset = self._stamp_order(JOINT_TOPIC, _seconds(msg.header.stamp),
-                                           self.joint_last)
+                                           self.joint_last, tuple(msg.name))
         if reasons:
             return reasons, None, False
         if self.beyond_limits(msg):          # judged after the stamp order, as the node does
@@ -650,6 +659,9 @@ class Harness:
             if self.oracle.joint_last is None:
                 return
             joints, mode = args[0]
+            if mode[0] == 'same' and self.oracle.names is not None:
+                # at the same stamp only a joint set that has it already is out of order
+                joints = list(self.oracle.names)
             msg = self.joint_msg(joints, self._old(self.oracle.joint_last, mode), trajectory)
         else:                                # chaos: random names and arrays
             names, positions, velocities = args[0]

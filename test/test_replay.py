@@ -441,6 +441,23 @@ def test_robot_detection_reads_past_joint_states_that_name_some_joints(tmp_path)
     assert run.summary('late_arm')['robot'] == 'reference_dual_arm', run.out
 
 
+def test_per_arm_publishers_stamping_alike_are_all_scored(tmp_path):
+    """Left and right arm on /joint_states, each cycle's two messages with one stamp."""
+    names = list(robot_model().joint_names)
+    arms = [[n for n in names if n.startswith(side)] for side in ('left', 'right')]
+    records = []
+    for side in arms:
+        records += synthetic_records(count=200, names=side, odom_every=0)
+    records += [r for r in synthetic_records(count=200) if r.topic == '/odom']
+    records.sort(key=lambda r: r.log_ns)
+    bag = write_bag(tmp_path / 'per_arm', records)
+    run = run_replay(tmp_path / 'out', bag)
+    s = run.summary('per_arm')
+    assert run.code == replay.EXIT_OK, run.out
+    assert s['rejected'] == {} and s['accepted']['/joint_states'] == 400
+    assert s['coverage']['states_share'] > 0.95 and s['samples_evaluated'] > 380
+
+
 @pytest.mark.parametrize('given', ['folder', 'file'])
 def test_a_db3_without_its_metadata_is_found_and_scored(tmp_path, given):
     """A .db3 copied out of its bag folder: found in a folder, or given, and read whole."""

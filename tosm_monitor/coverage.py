@@ -101,9 +101,14 @@ class CoverageRecorder:
         ns = np.frombuffer(self._ns, dtype=np.int64) if len(self._ns) else np.zeros(0, np.int64)
         causes = (np.frombuffer(self._cause, dtype=np.uint16) if len(self._cause)
                   else np.zeros(0, np.uint16))
-        margins = np.unique(np.asarray(margin_ns, dtype=np.int64))
+        margins, per_margin = np.unique(np.asarray(margin_ns, dtype=np.int64),
+                                        return_counts=True)
         total = int(len(ns))
-        with_margin = int(len(margins))
+        # joint states with a margin: per stamp, as many as there are margins there (two
+        # per-arm publishers stamping alike give two joint states and two margins)
+        stamps, per_stamp = np.unique(ns[ns != _UNPLACED], return_counts=True)
+        _, at_margin, at_stamp = np.intersect1d(margins, stamps, return_indices=True)
+        with_margin = int(np.minimum(per_margin[at_margin], per_stamp[at_stamp]).sum())
         report: Dict[str, Any] = {'joint_states': total, 'with_margin': with_margin,
                                   'states_share': with_margin / total if total else 0.0,
                                   'time_share': 0.0, 'span': 0.0, 'gaps': []}

@@ -327,6 +327,18 @@ class _Topic:
     last_filter: Optional[_JointFilter] = None      # the most recently used one
 
 
+def _first_at(topic: _Topic, names: Tuple[str, ...], measured: bool, ns: int) -> bool:
+    """
+    Return True if a joint set's sample at ``ns`` is its first there (stamp order allows it).
+
+    Per-arm publishers on one topic may stamp their messages of one cycle alike (one clock
+    read per control cycle): equal stamps are in order across joint sets, each of which must
+    still move forward.
+    """
+    existing = topic.filters.get((names, measured))
+    return existing is None or existing.last_ns is None or existing.last_ns < ns
+
+
 @dataclass
 class PreparedBatch:
     """
@@ -1084,7 +1096,8 @@ class StabilityMonitor:
                     or joint_filter.names != names):
                 self._layout(names)               # rejects unknown or unmonitored names
                 joint_filter = None
-            if topic.last_ns is not None and not ns > topic.last_ns:
+            if topic.last_ns is not None and not ns > topic.last_ns and not (
+                    ns == topic.last_ns and _first_at(topic, names, measured, ns)):
                 self._out_of_order(source, 'JointState', stamp, topic.last_stamp)
                 for dropped in topic.filters.values():     # time went back: start afresh
                     self._joint_stamp[dropped.state_index] = -np.inf
