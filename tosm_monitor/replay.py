@@ -25,19 +25,21 @@ import csv
 import dataclasses
 from dataclasses import dataclass, field
 import glob
+from itertools import islice
 import json
 import os
 from pathlib import Path
 import shutil
 import sys
 import time
-from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import Any, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 from tosm_monitor import fleet
 from tosm_monitor.acceleration_limits import AccelerationLimits, summary_batch, SUMMARY_NAMES
 from tosm_monitor.alarms import AlarmLevel, AlarmMonitor
-from tosm_monitor.bag_reading import absolute_topic, BagMessages, open_bag
+from tosm_monitor.bag_reading import absolute_topic, BagMessages, open_bag, RawMessage
+from tosm_monitor.cdr_bulk import decode_joint_states
 from tosm_monitor.check import robot_config_path
 from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
                                       odometry_sample)
@@ -188,6 +190,32 @@ def _header_ns(msg: Any) -> Optional[int]:
         return None
 
 
+_BLOCK = 2048          # messages read ahead, their JointStates decoded together
+
+
+def _decoded(messages: Iterable[RawMessage], joint_topics: set
+             ) -> Iterator[Tuple[str, str, int, bytes, Any]]:
+    """
+    Yield each message with its JointState decoded in bulk (``cdr_bulk``), else None.
+
+    Messages are read ``_BLOCK`` at a time, in their order; a JointState that the bulk
+    decoder leaves (another encapsulation, bytes that do not parse) comes with None, for
+    rosbags to deserialise.
+    """
+    messages = iter(messages)
+    while True:
+        block = list(islice(messages, _BLOCK))
+        if not block:
+            return
+        chosen = [k for k, m in enumerate(block)
+                  if m.topic in joint_topics and m.msgtype == _JOINT_STATE]
+        decoded: List[Any] = [None] * len(block)
+        for k, msg in zip(chosen, decode_joint_states([block[k].data for k in chosen])):
+            decoded[k] = msg
+        for message, msg in zip(block, decoded):
+            yield message.topic, message.msgtype, message.log_time, message.data, msg
+
+
 def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
           report: Dict[str, Any], progress: _Progress, joints: CoverageRecorder
           ) -> List[MonitorOutput]:
@@ -209,18 +237,20 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
     max_gap = float(config.parameters.get('max_gap', defaults()['max_gap']))
     deserialize = bag.deserialize
     feed = monitor.record_joint_state if monitor.deferred else monitor.joint_state
-    for count, (topic, msgtype, log_time, data) in enumerate(bag.messages(wanted), 1):
+    for count, (topic, msgtype, log_time, data, msg) in enumerate(
+            _decoded(bag.messages(wanted), joint_topics), 1):
         if not count & 1023:
             progress.show(count)
         read[topic] += 1
         is_joint = topic in joint_topics
-        try:
-            msg = deserialize(data, msgtype)
-        except Exception as error:  # a corrupt message inside an intact bag: count it
-            monitor.reject(topic, InputRejected('undecodable', f'{error}'))
-            if is_joint:
-                joints.add(None, log_time, 'rejected: undecodable')
-            continue
+        if msg is None:
+            try:
+                msg = deserialize(data, msgtype)
+            except Exception as error:  # a corrupt message inside an intact bag: count it
+                monitor.reject(topic, InputRejected('undecodable', f'{error}'))
+                if is_joint:
+                    joints.add(None, log_time, 'rejected: undecodable')
+                continue
         try:
             if is_joint:
                 sample = joint_state_sample(msg)
