@@ -9,6 +9,7 @@ for good, odometry stopping, the IMU) must give the same states, margins to roun
 levels and transitions, statistics and problems.
 """
 
+import dataclasses
 from typing import List, Tuple
 
 import numpy as np
@@ -418,3 +419,63 @@ def test_imu_samples_before_the_first_odometry(evaluator, estimator):
     assert len(series) == len(expected) > 40
     np.testing.assert_allclose(series.result.margin, expected.result.margin, rtol=1e-11,
                                atol=1e-11)
+
+
+def _chunked(monitor: StabilityMonitor, stream, cuts: set) -> List:
+    """Feed a deferred monitor, resolving and scoring after every message index in ``cuts``."""
+    parts = []
+    for k, (topic, sample) in enumerate(stream):
+        if topic == 'odom':
+            monitor.odometry(sample, topic)
+        elif topic == 'imu':
+            monitor.imu(sample, topic)
+        else:
+            monitor.record_joint_state(sample, topic)
+        if k in cuts:
+            parts.append(monitor.score_batch(monitor.resolve()))
+    parts.append(monitor.score_batch(monitor.resolve()))
+    return parts
+
+
+@pytest.mark.parametrize('estimator', ['lowpass', 'kalman'])
+@pytest.mark.parametrize('seed, use_imu', [(1, False), (3, True), (4, True)])
+def test_resolving_in_chunks_gives_the_states_of_one_call(evaluator, seed, use_imu, estimator):
+    """The replay resolves every few thousand states (bounded memory): the cuts do not show."""
+    stream = _stream(evaluator, seed, use_imu)
+    settings = _settings(evaluator, use_imu, estimator)
+    whole = StabilityMonitor(evaluator, settings, deferred=True)
+    whole_problems, _ = _feed(whole, stream, deferred=True)
+    expected = whole.score_batch(whole.resolve())
+    rng = np.random.default_rng(seed)
+    # Cuts everywhere: after single messages, in gaps, mid-run, between odometry samples.
+    cuts = set(rng.choice(len(stream), 40, replace=False).tolist()) | set(range(200, 215))
+    chunked = StabilityMonitor(evaluator, settings, deferred=True)
+    parts = _chunked(chunked, stream, cuts)
+
+    assert sum(len(p) == 0 for p in parts) >= 1 and sum(len(p) > 0 for p in parts) >= 20
+    stamps = [ns for p in parts for ns in p.stamp_ns]
+    assert stamps == expected.stamp_ns and len(stamps) > 300
+    for name in ('margins', 'tom', 'zmp', 'contact_wrench'):
+        np.testing.assert_allclose(np.concatenate([getattr(p.result, name) for p in parts]),
+                                   getattr(expected.result, name), rtol=0, atol=1e-12 * (
+                                       evaluator.tom_norm if name != 'margins' else 1.0))
+    for name in ('q', 'dq', 'ddq', 'twist', 'accel'):
+        np.testing.assert_allclose(np.concatenate([getattr(p.states, name) for p in parts]),
+                                   getattr(expected.states, name), rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(np.concatenate([p.level for p in parts]), expected.level)
+    assert [(t.time, t.previous, t.level) for p in parts for t in p.transitions] == [
+        (t.time, t.previous, t.level) for t in expected.transitions]
+    if estimator == 'kalman':
+        np.testing.assert_allclose(np.concatenate([p.predicted.margins for p in parts]),
+                                   expected.predicted.margins, rtol=0, atol=1e-12)
+    assert chunked.velocities_unused == whole.velocities_unused
+    assert chunked.problem == whole.problem
+
+
+def test_the_smoother_resolves_once(evaluator):
+    settings = dataclasses.replace(_settings(evaluator, False, 'kalman'), smoother=True)
+    monitor = StabilityMonitor(evaluator, settings, deferred=True)
+    _feed(monitor, _stream(evaluator, 1)[:200], deferred=True)
+    monitor.resolve()
+    with pytest.raises(RuntimeError, match='whole recording'):
+        monitor.resolve()

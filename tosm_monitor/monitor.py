@@ -524,6 +524,27 @@ IMU_VIBRATION_FACTOR = VIBRATION_FACTOR   # measured IMU σ over the configured 
 PLATFORM_HISTORY = 1024        # platform measurements kept (~4 s of 50 Hz odometry + 200 Hz IMU)
 
 
+@dataclass
+class _Resolved:
+    """
+    What ``StabilityMonitor.resolve`` carries from one call to the next (deferred mode).
+
+    Rows are numbered from the first ever recorded; each field names the first row of its
+    kind that the next call resolves (platform: the first snapshot still kept).
+    """
+
+    joints: np.ndarray          # (4, n): q, q̇, q̈, q⃛ of each joint's latest sample resolved
+    calls: int = 0
+    sample: int = 0             # joint samples
+    platform: int = 0           # Kalman platform filter snapshots
+    odom: int = 0               # low-pass odometry rows
+    odometry: Tuple[np.ndarray, np.ndarray] = field(      # its last (twist, rate)
+        default_factory=lambda: (np.zeros(6), np.zeros(6)))
+    imu: int = 0                # low-pass IMU rows
+    imu_output: np.ndarray = field(default_factory=lambda: np.zeros(3))    # its last row
+    imu_listed: int = 0         # the row of the monitor's first IMU gravity and position
+
+
 class _PlatformEntry(NamedTuple):
     """The platform filter after one measurement (Kalman), for the joint states before the next."""
 
@@ -633,6 +654,7 @@ class StabilityMonitor:
         self._states: List[tuple] = []
         self._owners = RowBuffer(n, np.int64)
         self._recorded_last = False      # the last joint sample gave a state
+        self._resolved = _Resolved(np.zeros((4, n)))   # what resolve() carries on
 
     @property
     def joint_positions(self) -> np.ndarray:
@@ -769,7 +791,7 @@ class StabilityMonitor:
         """Deferred mode: keep the platform filter's state after a sample for ``resolve``."""
         if self.deferred:
             row = self._platform_rows.append(self._platform.snapshot(self.settings.smoother))
-            self._odom_row = self._imu_row = row
+            self._odom_row = self._imu_row = row + self._resolved.platform
 
     def _reset_platform(self) -> None:
         """Restart the platform filter; its history goes with it."""
@@ -1257,7 +1279,13 @@ class StabilityMonitor:
 
     def resolve(self) -> PreparedBatch:
         """
-        Deferred mode: compute every recorded state's inputs at once.
+        Deferred mode: compute the inputs of the states recorded since the last call.
+
+        One call after the whole recording, or one every so many states (the replay bounds
+        its memory so): each call frees what it resolves and every filter carries on from
+        where the last call left it, so the states are the same to rounding however the
+        calls cut the recording (``finish_batch`` carries the alarm on).  The smoother
+        (non-causal) needs the whole recording in one call.
 
         Raises
         ------
@@ -1267,63 +1295,113 @@ class StabilityMonitor:
             ``deferred=False`` to give the same numbers.
 
         """
-        count, n = len(self._states), self.robot.n_joints
+        done = self._resolved
+        if self.settings.smoother and done.calls:
+            raise RuntimeError('the smoother needs the whole recording in one resolve() call')
+        done.calls += 1
+        states, self._states = self._states, []
+        count, n = len(states), self.robot.n_joints
         (stamps, stamps_ns, odom_rows, imu_rows, joint_ages,
-         odom_ages) = zip(*self._states) if count else ((),) * 6
-        q_all = np.zeros((self._samples, n))
-        dq_all = np.zeros((self._samples, n))
-        ddq_all = np.zeros((self._samples, n))
-        dddq_all = np.zeros((self._samples, n)) if self._platform is not None else None
-        for joint_filter in self._filters_made:
-            if not joint_filter.rows:
-                continue
-            if isinstance(joint_filter.estimator, KalmanJointEstimator):
-                q, dq, ddq, ready = joint_filter.estimator.recorded(self.settings.smoother)
-                self.velocities_unused += joint_filter.estimator.velocity_rejections
-            else:
-                q, dq, ddq, ready = joint_filter.estimator.recorded()
-            if not (np.isfinite(dq[ready]).all() and np.isfinite(ddq[ready]).all()):
-                raise DeferredOverflow('a joint filter overflowed')
-            rows = np.array(joint_filter.rows)[:, None]
-            q_all[rows, joint_filter.state_index] = q
-            dq_all[rows, joint_filter.state_index] = dq
-            ddq_all[rows, joint_filter.state_index] = ddq
-            if dddq_all is not None:
-                dddq_all[rows, joint_filter.state_index] = joint_filter.estimator.recorded_jerk
-        owner = self._owners.array()
+         odom_ages) = zip(*states) if count else ((),) * 6
+        first_sample = done.sample
+        values = self._joint_values()
+        # Each joint's value at each state: the row of its sample, or (-1) the carried one.
+        owner = self._owners.take() - first_sample
+        owner[owner < 0] = -1
         columns = np.arange(n)
-        twist, accel = np.zeros((count, 6)), np.zeros((count, 6))
+        q, dq, ddq, dddq = (value[owner, columns] for value in values)
         odom_row = np.array(odom_rows, dtype=np.int64)
-        with_odom = odom_row >= 0
+        stamp, joint_age = np.array(stamps, dtype=float), np.array(joint_ages, dtype=float)
+        odom_age = np.array(odom_ages, dtype=float)
         if self._platform is not None:
             twist, accel, jerk, gravity = self._platform_batch(odom_row, np.array(
                 stamps_ns, dtype=np.int64))
-            return PreparedBatch(np.array(stamps, dtype=float), list(stamps_ns),
-                                 q_all[owner, columns], dq_all[owner, columns],
-                                 ddq_all[owner, columns], twist, accel, gravity,
-                                 np.array(joint_ages, dtype=float),
-                                 np.array(odom_ages, dtype=float),
-                                 dddq_all[owner, columns], jerk)
-        if self._odom_rows and with_odom.any():
-            twists, accels, ready = self._odom_diff.recorded()
-            if not np.isfinite(accels[ready]).all():
-                raise DeferredOverflow('the odometry filter overflowed')
-            twist[with_odom] = twists[odom_row[with_odom]]
-            accel[with_odom] = accels[odom_row[with_odom]]
+            return PreparedBatch(stamp, list(stamps_ns), q, dq, ddq, twist, accel, gravity,
+                                 joint_age, odom_age, dddq, jerk)
+        twist, accel = self._odometry_batch(odom_row)
         gravity = None
-        imu_row = np.array(imu_rows, dtype=np.int64)
-        if self.settings.use_imu and count:
-            filtered = self._imu_filter.recorded()
+        if self.settings.use_imu:
+            gravity, accel = self._imu_batch(np.array(imu_rows, dtype=np.int64), twist, accel)
+        return PreparedBatch(stamp, list(stamps_ns), q, dq, ddq, twist, accel, gravity,
+                             joint_age, odom_age)
+
+    def _joint_values(self) -> np.ndarray:
+        """
+        Deferred: run the joint filters over their samples since the last ``resolve``.
+
+        Returns (4, rows + 1, n): q, q̇, q̈, q⃛ (zeros without the Kalman filter) of each
+        sample since then, in the columns of its joints; the last row holds each joint's
+        value carried from the previous call.
+        """
+        done, n = self._resolved, self.robot.n_joints
+        first = done.sample
+        rows = self._samples - first
+        values = np.zeros((4, rows + 1, n))
+        values[:, rows] = done.joints
+        live = {id(f) for topic in self._topics.values() for f in topic.filters.values()}
+        kept = []
+        for joint_filter in self._filters_made:
+            estimator = joint_filter.estimator
+            if joint_filter.rows:
+                if isinstance(estimator, KalmanJointEstimator):
+                    before = estimator.velocity_rejections
+                    q, dq, ddq, ready = estimator.recorded(self.settings.smoother)
+                    self.velocities_unused += estimator.velocity_rejections - before
+                    jerk = estimator.recorded_jerk
+                else:
+                    (q, dq, ddq, ready), jerk = estimator.recorded(), 0.0
+                if not (np.isfinite(dq[ready]).all() and np.isfinite(ddq[ready]).all()):
+                    raise DeferredOverflow('a joint filter overflowed')
+                at = np.array(joint_filter.rows)[:, None] - first, joint_filter.state_index
+                values[0][at], values[1][at], values[2][at], values[3][at] = q, dq, ddq, jerk
+                joint_filter.rows = []
+            if id(joint_filter) in live:       # dropped filters get no more samples
+                kept.append(joint_filter)
+        self._filters_made = kept
+        latest = self._owner - first                   # each joint's latest sample
+        sampled = np.flatnonzero(latest >= 0)
+        done.joints[:, sampled] = values[:, latest[sampled], sampled]
+        done.sample = self._samples
+        return values
+
+    def _odometry_batch(self, rows: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        """Deferred, low-pass: (twist, rate) (N, 6) at each state's odometry row (-1: none)."""
+        done = self._resolved
+        twists, accels, ready = self._odom_diff.recorded()   # rows done.odom on
+        used = rows >= 0
+        if used.any() and not np.isfinite(accels[ready]).all():
+            raise DeferredOverflow('the odometry filter overflowed')
+        twist, accel = np.zeros((len(rows), 6)), np.zeros((len(rows), 6))
+        if used.any():          # the row before done.odom (carried) first
+            at = rows[used] - done.odom + 1
+            twist[used] = np.concatenate([done.odometry[0][None], twists])[at]
+            accel[used] = np.concatenate([done.odometry[1][None], accels])[at]
+        if len(twists):
+            done.odometry = (twists[-1].copy(), accels[-1].copy())
+        done.odom += len(twists)
+        return twist, accel
+
+    def _imu_batch(self, rows: np.ndarray, twist: np.ndarray, accel: np.ndarray
+                   ) -> Tuple[Optional[np.ndarray], np.ndarray]:
+        """Deferred, low-pass: the gravity (N, 3) and the acceleration with the IMU's part."""
+        done = self._resolved
+        filtered = self._imu_filter.recorded().reshape(-1, 3)    # rows done.imu on
+        gravity = None
+        if len(rows):
             if not np.isfinite(filtered).all():
                 raise DeferredOverflow('the IMU filter overflowed')
-            gravity = np.array(self._imu_gravities)[imu_row]
-            positions = np.array(self._imu_positions)[imu_row]
-            accel = _imu_platform_accel(twist, accel, filtered[imu_row], positions)
-        return PreparedBatch(np.array(stamps, dtype=float), list(stamps_ns),
-                             q_all[owner, columns], dq_all[owner, columns],
-                             ddq_all[owner, columns], twist, accel, gravity,
-                             np.array(joint_ages, dtype=float),
-                             np.array(odom_ages, dtype=float))
+            listed = rows - done.imu_listed
+            gravity = np.array(self._imu_gravities)[listed]
+            positions = np.array(self._imu_positions)[listed]
+            outputs = np.concatenate([done.imu_output[None], filtered])[rows - done.imu + 1]
+            accel = _imu_platform_accel(twist, accel, outputs, positions)
+        if len(filtered):
+            done.imu_output = filtered[-1].copy()
+        done.imu += len(filtered)
+        if len(self._imu_gravities) > 1:     # the latest one may serve the next states
+            done.imu_listed += len(self._imu_gravities) - 1
+            del self._imu_gravities[:-1], self._imu_positions[:-1]
+        return gravity, accel
 
     def _platform_batch(self, rows: np.ndarray, stamps_ns: np.ndarray) -> tuple:
         """Deferred, Kalman: twist, rate, jerk (N, 6) and gravity (N, 3) or None per state."""
@@ -1332,18 +1410,32 @@ class StabilityMonitor:
         gravity = None
         snapshots = self._platform_rows.array()
         used = rows >= 0
+        local = rows - self._resolved.platform
         if used.any() and self.settings.smoother:
             twist[used], accel[used], jerk[used], g = PlatformEstimator.smoothed_batch(
-                snapshots, rows[used], stamps_ns[used] - self._platform.origin)
+                snapshots, local[used], stamps_ns[used] - self._platform.origin)
         elif used.any():
             twist[used], accel[used], jerk[used], g = PlatformEstimator.batch_state(
-                snapshots[rows[used]], stamps_ns[used] - self._platform.origin)
+                snapshots[local[used]], stamps_ns[used] - self._platform.origin)
             if not (np.isfinite(twist[used]).all() and np.isfinite(accel[used]).all()):
                 raise DeferredOverflow('the platform filter overflowed')
             if self.settings.use_imu:
                 gravity = np.tile(self.evaluator.default_gravity, (count, 1))
                 gravity[used] = g
+        if not self.settings.smoother:
+            self._release_snapshots()
         return twist, accel, jerk, gravity
+
+    def _release_snapshots(self) -> None:
+        """Free the platform snapshots that no later state can use (Kalman, deferred)."""
+        done = self._resolved
+        wanted = [entry.state for entry in self._platform_log] + [self._odom_row]
+        keep = min((row for row in wanted if row >= 0), default=-1)
+        total = done.platform + self._platform_rows.size
+        keep = total if keep < 0 else keep
+        if keep > done.platform:
+            self._platform_rows.drop(keep - done.platform)
+            done.platform = keep
 
     def score_batch(self, batch: PreparedBatch) -> ScoredSeries:
         """Deferred mode: evaluate the states (and their predictions), run the alarm."""

@@ -516,6 +516,8 @@ class KalmanJointEstimator(JointRuns):
         self._rec_keys: list = []
         self._rec_ready: List[bool] = []
         self._rec_counted: List[bool] = []      # velocities not used are counted
+        self._rec_x = np.zeros((4, self.size))   # recorded(): the state after its last row
+        self._rec_released = False               # recorded() has given rows before
 
     def reset(self) -> None:
         """Forget all samples (the next estimates need a fresh run; the clock stays known)."""
@@ -638,13 +640,27 @@ class KalmanJointEstimator(JointRuns):
         with a restart, shows up as non-finite estimates.  ``smooth``: the
         Rauch-Tung-Striebel smoother instead (every row from all samples of its run, before
         and after it; not causal, for post-analysis).
+
+        Each call gives the rows recorded since the previous one and frees them; the filter
+        carries on from its state after the last row given, so the rows are the same however
+        the calls cut them.  The smoother needs the whole recording in one call.
+
+        Raises
+        ------
+        RuntimeError
+            If ``smooth`` is asked for after an earlier call gave rows.
+
         """
-        q = self._rec_q.array()
+        if smooth and self._rec_released:
+            raise RuntimeError('the smoother needs every recorded row in one recorded() call')
+        q = self._rec_q.take()
         rows = len(q)
         v = np.zeros_like(q)
         vrow = np.array(self._rec_vrow, dtype=np.int64)
         if (vrow >= 0).any():
-            v[vrow >= 0] = self._rec_v.array()[vrow[vrow >= 0]]
+            v[vrow >= 0] = self._rec_v.take()[vrow[vrow >= 0]]
+        else:
+            self._rec_v.take()
         interval = np.array(self._rec_interval)
         start = interval < 0.0
         transition = _transitions(np.where(start, 0.0, interval))
@@ -664,7 +680,8 @@ class KalmanJointEstimator(JointRuns):
             gates = np.where(measured, gates, np.inf)
             combined[start, :, :4] = 0.0
             states[:, :, index], gated = _linear_recursion(combined, transition, q[:, index],
-                                                           v[:, index], gates, counted)
+                                                           v[:, index], gates, counted,
+                                                           self._rec_x[:, index])
             self.velocity_rejections += gated
             if smooth:
                 smoother = [np.array(self._schedules[m][c].smoother_gains) for m in (0, 1)]
@@ -673,7 +690,14 @@ class KalmanJointEstimator(JointRuns):
                                   smoother[0][np.minimum(gain, len(smoother[0]) - 1)])
                 states[:, :, index] = _rts(states[:, :, index], c_rows, transition, start)
         self.recorded_jerk = states[:, 3]
-        return q, states[:, 1], states[:, 2], np.array(self._rec_ready, dtype=bool)
+        ready = np.array(self._rec_ready, dtype=bool)
+        if rows:
+            self._rec_x = states[-1].copy()
+            self._rec_released = True
+        for stored in (self._rec_vrow, self._rec_interval, self._rec_keys, self._rec_ready,
+                       self._rec_counted):
+            stored.clear()
+        return q, states[:, 1], states[:, 2], ready
 
 
 def _gate(measured: np.ndarray, predicted: np.ndarray, gate: float) -> Tuple[np.ndarray, int]:
@@ -722,11 +746,12 @@ def _transitions(intervals: np.ndarray) -> np.ndarray:
 
 
 def _linear_recursion(combined: np.ndarray, f: np.ndarray, q: np.ndarray, v: np.ndarray,
-                      gates: np.ndarray, counted: np.ndarray) -> Tuple[np.ndarray, int]:
+                      gates: np.ndarray, counted: np.ndarray, start: np.ndarray
+                      ) -> Tuple[np.ndarray, int]:
     """
     Return (x, velocities not used): x_k = M_k [F_k x_{k-1}; q_k; v_k], M_k = [A_k | B_k].
 
-    x is (n, 4, m), every row.
+    x is (n, 4, m), every row; x_{-1} = ``start`` (4, m).
 
     v_k is replaced by the prediction (F_k x_{k-1})[1] for a joint where it is off by more
     than ``gates[k]`` (inf: never; no velocity measured: v_k = 0 and B's second column is 0),
@@ -741,7 +766,7 @@ def _linear_recursion(combined: np.ndarray, f: np.ndarray, q: np.ndarray, v: np.
     if n == 0:
         return out, 0
     stacked = np.empty((6, m))
-    x = np.zeros((4, m))
+    x = np.array(start, dtype=float)
     for k in range(n):
         np.matmul(f[k], x, out=stacked[:4])
         stacked[4] = q[k]
@@ -750,7 +775,7 @@ def _linear_recursion(combined: np.ndarray, f: np.ndarray, q: np.ndarray, v: np.
     gated = np.flatnonzero(np.isfinite(gates))
     if len(gated) == 0:
         return out, 0
-    previous = np.concatenate([np.zeros((1, 4, m)), out[:-1]])
+    previous = np.concatenate([np.asarray(start, dtype=float)[None], out[:-1]])
     predicted = np.einsum('kj,kjm->km', f[gated, 1], previous[gated])
     failed = (np.abs(v[gated] - predicted) > gates[gated][:, None]).any(axis=1)
     if not failed.any():

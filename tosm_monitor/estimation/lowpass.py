@@ -24,13 +24,16 @@ gap restarts, warm-up) and only stores the sample; ``recorded`` then computes ev
 estimate at once (the replay tool): the recursion y_k = c_k y_{k-1} + α_k u_k, with
 c_k = exp(-2π f_c Δt_k) and α_k = 1 - c_k, is a first-order linear recurrence, solved for
 all k by a parallel prefix scan (``first_order_scan``).  The two agree to rounding
-(~1e-15 relative, tested within 1e-11), not bit for bit.
+(~1e-15 relative, tested within 1e-11), not bit for bit.  ``recorded`` may be called
+again and again (the replay does, every few thousand states, to bound its memory): each call
+gives the rows recorded since the previous one and frees them, the recursion carrying on from
+the last row it gave (``_Tail``); the rows are the same to rounding however they are cut.
 """
 
 from __future__ import annotations
 
 import math
-from typing import List, Optional, Tuple
+from typing import List, NamedTuple, Optional, Tuple
 
 import numpy as np
 
@@ -78,15 +81,29 @@ def first_order_scan(c: np.ndarray, d: np.ndarray) -> np.ndarray:
     return y
 
 
+class _Tail(NamedTuple):
+    """The last row a filter gave: where ``recorded``'s next call carries on from."""
+
+    t: float                # its time [time_unit s]
+    x: np.ndarray           # its input
+    has_slope: bool         # it continued a run (``_slopes_filtered``)
+    y: np.ndarray           # its output
+
+
 def _slopes_filtered(omega: float, t: np.ndarray, x: np.ndarray, has_slope: np.ndarray,
-                     time_unit: float) -> np.ndarray:
+                     time_unit: float, before: Optional[_Tail] = None) -> np.ndarray:
     """
     Low-passed backward differences of the rows of ``x``, as ``Differentiator`` gives them.
 
     ``has_slope[k]``: row k and row k-1 are consecutive samples of one run of the filter;
     the first such row of a run starts the low-pass at its slope.  Other rows give 0.
-    ``t`` is in units of ``time_unit`` seconds (integer nanoseconds stay exact).
+    ``t`` is in units of ``time_unit`` seconds (integer nanoseconds stay exact).  ``before``:
+    the row before the first (its output is the low-pass's state), or None.
     """
+    if before is not None:       # that row comes first, its output given
+        t = np.concatenate([np.array([before.t], dtype=t.dtype if len(t) else None), t])
+        x = np.concatenate([before.x[None, :], x])
+        has_slope = np.concatenate([[before.has_slope], has_slope])
     slope = np.zeros_like(x)
     c = np.zeros(len(t))
     alpha = np.zeros(len(t))
@@ -99,7 +116,19 @@ def _slopes_filtered(omega: float, t: np.ndarray, x: np.ndarray, has_slope: np.n
         alpha[rows] = -np.expm1(-omega * dt)
         first = rows[~has_slope[rows - 1]]
         c[first], alpha[first] = 0.0, 1.0
-    return first_order_scan(c, alpha[:, None] * slope)
+    inputs = alpha[:, None] * slope
+    if before is None:
+        return first_order_scan(c, inputs)
+    inputs[0] = before.y         # c[0] = 0: row 0 is the given output
+    return first_order_scan(c, inputs)[1:]
+
+
+def _tail(t: np.ndarray, x: np.ndarray, has_slope: np.ndarray, y: np.ndarray,
+          previous: Optional[_Tail]) -> Optional[_Tail]:
+    """Return the last row of a ``_slopes_filtered`` call (``previous`` if it had none)."""
+    if not len(t):
+        return previous
+    return _Tail(t[-1], x[-1].copy(), bool(has_slope[-1]), y[-1].copy())
 
 
 class RowBuffer:
@@ -126,25 +155,47 @@ class RowBuffer:
         """Return the rows so far, (size, width) (a view: later appends may change it)."""
         return self._data[:self.size]
 
+    def drop(self, count: int) -> None:
+        """Remove the first ``count`` rows (the others move up)."""
+        kept = self.size - count
+        self._data[:kept] = self._data[count:self.size]
+        self.size = kept
+
+    def take(self) -> np.ndarray:
+        """Return the rows so far and start afresh (the rows returned stay as they are)."""
+        rows = self._data[:self.size]
+        self._data = np.empty((256, self._data.shape[1]), dtype=self._data.dtype)
+        self.size = 0
+        return rows
+
 
 class _Recorder:
-    """Samples stored by ``record``: times [s], values, index within the filter's run."""
+    """
+    Samples stored by ``record``: times [s], values, index within the filter's run.
+
+    Rows are numbered from the first ever recorded; ``take`` releases those stored so far.
+    """
 
     def __init__(self, size: int):
         self.times: List[float] = []
         self.values = RowBuffer(size)
         self.run_index: List[int] = []
+        self.base = 0               # rows taken before the stored ones
 
     def add(self, t: float, x: np.ndarray, run_index: int) -> int:
         self.times.append(t)
         self.run_index.append(run_index)
-        return self.values.append(x)
+        return self.base + self.values.append(x)
 
-    def arrays(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def take(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return (times, values, run indices) of the stored rows, and release them."""
         # Integer times (nanoseconds) stay int64: their differences are exact.
         times = np.array(self.times)
-        return (times if times.dtype.kind == 'i' else times.astype(float),
-                self.values.array(), np.array(self.run_index, dtype=int))
+        arrays = (times if times.dtype.kind == 'i' else times.astype(float),
+                  self.values.take(), np.array(self.run_index, dtype=int))
+        self.base += len(times)
+        self.times, self.run_index = [], []
+        return arrays
 
 
 class LowPass:
@@ -169,6 +220,7 @@ class LowPass:
         self._omega = 2.0 * math.pi * float(cutoff_hz)
         self.time_unit = float(time_unit)
         self._recorder: Optional[_Recorder] = None     # made by the first record()
+        self._last: Optional[Tuple[float, np.ndarray]] = None   # recorded(): last (t, y)
         self.reset()
 
     def reset(self) -> None:
@@ -197,22 +249,33 @@ class LowPass:
         return self.value
 
     def record(self, t: float, x: np.ndarray) -> int:
-        """Store ``x`` at time ``t`` (checked as ``update``); return its row."""
+        """Store ``x`` at time ``t`` (checked as ``update``); return its row (from 0 on)."""
         x = np.asarray(x, dtype=float)
         if self._recorder is None:
             self._recorder = _Recorder(len(x))
         return self._recorder.add(t, x, self._advance(t))
 
     def recorded(self) -> np.ndarray:
-        """Return the outputs at every recorded row, (rows, size)."""
+        """Return the outputs at the rows recorded since the last call, (rows, size)."""
         if self._recorder is None:
             return np.zeros((0, 0))
-        t, x, run = self._recorder.arrays()
+        t, x, run = self._recorder.take()
+        if not len(t):
+            return x
+        last = self._last
+        if last is not None:      # the previous call's last row first: output = input
+            t = np.concatenate([np.array([last[0]], dtype=t.dtype), t])
+            x = np.concatenate([last[1][None, :], x])
+            run = np.concatenate([[0], run])
         rows = np.flatnonzero(run > 0)              # rows that continue a run
         dt = (t[rows] - t[rows - 1]) * self.time_unit
         c, alpha = np.zeros(len(t)), np.ones(len(t))
         c[rows], alpha[rows] = np.exp(-self._omega * dt), -np.expm1(-self._omega * dt)
-        return first_order_scan(c, alpha[:, None] * x)
+        y = first_order_scan(c, alpha[:, None] * x)
+        if last is not None:
+            y = y[1:]
+        self._last = (t[-1], y[-1].copy())
+        return y
 
 
 class Differentiator:
@@ -239,6 +302,7 @@ class Differentiator:
         self.time_unit = float(time_unit)
         self._omega = 2.0 * math.pi * self.cutoff_hz
         self._recorder = _Recorder(size)
+        self._tail: Optional[_Tail] = None       # recorded(): the last row it gave
         self.reset()
 
     def reset(self) -> None:
@@ -293,10 +357,12 @@ class Differentiator:
         return run_index > 0
 
     def recorded(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Return (inputs, derivatives, ready) at every recorded row."""
-        t, x, run = self._recorder.arrays()
+        """Return (inputs, derivatives, ready) at the rows recorded since the last call."""
+        t, x, run = self._recorder.take()
         ready = run > 0
-        return x, _slopes_filtered(self._omega, t, x, ready, self.time_unit), ready
+        y = _slopes_filtered(self._omega, t, x, ready, self.time_unit, self._tail)
+        self._tail = _tail(t, x, ready, y, self._tail)
+        return x, y, ready
 
 
 # Index within a run of the first sample with (q̇, q̈): the 2nd with measured velocities (q̈
@@ -362,6 +428,8 @@ class JointMotionEstimator(JointRuns):
         self._last_t: Optional[float] = None
         self._measured: Optional[bool] = None
         self._count = 0
+        # recorded(): the last row of its velocity and acceleration filters
+        self._tails: Tuple[Optional[_Tail], Optional[_Tail]] = (None, None)
 
     @property
     def cutoff_hz(self) -> float:
@@ -429,15 +497,22 @@ class JointMotionEstimator(JointRuns):
         return run_index >= _FIRST_ESTIMATE[measured]
 
     def recorded(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Return (q, q̇, q̈, ready) at every recorded row; (rows, size) arrays."""
-        t, q, run = self._recorder.arrays()
+        """Return (q, q̇, q̈, ready) at the rows recorded since the last call; (rows, size)."""
+        t, q, run = self._recorder.take()
         measured = np.array(self._measured_rows, dtype=bool)
+        measured_velocities = self._measured_velocities.take()
+        self._measured_rows = []
         omega = self._velocity._omega
         unit = self.time_unit
-        velocity = _slopes_filtered(omega, t, q, ~measured & (run >= 1), unit)
+        velocity_tail, acceleration_tail = self._tails
+        differentiated = ~measured & (run >= 1)
+        velocity = _slopes_filtered(omega, t, q, differentiated, unit, velocity_tail)
+        velocity_tail = _tail(t, q, differentiated, velocity, velocity_tail)
         if measured.any():
-            velocity[measured] = self._measured_velocities.array()[measured]
+            velocity[measured] = measured_velocities[measured]
         # q̈ exists from the first estimate on: the rows after the first velocity of a run.
         ready = run >= np.where(measured, _FIRST_ESTIMATE[True], _FIRST_ESTIMATE[False])
-        acceleration = _slopes_filtered(omega, t, velocity, ready, unit)
+        acceleration = _slopes_filtered(omega, t, velocity, ready, unit, acceleration_tail)
+        self._tails = (velocity_tail,
+                       _tail(t, velocity, ready, acceleration, acceleration_tail))
         return q, velocity, acceleration, ready
