@@ -104,6 +104,7 @@ test: test-venv
 bench: test-venv
 	$(PY) bench/core.py
 	$(PY) bench/replay.py
+	$(PY) bench/replay_memory.py
 	$(PY) bench/workspace.py
 	$(PY) bench/latency.py
 	$(PY) bench/governor.py

@@ -74,3 +74,66 @@ def test_joint_states_stamped_alike_count_once_per_margin():
     margins = stamps[:-1]
     cover = _recorder(stamps).result(np.array(margins) * MS, 0.1)
     assert cover['joint_states'] == 20 and cover['with_margin'] == 19
+
+
+def _reference(ns, causes, names, margin_ns, max_gap):
+    """Return the coverage of every joint state at once, as the whole-bag replay did."""
+    from collections import Counter
+    ns, causes = np.asarray(ns, np.int64), np.asarray(causes)
+    margins, per_margin = np.unique(np.asarray(margin_ns, dtype=np.int64), return_counts=True)
+    stamps, per_stamp = np.unique(ns, return_counts=True)
+    _, at_margin, at_stamp = np.intersect1d(margins, stamps, return_indices=True)
+    with_margin = int(np.minimum(per_margin[at_margin], per_stamp[at_stamp]).sum())
+    start, end = min(int(ns.min()), int(margins[0])), max(int(ns.max()), int(margins[-1]))
+    edges = np.concatenate([[start], margins, [end]])
+    intervals = np.diff(edges)
+    limit = round(max_gap * 1e9)
+    long = np.flatnonzero(intervals > limit)
+    covered = int(intervals.sum() - intervals[long].sum())
+    lost = ~np.isin(ns, margins)
+    order = np.argsort(ns[lost], kind='stable')
+    lost_ns, lost_causes = ns[lost][order], causes[lost][order]
+    every = np.sort(ns)
+    gaps = []
+    for k in long.tolist():
+        low, high = int(edges[k]), int(edges[k + 1])
+        inside = slice(np.searchsorted(lost_ns, low, 'left' if k == 0 else 'right'),
+                       np.searchsorted(lost_ns, high, 'right'))
+        counted = Counter(lost_causes[inside].tolist())
+        found = [names[code] or NON_FINITE for code, _ in counted.most_common(1)]
+        inner = every[np.searchsorted(every, low):np.searchsorted(every, high, 'right')]
+        hole = int(np.diff(np.concatenate([[low], inner, [high]])).max())
+        if hole > limit or not found:
+            found.insert(0, f'no joint states for {hole * 1e-9:.2f} s')
+        gaps.append((low * 1e-9, high * 1e-9, ' and '.join(found), sum(counted.values())))
+    return with_margin, covered / (end - start), gaps
+
+
+@pytest.mark.parametrize('seed', range(6))
+def test_settling_in_chunks_gives_the_coverage_of_the_whole(seed):
+    """Streamed coverage (runs, lost joint states kept only outside them) equals the whole."""
+    rng = np.random.default_rng(seed)
+    names = ['', 'odometry stale', 'rejected: out_of_order', 'warming up']
+    stamps = np.cumsum(rng.choice([10, 10, 10, 9, 11, 0, 150, 400], 3000, p=[
+        0.3, 0.2, 0.2, 0.1, 0.1, 0.05, 0.03, 0.02])) * MS
+    stamps[rng.random(len(stamps)) < 0.02] -= 300 * MS            # out of order
+    causes = rng.choice(4, len(stamps), p=[0.8, 0.1, 0.05, 0.05])
+    slow = (stamps // (2000 * MS)) % 3 == 1                       # long spans without margins
+    causes[slow & (rng.random(len(stamps)) < 0.9)] = 1
+    gives = (causes == 0) & (rng.random(len(stamps)) < 0.97)      # the rest: non-finite
+    joints = CoverageRecorder(0.1)
+    cuts = np.sort(rng.choice(len(stamps), 25, replace=False))
+    pending = []
+    for k, (ns, code) in enumerate(zip(stamps.tolist(), causes.tolist())):
+        joints.add(ns, ns + 2 * MS, names[code])
+        if gives[k]:
+            pending.append(ns)
+        if k in cuts:
+            joints.settle(np.array(pending, np.int64))
+            pending = []
+    cover = joints.result(np.array(pending, np.int64), 0.1)
+    with_margin, share, gaps = _reference(stamps, causes, names, stamps[gives], 0.1)
+    assert cover['with_margin'] == with_margin and cover['joint_states'] == len(stamps)
+    assert cover['time_share'] == pytest.approx(share, rel=1e-12)
+    assert len(gaps) >= 5
+    assert [(g['start'], g['end'], g['cause'], g['joint_states']) for g in cover['gaps']] == gaps

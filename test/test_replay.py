@@ -1444,3 +1444,34 @@ def test_long_bag_names_are_printed_whole(tmp_path):
     run = run_replay(tmp_path / 'out', bag)
     row = next(line for line in run.out.splitlines() if line.startswith(name))
     assert row.split()[1] == 'reference_dual_arm'
+
+
+@pytest.mark.parametrize('chunk', [61, 200])
+def test_scoring_in_chunks_gives_the_scores_of_the_whole_bag(tmp_path, monkeypatch, bundled,
+                                                             chunk):
+    """
+    Bounded memory: the replay scores every ``_CHUNK`` joint states and keeps nothing of them.
+
+    Cut into chunks (filters and alarm carried on), every bundled bag gives the summary and
+    time series of one chunk (the bundled bags are shorter than the default chunk); the fleet
+    partition holds the CSV's rows.
+    """
+    monkeypatch.setattr(replay, '_CHUNK', chunk)
+    run = run_replay(tmp_path / 'out', BAGS, plot=True)
+    assert run.code == bundled.code
+    assert sum(run.summary(name)['samples_evaluated'] > 2 * chunk for name in ROBOTS) >= 4
+    for name in ROBOTS:
+        got, want = run.summary(name), bundled.summary(name)
+        assert_summaries_equivalent(got, want, ignore=('seconds_to_score', 'outputs'))
+        assert_timeseries_equivalent(run.csv(name), bundled.csv(name))
+        assert (run.output / name / 'plot.png').stat().st_size > 20_000
+        assert not list((run.output / name).glob('.*partial'))
+    import pyarrow.parquet as pq
+    parts = list((run.output / 'fleet' / 'timeseries').glob('robot=*/day=*/bag=*/*.parquet'))
+    assert len(parts) == len(ROBOTS)
+    for part in parts:
+        name = part.parent.name.split('=', 1)[1]
+        rows = pq.read_table(part)
+        series = run.timeseries(name)
+        np.testing.assert_array_equal(rows.column('margin').to_numpy(), series['margin'])
+        assert rows.column('alarm').to_pylist() == list(series['alarm'])

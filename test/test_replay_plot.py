@@ -1,16 +1,62 @@
-"""The replay plot's drawing rules: levels shaded as they were, gaps unbridged, long bags."""
+"""
+The replay plot's drawing rules and the digest it draws from (``series_digest``).
+
+Levels shaded as they were, gaps unbridged, long bags as an envelope; fed in chunks, the
+digest's figures are those of the whole series.
+"""
 
 import numpy as np
+import pytest
 from tosm_monitor import plots
+from tosm_monitor.alarms import AlarmLevel
+from tosm_monitor.monitor import ScoredSeries
+from tosm_monitor.series_digest import SeriesDigest
+from tosm_monitor.stability import StabilityResult
+
+
+def _series(t, phi, levels, axes=None, predicted=None) -> ScoredSeries:
+    """Return a series of two-axis states with margins ``phi`` (axis 2 at 1 - φ)."""
+    n = len(t)
+    margins = np.column_stack([phi, 1.0 - phi])
+    axes = np.zeros(n, int) if axes is None else axes
+    zeros = np.zeros(n)
+    result = StabilityResult(100 * margins, margins, np.asarray(phi, float), axes,
+                             np.zeros((n, 2, 3)), np.zeros((n, 6)), np.zeros((n, 3)), zeros,
+                             np.ones(n, bool))
+    prediction = time_left = None
+    if predicted is not None:
+        prediction = StabilityResult(100 * margins, margins, np.asarray(predicted, float), axes,
+                                     np.zeros((n, 2, 3)), np.zeros((n, 6)), np.zeros((n, 3)),
+                                     zeros, np.ones(n, bool))
+        time_left = np.where(np.asarray(predicted) < 0.1, 0.5, np.inf)
+    return ScoredSeries(np.asarray(t, float), [None] * n, result,
+                        np.asarray(levels, np.int64), [], zeros, zeros, np.zeros((n, 1)),
+                        prediction, time_left, 0.2 if predicted is not None else 0.0)
+
+
+def _fed(series: ScoredSeries, cuts, points: int = 4000) -> SeriesDigest:
+    digest = SeriesDigest(0.1, 0.1, 2, points)
+    edges = [0] + list(cuts) + [len(series)]
+    for a, b in zip(edges[:-1], edges[1:]):
+        rows = np.arange(a, b)
+        part = _series(series.stamp[rows], series.result.margin[rows], series.level[rows],
+                       series.result.critical_axis[rows],
+                       None if series.predicted is None else series.predicted.margin[rows])
+        digest.add(part)
+    return digest
 
 
 def test_each_span_is_shaded_in_the_level_it_had():
     """An episode that is WARN, then CRITICAL, then WARN is three spans, not one red one."""
     t = np.arange(10.0)
     levels = np.array([0, 1, 1, 2, 2, 2, 1, 0, 0, 1])
-    assert plots._level_spans(t, levels) == [(1.0, 3.0, 'WARN'), (3.0, 6.0, 'CRITICAL'),
-                                             (6.0, 7.0, 'WARN'), (9.0, 9.0, 'WARN')]
-    assert plots._level_spans(t, np.zeros(10, int)) == []
+    series = _series(t, np.full(10, 0.5), levels)
+    for cuts in ([], [1], [3, 4], [6, 7, 9], range(1, 10)):
+        spans = _fed(series, cuts).plot_data().level_spans
+        assert spans == [(1.0, 3.0, 'WARN'), (3.0, 6.0, 'CRITICAL'), (6.0, 7.0, 'WARN'),
+                         (9.0, 9.0, 'WARN')], cuts
+    assert _fed(_series(t, np.full(10, 0.5), np.zeros(10, int)), [4]).plot_data(
+    ).level_spans == []
 
 
 def test_no_line_bridges_an_interval_over_max_gap():
@@ -26,11 +72,50 @@ def test_no_line_bridges_an_interval_over_max_gap():
 
 
 def test_a_long_series_is_drawn_as_its_envelope():
-    """An hour at 500 Hz: 2,000 bins that keep every bin's least and largest φ."""
+    """An hour at 500 Hz, in chunks: at most 4,000 bins that keep every bin's extremes."""
     t = np.arange(1_800_000) / 500.0
     phi = 0.5 + 0.3 * np.sin(t / 60.0)
     phi[1_234_567] = -0.2                              # one dip must survive the binning
-    mid, low, high = plots._envelope(t, phi, 2000)
-    assert len(mid) == len(low) == len(high) == 2000
-    assert low.min() == -0.2 and high.max() == phi.max()
-    assert np.all(low <= high) and np.all(np.diff(mid) > 0)
+    data = _fed(_series(t, phi, np.zeros(len(t), int)), range(16384, len(t), 16384)
+                ).plot_data()
+    assert data.long and 2000 <= len(data.t) <= 4000
+    assert len(data.margin_low) == len(data.margin_high) == len(data.worst_t) == len(data.t)
+    assert data.margin_low.min() == -0.2 and data.margin_high.max() == phi.max()
+    assert data.minimum == (t[1_234_567], -0.2, 1) and data.highest == pytest.approx(1.2)
+    assert np.all(data.margin_low <= data.margin_high) and np.all(np.diff(data.t) > 0)
+    assert data.t[0] < 10.0 and data.t[-1] > t[-1] - 10.0
+    short = _fed(_series(t[:4000], phi[:4000], np.zeros(4000, int)), [1000]).plot_data()
+    assert not short.long
+    np.testing.assert_array_equal(short.t, t[:4000])
+    np.testing.assert_array_equal(short.margin_low, phi[:4000])
+
+
+@pytest.mark.parametrize('seed', range(4))
+def test_the_digest_in_chunks_gives_the_figures_of_the_whole(seed):
+    rng = np.random.default_rng(seed)
+    n = 3000
+    t = np.cumsum(rng.choice([0.002, 0.002, 0.5], n, p=[0.5, 0.49, 0.01]))
+    phi = 0.5 + 0.45 * np.sin(t * 3.0) + rng.normal(0, 0.01, n)
+    levels = np.where(phi < 0.1, 2, np.where(phi < 0.3, 1, 0))
+    axes = rng.integers(0, 2, n)
+    series = _series(t, phi, levels, axes, predicted=phi - 0.05)
+    whole = _fed(series, []).summary()
+    assert len(whole['episodes']) >= 4
+    for cuts in (np.sort(rng.choice(np.arange(1, n), 30, replace=False)), range(1, n, 7)):
+        part = _fed(series, cuts).summary()
+        for key in ('time_in_warn', 'time_in_critical'):
+            assert part[key] == pytest.approx(whole[key], rel=1e-12)
+            part[key] = whole[key]
+        assert part == whole
+    # against the definitions, directly
+    dt = np.minimum(np.diff(t), 0.1)
+    assert whole['time_in_warn'] == pytest.approx(dt[levels[:-1] == 1].sum(), rel=1e-12)
+    assert whole['min_margin'] == phi.min() and whole['max_level'] == 'CRITICAL'
+    assert whole['min_margin_time'] == t[np.argmin(phi)]
+    assert whole['critical_axis_histogram'] == {'1': int((axes == 0).sum()),
+                                                '2': int((axes == 1).sum())}
+    active = levels > AlarmLevel.OK
+    starts = np.flatnonzero(active & ~np.concatenate([[False], active[:-1]]))
+    assert [e['start'] for e in whole['episodes']] == t[starts].tolist()
+    assert whole['prediction']['min_predicted_margin'] == pytest.approx(phi.min() - 0.05)
+    assert whole['prediction']['first_critical_time'] == t[np.flatnonzero(phi <= 0.1)[0]]

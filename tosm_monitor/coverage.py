@@ -14,13 +14,19 @@ Pure bookkeeping (numpy), used by the replay.  Definitions (README, "Coverage"):
 * each gap's cause is the most frequent reason its joint states got no margin, preceded by
   ``no joint states for T s`` where the recording itself has none for longer than
   ``max_gap`` inside it.
+
+Streamed (the replay settles the joint states read so far each time it has scored them,
+every few thousand states): the margins are kept as *runs* (stamps no more than ``max_gap``
+apart), the joint states read as runs too (for the holes), and of the joint states without a
+margin only those outside every run of margins — the others can never fall in a gap, as more
+margins only shorten gaps.  Memory grows with the gaps, not with the recording.
 """
 
 from __future__ import annotations
 
 from array import array
 from collections import Counter
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -29,26 +35,82 @@ __all__ = ['CoverageRecorder', 'NO_JOINT_STATES', 'NON_FINITE', 'shortfall']
 NO_JOINT_STATES = 'no joint states'
 NON_FINITE = 'no margin: non-finite state'
 _UNPLACED = -(2 ** 63)         # a joint state whose stamp is unknown (it did not decode)
+_EMPTY = np.zeros(0, np.int64)
+
+
+class _Runs:
+    """
+    A set of stamps [ns] as runs: (first, last) of stamps no more than ``limit`` apart.
+
+    Merging runs of two sets gives the runs of their union (a point added only shortens the
+    intervals around it), so the set can be grown chunk by chunk.
+    """
+
+    def __init__(self, limit: int):
+        self.limit = limit
+        self.low, self.high = _EMPTY, _EMPTY
+
+    def add(self, stamps: np.ndarray) -> None:
+        """Add stamps (any order, repeats allowed)."""
+        if not len(stamps):
+            return
+        stamps = np.unique(stamps)
+        cut = np.flatnonzero(np.diff(stamps) > self.limit) + 1
+        low = np.concatenate([self.low, stamps[np.concatenate([[0], cut])]])
+        high = np.concatenate([self.high, stamps[np.concatenate([cut - 1, [len(stamps) - 1]])]])
+        order = np.argsort(low, kind='stable')
+        low, high = low[order], high[order]
+        reach = np.maximum.accumulate(high)       # the furthest stamp of the runs so far
+        start = np.concatenate([[True], low[1:] - reach[:-1] > self.limit])
+        first = np.flatnonzero(start)
+        self.low = low[first]
+        self.high = np.maximum.reduceat(high, first)
+
+    def covers(self, stamps: np.ndarray) -> np.ndarray:
+        """Return, per stamp, whether it lies within a run (ends included)."""
+        at = np.searchsorted(self.low, stamps, 'right') - 1
+        return (at >= 0) & (stamps <= self.high[np.maximum(at, 0)]) if len(self.low) else (
+            np.zeros(len(stamps), bool))
+
+    def largest_hole(self, low: int, high: int) -> int:
+        """Return the longest interval without a stamp inside [low, high] (both stamps)."""
+        inside = (self.high >= low) & (self.low <= high)
+        holes = self.low[inside][1:] - self.high[inside][:-1]
+        return int(holes.max()) if len(holes) else 0
 
 
 class CoverageRecorder:
     """
     Every joint state read: its stamp, its log time and why it gave no state.
 
-    ``result`` compares them with the margins; ``log_times`` tells when each margin's input
-    was logged.  Kept in arrays (18 bytes per joint state), causes as indices into a short
-    list.
+    ``settle`` compares the joint states read since its last call with the margins they
+    gave; ``result`` reports the coverage.  ``log_times`` (with ``keep_log_times``: the scored
+    bag needs them) tells when each margin's input was logged.
+
+    Parameters
+    ----------
+    max_gap
+        The gap rule [s] (the node's ``max_gap``).
+    keep_log_times
+        Keep every joint state's stamp and log time (18 bytes each) for ``log_times``.
+
     """
 
-    def __init__(self):
-        self._ns = array('q')
-        self._log = array('q')
-        self._cause = array('H')
+    def __init__(self, max_gap: float = 0.1, keep_log_times: bool = False):
+        self._limit = round(max_gap * 1e9)
+        self._keep = keep_log_times
+        self._ns, self._log, self._cause = array('q'), array('q'), array('H')  # unsettled
+        self._all_ns, self._all_log = array('q'), array('q')                 # keep_log_times
         self._causes: List[str] = ['']          # index 0: the state was recorded
         self._index: Dict[str, int] = {'': 0}
+        self._total = self._with_margin = 0
+        self._span: Optional[Tuple[int, int]] = None        # placed stamps' (min, max)
+        self._margins = _Runs(self._limit)
+        self._placed = _Runs(self._limit)
+        self._lost_ns, self._lost_cause = _EMPTY, np.zeros(0, np.uint16)
 
     def __len__(self) -> int:
-        return len(self._ns)
+        return self._total + len(self._ns)
 
     def add(self, stamp_ns: Optional[int], log_ns: int, cause: str = '') -> None:
         """
@@ -61,7 +123,7 @@ class CoverageRecorder:
         log_ns
             When the recorder logged it [ns].
         cause
-            Why it gave no state ('' if it did, or may have: ``result`` finds out).
+            Why it gave no state ('' if it did, or may have: ``settle`` finds out).
 
         """
         code = self._index.get(cause)
@@ -72,80 +134,114 @@ class CoverageRecorder:
         self._log.append(int(log_ns))
         self._cause.append(code)
 
+    def settle(self, margin_ns: np.ndarray) -> None:
+        """
+        Match the joint states read since the last call with their margins, at ``margin_ns``.
+
+        Every margin comes from a joint state read since then (the replay calls this after
+        scoring all the states recorded so far).
+        """
+        ns = np.frombuffer(self._ns, dtype=np.int64) if len(self._ns) else _EMPTY
+        causes = (np.frombuffer(self._cause, dtype=np.uint16) if len(self._cause)
+                  else np.zeros(0, np.uint16))
+        if self._keep:
+            self._all_ns.extend(self._ns)
+            self._all_log.extend(self._log)
+        margins, per_margin = np.unique(np.asarray(margin_ns, dtype=np.int64),
+                                        return_counts=True)
+        self._total += len(ns)
+        placed = ns != _UNPLACED
+        ns, causes = ns[placed], causes[placed]
+        # with a margin: per stamp, as many as there are margins there (two per-arm
+        # publishers stamping alike give two joint states and two margins)
+        stamps, per_stamp = np.unique(ns, return_counts=True)
+        _, at_margin, at_stamp = np.intersect1d(margins, stamps, return_indices=True)
+        self._with_margin += int(np.minimum(per_margin[at_margin], per_stamp[at_stamp]).sum())
+        if len(ns):
+            low, high = int(ns.min()), int(ns.max())
+            if self._span is not None:
+                low, high = min(low, self._span[0]), max(high, self._span[1])
+            self._span = (low, high)
+        self._placed.add(ns)
+        self._margins.add(margins)
+        lost = ~np.isin(ns, margins)
+        lost_ns = np.concatenate([self._lost_ns, ns[lost]])
+        lost_cause = np.concatenate([self._lost_cause, causes[lost]])
+        outside = ~self._margins.covers(lost_ns)     # inside a run: never in a gap
+        self._lost_ns, self._lost_cause = lost_ns[outside], lost_cause[outside]
+        self._ns, self._log, self._cause = array('q'), array('q'), array('H')
+
     def log_times(self, stamp_ns: np.ndarray) -> np.ndarray:
         """
         Return, for each stamp [ns], the latest log time [ns] of a joint state stamped so.
 
         A margin exists once its last input has arrived: with two publishers stamping alike,
-        the later one.  A stamp no joint state has gets its own value.
+        the later one.  A stamp no joint state has gets its own value.  Needs
+        ``keep_log_times`` (else every stamp gets its own value).
         """
         stamps = np.asarray(stamp_ns, dtype=np.int64)
-        if not len(self._ns):
+        ns = np.concatenate([np.frombuffer(a, dtype=np.int64) for a in (self._all_ns, self._ns)
+                             if len(a)] or [_EMPTY])
+        log = np.concatenate([np.frombuffer(a, dtype=np.int64) for a in (self._all_log,
+                                                                         self._log)
+                              if len(a)] or [_EMPTY])
+        if not len(ns):
             return stamps.copy()
-        ns = np.frombuffer(self._ns, dtype=np.int64)
-        log = np.frombuffer(self._log, dtype=np.int64)
         order = np.lexsort((log, ns))            # by stamp, then log time
         ns, log = ns[order], log[order]
         at = np.searchsorted(ns, stamps, 'right') - 1
         found = (at >= 0) & (ns[np.maximum(at, 0)] == stamps)
         return np.where(found, log[np.maximum(at, 0)], stamps)
 
-    def result(self, margin_ns: np.ndarray, max_gap: float) -> Dict[str, Any]:
+    def result(self, margin_ns: Optional[np.ndarray] = None,
+               max_gap: Optional[float] = None) -> Dict[str, Any]:
         """
-        Return the coverage of the margins at ``margin_ns`` [ns] (see the module docstring).
+        Return the coverage (see the module docstring); ``margin_ns``: settle them first.
 
         Times in the result are seconds (float, from the stamps); ``gaps`` lists each gap's
         ``start``, ``end``, ``duration`` [s], ``cause`` and ``joint_states`` (those inside it
-        without a margin).
+        without a margin).  ``max_gap`` [s], if given, replaces the recorder's.
         """
-        ns = np.frombuffer(self._ns, dtype=np.int64) if len(self._ns) else np.zeros(0, np.int64)
-        causes = (np.frombuffer(self._cause, dtype=np.uint16) if len(self._cause)
-                  else np.zeros(0, np.uint16))
-        margins, per_margin = np.unique(np.asarray(margin_ns, dtype=np.int64),
-                                        return_counts=True)
-        total = int(len(ns))
-        # joint states with a margin: per stamp, as many as there are margins there (two
-        # per-arm publishers stamping alike give two joint states and two margins)
-        stamps, per_stamp = np.unique(ns[ns != _UNPLACED], return_counts=True)
-        _, at_margin, at_stamp = np.intersect1d(margins, stamps, return_indices=True)
-        with_margin = int(np.minimum(per_margin[at_margin], per_stamp[at_stamp]).sum())
+        if max_gap is not None and round(max_gap * 1e9) != self._limit:
+            if self._total:
+                raise ValueError('max_gap changed after joint states were settled')
+            self._limit = round(max_gap * 1e9)
+            self._margins, self._placed = _Runs(self._limit), _Runs(self._limit)
+        if margin_ns is not None or len(self._ns):
+            self.settle(_EMPTY if margin_ns is None else margin_ns)
+        total, with_margin = self._total, self._with_margin
         report: Dict[str, Any] = {'joint_states': total, 'with_margin': with_margin,
                                   'states_share': with_margin / total if total else 0.0,
                                   'time_share': 0.0, 'span': 0.0, 'gaps': []}
-        placed = ns[ns != _UNPLACED]
-        placed_causes = causes[ns != _UNPLACED]
-        if not len(placed):
+        if self._span is None:
             return report
-        start, end = int(placed.min()), int(placed.max())
+        start, end = self._span
+        runs = self._margins
         if with_margin:
-            start, end = min(start, int(margins[0])), max(end, int(margins[-1]))
+            start, end = min(start, int(runs.low[0])), max(end, int(runs.high[-1]))
         report.update({'start': start * 1e-9, 'end': end * 1e-9, 'span': (end - start) * 1e-9})
-        edges = np.concatenate([[start], margins, [end]])
-        intervals = np.diff(edges)
-        limit = round(max_gap * 1e9)
-        long = np.flatnonzero(intervals > limit)
+        # the intervals between margins longer than max_gap: between runs, and at the ends
+        edges = np.concatenate([[start], np.ravel(np.column_stack([runs.low, runs.high])),
+                                [end]])
+        low, high = edges[0::2], edges[1::2]          # the intervals between runs
+        long = np.flatnonzero(high - low > self._limit)
         span = end - start
-        covered = int(intervals.sum() - intervals[long].sum())
+        covered = span - int((high[long] - low[long]).sum())
         report['time_share'] = covered / span if span > 0 else float(with_margin > 0)
-        # the joint states without a margin, in stamp order, with their causes
-        lost = ~np.isin(placed, margins)
-        order = np.argsort(placed[lost], kind='stable')
-        lost_ns = placed[lost][order]
-        lost_causes = placed_causes[lost][order]
-        every = np.sort(placed)
+        order = np.argsort(self._lost_ns, kind='stable')
+        lost_ns, lost_causes = self._lost_ns[order], self._lost_cause[order]
         for k in long.tolist():
-            low, high = int(edges[k]), int(edges[k + 1])
-            inside = slice(np.searchsorted(lost_ns, low, 'left' if k == 0 else 'right'),
-                           np.searchsorted(lost_ns, high, 'right'))
+            a, b = int(low[k]), int(high[k])
+            inside = slice(np.searchsorted(lost_ns, a, 'left' if k == 0 else 'right'),
+                           np.searchsorted(lost_ns, b, 'right'))
             counted = Counter(lost_causes[inside].tolist())
             causes = [self._causes[code] or NON_FINITE for code, _ in counted.most_common(1)]
             # a hole in the recording itself: no joint state for longer than max_gap
-            stamps = every[np.searchsorted(every, low):np.searchsorted(every, high, 'right')]
-            hole = int(np.diff(np.concatenate([[low], stamps, [high]])).max())
-            if hole > limit or not causes:
+            hole = self._placed.largest_hole(a, b)
+            if hole > self._limit or not causes:
                 causes.insert(0, f'{NO_JOINT_STATES} for {hole * 1e-9:.2f} s')
-            report['gaps'].append({'start': low * 1e-9, 'end': high * 1e-9,
-                                   'duration': (high - low) * 1e-9, 'cause': ' and '.join(causes),
+            report['gaps'].append({'start': a * 1e-9, 'end': b * 1e-9,
+                                   'duration': (b - a) * 1e-9, 'cause': ' and '.join(causes),
                                    'joint_states': int(sum(counted.values()))})
         return report
 

@@ -30,8 +30,8 @@ from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
-__all__ = ['available', 'bag_partition', 'FLEET_FOLDER', 'score_with_dask', 'write_bag_tables',
-           'write_timeseries']
+__all__ = ['available', 'bag_partition', 'FLEET_FOLDER', 'score_with_dask', 'TimeseriesWriter',
+           'write_bag_tables']
 
 FLEET_FOLDER = 'fleet'
 TIMESERIES_OUTPUT = f'../{FLEET_FOLDER}/timeseries'    # as listed in a report's outputs
@@ -77,25 +77,60 @@ def _timestamps(seconds: Sequence[float]):
     return pyarrow.array(ns, pyarrow.timestamp('ns', tz='UTC'))
 
 
-def write_timeseries(fleet: Path, report: Dict[str, Any], bag: str, stamp_ns: np.ndarray,
-                     columns: Sequence[str], numbers: np.ndarray, axes: Sequence[int],
-                     levels: Sequence[str]) -> None:
-    """
-    Write one bag's time series partition.
-
-    ``columns`` are the CSV's (``time``, ``margin``, ``critical_axis``, ``alarm``, then the
-    float columns of ``numbers`` after its first, φ).
-    """
+def _timeseries_table(stamp_ns: np.ndarray, columns: Sequence[str], numbers: np.ndarray,
+                      axes: Sequence[int], levels: Sequence[str]):
+    """Return rows of the time series as a pyarrow table (the CSV's columns)."""
     import pyarrow
-    import pyarrow.parquet
     data = {'time': pyarrow.array(np.asarray(stamp_ns, dtype=np.int64),
                                   pyarrow.timestamp('ns', tz='UTC')),
             'margin': numbers[:, 0],
             'critical_axis': pyarrow.array(axes, pyarrow.int16()),
             'alarm': pyarrow.array(levels, pyarrow.string()).dictionary_encode()}
     data.update({c: numbers[:, k + 1] for k, c in enumerate(columns[4:])})
-    folder = _replace(fleet, 'timeseries', report, bag)
-    pyarrow.parquet.write_table(pyarrow.table(data), folder / 'part-0.parquet')
+    return pyarrow.table(data)
+
+
+class TimeseriesWriter:
+    """
+    One bag's time series partition, written chunk by chunk (``add``), placed by ``finish``.
+
+    The rows go to a file in the bag's output folder; ``finish`` moves it into the dataset,
+    under the robot and day the finished summary names (``discard`` removes it).
+    ``columns`` are the CSV's (``time``, ``margin``, ``critical_axis``, ``alarm``, then the
+    float columns of each chunk's ``numbers`` after its first, φ).
+    """
+
+    def __init__(self, folder: Path, columns: Sequence[str]):
+        self.path = folder / '.timeseries.parquet.partial'
+        self.columns = list(columns)
+        self._writer = None
+
+    def add(self, stamp_ns: np.ndarray, numbers: np.ndarray, axes: Sequence[int],
+            levels: Sequence[str]) -> None:
+        """Append rows."""
+        import pyarrow.parquet
+        table = _timeseries_table(stamp_ns, self.columns, numbers, axes, levels)
+        if self._writer is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._writer = pyarrow.parquet.ParquetWriter(self.path, table.schema)
+        self._writer.write_table(table)        # one row group per chunk, its own dictionary
+
+    def finish(self, fleet: Path, report: Dict[str, Any], bag: str) -> bool:
+        """Move the rows into the dataset; return False if there were none."""
+        if self._writer is None:
+            return False
+        self._writer.close()
+        self._writer = None
+        folder = _replace(fleet, 'timeseries', report, bag)
+        self.path.replace(folder / 'part-0.parquet')
+        return True
+
+    def discard(self) -> None:
+        """Forget the rows written."""
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+        self.path.unlink(missing_ok=True)
 
 
 def write_bag_tables(fleet: Path, report: Dict[str, Any], bag: str) -> None:

@@ -18,27 +18,14 @@ from typing import Any, Dict, Optional, Sequence, Tuple
 from matplotlib.figure import Figure
 import numpy as np
 from tosm_monitor.acceleration_limits import AdmissibleSet
-from tosm_monitor.monitor import ScoredSeries
 from tosm_monitor.robot import RobotModel
+from tosm_monitor.series_digest import PlotData
 from tosm_monitor.stability import StabilityEvaluator, StabilityResult
 
 __all__ = ['AxisView', 'DroppedContact', 'PolygonView', 'plot_replay', 'plot_support_polygon',
            'plot_sweeps', 'plot_workspace', 'support_polygon_view']
 
 _LEVEL_COLOURS = {'WARN': '#f5c400', 'CRITICAL': '#e03030'}
-
-
-_PLOT_POINTS = 4000      # a longer series is drawn as its per-bin envelope (min and max)
-
-
-def _level_spans(t: np.ndarray, levels: np.ndarray) -> Sequence[Tuple[float, float, str]]:
-    """Return (start, end, level name) of each run of one alarm level above OK."""
-    names = {1: 'WARN', 2: 'CRITICAL'}
-    change = np.flatnonzero(np.diff(levels)) + 1
-    starts = np.concatenate([[0], change])
-    ends = np.concatenate([change, [len(levels)]])
-    return [(float(t[a]), float(t[min(b, len(t) - 1)]), names[int(levels[a])])
-            for a, b in zip(starts.tolist(), ends.tolist()) if int(levels[a]) in names]
 
 
 def _broken(t: np.ndarray, values: np.ndarray, max_gap: float) -> Tuple[np.ndarray, np.ndarray]:
@@ -50,49 +37,37 @@ def _broken(t: np.ndarray, values: np.ndarray, max_gap: float) -> Tuple[np.ndarr
             np.insert(values.astype(float), cut, np.nan, axis=0))
 
 
-def _envelope(t: np.ndarray, values: np.ndarray, bins: int) -> Tuple[np.ndarray, ...]:
-    """Return each bin's mid time, min and max of ``values`` (N,) or (N, K) over ``bins``."""
-    edges = np.linspace(0, len(t), bins + 1).astype(int)
-    starts = edges[:-1][np.diff(edges) > 0]
-    return (np.add.reduceat(t, starts) / np.diff(np.append(starts, len(t))),
-            np.minimum.reduceat(values, starts, axis=0),
-            np.maximum.reduceat(values, starts, axis=0))
-
-
-def plot_replay(path: Path, series: ScoredSeries, report: Dict[str, Any],
+def plot_replay(path: Path, data: PlotData, report: Dict[str, Any],
                 evaluator: StabilityEvaluator) -> None:
     """
     Draw φ over time with threshold bands and alarm levels, φ_i, and the critical axis.
 
     Each span is shaded in the alarm level it had (WARN, CRITICAL), the gaps without a margin
     (``report['coverage']``) in grey, and no line bridges an interval over ``max_gap``; a
-    series longer than ``_PLOT_POINTS`` is drawn as its envelope (the least φ of each bin as
-    the line, the band to the largest shaded), and the title names an error (a damaged bag).
+    long series (``data.long``) is drawn as its envelope (the least φ of each bin as the
+    line, the band to the largest shaded), and the title names an error (a damaged bag).
 
     Parameters
     ----------
     path
         PNG file to write.
-    series
-        The evaluated states, in time order.
+    data
+        The points to draw (``series_digest.SeriesDigest.plot_data``).
     report
         The bag's summary (start, coverage, minimum, thresholds, errors).
     evaluator
         The core (for the axis endpoints in the legend).
 
     """
-    t0 = float(report.get('start', series.stamp[0]))
-    t = series.stamp - t0
-    margin = series.result.margin
-    margins = series.result.margins
-    axis = series.result.critical_axis + 1
+    t0 = float(report.get('start', data.t[0]))
+    t = data.t - t0
     warn, critical = report.get('warn_threshold'), report.get('critical_threshold')
     max_gap = float(((report.get('settings') or {}).get('estimator') or {}).get('max_gap', 0.1))
     fig = Figure(figsize=(11, 8))
     ax_phi, ax_axes, ax_crit = fig.subplots(3, 1, sharex=True,
                                             gridspec_kw={'height_ratios': [3, 2, 1]})
-    low = min(float(margin.min()), critical if critical is not None else 0.0) - 0.1
-    high = max(float(margins.max()), 1.0) + 0.1
+    low = min(data.minimum[1], critical if critical is not None else 0.0) - 0.1
+    high = max(data.highest, 1.0) + 0.1
     if warn is not None and critical is not None:
         ax_phi.axhspan(low, critical, color=_LEVEL_COLOURS['CRITICAL'], alpha=0.12, lw=0)
         ax_phi.axhspan(critical, warn, color=_LEVEL_COLOURS['WARN'], alpha=0.12, lw=0)
@@ -100,34 +75,32 @@ def plot_replay(path: Path, series: ScoredSeries, report: Dict[str, Any],
                        label=f'warn {warn:g}')
         ax_phi.axhline(critical, color=_LEVEL_COLOURS['CRITICAL'], lw=1, ls='--',
                        label=f'critical {critical:g}')
-    for start, end, level in _level_spans(t, np.asarray(series.level)):
+    for start, end, level in data.level_spans:
         for ax in (ax_phi, ax_axes, ax_crit):
-            ax.axvspan(start, end, color=_LEVEL_COLOURS[level], alpha=0.25, lw=0)
+            ax.axvspan(start - t0, end - t0, color=_LEVEL_COLOURS[level], alpha=0.25, lw=0)
     gaps = (report.get('coverage') or {}).get('gaps', [])
     for k, gap in enumerate(gaps):
         for ax in (ax_phi, ax_axes, ax_crit):
             ax.axvspan(gap['start'] - t0, gap['end'] - t0, color='0.55', alpha=0.3, lw=0,
                        hatch='//', label='no margin' if k == 0 and ax is ax_phi else None)
     ax_phi.axhline(0.0, color='black', lw=0.8)
-    long = len(t) > _PLOT_POINTS
+    long = data.long
     if long:
-        bins = _PLOT_POINTS // 2
-        tb, phi_low, phi_high = _envelope(t, margin, bins)
-        _, axes_low, _ = _envelope(t, margins, bins)
-        bridge = max_gap + 3.0 * float(np.median(np.diff(tb)))   # a bin is wider than max_gap
-        band_t, band = _broken(tb, np.column_stack([phi_low, phi_high]), bridge)
+        bridge = max_gap + 3.0 * float(np.median(np.diff(t)))   # a bin is wider than max_gap
+        band_t, band = _broken(t, np.column_stack([data.margin_low, data.margin_high]),
+                               bridge)
         ax_phi.fill_between(band_t, band[:, 0], band[:, 1], color='0.5', alpha=0.35, lw=0,
                             label='φ, range per bin')
-        lines_t, phi_line = _broken(tb, phi_low, bridge)
+        lines_t, phi_line = _broken(t, data.margin_low, bridge)
         ax_phi.plot(lines_t, phi_line, color='black', lw=1.0, label='φ = min φ_i, least per bin')
-        axes_t, axes_lines = _broken(tb, axes_low, bridge)
+        axes_t, axes_lines = _broken(t, data.margins_low, bridge)
     else:
-        lines_t, phi_line = _broken(t, margin, max_gap)
+        lines_t, phi_line = _broken(t, data.margin_low, max_gap)
         ax_phi.plot(lines_t, phi_line, color='black', lw=1.4, label='φ = min φ_i')
-        axes_t, axes_lines = _broken(t, margins, max_gap)
-    k = int(np.argmin(margin))
-    ax_phi.plot([t[k]], [margin[k]], 'v', color='#e03030', ms=9,
-                label=f'min φ = {margin[k]:+.3f} at {t[k]:.2f} s, axis {axis[k]}')
+        axes_t, axes_lines = _broken(t, data.margins_low, max_gap)
+    worst_t, worst_margin, worst_axis = data.minimum
+    ax_phi.plot([worst_t - t0], [worst_margin], 'v', color='#e03030', ms=9,
+                label=f'min φ = {worst_margin:+.3f} at {worst_t - t0:.2f} s, axis {worst_axis}')
     ax_phi.set_ylim(low, high)
     ax_phi.set_ylabel('TOSM φ [-]')
     ax_phi.legend(loc='lower left', fontsize=8, ncol=2)
@@ -149,11 +122,9 @@ def plot_replay(path: Path, series: ScoredSeries, report: Dict[str, Any],
     ax_axes.set_ylabel('per-axis φ_i [-]' + (', least per bin' if long else ''))
     ax_axes.legend(loc='upper right', fontsize=7, ncol=min(polygon.n_axes, 3))
     if long:          # the axis of each bin's least φ, as dots: a step line would fill solid
-        edges = np.linspace(0, len(t), _PLOT_POINTS // 2 + 1).astype(int)
-        worst = [a + int(np.argmin(margin[a:b])) for a, b in zip(edges[:-1], edges[1:]) if b > a]
-        ax_crit.plot(t[worst], axis[worst], '.', ms=2, color='#7a2ea0')
+        ax_crit.plot(data.worst_t - t0, data.worst_axis, '.', ms=2, color='#7a2ea0')
     else:
-        crit_t, crit = _broken(t, axis, max_gap)
+        crit_t, crit = _broken(t, data.worst_axis, max_gap)
         ax_crit.step(crit_t, crit, where='post', color='#7a2ea0')
     ax_crit.set_yticks(range(1, polygon.n_axes + 1))
     ax_crit.set_ylabel('critical axis')

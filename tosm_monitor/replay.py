@@ -32,7 +32,7 @@ from pathlib import Path
 import shutil
 import sys
 import time
-from typing import Any, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 from tosm_monitor import fleet
@@ -51,6 +51,7 @@ from tosm_monitor.parameters import (defaults, load_params_file, monitor_setting
                                      validate_parameters)
 from tosm_monitor.resources import PACKAGE_NAME, package_share
 from tosm_monitor.robot import ConfigError, load_robot_config, Payload, RobotModel
+from tosm_monitor.series_digest import SeriesDigest
 from tosm_monitor.stability import StabilityEvaluator
 
 __all__ = ['ReplayConfig', 'find_bags', 'main', 'score_bag']
@@ -156,31 +157,6 @@ class _Progress:
             sys.stderr.write('\r' + ' ' * 60 + '\r')
 
 
-def _episodes(stamps: np.ndarray, levels: np.ndarray, margins: np.ndarray,
-              axes: np.ndarray) -> List[Dict[str, Any]]:
-    """Return the spans where the alarm was WARN or CRITICAL, with their worst sample."""
-    active = np.concatenate([[False], levels > AlarmLevel.OK, [False]])
-    edges = np.flatnonzero(np.diff(active.astype(int)))
-    episodes = []
-    for start, stop in zip(edges[0::2], edges[1::2]):     # rows [start, stop) are active
-        worst = start + int(np.argmin(margins[start:stop]))
-        episodes.append({
-            'level': AlarmLevel(int(levels[start:stop].max())).name,
-            'start': float(stamps[start]), 'end': float(stamps[stop - 1]),
-            'duration': float(stamps[stop - 1] - stamps[start]),
-            'worst_margin': float(margins[worst]), 'worst_time': float(stamps[worst]),
-            'axis': int(axes[worst]) + 1})
-    return episodes
-
-
-def _time_in(stamps: np.ndarray, levels: np.ndarray, level: AlarmLevel, cap: float) -> float:
-    """Return the time [s] spent at ``level``: sample intervals, each capped at ``cap``."""
-    if len(stamps) < 2:
-        return 0.0
-    dt = np.minimum(np.diff(stamps), cap)
-    return float(dt[levels[:-1] == level].sum())
-
-
 def _header_ns(msg: Any) -> Optional[int]:
     """Return a message's header stamp [ns], or None if it has none that reads."""
     try:
@@ -216,14 +192,19 @@ def _decoded(messages: Iterable[RawMessage], joint_topics: set
             yield message.topic, message.msgtype, message.log_time, message.data, msg
 
 
+_CHUNK = 16384          # joint states read between two scorings (the replay's memory bound)
+
+
 def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
-          report: Dict[str, Any], progress: _Progress, joints: CoverageRecorder
-          ) -> List[MonitorOutput]:
+          report: Dict[str, Any], progress: _Progress, joints: CoverageRecorder,
+          score: Callable[[List[MonitorOutput]], None], chunk: Optional[int] = _CHUNK
+          ) -> None:
     """
     Feed the bag's messages to the monitor; add every joint state read to ``joints``.
 
-    Deferred monitor: records the states (``resolve`` computes them), returns [].  Online
-    monitor: returns every output.
+    ``score`` is called every ``chunk`` joint states read (None: only once) and at the end,
+    with the online monitor's outputs since its last call (the deferred monitor records its
+    states instead: ``score`` resolves them).
     """
     joint_topics = set(config.joint_topics)
     odom, imu = config.topic('odom_topic'), config.topic('imu_topic')
@@ -237,12 +218,18 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
     max_gap = float(config.parameters.get('max_gap', defaults()['max_gap']))
     deserialize = bag.deserialize
     feed = monitor.record_joint_state if monitor.deferred else monitor.joint_state
+    joint_count = 0
     for count, (topic, msgtype, log_time, data, msg) in enumerate(
             _decoded(bag.messages(wanted), joint_topics), 1):
         if not count & 1023:
             progress.show(count)
         read[topic] += 1
         is_joint = topic in joint_topics
+        if is_joint:
+            joint_count += 1
+            if chunk and not joint_count % chunk:
+                score(outputs)
+                outputs = []
         if msg is None:
             try:
                 msg = deserialize(data, msgtype)
@@ -284,29 +271,79 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
             monitor.reject(topic, error)
             if is_joint:
                 joints.add(_header_ns(msg), log_time, f'rejected: {error.reason}')
+    score(outputs)
     report['messages_read'] = read
     report['gaps'] = gaps
     report['no_margin_samples'] = problems
-    return outputs
+
+
+class _Scored:
+    """
+    Where the replay puts each scored chunk: the digest, the coverage, the time series files.
+
+    Nothing of a chunk is kept after it is added, except with ``keep`` (``--write-bag`` and
+    ``--limits`` need every state; the smoother scores the bag in one chunk anyway).
+    """
+
+    def __init__(self, config: ReplayConfig, out: Path, evaluator: StabilityEvaluator,
+                 settings: MonitorSettings, keep: bool):
+        self.config, self.out, self.settings = config, out, settings
+        self.n_axes = evaluator.polygon.n_axes
+        self.digest = SeriesDigest(settings.critical, settings.max_gap, self.n_axes)
+        self.joints = CoverageRecorder(settings.max_gap, keep_log_times=config.write_bag)
+        self.kept: Optional[List[ScoredSeries]] = [] if keep else None
+        self.invalid = 0                         # states the core found not finite
+        self.timeseries = _TimeseriesFiles(out, self.n_axes) if config.timeseries else None
+
+    def add(self, series: ScoredSeries) -> None:
+        """Take the next chunk of the series."""
+        self.digest.add(series)
+        self.joints.settle(_stamps_ns(series))
+        if self.kept is not None:
+            self.kept.append(series)
+        elif self.timeseries is not None and len(series):
+            self.timeseries.add(series)
+
+    def discard(self) -> None:
+        """Forget everything added (the bag is scored again)."""
+        if self.timeseries is not None:
+            self.timeseries.discard()
+
+    def series(self) -> ScoredSeries:
+        """Return every state scored (``keep``: the bag was scored in one chunk)."""
+        (series,) = self.kept
+        return series
 
 
 def _evaluate(bag: BagMessages, path: Path, config: ReplayConfig,
               evaluator: StabilityEvaluator, settings: MonitorSettings,
-              report: Dict[str, Any], progress: _Progress
-              ) -> Tuple[StabilityMonitor, ScoredSeries, CoverageRecorder]:
+              report: Dict[str, Any], progress: _Progress, out: Path
+              ) -> Tuple[StabilityMonitor, _Scored]:
     """
-    Score the bag's states; return the monitor (for its statistics), the series, the joints.
+    Score the bag's states; return the monitor (for its statistics) and the scored chunks.
 
-    Deferred first: every filter and the core run over the whole bag at once.  If a filter
-    overflowed there (finite inputs whose differences are not), the bag is read again with
-    the online monitor, which restarts that filter exactly where the node would.
+    Deferred first: every filter and the core run over each chunk of the bag at once (the
+    filters carry on from chunk to chunk; the smoother, --write-bag and --limits take the
+    whole bag as one).  If a filter overflowed (finite inputs whose differences are not),
+    the bag is read again with the online monitor, which restarts that filter exactly where
+    the node would.
     """
+    keep = bool(config.write_bag or config.limits)
+    whole = settings.smoother or keep
     monitor = StabilityMonitor(evaluator, settings, deferred=True)
-    joints = CoverageRecorder()
-    _read(bag, config, monitor, report, progress, joints)
-    try:
+    scored = _Scored(config, out, evaluator, settings, keep)
+
+    def score_deferred(_: List[MonitorOutput]) -> None:
         batch = monitor.resolve()
+        series = monitor.score_batch(batch)
+        scored.invalid += len(batch) - len(series)
+        scored.add(series)
+
+    try:
+        _read(bag, config, monitor, report, progress, scored.joints, score_deferred,
+              None if whole else _CHUNK)
     except DeferredOverflow:
+        scored.discard()
         bag.close()
         bag = open_bag(path)
         if settings.smoother:
@@ -314,18 +351,20 @@ def _evaluate(bag: BagMessages, path: Path, config: ReplayConfig,
                                       'not): scored without the smoother, as the node would')
             settings = dataclasses.replace(settings, smoother=False)
         monitor = StabilityMonitor(evaluator, settings)
-        joints = CoverageRecorder()
-        outputs = _read(bag, config, monitor, report, _Progress(False, '', None), joints)
-        return monitor, series_from_outputs(outputs, evaluator.robot.n_joints,
-                                            evaluator.polygon.n_axes), joints
+        scored = _Scored(config, out, evaluator, settings, keep)
+        n_joints = evaluator.robot.n_joints
+
+        def score_online(outputs: List[MonitorOutput]) -> None:
+            scored.add(series_from_outputs(outputs, n_joints, scored.n_axes))
+
+        _read(bag, config, monitor, report, _Progress(False, '', None), scored.joints,
+              score_online, None if keep else _CHUNK)
     finally:
         bag.close()
-    series = monitor.score_batch(batch)
-    invalid = len(batch) - len(series)
-    if invalid:          # what the online monitor reports for each of them
+    if scored.invalid:          # what the online monitor reports for each of them
         problems = report['no_margin_samples']
-        problems['no margin'] = problems.get('no margin', 0) + invalid
-    return monitor, series, joints
+        problems['no margin'] = problems.get('no margin', 0) + scored.invalid
+    return monitor, scored
 
 
 _MODELS: Dict[str, tuple] = {}   # robot name -> (RobotModel, StabilityEvaluator), per process
@@ -493,12 +532,17 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
     total = sum(bag.counts.get(t) or 0 for t in wanted) or None
     progress = _Progress(config.progress, name, total)
     try:
-        monitor, series, joints = _evaluate(bag, path, config, evaluator, settings, report,
-                                            progress)
+        monitor, scored = _evaluate(bag, path, config, evaluator, settings, report, progress,
+                                    out)
     finally:
         progress.close()
-    if config.limits:
-        _add_limits(series, config, evaluator, settings, report)
+    digest, joints = scored.digest, scored.joints
+    if scored.kept is not None:        # scored whole: the states are there, as one series
+        series = scored.series()
+        if config.limits:
+            _add_limits(series, config, evaluator, settings, report)
+        if scored.timeseries is not None and len(series):
+            scored.timeseries.add(series)
     if bag.stopped:
         report['errors'].append(f'{path}: damaged: {bag.stopped}')
     report['lost_spans'] = [{'start': start * 1e-9, 'end': end * 1e-9, 'clock': 'log time'}
@@ -553,33 +597,36 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
                           in sorted(monitor.stats.items()) if stats.rejected}
     report['accepted'] = {topic: stats.accepted for topic, stats
                           in sorted(monitor.stats.items())}
-    if not len(series):
+    if not len(digest):
         report['errors'].append(f'{path}: no margin could be computed ('
                                 f'{_why_no_margin(report, monitor)})')
     report['warn_threshold'], report['critical_threshold'] = settings.warn, settings.critical
-    _summarise(report, series, robot, evaluator, settings.max_gap)
-    margin_ns = _stamps_ns(series)
-    coverage = joints.result(margin_ns, settings.max_gap)
+    report['samples_evaluated'] = len(digest)
+    report['tom_norm'] = evaluator.tom_norm
+    report.update(digest.summary())
+    coverage = joints.result()
     coverage['min_coverage'] = config.min_coverage
     report['coverage'] = coverage
     report['coverage_states'] = coverage['states_share']
     report['coverage_time'] = coverage['time_share']
-    if len(series):          # the bag's span, not from its first margin
+    if len(digest):          # the bag's span, not from its first margin
         report.update({'first_margin': report['start'], 'start': coverage['start'],
                        'end': coverage['end'], 'duration': coverage['span']})
         short = shortfall(coverage, config.min_coverage)
         if short:
             report['errors'].append(f'{path}: {short}')
     report['seconds_to_score'] = time.perf_counter() - started
-    if len(series):
+    if not len(digest):
+        scored.discard()
+    else:
         config.output.mkdir(parents=True, exist_ok=True)
         out.mkdir(parents=True, exist_ok=True)
         written = report.setdefault('outputs', [])
-        if config.timeseries:
-            written += _write_timeseries(out, series, robot.polygon.n_axes, report)
+        if scored.timeseries is not None:
+            written += scored.timeseries.finish(report)
         if config.plot:
             from tosm_monitor.plots import plot_replay
-            plot_replay(out / 'plot.png', series, report, evaluator)
+            plot_replay(out / 'plot.png', digest.plot_data(), report, evaluator)
             written.append('plot.png')
         if config.write_bag:
             from tosm_monitor.scored_bag import write_scored_bag
@@ -589,7 +636,7 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
                     path, out / 'scored', series, evaluator, settings,
                     float(p.get('markers_period', 0.1)),
                     float(p.get('diagnostics_period', 1.0)), float(p.get('stale_timeout', 0.5)),
-                    joints.log_times(margin_ns))
+                    joints.log_times(_stamps_ns(series)))
                 written.append('scored/')
             except Exception as error:  # noqa: BLE001 (the scores stand; the copy goes)
                 shutil.rmtree(out / 'scored', ignore_errors=True)
@@ -713,44 +760,6 @@ def _why_no_margin(report: Dict[str, Any], monitor: StabilityMonitor) -> str:
     return 'no JointState on the configured topics'
 
 
-def _summarise(report: Dict[str, Any], series: ScoredSeries, robot: RobotModel,
-               evaluator: StabilityEvaluator, max_gap: float) -> None:
-    report['samples_evaluated'] = len(series)
-    report['tom_norm'] = evaluator.tom_norm
-    if not len(series):
-        report['max_level'] = None
-        return
-    stamps, margins = series.stamp, series.result.margin
-    axes, levels = series.result.critical_axis, series.level
-    worst = int(np.argmin(margins))
-    report.update({
-        'start': float(stamps[0]), 'end': float(stamps[-1]),
-        'duration': float(stamps[-1] - stamps[0]),
-        'min_margin': float(margins[worst]), 'min_margin_time': float(stamps[worst]),
-        'min_margin_axis': int(axes[worst]) + 1,
-        'min_margin_edge': series.result.critical_edge[worst].tolist(),
-        'time_in_warn': _time_in(stamps, levels, AlarmLevel.WARN, max_gap),
-        'time_in_critical': _time_in(stamps, levels, AlarmLevel.CRITICAL, max_gap),
-        'max_level': AlarmLevel(int(levels.max())).name,
-        'episodes': _episodes(stamps, levels, margins, axes),
-        'critical_axis_histogram': {str(i + 1): int((axes == i).sum())
-                                    for i in range(robot.polygon.n_axes)},
-    })
-    if series.predicted is not None:
-        predicted = series.predicted.margin
-        low = int(np.argmin(predicted))
-        critical = np.flatnonzero(predicted <= report['critical_threshold'])
-        report['prediction'] = {
-            'horizon': series.horizon,
-            'min_predicted_margin': float(predicted[low]),
-            'min_predicted_margin_time': float(stamps[low]),
-            'first_predicted_critical_time': (float(stamps[critical[0]]) if len(critical)
-                                              else None),
-            'first_critical_time': _first_at_or_below(stamps, margins,
-                                                      report['critical_threshold']),
-            'min_time_to_critical': float(np.min(series.time_to_critical))}
-
-
 def _stamps_ns(series: ScoredSeries) -> np.ndarray:
     """Return the series' stamps [ns] (exact where known)."""
     return np.array([ns if ns is not None else round(t * 1e9)
@@ -797,47 +806,86 @@ def _add_limits(series: ScoredSeries, config: ReplayConfig, evaluator: Stability
                                   series.result.margins, phi_min, deceleration)
 
 
-def _write_timeseries(out: Path, series: ScoredSeries, n_axes: int, report: Dict[str, Any]
-                      ) -> List[str]:
+class _TimeseriesFiles:
     """
-    Write ``timeseries.csv`` and, with pyarrow, the bag's partition of the fleet dataset.
+    The time series files, written chunk by chunk.
 
-    Returns the outputs written (relative to the bag's folder).
+    ``timeseries.csv`` and, with pyarrow, the bag's partition of the fleet dataset; both are
+    written beside the summary and placed by ``finish``.
     """
-    columns = (['time', 'margin', 'critical_axis', 'alarm']
-               + [f'margin_{i + 1}' for i in range(n_axes)]
-               + [f'tom_{i + 1}' for i in range(n_axes)]
-               + ['zmp_x', 'zmp_y', 'zmp_z', 'zmp_distance', 'joint_age', 'odom_age'])
-    result = series.result
-    blocks = [result.margin, result.margins, result.tom, result.zmp, result.zmp_distance,
-              series.joint_age, series.odom_age]
-    if series.predicted is not None:     # Kalman estimator: the predicted margin (R9p)
-        columns += (['predicted_margin'] + [f'predicted_margin_{i + 1}' for i in range(n_axes)]
-                    + ['time_to_critical'])
-        blocks += [series.predicted.margin, series.predicted.margins, series.time_to_critical]
-    if series.limits is not None:        # --limits: the node's ~/acceleration_limits (R13)
-        columns += [f'limits.{name}' for name in SUMMARY_NAMES]
-        blocks.append(series.limits)
-    numbers = np.column_stack(blocks)
-    axes = (result.critical_axis + 1).tolist()
-    names = {int(level): level.name for level in AlarmLevel}
-    levels = [names[level] for level in series.level.tolist()]
-    # The exact input stamps (float seconds lose ~100 ns at epoch scale).
-    times = [f'{ns // 1_000_000_000}.{ns % 1_000_000_000:09d}' if ns is not None
-             else f'{t:.9f}' for t, ns in zip(series.stamp.tolist(), series.stamp_ns)]
-    # One format string per row, fed column lists: several times faster than csv.writer.
-    # %.17g: every float read back exactly.
-    row = ('%s,%.17g,%d,%s,' + ','.join(['%.17g'] * (numbers.shape[1] - 1)) + '\n')
-    values = [times, numbers[:, 0].tolist(), axes, levels] + [
-        column.tolist() for column in numbers[:, 1:].T]
-    with open(out / 'timeseries.csv', 'w') as stream:
-        stream.write(','.join(columns) + '\n')
-        stream.writelines(map(row.__mod__, zip(*values)))
-    if not fleet.available():
-        return ['timeseries.csv']
-    fleet.write_timeseries(out.parent / fleet.FLEET_FOLDER, report, out.name, _stamps_ns(series),
-                           columns, numbers, axes, levels)
-    return ['timeseries.csv', fleet.TIMESERIES_OUTPUT]
+
+    def __init__(self, out: Path, n_axes: int):
+        self.out, self.n_axes = out, n_axes
+        self.partial = out / '.timeseries.csv.partial'
+        self._csv = None
+        self._parquet: Optional[fleet.TimeseriesWriter] = None
+
+    def _columns(self, series: ScoredSeries) -> List[str]:
+        n = self.n_axes
+        columns = (['time', 'margin', 'critical_axis', 'alarm']
+                   + [f'margin_{i + 1}' for i in range(n)] + [f'tom_{i + 1}' for i in range(n)]
+                   + ['zmp_x', 'zmp_y', 'zmp_z', 'zmp_distance', 'joint_age', 'odom_age'])
+        if series.predicted is not None:     # Kalman estimator: the predicted margin (R9p)
+            columns += (['predicted_margin'] + [f'predicted_margin_{i + 1}' for i in range(n)]
+                        + ['time_to_critical'])
+        if series.limits is not None:        # --limits: the node's ~/acceleration_limits (R13)
+            columns += [f'limits.{name}' for name in SUMMARY_NAMES]
+        return columns
+
+    def add(self, series: ScoredSeries) -> None:
+        """Append the rows of a chunk."""
+        result = series.result
+        blocks = [result.margin, result.margins, result.tom, result.zmp, result.zmp_distance,
+                  series.joint_age, series.odom_age]
+        if series.predicted is not None:
+            blocks += [series.predicted.margin, series.predicted.margins,
+                       series.time_to_critical]
+        if series.limits is not None:
+            blocks.append(series.limits)
+        numbers = np.column_stack(blocks)
+        axes = (result.critical_axis + 1).tolist()
+        names = {int(level): level.name for level in AlarmLevel}
+        levels = [names[level] for level in series.level.tolist()]
+        if self._csv is None:
+            columns = self._columns(series)
+            self.out.mkdir(parents=True, exist_ok=True)
+            self._csv = open(self.partial, 'w')
+            self._csv.write(','.join(columns) + '\n')
+            if fleet.available():
+                self._parquet = fleet.TimeseriesWriter(self.out, columns)
+        # The exact input stamps (float seconds lose ~100 ns at epoch scale).
+        times = [f'{ns // 1_000_000_000}.{ns % 1_000_000_000:09d}' if ns is not None
+                 else f'{t:.9f}' for t, ns in zip(series.stamp.tolist(), series.stamp_ns)]
+        # One format string per row, fed column lists: several times faster than csv.writer.
+        # %.17g: every float read back exactly.
+        row = ('%s,%.17g,%d,%s,' + ','.join(['%.17g'] * (numbers.shape[1] - 1)) + '\n')
+        values = [times, numbers[:, 0].tolist(), axes, levels] + [
+            column.tolist() for column in numbers[:, 1:].T]
+        self._csv.writelines(map(row.__mod__, zip(*values)))
+        if self._parquet is not None:
+            self._parquet.add(_stamps_ns(series), numbers, axes, levels)
+
+    def finish(self, report: Dict[str, Any]) -> List[str]:
+        """Place the files; return the outputs written (relative to the bag's folder)."""
+        if self._csv is None:
+            return []
+        self._csv.close()
+        self.partial.replace(self.out / 'timeseries.csv')
+        self._csv = None
+        if self._parquet is None:
+            return ['timeseries.csv']
+        self._parquet.finish(self.out.parent / fleet.FLEET_FOLDER, report, self.out.name)
+        return ['timeseries.csv', fleet.TIMESERIES_OUTPUT]
+
+    def discard(self) -> None:
+        """Remove what was written."""
+        if self._csv is not None:
+            self._csv.close()
+            self._csv = None
+        self.partial.unlink(missing_ok=True)
+        if self._parquet is not None:
+            self._parquet.discard()
+            self._parquet = None
 
 
 def output_names(bags: Sequence[Path]) -> List[str]:
