@@ -1328,14 +1328,17 @@ SERVICE_EVENT = ('/add_two_ints/_service_event', 'example_interfaces/srv/AddTwoI
                  'int64 a\nint64 b\n---\nint64 sum\n')     # as Jazzy's recorder stores one
 
 
-@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
-def test_service_events_are_skipped_and_counted_the_data_scored(tmp_path, storage):
+@pytest.mark.parametrize('storage, topic', [('mcap', SERVICE_EVENT[0]),
+                                            ('sqlite3', SERVICE_EVENT[0]),
+                                            ('mcap', '/calls_recorded')])
+def test_service_events_are_skipped_and_counted_the_data_scored(tmp_path, storage, topic):
     # Jazzy's recorder stores a service event's definition as its .srv text, which rosbags
     # cannot parse: the bag is intact, its service events are left out and counted, and
-    # its data are scored as without them (an OK bag stays OK, exit 0).
+    # its data are scored as without them (an OK bag stays OK, exit 0).  A service event is
+    # known by its name or, on a remapped topic, by its type.
     records = synthetic_records()
     plain = write_bag(tmp_path / 'plain', records, storage=storage)
-    topic, msgtype, definition = SERVICE_EVENT
+    _, msgtype, definition = SERVICE_EVENT
     bag = _bag_with_extra_topic(tmp_path / 'with_services', records, topic, msgtype, 40,
                                 bytes(4) + bytes(range(60)), storage, msgdef=definition,
                                 rihs01='RIHS01_' + '0' * 64)
@@ -1343,8 +1346,9 @@ def test_service_events_are_skipped_and_counted_the_data_scored(tmp_path, storag
     assert [run.code for run in runs] == [0, 0], runs[0].out + runs[0].err
     got, want = read_summary(runs[0].output, bag.name), read_summary(runs[1].output, 'plain')
     assert got['status'] == want['status'] == 'ok' and not got['errors']
-    assert got['skipped_topics'] == {SERVICE_EVENT[0]: len(range(0, len(records), 40))}
-    assert any('service-event' in w for w in got['warnings'])
+    assert got['skipped_topics'] == {topic: len(range(0, len(records), 40))}
+    assert any('service-event' in w and topic in w for w in got['warnings'])
+    assert not any('cannot parse' in w for w in got['warnings'])
     assert got['samples_evaluated'] == want['samples_evaluated']
     assert got['min_margin'] == pytest.approx(want['min_margin'], abs=1e-12)
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import heapq
 from pathlib import Path
 import struct
-from typing import Callable, Dict, Iterator, List, NamedTuple, Optional, Sequence, Tuple
+from typing import Callable, Dict, Iterator, List, NamedTuple, Optional, Sequence, Set, Tuple
 import zlib
 
 from rosbags.highlevel import AnyReader
@@ -68,6 +68,9 @@ class BagMessages:
     skipped
         Topic -> messages of the topics left out, not scored: service events, and topics
         whose definitions rosbags cannot parse.
+    service_events
+        The topics of ``skipped`` that are service events (``is_service_event``: by name or
+        by type).
     qos
         Topic -> its recorder's offered QoS profiles (rosbags ``Qos``; empty if unknown),
         for a copy that keeps them (a latched ``/tf_static`` stays transient-local).
@@ -86,6 +89,7 @@ class BagMessages:
     stopped: Optional[str] = None
     salvaged: bool = False
     skipped: Dict[str, int] = field(default_factory=dict)
+    service_events: Set[str] = field(default_factory=set)
     qos: Dict[str, list] = field(default_factory=dict)
     lost: List[Tuple[int, int]] = field(default_factory=list)
 
@@ -189,13 +193,15 @@ def _plain_reader(path: Path, typestore) -> Optional[BagMessages]:
     for connection in events:
         topic = absolute_topic(connection.topic)
         skipped[topic] = skipped.get(topic, 0) + connection.msgcount
+    service_events = {absolute_topic(c.topic) for c in events
+                      if is_service_event(c.topic, c.msgtype)}
 
     def damaged(result, wanted, yielded, error) -> Iterator[RawMessage]:
         result.stopped = f'reading stopped after {yielded} messages: {error}'
         return iter(())
     return _from_reader(reader, [c for c in reader.connections if c not in events],
                         lambda raw, msgtype: typestore.deserialize_cdr(raw, msgtype),
-                        typestore, damaged, skipped=skipped)
+                        typestore, damaged, skipped=skipped, service_events=service_events)
 
 
 def _mcap_files(path: Path) -> List[Path]:
@@ -281,6 +287,7 @@ def _split_bag(files: List[Path], missing: List[Path]) -> BagMessages:
                              else known + part.counts[topic])
         for topic, count in part.skipped.items():
             result.skipped[topic] = result.skipped.get(topic, 0) + count
+        result.service_events |= part.service_events
         for topic, profiles in part.qos.items():
             result.qos.setdefault(topic, profiles)
     result.deserialize = lambda raw, msgtype: decoders[msgtype](raw, msgtype)
@@ -328,6 +335,7 @@ def _bare_sqlite(path: Path) -> BagMessages:
         definitions = {}
     named: Dict[int, Tuple[str, str]] = {}
     skipped: Dict[str, int] = {}
+    service_events: Set[str] = set()
     for topic_id, name, msgtype in rows:
         topic = absolute_topic(name)
         known = msgtype in typestore.types
@@ -337,6 +345,8 @@ def _bare_sqlite(path: Path) -> BagMessages:
                 known = True
             except Exception:  # noqa: BLE001 (rosbags raises several types)
                 pass
+        if is_service_event(name, msgtype):
+            service_events.add(topic)
         if is_service_event(name, msgtype) or not known:
             skipped[topic] = skipped.get(topic, 0) + counts_by_id.get(topic_id, 0)
         else:
@@ -347,7 +357,8 @@ def _bare_sqlite(path: Path) -> BagMessages:
     result = BagMessages(dict(named.values()), counts,
                          lambda wanted: iter(()),
                          lambda raw, msgtype: typestore.deserialize_cdr(raw, msgtype),
-                         db.close, typestore, skipped=skipped)
+                         db.close, typestore, skipped=skipped,
+                         service_events=service_events)
 
     def messages(wanted: Sequence[str]) -> Iterator[RawMessage]:
         ids = [topic_id for topic_id, (topic, _) in named.items() if topic in wanted]

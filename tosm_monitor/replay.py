@@ -470,7 +470,7 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
         return _finish_report(report, out)
     report['salvaged'] = bag.salvaged
     report['skipped_topics'] = dict(bag.skipped)
-    events = sorted(t for t in bag.skipped if t.endswith('/_service_event'))
+    events = sorted(t for t in bag.skipped if t in bag.service_events)
     unparsed = sorted(t for t in bag.skipped if t not in events)
     if events:
         report['warnings'].append(
