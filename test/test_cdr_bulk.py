@@ -6,7 +6,8 @@ from bag_helpers import BAGS, joint_state, TYPESTORE
 import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
-from tosm_monitor.cdr_bulk import decode_joint_states
+from tosm_monitor.cdr_bulk import decode_joint_states, joint_state_samples
+from tosm_monitor.conversions import InputRejected, joint_state_sample
 
 JOINT_STATE = 'sensor_msgs/msg/JointState'
 
@@ -91,8 +92,56 @@ def test_the_replay_scores_alike_with_either_decoder(tmp_path, monkeypatch, bag)
 
     def one_by_one(messages, joint_topics):
         for message in messages:
-            yield message.topic, message.msgtype, message.log_time, message.data, None
+            yield message.topic, message.msgtype, message.log_time, message.data, None, None
     monkeypatch.setattr(replay, '_decoded', one_by_one)
     replay.score_bag(BAGS / bag, replay.ReplayConfig(output=tmp_path / 'rosbags', plot=False))
     assert (tmp_path / 'bulk' / bag / 'timeseries.csv').read_bytes() == \
         (tmp_path / 'rosbags' / bag / 'timeseries.csv').read_bytes()
+
+
+def _converted(msg):
+    try:
+        return joint_state_sample(msg)
+    except InputRejected as error:
+        return error
+
+
+def test_samples_in_bulk_are_the_conversions_of_rosbags_messages():
+    """Good samples, and every rejection with its reason and text, as one by one."""
+    rng = np.random.default_rng(5)
+    raws = []
+    for k in range(400):
+        kind = k % 8
+        names = [['a', 'b'], ['l1', 'l2', 'l3'], ['a', 'a'], ['x']][kind % 4]
+        n = len(names)
+        positions = rng.normal(size=n).tolist()
+        velocities = [] if kind == 5 else rng.normal(size=n).tolist()
+        if k % 37 == 0:
+            positions[-1] = math.inf
+        if k % 41 == 0 and velocities:
+            velocities[0] = 2e3                        # beyond conversions.MAX_RATE
+        if k % 43 == 0 and velocities:
+            velocities[0] = math.nan
+        if kind == 7:                                  # a position short of the names
+            positions = positions[:-1] or []
+        raws.append(bytes(joint_state(1_700_000_000 * 10 ** 9 + k * 999_999, names,
+                                      positions, velocities)))
+    samples = joint_state_samples(raws)
+    reasons = set()
+    for pair, raw in zip(samples, raws):
+        want = _converted(TYPESTORE.deserialize_cdr(raw, JOINT_STATE))
+        msg, got = pair
+        assert type(got) is type(want)
+        if isinstance(want, InputRejected):
+            assert (got.reason, str(got)) == (want.reason, str(want))
+            assert msg is not None and msg.header.stamp.sec == 1_700_000_000
+            reasons.add(want.reason)
+            continue
+        assert msg is None
+        assert (got.stamp, got.stamp_ns, got.names) == (want.stamp, want.stamp_ns, want.names)
+        np.testing.assert_array_equal(got.positions, want.positions)
+        assert (got.velocities is None) == (want.velocities is None)
+        if want.velocities is not None:
+            np.testing.assert_array_equal(got.velocities, want.velocities)
+    assert reasons == {'non_finite', 'implausible', 'duplicate_joint', 'length_mismatch'}
+    assert joint_state_samples([b'\x00\x00' + raws[0][2:]]) == [None]

@@ -17,11 +17,13 @@ in the result).
 from __future__ import annotations
 
 import struct
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
+from tosm_monitor.conversions import (InputRejected, joint_state_sample, JointStateSample,
+                                      MAX_RATE)
 
-__all__ = ['BulkJointState', 'decode_joint_states']
+__all__ = ['BulkJointState', 'decode_joint_states', 'joint_state_samples']
 
 _LITTLE = b'\x00\x01'                  # CDR_LE encapsulation identifier
 
@@ -105,17 +107,8 @@ class _Layout:
             struct.unpack_from('<I', data, offset)[0] == count for offset, count in self.counts)
 
 
-def decode_joint_states(raws: Sequence[bytes]) -> List[Optional[BulkJointState]]:
-    """
-    Decode JointState CDR byte strings; None where rosbags must (see the module docstring).
-
-    Parameters
-    ----------
-    raws
-        Serialised sensor_msgs/msg/JointState messages (CDR with its 4-byte header).
-
-    """
-    out: List[Optional[BulkJointState]] = [None] * len(raws)
+def _groups(raws: Sequence[bytes]) -> list:
+    """Return (layout, message indices, secs, nanosecs, [position, velocity, effort] arrays)."""
     groups: Dict[int, Tuple[_Layout, List[int]]] = {}      # id(layout) -> its messages
     layouts: Dict[int, List[_Layout]] = {}                  # message length -> layouts
     for k, raw in enumerate(raws):
@@ -131,6 +124,7 @@ def decode_joint_states(raws: Sequence[bytes]) -> List[Optional[BulkJointState]]
                 continue
             layouts.setdefault(len(data), []).append(layout)
         groups.setdefault(id(layout), (layout, []))[1].append(k)
+    decoded = []
     for layout, members in groups.values():
         block = np.frombuffer(b''.join(bytes(raws[k]) for k in members),
                               dtype=np.uint8).reshape(len(members), -1)
@@ -138,8 +132,64 @@ def decode_joint_states(raws: Sequence[bytes]) -> List[Optional[BulkJointState]]
         nanosecs = block[:, 8:12].copy().view('<u4').ravel().tolist()
         arrays = [block[:, start:start + 8 * count].copy().view('<f8') if count
                   else np.zeros((len(members), 0)) for start, count in layout.arrays]
+        decoded.append((layout, members, secs, nanosecs, arrays))
+    return decoded
+
+
+def decode_joint_states(raws: Sequence[bytes]) -> List[Optional[BulkJointState]]:
+    """
+    Decode JointState CDR byte strings; None where rosbags must (see the module docstring).
+
+    Parameters
+    ----------
+    raws
+        Serialised sensor_msgs/msg/JointState messages (CDR with its 4-byte header).
+
+    """
+    out: List[Optional[BulkJointState]] = [None] * len(raws)
+    for layout, members, secs, nanosecs, arrays in _groups(raws):
         frame_id, name = layout.frame_id, layout.name
         for row, k in enumerate(members):
             out[k] = BulkJointState(_Header(_Stamp(secs[row], nanosecs[row]), frame_id), name,
                                     arrays[0][row], arrays[1][row], arrays[2][row])
+    return out
+
+
+def joint_state_samples(raws: Sequence[bytes]) -> List[Optional[Tuple[Any, Any]]]:
+    """
+    Decode JointStates straight to ``conversions.joint_state_sample``'s result, in bulk.
+
+    Returns, per message, (the decoded message, its ``JointStateSample``) — the message is
+    None when the sample passed every check — or (the message, the ``InputRejected`` that
+    ``joint_state_sample`` raises for it), or None where rosbags must decode it.  The checks
+    of ``joint_state_sample`` run once per layout (names, lengths, duplicates) and once per
+    group on all its values (finite, velocity bound); a message that fails one is converted
+    by ``joint_state_sample`` itself, for its exact rejection.
+    """
+    out: List[Optional[Tuple[Any, Any]]] = [None] * len(raws)
+    for layout, members, secs, nanosecs, arrays in _groups(raws):
+        frame_id, name = layout.frame_id, layout.name
+        names = tuple(name)
+        positions, velocities, efforts = arrays
+        n = len(names)
+        layout_ok = (n > 0 and positions.shape[1] == n and velocities.shape[1] in (0, n)
+                     and len(set(names)) == n)
+        good = np.isfinite(positions).all(axis=1) & np.isfinite(velocities).all(axis=1)
+        if velocities.shape[1]:
+            good &= ~(np.abs(velocities) > MAX_RATE).any(axis=1)
+        good = good.tolist()
+        measured = velocities.shape[1] > 0
+        for row, k in enumerate(members):
+            sec, nanosec = secs[row], nanosecs[row]
+            if layout_ok and good[row]:
+                out[k] = (None, JointStateSample(sec + nanosec * 1e-9, names, positions[row],
+                                                 velocities[row] if measured else None,
+                                                 sec * 1_000_000_000 + nanosec))
+                continue
+            msg = BulkJointState(_Header(_Stamp(sec, nanosec), frame_id), name,
+                                 positions[row], velocities[row], efforts[row])
+            try:
+                out[k] = (msg, joint_state_sample(msg))
+            except InputRejected as error:
+                out[k] = (msg, error)
     return out

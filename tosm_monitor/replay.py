@@ -39,7 +39,7 @@ from tosm_monitor import fleet
 from tosm_monitor.acceleration_limits import AccelerationLimits, summary_batch, SUMMARY_NAMES
 from tosm_monitor.alarms import AlarmLevel, AlarmMonitor
 from tosm_monitor.bag_reading import absolute_topic, BagMessages, open_bag, RawMessage
-from tosm_monitor.cdr_bulk import decode_joint_states
+from tosm_monitor.cdr_bulk import joint_state_samples
 from tosm_monitor.check import robot_config_path
 from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
                                       odometry_sample)
@@ -170,13 +170,14 @@ _BLOCK = 2048          # messages read ahead, their JointStates decoded together
 
 
 def _decoded(messages: Iterable[RawMessage], joint_topics: set
-             ) -> Iterator[Tuple[str, str, int, bytes, Any]]:
+             ) -> Iterator[Tuple[str, str, int, bytes, Any, Any]]:
     """
-    Yield each message with its JointState decoded in bulk (``cdr_bulk``), else None.
+    Yield each message with its JointState decoded and converted in bulk (``cdr_bulk``).
 
-    Messages are read ``_BLOCK`` at a time, in their order; a JointState that the bulk
-    decoder leaves (another encapsulation, bytes that do not parse) comes with None, for
-    rosbags to deserialise.
+    (topic, type, log time, bytes, message, sample): for a JointState the bulk decoder
+    reads, the decoded message (None if the sample is good) and its sample or rejection
+    (``cdr_bulk.joint_state_samples``); else None and None, for rosbags to deserialise.
+    Messages are read ``_BLOCK`` at a time, in their order.
     """
     messages = iter(messages)
     while True:
@@ -185,11 +186,12 @@ def _decoded(messages: Iterable[RawMessage], joint_topics: set
             return
         chosen = [k for k, m in enumerate(block)
                   if m.topic in joint_topics and m.msgtype == _JOINT_STATE]
-        decoded: List[Any] = [None] * len(block)
-        for k, msg in zip(chosen, decode_joint_states([block[k].data for k in chosen])):
-            decoded[k] = msg
-        for message, msg in zip(block, decoded):
-            yield message.topic, message.msgtype, message.log_time, message.data, msg
+        decoded: List[Any] = [(None, None)] * len(block)
+        for k, pair in zip(chosen, joint_state_samples([block[k].data for k in chosen])):
+            if pair is not None:
+                decoded[k] = pair
+        for message, (msg, sample) in zip(block, decoded):
+            yield message.topic, message.msgtype, message.log_time, message.data, msg, sample
 
 
 _CHUNK = 16384          # joint states read between two scorings (the replay's memory bound)
@@ -219,7 +221,7 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
     deserialize = bag.deserialize
     feed = monitor.record_joint_state if monitor.deferred else monitor.joint_state
     joint_count = 0
-    for count, (topic, msgtype, log_time, data, msg) in enumerate(
+    for count, (topic, msgtype, log_time, data, msg, sample) in enumerate(
             _decoded(bag.messages(wanted), joint_topics), 1):
         if not count & 1023:
             progress.show(count)
@@ -230,7 +232,7 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
             if chunk and not joint_count % chunk:
                 score(outputs)
                 outputs = []
-        if msg is None:
+        if msg is None and sample is None:
             try:
                 msg = deserialize(data, msgtype)
             except Exception as error:  # a corrupt message inside an intact bag: count it
@@ -240,7 +242,10 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
                 continue
         try:
             if is_joint:
-                sample = joint_state_sample(msg)
+                if sample is None:
+                    sample = joint_state_sample(msg)
+                elif type(sample) is InputRejected:
+                    raise sample
                 rejections = monitor.rejection_count
                 state = feed(sample, topic)
                 stamp = sample.stamp
