@@ -1379,11 +1379,9 @@ def test_a_scored_bag_that_cannot_be_written_keeps_the_scores(tmp_path, monkeypa
     # the partial copy is removed, the exit code says an output is missing (2)
     import tosm_monitor.scored_bag as scored_bag
 
-    def broken(source, target, *args, **kwargs):
-        target.mkdir(parents=True)
-        (target / 'scored_0.mcap').write_bytes(b'\x89MCAP0\r\n' + bytes(35))
-        raise OSError('disk full')
-    monkeypatch.setattr(scored_bag, 'write_scored_bag', broken)
+    def broken(self, series, log_ns=None):
+        raise OSError('disk full')          # after the copy of the bag was written
+    monkeypatch.setattr(scored_bag.ScoredBagWriter, 'add', broken)
     bag = write_bag(tmp_path / 'plain', synthetic_records())
     run = run_replay(tmp_path / 'out', bag, '--write-bag')
     assert run.code == 2
@@ -1479,3 +1477,45 @@ def test_scoring_in_chunks_gives_the_scores_of_the_whole_bag(tmp_path, monkeypat
         series = run.timeseries(name)
         np.testing.assert_array_equal(rows.column('margin').to_numpy(), series['margin'])
         assert rows.column('alarm').to_pylist() == list(series['alarm'])
+
+
+def _scored_records(folder: Path) -> list:
+    """Return (topic, log time, bytes) of every message of a scored copy, in log order."""
+    with AnyReader([folder], default_typestore=TYPESTORE) as reader:
+        return sorted((c.topic, t, bytes(d)) for c, t, d in reader.messages())
+
+
+def test_the_scored_copy_and_limits_are_written_chunk_by_chunk(tmp_path, monkeypatch):
+    """--write-bag and --limits stream too: cut every 97 joint states, the same copy."""
+    names = list(robot_model().joint_names)
+    arms = [[n for n in names if n.startswith(side)] for side in ('left', 'right')]
+    records = []
+    for k, side in enumerate(arms):     # per-arm publishers stamping alike: never cut apart
+        records += [Record(r.topic, r.log_ns + k * 300_000, r.data)   # the right one later
+                    for r in synthetic_records(count=300, names=side, odom_every=0)]
+    records += [r for r in synthetic_records(count=300) if r.topic == '/odom']
+    records.sort(key=lambda r: (r.log_ns, r.topic))
+    per_arm = write_bag(tmp_path / 'per_arm', records)
+    runs = {}
+    for chunk in (replay._CHUNK, 97):
+        monkeypatch.setattr(replay, '_CHUNK', chunk)
+        runs[chunk] = run_replay(tmp_path / f'out_{chunk}', BRAKE, per_arm, '--write-bag',
+                                 '--limits')
+    (whole, cut) = runs.values()
+    assert cut.code == whole.code
+    for name in ('reference_reach_brake', 'per_arm'):
+        assert cut.summary(name)['samples_evaluated'] > 3 * 97
+        assert_summaries_equivalent(cut.summary(name), whole.summary(name))
+        assert_timeseries_equivalent(cut.csv(name), whole.csv(name))
+        assert 'limits.phi' in cut.csv_lines(name)[0] or any(
+            h.startswith('limits.') for h in cut.csv_lines(name)[0].split(','))
+        got = _scored_records(cut.output / name / 'scored')
+        want = _scored_records(whole.output / name / 'scored')
+        # the same messages at the same log times; the computed ones agree to rounding
+        assert [(topic, t) for topic, t, _ in got] == [(topic, t) for topic, t, _ in want]
+        margins = [(g, w) for (topic, _, g), (_, _, w) in zip(got, want)
+                   if topic == '/tosm_monitor/margin']
+        assert len(margins) == whole.summary(name)['samples_evaluated']
+        np.testing.assert_allclose([struct.unpack_from('<d', g, 4)[0] for g, _ in margins],
+                                   [struct.unpack_from('<d', w, 4)[0] for _, w in margins],
+                                   rtol=0, atol=1e-12)

@@ -84,23 +84,19 @@ class CoverageRecorder:
     Every joint state read: its stamp, its log time and why it gave no state.
 
     ``settle`` compares the joint states read since its last call with the margins they
-    gave; ``result`` reports the coverage.  ``log_times`` (with ``keep_log_times``: the scored
-    bag needs them) tells when each margin's input was logged.
+    gave, and tells when each margin's input was logged (``log_times``); ``result`` reports
+    the coverage.
 
     Parameters
     ----------
     max_gap
         The gap rule [s] (the node's ``max_gap``).
-    keep_log_times
-        Keep every joint state's stamp and log time (18 bytes each) for ``log_times``.
 
     """
 
-    def __init__(self, max_gap: float = 0.1, keep_log_times: bool = False):
+    def __init__(self, max_gap: float = 0.1):
         self._limit = round(max_gap * 1e9)
-        self._keep = keep_log_times
         self._ns, self._log, self._cause = array('q'), array('q'), array('H')  # unsettled
-        self._all_ns, self._all_log = array('q'), array('q')                 # keep_log_times
         self._causes: List[str] = ['']          # index 0: the state was recorded
         self._index: Dict[str, int] = {'': 0}
         self._total = self._with_margin = 0
@@ -134,19 +130,18 @@ class CoverageRecorder:
         self._log.append(int(log_ns))
         self._cause.append(code)
 
-    def settle(self, margin_ns: np.ndarray) -> None:
+    def settle(self, margin_ns: np.ndarray) -> np.ndarray:
         """
         Match the joint states read since the last call with their margins, at ``margin_ns``.
 
         Every margin comes from a joint state read since then (the replay calls this after
-        scoring all the states recorded so far).
+        scoring all the states recorded so far).  Returns the log time of each margin's input
+        [ns] (``log_times``).
         """
+        log_ns = self.log_times(margin_ns)
         ns = np.frombuffer(self._ns, dtype=np.int64) if len(self._ns) else _EMPTY
         causes = (np.frombuffer(self._cause, dtype=np.uint16) if len(self._cause)
                   else np.zeros(0, np.uint16))
-        if self._keep:
-            self._all_ns.extend(self._ns)
-            self._all_log.extend(self._log)
         margins, per_margin = np.unique(np.asarray(margin_ns, dtype=np.int64),
                                         return_counts=True)
         self._total += len(ns)
@@ -170,23 +165,21 @@ class CoverageRecorder:
         outside = ~self._margins.covers(lost_ns)     # inside a run: never in a gap
         self._lost_ns, self._lost_cause = lost_ns[outside], lost_cause[outside]
         self._ns, self._log, self._cause = array('q'), array('q'), array('H')
+        return log_ns
 
     def log_times(self, stamp_ns: np.ndarray) -> np.ndarray:
         """
         Return, for each stamp [ns], the latest log time [ns] of a joint state stamped so.
 
         A margin exists once its last input has arrived: with two publishers stamping alike,
-        the later one.  A stamp no joint state has gets its own value.  Needs
-        ``keep_log_times`` (else every stamp gets its own value).
+        the later one.  Of the joint states not yet settled; a stamp none of them has gets its
+        own value.
         """
         stamps = np.asarray(stamp_ns, dtype=np.int64)
-        ns = np.concatenate([np.frombuffer(a, dtype=np.int64) for a in (self._all_ns, self._ns)
-                             if len(a)] or [_EMPTY])
-        log = np.concatenate([np.frombuffer(a, dtype=np.int64) for a in (self._all_log,
-                                                                         self._log)
-                              if len(a)] or [_EMPTY])
-        if not len(ns):
+        if not len(self._ns):
             return stamps.copy()
+        ns = np.frombuffer(self._ns, dtype=np.int64)
+        log = np.frombuffer(self._log, dtype=np.int64)
         order = np.lexsort((log, ns))            # by stamp, then log time
         ns, log = ns[order], log[order]
         at = np.searchsorted(ns, stamps, 'right') - 1

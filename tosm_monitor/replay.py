@@ -206,7 +206,9 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
 
     ``score`` is called every ``chunk`` joint states read (None: only once) and at the end,
     with the online monitor's outputs since its last call (the deferred monitor records its
-    states instead: ``score`` resolves them).
+    states instead: ``score`` resolves them).  A chunk never ends between two joint states
+    stamped alike (per-arm publishers): each output is logged when the last of its stamp's
+    inputs was (``CoverageRecorder.log_times``).
     """
     joint_topics = set(config.joint_topics)
     odom, imu = config.topic('odom_topic'), config.topic('imu_topic')
@@ -220,7 +222,7 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
     max_gap = float(config.parameters.get('max_gap', defaults()['max_gap']))
     deserialize = bag.deserialize
     feed = monitor.record_joint_state if monitor.deferred else monitor.joint_state
-    joint_count = 0
+    joint_count, due, last_ns = 0, False, None
     for count, (topic, msgtype, log_time, data, msg, sample) in enumerate(
             _decoded(bag.messages(wanted), joint_topics), 1):
         if not count & 1023:
@@ -229,9 +231,7 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
         is_joint = topic in joint_topics
         if is_joint:
             joint_count += 1
-            if chunk and not joint_count % chunk:
-                score(outputs)
-                outputs = []
+            due = due or bool(chunk and not joint_count % chunk)
         if msg is None and sample is None:
             try:
                 msg = deserialize(data, msgtype)
@@ -246,6 +246,10 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
                     sample = joint_state_sample(msg)
                 elif type(sample) is InputRejected:
                     raise sample
+                if due and sample.stamp_ns != last_ns:
+                    score(outputs)
+                    outputs, due = [], False
+                last_ns = sample.stamp_ns
                 rejections = monitor.rejection_count
                 state = feed(sample, topic)
                 stamp = sample.stamp
@@ -284,40 +288,81 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
 
 class _Scored:
     """
-    Where the replay puts each scored chunk: the digest, the coverage, the time series files.
+    Where the replay puts each scored chunk: digest, coverage, time series, scored bag.
 
-    Nothing of a chunk is kept after it is added, except with ``keep`` (``--write-bag`` and
-    ``--limits`` need every state; the smoother scores the bag in one chunk anyway).
+    Nothing of a chunk is kept once it is added: the summary and plot come from the digest
+    and the coverage, the rows go to the files (``--limits`` adds its columns per chunk,
+    ``--write-bag`` writes each chunk's outputs).
     """
 
-    def __init__(self, config: ReplayConfig, out: Path, evaluator: StabilityEvaluator,
-                 settings: MonitorSettings, keep: bool):
-        self.config, self.out, self.settings = config, out, settings
+    def __init__(self, config: ReplayConfig, path: Path, out: Path,
+                 evaluator: StabilityEvaluator, settings: MonitorSettings,
+                 report: Dict[str, Any]):
+        self.config, self.path, self.out = config, path, out
+        self.evaluator, self.settings, self.report = evaluator, settings, report
         self.n_axes = evaluator.polygon.n_axes
         self.digest = SeriesDigest(settings.critical, settings.max_gap, self.n_axes)
-        self.joints = CoverageRecorder(settings.max_gap, keep_log_times=config.write_bag)
-        self.kept: Optional[List[ScoredSeries]] = [] if keep else None
+        self.joints = CoverageRecorder(settings.max_gap)
         self.invalid = 0                         # states the core found not finite
         self.timeseries = _TimeseriesFiles(out, self.n_axes) if config.timeseries else None
+        self.scored_bag = None                   # ScoredBagWriter, from the first margin
+        self.scored_bag_failed = False
 
     def add(self, series: ScoredSeries) -> None:
         """Take the next chunk of the series."""
+        log_ns = self.joints.settle(_stamps_ns(series))
+        if not len(series):
+            return
+        if self.config.limits:
+            _add_limits(series, self.config, self.evaluator, self.settings, self.report)
         self.digest.add(series)
-        self.joints.settle(_stamps_ns(series))
-        if self.kept is not None:
-            self.kept.append(series)
-        elif self.timeseries is not None and len(series):
+        if self.timeseries is not None:
             self.timeseries.add(series)
+        if self.config.write_bag and not self.scored_bag_failed:
+            self._write_bag(series, log_ns)
+
+    def _write_bag(self, series: ScoredSeries, log_ns: np.ndarray) -> None:
+        """Add a chunk's outputs to the scored copy; on a failure, name it, remove the copy."""
+        from tosm_monitor.scored_bag import ScoredBagWriter
+        try:
+            if self.scored_bag is None:
+                p = self.config.parameters
+                self.scored_bag = ScoredBagWriter(
+                    self.path, self.out / 'scored', self.evaluator, self.settings,
+                    float(p.get('markers_period', 0.1)), float(p.get('diagnostics_period', 1.0)),
+                    float(p.get('stale_timeout', 0.5)))
+            self.scored_bag.add(series, log_ns)
+        except Exception as error:  # noqa: BLE001 (the scores stand; the copy goes)
+            self._drop_bag(error)
+
+    def _drop_bag(self, error: Optional[Exception]) -> None:
+        if self.scored_bag is not None:
+            self.scored_bag.abort()
+            self.scored_bag = None
+        shutil.rmtree(self.out / 'scored', ignore_errors=True)
+        if error is not None:
+            self.scored_bag_failed = True
+            self.report['errors'].append(f'{self.path}: scored bag not written: '
+                                         f'{type(error).__name__}: {error}')
+
+    def finish(self) -> List[str]:
+        """Place the files written; return them (relative to the bag's folder)."""
+        written = self.timeseries.finish(self.report) if self.timeseries is not None else []
+        if self.scored_bag is not None:
+            try:
+                self.report['warnings'] += self.scored_bag.close()
+                written.append('scored/')
+            except Exception as error:  # noqa: BLE001 (as in _write_bag)
+                self.scored_bag = None
+                self._drop_bag(error)
+        return written
 
     def discard(self) -> None:
-        """Forget everything added (the bag is scored again)."""
+        """Forget everything written (the bag is scored again, or gave no margin)."""
         if self.timeseries is not None:
             self.timeseries.discard()
-
-    def series(self) -> ScoredSeries:
-        """Return every state scored (``keep``: the bag was scored in one chunk)."""
-        (series,) = self.kept
-        return series
+        if self.scored_bag is not None:
+            self._drop_bag(None)
 
 
 def _evaluate(bag: BagMessages, path: Path, config: ReplayConfig,
@@ -328,15 +373,12 @@ def _evaluate(bag: BagMessages, path: Path, config: ReplayConfig,
     Score the bag's states; return the monitor (for its statistics) and the scored chunks.
 
     Deferred first: every filter and the core run over each chunk of the bag at once (the
-    filters carry on from chunk to chunk; the smoother, --write-bag and --limits take the
-    whole bag as one).  If a filter overflowed (finite inputs whose differences are not),
-    the bag is read again with the online monitor, which restarts that filter exactly where
-    the node would.
+    filters carry on from chunk to chunk; the smoother, non-causal, takes the whole bag as
+    one).  If a filter overflowed (finite inputs whose differences are not), the bag is read
+    again with the online monitor, which restarts that filter exactly where the node would.
     """
-    keep = bool(config.write_bag or config.limits)
-    whole = settings.smoother or keep
     monitor = StabilityMonitor(evaluator, settings, deferred=True)
-    scored = _Scored(config, out, evaluator, settings, keep)
+    scored = _Scored(config, path, out, evaluator, settings, report)
 
     def score_deferred(_: List[MonitorOutput]) -> None:
         batch = monitor.resolve()
@@ -346,7 +388,7 @@ def _evaluate(bag: BagMessages, path: Path, config: ReplayConfig,
 
     try:
         _read(bag, config, monitor, report, progress, scored.joints, score_deferred,
-              None if whole else _CHUNK)
+              None if settings.smoother else _CHUNK)
     except DeferredOverflow:
         scored.discard()
         bag.close()
@@ -356,14 +398,14 @@ def _evaluate(bag: BagMessages, path: Path, config: ReplayConfig,
                                       'not): scored without the smoother, as the node would')
             settings = dataclasses.replace(settings, smoother=False)
         monitor = StabilityMonitor(evaluator, settings)
-        scored = _Scored(config, out, evaluator, settings, keep)
+        scored = _Scored(config, path, out, evaluator, settings, report)
         n_joints = evaluator.robot.n_joints
 
         def score_online(outputs: List[MonitorOutput]) -> None:
             scored.add(series_from_outputs(outputs, n_joints, scored.n_axes))
 
         _read(bag, config, monitor, report, _Progress(False, '', None), scored.joints,
-              score_online, None if keep else _CHUNK)
+              score_online, _CHUNK)
     finally:
         bag.close()
     if scored.invalid:          # what the online monitor reports for each of them
@@ -542,12 +584,6 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
     finally:
         progress.close()
     digest, joints = scored.digest, scored.joints
-    if scored.kept is not None:        # scored whole: the states are there, as one series
-        series = scored.series()
-        if config.limits:
-            _add_limits(series, config, evaluator, settings, report)
-        if scored.timeseries is not None and len(series):
-            scored.timeseries.add(series)
     if bag.stopped:
         report['errors'].append(f'{path}: damaged: {bag.stopped}')
     report['lost_spans'] = [{'start': start * 1e-9, 'end': end * 1e-9, 'clock': 'log time'}
@@ -627,26 +663,11 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
         config.output.mkdir(parents=True, exist_ok=True)
         out.mkdir(parents=True, exist_ok=True)
         written = report.setdefault('outputs', [])
-        if scored.timeseries is not None:
-            written += scored.timeseries.finish(report)
+        written += scored.finish()
         if config.plot:
             from tosm_monitor.plots import plot_replay
             plot_replay(out / 'plot.png', digest.plot_data(), report, evaluator)
             written.append('plot.png')
-        if config.write_bag:
-            from tosm_monitor.scored_bag import write_scored_bag
-            p = config.parameters
-            try:
-                report['warnings'] += write_scored_bag(
-                    path, out / 'scored', series, evaluator, settings,
-                    float(p.get('markers_period', 0.1)),
-                    float(p.get('diagnostics_period', 1.0)), float(p.get('stale_timeout', 0.5)),
-                    joints.log_times(_stamps_ns(series)))
-                written.append('scored/')
-            except Exception as error:  # noqa: BLE001 (the scores stand; the copy goes)
-                shutil.rmtree(out / 'scored', ignore_errors=True)
-                report['errors'].append(f'{path}: scored bag not written: '
-                                        f'{type(error).__name__}: {error}')
     return _finish_report(report, out)
 
 
@@ -804,7 +825,10 @@ def _add_limits(series: ScoredSeries, config: ReplayConfig, evaluator: Stability
                                     'emergency_deceleration': deceleration}
     states = series.states
     if states is None:
-        report['warnings'].append('--limits: the states were not kept; no limits columns')
+        warning = '--limits: the states were not kept; limits columns left empty (NaN)'
+        if warning not in report['warnings']:
+            report['warnings'].append(warning)
+        series.limits = np.full((len(series), len(SUMMARY_NAMES)), np.nan)
         return
     series.limits = summary_batch(AccelerationLimits(evaluator), states.q, states.dq,
                                   states.ddq, states.twist, states.accel, states.gravity,
