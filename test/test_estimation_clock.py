@@ -131,3 +131,42 @@ def test_stamps_clock_is_never_regular():
     estimator, errors = _run(_stream(False, 6, samples=1500), measured=False, clock='stamps')
     assert not estimator.clock.regular and estimator._timing is None
     assert len(errors) > 0
+
+
+@pytest.mark.parametrize('deferred', [False, True])
+def test_the_gain_tables_stay_bounded_and_the_estimates_unchanged(monkeypatch, deferred):
+    """
+    The gain tables stay bounded: compacting them changes no estimate.
+
+    Every run start adds the gains of its first samples: a filter restarted by gaps for days
+    would keep them all.  ``_GainSchedule.compact`` drops the unused ones (here beyond 300
+    entries).
+    """
+    from tosm_monitor.estimation import kalman
+
+    def run(limit: int):
+        monkeypatch.setattr(kalman._GainSchedule, 'LIMIT', limit)
+        estimator = KalmanJointEstimator([JointNoise(STEP, 0.01, 1e4)] * 2)
+        rng = np.random.default_rng(7)
+        ns, out, sizes = 10 ** 18, [], []
+        for k in range(6000):
+            ns += int(2e6 + rng.normal(0, 1e5)) + (int(3e8) if k % 150 == 0 else 0)  # gaps
+            q = 0.3 * np.sin(np.array([1.0, 2.0]) * ns * 1e-9)
+            dq = None if (k // 700) % 2 else 0.3 * np.cos(np.array([1.0, 2.0]) * ns * 1e-9)
+            if deferred:
+                estimator.record(ns, q, dq)
+                if k % 997 == 0:
+                    out.append(np.hstack(estimator.recorded()[1:3]))
+            else:
+                motion = estimator.update(ns, q, dq)
+                out.append(np.zeros(4) if motion is None else np.hstack(motion))
+            sizes.append(max(len(s.gains) for ss in estimator._schedules.values() for s in ss))
+        if deferred:
+            out.append(np.hstack(estimator.recorded()[1:3]))
+        return np.vstack(out), max(sizes)
+
+    bounded, size = run(300)
+    unbounded, unbounded_size = run(10 ** 9)
+    np.testing.assert_array_equal(bounded, unbounded)
+    # online: compacted at every run start; deferred: at every recorded() call, after ~7 runs
+    assert unbounded_size > 2000 and size < 300 + (7 if deferred else 1) * 100 + 50

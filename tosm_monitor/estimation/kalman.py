@@ -340,6 +340,7 @@ class _GainSchedule:
     """
 
     CACHE = 512              # steady gains kept (intervals within ±GAIN_QUANTUM share one)
+    LIMIT = 4 * CACHE        # gain entries kept before ``compact`` drops the unused ones
 
     def __init__(self, noise: JointNoise, measured: bool):
         self.measured = measured
@@ -366,6 +367,25 @@ class _GainSchedule:
         self._interval: Optional[int] = None
         self._is_steady = False
         self._steps = 0
+
+    def compact(self) -> None:
+        """
+        Drop the gain entries no later sample can use, once there are more than ``LIMIT``.
+
+        Every run start adds the entries of its first samples (made sample by sample): a
+        filter that runs for days would keep them all.  Kept: the start's entry and the
+        steady ones; call only when no sample holds an index yet to be used (between runs,
+        nothing recorded and unresolved).
+        """
+        if len(self.gains) <= self.LIMIT:
+            return
+        keep = [0] + sorted({index for index, _ in self._steady.values()})
+        moved = {old: new for new, old in enumerate(keep)}
+        for name in ('gains', 'combined', 'gates', 'smoother_gains'):
+            entries = getattr(self, name)
+            setattr(self, name, [entries[k] for k in keep])
+        self._steady = OrderedDict((key, (moved[index], p))
+                                   for key, (index, p) in self._steady.items())
 
     def start(self) -> int:
         """Return the gain index of a run's first sample (state set from the measurement)."""
@@ -531,6 +551,8 @@ class KalmanJointEstimator(JointRuns):
     def _advance(self, t: float, measured: bool, q: np.ndarray) -> Tuple[int, float, float]:
         """Apply the run rules (``JointRuns``); return (index in run, time, interval)."""
         run_index = self._next_in_run(t, measured)
+        if not run_index & 1023 and not self._rec_keys:   # no gain index held: bound them
+            self._compact()
         ns = int(t) if self.time_unit == 1e-9 else int(round(t * self.time_unit * 1e9))
         clock = self.clock
         if self._timing is None:
@@ -540,6 +562,12 @@ class KalmanJointEstimator(JointRuns):
         if (clock.regular or clock.learning) and not self._timing.decided:
             self._timing.add(clock.stamp_time, clock.clock_time, q)
         return (run_index,) + timed
+
+    def _compact(self) -> None:
+        """Bound the gain tables (``_GainSchedule.compact``); no sample may hold an index."""
+        for schedules in self._schedules.values():
+            for schedule in schedules:
+                schedule.compact()
 
     def _gain_ids(self, run_index: int, interval: float, measured: bool) -> List[int]:
         schedules = self._schedules[measured]
@@ -697,6 +725,7 @@ class KalmanJointEstimator(JointRuns):
         for stored in (self._rec_vrow, self._rec_interval, self._rec_keys, self._rec_ready,
                        self._rec_counted):
             stored.clear()
+        self._compact()
         return q, states[:, 1], states[:, 2], ready
 
 
