@@ -36,6 +36,7 @@ from make_sample_bags import Scenario, write_bag  # noqa: E402, I100  (scripts/ 
 from tosm_monitor.replay import main as replay_main, ReplayConfig, score_bag  # noqa: E402
 
 TARGET_REALTIME = 50.0          # x real time, one core
+TARGET_REALTIME_BULK = 200.0    # issue 12: end to end with the time series, one core
 TARGET_OVER_READ = 2.0          # scoring time / read-and-deserialise time
 TARGET_KALMAN_OVER_LOWPASS = 1.5  # issue 10: the Kalman replay's cost per state
 
@@ -163,6 +164,8 @@ def main() -> None:
         }
         targets = {  # real time: end to end, time series included; cost: the scoring
             'realtime_factor_ge_50': figures['score_csv_realtime_factor'] >= TARGET_REALTIME,
+            'realtime_factor_ge_200':
+                figures['score_csv_realtime_factor'] >= TARGET_REALTIME_BULK,
             'score_over_read_le_2': figures['score_over_read'] <= TARGET_OVER_READ,
             'kalman_over_lowpass_le_1_5':
                 figures['kalman_over_lowpass_paired'] <= TARGET_KALMAN_OVER_LOWPASS}

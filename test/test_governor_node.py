@@ -11,10 +11,12 @@ executable governs TwistStamped commands and exits cleanly on Ctrl-C.
 from __future__ import annotations
 
 import sys
+import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Twist, TwistStamped
 from node_helpers import core, Harness, joint_names, odometry, RECORD, tick
+
 import numpy as np
 import pytest
 import rclpy
@@ -78,7 +80,8 @@ def test_gentle_commands_pass_and_a_hard_stop_is_limited():
         for i in range(60):                          # speed up to 1 m/s, the monitor fresh
             if i % 5 == 0:
                 h.drive(5 + i // 5, 1, (1.0, 0.0, 0.0, 0.0, 0.0, 0.0))
-            out = h.order(1.0)
+            time.sleep(0.001)      # ≥ 1 ms between commands: the ramp is 50 m/s² per second
+            out = h.order(1.0)     # of wall time, so a fast host's back-to-back ones fall short
         assert out.linear.x == pytest.approx(1.0, abs=1e-9)
         h.drive(20, 5, (1.0, 0.0, 0.0, 0.0, 0.0, 0.0))
         before = out.linear.x

@@ -479,3 +479,33 @@ def test_the_smoother_resolves_once(evaluator):
     monitor.resolve()
     with pytest.raises(RuntimeError, match='whole recording'):
         monitor.resolve()
+
+
+@pytest.mark.parametrize('deferred', [False, True])
+def test_a_sample_beyond_the_limits_changes_no_filter(evaluator, deferred):
+    """
+    A rejected sample makes no filter and moves none up: a topic's running filters stay.
+
+    Eight joint sets run on one topic (FILTERS_PER_TOPIC); samples of a ninth set, each beyond
+    its limits, must not evict the least recently used of them (it would restart, warming
+    up, where the node's model says it runs on).
+    """
+    names = tuple(evaluator.robot.joint_names)
+    sets = [names[k:k + 4] for k in range(8)]            # eight overlapping joint sets
+    assert len(sets) == StabilityMonitor.FILTERS_PER_TOPIC
+    monitor = StabilityMonitor(evaluator, _settings(evaluator, False), deferred)
+    ns = EPOCH_NS
+    for k in range(40):
+        ns += 2_000_000
+        for joint_set in sets:
+            monitor.odometry(_odom_at(evaluator, ns)[1])
+            _, sample = _joints_at(evaluator, ns, joint_set)
+            (monitor.record_joint_state if deferred else monitor.joint_state)(sample)
+            ns += 1000
+    filters = list(monitor._topics['joint_states'].filters.values())
+    beyond = JointStateSample(ns * 1e-9, names[8:12], np.full(4, 100.0), np.zeros(4), ns)
+    rejected = monitor.rejection_count
+    (monitor.record_joint_state if deferred else monitor.joint_state)(beyond)
+    assert monitor.rejection_count == rejected + 1
+    assert monitor.last_rejection_reason == 'limit_exceeded'
+    assert list(monitor._topics['joint_states'].filters.values()) == filters

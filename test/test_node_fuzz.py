@@ -660,8 +660,10 @@ class Harness:
                 return
             joints, mode = args[0]
             if mode[0] == 'same' and self.oracle.names is not None:
-                # at the same stamp only a joint set that has it already is out of order
-                joints = list(self.oracle.names)
+                # at the same stamp only a joint set that has it already is out of order;
+                # by index, so that the message is on the trajectory (names would give every
+                # joint the first one's position and velocity)
+                joints = [NAMES.index(name) for name in self.oracle.names]
             msg = self.joint_msg(joints, self._old(self.oracle.joint_last, mode), trajectory)
         else:                                # chaos: random names and arrays
             names, positions, velocities = args[0]
@@ -692,7 +694,11 @@ def harness():
         live.close()
 
 
+# The suite's run is derandomised (the same examples every run: a CI gate must not depend on
+# the draw); TOSM_FUZZ_RANDOM=1 draws new ones, to explore (pytest --hypothesis-seed=N to
+# repeat a draw).
 FUZZ = settings(deadline=None, print_blob=True,
+                derandomize=not os.environ.get('TOSM_FUZZ_RANDOM'),
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                        HealthCheck.large_base_example])
 

@@ -333,10 +333,13 @@ def _first_at(topic: _Topic, names: Tuple[str, ...], measured: bool, ns: int) ->
 
     Per-arm publishers on one topic may stamp their messages of one cycle alike (one clock
     read per control cycle): equal stamps are in order across joint sets, each of which must
-    still move forward.
+    still move forward (with velocities or without: one joint set).
     """
-    existing = topic.filters.get((names, measured))
-    return existing is None or existing.last_ns is None or existing.last_ns < ns
+    for key in ((names, measured), (names, not measured)):
+        existing = topic.filters.get(key)
+        if existing is not None and existing.last_ns is not None and existing.last_ns >= ns:
+            return False
+    return True
 
 
 @dataclass
@@ -926,6 +929,13 @@ class StabilityMonitor:
         self._layouts[names] = layout
         return layout
 
+    def _placement(self, names: Tuple[str, ...]) -> Tuple[Optional[np.ndarray], np.ndarray]:
+        """Return ``_layout``'s (message index, or None for all in order; state index)."""
+        message_index, state_index = self._layout(names)
+        if np.array_equal(message_index, np.arange(len(names))):
+            message_index = None             # every joint of the message, in order
+        return message_index, state_index
+
     def _filter_for(self, topic: _Topic, names: Tuple[str, ...], measured: bool
                     ) -> _JointFilter:
         key = (names, measured)
@@ -933,9 +943,7 @@ class StabilityMonitor:
         if found is not None:
             topic.filters.move_to_end(key)
             return found
-        message_index, state_index = self._layout(names)
-        if np.array_equal(message_index, np.arange(len(names))):
-            message_index = None             # every joint of the message, in order
+        message_index, state_index = self._placement(names)
         # The gap rule is applied by _joint_sample, on exact stamps.
         created = _JointFilter(names, measured, message_index, state_index,
                                self._joint_estimator(state_index),
@@ -1092,11 +1100,12 @@ class StabilityMonitor:
                              0.0 if odom_age is None else odom_age))
         return True
 
-    def _beyond_limits(self, joint_filter: _JointFilter, q: np.ndarray) -> InputRejected:
+    def _beyond_limits(self, state_index: np.ndarray, low: np.ndarray, high: np.ndarray,
+                       q: np.ndarray) -> InputRejected:
         """Return the rejection of positions beyond their limits (the worst joint named)."""
-        excess = np.maximum(joint_filter.low - q, q - joint_filter.high)
+        excess = np.maximum(low - q, q - high)
         k = int(np.argmax(excess))
-        joint = int(joint_filter.state_index[k])
+        joint = int(state_index[k])
         lower, upper = (limit[joint] for limit in self.robot.position_limits)
         return InputRejected('limit_exceeded', f'JointState position of '
                              f'{self.robot.joint_names[joint]} = {q[k]:.6g} is beyond its URDF '
@@ -1124,17 +1133,25 @@ class StabilityMonitor:
                 for dropped in topic.filters.values():     # time went back: start afresh
                     self._joint_stamp[dropped.state_index] = -np.inf
                 topic.filters.clear()
-                joint_filter = None
+                joint_filter = topic.last_filter = None
         except InputRejected as error:
             self._reject(source, error)
             return False
+        # The limits are checked before a filter is made or moved up: a rejected sample
+        # changes no filter (nor which ones the topic keeps).
+        placed = joint_filter or topic.filters.get((names, measured))
+        if placed is None:
+            message_index, state_index = self._placement(names)
+            low, high = self._q_low[state_index], self._q_high[state_index]
+        else:
+            message_index, state_index, low, high = (placed.message_index, placed.state_index,
+                                                     placed.low, placed.high)
+        q = sample.positions if message_index is None else sample.positions[message_index]
+        if (q < low).any() or (q > high).any():
+            self._reject(source, self._beyond_limits(state_index, low, high, q))
+            return False
         if joint_filter is None:
             joint_filter = topic.last_filter = self._filter_for(topic, names, measured)
-        message_index = joint_filter.message_index
-        q = sample.positions if message_index is None else sample.positions[message_index]
-        if (q < joint_filter.low).any() or (q > joint_filter.high).any():
-            self._reject(source, self._beyond_limits(joint_filter, q))
-            return False
         stats = self.stats.get(source)            # self._accept(), inlined: once per message
         if stats is None:
             stats = self.stats[source] = InputStats()
