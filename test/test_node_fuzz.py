@@ -698,12 +698,32 @@ def harness():
 # the draw); TOSM_FUZZ_RANDOM=1 draws new ones, to explore (pytest --hypothesis-seed=N to
 # repeat a draw).
 FUZZ = settings(deadline=None, print_blob=True,
-                derandomize=not os.environ.get('TOSM_FUZZ_RANDOM'),
+                derandomize=not os.environ.get('TOSM_FUZZ_RANDOM'), database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                        HealthCheck.large_base_example])
 
 
-def test_fuzz_live_node(harness):
+@pytest.fixture
+def fixed_draw(monkeypatch):
+    """
+    Make the derandomised draw the same whatever ran before in this process.
+
+    Hypothesis mixes constants from the local modules imported so far into its draws, so a
+    fixed seed draws other sequences in the whole suite than alone.  Written against its
+    internals (``providers._get_local_constants``); skipped where they differ.
+    """
+    try:
+        from hypothesis.internal.conjecture import providers
+        empty = type(providers._local_constants)(
+            integers=providers.SortedSet(), floats=providers.SortedSet(
+                key=providers.float_to_int), bytes=providers.SortedSet(),
+            strings=providers.SortedSet())
+        monkeypatch.setattr(providers, '_get_local_constants', lambda: empty)
+    except (ImportError, AttributeError, TypeError):
+        pass
+
+
+def test_fuzz_live_node(harness, fixed_draw):
     start = time.monotonic()
 
     @settings(FUZZ, max_examples=DIRECT_EXAMPLES)
