@@ -663,6 +663,9 @@ class Harness:
                 # at the same stamp only a joint set that has it already is out of order;
                 # by index, so that the message is on the trajectory (names would give every
                 # joint the first one's position and velocity)
+                held = self.oracle.filters.get(self.oracle.names)
+                if held is None or held[1] < self.oracle.joint_last:
+                    return              # its filter went with a time reset: nothing to test
                 joints = [NAMES.index(name) for name in self.oracle.names]
             msg = self.joint_msg(joints, self._old(self.oracle.joint_last, mode), trajectory)
         else:                                # chaos: random names and arrays
