@@ -51,10 +51,11 @@ class GovernorHarness(Harness):
         self.statuses += [s for s in msg.status if s.name.endswith(': governor')]
 
     def drive(self, k0: int, count: int, twist) -> None:
-        """Send ``count`` states (home, still arms) with odometry ``twist``."""
+        """Send ``count`` states (home, still arms) with odometry ``twist``, from tick ``k0``."""
         for k in range(k0, k0 + count):
             self.send('odom', odometry(tick(k), twist))
             self.send_state(k, HOME, np.zeros(len(NAMES)), twist=twist, odom=False)
+        self.ticks = k0 + count           # the next tick index
 
     def order(self, x: float, yaw: float = 0.0) -> Twist:
         """Publish one command; return the output it gave."""
@@ -64,6 +65,24 @@ class GovernorHarness(Harness):
         self.command.publish(msg)
         assert self.spin_until(lambda: len(self.outputs) > count)
         return self.outputs[count]
+
+    def ramp_to(self, speed: float, twist, k0: int, seconds: float = 5.0) -> Twist:
+        """
+        Order ``speed`` until the output reaches it (or ``seconds`` pass); return the output.
+
+        The governor's ramp is an acceleration over wall time, so how many commands reach a
+        speed depends on how fast the host sends them: ordered until reached, not N times.
+        The monitor is kept fresh (a state with odometry ``twist`` every 5 commands).
+        """
+        deadline = time.monotonic() + seconds
+        out, i = None, 0
+        while out is None or (abs(out.linear.x - speed) > 1e-9
+                              and time.monotonic() < deadline):
+            if i % 5 == 0:
+                self.drive(k0 + i // 5, 1, twist)
+            out = self.order(speed)
+            i += 1
+        return out
 
     def close(self) -> None:
         """Destroy the governor, then the harness."""
@@ -77,13 +96,9 @@ def test_gentle_commands_pass_and_a_hard_stop_is_limited():
         h.drive(0, 5, (1.0, 0.0, 0.0, 0.0, 0.0, 0.0))
         out = h.order(0.05)                          # from rest (open loop): a small change
         assert (out.linear.x, out.angular.z) == pytest.approx((0.05, 0.0), abs=1e-12)
-        for i in range(60):                          # speed up to 1 m/s, the monitor fresh
-            if i % 5 == 0:
-                h.drive(5 + i // 5, 1, (1.0, 0.0, 0.0, 0.0, 0.0, 0.0))
-            time.sleep(0.001)      # ≥ 1 ms between commands: the ramp is 50 m/s² per second
-            out = h.order(1.0)     # of wall time, so a fast host's back-to-back ones fall short
+        out = h.ramp_to(1.0, (1.0, 0.0, 0.0, 0.0, 0.0, 0.0), 5)   # up to 1 m/s, fresh
         assert out.linear.x == pytest.approx(1.0, abs=1e-9)
-        h.drive(20, 5, (1.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        h.drive(h.ticks, 5, (1.0, 0.0, 0.0, 0.0, 0.0, 0.0))
         before = out.linear.x
         out = h.order(0.0)                           # stop at once: limited
         assert 0.0 < out.linear.x < before
@@ -109,10 +124,7 @@ def test_stale_monitor_ramps_to_a_stop():
                              velocity_timeout=10.0))
     try:
         h.drive(0, 5, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
-        for i in range(40):
-            if i % 5 == 0:
-                h.drive(5 + i // 5, 1, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
-            h.order(0.4)
+        h.ramp_to(0.4, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0), 5)
         assert h.outputs[-1].linear.x == pytest.approx(0.4, abs=1e-9)
         count = len(h.outputs)
         # no more joint states: after stale_timeout (0.3 s) the watchdog ramps down
