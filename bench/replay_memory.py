@@ -42,6 +42,8 @@ def peak_kb():
     with open('/proc/self/status') as status:
         return next(int(line.split()[1]) for line in status if line.startswith('VmHWM'))
 """
+# The loop of bench/replay.py's read_and_deserialise, written out: importing that module
+# would load tosm_monitor (Pinocchio, ...) into the baseline's memory.
 _BASELINE = _PEAK + """
 import sys
 from pathlib import Path

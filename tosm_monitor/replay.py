@@ -310,14 +310,15 @@ class _Scored:
 
     def add(self, series: ScoredSeries) -> None:
         """Take the next chunk of the series."""
-        log_ns = self.joints.settle(_stamps_ns(series))
+        stamps_ns = _stamps_ns(series)
+        log_ns = self.joints.settle(stamps_ns)
         if not len(series):
             return
         if self.config.limits:
             _add_limits(series, self.config, self.evaluator, self.settings, self.report)
         self.digest.add(series)
         if self.timeseries is not None:
-            self.timeseries.add(series)
+            self.timeseries.add(series, stamps_ns)
         if self.config.write_bag and not self.scored_bag_failed:
             self._write_bag(series, log_ns)
 
@@ -849,34 +850,31 @@ class _TimeseriesFiles:
         self._csv = None
         self._parquet: Optional[fleet.TimeseriesWriter] = None
 
-    def _columns(self, series: ScoredSeries) -> List[str]:
-        n = self.n_axes
+    def _table(self, series: ScoredSeries) -> Tuple[List[str], np.ndarray]:
+        """Return a chunk's columns and its float columns (from φ on) as one array."""
+        n, result = self.n_axes, series.result
         columns = (['time', 'margin', 'critical_axis', 'alarm']
                    + [f'margin_{i + 1}' for i in range(n)] + [f'tom_{i + 1}' for i in range(n)]
                    + ['zmp_x', 'zmp_y', 'zmp_z', 'zmp_distance', 'joint_age', 'odom_age'])
+        blocks = [result.margin, result.margins, result.tom, result.zmp, result.zmp_distance,
+                  series.joint_age, series.odom_age]
         if series.predicted is not None:     # Kalman estimator: the predicted margin (R9p)
             columns += (['predicted_margin'] + [f'predicted_margin_{i + 1}' for i in range(n)]
                         + ['time_to_critical'])
-        if series.limits is not None:        # --limits: the node's ~/acceleration_limits (R13)
-            columns += [f'limits.{name}' for name in SUMMARY_NAMES]
-        return columns
-
-    def add(self, series: ScoredSeries) -> None:
-        """Append the rows of a chunk."""
-        result = series.result
-        blocks = [result.margin, result.margins, result.tom, result.zmp, result.zmp_distance,
-                  series.joint_age, series.odom_age]
-        if series.predicted is not None:
             blocks += [series.predicted.margin, series.predicted.margins,
                        series.time_to_critical]
-        if series.limits is not None:
+        if series.limits is not None:        # --limits: the node's ~/acceleration_limits (R13)
+            columns += [f'limits.{name}' for name in SUMMARY_NAMES]
             blocks.append(series.limits)
-        numbers = np.column_stack(blocks)
-        axes = (result.critical_axis + 1).tolist()
+        return columns, np.column_stack(blocks)
+
+    def add(self, series: ScoredSeries, stamps_ns: np.ndarray) -> None:
+        """Append the rows of a chunk (``stamps_ns``: its stamps [ns], ``_stamps_ns``)."""
+        columns, numbers = self._table(series)
+        axes = (series.result.critical_axis + 1).tolist()
         names = {int(level): level.name for level in AlarmLevel}
         levels = [names[level] for level in series.level.tolist()]
         if self._csv is None:
-            columns = self._columns(series)
             self.out.mkdir(parents=True, exist_ok=True)
             self._csv = open(self.partial, 'w')
             self._csv.write(','.join(columns) + '\n')
@@ -892,7 +890,7 @@ class _TimeseriesFiles:
             column.tolist() for column in numbers[:, 1:].T]
         self._csv.writelines(map(row.__mod__, zip(*values)))
         if self._parquet is not None:
-            self._parquet.add(_stamps_ns(series), numbers, axes, levels)
+            self._parquet.add(stamps_ns, numbers, axes, levels)
 
     def finish(self, report: Dict[str, Any]) -> List[str]:
         """Place the files; return the outputs written (relative to the bag's folder)."""

@@ -23,7 +23,7 @@ from tosm_monitor.monitor import MonitorSettings, ScoredSeries
 from tosm_monitor.parameters import NODE_NAME
 from tosm_monitor.stability import StabilityEvaluator
 
-__all__ = ['ScoredBagWriter', 'write_scored_bag']
+__all__ = ['ScoredBagWriter']
 
 _TYPES = {'state': 'sensor_msgs/msg/JointState', 'margin': 'std_msgs/msg/Float64',
           'axis_margins': 'std_msgs/msg/Float64MultiArray',
@@ -180,27 +180,3 @@ class ScoredBagWriter:
             self._writer.close()
         except Exception:  # noqa: BLE001 (the bag is removed anyway)
             pass
-
-
-def write_scored_bag(source: Path, target: Path, series: ScoredSeries,
-                     evaluator: StabilityEvaluator, settings: MonitorSettings,
-                     markers_period: float = 0.1, diagnostics_period: float = 1.0,
-                     stale_timeout: float = 0.5, log_ns: Optional[Sequence[int]] = None
-                     ) -> List[str]:
-    """
-    Write ``target`` from a whole scored series at once (see ``ScoredBagWriter``).
-
-    Returns
-    -------
-    list of str
-        Warnings: the recorded outputs of a node that the copy holds the replay's of.
-
-    """
-    writer = ScoredBagWriter(source, target, evaluator, settings, markers_period,
-                             diagnostics_period, stale_timeout)
-    try:
-        writer.add(series, log_ns)
-    except BaseException:
-        writer.abort()
-        raise
-    return writer.close()

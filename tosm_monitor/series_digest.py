@@ -113,6 +113,14 @@ class _Bins:
         return t_sum / np.maximum(count, 1), low, high, axes_low, rows
 
 
+def _finished(episode: Dict[str, Any]) -> Dict[str, Any]:
+    """Return an episode as the summary lists it (level by name, its duration)."""
+    return {'level': AlarmLevel(episode['level']).name, 'start': episode['start'],
+            'end': episode['end'], 'duration': episode['end'] - episode['start'],
+            'worst_margin': episode['worst_margin'], 'worst_time': episode['worst_time'],
+            'axis': episode['axis']}
+
+
 class SeriesDigest:
     """
     The replay's summary figures and plot data of a series fed chunk by chunk (``add``).
@@ -213,14 +221,9 @@ class SeriesDigest:
                 self._close_episode()
 
     def _close_episode(self) -> None:
-        episode, self._episode = self._episode, None
-        if episode is None:
-            return
-        self.episodes.append({
-            'level': AlarmLevel(episode['level']).name, 'start': episode['start'],
-            'end': episode['end'], 'duration': episode['end'] - episode['start'],
-            'worst_margin': episode['worst_margin'], 'worst_time': episode['worst_time'],
-            'axis': episode['axis']})
+        if self._episode is not None:
+            self.episodes.append(_finished(self._episode))
+            self._episode = None
 
     def _add_spans(self, stamps, levels) -> None:
         """Add the runs of one level: each ends at the next run's first state (or the last)."""
@@ -260,12 +263,7 @@ class SeriesDigest:
         if not self.count:
             return {'max_level': None}
         margin, stamp, axis, edge = self._minimum
-        episodes = list(self.episodes)
-        if self._episode is not None:          # open at the end
-            open_episode = self._episode
-            self._close_episode()
-            episodes.append(self.episodes.pop())
-            self._episode = open_episode
+        episodes = self.episodes + ([_finished(self._episode)] if self._episode else [])
         report = {
             'start': self._first, 'end': self._last, 'duration': self._last - self._first,
             'min_margin': margin, 'min_margin_time': stamp, 'min_margin_axis': axis + 1,
