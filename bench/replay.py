@@ -8,7 +8,8 @@ temporary folder, then measures, in the same run:
 * the baseline: rosbags ``AnyReader`` reading and deserialising every message of the bag;
 * scoring: ``score_bag`` without the time series (reading, conversion, estimator, core,
   alarms, the summary JSON) — the figure the targets apply to;
-* ``score_bag`` with the time series too (``timeseries.csv``, 17 significant digits);
+* ``score_bag`` with the time series too (``timeseries.csv``, 17 significant digits, and the
+  Parquet partition), and with the Parquet alone (``--no-csv``);
 * batches of copies of the bag with ``--jobs 1`` and ``--jobs 2`` (with the time series).
 
 Prints a table, then as its last line one JSON object with the same figures.
@@ -127,6 +128,8 @@ def main() -> None:
                                max(args.repeats, 5))
         config.timeseries = True
         csv_s = median_time(lambda: score_bag(bag, config), args.repeats)
+        config.csv = False           # --no-csv: the time series in Parquet alone
+        parquet_s = median_time(lambda: score_bag(bag, config), args.repeats)
         batch = work / 'batch'
         batch.mkdir()
         for k in range(args.copies):
@@ -156,6 +159,8 @@ def main() -> None:
             'kalman_over_lowpass_paired': paired[0] / paired[1],
             'score_csv_s': csv_s, 'score_csv_realtime_factor': args.seconds / csv_s,
             'score_csv_over_read': csv_s / read_s,
+            'score_parquet_s': parquet_s,
+            'score_parquet_realtime_factor': args.seconds / parquet_s,
             'batch_copies': args.copies,
             'batch_jobs1_s': batch_s[1], 'batch_jobs2_s': batch_s[2],
             'batch_jobs1_realtime_factor': args.copies * args.seconds / batch_s[1],
@@ -164,8 +169,9 @@ def main() -> None:
         }
         targets = {  # real time: end to end, time series included; cost: the scoring
             'realtime_factor_ge_50': figures['score_csv_realtime_factor'] >= TARGET_REALTIME,
+            # issue 12: the time series in Parquet, the CSV optional
             'realtime_factor_ge_200':
-                figures['score_csv_realtime_factor'] >= TARGET_REALTIME_BULK,
+                figures['score_parquet_realtime_factor'] >= TARGET_REALTIME_BULK,
             'score_over_read_le_2': figures['score_over_read'] <= TARGET_OVER_READ,
             'kalman_over_lowpass_le_1_5':
                 figures['kalman_over_lowpass_paired'] <= TARGET_KALMAN_OVER_LOWPASS}
@@ -181,6 +187,8 @@ def main() -> None:
              'states/s', args.seconds / lowpass_s),
             ('scoring + timeseries.csv (one core)', csv_s, states / csv_s, 'states/s',
              args.seconds / csv_s),
+            ('scoring + Parquet only, --no-csv', parquet_s, states / parquet_s, 'states/s',
+             args.seconds / parquet_s),
             (f'{args.copies} bags, --jobs 1', batch_s[1], args.copies * states / batch_s[1],
              'states/s', args.copies * args.seconds / batch_s[1]),
             (f'{args.copies} bags, --jobs 2', batch_s[2], args.copies * states / batch_s[2],

@@ -98,6 +98,26 @@ def test_scoring_again_replaces_a_bag_s_partitions(tmp_path):
     assert len(_table(out, 'events')) == 0
 
 
+def test_no_csv_keeps_the_time_series_in_parquet_alone(tmp_path, pooled):
+    """--no-csv: no timeseries.csv, the same rows and numbers in the dataset, same summary."""
+    run = run_replay(tmp_path / 'out', BRAKE, '--no-csv')
+    assert run.code == replay.EXIT_FAIL_LEVEL
+    assert not (tmp_path / 'out' / BRAKE.name / 'timeseries.csv').exists()
+    assert not list((tmp_path / 'out' / BRAKE.name).glob('.*partial'))
+    summary = run.summary(BRAKE.name)
+    assert replay.fleet.TIMESERIES_OUTPUT in summary['outputs']
+    assert 'timeseries.csv' not in summary['outputs']
+    ts = pooled.timeseries(BRAKE.name)
+    table = _table(tmp_path / 'out', 'timeseries')
+    assert table.num_rows == summary['samples_evaluated'] == len(ts['margin'])
+    for column in ('margin', 'margin_1', 'tom_1', 'zmp_x', 'predicted_margin'):
+        np.testing.assert_array_equal(table[column].to_numpy(), ts[column])
+    assert table['alarm'].to_pylist() == list(ts['alarm'])
+    full = pooled.summary(BRAKE.name)
+    for key in ('status', 'min_margin', 'time_in_warn', 'coverage_states', 'episodes'):
+        assert summary[key] == full[key], key
+
+
 def _equivalent_runs(a, b, bags):
     assert a.code == b.code
     for bag in bags:

@@ -76,6 +76,7 @@ class ReplayConfig:
     write_bag: bool = False
     plot: bool = True
     timeseries: bool = True
+    csv: bool = True                # timeseries.csv beside the Parquet partition
     progress: bool = False
     params_file: Optional[str] = None
     smoother: bool = False
@@ -304,7 +305,8 @@ class _Scored:
         self.digest = SeriesDigest(settings.critical, settings.max_gap, self.n_axes)
         self.joints = CoverageRecorder(settings.max_gap)
         self.invalid = 0                         # states the core found not finite
-        self.timeseries = _TimeseriesFiles(out, self.n_axes) if config.timeseries else None
+        self.timeseries = (_TimeseriesFiles(out, self.n_axes, config.csv) if config.timeseries
+                           else None)
         self.scored_bag = None                   # ScoredBagWriter, from the first margin
         self.scored_bag_failed = False
 
@@ -840,15 +842,16 @@ class _TimeseriesFiles:
     """
     The time series files, written chunk by chunk.
 
-    ``timeseries.csv`` and, with pyarrow, the bag's partition of the fleet dataset; both are
-    written beside the summary and placed by ``finish``.
+    ``timeseries.csv`` (unless ``csv`` is False) and, with pyarrow, the bag's partition of the
+    fleet dataset; both are written beside the summary and placed by ``finish``.
     """
 
-    def __init__(self, out: Path, n_axes: int):
-        self.out, self.n_axes = out, n_axes
+    def __init__(self, out: Path, n_axes: int, csv: bool = True):
+        self.out, self.n_axes, self.csv = out, n_axes, csv
         self.partial = out / '.timeseries.csv.partial'
         self._csv = None
         self._parquet: Optional[fleet.TimeseriesWriter] = None
+        self._started = False
 
     def _table(self, series: ScoredSeries) -> Tuple[List[str], np.ndarray]:
         """Return a chunk's columns and its float columns (from φ on) as one array."""
@@ -874,12 +877,18 @@ class _TimeseriesFiles:
         axes = (series.result.critical_axis + 1).tolist()
         names = {int(level): level.name for level in AlarmLevel}
         levels = [names[level] for level in series.level.tolist()]
-        if self._csv is None:
+        if not self._started:
+            self._started = True
             self.out.mkdir(parents=True, exist_ok=True)
-            self._csv = open(self.partial, 'w')
-            self._csv.write(','.join(columns) + '\n')
+            if self.csv:
+                self._csv = open(self.partial, 'w')
+                self._csv.write(','.join(columns) + '\n')
             if fleet.available():
                 self._parquet = fleet.TimeseriesWriter(self.out, columns)
+        if self._parquet is not None:
+            self._parquet.add(stamps_ns, numbers, axes, levels)
+        if self._csv is None:
+            return
         # The exact input stamps (float seconds lose ~100 ns at epoch scale).
         times = [f'{ns // 1_000_000_000}.{ns % 1_000_000_000:09d}' if ns is not None
                  else f'{t:.9f}' for t, ns in zip(series.stamp.tolist(), series.stamp_ns)]
@@ -889,20 +898,20 @@ class _TimeseriesFiles:
         values = [times, numbers[:, 0].tolist(), axes, levels] + [
             column.tolist() for column in numbers[:, 1:].T]
         self._csv.writelines(map(row.__mod__, zip(*values)))
-        if self._parquet is not None:
-            self._parquet.add(stamps_ns, numbers, axes, levels)
 
     def finish(self, report: Dict[str, Any]) -> List[str]:
         """Place the files; return the outputs written (relative to the bag's folder)."""
-        if self._csv is None:
-            return []
-        self._csv.close()
-        self.partial.replace(self.out / 'timeseries.csv')
-        self._csv = None
-        if self._parquet is None:
-            return ['timeseries.csv']
-        self._parquet.finish(self.out.parent / fleet.FLEET_FOLDER, report, self.out.name)
-        return ['timeseries.csv', fleet.TIMESERIES_OUTPUT]
+        written = []
+        if self._csv is not None:
+            self._csv.close()
+            self.partial.replace(self.out / 'timeseries.csv')
+            self._csv = None
+            written.append('timeseries.csv')
+        if self._parquet is not None:
+            self._parquet.finish(self.out.parent / fleet.FLEET_FOLDER, report, self.out.name)
+            self._parquet = None
+            written.append(fleet.TIMESERIES_OUTPUT)
+        return written
 
     def discard(self) -> None:
         """Remove what was written."""
@@ -1064,6 +1073,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--no-timeseries', action='store_true',
                         help='skip timeseries.csv/.parquet and plot.png (summaries and exit '
                         'code only)')
+    parser.add_argument('--no-csv', action='store_true',
+                        help='the time series in the Parquet dataset only '
+                        '(OUTPUT/fleet/timeseries/..., the same columns and numbers): no '
+                        'timeseries.csv, which costs more than the Parquet to write')
     parser.add_argument('--min-coverage', type=float, default=0.95, metavar='SHARE',
                         help='least share (0-1) of the joint states, and of the time they span, '
                         'with a margin; below it the bag is an error, exit code 2 (default: '
@@ -1135,7 +1148,7 @@ def _config_from_args(args: argparse.Namespace) -> ReplayConfig:
     return ReplayConfig(robot=str(robot), parameters=parameters, output=args.output,
                         fail_on=args.fail_on, write_bag=args.write_bag,
                         plot=not (args.no_plot or args.no_timeseries),
-                        timeseries=not args.no_timeseries,
+                        timeseries=not args.no_timeseries, csv=not args.no_csv,
                         progress=not args.quiet and sys.stderr.isatty(),
                         params_file=None if args.params_file is None
                         else str(args.params_file), smoother=args.smoother,
@@ -1148,6 +1161,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     if not 0.0 <= args.min_coverage <= 1.0:
         print(f'tosm_replay: configuration error: --min-coverage {args.min_coverage:g} is not '
               'a share between 0 and 1', file=sys.stderr)
+        return EXIT_ERROR
+    if args.no_csv and not args.no_timeseries and not fleet.available():
+        print('tosm_replay: configuration error: --no-csv keeps the time series only in '
+              'Parquet, which needs pyarrow (not installed)', file=sys.stderr)
         return EXIT_ERROR
     try:
         config = _config_from_args(args)
