@@ -39,7 +39,7 @@ from tosm_monitor import fleet
 from tosm_monitor.acceleration_limits import AccelerationLimits, summary_batch, SUMMARY_NAMES
 from tosm_monitor.alarms import AlarmLevel, AlarmMonitor
 from tosm_monitor.bag_reading import absolute_topic, BagMessages, open_bag, RawMessage
-from tosm_monitor.cdr_bulk import joint_state_samples
+from tosm_monitor.cdr_bulk import imu_samples, joint_state_samples, odometry_samples
 from tosm_monitor.check import robot_config_path
 from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
                                       odometry_sample)
@@ -170,14 +170,25 @@ def _header_ns(msg: Any) -> Optional[int]:
 _BLOCK = 2048          # messages read ahead, their JointStates decoded together
 
 
-def _decoded(messages: Iterable[RawMessage], joint_topics: set
+def _decoders(config: ReplayConfig) -> Dict[Tuple[str, str], Callable]:
+    """Return the bulk decoder (``cdr_bulk``) of each (topic, type) the replay converts."""
+    decoders = {(topic, _JOINT_STATE): joint_state_samples for topic in config.joint_topics}
+    if config.topic('odom_topic'):
+        decoders[(config.topic('odom_topic'), _ODOMETRY)] = odometry_samples
+    if config.topic('imu_topic'):
+        decoders[(config.topic('imu_topic'), _IMU)] = imu_samples
+    return decoders
+
+
+def _decoded(messages: Iterable[RawMessage], decoders: Dict[Tuple[str, str], Callable]
              ) -> Iterator[Tuple[str, str, int, bytes, Any, Any]]:
     """
-    Yield each message with its JointState decoded and converted in bulk (``cdr_bulk``).
+    Yield each message with its JointState, Odometry or Imu decoded in bulk (``cdr_bulk``).
 
-    (topic, type, log time, bytes, message, sample): for a JointState the bulk decoder
-    reads, the decoded message (None if the sample is good) and its sample or rejection
-    (``cdr_bulk.joint_state_samples``); else None and None, for rosbags to deserialise.
+    (topic, type, log time, bytes, message, sample): for a message of a (topic, type) in
+    ``decoders`` that its decoder reads, the decoded message (None for a JointState whose
+    sample is good) and its sample or rejection (``cdr_bulk.joint_state_samples``,
+    ``odometry_samples``, ``imu_samples``); else None and None, for rosbags to deserialise.
     Messages are read ``_BLOCK`` at a time, in their order.
     """
     messages = iter(messages)
@@ -185,12 +196,16 @@ def _decoded(messages: Iterable[RawMessage], joint_topics: set
         block = list(islice(messages, _BLOCK))
         if not block:
             return
-        chosen = [k for k, m in enumerate(block)
-                  if m.topic in joint_topics and m.msgtype == _JOINT_STATE]
         decoded: List[Any] = [(None, None)] * len(block)
-        for k, pair in zip(chosen, joint_state_samples([block[k].data for k in chosen])):
-            if pair is not None:
-                decoded[k] = pair
+        chosen: Dict[Callable, List[int]] = {}
+        for k, m in enumerate(block):
+            decoder = decoders.get((m.topic, m.msgtype))
+            if decoder is not None:
+                chosen.setdefault(decoder, []).append(k)
+        for decoder, rows in chosen.items():
+            for k, pair in zip(rows, decoder([block[k].data for k in rows])):
+                if pair is not None:
+                    decoded[k] = pair
         for message, (msg, sample) in zip(block, decoded):
             yield message.topic, message.msgtype, message.log_time, message.data, msg, sample
 
@@ -225,7 +240,7 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
     feed = monitor.record_joint_state if monitor.deferred else monitor.joint_state
     joint_count, due, last_ns = 0, False, None
     for count, (topic, msgtype, log_time, data, msg, sample) in enumerate(
-            _decoded(bag.messages(wanted), joint_topics), 1):
+            _decoded(bag.messages(wanted), _decoders(config)), 1):
         if not count & 1023:
             progress.show(count)
         read[topic] += 1
@@ -273,10 +288,12 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
                     outputs.append(state)
                 joints.add(sample.stamp_ns if sample.stamp_ns is not None
                            else round(stamp * 1e9), log_time, cause)
+            elif type(sample) is InputRejected:
+                raise sample
             elif topic == odom:
-                monitor.odometry(odometry_sample(msg), topic)
+                monitor.odometry(sample or odometry_sample(msg), topic)
             elif topic == imu:
-                monitor.imu(imu_sample(msg), topic)
+                monitor.imu(sample or imu_sample(msg), topic)
         except InputRejected as error:
             monitor.reject(topic, error)
             if is_joint:
