@@ -603,6 +603,26 @@ def test_imu_vibration_is_measured_and_reported(harness):
     assert diag.level == WARN and 'IMU noisier than configured' in diag.message
 
 
+def test_the_joints_measured_position_noise_is_reported(harness):
+    """Kalman: exact positions (finer than the configured encoder) are measured and said."""
+    h = harness({'estimator': 'kalman', 'kalman.joint_noise_window': 8})
+    still = (0.0,) * 6
+    omega = 0.5 + 0.05 * np.arange(len(NAMES))     # slow: q⃛ T³ far below an encoder step
+    for k in range(120):
+        t = k * 0.01
+        h.send('odom', odometry(tick(k), still))
+        h.send_joints(joint_state(tick(k), NAMES, HOME + 0.1 * np.sin(omega * t),
+                                  0.1 * omega * np.cos(omega * t)))
+    key = 'revolute joint position noise used [rad or m]'
+    diag = h.wait_status('diagnostics', lambda s: key in s.values and 'not yet' not in
+                         s.values[key], after=len(h.diagnostics))
+    used, measured = (float(word.strip(',')) for word in diag.values[key].split()[0:3:2])
+    configured = 2 * math.pi / 2 ** 19 / math.sqrt(12.0)
+    assert f'configured {configured:.3g})' in diag.values[key]
+    assert measured < 0.1 * configured and used < configured / 8
+    assert used >= 2.0 / math.sqrt(2.0) * measured
+
+
 def test_use_sim_time(harness):
     """Staleness and every output stamp follow /clock, not the wall clock."""
     h = harness({'use_sim_time': True})

@@ -345,6 +345,34 @@ def test_a_vibrating_imu_is_reported(tmp_path):
     assert summary(quiet, 'shaking')['imu_noise'] is None     # the low-pass filter has none
 
 
+def test_the_joints_measured_position_noise_is_in_the_summary(tmp_path):
+    """Exact positions: measured far below the configured encoder, weighed so; or not at all."""
+    import bag_helpers as bags
+    model = bags.robot_model()
+    names, home = tuple(model.joint_names), model.posture('home')
+    omega = 0.5 + 0.05 * np.arange(len(names))
+    records = []
+    for k in range(600):
+        ns = 100 * 10 ** 9 + k * 2_000_000
+        t = k * 0.002
+        records.append(bags.Record('/joint_states', ns, bags.joint_state(
+            ns, names, home + 0.1 * np.sin(omega * t), 0.1 * omega * np.cos(omega * t))))
+        if k % 10 == 0:
+            records.append(bags.Record('/odom', ns, bags.odometry(ns)))
+    bag = bags.write_bag(tmp_path / 'exact', records)
+    configured = 2 * np.pi / 2 ** 19 / np.sqrt(12.0)
+    run = run_replay(tmp_path / 'out', bag, '--robot', 'reference_dual_arm', '--no-plot')
+    noise = summary(run, 'exact')['joint_noise']['revolute']
+    assert noise['configured'] == pytest.approx(configured)
+    assert noise['measured'] < 0.01 * configured
+    assert noise['used'] == pytest.approx(configured / 64)
+    told = run_replay(tmp_path / 'told', bag, '--robot', 'reference_dual_arm', '--no-plot',
+                      '-p', 'kalman.joint_noise_window:=0')
+    s = summary(told, 'exact')
+    assert s['joint_noise'] is None
+    assert s['settings']['estimator']['kalman.joint_noise_window'] == 0
+
+
 @pytest.mark.parametrize('key, node, applies', [
     ('/**', '/robot1/tosm_monitor', True), ('tosm_monitor', '/tosm_monitor', True),
     ('tosm_monitor', '/robot1/tosm_monitor', False),

@@ -103,6 +103,9 @@ class MonitorSettings:
         Gain of the sampling-clock tracker [-].
     kalman_warmup
         Time from a filter's first sample to its first estimate [s].
+    joint_noise_window
+        Residuals over which the joints' position noise is measured (``kalman.PositionNoise``;
+        the filter weighs the positions by it, never above the configured; 0: never).
     platform
         Noise and tuning of the platform filter (Kalman estimator; ``PlatformNoise``).
     prediction_horizon
@@ -143,6 +146,7 @@ class MonitorSettings:
     joint_clock: str = 'estimated'
     clock_gain: float = 0.02
     kalman_warmup: float = 0.0
+    joint_noise_window: int = 32
     platform: PlatformNoise = field(default_factory=PlatformNoise)
     rate_timeouts: float = 2.5
     prediction_horizon: float = 0.2
@@ -724,6 +728,30 @@ class StabilityMonitor:
             or (gyro is not None and gyro > IMU_VIBRATION_FACTOR * noise.gyro))
         return report
 
+    def joint_noise(self) -> Optional[Dict[str, Dict[str, Optional[float]]]]:
+        """
+        Return the joints' position noise as their positions show it (Kalman; or None).
+
+        Per class present ('revolute', 'prismatic'): the configured σ_q, the largest measured
+        bound over the joint filters (None before one was measured) and the largest σ_q the
+        filters weigh the positions by [rad or m] (``kalman.PositionNoise``).
+        """
+        if self.settings.estimator != 'kalman' or not self.settings.joint_noise_window:
+            return None
+        kinds = {self.settings.joint_noise(p): 'prismatic' if p else 'revolute'
+                 for p in (False, True)}
+        report: Dict[str, Dict[str, Optional[float]]] = {}
+        for topic in self._topics.values():
+            for joint_filter in topic.filters.values():
+                noise = joint_filter.estimator.position_noise
+                for c, configured in enumerate(joint_filter.estimator.noises):
+                    entry = report.setdefault(kinds.get(configured, 'revolute'), {
+                        'configured': noise.configured[c], 'measured': None, 'used': 0.0})
+                    if noise.measured[c] is not None:
+                        entry['measured'] = max(entry['measured'] or 0.0, noise.measured[c])
+                    entry['used'] = max(entry['used'], noise.used(c))
+        return report or None
+
     def reject(self, source: str, error: InputRejected) -> None:
         """Count a message that failed conversion (see ``conversions``)."""
         self._reject(source, error)
@@ -963,7 +991,8 @@ class StabilityMonitor:
         if settings.estimator == 'kalman':
             noises = [settings.joint_noise(bool(p)) for p in self.robot.prismatic[state_index]]
             return KalmanJointEstimator(noises, math.inf, _NS, settings.joint_clock,
-                                        settings.clock_gain, settings.kalman_warmup)
+                                        settings.clock_gain, settings.kalman_warmup,
+                                        settings.joint_noise_window)
         return JointMotionEstimator(len(state_index), settings.cutoff_hz, math.inf, _NS)
 
     def _locked_layout(self, names: Tuple[str, ...]) -> Optional[_LockedLayout]:

@@ -774,6 +774,11 @@ class TosmMonitorNode(Node):
                     values.append((f'IMU {label} noise measured [{unit}]',
                                    f"{imu_noise[f'{key}_sigma']:.4g} (configured "
                                    f"{imu_noise[f'{key}_configured']:g})"))
+        for kind, noise in (self.monitor.joint_noise() or {}).items():
+            measured = 'not yet' if noise['measured'] is None else f"{noise['measured']:.3g}"
+            values.append((f'{kind} joint position noise used [rad or m]',
+                           f"{noise['used']:.3g} (measured {measured}, configured "
+                           f"{noise['configured']:.3g})"))
         if self._compute_us:
             values += [('compute mean [µs]', f'{np.mean(self._compute_us):.1f}'),
                        ('compute max [µs]', f'{np.max(self._compute_us):.1f}')]

@@ -130,6 +130,12 @@ PARAMETERS: Dict[str, ParameterSpec] = {
     'kalman.warmup': ParameterSpec(
         0.0, "time from a filter's first sample to its first estimate [s]", True,
         (0.0, 10.0)),
+    'kalman.joint_noise_window': ParameterSpec(
+        32, 'residuals (one every 8 joint samples, of the joints in motion) over which the '
+        "joints' position noise is measured from their third differences (an encoder finer "
+        'than configured, or exact simulated positions): the filter weighs the positions by '
+        'it, down to 1/64 of the configured and never above it; 0 = the configured noise '
+        'only [-]', True, (0, 100000)),
     'kalman.odom_linear_noise': ParameterSpec(
         0.01, 'σ of the odometry linear velocity [m/s]', True, (1e-9, 100.0)),
     'kalman.odom_angular_noise': ParameterSpec(
@@ -535,6 +541,7 @@ def monitor_settings(values: Mapping[str, Any], base_frame: str, warn: float,
         prismatic_snap_psd=float(v['kalman.prismatic_snap_psd']),
         joint_clock=str(v['kalman.joint_clock']), clock_gain=float(v['kalman.clock_gain']),
         kalman_warmup=float(v['kalman.warmup']),
+        joint_noise_window=int(v['kalman.joint_noise_window']),
         platform=PlatformNoise(
             odom_linear=float(v['kalman.odom_linear_noise']),
             odom_angular=float(v['kalman.odom_angular_noise']),

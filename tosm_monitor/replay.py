@@ -635,6 +635,7 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
             '(arms or extra_joints) or lock it at its real value')
     imu_noise = monitor.imu_noise()
     report['imu_noise'] = imu_noise
+    report['joint_noise'] = monitor.joint_noise()    # the σ_q the joint filters weigh by
     if imu_noise is not None and imu_noise['vibration']:
         measured = ', '.join(
             f"{what} σ {imu_noise[f'{key}_sigma']:.3g} {unit} (configured "

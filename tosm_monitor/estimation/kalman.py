@@ -55,7 +55,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 from tosm_monitor.estimation.lowpass import JointRuns, RowBuffer
 
-__all__ = ['JointNoise', 'KalmanJointEstimator', 'SampleClock', 'TimingTest']
+__all__ = ['JointNoise', 'KalmanJointEstimator', 'PositionNoise', 'SampleClock', 'TimingTest']
 
 GAIN_QUANTUM = 0.005        # [-] relative resolution of the intervals the gains are made for
 _LOG_STEP = math.log1p(GAIN_QUANTUM)
@@ -71,6 +71,12 @@ VELOCITY_GATE = 6.0          # [σ] a measured velocity farther from the predict
 _SETTLE_STEPS = 100          # samples of a run with gains made sample by sample
 _SETTLE_ITERATIONS = 5000    # at most, to the fixed point of one interval's covariance
 _SETTLE_RTOL = 1e-6          # close enough to it (the gains then agree to about as much)
+NOISE_MOTION = 0.5           # [resolutions per interval] a joint this fast shows its noise
+NOISE_EQUAL = 1e-3           # [resolutions] increments this close are a quantised step's
+NOISE_MARGIN = 2.0           # the σ_q used: this times the measured bound, at most configured
+NOISE_STEPS = 6              # ... in factors of 2 down to 2^-6 of the configured (gains remade)
+NOISE_EVERY = 8              # [samples] between two residuals of the position noise
+_RING_ORDER = [[(slot + k) & 3 for k in (1, 2, 3, 0)] for slot in range(4)]   # oldest first
 
 
 @dataclass(frozen=True)
@@ -312,6 +318,125 @@ class TimingTest:
         self._q[-1] = q
 
 
+class PositionNoise:
+    """
+    The joints' position noise as their positions show it: an upper bound, per noise class.
+
+    Each sample's positions (every ``NOISE_EVERY``-th once measured) are extrapolated from the
+    three before it by the quadratic through them, on the filter's own times
+    (``TimingTest._weights``).  The residual r holds the positions' noise, of variance
+    (1 + Σ w²) σ_q² (20 σ_q² on a regular clock), plus q⃛ T³ and what the times are off:
+    σ̂² = the mean of r² / (1 + Σ w²) over the last ``window`` residuals bounds σ_q² from
+    above.  Only joints moving more than ``NOISE_MOTION`` configured resolutions in each of
+    the three intervals count (an encoder of the configured resolution: at least a count in
+    each), and not with three increments equal to within ``NOISE_EQUAL`` resolutions: a
+    quantised encoder at rest reads one count, and one stepping the same count three times
+    has a residual of 0; both hide its noise (exact positions never repeat an increment so).
+    Once ``window`` residuals are in, the σ_q used is ``NOISE_MARGIN`` σ̂, never above the
+    configured (an encoder finer than configured, or a simulation's exact positions, is
+    weighed by what it shows; a coarser one stays at its configuration: a residual above it
+    may be the motion's jerk) and not below 2^-``NOISE_STEPS`` of it, in factors of 2 with
+    half a factor of hysteresis, so that the gains are remade rarely
+    (``_GainSchedule.retune``).  The statistics survive a gap (they are the sensor's).
+
+    Parameters
+    ----------
+    classes
+        The joints (column indices) of each noise class.
+    sigmas, resolutions
+        Configured σ_q and resolution of each class [rad or m].
+    window
+        Residuals per class that make a measurement (0: never measured).
+
+    """
+
+    def __init__(self, classes: Sequence[np.ndarray], sigmas: Sequence[float],
+                 resolutions: Sequence[float], window: int):
+        self.window = int(window)
+        self._classes = list(classes)
+        self.configured = [float(v) for v in sigmas]
+        self._threshold = np.zeros(sum(len(c) for c in classes))
+        self._equal = np.zeros_like(self._threshold)
+        for index, resolution in zip(classes, resolutions):
+            self._threshold[index] = NOISE_MOTION * resolution
+            self._equal[index] = NOISE_EQUAL * resolution
+        self.measured: List[Optional[float]] = [None] * len(self._classes)
+        self.steps = [0] * len(self._classes)        # σ_q used = configured · 2^-steps
+        self._mean = [0.0] * len(self._classes)
+        self._count = [0] * len(self._classes)
+        self._q = np.zeros((4, len(self._threshold)))  # the last four positions, a ring
+        self._t = [0.0] * 4
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the last positions (a new run); the measurement stays."""
+        self._samples = 0                        # of this run
+
+    def used(self, c: int) -> float:
+        """Return the σ_q that class ``c``'s gains are made for [rad or m]."""
+        return self.configured[c] * 2.0 ** -self.steps[c]
+
+    def add(self, t: float, q: np.ndarray) -> List[int]:
+        """
+        Add a sample (filter time [s], positions); return the classes whose σ_q changed.
+
+        A residual is taken at every sample until every class is measured, then at every
+        ``NOISE_EVERY``-th (a residual costs about what the filter's own update does).
+        """
+        slot = self._samples & 3
+        self._q[slot] = q
+        self._t[slot] = t
+        self._samples += 1
+        if self._samples < 4:
+            return []
+        if min(self._count) >= self.window:      # measured: a residual now and then
+            if self._samples % NOISE_EVERY:
+                return []
+        elif not (np.abs(q - self._q[(slot - 1) & 3]) > self._threshold).any():
+            return []                             # learning, but nothing moves: no residual
+        order = _RING_ORDER[slot]                                  # oldest first
+        window = self._q[order]
+        times = [self._t[k] for k in order]
+        weights = TimingTest._weights(times[:3], times[3])
+        residual = np.array([-weights[0], -weights[1], -weights[2], 1.0]) @ window
+        steps = window[1:] - window[:-1]
+        moving = ((np.abs(steps).min(axis=0) > self._threshold)
+                  & (np.ptp(steps, axis=0) > self._equal))
+        if not moving.any():
+            return []
+        scale = 1.0 + weights[0] ** 2 + weights[1] ** 2 + weights[2] ** 2
+        if len(self._classes) == 1:              # one class (the common case): no indexing
+            chosen = residual[moving]
+            return [0] if self._measure(0, float(chosen @ chosen) / (len(chosen) * scale)) \
+                else []
+        changed = []
+        for c, index in enumerate(self._classes):
+            chosen = residual[index][moving[index]]
+            if len(chosen) and self._measure(c, float(chosen @ chosen) / (len(chosen) * scale)):
+                changed.append(c)
+        return changed
+
+    def _measure(self, c: int, variance: float) -> bool:
+        """Add one residual variance of class ``c`` [rad²]; return True if σ_q used changes."""
+        self._count[c] += 1
+        self._mean[c] += (variance - self._mean[c]) / min(self._count[c], self.window)
+        if self._count[c] < self.window:
+            return False
+        sigma = math.sqrt(self._mean[c])
+        self.measured[c] = sigma
+        ratio = self.configured[c] / max(NOISE_MARGIN * sigma, 1e-300)
+        x = min(max(math.log2(ratio), 0.0), float(NOISE_STEPS))
+        steps = self.steps[c]
+        if math.floor(x) > steps:
+            steps = math.floor(x)
+        elif x < steps - 0.5:
+            steps = max(0, math.floor(x + 0.5))
+        if steps == self.steps[c]:
+            return False
+        self.steps[c] = steps
+        return True
+
+
 def _transition(interval: float) -> np.ndarray:
     t = interval
     return np.array([[1.0, t, t * t / 2.0, t ** 3 / 6.0],
@@ -386,6 +511,21 @@ class _GainSchedule:
             setattr(self, name, [entries[k] for k in keep])
         self._steady = OrderedDict((key, (moved[index], p))
                                    for key, (index, p) in self._steady.items())
+
+    def retune(self, position_sigma: float) -> None:
+        """
+        Make the gains from here on for position noise ``position_sigma`` [rad or m].
+
+        The covariance carries on sample by sample from where it is (no jump of the gains:
+        the recursion moves them as it does at a run's start), then settles; the steady
+        gains of every interval are made anew.
+        """
+        self.r = self.r.copy()
+        self.r[0, 0] = position_sigma ** 2
+        self._steady.clear()
+        self._interval = None
+        self._is_steady = False
+        self._steps = 0
 
     def start(self) -> int:
         """Return the gain index of a run's first sample (state set from the measurement)."""
@@ -497,12 +637,15 @@ class KalmanJointEstimator(JointRuns):
         ``SampleClock`` gain α.
     warmup
         Time from a run's first sample to its first estimate [s].
+    noise_window
+        Residuals over which ``PositionNoise`` measures each class's position noise; the
+        gains are then made for what it finds (0: the configured noise only).
 
     """
 
     def __init__(self, noises: Sequence[JointNoise], max_gap: float = 0.1,
                  time_unit: float = 1e-9, clock: str = 'estimated', clock_gain: float = 0.02,
-                 warmup: float = 0.025):
+                 warmup: float = 0.025, noise_window: int = 0):
         if clock not in ('estimated', 'stamps'):
             raise ValueError(f"clock must be 'estimated' or 'stamps', got {clock!r}")
         self.size = len(noises)
@@ -519,6 +662,10 @@ class KalmanJointEstimator(JointRuns):
         self._schedules: Dict[bool, List[_GainSchedule]] = {
             measured: [_GainSchedule(noise, measured) for noise in classes]
             for measured in (False, True)}
+        self.noises = list(classes)
+        self.position_noise = PositionNoise(
+            self._classes, [noise.position_sigma for noise in classes],
+            [noise.resolution for noise in classes], noise_window) if noise_window else None
         self._x = np.zeros((4, self.size))
         # update()'s work space: the prior F x, then z = [q; q̇]
         self._stacked = np.empty((6, self.size))
@@ -544,6 +691,8 @@ class KalmanJointEstimator(JointRuns):
         self.clock.restart()
         if self._timing is not None:
             self._timing.reset()
+        if self.position_noise is not None:
+            self.position_noise.reset()
         self._last_t = None
         self._count = 0
         self.jerk = None
@@ -556,11 +705,16 @@ class KalmanJointEstimator(JointRuns):
         ns = int(t) if self.time_unit == 1e-9 else int(round(t * self.time_unit * 1e9))
         clock = self.clock
         if self._timing is None:
-            return (run_index,) + clock.update(ns)
-        timed = clock.update(ns, self._timing.prefer_stamps)
-        # only while the choice can matter: the intervals look regular, or may come to
-        if (clock.regular or clock.learning) and not self._timing.decided:
-            self._timing.add(clock.stamp_time, clock.clock_time, q)
+            timed = clock.update(ns)
+        else:
+            timed = clock.update(ns, self._timing.prefer_stamps)
+            # only while the choice can matter: the intervals look regular, or may come to
+            if (clock.regular or clock.learning) and not self._timing.decided:
+                self._timing.add(clock.stamp_time, clock.clock_time, q)
+        if self.position_noise is not None:
+            for c in self.position_noise.add(timed[0], q):      # the noise measured anew
+                for schedules in self._schedules.values():
+                    schedules[c].retune(self.position_noise.used(c))
         return (run_index,) + timed
 
     def _compact(self) -> None:
