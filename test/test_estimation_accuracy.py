@@ -19,9 +19,9 @@ estimator:
 * today's estimator, on the noise-free arm scenario, stays within a loose bound (a record
   of the baseline, not a target).
 
-The targets of the new estimator are not asserted here: its tests call
-``accuracy_scenarios.score(robot, scenario, sensors, settings)`` (see ``bench/accuracy.py``
-for the whole table).
+The targets of the new estimator are not asserted here: ``test_estimator_accuracy.py``
+holds the default estimator to loose bounds of them with ``accuracy_scenarios.score`` (see
+``bench/accuracy.py`` for the whole table).
 """
 
 from dataclasses import replace
