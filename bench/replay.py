@@ -10,7 +10,8 @@ temporary folder, then measures, in the same run:
   alarms, the summary JSON) — the figure the targets apply to;
 * ``score_bag`` with the time series too (``timeseries.csv``, 17 significant digits, and the
   Parquet partition), and with the Parquet alone (``--no-csv``);
-* batches of copies of the bag with ``--jobs 1`` and ``--jobs 2`` (with the time series).
+* batches of copies of the bag with ``--jobs 1`` and ``--jobs 2`` (with the time series);
+* where the time of one ``--no-csv`` run goes, stage by stage (``stage_times``).
 
 Prints a table, then as its last line one JSON object with the same figures.
 Usage: ``python bench/replay.py [--seconds 60] [--rate 500] [--copies 4] [--repeats 3]``.
@@ -34,6 +35,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / 'scripts'))
 
 from make_sample_bags import Scenario, write_bag  # noqa: E402, I100  (scripts/ on sys.path)
+from tosm_monitor import replay as replay_module  # noqa: E402
+from tosm_monitor.bag_reading import open_bag  # noqa: E402
+from tosm_monitor.monitor import StabilityMonitor  # noqa: E402
 from tosm_monitor.replay import main as replay_main, ReplayConfig, score_bag  # noqa: E402
 
 TARGET_REALTIME = 50.0          # x real time, one core
@@ -97,6 +101,59 @@ def read_and_deserialise(path: Path) -> int:
     return count
 
 
+def stage_times(bag: Path, config: ReplayConfig) -> dict:
+    """
+    Return where one ``score_bag`` run's time goes [s], per stage.
+
+    ``read_raw``: rosbags reading the raw messages; ``decode``: the bulk decoding and
+    conversion on top (``cdr_bulk``, through the replay's ``_decoded``), both measured by
+    reading the bag alone; ``resolve`` (the filters over each chunk), ``core`` (the core and
+    the alarms over each chunk) and ``outputs`` (coverage, summary digest, time series files)
+    timed inside the run by wrapping those methods; ``bookkeeping``: the rest of the run, the
+    per-message work (acceptance, stamp order, sampling clock, gain schedule, freshness,
+    odometry).  The vectorised stages' sum bounds what any per-message speed-up can reach.
+    """
+    opened = open_bag(bag)
+    start = time.perf_counter()
+    for _ in opened.messages(list(opened.topics)):
+        pass
+    raw = time.perf_counter() - start
+    opened.close()
+    opened = open_bag(bag)
+    start = time.perf_counter()
+    for _ in replay_module._decoded(opened.messages(list(opened.topics)),
+                                    replay_module._decoders(config)):
+        pass
+    decoded = time.perf_counter() - start
+    opened.close()
+    spent = {'resolve': 0.0, 'core': 0.0, 'outputs': 0.0}
+    wrapped = [(StabilityMonitor, 'resolve', 'resolve'), (StabilityMonitor, 'score_batch', 'core'),
+               (replay_module._Scored, 'add', 'outputs')]
+    originals = [getattr(owner, name) for owner, name, _ in wrapped]
+
+    def timed(function, stage):
+        def run(*args, **kwargs):
+            begin = time.perf_counter()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                spent[stage] += time.perf_counter() - begin
+        return run
+    for (owner, name, stage), function in zip(wrapped, originals):
+        setattr(owner, name, timed(function, stage))
+    try:
+        start = time.perf_counter()
+        score_bag(bag, config)
+        total = time.perf_counter() - start
+    finally:
+        for (owner, name, _), function in zip(wrapped, originals):
+            setattr(owner, name, function)
+    stages = {'read_raw': raw, 'decode': decoded - raw, **spent}
+    stages['bookkeeping'] = total - decoded - sum(spent.values())
+    stages['total'] = total
+    return stages
+
+
 def main() -> None:
     """Run the benchmark and print the table and the JSON line."""
     parser = argparse.ArgumentParser(description='Benchmark tosm_replay.')
@@ -130,6 +187,8 @@ def main() -> None:
         csv_s = median_time(lambda: score_bag(bag, config), args.repeats)
         config.csv = False           # --no-csv: the time series in Parquet alone
         parquet_s = median_time(lambda: score_bag(bag, config), args.repeats)
+        stages = min((stage_times(bag, config) for _ in range(args.repeats)),
+                     key=lambda st: st['total'])            # the least disturbed run
         batch = work / 'batch'
         batch.mkdir()
         for k in range(args.copies):
@@ -166,6 +225,9 @@ def main() -> None:
             'batch_jobs1_realtime_factor': args.copies * args.seconds / batch_s[1],
             'batch_jobs2_realtime_factor': args.copies * args.seconds / batch_s[2],
             'jobs2_speedup': batch_s[1] / batch_s[2],
+            'stages_s': stages,
+            'vectorised_floor_realtime_factor': args.seconds / (
+                stages['total'] - stages['bookkeeping']),
         }
         targets = {  # real time: end to end, time series included; cost: the scoring
             'realtime_factor_ge_50': figures['score_csv_realtime_factor'] >= TARGET_REALTIME,
@@ -203,6 +265,11 @@ def main() -> None:
               f"estimator = {figures['kalman_over_lowpass']:.2f} (medians), "
               f"{figures['kalman_over_lowpass_paired']:.2f} (alternating runs, least of "
               f'{max(args.repeats, 5)} each)')
+        print(f'where the time goes (--no-csv run, least of {args.repeats}): '
+              + ', '.join(f'{name} {stages[name]:.3f} s' for name in
+                          ('read_raw', 'decode', 'bookkeeping', 'resolve', 'core', 'outputs'))
+              + '; without any bookkeeping: '
+              f"{figures['vectorised_floor_realtime_factor']:.0f}x real time")
         for name, met in targets.items():
             print(f"target {name}: {'met' if met else 'NOT met'}")
         print(json.dumps({'benchmark': 'replay', **figures, 'targets': targets}))

@@ -76,7 +76,7 @@ def test_a_gap_keeps_the_measurement():
     assert noise.steps == [NOISE_STEPS]
     # the first three samples of the new run give no residual; nothing changes
     for k, q in enumerate(_positions(3, seed=1)):
-        assert noise.add(10.0 + k * PERIOD_NS * 1e-9, q) == []
+        assert not noise.add(10.0 + k * PERIOD_NS * 1e-9, q)
 
 
 def _estimator(window: int) -> KalmanJointEstimator:

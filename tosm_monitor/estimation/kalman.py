@@ -75,8 +75,9 @@ NOISE_MOTION = 0.5           # [resolutions per interval] a joint this fast show
 NOISE_EQUAL = 1e-3           # [resolutions] increments this close are a quantised step's
 NOISE_MARGIN = 2.0           # the σ_q used: this times the measured bound, at most configured
 NOISE_STEPS = 6              # ... in factors of 2 down to 2^-6 of the configured (gains remade)
-NOISE_EVERY = 8              # [samples] between two residuals of the position noise
+NOISE_EVERY = 32             # [samples] between two residuals, once measured (cost)
 _RING_ORDER = [[(slot + k) & 3 for k in (1, 2, 3, 0)] for slot in range(4)]   # oldest first
+_NONE: Tuple[int, ...] = ()    # PositionNoise.add's answer when nothing changed
 
 
 @dataclass(frozen=True)
@@ -365,6 +366,7 @@ class PositionNoise:
         self._mean = [0.0] * len(self._classes)
         self._count = [0] * len(self._classes)
         self._q = np.zeros((4, len(self._threshold)))  # the last four positions, a ring
+        self._measured_all = False
         self._t = [0.0] * 4
         self.reset()
 
@@ -376,7 +378,7 @@ class PositionNoise:
         """Return the σ_q that class ``c``'s gains are made for [rad or m]."""
         return self.configured[c] * 2.0 ** -self.steps[c]
 
-    def add(self, t: float, q: np.ndarray) -> List[int]:
+    def add(self, t: float, q: np.ndarray) -> Sequence[int]:
         """
         Add a sample (filter time [s], positions); return the classes whose σ_q changed.
 
@@ -388,12 +390,12 @@ class PositionNoise:
         self._t[slot] = t
         self._samples += 1
         if self._samples < 4:
-            return []
-        if min(self._count) >= self.window:      # measured: a residual now and then
+            return _NONE
+        if self._measured_all:                   # a residual now and then
             if self._samples % NOISE_EVERY:
-                return []
+                return _NONE
         elif not (np.abs(q - self._q[(slot - 1) & 3]) > self._threshold).any():
-            return []                             # learning, but nothing moves: no residual
+            return _NONE                          # learning, but nothing moves: no residual
         order = _RING_ORDER[slot]                                  # oldest first
         window = self._q[order]
         times = [self._t[k] for k in order]
@@ -401,14 +403,14 @@ class PositionNoise:
         residual = np.array([-weights[0], -weights[1], -weights[2], 1.0]) @ window
         steps = window[1:] - window[:-1]
         moving = ((np.abs(steps).min(axis=0) > self._threshold)
-                  & (np.ptp(steps, axis=0) > self._equal))
+                  & (steps.max(axis=0) - steps.min(axis=0) > self._equal))
         if not moving.any():
-            return []
+            return _NONE
         scale = 1.0 + weights[0] ** 2 + weights[1] ** 2 + weights[2] ** 2
         if len(self._classes) == 1:              # one class (the common case): no indexing
             chosen = residual[moving]
             return [0] if self._measure(0, float(chosen @ chosen) / (len(chosen) * scale)) \
-                else []
+                else _NONE
         changed = []
         for c, index in enumerate(self._classes):
             chosen = residual[index][moving[index]]
@@ -422,6 +424,7 @@ class PositionNoise:
         self._mean[c] += (variance - self._mean[c]) / min(self._count[c], self.window)
         if self._count[c] < self.window:
             return False
+        self._measured_all = min(self._count) >= self.window
         sigma = math.sqrt(self._mean[c])
         self.measured[c] = sigma
         ratio = self.configured[c] / max(NOISE_MARGIN * sigma, 1e-300)
