@@ -14,7 +14,11 @@ temporary folder, then measures, in the same run:
 * where the time of one ``--no-csv`` run goes, stage by stage (``stage_times``).
 
 Prints a table, then as its last line one JSON object with the same figures.
-Usage: ``python bench/replay.py [--seconds 60] [--rate 500] [--copies 4] [--repeats 3]``.
+With ``--against COMMIT``, also the replay of that commit of this repository (a temporary git
+worktree), against this checkout's, alternately in fresh processes.
+
+Usage: ``python bench/replay.py [--seconds 60] [--rate 500] [--copies 4] [--repeats 3]
+[--against COMMIT]``.
 """
 
 import argparse
@@ -24,6 +28,7 @@ import os
 from pathlib import Path
 import shutil
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -154,6 +159,58 @@ def stage_times(bag: Path, config: ReplayConfig) -> dict:
     return stages
 
 
+_TIME_SCORING = """
+import sys, time
+from pathlib import Path
+from tosm_monitor.replay import ReplayConfig, score_bag
+config = ReplayConfig(robot='reference_dual_arm', output=Path(sys.argv[2]), plot=False,
+                      timeseries=sys.argv[3] == 'timeseries')
+score_bag(Path(sys.argv[1]), config)
+start = time.perf_counter()
+score_bag(Path(sys.argv[1]), config)
+print(time.perf_counter() - start)
+import tosm_monitor
+print(tosm_monitor.__file__)
+"""
+
+
+def against_commit(commit: str, bag: Path, work: Path, repeats: int) -> dict:
+    """
+    Return the least scoring times [s] of this checkout and of ``commit``, run alternately.
+
+    Each run is a fresh process with ``tosm_monitor`` from this checkout or from a temporary
+    git worktree of ``commit`` (its defaults, whatever they were: issue 10's 1.5x is per state
+    against the replay of its day), scoring the bag without and with the time series; the
+    same ``ReplayConfig`` fields, which every version has.
+    """
+    tree = work / f'commit_{commit}'
+    subprocess.run(['git', '-C', str(ROOT), 'worktree', 'add', '--detach', str(tree), commit],
+                   check=True, capture_output=True)
+    times: dict = {}
+    try:
+        for _ in range(repeats):
+            for label, source in (('this', ROOT), (commit, tree)):
+                for mode in ('none', 'timeseries'):
+                    out = subprocess.run(    # not run from a checkout: its package first
+                        [sys.executable, '-c', _TIME_SCORING, str(bag),
+                         str(work / f'out_{label}'), mode],
+                        env={**os.environ, 'PYTHONPATH': str(source)}, check=True,
+                        capture_output=True, text=True, cwd=str(work)).stdout.split()
+                    if not out[-1].startswith(str(source)):
+                        raise RuntimeError(f'{label}: tosm_monitor came from {out[-1]}')
+                    key = (label, mode)
+                    times[key] = min(times.get(key, math.inf), float(out[-2]))
+    finally:
+        subprocess.run(['git', '-C', str(ROOT), 'worktree', 'remove', '--force', str(tree)],
+                       check=False, capture_output=True)
+    return {'commit': commit, 'this_s': times[('this', 'none')],
+            'commit_s': times[(commit, 'none')],
+            'this_timeseries_s': times[('this', 'timeseries')],
+            'commit_timeseries_s': times[(commit, 'timeseries')],
+            'ratio': times[('this', 'none')] / times[(commit, 'none')],
+            'ratio_timeseries': times[('this', 'timeseries')] / times[(commit, 'timeseries')]}
+
+
 def main() -> None:
     """Run the benchmark and print the table and the JSON line."""
     parser = argparse.ArgumentParser(description='Benchmark tosm_replay.')
@@ -161,6 +218,10 @@ def main() -> None:
     parser.add_argument('--rate', type=float, default=500.0, help='JointState rate [Hz]')
     parser.add_argument('--copies', type=int, default=4, help='bags in the --jobs batches')
     parser.add_argument('--repeats', type=int, default=3, help='runs per figure (median)')
+    parser.add_argument('--against', default=None, metavar='COMMIT',
+                        help='also time the replay of a git commit of this repository (e.g. '
+                        "764ce2e, the replay of issue 10's day) against this checkout's, "
+                        'alternately in fresh processes')
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix='tosm_bench_replay_'))
     try:
@@ -226,6 +287,8 @@ def main() -> None:
             'batch_jobs2_realtime_factor': args.copies * args.seconds / batch_s[2],
             'jobs2_speedup': batch_s[1] / batch_s[2],
             'stages_s': stages,
+            'against': (against_commit(args.against, bag, work, args.repeats)
+                        if args.against else None),
             'vectorised_floor_realtime_factor': args.seconds / (
                 stages['total'] - stages['bookkeeping']),
         }
@@ -270,6 +333,15 @@ def main() -> None:
                           ('read_raw', 'decode', 'bookkeeping', 'resolve', 'core', 'outputs'))
               + '; without any bookkeeping: '
               f"{figures['vectorised_floor_realtime_factor']:.0f}x real time")
+        other = figures['against']
+        if other:
+            print(f"this checkout against {other['commit']} (fresh processes, alternately, "
+                  f"least of {args.repeats}): {other['this_s']:.3f} s / {other['commit_s']:.3f}"
+                  f" s = {other['ratio']:.2f} per state; with the time series "
+                  f"{other['this_timeseries_s']:.3f} s / {other['commit_timeseries_s']:.3f} s "
+                  f"= {other['ratio_timeseries']:.2f}")
+            targets['over_commit_le_1_5'] = max(other['ratio'], other['ratio_timeseries']) \
+                <= TARGET_KALMAN_OVER_LOWPASS
         for name, met in targets.items():
             print(f"target {name}: {'met' if met else 'NOT met'}")
         print(json.dumps({'benchmark': 'replay', **figures, 'targets': targets}))
