@@ -98,6 +98,25 @@ def test_scoring_again_replaces_a_bag_s_partitions(tmp_path):
     assert len(_table(out, 'events')) == 0
 
 
+def test_a_long_time_series_is_written_as_several_part_files(tmp_path, monkeypatch, pooled):
+    """Part files of a few row groups each (memory bounded): together the one file's rows."""
+    monkeypatch.setattr(replay, '_CHUNK', 200)
+    monkeypatch.setattr(replay.fleet.TimeseriesWriter, 'ROW_GROUPS_PER_FILE', 3)
+    run = run_replay(tmp_path / 'out', BRAKE, '--no-csv')
+    folder = next((tmp_path / 'out' / 'fleet' / 'timeseries').glob(f'*/*/bag={BRAKE.name}'))
+    parts = sorted(p.name for p in folder.iterdir())
+    assert len(parts) >= 4 and parts == [f'part-{k}.parquet' for k in range(len(parts))]
+    assert not list((tmp_path / 'out' / BRAKE.name).glob('.*partial'))
+    assert all(pyarrow.parquet.ParquetFile(folder / p).metadata.num_row_groups <= 3
+               for p in parts)
+    table = _table(tmp_path / 'out', 'timeseries')
+    ts = pooled.timeseries(BRAKE.name)
+    order = np.argsort(table['time'].to_numpy())
+    assert table.num_rows == run.summary(BRAKE.name)['samples_evaluated'] == len(ts['margin'])
+    np.testing.assert_array_equal(table['margin'].to_numpy()[order], ts['margin'])
+    assert pooled.summary(BRAKE.name)['min_margin'] == run.summary(BRAKE.name)['min_margin']
+
+
 def test_no_csv_keeps_the_time_series_in_parquet_alone(tmp_path, pooled):
     """--no-csv: no timeseries.csv, the same rows and numbers in the dataset, same summary."""
     run = run_replay(tmp_path / 'out', BRAKE, '--no-csv')

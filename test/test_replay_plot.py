@@ -5,6 +5,9 @@ Levels shaded as they were, gaps unbridged, long bags as an envelope; fed in chu
 digest's figures are those of the whole series.
 """
 
+from types import SimpleNamespace
+
+from matplotlib.collections import PolyCollection
 import numpy as np
 import pytest
 from tosm_monitor import plots
@@ -57,6 +60,43 @@ def test_each_span_is_shaded_in_the_level_it_had():
                          (9.0, 9.0, 'WARN')], cuts
     assert _fed(_series(t, np.full(10, 0.5), np.zeros(10, int)), [4]).plot_data(
     ).level_spans == []
+
+
+def test_thousands_of_alarm_runs_are_shaded_as_a_few_collections(tmp_path, monkeypatch):
+    """
+    An hour of alarm runs every second: one collection per level and panel, no patch each.
+
+    As ``axvspan``s the plot of an hour-long bag held ~24 MB more per hour of bag; spans
+    closer than a pixel are merged, and each shaded time stays shaded.
+    """
+    t = np.arange(0.0, 3600.0, 0.05)
+    levels = np.where((t % 1.0) < 0.3, int(AlarmLevel.WARN), int(AlarmLevel.OK))
+    levels[(t % 7.0) < 0.1] = int(AlarmLevel.CRITICAL)
+    data = _fed(_series(t, 0.5 + 0.1 * np.sin(t), levels), [30000]).plot_data()
+    assert len(data.level_spans) > 3600
+    figures = []
+    monkeypatch.setattr(plots.Figure, 'savefig', lambda self, *a, **k: figures.append(self))
+    report = {'bag': 'long', 'robot': 'reference_dual_arm', 'start': 0.0,
+              'warn_threshold': 0.3, 'critical_threshold': 0.1,
+              'coverage': {'gaps': [{'start': 100.0 + k, 'end': 100.5 + k}
+                                    for k in range(0, 2000, 2)]}}
+    evaluator = SimpleNamespace(polygon=SimpleNamespace(
+        n_axes=2, edge=lambda i: (np.zeros(2), np.ones(2))))
+    plots.plot_replay(tmp_path / 'plot.png', data, report, evaluator)
+    for ax in figures[0].axes:
+        assert len(ax.patches) <= 2                      # the threshold bands alone
+        shades = [c for c in ax.collections if isinstance(c, PolyCollection)
+                  and c.get_transform() == ax.get_xaxis_transform()]
+        assert len(shades) == 3                          # WARN, CRITICAL, no margin
+        boxes = sum(len(c.get_paths()) for c in shades)
+        assert boxes <= 3 * plots._PIXELS
+        warn = shades[0].get_paths()
+        starts = np.array([p.vertices[0, 0] for p in warn])
+        ends = np.array([p.vertices[2, 0] for p in warn])
+        for a, b, name in data.level_spans[::97]:        # every run is inside a box
+            if name == 'WARN':
+                k = np.searchsorted(starts, a, 'right') - 1
+                assert starts[k] <= a and b <= ends[k]
 
 
 def test_no_line_bridges_an_interval_over_max_gap():

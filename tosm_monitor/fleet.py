@@ -4,8 +4,9 @@ The fleet dataset of ``tosm_replay``, and its Dask engine.
 Every scored bag adds three partitions to one Parquet dataset under ``OUTPUT/fleet/``,
 partitioned Hive-style by robot, day (UTC, of the bag's first joint state) and bag:
 
-* ``timeseries/robot=R/day=D/bag=B/part-0.parquet``: the bag's time series, the columns of
-  ``timeseries.csv`` with ``time`` a UTC timestamp [ns] (the exact input stamp);
+* ``timeseries/robot=R/day=D/bag=B/part-0.parquet`` (``part-1``, ... beyond ~1M rows): the
+  bag's time series, the columns of ``timeseries.csv`` with ``time`` a UTC timestamp [ns]
+  (the exact input stamp);
 * ``events/robot=R/day=D/bag=B/part-0.parquet``: every alarm episode (level, start, end,
   duration, worst φ, its time and axis);
 * ``bags/robot=R/day=D/bag=B/part-0.parquet``: one row, the bag's summary (status, span,
@@ -100,29 +101,55 @@ class TimeseriesWriter:
     float columns of each chunk's ``numbers`` after its first, φ).
     """
 
+    ROW_GROUPS_PER_FILE = 64     # then the next part file: the open file's footer stays small
+
     def __init__(self, folder: Path, columns: Sequence[str]):
-        self.path = folder / '.timeseries.parquet.partial'
+        self.folder = folder
         self.columns = list(columns)
+        self.parts: List[Path] = []          # finished and open part files, in order
         self._writer = None
+        self._groups = 0
+
+    @property
+    def path(self) -> Path:
+        """Return the part file being written (``.timeseries.parquet.partial`` first)."""
+        k = len(self.parts) - 1 if self._writer is not None else len(self.parts)
+        return self.folder / ('.timeseries.parquet.partial' if k == 0
+                              else f'.timeseries-{k}.parquet.partial')
 
     def add(self, stamp_ns: np.ndarray, numbers: np.ndarray, axes: Sequence[int],
             levels: Sequence[str]) -> None:
-        """Append rows."""
+        """
+        Append rows: one row group per call, its own dictionary.
+
+        A writer keeps every row group's metadata (~50 kB of ~70 columns) until it closes, so
+        a bag of any length is written as part files of ``ROW_GROUPS_PER_FILE`` row groups
+        each (~1M rows): the memory stays bounded.
+        """
         import pyarrow.parquet
         table = _timeseries_table(stamp_ns, self.columns, numbers, axes, levels)
+        if self._writer is not None and self._groups >= self.ROW_GROUPS_PER_FILE:
+            self._writer.close()
+            self._writer = None
         if self._writer is None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._writer = pyarrow.parquet.ParquetWriter(self.path, table.schema)
-        self._writer.write_table(table)        # one row group per chunk, its own dictionary
+            self.folder.mkdir(parents=True, exist_ok=True)
+            path = self.path
+            self._writer = pyarrow.parquet.ParquetWriter(path, table.schema)
+            self.parts.append(path)
+            self._groups = 0
+        self._writer.write_table(table)
+        self._groups += 1
 
     def finish(self, fleet: Path, report: Dict[str, Any], bag: str) -> bool:
-        """Move the rows into the dataset; return False if there were none."""
+        """Move the rows into the dataset (``part-0.parquet``, ...); False if there were none."""
         if self._writer is None:
             return False
         self._writer.close()
         self._writer = None
         folder = _replace(fleet, 'timeseries', report, bag)
-        self.path.replace(folder / 'part-0.parquet')
+        for k, part in enumerate(self.parts):
+            part.replace(folder / f'part-{k}.parquet')
+        self.parts = []
         return True
 
     def discard(self) -> None:
@@ -130,7 +157,9 @@ class TimeseriesWriter:
         if self._writer is not None:
             self._writer.close()
             self._writer = None
-        self.path.unlink(missing_ok=True)
+        for part in self.parts:
+            part.unlink(missing_ok=True)
+        self.parts = []
 
 
 def write_bag_tables(fleet: Path, report: Dict[str, Any], bag: str) -> None:

@@ -75,14 +75,14 @@ def plot_replay(path: Path, data: PlotData, report: Dict[str, Any],
                        label=f'warn {warn:g}')
         ax_phi.axhline(critical, color=_LEVEL_COLOURS['CRITICAL'], lw=1, ls='--',
                        label=f'critical {critical:g}')
-    for start, end, level in data.level_spans:
-        for ax in (ax_phi, ax_axes, ax_crit):
-            ax.axvspan(start - t0, end - t0, color=_LEVEL_COLOURS[level], alpha=0.25, lw=0)
+    panels = (ax_phi, ax_axes, ax_crit)
+    pixel = (float(t[-1]) - float(t[0])) / _PIXELS if len(t) > 1 else 0.0
+    for level in ('WARN', 'CRITICAL'):
+        _shade(panels, [(a - t0, b - t0) for a, b, name in data.level_spans if name == level],
+               pixel, facecolor=_LEVEL_COLOURS[level], alpha=0.25)
     gaps = (report.get('coverage') or {}).get('gaps', [])
-    for k, gap in enumerate(gaps):
-        for ax in (ax_phi, ax_axes, ax_crit):
-            ax.axvspan(gap['start'] - t0, gap['end'] - t0, color='0.55', alpha=0.3, lw=0,
-                       hatch='//', label='no margin' if k == 0 and ax is ax_phi else None)
+    _shade(panels, [(gap['start'] - t0, gap['end'] - t0) for gap in gaps], pixel,
+           facecolor='0.55', alpha=0.3, hatch='//', label='no margin')
     ax_phi.axhline(0.0, color='black', lw=0.8)
     long = data.long
     if long:
@@ -133,6 +133,34 @@ def plot_replay(path: Path, data: PlotData, report: Dict[str, Any],
         ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+
+
+_PIXELS = 1200               # the replay plot's width in pixels (11 in at 110 dpi)
+
+
+def _shade(panels, spans: Sequence[Tuple[float, float]], pixel: float,
+           label: Optional[str] = None, **style: Any) -> None:
+    """
+    Shade time spans over the full height of each panel, one collection per panel.
+
+    Spans (start, end) [s], in time order, closer than ``pixel`` [s] are merged: an hour-long
+    bag has thousands of alarm runs, each a patch per panel as ``axvspan``s (~24 MB an hour
+    of bag, the replay's memory growing with the bag), most narrower than a pixel.
+    """
+    from matplotlib.collections import PolyCollection
+    merged: list = []
+    for start, end in spans:
+        if merged and start - merged[-1][1] <= pixel:
+            merged[-1][1] = max(merged[-1][1], end)
+        else:
+            merged.append([start, end])
+    if not merged:
+        return
+    boxes = [[(a, 0.0), (a, 1.0), (b, 1.0), (b, 0.0)] for a, b in merged]
+    for k, ax in enumerate(panels):
+        ax.add_collection(PolyCollection(boxes, transform=ax.get_xaxis_transform(),
+                                         linewidths=0, label=label if k == 0 else None,
+                                         **style))
 
 
 def _scatter(ax, points: np.ndarray, psi: np.ndarray, norm, size: float = 6.0):
