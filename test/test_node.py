@@ -613,7 +613,7 @@ def test_the_joints_measured_position_noise_is_reported(harness):
         h.send('odom', odometry(tick(k), still))
         h.send_joints(joint_state(tick(k), NAMES, HOME + 0.1 * np.sin(omega * t),
                                   0.1 * omega * np.cos(omega * t)))
-    key = 'revolute joint position noise used [rad or m]'
+    key = 'revolute joint position noise used [rad]'
     diag = h.wait_status('diagnostics', lambda s: key in s.values and 'not yet' not in
                          s.values[key], after=len(h.diagnostics))
     used, measured = (float(word.strip(',')) for word in diag.values[key].split()[0:3:2])

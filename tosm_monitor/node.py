@@ -776,7 +776,8 @@ class TosmMonitorNode(Node):
                                    f"{imu_noise[f'{key}_configured']:g})"))
         for kind, noise in (self.monitor.joint_noise() or {}).items():
             measured = 'not yet' if noise['measured'] is None else f"{noise['measured']:.3g}"
-            values.append((f'{kind} joint position noise used [rad or m]',
+            unit = 'm' if kind == 'prismatic' else 'rad'
+            values.append((f'{kind} joint position noise used [{unit}]',
                            f"{noise['used']:.3g} (measured {measured}, configured "
                            f"{noise['configured']:.3g})"))
         if self._compute_us:
