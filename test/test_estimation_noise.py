@@ -47,19 +47,31 @@ def test_an_encoder_of_the_configured_resolution_keeps_its_noise():
 
 @pytest.mark.parametrize('bits, steps', [(21, 1), (23, 3)])
 def test_a_finer_encoder_is_weighed_by_its_own_noise(bits, steps):
-    """2 and 4 bits finer: σ 4 and 16 times smaller; used: 2 σ̂ in factors of 2 (hysteresis)."""
+    """2 and 4 bits finer: σ 4 and 16 times smaller; used: 2 σ̂ rounded to a factor of 2."""
     quantum = 2.0 * math.pi / 2 ** bits
     noise = _measure(_positions(1500, quantum=quantum))
-    assert noise.measured[0] == pytest.approx(quantum / math.sqrt(12.0), rel=0.25)
-    assert noise.steps == [steps]
+    assert noise.measured[0] == pytest.approx(quantum / math.sqrt(12.0), rel=0.3)
+    assert noise.steps[0] in (steps - 1, steps)        # the largest joint's σ̂: at a boundary
     assert 2.0 / math.sqrt(2.0) * noise.measured[0] <= noise.used(0) <= 4.0 * noise.measured[0]
 
 
 def test_exact_positions_go_to_the_floor():
     noise = _measure(_positions(500))
-    assert noise.measured[0] < 1e-3 * STEP
+    assert noise.measured[0] < 0.01 * STEP / math.sqrt(12.0)     # q⃛ T³ of the slow swing
     assert noise.steps == [NOISE_STEPS]
     assert noise.used(0) == pytest.approx(noise.configured[0] * 2.0 ** -NOISE_STEPS)
+
+
+def test_a_noisier_joint_of_the_class_raises_it():
+    """Five encoders 4 bits finer and one of the configured 19 bits: the class stays at 19."""
+    fine = _positions(3000, quantum=2.0 * math.pi / 2 ** 23)
+    coarse = _positions(3000, quantum=STEP, seed=1)
+    positions = np.column_stack([fine[:, :5], coarse[:, 5]])
+    noise = _measure(positions)
+    assert noise.measured[0] == pytest.approx(STEP / math.sqrt(12.0), rel=0.3)
+    assert noise.steps == [0]
+    still = np.column_stack([fine[:, :5], np.full(3000, coarse[0, 5])])   # it never moved
+    assert _measure(still).steps[0] >= 2
 
 
 def test_at_rest_or_stepping_one_count_nothing_is_measured():

@@ -738,14 +738,15 @@ class StabilityMonitor:
         """
         if self.settings.estimator != 'kalman' or not self.settings.joint_noise_window:
             return None
-        kinds = {self.settings.joint_noise(p): 'prismatic' if p else 'revolute'
-                 for p in (False, True)}
         report: Dict[str, Dict[str, Optional[float]]] = {}
         for topic in self._topics.values():
             for joint_filter in topic.filters.values():
-                noise = joint_filter.estimator.position_noise
-                for c, configured in enumerate(joint_filter.estimator.noises):
-                    entry = report.setdefault(kinds.get(configured, 'revolute'), {
+                estimator = joint_filter.estimator
+                noise = estimator.position_noise
+                for c, columns in enumerate(estimator.classes):
+                    joint = joint_filter.state_index[columns[0]]
+                    kind = 'prismatic' if self.robot.prismatic[joint] else 'revolute'
+                    entry = report.setdefault(kind, {
                         'configured': noise.configured[c], 'measured': None, 'used': 0.0})
                     if noise.measured[c] is not None:
                         entry['measured'] = max(entry['measured'] or 0.0, noise.measured[c])

@@ -131,11 +131,12 @@ PARAMETERS: Dict[str, ParameterSpec] = {
         0.0, "time from a filter's first sample to its first estimate [s]", True,
         (0.0, 10.0)),
     'kalman.joint_noise_window': ParameterSpec(
-        32, 'residuals (one every 8 joint samples, of the joints in motion) over which the '
-        "joints' position noise is measured from their third differences (an encoder finer "
-        'than configured, or exact simulated positions): the filter weighs the positions by '
-        'it, down to 1/64 of the configured and never above it; 0 = the configured noise '
-        'only [-]', True, (0, 100000)),
+        32, 'residuals per joint (of the joints in motion; one every 32 samples once measured) '
+        "over which the joints' position noise is measured from their third differences (an "
+        'encoder finer than configured, or exact simulated positions): the filter weighs the '
+        'positions by it, down to 1/64 of the configured and never above it; the bound holds '
+        'for white noise, as of an encoder (0 = the configured noise only, e.g. for a driver '
+        'that low-passes its positions) [-]', True, (0, 100000)),
     'kalman.odom_linear_noise': ParameterSpec(
         0.01, 'σ of the odometry linear velocity [m/s]', True, (1e-9, 100.0)),
     'kalman.odom_angular_noise': ParameterSpec(

@@ -323,22 +323,27 @@ class PositionNoise:
     """
     The joints' position noise as their positions show it: an upper bound, per noise class.
 
-    Each sample's positions (every ``NOISE_EVERY``-th once measured) are extrapolated from the
-    three before it by the quadratic through them, on the filter's own times
-    (``TimingTest._weights``).  The residual r holds the positions' noise, of variance
-    (1 + Σ w²) σ_q² (20 σ_q² on a regular clock), plus q⃛ T³ and what the times are off:
-    σ̂² = the mean of r² / (1 + Σ w²) over the last ``window`` residuals bounds σ_q² from
-    above.  Only joints moving more than ``NOISE_MOTION`` configured resolutions in each of
-    the three intervals count (an encoder of the configured resolution: at least a count in
-    each), and not with three increments equal to within ``NOISE_EQUAL`` resolutions: a
-    quantised encoder at rest reads one count, and one stepping the same count three times
-    has a residual of 0; both hide its noise (exact positions never repeat an increment so).
-    Once ``window`` residuals are in, the σ_q used is ``NOISE_MARGIN`` σ̂, never above the
-    configured (an encoder finer than configured, or a simulation's exact positions, is
-    weighed by what it shows; a coarser one stays at its configuration: a residual above it
-    may be the motion's jerk) and not below 2^-``NOISE_STEPS`` of it, in factors of 2 with
-    half a factor of hysteresis, so that the gains are remade rarely
-    (``_GainSchedule.retune``).  The statistics survive a gap (they are the sensor's).
+    Each sample's positions (every ``NOISE_EVERY``-th once a class is measured) are
+    extrapolated from the three before it by the quadratic through them, on the filter's own
+    times (``TimingTest._weights``).  The residual r holds the positions' noise, of variance
+    (1 + Σ w²) σ_q² for white noise (20 σ_q² on a regular clock), plus q⃛ T³ and what the
+    times are off: σ̂² = an average of r² / (1 + Σ w²) (the mean of a joint's first ``window``
+    residuals, then an exponential average of weight 1/``window``) bounds σ_q² from above.
+    Only joints moving more than ``NOISE_MOTION`` configured resolutions in each of the three
+    intervals count (an encoder of the configured resolution: at least a count in each), and
+    not with three increments equal to within ``NOISE_EQUAL`` resolutions: a quantised
+    encoder at rest reads one count, and one stepping the same count three times has a
+    residual of 0; both hide its noise (exact positions never repeat an increment so).  Each
+    joint has its own σ̂; a class's is the largest of its joints with ``window`` residuals
+    (a joint that has not moved yet is not known; one that is measured noisier raises the
+    class).  The σ_q used is ``NOISE_MARGIN`` σ̂ rounded up to a factor of 2 of the
+    configured (√2–4 σ̂ with half a factor of hysteresis, so that the gains are remade rarely:
+    ``_GainSchedule.retune``), never above the configured (an encoder finer than configured,
+    or a simulation's exact positions, is weighed by what it shows; a coarser one stays at its
+    configuration: a residual above it may be the motion's jerk) and not below
+    2^-``NOISE_STEPS`` of it.  The statistics survive a gap (they are the sensor's).  Noise
+    correlated from sample to sample (positions a driver low-passes) shows less in third
+    differences than it has: the bound holds for white noise, as of an encoder.
 
     Parameters
     ----------
@@ -347,7 +352,7 @@ class PositionNoise:
     sigmas, resolutions
         Configured σ_q and resolution of each class [rad or m].
     window
-        Residuals per class that make a measurement (0: never measured).
+        Residuals per joint that make a measurement (0: never measured).
 
     """
 
@@ -356,17 +361,18 @@ class PositionNoise:
         self.window = int(window)
         self._classes = list(classes)
         self.configured = [float(v) for v in sigmas]
-        self._threshold = np.zeros(sum(len(c) for c in classes))
-        self._equal = np.zeros_like(self._threshold)
+        size = sum(len(c) for c in classes)
+        self._threshold = np.zeros(size)
+        self._equal = np.zeros(size)
         for index, resolution in zip(classes, resolutions):
             self._threshold[index] = NOISE_MOTION * resolution
             self._equal[index] = NOISE_EQUAL * resolution
         self.measured: List[Optional[float]] = [None] * len(self._classes)
         self.steps = [0] * len(self._classes)        # σ_q used = configured · 2^-steps
-        self._mean = [0.0] * len(self._classes)
-        self._count = [0] * len(self._classes)
-        self._q = np.zeros((4, len(self._threshold)))  # the last four positions, a ring
-        self._measured_all = False
+        self._mean = np.zeros(size)                  # per joint: the average of r² / (1 + Σw²)
+        self._count = np.zeros(size)                 # per joint: residuals so far
+        self._q = np.zeros((4, size))                # the last four positions, a ring
+        self._sparse = False                         # a class is measured: residuals sparse
         self._t = [0.0] * 4
         self.reset()
 
@@ -382,7 +388,7 @@ class PositionNoise:
         """
         Add a sample (filter time [s], positions); return the classes whose σ_q changed.
 
-        A residual is taken at every sample until every class is measured, then at every
+        A residual is taken at every sample until a class is measured, then at every
         ``NOISE_EVERY``-th (a residual costs about what the filter's own update does).
         """
         slot = self._samples & 3
@@ -391,7 +397,7 @@ class PositionNoise:
         self._samples += 1
         if self._samples < 4:
             return _NONE
-        if self._measured_all:                   # a residual now and then
+        if self._sparse:                         # a residual now and then
             if self._samples % NOISE_EVERY:
                 return _NONE
         elif not (np.abs(q - self._q[(slot - 1) & 3]) > self._threshold).any():
@@ -402,30 +408,28 @@ class PositionNoise:
         weights = TimingTest._weights(times[:3], times[3])
         residual = np.array([-weights[0], -weights[1], -weights[2], 1.0]) @ window
         steps = window[1:] - window[:-1]
-        moving = ((np.abs(steps).min(axis=0) > self._threshold)
-                  & (steps.max(axis=0) - steps.min(axis=0) > self._equal))
-        if not moving.any():
+        moving = np.flatnonzero((np.abs(steps).min(axis=0) > self._threshold)
+                                & (steps.max(axis=0) - steps.min(axis=0) > self._equal))
+        if not len(moving):
             return _NONE
         scale = 1.0 + weights[0] ** 2 + weights[1] ** 2 + weights[2] ** 2
-        if len(self._classes) == 1:              # one class (the common case): no indexing
-            chosen = residual[moving]
-            return [0] if self._measure(0, float(chosen @ chosen) / (len(chosen) * scale)) \
-                else _NONE
-        changed = []
-        for c, index in enumerate(self._classes):
-            chosen = residual[index][moving[index]]
-            if len(chosen) and self._measure(c, float(chosen @ chosen) / (len(chosen) * scale)):
-                changed.append(c)
-        return changed
+        count = self._count[moving] + 1.0
+        self._count[moving] = count
+        mean = self._mean[moving]
+        self._mean[moving] = mean + (residual[moving] ** 2 / scale - mean) / np.minimum(
+            count, self.window)
+        if count.max() < self.window:
+            return _NONE
+        return [c for c in range(len(self._classes)) if self._judge(c)]
 
-    def _measure(self, c: int, variance: float) -> bool:
-        """Add one residual variance of class ``c`` [rad²]; return True if σ_q used changes."""
-        self._count[c] += 1
-        self._mean[c] += (variance - self._mean[c]) / min(self._count[c], self.window)
-        if self._count[c] < self.window:
+    def _judge(self, c: int) -> bool:
+        """Set class ``c``'s measured σ̂ (its joints' largest); return True if σ_q used changes."""
+        index = self._classes[c]
+        known = self._count[index] >= self.window
+        if not known.any():
             return False
-        self._measured_all = min(self._count) >= self.window
-        sigma = math.sqrt(self._mean[c])
+        self._sparse = True
+        sigma = math.sqrt(float(self._mean[index][known].max()))
         self.measured[c] = sigma
         ratio = self.configured[c] / max(NOISE_MARGIN * sigma, 1e-300)
         x = min(max(math.log2(ratio), 0.0), float(NOISE_STEPS))
@@ -519,8 +523,9 @@ class _GainSchedule:
         """
         Make the gains from here on for position noise ``position_sigma`` [rad or m].
 
-        The covariance carries on sample by sample from where it is (no jump of the gains:
-        the recursion moves them as it does at a run's start), then settles; the steady
+        The covariance carries on sample by sample from where it is (the gains follow the
+        Riccati recursion from there, as at a run's start, instead of switching to the new
+        steady ones with a covariance that does not belong to them), then settles; the steady
         gains of every interval are made anew.
         """
         self.r = self.r.copy()
@@ -661,6 +666,7 @@ class KalmanJointEstimator(JointRuns):
         for k, noise in enumerate(noises):
             classes.setdefault(noise, []).append(k)
         self._classes = [np.array(index, dtype=int) for index in classes.values()]
+        self.classes = self._classes          # the columns of each noise class (``noises``)
         self._whole = len(self._classes) == 1
         self._schedules: Dict[bool, List[_GainSchedule]] = {
             measured: [_GainSchedule(noise, measured) for noise in classes]
