@@ -314,6 +314,21 @@ def test_kalman_settings_are_stated(tmp_path):
     assert refused.code == replay.EXIT_ERROR and 'needs the Kalman estimator' in refused.err
 
 
+def test_the_smoother_refuses_a_bag_it_cannot_hold(tmp_path, monkeypatch):
+    """--smoother holds the whole bag: beyond the memory available, an error, not an OOM."""
+    monkeypatch.setattr(replay, '_memory_available', lambda: 2_000_000)     # 2 MB left
+    run = run_replay(tmp_path / 'out', TIAGO_BAG, '--robot', 'tiago_dual', '--smoother')
+    s = summary(run, 'tiago_reach_brake')
+    assert run.code == replay.EXIT_ERROR and s['status'] == 'error'
+    assert '--smoother holds the whole bag: 800 joint states need about' in s['errors'][0]
+    assert 'score it without --smoother' in s['errors'][0]
+    plain = run_replay(tmp_path / 'plain', TIAGO_BAG, '--robot', 'tiago_dual')
+    assert plain.code == replay.EXIT_FAIL_LEVEL                  # streamed: scored
+    monkeypatch.setattr(replay, '_memory_available', lambda: None)    # unknown: not refused
+    assert run_replay(tmp_path / 'unknown', TIAGO_BAG, '--robot', 'tiago_dual',
+                      '--smoother').code == replay.EXIT_FAIL_LEVEL
+
+
 def test_a_vibrating_imu_is_reported(tmp_path):
     """The IMU's noise as its samples show it, in the summary; a warning beyond 3× configured."""
     import bag_helpers as bags

@@ -437,6 +437,41 @@ def _evaluate(bag: BagMessages, path: Path, config: ReplayConfig,
 _MODELS: Dict[str, tuple] = {}   # robot name -> (RobotModel, StabilityEvaluator), per process
 
 
+SMOOTHER_BYTES_PER_STATE = 3000
+"""[B] What ``--smoother`` holds per joint state until the end (measured: 2.9 kB with the
+reference robot; 1.87 GB peak for a 20-minute, 500 Hz bag)."""
+
+
+def _memory_available() -> Optional[int]:
+    """Return the memory this machine can still give [B] (Linux MemAvailable), or None."""
+    try:
+        with open('/proc/meminfo') as stream:
+            for line in stream:
+                if line.startswith('MemAvailable:'):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _smoother_refusal(settings: MonitorSettings, joint_states: int) -> str:
+    """
+    Return why ``--smoother`` cannot score a bag of ``joint_states`` here ('' if it can).
+
+    The smoother is non-causal: it holds every state of the bag until the end (the default
+    scoring streams in chunks).  Refused when that needs more than 80% of the memory
+    available now; unknown counts or memory are not refused.
+    """
+    available = _memory_available()
+    need = joint_states * SMOOTHER_BYTES_PER_STATE
+    if not settings.smoother or available is None or need <= 0.8 * available:
+        return ''
+    return (f'--smoother holds the whole bag: {joint_states} joint states need about '
+            f'{need / 1e9:.1f} GB ({SMOOTHER_BYTES_PER_STATE / 1e3:g} kB each), more than 80% '
+            f'of the {available / 1e9:.1f} GB available; score it without --smoother (in '
+            'bounded memory), or a part of it')
+
+
 def bundled_robots() -> List[str]:
     """Return the names of the robot configs shipped in config/robots/."""
     folder = package_share(PACKAGE_NAME, 'config/robots')
@@ -596,6 +631,11 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
     report['settings'] = _settings_report(config, robot, evaluator, settings)
     if config.robot == 'auto':
         report['warnings'].append(_auto_warning(report['settings']))
+    too_long = _smoother_refusal(settings, sum(c or 0 for c in counts))
+    if too_long:            # fail closed: an error now, not the machine out of memory later
+        report['errors'].append(f'{path}: {too_long}')
+        bag.close()
+        return _finish_report(report, out)
     total = sum(bag.counts.get(t) or 0 for t in wanted) or None
     progress = _Progress(config.progress, name, total)
     try:
