@@ -381,10 +381,11 @@ def test_the_joints_measured_position_noise_is_in_the_summary(tmp_path):
     assert noise['configured'] == pytest.approx(configured)
     assert noise['measured'] < 0.01 * configured
     assert noise['used'] == pytest.approx(configured / 64)
+    assert f'revolute joint positions weighed as σ_q {configured / 64:.2g} rad' in run.out
     told = run_replay(tmp_path / 'told', bag, '--robot', 'reference_dual_arm', '--no-plot',
                       '-p', 'kalman.joint_noise_window:=0')
     s = summary(told, 'exact')
-    assert s['joint_noise'] is None
+    assert s['joint_noise'] is None and 'weighed as' not in told.out
     assert s['settings']['estimator']['kalman.joint_noise_window'] == 0
 
 

@@ -1048,6 +1048,7 @@ def _terminal_summary(reports: List[Dict[str, Any]], config: ReplayConfig) -> st
             lines.append(f"    ~ {len(r['gaps'])} time gap(s) in the joint states, longest "
                          f'{longest:.3f} s')
         lines += _coverage_lines(r.get('coverage'), r.get('start'))
+        lines += _joint_noise_lines(r.get('joint_noise'))
     lines += _settings_groups(reports)
     per_bag = ['summary.json']            # and what some bag really has: not every bag scores
     for r in reports:
@@ -1057,6 +1058,18 @@ def _terminal_summary(reports: List[Dict[str, Any]], config: ReplayConfig) -> st
     lines.append(f"outputs in {config.output}/ (per bag: {', '.join(per_bag)}); index.csv, "
                  f'index.json{dataset}')
     return '\n'.join(lines)
+
+
+def _joint_noise_lines(noise: Optional[Dict[str, Dict[str, Any]]]) -> List[str]:
+    """Return a line per joint class whose positions were weighed finer than configured."""
+    lines = []
+    for kind, n in sorted((noise or {}).items()):
+        if n['measured'] is not None and n['used'] < n['configured']:
+            unit = 'm' if kind == 'prismatic' else 'rad'
+            lines.append(f"    ~ {kind} joint positions weighed as σ_q {n['used']:.2g} {unit}: "
+                         f"measured ≤ {n['measured']:.2g}, configured {n['configured']:.2g} "
+                         '(kalman.joint_noise_window)')
+    return lines
 
 
 def _coverage_lines(coverage: Optional[Dict[str, Any]], start: Optional[float]) -> List[str]:
