@@ -113,8 +113,11 @@ def test_a_long_time_series_is_written_as_several_part_files(tmp_path, monkeypat
     ts = pooled.timeseries(BRAKE.name)
     order = np.argsort(table['time'].to_numpy())
     assert table.num_rows == run.summary(BRAKE.name)['samples_evaluated'] == len(ts['margin'])
-    np.testing.assert_array_equal(table['margin'].to_numpy()[order], ts['margin'])
-    assert pooled.summary(BRAKE.name)['min_margin'] == run.summary(BRAKE.name)['min_margin']
+    # other chunks: the same to rounding (vectorised maths may round a row apart by its place)
+    np.testing.assert_allclose(table['margin'].to_numpy()[order], ts['margin'], rtol=0,
+                               atol=1e-12)
+    assert run.summary(BRAKE.name)['min_margin'] == pytest.approx(
+        pooled.summary(BRAKE.name)['min_margin'], rel=0, abs=1e-12)
 
 
 def test_no_csv_keeps_the_time_series_in_parquet_alone(tmp_path, pooled):

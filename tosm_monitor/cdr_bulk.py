@@ -196,6 +196,14 @@ def decode_joint_states(raws: Sequence[bytes]) -> List[Optional[BulkJointState]]
     return out
 
 
+def _one_by_one(convert: Callable[[Any], Any], msg: Any) -> Tuple[Any, Any]:
+    """Return (``msg``, its conversion or the ``InputRejected`` the conversion raises)."""
+    try:
+        return msg, convert(msg)
+    except InputRejected as error:
+        return msg, error
+
+
 def joint_state_samples(raws: Sequence[bytes]) -> List[Optional[Tuple[Any, Any]]]:
     """
     Decode JointStates straight to ``conversions.joint_state_sample``'s result, in bulk.
@@ -227,12 +235,9 @@ def joint_state_samples(raws: Sequence[bytes]) -> List[Optional[Tuple[Any, Any]]
                                                  velocities[row] if measured else None,
                                                  sec * 1_000_000_000 + nanosec))
                 continue
-            msg = BulkJointState(_Header(_Stamp(sec, nanosec), frame_id), name,
-                                 positions[row], velocities[row], efforts[row])
-            try:
-                out[k] = (msg, joint_state_sample(msg))
-            except InputRejected as error:
-                out[k] = (msg, error)
+            out[k] = _one_by_one(joint_state_sample, BulkJointState(
+                _Header(_Stamp(sec, nanosec), frame_id), name, positions[row],
+                velocities[row], efforts[row]))
     return out
 
 
@@ -273,14 +278,6 @@ def _imu(frames: list, sec: int, nanosec: int, row: list) -> _Fields:
                    angular_velocity_covariance=row[16:25],
                    linear_acceleration=_vector(row[25:28]),
                    linear_acceleration_covariance=row[28:37])
-
-
-def _one_by_one(convert: Callable[[Any], Any], msg: Any) -> Tuple[Any, Any]:
-    """Return (``msg``, its conversion or the ``InputRejected`` the conversion raises)."""
-    try:
-        return msg, convert(msg)
-    except InputRejected as error:
-        return msg, error
 
 
 def odometry_samples(raws: Sequence[bytes]) -> List[Optional[Tuple[Any, Any]]]:
@@ -329,7 +326,7 @@ def imu_samples(raws: Sequence[bytes]) -> List[Optional[Tuple[Any, Any]]]:
             numbers = values[row]
             orientation = None
             if good[row] and oriented[row]:
-                orientation = numbers[0:4]
+                orientation = numbers[0:4].copy()     # a fresh array, as the conversion's
                 norm = float(np.linalg.norm(orientation))
                 if math.isfinite(norm) and norm >= 1e-6:
                     orientation = orientation / norm

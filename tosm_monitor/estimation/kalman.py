@@ -666,12 +666,10 @@ class KalmanJointEstimator(JointRuns):
         for k, noise in enumerate(noises):
             classes.setdefault(noise, []).append(k)
         self._classes = [np.array(index, dtype=int) for index in classes.values()]
-        self.classes = self._classes          # the columns of each noise class (``noises``)
         self._whole = len(self._classes) == 1
         self._schedules: Dict[bool, List[_GainSchedule]] = {
             measured: [_GainSchedule(noise, measured) for noise in classes]
             for measured in (False, True)}
-        self.noises = list(classes)
         self.position_noise = PositionNoise(
             self._classes, [noise.position_sigma for noise in classes],
             [noise.resolution for noise in classes], noise_window) if noise_window else None
@@ -694,6 +692,11 @@ class KalmanJointEstimator(JointRuns):
         self._rec_counted: List[bool] = []      # velocities not used are counted
         self._rec_x = np.zeros((4, self.size))   # recorded(): the state after its last row
         self._rec_released = False               # recorded() has given rows before
+
+    @property
+    def classes(self) -> List[np.ndarray]:
+        """Return the columns of each noise class (``position_noise``'s classes, in order)."""
+        return self._classes
 
     def reset(self) -> None:
         """Forget all samples (the next estimates need a fresh run; the clock stays known)."""
