@@ -8,12 +8,14 @@ peak resident set size of:
 
 * the baseline: rosbags ``AnyReader`` reading and deserialising every message of the bag;
 * ``tosm_replay`` on the bag with its default outputs (time series CSV and Parquet, summary,
-  plot).
+  plot);
+* with ``--smoother`` also ``tosm_replay --smoother`` (the RTS smoother, which holds back
+  ``SMOOTHER_LOOKAHEAD`` of states per chunk), default outputs too.
 
 Prints a table, then as its last line one JSON object with the same figures.  The target: a
 peak of at most 500 MB whatever the length (the growth per minute of bag says whether it holds
 for longer ones).
-Usage: ``python bench/replay_memory.py [--minutes 1 10]``.
+Usage: ``python bench/replay_memory.py [--minutes 1 10] [--smoother]``.
 """
 
 import argparse
@@ -58,7 +60,7 @@ import contextlib, io, sys
 from tosm_monitor.replay import main
 with contextlib.redirect_stdout(io.StringIO()):
     main([sys.argv[1], '--robot', 'reference_dual_arm', '--output', sys.argv[2], '--quiet',
-          '--fail-on', 'never'])
+          '--fail-on', 'never'] + sys.argv[3:])
 print(peak_kb())
 """
 
@@ -76,6 +78,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description='Benchmark the replay peak memory.')
     parser.add_argument('--minutes', type=float, nargs='+', default=[1.0, 10.0],
                         help='bag lengths [min]')
+    parser.add_argument('--smoother', action='store_true',
+                        help='also measure tosm_replay --smoother')
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix='tosm_bench_memory_'))
     rows = []
@@ -88,29 +92,44 @@ def main() -> None:
             messages = int(round(seconds * 550))
             base_mb, base_s = peak(_BASELINE, str(bag))
             replay_mb, replay_s = peak(_REPLAY, str(bag), str(work / 'out'))
+            smoother_mb = smoother_s = math.nan
+            if args.smoother:
+                smoother_mb, smoother_s = peak(_REPLAY, str(bag), str(work / 'out_smoother'),
+                                               '--smoother')
             shutil.rmtree(bag)
             rows.append({'minutes': minutes, 'messages': messages,
                          'baseline_peak_mb': base_mb, 'baseline_s': base_s,
                          'replay_peak_mb': replay_mb, 'replay_s': replay_s,
-                         'replay_realtime_factor': seconds / replay_s})
+                         'replay_realtime_factor': seconds / replay_s,
+                         'smoother_peak_mb': smoother_mb, 'smoother_s': smoother_s})
         print('tosm_replay peak RSS vs rosbags read + deserialise, dual-arm bags '
               '(500 Hz JointState + 50 Hz odometry), each run in a fresh process')
         print(f"{'bag':>10}{'messages':>10}{'baseline MB':>13}{'replay MB':>11}"
-              f"{'replay s':>10}{'x real time':>13}")
+              f"{'replay s':>10}{'x real time':>13}{'smoother MB':>13}{'smoother s':>12}")
         for r in rows:
             print(f"{r['minutes']:>8g} m{r['messages']:>10}{r['baseline_peak_mb']:>13.0f}"
                   f"{r['replay_peak_mb']:>11.0f}{r['replay_s']:>10.1f}"
-                  f"{r['replay_realtime_factor']:>13.1f}")
-        growth = math.nan
+                  f"{r['replay_realtime_factor']:>13.1f}{r['smoother_peak_mb']:>13.0f}"
+                  f"{r['smoother_s']:>12.1f}")
+        growth = smoother_growth = math.nan
         if len(rows) > 1:
-            growth = ((rows[-1]['replay_peak_mb'] - rows[0]['replay_peak_mb'])
-                      / (rows[-1]['minutes'] - rows[0]['minutes']))
-            print(f'replay peak growth: {growth:+.2f} MB per minute of bag')
+            span = rows[-1]['minutes'] - rows[0]['minutes']
+            growth = (rows[-1]['replay_peak_mb'] - rows[0]['replay_peak_mb']) / span
+            smoother_growth = (rows[-1]['smoother_peak_mb'] - rows[0]['smoother_peak_mb']) / span
+            print(f'replay peak growth: {growth:+.2f} MB per minute of bag'
+                  + (f'; --smoother: {smoother_growth:+.2f}' if args.smoother else ''))
         met = all(r['replay_peak_mb'] <= TARGET_PEAK_MB for r in rows)
         print(f"target peak_le_500_mb: {'met' if met else 'NOT met'}")
+        targets = {'peak_le_500_mb': met}
+        if args.smoother:
+            targets['smoother_peak_le_500_mb'] = all(r['smoother_peak_mb'] <= TARGET_PEAK_MB
+                                                     for r in rows)
+            print('target smoother_peak_le_500_mb: '
+                  f"{'met' if targets['smoother_peak_le_500_mb'] else 'NOT met'}")
         print(json.dumps({'benchmark': 'replay_memory', 'bags': rows,
                           'growth_mb_per_minute': growth,
-                          'targets': {'peak_le_500_mb': met}}))
+                          'smoother_growth_mb_per_minute': smoother_growth,
+                          'targets': targets}))
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

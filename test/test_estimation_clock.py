@@ -170,3 +170,37 @@ def test_the_gain_tables_stay_bounded_and_the_estimates_unchanged(monkeypatch, d
     np.testing.assert_array_equal(bounded, unbounded)
     # online: compacted at every run start; deferred: at every recorded() call, after ~7 runs
     assert unbounded_size > 2000 and size < 300 + (7 if deferred else 1) * 100 + 50
+
+
+def test_the_smoother_gives_its_rows_in_parts_as_in_one_call():
+    """
+    ``recorded(smooth=True, emit=k)`` holds the newest rows back for the next backward pass.
+
+    Rows given in parts, each call holding back its newest 0.6 s (300 rows), equal one call's
+    to 1e-9, across a gap (a new run) and a switch of measured velocities; a recording is
+    smoothed or filtered, not both.
+    """
+    noises = [JointNoise(STEP, 0.01, 1e4)] * 3
+    whole, parts = KalmanJointEstimator(noises), KalmanJointEstimator(noises)
+    rng = np.random.default_rng(3)
+    ns, pending, given = 10 ** 18, 0, []
+    for k in range(3000):
+        ns += int(2e6 + rng.normal(0, 1e5)) + (int(3e8) if k == 1200 else 0)
+        t = ns * 1e-9
+        q = 0.3 * np.sin(np.array([1.0, 2.0, 3.0]) * t)
+        dq = None if 1500 < k < 2200 else 0.3 * np.cos(np.array([1.0, 2.0, 3.0]) * t)
+        for estimator in (whole, parts):
+            estimator.record(ns, q, dq)
+        pending += 1
+        if k % 400 == 399:
+            rows = parts.recorded(True, emit=pending - 300)
+            given.append(rows + (parts.recorded_jerk,))
+            pending = 300
+    given.append(parts.recorded(True) + (parts.recorded_jerk,))
+    expected = whole.recorded(True) + (whole.recorded_jerk,)
+    assert [len(g[0]) for g in given[:3]] == [100, 400, 400]
+    for k, name in enumerate(('q', 'dq', 'ddq', 'ready', 'jerk')):
+        np.testing.assert_allclose(np.concatenate([g[k] for g in given]), expected[k],
+                                   rtol=0, atol=1e-9, err_msg=name)
+    with pytest.raises(RuntimeError, match='smoothed or filtered'):
+        whole.recorded()

@@ -14,10 +14,12 @@ from typing import List, Tuple
 
 import numpy as np
 import pytest
+from tosm_monitor import monitor as monitor_module
 from tosm_monitor.check import robot_config_path
 from tosm_monitor.conversions import ImuSample, JointStateSample, OdometrySample
-from tosm_monitor.monitor import (DeferredOverflow, MonitorSettings, series_from_outputs,
-                                  StabilityMonitor, TIME_RESET_SAMPLES)
+from tosm_monitor.monitor import (DeferredOverflow, MonitorSettings, PLATFORM_HISTORY,
+                                  series_from_outputs, SMOOTHER_LOOKAHEAD, StabilityMonitor,
+                                  TIME_RESET_SAMPLES)
 from tosm_monitor.robot import RobotModel
 from tosm_monitor.stability import StabilityEvaluator
 
@@ -421,8 +423,16 @@ def test_imu_samples_before_the_first_odometry(evaluator, estimator):
                                atol=1e-11)
 
 
-def _chunked(monitor: StabilityMonitor, stream, cuts: set) -> List:
-    """Feed a deferred monitor, resolving and scoring after every message index in ``cuts``."""
+def _scored(monitor: StabilityMonitor, final: bool):
+    return monitor.score_batch(monitor.resolve())
+
+
+def _chunked(monitor: StabilityMonitor, stream, cuts: set, step=_scored) -> List:
+    """
+    Feed a deferred monitor, resolving and scoring after every message index in ``cuts``.
+
+    ``step(monitor, final)`` gives each part (default: the scored states of ``resolve``).
+    """
     parts = []
     for k, (topic, sample) in enumerate(stream):
         if topic == 'odom':
@@ -432,8 +442,8 @@ def _chunked(monitor: StabilityMonitor, stream, cuts: set) -> List:
         else:
             monitor.record_joint_state(sample, topic)
         if k in cuts:
-            parts.append(monitor.score_batch(monitor.resolve()))
-    parts.append(monitor.score_batch(monitor.resolve()))
+            parts.append(step(monitor, False))
+    parts.append(step(monitor, True))
     return parts
 
 
@@ -472,13 +482,82 @@ def test_resolving_in_chunks_gives_the_states_of_one_call(evaluator, seed, use_i
     assert chunked.problem == whole.problem
 
 
-def test_the_smoother_resolves_once(evaluator):
-    settings = dataclasses.replace(_settings(evaluator, False, 'kalman'), smoother=True)
-    monitor = StabilityMonitor(evaluator, settings, deferred=True)
-    _feed(monitor, _stream(evaluator, 1)[:200], deferred=True)
-    monitor.resolve()
-    with pytest.raises(RuntimeError, match='whole recording'):
-        monitor.resolve()
+def _long_stream(evaluator, seconds: float, seed: int = 5) -> List[Tuple[str, object]]:
+    """
+    Return a stream of ``seconds``: per-arm topics at 500 Hz, odometry at 50 Hz, IMU at 100 Hz.
+
+    Stamps jitter by ±50 µs; the base drives, turns and rolls slightly; the joints swing; the
+    left arm's velocities are measured, the right one's not; a 0.3 s gap (every filter
+    restarts) at a third of the way.
+    """
+    rng = np.random.default_rng(seed)
+    names = tuple(evaluator.robot.joint_names)
+    home = evaluator.robot.posture('home')
+    base = evaluator.robot.config.base_frame
+    stream = []
+    count = int(seconds * 500)
+    for k in range(count):
+        ns = EPOCH_NS + k * 2_000_000 + int(rng.integers(-50_000, 50_000))
+        if k >= count // 3:
+            ns += 300_000_000
+        t = ns * 1e-9 - EPOCH_NS * 1e-9
+        if k % 10 == 0:
+            twist = np.array([0.5 * np.sin(0.7 * t), 0.0, 0.0, 0.0, 0.0, 0.3 * np.cos(t)])
+            stream.append(('odom', OdometrySample(ns * 1e-9, base, twist, ns)))
+        if k % 5 == 0:
+            roll = 0.02 * np.sin(t)
+            orientation = np.array([np.sin(roll / 2), 0.0, 0.0, np.cos(roll / 2)])
+            accel = np.array([0.35 * np.cos(0.7 * t), 0.0, 9.81]) + rng.normal(0, 0.02, 3)
+            stream.append(('imu', ImuSample(ns * 1e-9, base, orientation, accel, ns)))
+        q = home + 0.3 * np.sin(2 * np.pi * 0.4 * t + np.arange(12))
+        dq = 0.3 * 2 * np.pi * 0.4 * np.cos(2 * np.pi * 0.4 * t + np.arange(12))
+        stream.append(('left', JointStateSample(ns * 1e-9, names[:6], q[:6], dq[:6], ns)))
+        stream.append(('right', JointStateSample(ns * 1e-9, names[6:], q[6:], None, ns)))
+    return stream
+
+
+def test_the_smoother_resolves_in_chunks_as_in_one_call(evaluator):
+    """
+    Bounded memory: each resolve but the final one holds back SMOOTHER_LOOKAHEAD of states.
+
+    The states given early, whose backward pass started at their call's newest sample, equal
+    those of one call after the whole recording (which saw every later sample) to 1e-9; the
+    states, joint rows and platform snapshots held stay within the lookahead and a chunk.
+    """
+    stream = _long_stream(evaluator, 3 * SMOOTHER_LOOKAHEAD)
+    settings = dataclasses.replace(_settings(evaluator, True, 'kalman'), smoother=True)
+    whole = StabilityMonitor(evaluator, settings, deferred=True)
+    _feed(whole, stream, deferred=True)
+    expected = whole.resolve()
+    chunked = StabilityMonitor(evaluator, settings, deferred=True)
+    held, snapshots = [], []
+
+    def resolved(monitor: StabilityMonitor, final: bool):
+        batch = monitor.resolve(final)
+        held.append(len(monitor._states))
+        snapshots.append(monitor._platform_rows.size)
+        return batch
+    joints = np.cumsum([topic not in ('odom', 'imu') for topic, _ in stream])
+    cuts = set(np.flatnonzero(np.diff(joints // 2500) > 0) + 1)        # every 2.5 s
+    parts = _chunked(chunked, stream, cuts, resolved)
+    assert len(expected) > 25_000 and sum(len(p) > 0 for p in parts) >= 8
+    assert max(held) <= (SMOOTHER_LOOKAHEAD + 0.01) * 1000        # two topics at 500 Hz
+    assert max(snapshots) <= (SMOOTHER_LOOKAHEAD + 2.6) * 150 + PLATFORM_HISTORY
+    assert chunked.samples_resolved == chunked.samples_recorded == whole.samples_recorded
+    assert [ns for p in parts for ns in p.stamp_ns] == expected.stamp_ns
+    assert np.abs(expected.gravity[:, 1]).max() > 0.1       # the IMU's (rolling), smoothed too
+    for name in ('q', 'dq', 'ddq', 'dddq', 'twist', 'accel', 'jerk', 'gravity', 'odom_age'):
+        np.testing.assert_allclose(np.concatenate([getattr(p, name) for p in parts if len(p)]),
+                                   getattr(expected, name), rtol=0, atol=1e-9, err_msg=name)
+    # A lookahead far too short shows: the test can tell.
+    short = StabilityMonitor(evaluator, settings, deferred=True)
+    monitor_module.SMOOTHER_LOOKAHEAD, saved = 0.05, monitor_module.SMOOTHER_LOOKAHEAD
+    try:
+        _, _ = _feed(short, stream[:len(stream) // 2], deferred=True)
+        early = short.resolve(final=False)
+    finally:
+        monitor_module.SMOOTHER_LOOKAHEAD = saved
+    assert np.abs(early.accel - expected.accel[:len(early)]).max() > 1e-6
 
 
 @pytest.mark.parametrize('deferred', [False, True])

@@ -18,10 +18,12 @@ from pathlib import Path
 import re
 from typing import Any, NamedTuple
 
-from bag_helpers import BAGS, ROOT
+from bag_helpers import (assert_summaries_equivalent, assert_timeseries_equivalent, BAGS, ROOT,
+                         synthetic_records, write_bag)
 import numpy as np
 import pytest
 from tosm_monitor import replay
+from tosm_monitor.monitor import StabilityMonitor
 from tosm_monitor.parameters import (load_params_file, parameter_table, ParameterValueError,
                                      params_files, parse_override, QOS_OVERRIDES,
                                      section_applies, unused_params_files,
@@ -314,19 +316,38 @@ def test_kalman_settings_are_stated(tmp_path):
     assert refused.code == replay.EXIT_ERROR and 'needs the Kalman estimator' in refused.err
 
 
-def test_the_smoother_refuses_a_bag_it_cannot_hold(tmp_path, monkeypatch):
-    """--smoother holds the whole bag: beyond the memory available, an error, not an OOM."""
-    monkeypatch.setattr(replay, '_memory_available', lambda: 2_000_000)     # 2 MB left
-    run = run_replay(tmp_path / 'out', TIAGO_BAG, '--robot', 'tiago_dual', '--smoother')
-    s = summary(run, 'tiago_reach_brake')
-    assert run.code == replay.EXIT_ERROR and s['status'] == 'error'
-    assert '--smoother holds the whole bag: 800 joint states need about' in s['errors'][0]
-    assert 'score it without --smoother' in s['errors'][0]
-    plain = run_replay(tmp_path / 'plain', TIAGO_BAG, '--robot', 'tiago_dual')
-    assert plain.code == replay.EXIT_FAIL_LEVEL                  # streamed: scored
-    monkeypatch.setattr(replay, '_memory_available', lambda: None)    # unknown: not refused
-    assert run_replay(tmp_path / 'unknown', TIAGO_BAG, '--robot', 'tiago_dual',
-                      '--smoother').code == replay.EXIT_FAIL_LEVEL
+def test_the_smoother_streams_a_long_bag(tmp_path, monkeypatch):
+    """
+    --smoother in bounded memory: each chunk gives its states but the last lookahead's.
+
+    A 30 s bag cut every 400 joint states (SMOOTHER_LOOKAHEAD 10 s held back from each) gives
+    the summary, coverage and time series of one pass over the whole bag.
+    """
+    bag = write_bag(tmp_path / 'long', synthetic_records(count=3000, speed=0.05))
+    given = []
+    resolve = StabilityMonitor.resolve
+
+    def counted(self, final=True):
+        batch = resolve(self, final)
+        given.append(len(batch))
+        return batch
+    monkeypatch.setattr(StabilityMonitor, 'resolve', counted)
+    runs, calls = {}, {}
+    for chunk in (10 ** 9, 400):
+        monkeypatch.setattr(replay, '_CHUNK', chunk)
+        given.clear()
+        runs[chunk] = run_replay(tmp_path / f'out_{chunk}', bag, '--robot', 'reference_dual_arm',
+                                 '--smoother')
+        calls[chunk] = list(given)
+    whole, cut = runs[10 ** 9], runs[400]
+    assert calls[10 ** 9] == [summary(whole, 'long')['samples_evaluated']] and whole.code == 0
+    assert len(calls[400]) == 8 and calls[400][0] == 0 and max(calls[400][:-1]) <= 400
+    assert calls[400][-1] <= 400 + 10 * 100 + 1               # the last chunk and lookahead
+    assert cut.code == whole.code
+    assert summary(cut, 'long')['coverage'] == summary(whole, 'long')['coverage']
+    assert_summaries_equivalent(summary(cut, 'long'), summary(whole, 'long'))
+    assert_timeseries_equivalent(cut.output / 'long' / 'timeseries.csv',
+                                 whole.output / 'long' / 'timeseries.csv')
 
 
 def test_a_vibrating_imu_is_reported(tmp_path):

@@ -130,18 +130,23 @@ class CoverageRecorder:
         self._log.append(int(log_ns))
         self._cause.append(code)
 
-    def settle(self, margin_ns: np.ndarray) -> np.ndarray:
+    def settle(self, margin_ns: np.ndarray, rows: Optional[int] = None) -> np.ndarray:
         """
         Match the joint states read since the last call with their margins, at ``margin_ns``.
 
         Every margin comes from a joint state read since then (the replay calls this after
-        scoring all the states recorded so far).  Returns the log time of each margin's input
-        [ns] (``log_times``).
+        scoring all the states recorded so far); ``rows``: only the first so many of them
+        are matched, the others wait for the next call (the smoother holds their states).
+        Returns the log time of each margin's input [ns] (``log_times``).
         """
         log_ns = self.log_times(margin_ns)
         ns = np.frombuffer(self._ns, dtype=np.int64) if len(self._ns) else _EMPTY
         causes = (np.frombuffer(self._cause, dtype=np.uint16) if len(self._cause)
                   else np.zeros(0, np.uint16))
+        held = (self._ns[rows:], self._log[rows:], self._cause[rows:]) if rows is not None \
+            else (array('q'), array('q'), array('H'))
+        if rows is not None:
+            ns, causes = ns[:rows], causes[:rows]
         margins, per_margin = np.unique(np.asarray(margin_ns, dtype=np.int64),
                                         return_counts=True)
         self._total += len(ns)
@@ -164,7 +169,7 @@ class CoverageRecorder:
         lost_cause = np.concatenate([self._lost_cause, causes[lost]])
         outside = ~self._margins.covers(lost_ns)     # inside a run: never in a gap
         self._lost_ns, self._lost_cause = lost_ns[outside], lost_cause[outside]
-        self._ns, self._log, self._cause = array('q'), array('q'), array('H')
+        self._ns, self._log, self._cause = held
         return log_ns
 
     def log_times(self, stamp_ns: np.ndarray) -> np.ndarray:

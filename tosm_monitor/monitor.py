@@ -19,6 +19,8 @@ that source starts afresh (its filters warm up again) and ``InputStats.time_rese
 
 from __future__ import annotations
 
+from array import array
+from bisect import bisect_left
 from collections import Counter, deque, OrderedDict
 from dataclasses import dataclass, field
 import math
@@ -41,6 +43,12 @@ __all__ = ['DeferredOverflow', 'LockedMotion', 'MonitorOutput', 'MonitorSettings
            'series_from_outputs']
 
 TIME_RESET_SAMPLES = 10
+SMOOTHER_LOOKAHEAD = 10.0
+"""[s] Deferred smoother: the states of the newest this-long of the recording wait for the
+next ``resolve``, whose backward pass starts that much later.  The RTS gains contract what a
+state has not yet seen (per second: by ~e⁻⁶⁰ for the joints at 500 Hz, ~8× for the platform's
+cruising model, measured), so each state equals the whole-recording smoother's to ~1e-9 and
+the memory is bounded by the lookahead and the chunk."""
 
 
 _NS = 1e-9      # the filters' time unit: integer nanoseconds, whose differences are exact
@@ -112,7 +120,8 @@ class MonitorSettings:
         Kalman estimator: the horizon of the predicted margin [s] (0: none; R9p).
     smoother
         Deferred mode, Kalman estimator: the Rauch-Tung-Striebel smoother instead of the
-        filter (non-causal: post-analysis only, not what the node computes).
+        filter (non-causal: post-analysis only, not what the node computes; each
+        ``resolve`` but the final one holds back the newest ``SMOOTHER_LOOKAHEAD``).
     rate_timeouts
         Kalman estimator: odometry and IMU are judged against their own rates — stale when
         older than max(timeout, this many of their periods); a gap over max(max_gap, this
@@ -660,8 +669,23 @@ class StabilityMonitor:
         # (stamp, stamp_ns, odom row, IMU row, joint age, odometry age) per state
         self._states: List[tuple] = []
         self._owners = RowBuffer(n, np.int64)
+        # Deferred smoother: the stamp [ns] of each joint sample and the sample of each state
+        # not yet resolved (``_smoother_cut``)
+        self._smoothing = deferred and settings.smoother and settings.estimator == 'kalman'
+        self._sample_ns = array('q')
+        self._state_samples = array('q')
         self._recorded_last = False      # the last joint sample gave a state
         self._resolved = _Resolved(np.zeros((4, n)))   # what resolve() carries on
+
+    @property
+    def samples_recorded(self) -> int:
+        """Return how many joint samples the deferred monitor has recorded."""
+        return self._samples
+
+    @property
+    def samples_resolved(self) -> int:
+        """Return how many of them ``resolve`` has given (the smoother holds the newest)."""
+        return self._resolved.sample
 
     @property
     def joint_positions(self) -> np.ndarray:
@@ -1118,6 +1142,8 @@ class StabilityMonitor:
             self._recorded_last = False
             return False
         self._recorded_last = True
+        if self._smoothing:
+            self._state_samples.append(self._samples - 1)
         joint_age, odom_age, _, _, gravity = inputs
         self.problem = None        # unless the core finds the state not finite (finish_batch)
         self._owners.append(self._owner)
@@ -1203,6 +1229,8 @@ class StabilityMonitor:
         if self.deferred:
             ready = joint_filter.estimator.record(ns, q, dq)
             joint_filter.rows.append(self._samples)
+            if self._smoothing:
+                self._sample_ns.append(ns)
             self._owner[index] = self._samples
             self._samples += 1
         else:
@@ -1324,7 +1352,7 @@ class StabilityMonitor:
             return seconds
         return max(seconds, self.settings.rate_timeouts * self._periods[kind].period)
 
-    def resolve(self) -> PreparedBatch:
+    def resolve(self, final: bool = True) -> PreparedBatch:
         """
         Deferred mode: compute the inputs of the states recorded since the last call.
 
@@ -1332,7 +1360,9 @@ class StabilityMonitor:
         its memory so): each call frees what it resolves and every filter carries on from
         where the last call left it, so the states are the same to rounding however the
         calls cut the recording (``finish_batch`` carries the alarm on).  The smoother
-        (non-causal) needs the whole recording in one call.
+        (non-causal), unless ``final``, gives only the states older than the newest joint
+        sample by ``SMOOTHER_LOOKAHEAD``; the others come with a later call (the one after
+        the recording's end with ``final``).
 
         Raises
         ------
@@ -1343,17 +1373,18 @@ class StabilityMonitor:
 
         """
         done = self._resolved
-        if self.settings.smoother and done.calls:
-            raise RuntimeError('the smoother needs the whole recording in one resolve() call')
         done.calls += 1
-        states, self._states = self._states, []
-        count, n = len(states), self.robot.n_joints
+        samples, count = self._samples, len(self._states)
+        if self._smoothing:
+            samples, count = self._smoother_cut(final)
+        states, self._states = self._states[:count], self._states[count:]
+        n = self.robot.n_joints
         (stamps, stamps_ns, odom_rows, imu_rows, joint_ages,
          odom_ages) = zip(*states) if count else ((),) * 6
         first_sample = done.sample
-        values = self._joint_values()
+        values = self._joint_values(samples)
         # Each joint's value at each state: the row of its sample, or (-1) the carried one.
-        owner = self._owners.take() - first_sample
+        owner = self._owners.take(count) - first_sample
         owner[owner < 0] = -1
         columns = np.arange(n)
         q, dq, ddq, dddq = (value[owner, columns] for value in values)
@@ -1372,43 +1403,70 @@ class StabilityMonitor:
         return PreparedBatch(stamp, list(stamps_ns), q, dq, ddq, twist, accel, gravity,
                              joint_age, odom_age)
 
-    def _joint_values(self) -> np.ndarray:
+    def _smoother_cut(self, final: bool) -> Tuple[int, int]:
+        """
+        Deferred smoother: return (samples, states) that ``resolve`` gives now.
+
+        The joint samples up to the last one stamped ``SMOOTHER_LOOKAHEAD`` before the newest
+        (all if ``final``), and the states of those samples; both counted from the first
+        ever recorded and from the states held, and forgotten here.
+        """
+        done = self._resolved
+        pending = np.array(self._sample_ns, dtype=np.int64)
+        given = len(pending)
+        if not final and given:
+            older = np.flatnonzero(pending <= pending[-1] - round(SMOOTHER_LOOKAHEAD * 1e9))
+            given = int(older[-1]) + 1 if len(older) else 0
+        samples = done.sample + given
+        count = len(self._states)
+        if given < len(pending):
+            count = bisect_left(self._state_samples, samples)
+        del self._sample_ns[:given], self._state_samples[:count]
+        return samples, count
+
+    def _joint_values(self, samples: int) -> np.ndarray:
         """
         Deferred: run the joint filters over their samples since the last ``resolve``.
 
         Returns (4, rows + 1, n): q, q̇, q̈, q⃛ (zeros without the Kalman filter) of each
-        sample since then, in the columns of its joints; the last row holds each joint's
-        value carried from the previous call.
+        sample since then and before ``samples`` (counted from the first ever recorded; the
+        smoother holds the others), in the columns of its joints; the last row holds each
+        joint's value carried from the previous call.
         """
         done, n = self._resolved, self.robot.n_joints
         first = done.sample
-        rows = self._samples - first
+        rows = samples - first
         values = np.zeros((4, rows + 1, n))
         values[:, rows] = done.joints
         live = {id(f) for topic in self._topics.values() for f in topic.filters.values()}
         kept = []
+        latest = np.full(n, -1, dtype=np.int64)        # each joint's latest sample given
         for joint_filter in self._filters_made:
             estimator = joint_filter.estimator
-            if joint_filter.rows:
+            given = bisect_left(joint_filter.rows, samples)
+            if given:
                 if isinstance(estimator, KalmanJointEstimator):
                     before = estimator.velocity_rejections
-                    q, dq, ddq, ready = estimator.recorded(self.settings.smoother)
+                    q, dq, ddq, ready = estimator.recorded(
+                        self.settings.smoother, given if self._smoothing else None)
                     self.velocities_unused += estimator.velocity_rejections - before
                     jerk = estimator.recorded_jerk
                 else:
                     (q, dq, ddq, ready), jerk = estimator.recorded(), 0.0
                 if not (np.isfinite(dq[ready]).all() and np.isfinite(ddq[ready]).all()):
                     raise DeferredOverflow('a joint filter overflowed')
-                at = np.array(joint_filter.rows)[:, None] - first, joint_filter.state_index
+                rows_given = np.array(joint_filter.rows[:given]) - first
+                at = rows_given[:, None], joint_filter.state_index
                 values[0][at], values[1][at], values[2][at], values[3][at] = q, dq, ddq, jerk
-                joint_filter.rows = []
-            if id(joint_filter) in live:       # dropped filters get no more samples
+                index = joint_filter.state_index
+                latest[index] = np.maximum(latest[index], rows_given[-1])
+                del joint_filter.rows[:given]
+            if id(joint_filter) in live or joint_filter.rows:   # dropped: no more samples
                 kept.append(joint_filter)
         self._filters_made = kept
-        latest = self._owner - first                   # each joint's latest sample
         sampled = np.flatnonzero(latest >= 0)
         done.joints[:, sampled] = values[:, latest[sampled], sampled]
-        done.sample = self._samples
+        done.sample = samples
         return values
 
     def _odometry_batch(self, rows: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
@@ -1458,25 +1516,27 @@ class StabilityMonitor:
         snapshots = self._platform_rows.array()
         used = rows >= 0
         local = rows - self._resolved.platform
-        if used.any() and self.settings.smoother:
-            twist[used], accel[used], jerk[used], g = PlatformEstimator.smoothed_batch(
-                snapshots, local[used], stamps_ns[used] - self._platform.origin)
-        elif used.any():
-            twist[used], accel[used], jerk[used], g = PlatformEstimator.batch_state(
-                snapshots[local[used]], stamps_ns[used] - self._platform.origin)
+        if used.any():
+            at = stamps_ns[used] - self._platform.origin
+            twist[used], accel[used], jerk[used], g = (
+                PlatformEstimator.smoothed_batch(snapshots, local[used], at)
+                if self.settings.smoother else PlatformEstimator.batch_state(
+                    snapshots[local[used]], at))
             if not (np.isfinite(twist[used]).all() and np.isfinite(accel[used]).all()):
                 raise DeferredOverflow('the platform filter overflowed')
             if self.settings.use_imu:
                 gravity = np.tile(self.evaluator.default_gravity, (count, 1))
                 gravity[used] = g
-        if not self.settings.smoother:
-            self._release_snapshots()
+        self._release_snapshots()
         return twist, accel, jerk, gravity
 
     def _release_snapshots(self) -> None:
         """Free the platform snapshots that no later state can use (Kalman, deferred)."""
         done = self._resolved
         wanted = [entry.state for entry in self._platform_log] + [self._odom_row]
+        if self._states:                # the smoother's held states
+            wanted.append(min((state[2] for state in self._states if state[2] >= 0),
+                              default=-1))
         keep = min((row for row in wanted if row >= 0), default=-1)
         total = done.platform + self._platform_rows.size
         keep = total if keep < 0 else keep

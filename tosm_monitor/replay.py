@@ -20,6 +20,8 @@ states or time, or none at all) — 2 wins over 1.
 from __future__ import annotations
 
 import argparse
+from array import array
+from bisect import bisect_right
 from concurrent.futures import ProcessPoolExecutor
 import csv
 import dataclasses
@@ -45,7 +47,8 @@ from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sam
                                       odometry_sample)
 from tosm_monitor.coverage import CoverageRecorder, shortfall
 from tosm_monitor.monitor import (DeferredOverflow, MonitorOutput, MonitorSettings,
-                                  ScoredSeries, series_from_outputs, StabilityMonitor)
+                                  ScoredSeries, series_from_outputs, SMOOTHER_LOOKAHEAD,
+                                  StabilityMonitor)
 from tosm_monitor.parameters import (defaults, load_params_file, monitor_settings,
                                      parameter_table, ParameterValueError, parse_override,
                                      validate_parameters)
@@ -215,16 +218,18 @@ _CHUNK = 16384          # joint states read between two scorings (the replay's m
 
 def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
           report: Dict[str, Any], progress: _Progress, joints: CoverageRecorder,
-          score: Callable[[List[MonitorOutput]], None], chunk: Optional[int] = _CHUNK
-          ) -> None:
+          score: Callable[[List[MonitorOutput], bool], None], chunk: Optional[int] = _CHUNK,
+          marks: Optional[array] = None) -> None:
     """
     Feed the bag's messages to the monitor; add every joint state read to ``joints``.
 
-    ``score`` is called every ``chunk`` joint states read (None: only once) and at the end,
-    with the online monitor's outputs since its last call (the deferred monitor records its
-    states instead: ``score`` resolves them).  A chunk never ends between two joint states
-    stamped alike (per-arm publishers): each output is logged when the last of its stamp's
-    inputs was (``CoverageRecorder.log_times``).
+    ``score`` is called every ``chunk`` joint states read (None: only once) and at the end
+    (its second argument True), with the online monitor's outputs since its last call (the
+    deferred monitor records its states instead: ``score`` resolves them).  A chunk never
+    ends between two joint states stamped alike (per-arm publishers): each output is logged
+    when the last of its stamp's inputs was (``CoverageRecorder.log_times``).  ``marks``
+    gets, per joint state read, the monitor's joint samples recorded by then (the smoother
+    gives the states of the samples up to a point: ``_Scored.add``).
     """
     joint_topics = set(config.joint_topics)
     odom, imu = config.topic('odom_topic'), config.topic('imu_topic')
@@ -239,6 +244,11 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
     deserialize = bag.deserialize
     feed = monitor.record_joint_state if monitor.deferred else monitor.joint_state
     joint_count, due, last_ns = 0, False, None
+
+    def marked(stamp_ns: Optional[int], log_ns: int, cause: str = '') -> None:
+        joints.add(stamp_ns, log_ns, cause)
+        marks.append(monitor.samples_recorded)
+    add = joints.add if marks is None else marked
     for count, (topic, msgtype, log_time, data, msg, sample) in enumerate(
             _decoded(bag.messages(wanted), _decoders(config)), 1):
         if not count & 1023:
@@ -254,7 +264,7 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
             except Exception as error:  # a corrupt message inside an intact bag: count it
                 monitor.reject(topic, InputRejected('undecodable', f'{error}'))
                 if is_joint:
-                    joints.add(None, log_time, 'rejected: undecodable')
+                    add(None, log_time, 'rejected: undecodable')
                 continue
         try:
             if is_joint:
@@ -263,7 +273,7 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
                 elif type(sample) is InputRejected:
                     raise sample
                 if due and sample.stamp_ns != last_ns:
-                    score(outputs)
+                    score(outputs, False)
                     outputs, due = [], False
                 last_ns = sample.stamp_ns
                 rejections = monitor.rejection_count
@@ -286,8 +296,8 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
                         cause = 'no margin'
                 elif state is not True:
                     outputs.append(state)
-                joints.add(sample.stamp_ns if sample.stamp_ns is not None
-                           else round(stamp * 1e9), log_time, cause)
+                add(sample.stamp_ns if sample.stamp_ns is not None
+                    else round(stamp * 1e9), log_time, cause)
             elif type(sample) is InputRejected:
                 raise sample
             elif topic == odom:
@@ -297,8 +307,8 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
         except InputRejected as error:
             monitor.reject(topic, error)
             if is_joint:
-                joints.add(_header_ns(msg), log_time, f'rejected: {error.reason}')
-    score(outputs)
+                add(_header_ns(msg), log_time, f'rejected: {error.reason}')
+    score(outputs, True)
     report['messages_read'] = read
     report['gaps'] = gaps
     report['no_margin_samples'] = problems
@@ -322,15 +332,26 @@ class _Scored:
         self.digest = SeriesDigest(settings.critical, settings.max_gap, self.n_axes)
         self.joints = CoverageRecorder(settings.max_gap)
         self.invalid = 0                         # states the core found not finite
+        self.marks = array('q')                  # the smoother's: see ``add``
         self.timeseries = (_TimeseriesFiles(out, self.n_axes, config.csv) if config.timeseries
                            else None)
         self.scored_bag = None                   # ScoredBagWriter, from the first margin
         self.scored_bag_failed = False
 
-    def add(self, series: ScoredSeries) -> None:
-        """Take the next chunk of the series."""
+    def add(self, series: ScoredSeries, samples: Optional[int] = None) -> None:
+        """
+        Take the next chunk of the series.
+
+        ``samples``: it holds the states of the monitor's joint samples before this count
+        only (the smoother's), so only the joint states read up to them are settled
+        (``marks``: per joint state read, the samples recorded by then).
+        """
         stamps_ns = _stamps_ns(series)
-        log_ns = self.joints.settle(stamps_ns)
+        rows = None
+        if samples is not None:
+            rows = bisect_right(self.marks, samples)
+            del self.marks[:rows]
+        log_ns = self.joints.settle(stamps_ns, rows)
         if not len(series):
             return
         if self.config.limits:
@@ -393,22 +414,23 @@ def _evaluate(bag: BagMessages, path: Path, config: ReplayConfig,
     Score the bag's states; return the monitor (for its statistics) and the scored chunks.
 
     Deferred first: every filter and the core run over each chunk of the bag at once (the
-    filters carry on from chunk to chunk; the smoother, non-causal, takes the whole bag as
-    one).  If a filter overflowed (finite inputs whose differences are not), the bag is read
-    again with the online monitor, which restarts that filter exactly where the node would.
+    filters carry on from chunk to chunk; the smoother, non-causal, holds the last
+    ``SMOOTHER_LOOKAHEAD`` of each chunk back for the next).  If a filter overflowed (finite
+    inputs whose differences are not), the bag is read again with the online monitor, which
+    restarts that filter exactly where the node would.
     """
     monitor = StabilityMonitor(evaluator, settings, deferred=True)
     scored = _Scored(config, path, out, evaluator, settings, report)
 
-    def score_deferred(_: List[MonitorOutput]) -> None:
-        batch = monitor.resolve()
+    def score_deferred(_: List[MonitorOutput], final: bool) -> None:
+        batch = monitor.resolve(final)
         series = monitor.score_batch(batch)
         scored.invalid += len(batch) - len(series)
-        scored.add(series)
+        scored.add(series, monitor.samples_resolved if settings.smoother else None)
 
     try:
-        _read(bag, config, monitor, report, progress, scored.joints, score_deferred,
-              None if settings.smoother else _CHUNK)
+        _read(bag, config, monitor, report, progress, scored.joints, score_deferred, _CHUNK,
+              scored.marks if settings.smoother else None)
     except DeferredOverflow:
         scored.discard()
         bag.close()
@@ -421,7 +443,7 @@ def _evaluate(bag: BagMessages, path: Path, config: ReplayConfig,
         scored = _Scored(config, path, out, evaluator, settings, report)
         n_joints = evaluator.robot.n_joints
 
-        def score_online(outputs: List[MonitorOutput]) -> None:
+        def score_online(outputs: List[MonitorOutput], final: bool) -> None:
             scored.add(series_from_outputs(outputs, n_joints, scored.n_axes))
 
         _read(bag, config, monitor, report, _Progress(False, '', None), scored.joints,
@@ -435,41 +457,6 @@ def _evaluate(bag: BagMessages, path: Path, config: ReplayConfig,
 
 
 _MODELS: Dict[str, tuple] = {}   # robot name -> (RobotModel, StabilityEvaluator), per process
-
-
-SMOOTHER_BYTES_PER_STATE = 3000
-"""[B] What ``--smoother`` holds per joint state until the end (measured: 2.9 kB with the
-reference robot; 1.87 GB peak for a 20-minute, 500 Hz bag)."""
-
-
-def _memory_available() -> Optional[int]:
-    """Return the memory this machine can still give [B] (Linux MemAvailable), or None."""
-    try:
-        with open('/proc/meminfo') as stream:
-            for line in stream:
-                if line.startswith('MemAvailable:'):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    return None
-
-
-def _smoother_refusal(settings: MonitorSettings, joint_states: int) -> str:
-    """
-    Return why ``--smoother`` cannot score a bag of ``joint_states`` here ('' if it can).
-
-    The smoother is non-causal: it holds every state of the bag until the end (the default
-    scoring streams in chunks).  Refused when that needs more than 80% of the memory
-    available now; unknown counts or memory are not refused.
-    """
-    available = _memory_available()
-    need = joint_states * SMOOTHER_BYTES_PER_STATE
-    if not settings.smoother or available is None or need <= 0.8 * available:
-        return ''
-    return (f'--smoother holds the whole bag: {joint_states} joint states need about '
-            f'{need / 1e9:.1f} GB ({SMOOTHER_BYTES_PER_STATE / 1e3:g} kB each), more than 80% '
-            f'of the {available / 1e9:.1f} GB available; score it without --smoother (in '
-            'bounded memory), or a part of it')
 
 
 def bundled_robots() -> List[str]:
@@ -631,11 +618,6 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
     report['settings'] = _settings_report(config, robot, evaluator, settings)
     if config.robot == 'auto':
         report['warnings'].append(_auto_warning(report['settings']))
-    too_long = _smoother_refusal(settings, sum(c or 0 for c in counts))
-    if too_long:            # fail closed: an error now, not the machine out of memory later
-        report['errors'].append(f'{path}: {too_long}')
-        bag.close()
-        return _finish_report(report, out)
     total = sum(bag.counts.get(t) or 0 for t in wanted) or None
     progress = _Progress(config.progress, name, total)
     try:
@@ -760,6 +742,7 @@ def _settings_report(config: ReplayConfig, robot: RobotModel, evaluator: Stabili
         'platform_inertia': bool(evaluator.platform_inertia),
         'tom_norm': evaluator.tom_norm, 'estimator': estimator,
         'smoother': settings.smoother,
+        **({'smoother_lookahead_s': SMOOTHER_LOOKAHEAD} if settings.smoother else {}),
         'defaults_used': sorted(n for n in defaults() if n not in given)}
 
 

@@ -691,7 +691,12 @@ class KalmanJointEstimator(JointRuns):
         self._rec_ready: List[bool] = []
         self._rec_counted: List[bool] = []      # velocities not used are counted
         self._rec_x = np.zeros((4, self.size))   # recorded(): the state after its last row
-        self._rec_released = False               # recorded() has given rows before
+        self._rec_smoothed: Optional[bool] = None   # recorded() gave rows: smoothed or not
+        # recorded(smooth, emit): the rows filtered forward but not yet given, for the next
+        # backward pass (q, ready, filtered states, transitions, run starts, per class the
+        # smoother gains)
+        self._held: Optional[Tuple[np.ndarray, ...]] = None
+        self._held_gains: List[np.ndarray] = []
 
     @property
     def classes(self) -> List[np.ndarray]:
@@ -824,7 +829,7 @@ class KalmanJointEstimator(JointRuns):
         self._rec_counted.append(not self.clock.learning)
         return ready
 
-    def recorded(self, smooth: bool = False
+    def recorded(self, smooth: bool = False, emit: Optional[int] = None
                  ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """
         Return (q, q̇, q̈, ready) at every recorded row; (rows, size) arrays.
@@ -832,21 +837,27 @@ class KalmanJointEstimator(JointRuns):
         ``recorded_jerk`` then holds q⃛ of every row.  The same recursion as ``update``'s,
         with the matrices of all rows made at once.  An overflow, which ``update`` answers
         with a restart, shows up as non-finite estimates.  ``smooth``: the
-        Rauch-Tung-Striebel smoother instead (every row from all samples of its run, before
+        Rauch-Tung-Striebel smoother instead (every row from the samples of its run before
         and after it; not causal, for post-analysis).
 
         Each call gives the rows recorded since the previous one and frees them; the filter
         carries on from its state after the last row given, so the rows are the same however
-        the calls cut them.  The smoother needs the whole recording in one call.
+        the calls cut them.  The smoother, with ``emit``, gives only the first ``emit`` rows
+        not yet given and holds the others, filtered forward: the next call's backward pass
+        starts at its newest row and runs through them.  A row given so has seen the samples
+        up to the newest of its call, not the whole run's: the gains contract the rest (by
+        ~0.885 per sample at 500 Hz with the default noise), so a fixed lookahead gives the
+        whole-run smoother to rounding (``StabilityMonitor``'s ``SMOOTHER_LOOKAHEAD``).
 
         Raises
         ------
         RuntimeError
-            If ``smooth`` is asked for after an earlier call gave rows.
+            If ``smooth`` differs from that of an earlier call that gave rows.
 
         """
-        if smooth and self._rec_released:
-            raise RuntimeError('the smoother needs every recorded row in one recorded() call')
+        if self._rec_smoothed is not None and smooth != self._rec_smoothed:
+            raise RuntimeError('a recording is smoothed or filtered from its first recorded() '
+                               'call on, not both')
         q = self._rec_q.take()
         rows = len(q)
         v = np.zeros_like(q)
@@ -861,6 +872,7 @@ class KalmanJointEstimator(JointRuns):
         counted = np.array(self._rec_counted, dtype=bool)
         keys = np.array(self._rec_keys, dtype=np.int64).reshape(rows, len(self._classes))
         states = np.zeros((rows, 4, self.size))
+        smoother_gains = []
         for c, index in enumerate(self._classes):
             tables = [np.array(self._schedules[m][c].combined) for m in (False, True)]
             key = keys[:, c]
@@ -879,20 +891,41 @@ class KalmanJointEstimator(JointRuns):
             self.velocity_rejections += gated
             if smooth:
                 smoother = [np.array(self._schedules[m][c].smoother_gains) for m in (0, 1)]
-                c_rows = np.where(measured[:, None, None],
-                                  smoother[1][np.minimum(gain, len(smoother[1]) - 1)],
-                                  smoother[0][np.minimum(gain, len(smoother[0]) - 1)])
-                states[:, :, index] = _rts(states[:, :, index], c_rows, transition, start)
-        self.recorded_jerk = states[:, 3]
+                smoother_gains.append(np.where(
+                    measured[:, None, None], smoother[1][np.minimum(gain, len(smoother[1]) - 1)],
+                    smoother[0][np.minimum(gain, len(smoother[0]) - 1)]))
         ready = np.array(self._rec_ready, dtype=bool)
         if rows:
             self._rec_x = states[-1].copy()
-            self._rec_released = True
+            self._rec_smoothed = smooth
         for stored in (self._rec_vrow, self._rec_interval, self._rec_keys, self._rec_ready,
                        self._rec_counted):
             stored.clear()
         self._compact()
+        if smooth:
+            return self._smoothed(q, ready, states, transition, start, smoother_gains, emit)
+        self.recorded_jerk = states[:, 3]
         return q, states[:, 1], states[:, 2], ready
+
+    def _smoothed(self, q: np.ndarray, ready: np.ndarray, filtered: np.ndarray,
+                  transition: np.ndarray, start: np.ndarray, gains: List[np.ndarray],
+                  emit: Optional[int]) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``recorded(smooth=True)``: the backward pass over the held and the new rows."""
+        if self._held is not None:
+            q, ready, filtered, transition, start = (
+                np.concatenate([held, new]) for held, new
+                in zip(self._held, (q, ready, filtered, transition, start)))
+            gains = [np.concatenate([held, new]) for held, new in zip(self._held_gains, gains)]
+        smoothed = filtered.copy()
+        for index, c_rows in zip(self._classes, gains):
+            smoothed[:, :, index] = _rts(filtered[:, :, index], c_rows, transition, start)
+        given = len(q) if emit is None else min(max(int(emit), 0), len(q))
+        self._held, self._held_gains = None, []
+        if given < len(q):
+            self._held = tuple(a[given:].copy() for a in (q, ready, filtered, transition, start))
+            self._held_gains = [c_rows[given:].copy() for c_rows in gains]
+        self.recorded_jerk = smoothed[:given, 3]
+        return q[:given], smoothed[:given, 1], smoothed[:given, 2], ready[:given]
 
 
 def _gate(measured: np.ndarray, predicted: np.ndarray, gate: float) -> Tuple[np.ndarray, int]:

@@ -161,8 +161,16 @@ class RowBuffer:
         self._data[:kept] = self._data[count:self.size]
         self.size = kept
 
-    def take(self) -> np.ndarray:
-        """Return the rows so far and start afresh (the rows returned stay as they are)."""
+    def take(self, count: Optional[int] = None) -> np.ndarray:
+        """
+        Return the first ``count`` rows (None: all) and drop them; the rows returned stay.
+
+        The rows after them are kept, moved up.
+        """
+        if count is not None and count < self.size:
+            rows = self._data[:count].copy()
+            self.drop(count)
+            return rows
         rows = self._data[:self.size]
         self._data = np.empty((256, self._data.shape[1]), dtype=self._data.dtype)
         self.size = 0
