@@ -144,6 +144,15 @@ def _transition(t: float) -> np.ndarray:
     return np.array([[1.0, t, t * t / 2.0], [0.0, 1.0, t], [0.0, 0.0, 1.0]])
 
 
+def _transitions(t: np.ndarray) -> np.ndarray:
+    """Return ``_transition`` of every interval of ``t``, (len(t), 3, 3)."""
+    f = np.zeros((len(t), 3, 3))
+    f[:, 0, 0] = f[:, 1, 1] = f[:, 2, 2] = 1.0
+    f[:, 0, 1] = f[:, 1, 2] = t
+    f[:, 0, 2] = t * t / 2.0
+    return f
+
+
 # Q_ij = S t^(5-i-j) / ((5-i-j) (2-i)! (2-j)!): the exponents and the constant factors.
 _Q_POWER = np.array([[5 - i - j for j in range(3)] for i in range(3)], dtype=float)
 _Q_FACTOR = 1.0 / np.array([[(5 - i - j) * math.factorial(2 - i) * math.factorial(2 - j)
@@ -753,38 +762,41 @@ class PlatformEstimator:
         starts = snapshots[:, 22] > 0.0
         x_all = np.concatenate([snapshots[:, 1:10].reshape(n, 3, 3),
                                 snapshots[:, 10:19].reshape(n, 3, 3)], axis=2)   # (n, 3, 6)
-        count = len(rows)
-        out = np.zeros((3, count, 6))
-        t_query = np.asarray(ns, dtype=float) * 1e-9
+        x = np.moveaxis(x_all, 2, 0)[..., None]                                 # (6, n, 3, 1)
         size = PlatformEstimator.SNAPSHOT_SIZE
-        for c in range(6):
-            columns = slice(c, c + 1)
-            cov = size + 9 * c
-            psd = snapshots[:, size + 108 + c]
-            x = x_all[:, :, columns]
-            p = snapshots[:, cov:cov + 9].reshape(n, 3, 3)
-            p_prior = snapshots[:, cov + 54:cov + 63].reshape(n, 3, 3)
-            smoothed = x.copy()
+        cov = snapshots[:, size:size + 108].reshape(n, 2, 6, 3, 3)
+        p, p_prior = np.moveaxis(cov[:, 0], 1, 0), np.moveaxis(cov[:, 1], 1, 0)  # (6, n, 3, 3)
+        psd = snapshots[:, size + 108:size + 114].T                              # (6, n)
+        # Backward pass: the gains C_e = P_e Fᵀ (P⁻_{e+1})⁻¹ of every step at once (numpy's
+        # solve over a stack), then the recursion x̂_e = x_e + C_e (x̂_{e+1} - F x_e) step by
+        # step, all six components together (it has no vectorised form).
+        smoothed = x.copy()
+        if n > 1:
+            f = _transitions(np.diff(times))                                     # (n-1, 3, 3)
+            gains = np.swapaxes(np.linalg.solve(p_prior[:, 1:], f @ p[:, :-1]), -1, -2)
+            rest = x[:, :-1] - gains @ (f @ x[:, :-1])
+            linked = ~starts[1:]
             for e in range(n - 2, -1, -1):
-                if starts[e + 1]:
-                    continue
-                f = _transition(times[e + 1] - times[e])
-                gain = np.linalg.solve(p_prior[e + 1], f @ p[e]).T
-                smoothed[e] = x[e] + gain @ (smoothed[e + 1] - f @ x[e])
-            for k in range(count):
-                e = rows[k]
-                dt = t_query[k] - times[e]
-                linked = e + 1 < n and not starts[e + 1] and dt > 0.0 \
-                    and times[e + 1] > t_query[k]
-                if not linked:
-                    out[:, k, columns] = _transition(dt) @ smoothed[e]
-                    continue
-                f = _transition(dt)
-                p_t = f @ p[e] @ f.T + _process_noise(dt, float(psd[e]))
-                f_next = _transition(times[e + 1] - t_query[k])
-                gain = np.linalg.solve(p_prior[e + 1], f_next @ p_t).T
-                predicted = f @ x[e]
-                out[:, k, columns] = predicted + gain @ (smoothed[e + 1] - f_next @ predicted)
+                if linked[e]:
+                    smoothed[:, e] = rest[:, e] + gains[:, e] @ smoothed[:, e + 1]
+        rows = np.asarray(rows, dtype=np.int64)
+        t_query = np.asarray(ns, dtype=float) * 1e-9
+        dt = t_query - times[rows]
+        after = np.minimum(rows + 1, n - 1)
+        linked = (rows + 1 < n) & ~starts[after] & (dt > 0.0) & (times[after] > t_query)
+        f = _transitions(dt)                                                     # (K, 3, 3)
+        out = f @ smoothed[:, rows]                           # after a run's end: predicted
+        k = np.flatnonzero(linked)
+        if len(k):
+            e, f_k = rows[k], f[k]
+            p_t = f_k @ p[:, e] @ np.swapaxes(f_k, -1, -2) + psd[:, e, None, None] * (
+                _Q_FACTOR * dt[k, None, None] ** _Q_POWER)
+            f_next = _transitions(times[e + 1] - t_query[k])
+            gain = np.swapaxes(np.linalg.solve(p_prior[:, e + 1], f_next @ p_t), -1, -2)
+            predicted = f_k @ x[:, e]
+            out[:, k] = predicted + gain @ (smoothed[:, e + 1] - f_next @ predicted)
+        out = np.moveaxis(out[..., 0], 0, 2)                                      # (K, 3, 6)
+        out = np.moveaxis(out, 1, 0)                                              # (3, K, 6)
         return out[0], out[1], out[2], snapshots[rows, 19:22]
 
     @staticmethod
