@@ -482,54 +482,60 @@ def test_resolving_in_chunks_gives_the_states_of_one_call(evaluator, seed, use_i
     assert chunked.problem == whole.problem
 
 
-def _long_stream(evaluator, seconds: float, seed: int = 5) -> List[Tuple[str, object]]:
+def _long_stream(evaluator, seconds: float, seed: int = 5, loop: float = 0.0,
+                 glitch: int = -1) -> List[Tuple[str, object]]:
     """
-    Return a stream of ``seconds``: per-arm topics at 500 Hz, odometry at 50 Hz, IMU at 100 Hz.
+    Return a stream of ``seconds``: per-arm topics at 200 Hz, odometry at 50, IMU at 100 Hz.
 
-    Stamps jitter by ±50 µs; the base drives, turns and rolls slightly; the joints swing; the
-    left arm's velocities are measured, the right one's not; a 0.3 s gap (every filter
-    restarts) at a third of the way.
+    Each input has its own stamps (odometry 0.3 ms, the IMU 0.7 ms after the joints), and
+    every stamp jitters by ±50 µs; the base drives, turns and rolls slightly; the joints
+    swing; the left arm's velocities are measured, the right one's not; a 0.3 s gap (every
+    filter restarts) at a third of the way.  ``loop`` [s]: the stamps start again after so
+    long (a looped simulation); ``glitch``: the left arm's message of that tick is stamped an
+    hour ahead.
     """
     rng = np.random.default_rng(seed)
     names = tuple(evaluator.robot.joint_names)
     home = evaluator.robot.posture('home')
     base = evaluator.robot.config.base_frame
     stream = []
-    count = int(seconds * 500)
-    for k in range(count):
-        ns = EPOCH_NS + k * 2_000_000 + int(rng.integers(-50_000, 50_000))
+    count = int(seconds * 200)
+
+    def stamp(k: int, offset: int) -> int:
+        ns = k * 5_000_000 + offset + int(rng.integers(-50_000, 50_000))
         if k >= count // 3:
             ns += 300_000_000
+        return EPOCH_NS + (ns % round(loop * 1e9) if loop else ns)
+
+    for k in range(count):
+        ns = stamp(k, 0)
         t = ns * 1e-9 - EPOCH_NS * 1e-9
-        if k % 10 == 0:
+        if k % 4 == 0:
+            at = stamp(k, 300_000)
             twist = np.array([0.5 * np.sin(0.7 * t), 0.0, 0.0, 0.0, 0.0, 0.3 * np.cos(t)])
-            stream.append(('odom', OdometrySample(ns * 1e-9, base, twist, ns)))
-        if k % 5 == 0:
+            stream.append(('odom', OdometrySample(at * 1e-9, base, twist, at)))
+        if k % 2 == 0:
+            at = stamp(k, 700_000)
             roll = 0.02 * np.sin(t)
             orientation = np.array([np.sin(roll / 2), 0.0, 0.0, np.cos(roll / 2)])
             accel = np.array([0.35 * np.cos(0.7 * t), 0.0, 9.81]) + rng.normal(0, 0.02, 3)
-            stream.append(('imu', ImuSample(ns * 1e-9, base, orientation, accel, ns)))
+            stream.append(('imu', ImuSample(at * 1e-9, base, orientation, accel, at)))
         q = home + 0.3 * np.sin(2 * np.pi * 0.4 * t + np.arange(12))
         dq = 0.3 * 2 * np.pi * 0.4 * np.cos(2 * np.pi * 0.4 * t + np.arange(12))
-        stream.append(('left', JointStateSample(ns * 1e-9, names[:6], q[:6], dq[:6], ns)))
+        left = ns + 3600 * 10 ** 9 if k == glitch else ns
+        stream.append(('left', JointStateSample(left * 1e-9, names[:6], q[:6], dq[:6], left)))
         stream.append(('right', JointStateSample(ns * 1e-9, names[6:], q[6:], None, ns)))
     return stream
 
 
-def test_the_smoother_resolves_in_chunks_as_in_one_call(evaluator):
+def _resolved_in_chunks(evaluator, settings, stream, every: int, extra=()):
     """
-    Bounded memory: each resolve but the final one holds back SMOOTHER_LOOKAHEAD of states.
+    Feed a smoothing deferred monitor, resolving (not final) every so often.
 
-    The states given early, whose backward pass started at their call's newest sample, equal
-    those of one call after the whole recording (which saw every later sample) to 1e-9; the
-    states, joint rows and platform snapshots held stay within the lookahead and a chunk.
+    Every ``every`` joint states and after each message index in ``extra``; returns the
+    monitor, the parts and the states and platform snapshots it held after each call.
     """
-    stream = _long_stream(evaluator, 3 * SMOOTHER_LOOKAHEAD)
-    settings = dataclasses.replace(_settings(evaluator, True, 'kalman'), smoother=True)
-    whole = StabilityMonitor(evaluator, settings, deferred=True)
-    _feed(whole, stream, deferred=True)
-    expected = whole.resolve()
-    chunked = StabilityMonitor(evaluator, settings, deferred=True)
+    monitor = StabilityMonitor(evaluator, settings, deferred=True)
     held, snapshots = [], []
 
     def resolved(monitor: StabilityMonitor, final: bool):
@@ -538,10 +544,31 @@ def test_the_smoother_resolves_in_chunks_as_in_one_call(evaluator):
         snapshots.append(monitor._platform_rows.size)
         return batch
     joints = np.cumsum([topic not in ('odom', 'imu') for topic, _ in stream])
-    cuts = set(np.flatnonzero(np.diff(joints // 2500) > 0) + 1)        # every 2.5 s
-    parts = _chunked(chunked, stream, cuts, resolved)
-    assert len(expected) > 25_000 and sum(len(p) > 0 for p in parts) >= 8
-    assert max(held) <= (SMOOTHER_LOOKAHEAD + 0.01) * 1000        # two topics at 500 Hz
+    cuts = set(np.flatnonzero(np.diff(joints // every) > 0) + 1) | set(extra)
+    return monitor, _chunked(monitor, stream, cuts, resolved), held, snapshots
+
+
+def test_the_smoother_resolves_in_chunks_as_in_one_call(evaluator):
+    """
+    Bounded memory: each resolve but the final one holds back SMOOTHER_LOOKAHEAD of states.
+
+    The states given early, whose backward pass started at their call's newest sample, equal
+    those of one call after the whole recording (which saw every later sample) to 1e-9, a
+    cut just after a stamp glitched an hour ahead included; the states and platform
+    snapshots held stay within the lookahead and a chunk.
+    """
+    glitch = int(1.3 * SMOOTHER_LOOKAHEAD * 200)
+    stream = _long_stream(evaluator, 2.4 * SMOOTHER_LOOKAHEAD, glitch=glitch)
+    after_glitch = next(k for k, (topic, sample) in enumerate(stream)
+                        if topic == 'left' and sample.stamp_ns > EPOCH_NS + 1800 * 10 ** 9)
+    settings = dataclasses.replace(_settings(evaluator, True, 'kalman'), smoother=True)
+    whole = StabilityMonitor(evaluator, settings, deferred=True)
+    _feed(whole, stream, deferred=True)
+    expected = whole.resolve()
+    chunked, parts, held, snapshots = _resolved_in_chunks(
+        evaluator, settings, stream, 1000, range(after_glitch, after_glitch + 30, 3))
+    assert len(expected) > 18_000 and sum(len(p) > 0 for p in parts) >= 8
+    assert max(held) <= (SMOOTHER_LOOKAHEAD + 0.01) * 400         # two topics at 200 Hz
     assert max(snapshots) <= (SMOOTHER_LOOKAHEAD + 2.6) * 150 + PLATFORM_HISTORY
     assert chunked.samples_resolved == chunked.samples_recorded == whole.samples_recorded
     assert [ns for p in parts for ns in p.stamp_ns] == expected.stamp_ns
@@ -549,15 +576,26 @@ def test_the_smoother_resolves_in_chunks_as_in_one_call(evaluator):
     for name in ('q', 'dq', 'ddq', 'dddq', 'twist', 'accel', 'jerk', 'gravity', 'odom_age'):
         np.testing.assert_allclose(np.concatenate([getattr(p, name) for p in parts if len(p)]),
                                    getattr(expected, name), rtol=0, atol=1e-9, err_msg=name)
-    # A lookahead far too short shows: the test can tell.
-    short = StabilityMonitor(evaluator, settings, deferred=True)
-    monitor_module.SMOOTHER_LOOKAHEAD, saved = 0.05, monitor_module.SMOOTHER_LOOKAHEAD
+    # Half the lookahead shows (the platform's gains contract ~4.5× per second): the test can
+    # tell.
+    monitor_module.SMOOTHER_LOOKAHEAD, saved = saved_lookahead = (
+        SMOOTHER_LOOKAHEAD / 2, SMOOTHER_LOOKAHEAD)
     try:
-        _, _ = _feed(short, stream[:len(stream) // 2], deferred=True)
-        early = short.resolve(final=False)
+        _, short, _, _ = _resolved_in_chunks(evaluator, settings, stream, 1000)
     finally:
-        monitor_module.SMOOTHER_LOOKAHEAD = saved
-    assert np.abs(early.accel - expected.accel[:len(early)]).max() > 1e-6
+        monitor_module.SMOOTHER_LOOKAHEAD = saved_lookahead[1]
+    assert np.abs(np.concatenate([p.accel for p in short if len(p)])
+                  - expected.accel).max() > 1e-8
+
+
+def test_the_smoother_holds_a_bounded_window_when_the_stamps_loop(evaluator):
+    """Stamps that start again every 8 s (a looped simulation) still let the states go."""
+    stream = _long_stream(evaluator, 2.5 * SMOOTHER_LOOKAHEAD, loop=8.0)
+    settings = dataclasses.replace(_settings(evaluator, True, 'kalman'), smoother=True)
+    monitor, parts, held, snapshots = _resolved_in_chunks(evaluator, settings, stream, 1000)
+    assert sum(len(p) for p in parts[:-1]) > 0.3 * sum(len(p) for p in parts) > 3000
+    assert max(held) <= (SMOOTHER_LOOKAHEAD + 0.01) * 400
+    assert max(snapshots) <= (SMOOTHER_LOOKAHEAD + 2.6) * 150 + PLATFORM_HISTORY
 
 
 @pytest.mark.parametrize('deferred', [False, True])

@@ -320,10 +320,10 @@ def test_the_smoother_streams_a_long_bag(tmp_path, monkeypatch):
     """
     --smoother in bounded memory: each chunk gives its states but the last lookahead's.
 
-    A 30 s bag cut every 400 joint states (SMOOTHER_LOOKAHEAD 10 s held back from each) gives
-    the summary, coverage and time series of one pass over the whole bag.
+    A 40 s bag cut every 400 joint states (SMOOTHER_LOOKAHEAD, 20 s, held back from each)
+    gives the summary, coverage and time series of one pass over the whole bag.
     """
-    bag = write_bag(tmp_path / 'long', synthetic_records(count=3000, speed=0.05))
+    bag = write_bag(tmp_path / 'long', synthetic_records(count=4000, speed=0.05))
     given = []
     resolve = StabilityMonitor.resolve
 
@@ -341,8 +341,9 @@ def test_the_smoother_streams_a_long_bag(tmp_path, monkeypatch):
         calls[chunk] = list(given)
     whole, cut = runs[10 ** 9], runs[400]
     assert calls[10 ** 9] == [summary(whole, 'long')['samples_evaluated']] and whole.code == 0
-    assert len(calls[400]) == 8 and calls[400][0] == 0 and max(calls[400][:-1]) <= 400
-    assert calls[400][-1] <= 400 + 10 * 100 + 1               # the last chunk and lookahead
+    assert len(calls[400]) == 11 and calls[400][0] == 0 and max(calls[400][:-1]) <= 400
+    assert sum(calls[400][:-1]) >= 1200                      # given before the end
+    assert calls[400][-1] <= 400 + 20 * 100 + 1               # the last chunk and lookahead
     assert cut.code == whole.code
     assert summary(cut, 'long')['coverage'] == summary(whole, 'long')['coverage']
     assert_summaries_equivalent(summary(cut, 'long'), summary(whole, 'long'))

@@ -20,7 +20,7 @@ that source starts afresh (its filters warm up again) and ``InputStats.time_rese
 from __future__ import annotations
 
 from array import array
-from bisect import bisect_left
+from bisect import bisect_left, bisect_right
 from collections import Counter, deque, OrderedDict
 from dataclasses import dataclass, field
 import math
@@ -43,12 +43,13 @@ __all__ = ['DeferredOverflow', 'LockedMotion', 'MonitorOutput', 'MonitorSettings
            'series_from_outputs']
 
 TIME_RESET_SAMPLES = 10
-SMOOTHER_LOOKAHEAD = 10.0
-"""[s] Deferred smoother: the states of the newest this-long of the recording wait for the
+SMOOTHER_LOOKAHEAD = 20.0
+"""[s] Deferred smoother: the states of the newest this-long of the joint samples wait for the
 next ``resolve``, whose backward pass starts that much later.  The RTS gains contract what a
-state has not yet seen (per second: by ~e⁻⁶⁰ for the joints at 500 Hz, ~8× for the platform's
-cruising model, measured), so each state equals the whole-recording smoother's to ~1e-9 and
-the memory is bounded by the lookahead and the chunk."""
+state has not yet seen (per second: by ~e⁻⁶⁰ for the joints at 500 Hz, by ~4.5× for the
+platform's cruising model with an IMU, measured), so each state equals the whole-recording
+smoother's to ~1e-13, and the memory is bounded by the lookahead and the chunk.  The time is
+the joint samples' progress (``_smoother_cut``), not their stamps."""
 
 
 _NS = 1e-9      # the filters' time unit: integer nanoseconds, whose differences are exact
@@ -669,10 +670,12 @@ class StabilityMonitor:
         # (stamp, stamp_ns, odom row, IMU row, joint age, odometry age) per state
         self._states: List[tuple] = []
         self._owners = RowBuffer(n, np.int64)
-        # Deferred smoother: the stamp [ns] of each joint sample and the sample of each state
-        # not yet resolved (``_smoother_cut``)
+        # Deferred smoother: the progress [ns] at each joint sample and the sample of each
+        # state not yet resolved (``_smoother_cut``)
         self._smoothing = deferred and settings.smoother and settings.estimator == 'kalman'
-        self._sample_ns = array('q')
+        self._progress = 0
+        self._progress_ns: Optional[int] = None      # the stamp of the latest joint sample
+        self._sample_progress = array('q')
         self._state_samples = array('q')
         self._recorded_last = False      # the last joint sample gave a state
         self._resolved = _Resolved(np.zeros((4, n)))   # what resolve() carries on
@@ -1230,7 +1233,7 @@ class StabilityMonitor:
             ready = joint_filter.estimator.record(ns, q, dq)
             joint_filter.rows.append(self._samples)
             if self._smoothing:
-                self._sample_ns.append(ns)
+                self._advance_progress(ns)
             self._owner[index] = self._samples
             self._samples += 1
         else:
@@ -1403,25 +1406,40 @@ class StabilityMonitor:
         return PreparedBatch(stamp, list(stamps_ns), q, dq, ddq, twist, accel, gravity,
                              joint_age, odom_age)
 
+    def _advance_progress(self, ns: int) -> None:
+        """
+        Deferred smoother: count a joint sample stamped ``ns`` into the samples' progress.
+
+        The progress grows by each sample's step from the one before it (any topic), that
+        step taken as 0 when the stamps go back and as at most ``max_gap`` when they leap
+        ahead: filters restart there, and a stamp glitched ahead must not release the states
+        held (nor stamps that loop, a simulation's, hold them for ever).
+        """
+        if self._progress_ns is not None:
+            self._progress += min(max(ns - self._progress_ns, 0), self._max_gap_ns)
+        self._progress_ns = ns
+        self._sample_progress.append(self._progress)
+
     def _smoother_cut(self, final: bool) -> Tuple[int, int]:
         """
         Deferred smoother: return (samples, states) that ``resolve`` gives now.
 
-        The joint samples up to the last one stamped ``SMOOTHER_LOOKAHEAD`` before the newest
-        (all if ``final``), and the states of those samples; both counted from the first
-        ever recorded and from the states held, and forgotten here.
+        The joint samples up to the last one ``SMOOTHER_LOOKAHEAD`` of progress
+        (``_advance_progress``) before the newest (all if ``final``), and the states of
+        those samples; both counted from the first ever recorded and from the states held,
+        and forgotten here.
         """
         done = self._resolved
-        pending = np.array(self._sample_ns, dtype=np.int64)
-        given = len(pending)
-        if not final and given:
-            older = np.flatnonzero(pending <= pending[-1] - round(SMOOTHER_LOOKAHEAD * 1e9))
-            given = int(older[-1]) + 1 if len(older) else 0
+        pending = len(self._sample_progress)
+        given = pending
+        if not final and pending:
+            cutoff = self._sample_progress[-1] - round(SMOOTHER_LOOKAHEAD * 1e9)
+            given = bisect_right(self._sample_progress, cutoff)
         samples = done.sample + given
         count = len(self._states)
-        if given < len(pending):
+        if given < pending:
             count = bisect_left(self._state_samples, samples)
-        del self._sample_ns[:given], self._state_samples[:count]
+        del self._sample_progress[:given], self._state_samples[:count]
         return samples, count
 
     def _joint_values(self, samples: int) -> np.ndarray:
@@ -1570,7 +1588,7 @@ class StabilityMonitor:
             if transition is not None:
                 transitions.append(transition)
             levels[k] = alarm.level
-        if self._recorded_last and len(valid) and not valid[-1]:
+        if self._recorded_last and not self._states and len(valid) and not valid[-1]:
             self.problem = 'no margin: non-finite state'    # as the online monitor ends
         keep = np.flatnonzero(valid)
         horizon, time_left = self.settings.prediction_horizon, None
