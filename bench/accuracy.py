@@ -55,7 +55,8 @@ def _na_row(robot: str, scenario: str, sensors: str, estimator: str, reason: str
     return {'robot': robot, 'scenario': scenario, 'sensors': sensors, 'estimator': estimator,
             'available': False, 'reason': reason, 'max_pct': None, 'p99_pct': None,
             'coverage_pct': None, 'phi_zero_ms': None, 'false_critical_s': None,
-            'tip_flagged_ms': None, 'predicted_lead_ms': None, 'predicted_false_s': None}
+            'tip_flagged_ms': None, 'predicted_lead_ms': None, 'predicted_false_s': None,
+            'bound_max_pct': None, 'bound_p99_pct': None}
 
 
 def score_row(robot: str, scenario: str, sensors: str, estimator: str, baseline: bool,
@@ -132,9 +133,9 @@ def main() -> None:
           f'seed {args.seed}; errors in % of TOM_norm)')
     header = (f"{'robot':<19}{'scenario':<9}{'sensors':<22}{'estimator':<10}"
               f"{'max %':>9}{'p99 %':>9}{'cov. %':>9}{'φ≤0 [ms]':>10}{'false':>9}"
-              f"{'tip':>9}{'pred.':>9}{'pred.':>11}")
+              f"{'tip':>9}{'pred.':>9}{'pred.':>11}{'IMU bound':>11}")
     units = (f"{'':<60}{'':>9}{'':>9}{'':>9}{'vs truth':>10}{'CRIT [s]':>9}"
-             f"{'[ms]':>9}{'[ms]':>9}{'false [s]':>11}")
+             f"{'[ms]':>9}{'[ms]':>9}{'false [s]':>11}{'max %':>11}")
     print(header)
     print(units)
     print('-' * len(header))
@@ -143,12 +144,16 @@ def main() -> None:
               f"{row['estimator']:<10}{_cell(row['max_pct'])}{_cell(row['p99_pct'])}"
               f"{_cell(row['coverage_pct'], 1)}{_cell(row['phi_zero_ms'], 0, 10)}"
               f"{_cell(row['false_critical_s'], 3)}{_cell(row['tip_flagged_ms'], 0)}"
-              f"{_cell(row['predicted_lead_ms'], 0)}{_cell(row['predicted_false_s'], 3, 11)}")
+              f"{_cell(row['predicted_lead_ms'], 0)}{_cell(row['predicted_false_s'], 3, 11)}"
+              f"{_cell(row.get('bound_max_pct'), 2, 11)}")
     print("φ≤0: start of the estimate's φ <= 0 in effect at the truth's zero, relative to it "
           '(negative: earlier); tip: CRITICAL without a break from that long before a wheel '
           'lifts 1 cm; pred.: predicted margin <= 0 without a break from that long before the '
           "truth's zero; pred. false: predicted margin <= critical while the truth stays above "
-          'WARN over the horizon')
+          "WARN over the horizon; IMU bound: the error of a perfect IMU at the sensors' rate "
+          '(the true platform acceleration at its samples, extrapolated along the line through '
+          'the last two; the rest of the state true): what the rate costs at manoeuvre onsets '
+          '(a reference, not a strict bound)')
     summary = {}
     for estimator, _ in estimators:
         mine = [r for r in rows if r['estimator'] == estimator]

@@ -10,6 +10,8 @@ temporary folder, then measures, in the same run:
   alarms, the summary JSON) — the figure the targets apply to;
 * ``score_bag`` with the time series too (``timeseries.csv``, 17 significant digits, and the
   Parquet partition), and with the Parquet alone (``--no-csv``);
+* ``score_bag`` with ``--smoother`` (the RTS smoother, post-analysis), without the time
+  series: what it costs over the filter;
 * batches of copies of the bag with ``--jobs 1`` and ``--jobs 2`` (with the time series);
 * where the time of one ``--no-csv`` run goes, stage by stage (``stage_times``).
 
@@ -244,6 +246,9 @@ def main() -> None:
         lowpass_s = median_time(lambda: score_bag(bag, lowpass), args.repeats)
         paired = paired_minima(lambda: score_bag(bag, config), lambda: score_bag(bag, lowpass),
                                max(args.repeats, 5))
+        smoother = ReplayConfig(robot='reference_dual_arm', output=work / 'out_smoother',
+                                plot=False, timeseries=False, smoother=True)
+        smoother_s = median_time(lambda: score_bag(bag, smoother), args.repeats)
         config.timeseries = True
         csv_s = median_time(lambda: score_bag(bag, config), args.repeats)
         config.csv = False           # --no-csv: the time series in Parquet alone
@@ -277,6 +282,7 @@ def main() -> None:
             'score_lowpass_s': lowpass_s, 'kalman_over_lowpass': score_s / lowpass_s,
             'paired_min_kalman_s': paired[0], 'paired_min_lowpass_s': paired[1],
             'kalman_over_lowpass_paired': paired[0] / paired[1],
+            'score_smoother_s': smoother_s, 'smoother_over_filter': smoother_s / score_s,
             'score_csv_s': csv_s, 'score_csv_realtime_factor': args.seconds / csv_s,
             'score_csv_over_read': csv_s / read_s,
             'score_parquet_s': parquet_s,
@@ -310,6 +316,8 @@ def main() -> None:
              args.seconds / score_s),
             ('scoring, low-pass estimator (one core)', lowpass_s, states / lowpass_s,
              'states/s', args.seconds / lowpass_s),
+            ('scoring, --smoother (one core)', smoother_s, states / smoother_s, 'states/s',
+             args.seconds / smoother_s),
             ('scoring + timeseries.csv (one core)', csv_s, states / csv_s, 'states/s',
              args.seconds / csv_s),
             ('scoring + Parquet only, --no-csv', parquet_s, states / parquet_s, 'states/s',
@@ -327,7 +335,8 @@ def main() -> None:
               f"--jobs 2 speed-up = {figures['jobs2_speedup']:.2f}; Kalman / low-pass "
               f"estimator = {figures['kalman_over_lowpass']:.2f} (medians), "
               f"{figures['kalman_over_lowpass_paired']:.2f} (alternating runs, least of "
-              f'{max(args.repeats, 5)} each)')
+              f'{max(args.repeats, 5)} each); --smoother / filter = '
+              f"{figures['smoother_over_filter']:.2f}")
         print(f'where the time goes (--no-csv run, least of {args.repeats}): '
               + ', '.join(f'{name} {stages[name]:.3f} s' for name in
                           ('read_raw', 'decode', 'bookkeeping', 'resolve', 'core', 'outputs'))

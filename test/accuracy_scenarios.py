@@ -677,6 +677,43 @@ def metrics(run: TruthRun, streams: Streams, monitor: MonitorRun) -> dict:
     return result
 
 
+def imu_rate_bound(run: TruthRun, streams: Streams) -> dict:
+    """
+    Return what the IMU's rate costs a perfect IMU predicted as the filter predicts.
+
+    The core fed with MuJoCo's true state at each joint state, except the platform's
+    acceleration (linear and angular), known only at the IMU's samples, exactly, and
+    extrapolated to the joint state's time along the line through the last two (the
+    constant-jerk prediction, with no noise to weigh).  ``bound_max_pct``,
+    ``bound_p99_pct``: max and 99th percentile of |TOM_i - truth_i| / TOM_norm [%] over the
+    window of ``metrics``.  A reference, not a strict bound: at a manoeuvre's onset no
+    causal estimator of that IMU knows the new jerk, but a filter that extrapolates a jerk
+    smoothed over many samples does better where the truth's acceleration jitters (contact
+    chatter; the noise-free tip runs at 200 Hz).  None without two IMU samples before the
+    window.
+    """
+    rows = np.asarray(streams.joint_rows)
+    imu_rows = np.asarray(streams.imu_rows)
+    t_joint, t_imu = run.time_ns[rows] * 1e-9, run.time_ns[imu_rows] * 1e-9
+    times = streams.joint_time
+    window = (times >= times[0] + WARMUP) & (times < run.valid_until)
+    last = np.searchsorted(t_imu, t_joint, side='right') - 1
+    window &= last >= 1
+    if len(imu_rows) < 2 or not window.any():
+        return {'bound_max_pct': None, 'bound_p99_pct': None}
+    rows, last, t_joint = rows[window], last[window], t_joint[window]
+    rec = run.recording
+    sampled = rec.accel[imu_rows]
+    slope = (sampled[last] - sampled[last - 1]) / (t_imu[last] - t_imu[last - 1])[:, None]
+    accel = sampled[last] + slope * (t_joint - t_imu[last])[:, None]
+    _, evaluator = load_robot(run.robot)
+    result = evaluator.evaluate_batch(rec.q[rows], rec.dq[rows], rec.ddq[rows],
+                                      rec.twist[rows], accel, rec.gravity[rows])
+    errors = np.abs(np.asarray(result.tom) - run.tom[rows]) / run.tom_norm
+    return {'bound_max_pct': 100.0 * float(errors.max()),
+            'bound_p99_pct': 100.0 * float(np.percentile(errors, 99))}
+
+
 def score(robot: str, scenario: str, sensors: Union[str, SensorModel] = 'noise_free',
           settings: Optional[MonitorSettings] = None, seed: int = 0) -> dict:
     """
@@ -700,7 +737,7 @@ def score(robot: str, scenario: str, sensors: Union[str, SensorModel] = 'noise_f
     Returns
     -------
     dict
-        ``metrics``' figures, plus ``seed``.
+        ``metrics``' figures, ``imu_rate_bound``'s, and ``seed``.
 
     """
     run = truth_run(robot, scenario)
@@ -709,6 +746,7 @@ def score(robot: str, scenario: str, sensors: Union[str, SensorModel] = 'noise_f
     if settings is None:
         settings = monitor_settings(robot)
     result = metrics(run, streams, run_monitor(robot, streams, settings))
+    result.update(imu_rate_bound(run, streams))
     result['seed'] = seed
     return result
 

@@ -13,6 +13,7 @@ that makes it clearly worse fails here, on any CPU.  Never a time.
 import accuracy_scenarios as scenarios
 from accuracy_scenarios import monitor_settings, ROBOTS, SCENARIOS, score
 import pytest
+from sensor_models import make_streams, sensor_model
 
 SEED = 1
 BOUNDS = {'noise_free': (2.5, 0.75), 'realistic': (12.0, 4.0)}   # max, p99 [% of TOM_norm]
@@ -49,3 +50,20 @@ def test_the_noise_free_slope_reach_does_not_lag():
     told = score('reference_dual_arm', 'slope', 'noise_free',
                  monitor_settings('reference_dual_arm', joint_noise_window=0), SEED)
     assert told['max_pct'] > 1.5 > result['max_pct']
+
+
+def test_the_imu_rate_reference_grows_with_the_imu_period():
+    """
+    The bench's "IMU bound": a perfect IMU's samples, extrapolated linearly.
+
+    At 200 Hz it costs little where the platform manoeuvres and nothing where it stands; at
+    30 Hz the manoeuvres' onsets cost several percent: the slow rows' floor.
+    """
+    figures = {}
+    for scenario in ('arms', 'base'):
+        run = scenarios.truth_run('reference_dual_arm', scenario)
+        for sensors in ('noise_free', 'slow'):
+            streams = make_streams(run, sensor_model(sensors), SEED)
+            figures[scenario, sensors] = scenarios.imu_rate_bound(run, streams)['bound_max_pct']
+    assert figures['arms', 'noise_free'] < 0.05 and figures['arms', 'slow'] < 0.5
+    assert figures['base', 'noise_free'] < 0.5 < 3.0 < figures['base', 'slow']
