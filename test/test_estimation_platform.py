@@ -48,6 +48,27 @@ def test_white_noise_is_measured_as_configured():
     assert np.abs(accels[:, :2]).max() < 0.1
 
 
+def test_the_noise_is_measured_from_the_first_samples_on():
+    """
+    Before ``imu_noise_window`` samples the level is their mean, not the first one's draw.
+
+    A 30 Hz IMU gives 90 samples in 3 s: weighed exponentially from the first, its single
+    draw (χ² with 3 degrees of freedom) would still weigh 0.41 of the level.
+    """
+    errors = []
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        estimator = PlatformEstimator(PlatformNoise(), G)
+        estimator.odometry(10 ** 9, np.zeros(6))
+        for k in range(1, 91):
+            force = -G + 0.02 * rng.normal(size=3)
+            estimator.imu(10 ** 9 + k * 33_333_333, EYE, ORIGIN, G,
+                          0.002 * rng.normal(size=3), force)
+        accel_sigma, gyro_sigma = estimator.measured_noise()
+        errors += [abs(accel_sigma / 0.02 - 1.0), abs(gyro_sigma / 0.002 - 1.0)]
+    assert np.median(errors) < 0.06 and max(errors) < 0.25
+
+
 def test_vibration_is_measured_and_weighed_by_it():
     shaken, accels = _drive(6.0, 0.02, vibration=1.0)
     accel_sigma, _ = shaken.measured_noise()

@@ -444,8 +444,10 @@ class _MeasuredNoise:
     A rigid body's acceleration and rate change smoothly from one IMU sample to the next,
     so the second difference u_k - 2 u_{k-1} + u_{k-2} of a measured vector is its noise
     (variance 6 σ² for white noise) plus vibration of the mount: whatever changes faster
-    than the platform can.  Its exponential mean over ``window`` samples, / 6, per group of
-    the measurement (``kind``), is the variance the filter uses: larger than the datasheet's
+    than the platform can.  Its mean, / 6, per group of the measurement (``kind``) — over
+    the samples so far until there are ``window`` of them, then exponential with weight
+    1/``window`` (not exponential from the first: that one sample's draw would weigh
+    e⁻¹ after ``window`` samples) — is the variance the filter uses: larger than the datasheet's
     when the mount vibrates, smaller when the sensor is better than its datasheet (or
     simulated without noise), but never below ``MEASURED_NOISE_FLOOR``² of it.
     Independent of the filter's estimate, so the filter cannot explain vibration away by
@@ -473,9 +475,9 @@ class _MeasuredNoise:
         if len(last) == 2:
             d2 = sample - 2.0 * last[1] + last[0]
             shown = np.add.reduceat(d2 * d2, kind.starts) / (6.0 * kind.counts)
+            self.count += 1                 # the mean of the first ``window``, then exponential
             self.level = shown if self.level is None else (
-                self.level + (shown - self.level) / self.window)
-            self.count += 1
+                self.level + (shown - self.level) / min(self.count, self.window))
             last.pop(0)
         last.append(sample)
         if self.level is None:
