@@ -160,11 +160,12 @@ def test_without_an_imu_the_manoeuvring_model_runs_alone():
 
 
 def _bursts(noise: PlatformNoise, accel_noise: float = 0.4, seed: int = 1,
-            brake_at: float = None) -> np.ndarray:
+            brake_at: float = None, first_jolt: float = 5.0) -> np.ndarray:
     """
     Drive straight at 1 m/s; a 30 Hz IMU on a vibrating mount, 10 Hz odometry.
 
-    The mount adds white noise of σ ``accel_noise`` and, every 2 s from 5 s, a jolt: one
+    The mount adds white noise of σ ``accel_noise`` and, every 2 s from ``first_jolt``
+    [s], a jolt: one
     cycle of a 5 Hz oscillation of 3 m/s² in x and y, zero mean (the base's speed does not
     change).  With ``brake_at`` the base brakes from then on, its deceleration ramping to
     4 m/s² in 0.1 s (odometry at 50 Hz then).  Rows (t, true a_x, estimated a_x, a_y) at
@@ -188,8 +189,9 @@ def _bursts(noise: PlatformNoise, accel_noise: float = 0.4, seed: int = 1,
         ns = 10 ** 9 + round(t * 1e9)
         s = 0.0 if brake_at is None else max(t - brake_at, 0.0)
         true_a = -(40.0 * s if s < 0.1 else 4.0)
-        phase = (t - 5.0) % 2.0
-        jolt = 3.0 * math.sin(2 * math.pi * 5.0 * phase) if t >= 5.0 and phase < 0.2 else 0.0
+        phase = (t - first_jolt) % 2.0
+        jolt = (3.0 * math.sin(2 * math.pi * 5.0 * phase) if t >= first_jolt and phase < 0.2
+                else 0.0)
         force = -G + np.array([true_a + jolt, jolt, 0.0]) + accel_noise * rng.normal(size=3)
         gyro = 0.002 * rng.normal(size=3)
         estimator.imu(ns, EYE, ORIGIN, G, gyro, force)
@@ -209,6 +211,16 @@ def test_jolts_of_a_vibrating_mount_are_weighed_down_not_followed():
     peak_gaussian = float(np.abs(gaussian[jolts, 2:]).max())
     assert peak < 0.5 * peak_gaussian                    # measured: 1.56 vs 3.60 m/s²
     assert peak < 2.0
+
+
+def test_a_jolt_in_the_first_second_is_weighed_down_too():
+    # the mount's noise is known after a few samples (their mean), not only after
+    # imu_noise_window: a jolt 0.7 s in (21 samples at 30 Hz) is not followed either
+    robust, gaussian = (_bursts(PlatformNoise(imu_outlier_dof=dof), first_jolt=0.7)
+                        for dof in (4.0, 0.0))
+    jolt = (robust[:, 0] >= 0.7) & (robust[:, 0] < 1.1)
+    assert jolt.sum() >= 10
+    assert np.abs(robust[jolt, 2:]).max() < 0.6 * np.abs(gaussian[jolt, 2:]).max()
 
 
 def test_an_imu_within_its_datasheet_is_weighed_as_gaussian():

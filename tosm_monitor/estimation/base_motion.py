@@ -54,6 +54,7 @@ READY_SIGMA = 1.0       # [m/s², rad/s²] σ of ν̇ below which the priors no 
 MEASURED_NOISE_FLOOR = 0.01   # [-] the IMU's measured σ is used down to this × the datasheet's
 VIBRATION_FACTOR = 3.0  # [-] measured IMU σ beyond this × the datasheet's: the mount's
 ROBUST_ITERATIONS = 3   # variational Bayes steps of the Student-t update (``_robust_variance``)
+NOISE_KNOWN = 8        # second differences after which the IMU's measured noise is known
 
 
 @dataclass(frozen=True)
@@ -486,8 +487,12 @@ class _MeasuredNoise:
 
     @property
     def settled(self) -> bool:
-        """Return True once ``window`` second differences are in the level (it is known)."""
-        return self.count >= self.window > 0
+        """
+        Return True once the level is known: ``NOISE_KNOWN`` second differences (or ``window``).
+
+        Their mean, over 2-3 components each, is then within ~15% (1σ) of the variance.
+        """
+        return self.count >= min(self.window, NOISE_KNOWN) > 0
 
 
 class PlatformState(NamedTuple):
