@@ -223,6 +223,46 @@ def test_a_jolt_in_the_first_second_is_weighed_down_too():
     assert np.abs(robust[jolt, 2:]).max() < 0.6 * np.abs(gaussian[jolt, 2:]).max()
 
 
+def test_odometry_and_imu_stamped_alike_are_smoothed_not_amplified():
+    """
+    A sample at the latest one's time is applied there, unpredicted: its prior is the state.
+
+    A 30 Hz IMU on a vibrating mount with jolts and 10 Hz odometry stamped alike with every
+    third IMU sample (one clock, as on the Husky recording): the prior kept for the second of
+    a pair is the state after the first (it was the prior of the first: on the Husky the
+    smoother's gains reached ~100 at such pairs and its acceleration tens of m/s², min φ
+    -3.33 where the filter's is +0.26), and the smoothed acceleration stays as close to the
+    truth (0) as the filter's.
+    """
+    rng = np.random.default_rng(2)
+    estimator = PlatformEstimator(PlatformNoise(), G)
+    snapshots, queries = [], []
+    for k in range(int(14.0 * 30)):
+        t = k / 30.0
+        ns = 10 ** 9 + round(t * 1e9)
+        phase = (t - 1.0) % 2.0
+        jolt = 3.0 * math.sin(2 * math.pi * 5.0 * phase) if t >= 1.0 and phase < 0.2 else 0.0
+        force = -G + np.array([jolt, jolt, 0.0]) + 0.4 * rng.normal(size=3)
+        estimator.imu(ns, EYE, ORIGIN, G, 0.002 * rng.normal(size=3), force)
+        snapshots.append(estimator.snapshot(True))
+        if k % 3 == 0:
+            estimator.odometry(ns, np.array([1.0, 0, 0, 0, 0, 0]) + 0.01 * rng.normal(size=6))
+            snapshots.append(estimator.snapshot(True))
+        if t >= 1.0:
+            queries.append((len(snapshots) - 1, ns + 10_000_000 - estimator.origin))
+    snapshots = np.array(snapshots)
+    # the prior kept for the odometry sample is the state after the IMU's of its stamp
+    size = PlatformEstimator.SNAPSHOT_SIZE
+    alike = np.flatnonzero(np.diff(snapshots[:, 0]) == 0.0)[1:]    # the first one starts it
+    assert len(alike) > 100
+    np.testing.assert_array_equal(snapshots[alike + 1, size + 54:size + 108],
+                                  snapshots[alike, size:size + 54])
+    rows, at = (np.array(column) for column in zip(*queries))
+    smoothed = PlatformEstimator.smoothed_batch(snapshots, rows, at)[1][:, 0]
+    filtered = PlatformEstimator.batch_state(snapshots[rows], at)[1][:, 0]
+    assert np.abs(smoothed).max() <= np.abs(filtered).max() < 3.0
+
+
 def test_an_imu_within_its_datasheet_is_weighed_as_gaussian():
     # no noise beyond the datasheet's: the Student-t part is empty, the update the Kalman one
     better = PlatformNoise(accel=0.5, gyro=0.005)

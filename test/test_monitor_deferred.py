@@ -483,16 +483,18 @@ def test_resolving_in_chunks_gives_the_states_of_one_call(evaluator, seed, use_i
 
 
 def _long_stream(evaluator, seconds: float, seed: int = 5, loop: float = 0.0,
-                 glitch: int = -1) -> List[Tuple[str, object]]:
+                 glitch: int = -1, apart: bool = True, shake: float = 0.02
+                 ) -> List[Tuple[str, object]]:
     """
     Return a stream of ``seconds``: per-arm topics at 200 Hz, odometry at 50, IMU at 100 Hz.
 
-    Each input has its own stamps (odometry 0.3 ms, the IMU 0.7 ms after the joints), and
-    every stamp jitters by ±50 µs; the base drives, turns and rolls slightly; the joints
-    swing; the left arm's velocities are measured, the right one's not; a 0.3 s gap (every
-    filter restarts) at a third of the way.  ``loop`` [s]: the stamps start again after so
-    long (a looped simulation); ``glitch``: the left arm's message of that tick is stamped an
-    hour ahead.
+    Each input has its own stamps (odometry 0.3 ms, the IMU 0.7 ms after the joints; not
+    ``apart``: odometry and IMU stamped alike), and every stamp jitters by ±50 µs; the base
+    drives, turns and rolls slightly; the joints swing; the left arm's velocities are
+    measured, the right one's not; a 0.3 s gap (every filter restarts) at a third of the way.
+    ``loop`` [s]: the stamps start again after so long (a looped simulation); ``glitch``: the
+    left arm's message of that tick is stamped an hour ahead; ``shake`` [m/s²]: the
+    accelerometer's noise (0.02; more: a vibrating mount).
     """
     rng = np.random.default_rng(seed)
     names = tuple(evaluator.robot.joint_names)
@@ -511,14 +513,14 @@ def _long_stream(evaluator, seconds: float, seed: int = 5, loop: float = 0.0,
         ns = stamp(k, 0)
         t = ns * 1e-9 - EPOCH_NS * 1e-9
         if k % 4 == 0:
-            at = stamp(k, 300_000)
+            at = odom_at = stamp(k, 300_000)
             twist = np.array([0.5 * np.sin(0.7 * t), 0.0, 0.0, 0.0, 0.0, 0.3 * np.cos(t)])
             stream.append(('odom', OdometrySample(at * 1e-9, base, twist, at)))
         if k % 2 == 0:
-            at = stamp(k, 700_000)
+            at = stamp(k, 700_000) if apart or k % 4 else odom_at
             roll = 0.02 * np.sin(t)
             orientation = np.array([np.sin(roll / 2), 0.0, 0.0, np.cos(roll / 2)])
-            accel = np.array([0.35 * np.cos(0.7 * t), 0.0, 9.81]) + rng.normal(0, 0.02, 3)
+            accel = np.array([0.35 * np.cos(0.7 * t), 0.0, 9.81]) + rng.normal(0, shake, 3)
             stream.append(('imu', ImuSample(at * 1e-9, base, orientation, accel, at)))
         q = home + 0.3 * np.sin(2 * np.pi * 0.4 * t + np.arange(12))
         dq = 0.3 * 2 * np.pi * 0.4 * np.cos(2 * np.pi * 0.4 * t + np.arange(12))
@@ -586,6 +588,28 @@ def test_the_smoother_resolves_in_chunks_as_in_one_call(evaluator):
         monitor_module.SMOOTHER_LOOKAHEAD = saved_lookahead[1]
     assert np.abs(np.concatenate([p.accel for p in short if len(p)])
                   - expected.accel).max() > 1e-8
+
+
+def test_a_vibrating_imu_stamped_alike_with_odometry_is_smoothed_as_well(evaluator):
+    """
+    A sample at the latest one's time is applied there, unpredicted: its prior is the state.
+
+    Odometry and IMU stamped alike (common: one clock, one driver) gave the smoother a prior
+    of the sample before, and RTS gains ~100 at every such pair; the smoothed acceleration
+    must stay as close to the truth (0.35 cos 0.7t m/s² forward) as the filter's.
+    """
+    stream = _long_stream(evaluator, 8.0, apart=False, shake=0.5)
+    settings = _settings(evaluator, True, 'kalman')
+    errors = {}
+    for smoother in (False, True):
+        monitor = StabilityMonitor(evaluator, dataclasses.replace(settings, smoother=smoother),
+                                   deferred=True)
+        _feed(monitor, stream, deferred=True)
+        batch = monitor.resolve()
+        t = batch.stamp - EPOCH_NS * 1e-9
+        late = (t > 1.0) & ((t < 2.6) | (t > 3.6))         # warmed up, away from the gap
+        errors[smoother] = np.abs(batch.accel[late, 0] - 0.35 * np.cos(0.7 * t[late])).max()
+    assert errors[True] <= errors[False] < 0.4, errors
 
 
 def test_the_smoother_holds_a_bounded_window_when_the_stamps_loop(evaluator):

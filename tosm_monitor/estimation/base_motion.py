@@ -305,6 +305,10 @@ class _Modes:
             self.mu = mu
         self._prior = (self.xs, self.ps, self.mu)
 
+    def hold(self) -> None:
+        """Take a sample at the latest one's time (or before it): its prior is the state now."""
+        self._prior = (self.xs, self.ps, self.mu)
+
     def _propagation(self, t: float) -> Tuple[np.ndarray, np.ndarray]:
         """Return F(t) (constant jerk; the bias stays) and Q(t) (2, 6, 4, 4), cached by t."""
         if t != self._cached_t:
@@ -609,7 +613,8 @@ class PlatformEstimator:
             self.origin = ns
         if self._ns is not None:
             dt = (ns - self._ns) * 1e-9
-            if dt <= 0.0:
+            if dt <= 0.0:             # no prediction; the smoother's prior is the state now
+                self._state.hold()
                 return
             self._state.predict(dt)
             self._intervals.add(dt)
@@ -762,7 +767,8 @@ class PlatformEstimator:
         before query k, ``ns`` [ns] counts from ``origin``.  Each query between samples e and
         e + 1 of one run gets F x_e + C (x̂_{e+1} - x⁻_{e+1}), C = P(t|e) F(t_{e+1} - t)ᵀ
         (P⁻_{e+1})⁻¹ (P and P⁻ the models' mixture, Q(t) at their mixed process noise); after a
-        run's last sample, the smoothed state predicted.  Not causal: for post-analysis only.
+        run's last sample, the smoothed state predicted as the filter predicts (``batch_state``:
+        the jerk carried for at most its horizon).  Not causal: for post-analysis only.
         """
         n = len(snapshots)
         times = snapshots[:, 0] * 1e-9
@@ -786,13 +792,23 @@ class PlatformEstimator:
             for e in range(n - 2, -1, -1):
                 if linked[e]:
                     smoothed[:, e] = rest[:, e] + gains[:, e] @ smoothed[:, e + 1]
-        rows = np.asarray(rows, dtype=np.int64)
         t_query = np.asarray(ns, dtype=float) * 1e-9
+        # the latest sample at or before each query, also one that arrived after it (a
+        # sample's time is never before the one before it)
+        rows = np.maximum(np.asarray(rows, dtype=np.int64),
+                          np.searchsorted(times, t_query, side='right') - 1)
         dt = t_query - times[rows]
         after = np.minimum(rows + 1, n - 1)
         linked = (rows + 1 < n) & ~starts[after] & (dt > 0.0) & (times[after] > t_query)
         f = _transitions(dt)                                                     # (K, 3, 3)
-        out = f @ smoothed[:, rows]                           # after a run's end: predicted
+        # after a run's last sample: the smoothed state predicted as ``batch_state`` predicts
+        # (the jerk carried for at most the filter's jerk horizon)
+        h = np.minimum(dt, snapshots[rows, 23])
+        held = f.copy()
+        held[:, 0, 2] = h * dt - 0.5 * h * h
+        held[:, 1, 2] = h
+        held[:, 2, 2] = np.where(dt > snapshots[rows, 23], 0.0, 1.0)
+        out = held @ smoothed[:, rows]
         k = np.flatnonzero(linked)
         if len(k):
             e, f_k = rows[k], f[k]
