@@ -328,6 +328,7 @@ class _JointFilter:
     gated: int = 0                 # its estimator's velocity rejections already counted
     low: Optional[np.ndarray] = None     # its joints' limits less the tolerance [rad or m]
     high: Optional[np.ndarray] = None
+    limits: Tuple[List[float], List[float]] = ([], [])     # the same as lists (``_within``)
 
 
 @dataclass
@@ -339,6 +340,19 @@ class _Topic:
     filters: 'OrderedDict[Tuple[Tuple[str, ...], bool], _JointFilter]' = field(
         default_factory=OrderedDict)
     last_filter: Optional[_JointFilter] = None      # the most recently used one
+
+
+def _within(q: List[float], low: List[float], high: List[float]) -> bool:
+    """
+    Return True if every q_i is within [low_i, high_i] (NaN compares False, as in numpy).
+
+    On Python floats: for a joint set's few values ~3× cheaper than numpy's comparisons
+    (the conversions have rejected non-finite positions before).
+    """
+    for value, lower, upper in zip(q, low, high):
+        if value < lower or value > upper:
+            return False
+    return True
 
 
 def _first_at(topic: _Topic, names: Tuple[str, ...], measured: bool, ns: int) -> bool:
@@ -1005,7 +1019,9 @@ class StabilityMonitor:
                                self._joint_estimator(state_index),
                                len(state_index) == self.robot.n_joints,
                                locked=self._locked_layout(names),
-                               low=self._q_low[state_index], high=self._q_high[state_index])
+                               low=self._q_low[state_index], high=self._q_high[state_index],
+                               limits=(self._q_low[state_index].tolist(),
+                                       self._q_high[state_index].tolist()))
         topic.filters[key] = created
         if len(topic.filters) > self.FILTERS_PER_TOPIC:
             topic.filters.popitem(last=False)
@@ -1202,12 +1218,15 @@ class StabilityMonitor:
         if placed is None:
             message_index, state_index = self._placement(names)
             low, high = self._q_low[state_index], self._q_high[state_index]
+            q = sample.positions if message_index is None else sample.positions[message_index]
+            beyond = bool((q < low).any() or (q > high).any())
         else:
-            message_index, state_index, low, high = (placed.message_index, placed.state_index,
-                                                     placed.low, placed.high)
-        q = sample.positions if message_index is None else sample.positions[message_index]
-        if (q < low).any() or (q > high).any():
-            self._reject(source, self._beyond_limits(state_index, low, high, q))
+            message_index, state_index = placed.message_index, placed.state_index
+            q = sample.positions if message_index is None else sample.positions[message_index]
+            beyond = not _within(q.tolist(), *placed.limits)
+        if beyond:
+            self._reject(source, self._beyond_limits(state_index, self._q_low[state_index],
+                                                     self._q_high[state_index], q))
             return False
         if joint_filter is None:
             joint_filter = topic.last_filter = self._filter_for(topic, names, measured)
