@@ -281,3 +281,40 @@ def test_a_braking_onset_on_a_vibrating_imu_is_followed():
     gaussian = reached(PlatformNoise(imu_outlier_dof=0.0))
     assert robust < 0.1                                  # truth: -2 m/s² at 0.05 s
     assert robust <= gaussian + 0.035                    # measured: both at 0.067 s
+
+
+def test_a_run_after_a_reset_is_not_smoothed_into_the_one_before():
+    """
+    After a reset the snapshot times start again; the run before keeps its own samples.
+
+    (The monitor resets the filter when time went back.)  No query of the run before may be
+    interpolated from the later run's samples, which come at the same times.
+    """
+    rng = np.random.default_rng(0)
+    estimator = PlatformEstimator(PlatformNoise(), G)
+    snapshots, queries = [], []
+
+    def drive(sign: float) -> None:
+        for k in range(1000):
+            t = k / 100.0
+            ns = 10 ** 9 + round(t * 1e9)
+            if k % 2 == 0:
+                twist = np.array([sign * 0.25 * (1 - math.cos(2 * t)), 0, 0, 0, 0, 0])
+                estimator.odometry(ns, twist + 0.005 * rng.normal(size=6))
+                snapshots.append(estimator.snapshot(True))
+            force = -G + np.array([sign * 0.5 * math.sin(2 * t), 0, 0]) + 0.05 * rng.normal(
+                size=3)
+            estimator.imu(ns + 3_000_000, EYE, ORIGIN, G, 0.002 * rng.normal(size=3), force)
+            snapshots.append(estimator.snapshot(True))
+            if t > 1.0:
+                queries.append((len(snapshots) - 1, ns + 5_000_000 - estimator.origin))
+    drive(1.0)
+    first, asked = len(snapshots), len(queries)
+    estimator.reset()                 # StabilityMonitor._reset_platform, after time went back
+    drive(-1.0)
+    snapshots = np.array(snapshots)
+    assert (np.diff(snapshots[:, 0]) < 0).any()
+    rows, at = (np.array(column[:asked]) for column in zip(*queries))
+    both = PlatformEstimator.smoothed_batch(snapshots, rows, at)[1]
+    alone = PlatformEstimator.smoothed_batch(snapshots[:first], rows, at)[1]
+    np.testing.assert_allclose(both, alone, rtol=0, atol=1e-12)

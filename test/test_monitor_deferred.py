@@ -612,6 +612,20 @@ def test_a_vibrating_imu_stamped_alike_with_odometry_is_smoothed_as_well(evaluat
     assert errors[True] <= errors[False] < 0.4, errors
 
 
+def test_an_overflowing_platform_filter_restarts_in_deferred_mode(evaluator):
+    """Finite odometry whose differences overflow restarts the filter; nothing raises."""
+    for smoother in (False, True):
+        settings = dataclasses.replace(_settings(evaluator, False, 'kalman'), smoother=smoother)
+        monitor = StabilityMonitor(evaluator, settings, deferred=True)
+        base = evaluator.robot.config.base_frame
+        with np.errstate(over='ignore', invalid='ignore'):
+            for k in range(3):
+                ns = EPOCH_NS + k * 20_000_000
+                monitor.odometry(OdometrySample(ns * 1e-9, base, np.full(6, 1e308 * (-1) ** k),
+                                                ns))
+        assert not monitor._platform.ready
+
+
 def test_the_smoother_holds_a_bounded_window_when_the_stamps_loop(evaluator):
     """Stamps that start again every 8 s (a looped simulation) still let the states go."""
     stream = _long_stream(evaluator, 2.5 * SMOOTHER_LOOKAHEAD, loop=8.0)

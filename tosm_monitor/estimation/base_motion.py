@@ -494,7 +494,9 @@ class _MeasuredNoise:
         """
         Return True once the level is known: ``NOISE_KNOWN`` second differences (or ``window``).
 
-        Their mean, over 2-3 components each, is then within ~15% (1σ) of the variance.
+        Their mean is then rough (successive second differences overlap: 1σ ~40% of the
+        variance for white noise), but the split of the noise into the sensor's Gaussian
+        part and the mount's heavy-tailed excess needs its order of magnitude only.
         """
         return self.count >= min(self.window, NOISE_KNOWN) > 0
 
@@ -750,7 +752,8 @@ class PlatformEstimator:
         self._started_before = state.started
         self._snapshots += 1
         x = state.x
-        parts = [[float(self._ns - self.origin)], x[:3, :3].ravel(), x[:3, 3:].ravel(),
+        at = 0 if self._ns is None else self._ns - self.origin     # none yet: just reset
+        parts = [[float(at)], x[:3, :3].ravel(), x[:3, 3:].ravel(),
                  gravity, [starts, self.jerk_horizon]]
         if covariances:     # of ν, ν̇, ν̈ (the bias is a near-constant the smoother leaves)
             parts += [state.p[:, :3, :3].ravel(), state.prior[:, :3, :3].ravel(),
@@ -793,10 +796,14 @@ class PlatformEstimator:
                 if linked[e]:
                     smoothed[:, e] = rest[:, e] + gains[:, e] @ smoothed[:, e + 1]
         t_query = np.asarray(ns, dtype=float) * 1e-9
-        # the latest sample at or before each query, also one that arrived after it (a
-        # sample's time is never before the one before it)
-        rows = np.maximum(np.asarray(rows, dtype=np.int64),
-                          np.searchsorted(times, t_query, side='right') - 1)
+        # the latest sample of the query's run at or before it, also one that arrived after
+        # it: within a run the times never go back (across a reset they may: the running
+        # maximum is searched, and a sample of another run is not taken)
+        rows = np.asarray(rows, dtype=np.int64)
+        later = np.searchsorted(np.maximum.accumulate(times), t_query, side='right') - 1
+        run = np.cumsum(starts)
+        later = np.maximum(later, rows)
+        rows = np.where(run[later] == run[rows], later, rows)
         dt = t_query - times[rows]
         after = np.minimum(rows + 1, n - 1)
         linked = (rows + 1 < n) & ~starts[after] & (dt > 0.0) & (times[after] > t_query)
