@@ -126,9 +126,13 @@ def main() -> None:
                                                      for r in rows)
             print('target smoother_peak_le_500_mb: '
                   f"{'met' if targets['smoother_peak_le_500_mb'] else 'NOT met'}")
-        print(json.dumps({'benchmark': 'replay_memory', 'bags': rows,
-                          'growth_mb_per_minute': growth,
-                          'smoother_growth_mb_per_minute': smoother_growth,
+
+        def measured(value):           # JSON has no NaN: not measured is null
+            return None if isinstance(value, float) and math.isnan(value) else value
+        bags = [{key: measured(value) for key, value in r.items()} for r in rows]
+        print(json.dumps({'benchmark': 'replay_memory', 'bags': bags,
+                          'growth_mb_per_minute': measured(growth),
+                          'smoother_growth_mb_per_minute': measured(smoother_growth),
                           'targets': targets}))
     finally:
         shutil.rmtree(work, ignore_errors=True)
