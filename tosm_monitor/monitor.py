@@ -326,9 +326,8 @@ class _JointFilter:
     rows: List[int] = field(default_factory=list)   # deferred: sample id of each row
     locked: Optional[_LockedLayout] = None   # locked joints the messages report
     gated: int = 0                 # its estimator's velocity rejections already counted
-    low: Optional[np.ndarray] = None     # its joints' limits less the tolerance [rad or m]
-    high: Optional[np.ndarray] = None
-    limits: Tuple[List[float], List[float]] = ([], [])     # the same as lists (``_within``)
+    # its joints' limits less the tolerance [rad or m], as lists (``_within``)
+    limits: Tuple[List[float], List[float]] = ([], [])
 
 
 @dataclass
@@ -1019,9 +1018,7 @@ class StabilityMonitor:
                                self._joint_estimator(state_index),
                                len(state_index) == self.robot.n_joints,
                                locked=self._locked_layout(names),
-                               low=self._q_low[state_index], high=self._q_high[state_index],
-                               limits=(self._q_low[state_index].tolist(),
-                                       self._q_high[state_index].tolist()))
+                               limits=self._limits(state_index))
         topic.filters[key] = created
         if len(topic.filters) > self.FILTERS_PER_TOPIC:
             topic.filters.popitem(last=False)
@@ -1175,6 +1172,10 @@ class StabilityMonitor:
                              0.0 if odom_age is None else odom_age))
         return True
 
+    def _limits(self, state_index: np.ndarray) -> Tuple[List[float], List[float]]:
+        """Return the joints' limits less the tolerance [rad or m], as lists (``_within``)."""
+        return self._q_low[state_index].tolist(), self._q_high[state_index].tolist()
+
     def _beyond_limits(self, state_index: np.ndarray, low: np.ndarray, high: np.ndarray,
                        q: np.ndarray) -> InputRejected:
         """Return the rejection of positions beyond their limits (the worst joint named)."""
@@ -1217,14 +1218,12 @@ class StabilityMonitor:
         placed = joint_filter or topic.filters.get((names, measured))
         if placed is None:
             message_index, state_index = self._placement(names)
-            low, high = self._q_low[state_index], self._q_high[state_index]
-            q = sample.positions if message_index is None else sample.positions[message_index]
-            beyond = bool((q < low).any() or (q > high).any())
+            limits = self._limits(state_index)
         else:
-            message_index, state_index = placed.message_index, placed.state_index
-            q = sample.positions if message_index is None else sample.positions[message_index]
-            beyond = not _within(q.tolist(), *placed.limits)
-        if beyond:
+            message_index, state_index, limits = (placed.message_index, placed.state_index,
+                                                  placed.limits)
+        q = sample.positions if message_index is None else sample.positions[message_index]
+        if not _within(q.tolist(), *limits):
             self._reject(source, self._beyond_limits(state_index, self._q_low[state_index],
                                                      self._q_high[state_index], q))
             return False
