@@ -141,12 +141,8 @@ def _rotate(vector: np.ndarray, angle: np.ndarray) -> np.ndarray:
             + axis * float(axis @ vector) * (1.0 - math.cos(theta)))
 
 
-def _transition(t: float) -> np.ndarray:
-    return np.array([[1.0, t, t * t / 2.0], [0.0, 1.0, t], [0.0, 0.0, 1.0]])
-
-
 def _transitions(t: np.ndarray) -> np.ndarray:
-    """Return ``_transition`` of every interval of ``t``, (len(t), 3, 3)."""
+    """Return F(t) = [[1, t, t²/2], [0, 1, t], [0, 0, 1]] of every interval of ``t``, (n, 3, 3)."""
     f = np.zeros((len(t), 3, 3))
     f[:, 0, 0] = f[:, 1, 1] = f[:, 2, 2] = 1.0
     f[:, 0, 1] = f[:, 1, 2] = t
@@ -160,7 +156,8 @@ _Q_FACTOR = 1.0 / np.array([[(5 - i - j) * math.factorial(2 - i) * math.factoria
                              for j in range(3)] for i in range(3)])
 
 
-def _process_noise(t: float, psd: float) -> np.ndarray:
+def _process_noise(t, psd):
+    """Return Q(t) of spectral density ``psd``, (..., 3, 3); both broadcast (numbers or arrays)."""
     return (psd * _Q_FACTOR) * t ** _Q_POWER
 
 
@@ -807,26 +804,23 @@ class PlatformEstimator:
         dt = t_query - times[rows]
         after = np.minimum(rows + 1, n - 1)
         linked = (rows + 1 < n) & ~starts[after] & (dt > 0.0) & (times[after] > t_query)
-        f = _transitions(dt)                                                     # (K, 3, 3)
-        # after a run's last sample: the smoothed state predicted as ``batch_state`` predicts
-        # (the jerk carried for at most the filter's jerk horizon)
-        h = np.minimum(dt, snapshots[rows, 23])
-        held = f.copy()
-        held[:, 0, 2] = h * dt - 0.5 * h * h
-        held[:, 1, 2] = h
-        held[:, 2, 2] = np.where(dt > snapshots[rows, 23], 0.0, 1.0)
-        out = held @ smoothed[:, rows]
+        # every query first as after a run's last sample: the smoothed state predicted as the
+        # filter's is (``batch_state``: the jerk carried for at most its horizon)
+        ahead = snapshots[rows].copy()
+        state = np.moveaxis(smoothed[..., 0][:, rows], 0, 2)                     # (K, 3, 6)
+        ahead[:, 1:10] = state[:, :, :3].reshape(-1, 9)
+        ahead[:, 10:19] = state[:, :, 3:].reshape(-1, 9)
+        out = np.array(PlatformEstimator.batch_state(ahead, ns)[:3])              # (3, K, 6)
         k = np.flatnonzero(linked)
-        if len(k):
-            e, f_k = rows[k], f[k]
-            p_t = f_k @ p[:, e] @ np.swapaxes(f_k, -1, -2) + psd[:, e, None, None] * (
-                _Q_FACTOR * dt[k, None, None] ** _Q_POWER)
+        if len(k):                        # between two samples of a run: interpolated
+            e, f = rows[k], _transitions(dt[k])
+            p_t = f @ p[:, e] @ np.swapaxes(f, -1, -2) + _process_noise(
+                dt[k, None, None], psd[:, e, None, None])
             f_next = _transitions(times[e + 1] - t_query[k])
             gain = np.swapaxes(np.linalg.solve(p_prior[:, e + 1], f_next @ p_t), -1, -2)
-            predicted = f_k @ x[:, e]
-            out[:, k] = predicted + gain @ (smoothed[:, e + 1] - f_next @ predicted)
-        out = np.moveaxis(out[..., 0], 0, 2)                                      # (K, 3, 6)
-        out = np.moveaxis(out, 1, 0)                                              # (3, K, 6)
+            predicted = f @ x[:, e]
+            between = predicted + gain @ (smoothed[:, e + 1] - f_next @ predicted)
+            out[:, k] = np.moveaxis(between[..., 0], (0, 2), (2, 0))              # (3, k, 6)
         return out[0], out[1], out[2], snapshots[rows, 19:22]
 
     @staticmethod
