@@ -218,12 +218,12 @@ _CHUNK = 16384          # joint states read between two scorings (the replay's m
 
 def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
           report: Dict[str, Any], progress: _Progress, joints: CoverageRecorder,
-          score: Callable[[List[MonitorOutput], bool], None], chunk: Optional[int] = _CHUNK,
+          score: Callable[[List[MonitorOutput], bool], None], chunk: int = _CHUNK,
           marks: Optional[array] = None) -> None:
     """
     Feed the bag's messages to the monitor; add every joint state read to ``joints``.
 
-    ``score`` is called every ``chunk`` joint states read (None: only once) and at the end
+    ``score`` is called every ``chunk`` joint states read and at the end
     (its second argument True), with the online monitor's outputs since its last call (the
     deferred monitor records its states instead: ``score`` resolves them).  A chunk never
     ends between two joint states stamped alike (per-arm publishers): each output is logged
@@ -257,7 +257,7 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
         is_joint = topic in joint_topics
         if is_joint:
             joint_count += 1
-            due = due or bool(chunk and not joint_count % chunk)
+            due = due or not joint_count % chunk
         if msg is None and sample is None:
             try:
                 msg = deserialize(data, msgtype)
