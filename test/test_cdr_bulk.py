@@ -36,11 +36,16 @@ def _assert_same(decoded, raw):
         np.testing.assert_array_equal(got, want)          # the same bytes: exactly
 
 
+def _raw_messages(bag: str, msgtype: str) -> list:
+    """Return the CDR bytes of every message of type ``msgtype`` in a bundled bag."""
+    with AnyReader([BAGS / bag], default_typestore=TYPESTORE) as reader:
+        chosen = [c for c in reader.connections if c.msgtype == msgtype]
+        return [bytes(data) for _, _, data in reader.messages(connections=chosen)]
+
+
 @pytest.mark.parametrize('bag', sorted(p.name for p in BAGS.iterdir() if p.is_dir()))
 def test_every_joint_state_of_the_bundled_bags(bag):
-    with AnyReader([BAGS / bag], default_typestore=TYPESTORE) as reader:
-        chosen = [c for c in reader.connections if c.msgtype == JOINT_STATE]
-        raws = [bytes(data) for _, _, data in reader.messages(connections=chosen)]
+    raws = _raw_messages(bag, JOINT_STATE)
     assert len(raws) > 200
     for decoded, raw in zip(decode_joint_states(raws), raws):
         _assert_same(decoded, raw)
@@ -209,9 +214,7 @@ def _assert_same_outcome(pair, want):
 
 @pytest.mark.parametrize('bag', sorted(p.name for p in BAGS.iterdir() if p.is_dir()))
 def test_every_odometry_of_the_bundled_bags(bag):
-    with AnyReader([BAGS / bag], default_typestore=TYPESTORE) as reader:
-        chosen = [c for c in reader.connections if c.msgtype == ODOMETRY]
-        raws = [bytes(data) for _, _, data in reader.messages(connections=chosen)]
+    raws = _raw_messages(bag, ODOMETRY)
     assert len(raws) > 100
     for pair, raw in zip(odometry_samples(raws), raws):
         _assert_same_outcome(pair, odometry_sample(TYPESTORE.deserialize_cdr(raw, ODOMETRY)))
