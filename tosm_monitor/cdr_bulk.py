@@ -19,14 +19,14 @@ in the result).
 
 from __future__ import annotations
 
-import math
 import struct
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 from tosm_monitor.conversions import (imu_sample, ImuSample, InputRejected,
                                       joint_state_sample, JointStateSample, MAX_ACCELERATION,
-                                      MAX_RATE, odometry_sample, OdometrySample)
+                                      MAX_RATE, odometry_sample, OdometrySample,
+                                      unit_quaternion)
 
 __all__ = ['BulkJointState', 'decode_joint_states', 'imu_samples', 'joint_state_samples',
            'odometry_samples']
@@ -311,7 +311,7 @@ def imu_samples(raws: Sequence[bytes]) -> List[Optional[Tuple[Any, Any]]]:
     Per message (None, its ``ImuSample``) — or, for one the conversion rejects, (a stand-in
     with every field, the ``InputRejected`` it raises) — or None where rosbags must decode
     it.  The checks of the acceleration and rate run once per group; each orientation is
-    normalised as the conversion does (its own norm, so the same to the last bit).
+    normalised by the conversion's own ``unit_quaternion`` (so the same to the last bit).
     """
     out: List[Optional[Tuple[Any, Any]]] = [None] * len(raws)
     for layout, members, secs, nanosecs, (values,) in _fixed_groups(raws, 1, _IMU_DOUBLES):
@@ -325,13 +325,9 @@ def imu_samples(raws: Sequence[bytes]) -> List[Optional[Tuple[Any, Any]]]:
         for row, (k, sec, nanosec) in enumerate(zip(members, secs, nanosecs)):
             numbers = values[row]
             orientation = None
-            if good[row] and oriented[row]:
-                orientation = numbers[0:4].copy()     # a fresh array, as the conversion's
-                norm = float(np.linalg.norm(orientation))
-                if math.isfinite(norm) and norm >= 1e-6:
-                    orientation = orientation / norm
-                else:
-                    good[row] = False
+            if good[row] and oriented[row]:           # a fresh array, as the conversion's
+                orientation = unit_quaternion(numbers[0:4].copy())
+                good[row] = orientation is not None
             if good[row]:
                 out[k] = (None, ImuSample(sec + nanosec * 1e-9, frame, orientation,
                                           numbers[25:28], sec * 1_000_000_000 + nanosec,

@@ -15,7 +15,7 @@ import numpy as np
 
 __all__ = ['InputRejected', 'JointStateSample', 'OdometrySample', 'ImuSample',
            'stamp_to_nanoseconds', 'stamp_to_seconds', 'joint_state_sample',
-           'odometry_sample', 'imu_sample']
+           'odometry_sample', 'imu_sample', 'unit_quaternion']
 
 
 class InputRejected(ValueError):
@@ -74,6 +74,18 @@ class ImuSample(NamedTuple):
     linear_acceleration: np.ndarray
     stamp_ns: Optional[int] = None
     angular_velocity: Optional[np.ndarray] = None
+
+
+def unit_quaternion(orientation: np.ndarray) -> Optional[np.ndarray]:
+    """
+    Return the quaternion (x, y, z, w) normalised, or None if it is no rotation.
+
+    None when its norm is not finite or below 1e-6 (``imu_sample`` rejects it then).
+    """
+    norm = float(np.linalg.norm(orientation))
+    if not math.isfinite(norm) or norm < 1e-6:
+        return None
+    return orientation / norm
 
 
 def stamp_to_seconds(stamp: Any) -> float:
@@ -198,12 +210,11 @@ def imu_sample(msg: Any) -> ImuSample:
     orientation = None
     if float(msg.orientation_covariance[0]) != -1.0:
         o = msg.orientation
-        orientation = np.array([o.x, o.y, o.z, o.w], dtype=float)
-        norm = float(np.linalg.norm(orientation))
-        if not math.isfinite(norm) or norm < 1e-6:
+        given = np.array([o.x, o.y, o.z, o.w], dtype=float)
+        orientation = unit_quaternion(given)
+        if orientation is None:
             raise InputRejected('non_finite', f'Imu orientation is not a rotation: '
-                                f'{orientation.tolist()}')
-        orientation = orientation / norm
+                                f'{given.tolist()}')
     rate = None
     if float(msg.angular_velocity_covariance[0]) != -1.0:
         w = msg.angular_velocity
