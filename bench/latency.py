@@ -3,7 +3,9 @@
 Benchmark the node end to end: JointState publish in one process to ~/margin in another.
 
 The bench process publishes sensor_msgs/JointState (two 6-DoF arms, 12 joints, measured
-velocities) at a fixed rate and nav_msgs/Odometry at 100 Hz, each with its own stamp, and
+velocities) at a fixed rate and nav_msgs/Odometry at 100 Hz (with ``--imu HZ`` also
+sensor_msgs/Imu at that rate, in the reference robot's ``left_base_link``, 0.4 m off the yaw
+axis and 1.28 m up, the node's ``use_imu`` on), each with its own stamp, and
 receives the outputs of the target process in a second thread (its own executor, so receiving
 never delays publishing).  Targets, each a separate process started by the bench:
 
@@ -71,13 +73,15 @@ import rclpy
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import JointState
+from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64, Float64MultiArray
 from visualization_msgs.msg import Marker
 
 ROOT = Path(__file__).resolve().parent.parent
 PARAMS = ROOT / 'config' / 'params' / 'reference_dual_arm.yaml'
 ESTIMATOR = ['kalman']          # the node's estimator (--estimator)
+IMU_HZ = [0.0]                  # IMU rate [Hz] (--imu; 0: none, the node's use_imu off)
+IMU_FRAME = 'left_base_link'    # rigid on the reference robot's platform, off its axis
 ARMS = ('left', 'right')
 JOINTS = tuple(f'{arm}_{joint}' for arm in ARMS for joint in (
     'shoulder_pan_joint', 'shoulder_lift_joint', 'elbow_joint', 'wrist_1_joint',
@@ -121,6 +125,7 @@ def run_echo() -> int:
 
     node.create_subscription(JointState, 'joint_states', relay, INPUT_QOS)
     node.create_subscription(Odometry, 'odom', lambda msg: None, INPUT_QOS)
+    node.create_subscription(Imu, 'imu', lambda msg: None, INPUT_QOS)
     try:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -156,7 +161,8 @@ class Target:
             command = [sys.executable] + (['-m', 'cProfile', '-o', profile] if profile else [])
             command += ['-m', 'tosm_monitor.node', '--ros-args', '--params-file', str(PARAMS),
                         '-p', 'log_period:=0.0', '-p', 'markers_period:=0.0',
-                        '-p', f'estimator:={ESTIMATOR[0]}']
+                        '-p', f'estimator:={ESTIMATOR[0]}',
+                        '-p', f"use_imu:={'true' if IMU_HZ[0] else 'false'}"]
         self.log_path = Path(log_dir) / f'{name}.log'
         self._log = open(self.log_path, 'wb')
         self.process = subprocess.Popen(command, cwd=ROOT, env=dict(os.environ),
@@ -267,7 +273,7 @@ class Receiver:
 
 
 class Publisher:
-    """Publish JointState at a fixed rate and Odometry at 100 Hz from the calling thread."""
+    """Publish JointState at a fixed rate, Odometry at 100 Hz (and Imu) from this thread."""
 
     def __init__(self, context):
         self.node = rclpy.create_node('tosm_latency_publisher', context=context,
@@ -284,6 +290,13 @@ class Publisher:
         self.odom.child_frame_id = 'base_link'
         self.odom.twist.twist.linear.x = 0.2
         self.odom.twist.twist.angular.z = 0.1
+        self.imu_pub = self.node.create_publisher(Imu, 'imu', PUBLISH_QOS,
+                                                  event_callbacks=quiet)
+        self.imu = Imu()
+        self.imu.header.frame_id = IMU_FRAME
+        self.imu.orientation.w = 1.0
+        self.imu.angular_velocity.z = 0.1
+        self.imu.linear_acceleration.z = 9.81
         rng = np.random.default_rng(0)
         self._q0 = rng.uniform(-1.0, 1.0, len(JOINTS))
         self._amplitude = rng.uniform(0.1, 0.5, len(JOINTS))
@@ -306,6 +319,8 @@ class Publisher:
         period = 1.0 / rate
         period_ns = round(1e9 / rate)
         odom_every = max(1, round(rate / ODOM_HZ))
+        imu_every = max(1, round(rate / IMU_HZ[0])) if IMU_HZ[0] else 0
+        imu, imu_header, imu_publish = self.imu, self.imu.header, self.imu_pub.publish
         publish_t = np.full(count, np.nan)
         joint, odom = self.joint, self.odom
         header, odom_header = joint.header, odom.header
@@ -330,6 +345,11 @@ class Publisher:
             if k % odom_every == 0:
                 odom_header.stamp.sec, odom_header.stamp.nanosec = sec, nanosec
                 odom_publish(odom)
+            if imu_every and k % imu_every == 0:
+                imu_header.stamp.sec, imu_header.stamp.nanosec = sec, nanosec
+                # a vibration-like wobble of 0.02 m/s², the realistic IMU's σ
+                imu.linear_acceleration.x = 0.02 * math.sin(1.7 * k)
+                imu_publish(imu)
             phase = omega * (k * period)
             joint.position = (q0 + amplitude * np.sin(phase)).tolist()
             joint.velocity = (amplitude * omega * np.cos(phase)).tolist()
@@ -372,6 +392,7 @@ def wait_for_graph(publisher: Publisher, receiver: Receiver, target: Target,
             raise RuntimeError(f'{target.name} exited early:\n{target.log_tail()}')
         if (publisher.joint_pub.get_subscription_count() >= 1
                 and publisher.odom_pub.get_subscription_count() >= 1
+                and (not IMU_HZ[0] or publisher.imu_pub.get_subscription_count() >= 1)
                 and receiver.margin_sub.get_publisher_count() >= 1
                 and receiver.zmp_sub.get_publisher_count() >= 1
                 and all(s.get_publisher_count() >= 1 for s in receiver.other_subs)):
@@ -617,6 +638,9 @@ def main(argv=None) -> int:
                         help="the node's estimator (default: %(default)s, the node's default)")
     parser.add_argument('--rates', type=float, nargs='+', default=[500.0, 1000.0],
                         help='JointState rates [Hz]')
+    parser.add_argument('--imu', type=float, default=0.0, metavar='HZ',
+                        help='also publish sensor_msgs/Imu at HZ and run the node with '
+                        "use_imu (default 0: no IMU, the node's default)")
     parser.add_argument('--seconds', type=float, default=10.0,
                         help='measurement window per rate [s]')
     parser.add_argument('--soak', action='store_true',
@@ -638,6 +662,7 @@ def main(argv=None) -> int:
     parser.add_argument('--echo', action='store_true', help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     ESTIMATOR[0] = args.estimator
+    IMU_HZ[0] = args.imu
     if args.echo:
         return run_echo()
 
@@ -688,8 +713,9 @@ def main(argv=None) -> int:
         header = (f"{'target':<14}{'rate':>7}{'s':>6}{'inputs':>8}{'out [%]':>8}{'skip':>6}"
                   f"{'p50 ms':>8}{'p99 ms':>8}{'max ms':>8}{'zmp p99':>9}{'CPU %':>7}"
                   f"{'bench':>7}{'other':>7}{'RSS MB':>8}{'ΔRSS':>8}{'pub Hz':>9}{'drop':>6}")
-        print(f'JointState publish -> ~/margin received, separate processes '
-              f'(python {platform.python_version()}, {os.cpu_count()} CPUs, RMW '
+        print('JointState publish -> ~/margin received, separate processes, '
+              + (f'IMU at {args.imu:g} Hz in {IMU_FRAME} (use_imu on), ' if args.imu else '')
+              + f'(python {platform.python_version()}, {os.cpu_count()} CPUs, RMW '
               f"{os.environ.get('RMW_IMPLEMENTATION', 'default')}, domain "
               f"{os.environ['ROS_DOMAIN_ID']}); echo = baseline relay; CPU % of one core: "
               'target process, bench process, other processes on the host')
@@ -727,7 +753,8 @@ def main(argv=None) -> int:
             stats.sort_stats('tottime').print_stats(25)
             stats.sort_stats('cumulative').print_stats(40)
     print(json.dumps({'benchmark': 'latency', 'rates': args.rates, 'seconds': args.seconds,
-                      'warmup_s': WARMUP_S, 'odom_hz': ODOM_HZ, 'joints': len(JOINTS),
+                      'warmup_s': WARMUP_S, 'odom_hz': ODOM_HZ, 'imu_hz': args.imu,
+                      'imu_frame': IMU_FRAME if args.imu else None, 'joints': len(JOINTS),
                       'cpus': os.cpu_count(), 'results': rows, 'targets': targets}))
     return 0
 

@@ -94,15 +94,18 @@ def test_a_gyro_bias_is_estimated_not_read_as_rotation():
 
 
 def _turn(gyro_sigma: float, noise: PlatformNoise = PlatformNoise(), jerk: float = 20.0,
-          start: float = 2.0, seed: int = 0) -> np.ndarray:
+          start: float = 2.0, seed: int = 0, speed: float = 0.0,
+          position=(0.0, 0.0, 0.0)) -> np.ndarray:
     """
-    Stand still, then turn from rest at a constant yaw jerk from ``start`` [s].
+    Drive straight at ``speed`` [m/s], then turn at a constant yaw jerk from ``start`` [s].
 
-    Returns rows (t, true α_z, estimated α_z) at every IMU sample once the filter is ready;
-    odometry at 50 Hz (σ 0.005), an accelerometer of σ 0.02 at rest.
+    The IMU at ``position`` in B (axes as B's): its specific force holds ω̇ × p, ω × (ω × p)
+    and ω × v.  Returns rows (t, true α_z, estimated α_z, estimated v̇_x) at every IMU sample
+    once the filter is ready; odometry at 50 Hz (σ 0.005), an accelerometer of σ 0.02.
     """
     rng = np.random.default_rng(seed)
     estimator = PlatformEstimator(noise, G)
+    px, py, _ = position
     rows = []
     for k in range(int((start + 0.5) * 200)):
         ns = 10 ** 9 + k * 5_000_000
@@ -110,11 +113,17 @@ def _turn(gyro_sigma: float, noise: PlatformNoise = PlatformNoise(), jerk: float
         s = max(t - start, 0.0)
         rate, alpha = jerk * s * s / 2.0, jerk * s
         if k % 4 == 0:
-            estimator.odometry(ns, np.array([0, 0, 0, 0, 0, rate]) + 0.005 * rng.normal(size=6))
+            estimator.odometry(ns, np.array([speed, 0, 0, 0, 0, rate])
+                               + 0.005 * rng.normal(size=6))
         gyro = np.array([0.0, 0.0, rate]) + gyro_sigma * rng.normal(size=3)
-        estimator.imu(ns, EYE, ORIGIN, G, gyro, -G + 0.02 * rng.normal(size=3))
+        # v = (speed, 0, 0) and ω = (0, 0, rate) in B, v̇ = 0
+        force = np.array([-alpha * py - rate * rate * px,
+                          alpha * px - rate * rate * py + rate * speed, 0.0])
+        estimator.imu(ns, EYE, np.array(position, dtype=float), G, gyro,
+                      force - G + 0.02 * rng.normal(size=3))
         if estimator.ready:
-            rows.append((t, alpha, estimator.state_at(ns)[1][5]))
+            accel = estimator.state_at(ns)[1]
+            rows.append((t, alpha, accel[5], accel[0]))
     return np.array(rows)
 
 
@@ -134,6 +143,28 @@ def test_the_cruising_model_quiets_a_still_platform_without_slowing_a_turn():
     one_still, one_turning = _still_and_turning(_turn(0.002, PlatformNoise(quiet_ratio=1.0)))
     assert still < 0.5 * one_still                  # measured: 0.015 vs 0.058 rad/s²
     assert turning < 1.2 * one_turning              # measured: the same 0.33 rad/s²
+
+
+def test_an_imu_off_the_yaw_axis_sees_a_turn_through_its_lever_arm():
+    """
+    The accelerometer 0.4 m off the axis measures v̇ + ω̇ × p: a turn's onset shows in it.
+
+    Estimated jointly (one covariance, the lever arm in the measurement), the yaw
+    acceleration is caught sooner than from the gyro alone (the IMU on the axis), and it is
+    not read as a linear acceleration.  Over seeds 0-4, in the first 150 ms of the turn:
+    max |α_z error| 0.29 against 0.44 rad/s² on the axis (ω̇ × p taken from the estimate,
+    as until 2026-12-24: 0.47 both), max |v̇_x| 0.12 m/s² (then 0.20).
+    """
+    alpha_off, alpha_on, linear = [], [], []
+    for seed in range(5):
+        for position, errors in (((0.0, 0.4, 0.3), alpha_off), ((0.0, 0.0, 0.3), alpha_on)):
+            rows = _turn(0.002, seed=seed, speed=1.0, position=position)
+            onset = rows[(rows[:, 0] >= 2.0) & (rows[:, 0] < 2.15)]
+            errors.append(np.abs(onset[:, 2] - onset[:, 1]).max())
+            if position[1]:
+                linear.append(np.abs(onset[:, 3]).max())
+    assert np.mean(alpha_off) < 0.85 * np.mean(alpha_on)
+    assert np.mean(linear) < 0.16
 
 
 def test_a_gyro_better_than_its_datasheet_is_weighed_by_its_measured_noise():

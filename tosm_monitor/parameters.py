@@ -149,7 +149,7 @@ PARAMETERS: Dict[str, ParameterSpec] = {
         1e4, "process noise of the platform's linear jerk rate while it manoeuvres [m²/s⁷]",
         True, (1e-9, 1e15)),
     'kalman.platform_angular_psd': ParameterSpec(
-        3e2, "process noise of the platform's yaw jerk rate while it manoeuvres [rad²/s⁷]",
+        3e3, "process noise of the platform's yaw jerk rate while it manoeuvres [rad²/s⁷]",
         True, (1e-9, 1e15)),
     'kalman.platform_tilt_psd': ParameterSpec(
         10.0, "process noise of the platform's roll and pitch jerk rates while it manoeuvres "

@@ -1,27 +1,29 @@
 """
 Platform motion from wheel odometry and an IMU: a Kalman filter on the base twist.
 
-Model (README R9k).  State, per component c of the twist [v; ω] in the base frame B
-(REP-103; Pinocchio's convention: the spatial acceleration is the time derivative of these
-components), x_c = [ν, ν̇, ν̈] [m/s, m/s², m/s³ or rad/s, rad/s², rad/s³], driven by white
-noise of spectral density S on ν⃛ — the constant-jerk model of ``kalman`` one order down —
-in two models mixed by an interacting multiple model filter (``_Modes``): manoeuvring
-(S = ``linear_psd``, ``angular_psd``, ``tilt_psd``) and cruising (``quiet_ratio`` × S), each
-component weighed between them by how well each predicted its samples.  Measurements, each
-at its own rate:
+Model (README R9k).  State: per component c of the twist [v; ω] in the base frame B (REP-103;
+Pinocchio's convention: the spatial acceleration is the time derivative of these components)
+x_c = [ν, ν̇, ν̈, b] [m/s, m/s², m/s³ or rad/s, rad/s², rad/s³; b the bias of the sensor that
+measures the component], ν driven by white noise of spectral density S on ν⃛ — the
+constant-jerk model of ``kalman`` one order down — with one covariance over all 24 states.
+Eight motion models are mixed by an interacting multiple model filter (``_Modes``): each of
+three mode groups (v_x; v_y, v_z, ω_x, ω_y; ω_z) manoeuvring (S = ``linear_psd`` for v,
+``tilt_psd`` for ω_x, ω_y, ``angular_psd`` for ω_z) or cruising (``quiet_ratio`` × S),
+weighed by how well each predicted the samples.  Measurements, each at its own rate:
 
 * odometry twist: ν (all six components; σ ``odom_linear``, ``odom_angular``), never
   differentiated raw;
-* IMU gyro: ω_B + b_g = R_BI ω_I (σ ``gyro``), b_g its bias, a fourth state of each angular
-  component (prior σ ``gyro_bias_prior``, random walk ``gyro_bias_walk``);
+* IMU gyro: ω_B + b_g = R_BI ω_I (σ ``gyro``), b_g the gyro's bias (prior σ
+  ``gyro_bias_prior``, random walk ``gyro_bias_walk``);
 * IMU accelerometer: the specific force f_I at the IMU point p gives the spatial linear
-  acceleration of B's origin plus the accelerometer bias b (in B),
-  v̇ + b = R_BI f_I + g_B - ω̇ × p - ω × (ω × p) - ω × v
-  (σ ``accel``, plus the uncertainty of the estimate's ω̇ × p), with ω, ω̇, v the filter's
-  current estimates (after the gyro update).  The bias is a fourth state of each linear
-  component (prior σ ``bias_prior``, a random walk of density ``bias_walk``): odometry's
-  velocity and the integrated accelerations disagree by exactly it, so it is estimated all
-  the time, moving or still.
+  acceleration of B's origin, the angular acceleration through the lever arm and the
+  accelerometer bias b (in B),
+  v̇ + ω̇ × p + b = R_BI f_I + g_B - ω × (ω × p) - ω × v
+  (σ ``accel``), with ω and v the filter's current estimates (after the gyro update): one
+  measurement of linear and angular acceleration together, so a yaw acceleration seen 0.4
+  m off the axis is not read as a linear one.  The bias (prior σ ``bias_prior``, a random
+  walk of density ``bias_walk``): odometry's velocity and the integrated accelerations
+  disagree by exactly it, so it is estimated all the time, moving or still.
 
 The IMU's noise is measured from its samples (``_MeasuredNoise``: vibration of its mount, or a
 sensor better than its datasheet) and weighs it instead of the datasheet's ``accel`` /
@@ -37,7 +39,7 @@ mean of the n orientations so far, not the first alone).
 Between measurements the state is predicted: the estimate at a joint state's stamp is
 F(t - t_e) x_e from the latest measurement t_e (the jerk carried for at most the mean interval
 between measurements), so odometry at 10 Hz and an IMU at 30 Hz still give a platform state
-for every joint state.  Each component has its own covariance and model probabilities.
+for every joint state.
 """
 
 from __future__ import annotations
@@ -110,7 +112,7 @@ class PlatformNoise:
     accel: float = 0.02
     gyro: float = 0.002
     linear_psd: float = 1e4
-    angular_psd: float = 3e2
+    angular_psd: float = 3e3
     tilt_psd: float = 10.0
     gravity_time_constant: float = 0.5
     bias_prior: float = 0.1
@@ -166,140 +168,200 @@ def _process_noise(t, psd):
 _GROUP_OF = np.array([0, 0, 0, 1, 1, 2])
 
 
+# The state vector: row r (ν, ν̇, ν̈, the bias of the sensor that measures the component) of
+# component c of the twist (v_x, v_y, v_z, ω_x, ω_y, ω_z) at index 4 c + r.
+_SIZE = 24
+_ROWS = 4
+_RATE_ROWS = np.arange(6) * _ROWS + 1              # the ν̇ of each component
+_JERK_ROWS = _RATE_ROWS + 1                        # and its ν̈
+# The motion models: each mode group — v_x; the motions a base on its wheels makes only when
+# it slips, tips or its ground or suspension moves (v_y, v_z, ω_x, ω_y: a differential or
+# Ackermann drive has no lateral wheel motion); the yaw rate ω_z — manoeuvring (its bit set,
+# the first group the highest bit) or cruising.
+_MODE_GROUP_OF = np.array([0, 1, 1, 1, 1, 2])
+_MODE_GROUPS = 3
+_MODELS = 2 ** _MODE_GROUPS
+_ALL_MANOEUVRING = _MODELS - 1
+_MANOEUVRING = np.array([[(m >> (_MODE_GROUPS - 1 - g)) & 1 for g in range(_MODE_GROUPS)]
+                         for m in range(_MODELS)])
+
+
+def _measurement_matrix(pairs) -> np.ndarray:
+    """Return H (k, 24) of k measured sums, each a list of (component, row, coefficient)."""
+    h = np.zeros((len(pairs), _SIZE))
+    for i, terms in enumerate(pairs):
+        for component, row, coefficient in terms:
+            h[i, component * _ROWS + row] += coefficient
+    return h
+
+
+_ODOMETRY_H = _measurement_matrix([[(c, 0, 1.0)] for c in range(6)])            # ν
+_GYRO_H = _measurement_matrix([[(c, 0, 1.0), (c, 3, 1.0)] for c in (3, 4, 5)])   # ω + b_g
+
+
+def _accelerometer_h(position: np.ndarray) -> np.ndarray:
+    """Return H (3, 24) of v̇ + b + ω̇ × p, p the IMU's position in B [m]."""
+    px, py, pz = position.tolist()
+    arm = ((0.0, pz, -py), (-pz, 0.0, px), (py, -px, 0.0))       # ω̇ × p = arm @ ω̇
+    return _measurement_matrix([[(i, 1, 1.0), (i, 3, 1.0)]
+                                + [(3 + j, 1, arm[i][j]) for j in range(3) if arm[i][j]]
+                                for i in range(3)])
+
+
+def _propagated(f: np.ndarray, xs: np.ndarray, ps: np.ndarray, q: np.ndarray
+                ) -> Tuple[np.ndarray, np.ndarray]:
+    """Return F x and F P Fᵀ + Q of states (M, 24) and covariances (M, 24, 24), F (24, 24)."""
+    return xs @ f.T, f @ ps @ f.T + q
+
+
 class _Modes:
     """
-    The filter's state and covariances: two motion models per component, mixed (IMM).
+    The filter's state and covariance: eight motion models, mixed (IMM).
 
-    Every component c of the twist has a state in each model m: ``xs`` (2, 4, 6), rows ν, ν̇,
-    ν̈ and the bias of the sensor that measures the component (the accelerometer's for v,
-    the gyro's for ω), and a covariance ``ps`` (2, 6, 4, 4).  Model 0 is the platform
-    cruising (its jerk changes slowly: ``quiet_ratio`` × the PSD), model 1 manoeuvring
-    (the full PSD).  The interacting multiple model filter (Blom & Bar-Shalom 1988) mixes
-    them before each sample by the Markov switching probabilities (mean stays
-    ``quiet_time``, ``manoeuvre_time``), runs both, and weighs them by how well each
-    predicted the sample (``mu`` (2, 6)).  ``x`` (4, 6) is the combined estimate, ``p``
-    (6, 4, 4) its covariance and ``prior`` the covariance before the latest sample.
+    One state of all six components (``_SIZE`` = 24: rows ν, ν̇, ν̈ and the bias of the
+    sensor that measures the component, the accelerometer's for v, the gyro's for ω) with one
+    covariance across them.  The accelerometer measures v̇ + ω̇ × p, linear and angular
+    accelerations together (``_accelerometer_h``): it informs both, and the covariance keeps
+    what it leaves ambiguous, so a yaw acceleration seen through the IMU's lever arm is not
+    read as a linear one, and the gyro and the odometry settle the rest.
 
-    Until ``unpin`` (the first IMU sample) the manoeuvring model alone runs: odometry's
-    velocities at 10-50 Hz, with their noise, hardly tell the models apart (a braking
-    onset's lag in acceleration shows as millimetres per second), so the cruising model's
-    narrower prediction would win and lag every manoeuvre; the IMU's accelerometer and gyro
-    see the difference within samples.
-    Written out for two models and all components at once: no maintained numpy library
-    offers an IMM of many small filters (filterpy's runs one filter object per model and
-    component, ~20 numpy calls per filter and sample).
+    Each mode group (``_MODE_GROUP_OF``: v_x; v_y, v_z, ω_x and ω_y; ω_z) is cruising (its
+    jerk changes slowly: ``quiet_ratio`` × its PSD) or manoeuvring (the full PSD); the
+    eight models are the combinations, model m with the groups of ``_MANOEUVRING[m]``
+    manoeuvring.  The interacting multiple model filter (Blom & Bar-Shalom 1988) mixes them
+    before each sample by the groups' Markov switching probabilities (mean stays
+    ``quiet_time``, ``manoeuvre_time``, each group on its own), runs all, and weighs them by
+    how well each predicted the sample (``mu``).  v_x has a group of its own: in a model in
+    which it could manoeuvre only with v_y (and v_z) their broader prediction is paid for at
+    every sample, so a braking onset was read as a yaw acceleration through the IMU's lever
+    arm (measured: realistic max 4.5% instead of 2.6% of TOM_norm on the reference base).  An
+    omnidirectional base's v_y manoeuvres: its roll and pitch then share that agility.
+
+    ``xs`` (M, 24) and ``ps`` (M, 24, 24) are the active models' states and covariances
+    (``active``: their indices), ``x`` (4, 6) the combined estimate by row and component,
+    ``p`` (6, 4, 4) each component's block of its covariance and ``prior`` the same before
+    the latest sample.  Until ``unpin`` (the first IMU sample) the all-manoeuvring model
+    alone runs (M = 1): odometry's velocities at 10-50 Hz, with their noise, hardly tell the
+    models apart (a braking onset's lag in acceleration shows as millimetres per second), so
+    a cruising model's narrower prediction would win and lag every manoeuvre; the IMU's
+    accelerometer and gyro see the difference within samples.
+    Written out for all models at once: no maintained numpy library offers an IMM (filterpy's
+    runs one filter object per model, ~20 numpy calls per model and sample).
     """
 
     def __init__(self, noise: 'PlatformNoise'):
         group_psd = np.array([noise.linear_psd, noise.tilt_psd, noise.angular_psd])
-        psd = group_psd[_GROUP_OF]
-        self.psd = np.stack([psd * noise.quiet_ratio, psd])                     # (2, 6)
+        quiet = np.array([noise.quiet_ratio, 1.0])
+        self.psd = quiet[_MANOEUVRING[:, _MODE_GROUP_OF]] * group_psd[_GROUP_OF]   # (8, 6)
         self.bias_prior = np.array([noise.bias_prior] * 3 + [noise.gyro_bias_prior] * 3)
         walk = np.array([noise.bias_walk] * 3 + [noise.gyro_bias_walk] * 3)
-        # Q(t) = factor · t^power per model and component; the biases' random walk: walk · t
-        self._q_factor = np.zeros((2, 6, 4, 4))
-        self._q_factor[:, :, :3, :3] = self.psd[:, :, None, None] * _Q_FACTOR
-        self._q_factor[:, :, 3, 3] = walk
-        self._q_power = np.zeros((4, 4))
-        self._q_power[:3, :3] = _Q_POWER
-        self._q_power[3, 3] = 1.0
+        # Q(t) = factor · t^power per model, block-diagonal; the biases' random walk: walk · t
+        power = np.zeros((_ROWS, _ROWS))
+        power[:3, :3] = _Q_POWER
+        power[3, 3] = 1.0
+        self._q_factor = np.zeros((_MODELS, _SIZE, _SIZE))
+        self._q_power = np.zeros((_SIZE, _SIZE))
+        for c in range(6):
+            block = slice(_ROWS * c, _ROWS * (c + 1))
+            self._q_factor[:, block, block][:, :3, :3] = (self.psd[:, c, None, None]
+                                                          * _Q_FACTOR)
+            self._q_factor[:, block, block][:, 3, 3] = walk[c]
+            self._q_power[block, block] = power
         self._rates = (1.0 / noise.quiet_time, 1.0 / noise.manoeuvre_time)
-        self.xs = np.zeros((2, 4, 6))
-        self.ps = np.stack([self._p0(np.full(6, 1e2))] * 2)
-        self.mu = np.array([np.zeros(6), np.ones(6)])
-        self.pinned = True
+        self.active = slice(_ALL_MANOEUVRING, _MODELS)
+        self.xs = np.zeros((1, _SIZE))
+        self.ps = self._p0(np.full(6, 1e2))[None]
+        self.mu = np.ones(1)
         self._prior: Optional[tuple] = None            # (xs, ps, mu) before the latest sample
         self._cached_t = -1.0
-        self._cached: Tuple[np.ndarray, np.ndarray] = (np.eye(4), np.zeros((2, 6, 4, 4)))
+        self._cached: Tuple[np.ndarray, np.ndarray] = (np.eye(_SIZE), self._q_factor)
         self.started = False
+        self.coupled = False           # a measurement coupled the components (P not blocks)
+
+    @property
+    def pinned(self) -> bool:
+        """Return True while the all-manoeuvring model alone runs (before ``unpin``)."""
+        return len(self.mu) == 1
 
     def _p0(self, sigma: np.ndarray) -> np.ndarray:
-        p = np.zeros((6, 4, 4))
-        p[:, 0, 0] = sigma * sigma
-        p[:, 1, 1], p[:, 2, 2] = 1e4, 1e6
-        p[:, 3, 3] = self.bias_prior ** 2
-        return p
+        """Return the covariance (24, 24) of a start: ν to ``sigma``, the rest unknown."""
+        diagonal = np.empty((6, _ROWS))
+        diagonal[:, 0] = sigma * sigma
+        diagonal[:, 1], diagonal[:, 2] = 1e4, 1e6
+        diagonal[:, 3] = self.bias_prior ** 2
+        return np.diag(diagonal.ravel())
 
     @staticmethod
-    def _mixture(xs: np.ndarray, ps: np.ndarray, mu: np.ndarray) -> np.ndarray:
-        """Return the covariance (6, 4, 4) of the models' mixture (moment matched)."""
-        d = (xs[0] - xs[1]).T                                      # (6, 4)
-        w0, w1 = mu[:, :, None, None]
-        return w0 * ps[0] + w1 * ps[1] + (w0 * w1) * (d[:, :, None] * d[:, None, :])
+    def _blocks(xs: np.ndarray, ps: np.ndarray, mu: np.ndarray) -> np.ndarray:
+        """Return each component's block (6, 4, 4) of the models' mixture's covariance."""
+        if len(mu) == 1:
+            p = ps[0]
+        else:           # moment matched: Σ μ (P + (x - x̄)(x - x̄)ᵀ)
+            d = xs - mu @ xs
+            p = np.tensordot(mu, ps, axes=1) + (d.T * mu) @ d
+        blocks = p.reshape(6, _ROWS, 6, _ROWS)
+        return blocks[np.arange(6), :, np.arange(6), :]
 
     @property
     def x(self) -> np.ndarray:
-        """Return the combined estimate (4, 6)."""
-        if self.pinned:
-            return self.xs[1]
-        return self.mu[0] * self.xs[0] + self.mu[1] * self.xs[1]
+        """Return the combined estimate (4, 6): row r of component c at [r, c]."""
+        return (self.mu @ self.xs).reshape(6, _ROWS).T
 
     @property
     def p(self) -> np.ndarray:
-        """Return the combined estimate's covariance (6, 4, 4)."""
-        if self.pinned:
-            return self.ps[1]
-        return self._mixture(self.xs, self.ps, self.mu)
+        """Return each component's block (6, 4, 4) of the combined covariance."""
+        return self._blocks(self.xs, self.ps, self.mu)
 
     @property
     def prior(self) -> np.ndarray:
-        """Return the combined covariance before the latest sample (6, 4, 4)."""
-        if self._prior is None:
-            return self.p
-        return self._prior[1][1] if self.pinned else self._mixture(*self._prior)
+        """Return the blocks (6, 4, 4) of the combined covariance before the latest sample."""
+        return self.p if self._prior is None else self._blocks(*self._prior)
 
     def rate_variance(self) -> np.ndarray:
-        """Return the combined variance of each component's ν̇ (6,), the diagonal of ``p``."""
-        if self.pinned:
-            return self.ps[1, :, 1, 1]
-        d = self.xs[0, 1] - self.xs[1, 1]
-        mu0, mu1 = self.mu
-        return mu0 * self.ps[0, :, 1, 1] + mu1 * self.ps[1, :, 1, 1] + mu0 * mu1 * d * d
+        """Return the combined variance of each component's ν̇ (6,)."""
+        rates = self.xs[:, _RATE_ROWS]
+        d = rates - self.mu @ rates
+        return self.mu @ (self.ps[:, _RATE_ROWS, _RATE_ROWS] + d * d)
 
     @property
     def effective_psd(self) -> np.ndarray:
         """Return the models' process noise weighed by their probabilities, per component."""
-        return (self.mu * self.psd).sum(axis=0)
+        return self.mu @ self.psd[self.active]
 
     def unpin(self) -> None:
-        """Let the cruising model take part (from a sample that sees accelerations)."""
-        if self.pinned:                   # the cruising model starts from the estimate so far
-            self.pinned = False
-            self.mu = np.full((2, 6), 0.5)
-            self.xs = np.stack([self.xs[1], self.xs[1]])
-            self.ps = np.stack([self.ps[1], self.ps[1]])
+        """Let the cruising models take part (from a sample that sees accelerations)."""
+        if self.pinned:                   # they start from the estimate so far
+            self.active = slice(0, _MODELS)
+            self.mu = np.full(_MODELS, 1.0 / _MODELS)
+            self.xs = np.repeat(self.xs, _MODELS, axis=0)
+            self.ps = np.repeat(self.ps, _MODELS, axis=0)
+
+    def _switching(self, t: float) -> np.ndarray:
+        """Return P(model j after t | model i before) [i, j]: each group switches on its own."""
+        a = -math.expm1(-t * self._rates[0])          # cruise -> manoeuvre
+        b = -math.expm1(-t * self._rates[1])          # manoeuvre -> cruise
+        group = np.array([[1.0 - a, a], [b, 1.0 - b]])
+        switching = group
+        for _ in range(_MODE_GROUPS - 1):             # the Kronecker product of the groups'
+            n = 2 * len(switching)
+            switching = (switching[:, None, :, None] * group[None, :, None, :]).reshape(n, n)
+        return switching
 
     def predict(self, t: float) -> None:
-        if t > 0.0 and self.started and self.pinned:      # the manoeuvring model alone
+        if t > 0.0 and self.started:
             f, q = self._propagation(t)
-            xs, ps = self.xs.copy(), self.ps.copy()
-            xs[1] = f @ xs[1]
-            ps[1] = f @ ps[1] @ f.T + q[1]
-            self.xs, self.ps = xs, ps
-        elif t > 0.0 and self.started:
-            # mixing: P(model j now | model i before) over t, Markov switching
-            a = -math.expm1(-t * self._rates[0])          # cruise -> manoeuvre
-            b = -math.expm1(-t * self._rates[1])          # manoeuvre -> cruise
-            mu0, mu1 = self.mu
-            c0 = (1.0 - a) * mu0 + b * mu1                # predicted model probabilities
-            c1 = 1.0 - c0
-            w00 = (1.0 - a) * mu0 / c0                    # weight of model 0 in model 0's mix
-            w01 = a * mu0 / c1                            # and in model 1's
-            w = np.empty((2, 6))
-            w[0], w[1] = w00, w01
-            mu = np.empty((2, 6))
-            mu[0], mu[1] = c0, c1
-            x1 = self.xs[1]
-            d = self.xs[0] - x1                           # (4, 6)
-            xs = x1 + w[:, None, :] * d                   # x_j = x1 + w_0j (x0 - x1)
-            dt = d.T
-            w4 = w[:, :, None, None]
-            ps = (self.ps[1] + w4 * (self.ps[0] - self.ps[1])
-                  + (w4 * (1.0 - w4)) * (dt[:, :, None] * dt[:, None, :]))
-            f, q = self._propagation(t)
-            self.xs = f @ xs
-            self.ps = f @ ps @ f.T + q
-            self.mu = mu
+            xs, ps = self.xs, self.ps
+            if not self.pinned:
+                # mixing: each model j starts from the mixture of the models it may come from
+                switching = self._switching(t)
+                c = self.mu @ switching                    # predicted model probabilities
+                w = self.mu[:, None] * switching / c       # w[i, j]: model i's share in j
+                mixed = w.T @ xs                           # (8, 24)
+                d = xs[None, :, :] - mixed[:, None, :]     # [j, i]: x_i - x_j
+                ps = (np.tensordot(w.T, ps, axes=1)
+                      + np.swapaxes(d * w.T[:, :, None], 1, 2) @ d)
+                xs, self.mu = mixed, c
+            self.xs, self.ps = _propagated(f, xs, ps, q[self.active])
         self._prior = (self.xs, self.ps, self.mu)
 
     def hold(self) -> None:
@@ -307,65 +369,84 @@ class _Modes:
         self._prior = (self.xs, self.ps, self.mu)
 
     def _propagation(self, t: float) -> Tuple[np.ndarray, np.ndarray]:
-        """Return F(t) (constant jerk; the bias stays) and Q(t) (2, 6, 4, 4), cached by t."""
+        """Return F(t) (24, 24: constant jerk, the biases stay) and Q(t) (8, 24, 24), cached."""
         if t != self._cached_t:
-            f = np.array([[1.0, t, t * t / 2.0, 0.0], [0.0, 1.0, t, 0.0],
-                          [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+            # dense: numpy's matmul of (M, 24, 24) stacks beats the block structure's
+            f = np.eye(_SIZE)
+            f[_JERK_ROWS - 2, _JERK_ROWS] = t * t / 2.0
+            f[_JERK_ROWS - 2, _JERK_ROWS - 1] = f[_JERK_ROWS - 1, _JERK_ROWS] = t
             self._cached = (f, self._q_factor * t ** self._q_power)
             self._cached_t = t
         return self._cached
 
-    def update(self, kind: '_Measurement', z: np.ndarray,
-               variance: Optional[np.ndarray] = None, dof: float = 0.0,
-               extra: float = 0.0) -> None:
-        """
-        Measure ``z``: the sum of the state rows ``kind.rows`` of ``kind``'s components.
+    def start(self, twist: np.ndarray, variance: np.ndarray) -> None:
+        """Start at the first odometry sample: ν = ``twist``, its variance per component."""
+        x = np.zeros((6, _ROWS))
+        x[:, 0] = twist
+        self.xs = np.repeat(x.reshape(1, _SIZE), len(self.mu), axis=0)
+        self.ps = np.repeat(self._p0(np.sqrt(variance))[None], len(self.mu), axis=0)
+        self._prior = None
+        self.started = True
+        self.coupled = False
 
-        ``variance``: the sensor's noise per group if not ``kind.variance``; ``extra`` a
-        Gaussian variance added to it.  ``dof`` > 0: the part of ``variance`` beyond
-        ``VIBRATION_FACTOR``² × ``kind.variance`` is Student-t with ``dof`` degrees of
-        freedom (``_robust_variance``); 0: all Gaussian.
+    def update(self, sensor: '_Sensor', z: np.ndarray, r: np.ndarray,
+               dof: float = 0.0, gaussian: Optional[np.ndarray] = None) -> None:
         """
-        if not self.started:               # the first odometry sample sets ν
-            if kind.rows == (0,) and kind.first == 0 and kind.last == 3:
-                x = np.zeros((4, 6))
-                x[0] = z
-                p = self._p0(np.sqrt(kind.variance[_GROUP_OF]))
-                self.xs = np.stack([x, x])
-                self.ps = np.stack([p, p])
-                self._prior = None
-                self.started = True
+        Measure ``z`` (k,) = H x + noise (``sensor.h`` (k, 24)), the noise's variance ``r`` (k,).
+
+        ``dof`` > 0: the part of ``r`` beyond ``gaussian`` (k,) is Student-t with ``dof``
+        degrees of freedom (``_robust_variance``, channel by channel); 0: all Gaussian.
+        """
+        if not self.started:
             return
-        cols = kind.columns
-        r = (kind.variance if variance is None else variance)[kind.groups] + extra
-        models = slice(1, 2) if self.pinned else slice(0, 2)   # pinned: the manoeuvring one
-        p = self.ps[models, cols]                        # (models, k, 4, 4)
-        x = self.xs[models][:, :, cols]                  # (models, 4, k)
-        if len(kind.rows) == 1:
-            row = kind.rows[0]
-            ph, hx = p[:, :, :, row], x[:, row]
-            s = ph[:, :, row] + r
-        else:                                            # h = Σ e_r over the rows
-            ph = p @ kind.h                              # (2, k, 4)
-            hx = kind.h @ x                              # (2, k)
-            s = ph @ kind.h + r
-        innovation = z - hx                              # (2, k)
-        if dof > 0.0:              # the part beyond the sensor's own noise: Student-t
-            gaussian = np.minimum(r, VIBRATION_FACTOR ** 2 * kind.variance[kind.groups] + extra)
-            s = s - r + _robust_variance(innovation * innovation, s - r, gaussian,
-                                         r - gaussian, dof)
-        xs, ps, mu = self.xs.copy(), self.ps.copy(), self.mu.copy()
-        xs[models, :, cols] = x + (ph * (innovation / s)[:, :, None]).transpose(0, 2, 1)
-        # (I - K h) P = P - (P h)(P h)ᵀ / s: the product commutes, so P stays symmetric
-        ps[models, cols] = p - (ph[:, :, :, None] * ph[:, :, None, :]) / s[:, :, None, None]
-        if self.pinned:
-            self.xs, self.ps = xs, ps
-            return
-        # model probabilities: each model's likelihood of the innovation
-        log_like = -0.5 * (innovation * innovation / s + np.log(s))
-        weighted = mu[:, cols] * np.exp(log_like - log_like.max(axis=0))
-        mu[:, cols] = weighted / weighted.sum(axis=0)
-        self.xs, self.ps, self.mu = xs, ps, mu
+        h = sensor.h
+        x, p = self.xs, self.ps                          # (M, 24), (M, 24, 24)
+        hp = h @ p                                       # (M, k, 24) = (P Hᵀ)ᵀ
+        hph = hp @ h.T                                   # (M, k, k)
+        innovation = z - x @ h.T                         # (M, k)
+        if dof > 0.0 and (r > gaussian).any():   # the noise beyond the sensor's: Student-t
+            a = np.diagonal(hph, axis1=1, axis2=2)
+            r = _robust_variance(innovation * innovation, a, np.minimum(r, gaussian),
+                                 r - np.minimum(r, gaussian), dof)
+        if sensor.separable and not self.coupled:
+            # Each channel measures one component, and no measurement has yet coupled them
+            # (P is block-diagonal): S is diagonal, each channel a scalar update.
+            s = np.diagonal(hph, axis1=1, axis2=2) + r   # (M, k)
+            weighed = innovation / s                     # S⁻¹ e
+            gain = np.swapaxes(hp, 1, 2) / s[:, None, :]
+        else:
+            self.coupled = True
+            s = hph + r[..., :, None] * _EYES[len(z)]    # (M, k, k)
+            # S⁻¹ [H P, e] in one solve: the gain's transpose, and the innovation weighed
+            solved = np.linalg.solve(s, np.concatenate([hp, innovation[..., None]], axis=2))
+            gain = np.swapaxes(solved[..., :-1], 1, 2)   # (M, 24, k)
+            weighed = solved[..., -1]
+        self.xs = x + (weighed[:, None, :] @ hp)[:, 0]  # x + K e = x + (H P)ᵀ S⁻¹ e
+        updated = p - gain @ hp
+        self.ps = 0.5 * (updated + np.swapaxes(updated, 1, 2))
+        if not self.pinned:      # model probabilities: each model's likelihood of the sample
+            log_det = (np.log(s).sum(axis=1) if s.ndim == 2 else np.linalg.slogdet(s)[1])
+            log_like = -0.5 * ((innovation * weighed).sum(axis=1) + log_det)
+            weighted = self.mu * np.exp(log_like - log_like.max())
+            self.mu = weighted / weighted.sum()
+
+
+class _Sensor(NamedTuple):
+    """A measurement's H (k, 24), and whether each of its channels sees one component only."""
+
+    h: np.ndarray
+    separable: bool
+
+    @classmethod
+    def of(cls, h: np.ndarray) -> '_Sensor':
+        components = [set(np.flatnonzero(row) // _ROWS) for row in h]
+        return cls(h, all(len(c) == 1 for c in components)
+                   and len(set.union(*components)) == len(components))
+
+
+_EYES = {k: np.eye(k) for k in (3, 6)}
+_ODOMETRY = _Sensor.of(_ODOMETRY_H)
+_GYRO = _Sensor.of(_GYRO_H)
 
 
 def _robust_variance(e2: np.ndarray, a: np.ndarray, gaussian: np.ndarray,
@@ -409,34 +490,26 @@ def _robust_variance(e2: np.ndarray, a: np.ndarray, gaussian: np.ndarray,
 
 class _Measurement(NamedTuple):
     """
-    What one kind of measurement sees.
+    The noise groups of what one sensor measures: the twist components ``columns``.
 
-    h = Σ e_r over ``rows`` of the state (``h``, (4,)), for the twist components ``columns``
-    (whole groups ``first`` to ``last`` - 1; ``groups`` each column's group from ``first``),
-    noise ``variance`` per group [(m/s)², (m/s²)² or (rad/s)²].
+    ``groups`` each column's noise group (linear, tilt, yaw) counted from the first one
+    measured, ``variance`` the datasheet's per group [(m/s)², (m/s²)² or (rad/s)²], ``starts``
+    each group's first column and ``counts`` its number of columns.
     """
 
-    rows: Tuple[int, ...]
-    columns: slice
-    first: int
-    last: int
     groups: np.ndarray
     variance: np.ndarray
-    starts: np.ndarray        # each group's first column
-    counts: np.ndarray        # and its number of columns
-    h: np.ndarray
+    starts: np.ndarray
+    counts: np.ndarray
 
     @classmethod
-    def of(cls, rows: Tuple[int, ...], columns: slice, sigma: Tuple[float, ...]
-           ) -> '_Measurement':
+    def of(cls, columns: slice, sigma: Tuple[float, float, float]) -> '_Measurement':
+        """Return the groups of ``columns``; ``sigma`` the σ of each of the three groups."""
         groups = _GROUP_OF[columns] - _GROUP_OF[columns][0]
         first, last = int(_GROUP_OF[columns][0]), int(_GROUP_OF[columns][-1]) + 1
         starts = np.flatnonzero(np.r_[True, groups[1:] != groups[:-1]])
         counts = np.diff(np.r_[starts, len(groups)]).astype(float)
-        h = np.zeros(4)
-        h[list(rows)] = 1.0
-        return cls(rows, columns, first, last, groups,
-                   np.array(sigma, dtype=float)[first:last] ** 2, starts, counts, h)
+        return cls(groups, np.array(sigma, dtype=float)[first:last] ** 2, starts, counts)
 
 
 class _MeasuredNoise:
@@ -561,12 +634,12 @@ class PlatformEstimator:
 
     def __init__(self, noise: PlatformNoise, gravity: np.ndarray, warmup: float = 0.05):
         self.noise = noise
-        # h, components and σ per group (linear, tilt, yaw) of each kind of measurement
-        self._odom_kind = _Measurement.of((0,), slice(0, 6), (
+        # σ per noise group (linear, tilt, yaw) of each sensor, and the components it measures
+        self._odom_kind = _Measurement.of(slice(0, 6), (
             noise.odom_linear, noise.odom_angular, noise.odom_angular))
-        self._gyro_noise = _MeasuredNoise(_Measurement.of((0, 3), slice(3, 6), (
+        self._gyro_noise = _MeasuredNoise(_Measurement.of(slice(3, 6), (
             0.0, noise.gyro, noise.gyro)), noise.imu_noise_window)
-        self._accel_noise = _MeasuredNoise(_Measurement.of((1, 3), slice(0, 3), (
+        self._accel_noise = _MeasuredNoise(_Measurement.of(slice(0, 3), (
             noise.accel, 0.0, 0.0)), noise.imu_noise_window)
         self.default_gravity = np.array(gravity, dtype=float)
         self.warmup = float(warmup)
@@ -623,7 +696,11 @@ class PlatformEstimator:
         """Measure the twist [v; ω] in B [m/s, rad/s] at ``ns`` (after the previous sample)."""
         twist = np.asarray(twist, dtype=float)
         self._advance(ns)
-        self._state.update(self._odom_kind, twist)
+        state, variance = self._state, self._odom_kind.variance[_GROUP_OF]
+        if state.started:
+            state.update(_ODOMETRY, twist, variance)
+        else:                                # the first odometry sample sets ν
+            state.start(twist, variance)
         if self._first_odom is None:
             self._first_odom = ns
         self._odom_count += 1
@@ -677,23 +754,22 @@ class PlatformEstimator:
         force = rotation @ specific_force
         accel_variance = self._accel_noise.variance(force)
         if gyro is not None:
+            kind = self._gyro_noise.kind
             rate = rotation @ gyro
-            gyro_variance = self._gyro_noise.variance(rate)     # (settled after it)
-            state.update(self._gyro_noise.kind, rate, gyro_variance,
-                         noise.imu_outlier_dof if self._gyro_noise.settled else 0.0)
+            gyro_variance = self._gyro_noise.variance(rate)[kind.groups]   # (settled after it)
+            state.update(_GYRO, rate, gyro_variance,
+                         noise.imu_outlier_dof if self._gyro_noise.settled else 0.0,
+                         VIBRATION_FACTOR ** 2 * kind.variance[kind.groups])
         x = state.x
-        omega, alpha, v = x[0, 3:], x[1, 3:], x[0, :3]
-        measured = (force + g_b - _cross(alpha, position)
-                    - _cross(omega, _cross(omega, position)) - _cross(omega, v))
-        # α × p is taken from the estimate: its uncertainty adds to the accelerometer's
-        # (var (α × p)_i = Σ_j C_ij² var α_j, C = -[p]×; the largest component: the three
-        # share one covariance), so an uncertain α (a run's start) is not read as v̇.
-        rate_variance = state.rate_variance()
-        tilt, yaw = float(rate_variance[3:5].max()), float(rate_variance[5])
-        px, py, pz = (position * position).tolist()
-        lever = max(pz * tilt + py * yaw, pz * tilt + px * yaw, (px + py) * tilt)
-        state.update(self._accel_noise.kind, measured, accel_variance,
-                     noise.imu_outlier_dof if self._accel_noise.settled else 0.0, lever)
+        omega, v = x[0, 3:], x[0, :3]
+        # v̇ + b + ω̇ × p: the specific force less gravity and the velocity terms (ω and v the
+        # estimate's, after the gyro); ω̇ × p is part of the measurement (``_accelerometer_h``)
+        measured = force + g_b - _cross(omega, _cross(omega, position)) - _cross(omega, v)
+        kind = self._accel_noise.kind
+        state.update(_Sensor(_accelerometer_h(position), False), measured,
+                     accel_variance[kind.groups],
+                     noise.imu_outlier_dof if self._accel_noise.settled else 0.0,
+                     VIBRATION_FACTOR ** 2 * kind.variance[kind.groups])
 
     @property
     def bias(self) -> np.ndarray:
@@ -766,9 +842,11 @@ class PlatformEstimator:
         ``snapshots`` are every sample's (with covariances), ``rows[k]`` the latest one
         before query k, ``ns`` [ns] counts from ``origin``.  Each query between samples e and
         e + 1 of one run gets F x_e + C (x̂_{e+1} - x⁻_{e+1}), C = P(t|e) F(t_{e+1} - t)ᵀ
-        (P⁻_{e+1})⁻¹ (P and P⁻ the models' mixture, Q(t) at their mixed process noise); after a
-        run's last sample, the smoothed state predicted as the filter predicts (``batch_state``:
-        the jerk carried for at most its horizon).  Not causal: for post-analysis only.
+        (P⁻_{e+1})⁻¹ (P and P⁻ each component's block of the models' mixture, Q(t) at their
+        mixed process noise: component by component, without the cross-covariances the
+        accelerometer's lever arm adds, which the 3 × 3 stacks keep cheap); after a run's last
+        sample, the smoothed state predicted as the filter predicts (``batch_state``: the jerk
+        carried for at most its horizon).  Not causal: for post-analysis only.
         """
         n = len(snapshots)
         times = snapshots[:, 0] * 1e-9
