@@ -98,6 +98,17 @@ def test_scoring_again_replaces_a_bag_s_partitions(tmp_path):
     assert len(_table(out, 'events')) == 0
 
 
+def test_a_bag_without_data_has_no_start_in_the_dataset(tmp_path):
+    """A bag that cannot be read has a row in the bags table, its times null (not 1677)."""
+    broken = tmp_path / 'broken.mcap'
+    broken.write_bytes(b'not a bag')
+    run = run_replay(tmp_path / 'out', broken)
+    assert run.code == replay.EXIT_ERROR
+    rows = _table(run.output, 'bags').to_pylist()
+    assert [(row['start'], row['end']) for row in rows] == [(None, None)]
+    assert rows[0]['errors']
+
+
 def test_a_long_time_series_is_written_as_several_part_files(tmp_path, monkeypatch, pooled):
     """Part files of a few row groups each (memory bounded): together the one file's rows."""
     monkeypatch.setattr(replay, '_CHUNK', 200)

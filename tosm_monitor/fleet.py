@@ -25,6 +25,7 @@ and the bags and the output folder at the same paths).
 from __future__ import annotations
 
 from datetime import datetime, timezone
+import math
 from pathlib import Path
 import shutil
 from typing import Any, Callable, Dict, List, Optional, Sequence
@@ -72,10 +73,14 @@ def _replace(fleet: Path, table: str, report: Dict[str, Any], bag: str) -> Path:
     return folder
 
 
-def _timestamps(seconds: Sequence[float]):
+def _timestamps(seconds: Sequence[Optional[float]]):
+    """Return UTC timestamps [ns] of times [s]; None or NaN (a bag without data) is null."""
     import pyarrow
-    ns = np.round(np.asarray(seconds, dtype=float) * 1e9).astype(np.int64)
-    return pyarrow.array(ns, pyarrow.timestamp('ns', tz='UTC'))
+    values = np.array([math.nan if t is None else t for t in seconds], dtype=float)
+    known = np.isfinite(values)
+    ns = np.zeros(len(values), dtype=np.int64)     # a NaN cast would be 1677-09-21
+    ns[known] = np.round(values[known] * 1e9).astype(np.int64)
+    return pyarrow.array(ns, pyarrow.timestamp('ns', tz='UTC'), mask=~known)
 
 
 def _timeseries_table(stamp_ns: np.ndarray, columns: Sequence[str], numbers: np.ndarray,
@@ -189,8 +194,7 @@ def write_bag_tables(fleet: Path, report: Dict[str, Any], bag: str) -> None:
                                 / 'part-0.parquet')
     start, end = report.get('start'), report.get('end')
     row = {'source': [report['bag']],
-           'start': _timestamps([start] if start is not None else [np.nan]),
-           'end': _timestamps([end] if end is not None else [np.nan]),
+           'start': _timestamps([start]), 'end': _timestamps([end]),
            'errors': ['; '.join(' '.join(e.split()) for e in report.get('errors', []))]}
     for key in _BAG_COLUMNS:
         row[key] = [report.get(key)]
