@@ -141,8 +141,8 @@ def test_the_cruising_model_quiets_a_still_platform_without_slowing_a_turn():
     # reads as angular acceleration while the base stands still
     still, turning = _still_and_turning(_turn(0.002))
     one_still, one_turning = _still_and_turning(_turn(0.002, PlatformNoise(quiet_ratio=1.0)))
-    assert still < 0.5 * one_still                  # measured: 0.015 vs 0.058 rad/s²
-    assert turning < 1.2 * one_turning              # measured: the same 0.33 rad/s²
+    assert still < 0.5 * one_still                  # measured: 0.024 vs 0.106 rad/s²
+    assert turning < 1.2 * one_turning              # measured: 0.21 vs 0.23 rad/s²
 
 
 def test_an_imu_off_the_yaw_axis_sees_a_turn_through_its_lever_arm():
@@ -165,6 +165,27 @@ def test_an_imu_off_the_yaw_axis_sees_a_turn_through_its_lever_arm():
                 linear.append(np.abs(onset[:, 3]).max())
     assert np.mean(alpha_off) < 0.85 * np.mean(alpha_on)
     assert np.mean(linear) < 0.16
+
+
+def test_the_models_outlive_a_long_gap_between_imu_samples():
+    """
+    Over a long gap each group's mode settles to the Markov chain's stationary shares.
+
+    A model of probability 0 (here set so) stays possible afterwards: with the switching
+    probabilities 1 - e^{-Δt/stay} of each mode on its own, both reached 1 after ~75 s, the
+    models swapped their probabilities, and one of 0 was divided by 0 (NaN).
+    """
+    estimator = PlatformEstimator(PlatformNoise(), G)
+    for k in range(400):
+        ns = 10 ** 9 + k * 5_000_000
+        if k % 4 == 0:
+            estimator.odometry(ns, np.zeros(6))
+        estimator.imu(ns, EYE, ORIGIN, G, np.zeros(3), -G)
+    estimator._state.mu = np.eye(len(estimator._state.mu))[0]     # all cruising, surely
+    estimator.imu(10 ** 9 + 120 * 10 ** 9, EYE, ORIGIN, G, np.zeros(3), -G)
+    assert estimator.finite and np.isfinite(estimator._state.mu).all()
+    estimator.odometry(10 ** 9 + 120 * 10 ** 9 + 20_000_000, np.zeros(6))
+    assert np.abs(estimator.state_at(10 ** 9 + 120 * 10 ** 9 + 20_000_000)[1]).max() < 0.1
 
 
 def test_a_gyro_better_than_its_datasheet_is_weighed_by_its_measured_noise():

@@ -78,12 +78,14 @@ class PlatformNoise:
         angular accelerations about the tip-over axes, where the robot's inertia is largest.
     quiet_ratio
         The same while it cruises, as a fraction of the manoeuvring PSD [-].  With an IMU
-        the filter runs both models and weighs them by how well each predicts the samples
-        (``_Modes``): quiet while the platform's acceleration changes slowly, agile at once
-        when it changes fast; from odometry alone the manoeuvring model runs alone.
+        the filter runs every combination of cruising and manoeuvring mode groups and weighs
+        them by how well each predicts the samples (``_Modes``): quiet while the platform's
+        acceleration changes slowly, agile at once when it changes fast; from odometry
+        alone the all-manoeuvring model runs alone.
     quiet_time, manoeuvre_time
-        Mean time the platform stays cruising, manoeuvring [s]: the switching probability
-        between the two models (1 - exp(-dt / time) over a step dt).
+        Mean time a mode group stays cruising, manoeuvring [s]: the rates 1 / time of a
+        two-state Markov chain, whose switching probabilities over a step dt
+        (``_Modes._switching``) each group's mode follows.
     gravity_time_constant
         Low-pass of the gravity direction [s].
     bias_prior
@@ -331,15 +333,29 @@ class _Modes:
     def unpin(self) -> None:
         """Let the cruising models take part (from a sample that sees accelerations)."""
         if self.pinned:                   # they start from the estimate so far
+            # mixing models that drift apart spreads cross-component covariance: from here
+            # on S is never assumed diagonal (the accelerometer couples them anyway)
+            self.coupled = True
             self.active = slice(0, _MODELS)
             self.mu = np.full(_MODELS, 1.0 / _MODELS)
             self.xs = np.repeat(self.xs, _MODELS, axis=0)
             self.ps = np.repeat(self.ps, _MODELS, axis=0)
 
     def _switching(self, t: float) -> np.ndarray:
-        """Return P(model j after t | model i before) [i, j]: each group switches on its own."""
-        a = -math.expm1(-t * self._rates[0])          # cruise -> manoeuvre
-        b = -math.expm1(-t * self._rates[1])          # manoeuvre -> cruise
+        """
+        Return P(model j after t | model i before) [i, j]: each group switches on its own.
+
+        A group's mode is a two-state Markov chain with rates λ_c = 1 / ``quiet_time`` (leaving
+        cruise), λ_m = 1 / ``manoeuvre_time``: over t it leaves cruise with probability
+        λ_c / (λ_c + λ_m) (1 - e^{-(λ_c + λ_m) t}), manoeuvre with λ_m / (λ_c + λ_m) (...),
+        both > 0 for t > 0 and at most the stationary shares (1 - e^{-t/stay} for each on its
+        own reached 1 after a long gap, and a model of probability 0 then divided by 0).
+        """
+        leave_cruise, leave_manoeuvre = self._rates
+        total = leave_cruise + leave_manoeuvre
+        settled = -math.expm1(-t * total)
+        a = leave_cruise / total * settled            # cruise -> manoeuvre
+        b = leave_manoeuvre / total * settled         # manoeuvre -> cruise
         group = np.array([[1.0 - a, a], [b, 1.0 - b]])
         switching = group
         for _ in range(_MODE_GROUPS - 1):             # the Kronecker product of the groups'
@@ -404,7 +420,8 @@ class _Modes:
         hp = h @ p                                       # (M, k, 24) = (P Hᵀ)ᵀ
         hph = hp @ h.T                                   # (M, k, k)
         innovation = z - x @ h.T                         # (M, k)
-        if dof > 0.0 and (r > gaussian).any():   # the noise beyond the sensor's: Student-t
+        if dof > 0.0 and gaussian is not None and (r > gaussian).any():
+            # the noise beyond the sensor's own: Student-t
             a = np.diagonal(hph, axis1=1, axis2=2)
             r = _robust_variance(innovation * innovation, a, np.minimum(r, gaussian),
                                  r - np.minimum(r, gaussian), dof)
@@ -642,6 +659,7 @@ class PlatformEstimator:
         self._accel_noise = _MeasuredNoise(_Measurement.of(slice(0, 3), (
             noise.accel, 0.0, 0.0)), noise.imu_noise_window)
         self.default_gravity = np.array(gravity, dtype=float)
+        self._accelerometers: dict = {}       # the accelerometer's H per IMU position
         self.warmup = float(warmup)
         self.origin: Optional[int] = None     # [ns] the first sample's stamp: snapshot times
         self.reset()
@@ -766,10 +784,20 @@ class PlatformEstimator:
         # estimate's, after the gyro); ω̇ × p is part of the measurement (``_accelerometer_h``)
         measured = force + g_b - _cross(omega, _cross(omega, position)) - _cross(omega, v)
         kind = self._accel_noise.kind
-        state.update(_Sensor(_accelerometer_h(position), False), measured,
+        state.update(self._accelerometer(position), measured,
                      accel_variance[kind.groups],
                      noise.imu_outlier_dof if self._accel_noise.settled else 0.0,
                      VIBRATION_FACTOR ** 2 * kind.variance[kind.groups])
+
+    def _accelerometer(self, position: np.ndarray) -> '_Sensor':
+        """Return the accelerometer's measurement at the IMU position p (cached by p)."""
+        key = tuple(position.tolist())
+        sensor = self._accelerometers.get(key)
+        if sensor is None:
+            if len(self._accelerometers) > 16:        # IMU frames are few: bound it anyway
+                self._accelerometers.clear()
+            sensor = self._accelerometers[key] = _Sensor(_accelerometer_h(position), False)
+        return sensor
 
     @property
     def bias(self) -> np.ndarray:
