@@ -8,7 +8,7 @@ temporary folder, then measures, in the same run:
 * the baseline: rosbags ``AnyReader`` reading and deserialising every message of the bag;
 * scoring: ``score_bag`` without the time series (reading, conversion, estimator, core,
   alarms, the summary JSON) — the figure the targets apply to;
-* ``score_bag`` with the time series too (``timeseries.csv``, 17 significant digits, and the
+* ``score_bag`` with the time series too (``timeseries.csv``, floats exact, and the
   Parquet partition), and with the Parquet alone (``--no-csv``);
 * ``score_bag`` with ``--smoother`` (the RTS smoother, post-analysis), without the time
   series: what it costs over the filter;

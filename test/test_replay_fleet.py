@@ -168,6 +168,29 @@ def _equivalent_runs(a, b, bags):
                 {k: v for k, v in y.items() if k not in skip}
 
 
+def test_the_csv_reads_the_same_without_pyarrow(tmp_path, monkeypatch):
+    """
+    timeseries.csv by pyarrow's writer and by Python's formatting: the same header and rows.
+
+    The texts of the floats differ (shortest round trip, %.17g); their values may not, and
+    the stamps, axes and alarm levels are the same text.
+    """
+    import dataclasses
+    config = replay.ReplayConfig(robot='auto', output=tmp_path / 'arrow', plot=False)
+    replay.score_bag(BRAKE, config)
+    monkeypatch.setattr(replay.fleet, 'available', lambda: False)
+    replay.score_bag(BRAKE, dataclasses.replace(config, output=tmp_path / 'python'))
+    arrow, python = ((tmp_path / out / BRAKE.name / 'timeseries.csv').read_text().splitlines()
+                     for out in ('arrow', 'python'))
+    assert arrow[0] == python[0] and len(arrow) == len(python) > 1000
+    for a, b in zip(arrow[1:], python[1:]):
+        a, b = a.split(','), b.split(',')
+        assert [a[0], a[2], a[3]] == [b[0], b[2], b[3]]     # stamp, axis, alarm
+        assert float(a[1]) == float(b[1])
+        np.testing.assert_array_equal(np.array(a[4:], dtype=float),
+                                      np.array(b[4:], dtype=float))
+
+
 def test_the_dask_engine_on_two_local_workers_gives_the_process_pool_s_results(
         tmp_path, pooled, bags):
     run = run_replay(tmp_path, *bags, '--engine', 'dask', '--jobs', '2')

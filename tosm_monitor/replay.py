@@ -879,6 +879,54 @@ def _add_limits(series: ScoredSeries, config: ReplayConfig, evaluator: Stability
                                   series.result.margins, phi_min, deceleration)
 
 
+class _CsvRows:
+    """
+    ``timeseries.csv``, written chunk by chunk: time, φ, critical axis, alarm, then floats.
+
+    With pyarrow, by its C++ CSV writer (2.5x faster than Python's formatting on a chunk of
+    the time series; its floats are the shortest that read back exactly), else by one format
+    string per row fed column lists (several times faster than csv.writer; %.17g, also read
+    back exactly).  Either way every float parses to the value computed.
+    """
+
+    def __init__(self, path: Path, columns: Sequence[str]):
+        self.columns = list(columns)
+        self._file = open(path, 'wb')
+        self._file.write((','.join(self.columns) + '\n').encode())
+        self._writer = None
+        self._arrow = fleet.available()
+
+    def write(self, times: List[str], numbers: np.ndarray, axes: List[int],
+              levels: List[str]) -> None:
+        """Append rows: stamps as text, the float columns (φ first), axes, alarm levels."""
+        if self._arrow:
+            import pyarrow
+            import pyarrow.csv
+            data = {self.columns[0]: pyarrow.array(times, pyarrow.string()),
+                    self.columns[1]: numbers[:, 0],
+                    self.columns[2]: pyarrow.array(axes, pyarrow.int64()),
+                    self.columns[3]: pyarrow.array(levels, pyarrow.string())}
+            data.update(zip(self.columns[4:], numbers[:, 1:].T))
+            table = pyarrow.table(data)
+            if self._writer is None:
+                self._writer = pyarrow.csv.CSVWriter(
+                    self._file, table.schema, write_options=pyarrow.csv.WriteOptions(
+                        include_header=False, quoting_style='none'))
+            self._writer.write_table(table)
+            return
+        row = ('%s,%.17g,%d,%s,' + ','.join(['%.17g'] * (numbers.shape[1] - 1)) + '\n')
+        values = [times, numbers[:, 0].tolist(), axes, levels] + [
+            column.tolist() for column in numbers[:, 1:].T]
+        self._file.write(''.join(map(row.__mod__, zip(*values))).encode())
+
+    def close(self) -> None:
+        """Flush and close the file."""
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+        self._file.close()
+
+
 class _TimeseriesFiles:
     """
     The time series files, written chunk by chunk.
@@ -922,8 +970,7 @@ class _TimeseriesFiles:
             self._started = True
             self.out.mkdir(parents=True, exist_ok=True)
             if self.csv:
-                self._csv = open(self.partial, 'w')
-                self._csv.write(','.join(columns) + '\n')
+                self._csv = _CsvRows(self.partial, columns)
             if fleet.available():
                 self._parquet = fleet.TimeseriesWriter(self.out, columns)
         if self._parquet is not None:
@@ -933,12 +980,7 @@ class _TimeseriesFiles:
         # The exact input stamps (float seconds lose ~100 ns at epoch scale).
         times = [f'{ns // 1_000_000_000}.{ns % 1_000_000_000:09d}' if ns is not None
                  else f'{t:.9f}' for t, ns in zip(series.stamp.tolist(), series.stamp_ns)]
-        # One format string per row, fed column lists: several times faster than csv.writer.
-        # %.17g: every float read back exactly.
-        row = ('%s,%.17g,%d,%s,' + ','.join(['%.17g'] * (numbers.shape[1] - 1)) + '\n')
-        values = [times, numbers[:, 0].tolist(), axes, levels] + [
-            column.tolist() for column in numbers[:, 1:].T]
-        self._csv.writelines(map(row.__mod__, zip(*values)))
+        self._csv.write(times, numbers, axes, levels)
 
     def finish(self, report: Dict[str, Any]) -> List[str]:
         """Place the files; return the outputs written (relative to the bag's folder)."""
