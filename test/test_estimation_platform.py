@@ -167,6 +167,24 @@ def test_an_imu_off_the_yaw_axis_sees_a_turn_through_its_lever_arm():
     assert np.mean(linear) < 0.16
 
 
+def test_slow_noisy_odometry_warms_the_filter_up():
+    """
+    10 Hz odometry of σ 0.03 m/s never knows v̇ to 1 m/s² (1.18 settled): ready once settled.
+
+    Before, ``ready`` waited for 1 m/s² alone, and such odometry (the Husky recording's,
+    configured as measured) gave no margin at all.
+    """
+    estimator = PlatformEstimator(PlatformNoise(odom_linear=0.03), G)
+    rng = np.random.default_rng(0)
+    readiness = []
+    for k in range(20):
+        estimator.odometry(10 ** 9 + k * 100_000_000, np.array([1.0, 0, 0, 0, 0, 0])
+                           + 0.03 * rng.normal(size=6) * np.array([1, 1, 1, 0, 0, 0]))
+        readiness.append(estimator.ready)
+    assert not readiness[0] and readiness[-1] and sum(readiness) >= 15
+    assert math.sqrt(float(estimator._state.rate_variance()[0])) > 1.0
+
+
 def test_the_models_outlive_a_long_gap_between_imu_samples():
     """
     Over a long gap each group's mode settles to the Markov chain's stationary shares.

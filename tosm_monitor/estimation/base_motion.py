@@ -53,6 +53,7 @@ import numpy as np
 __all__ = ['PlatformEstimator', 'PlatformNoise', 'PlatformState', 'SamplePeriod']
 
 READY_SIGMA = 1.0       # [m/s², rad/s²] σ of ν̇ below which the priors no longer rule it
+SETTLED_RATIO = 0.9     # [-] ν̇'s variance kept this much of itself over an odometry interval
 MEASURED_NOISE_FLOOR = 0.01   # [-] the IMU's measured σ is used down to this × the datasheet's
 VIBRATION_FACTOR = 3.0  # [-] measured IMU σ beyond this × the datasheet's: the mount's
 ROBUST_ITERATIONS = 3   # variational Bayes steps of the Student-t update (``_robust_variance``)
@@ -678,6 +679,8 @@ class PlatformEstimator:
         self._snapshots = 0
         self._started_before = False
         self._converged = False
+        self._rate_variance: Optional[np.ndarray] = None   # ν̇'s at the latest odometry sample
+        self._settled = np.zeros(6, dtype=bool)
         self._intervals = SamplePeriod()  # between measurements
 
     @property
@@ -685,16 +688,20 @@ class PlatformEstimator:
         """
         Return True once odometry has warmed the filter up.
 
-        Two odometry samples, ``warmup`` since the first, and the accelerations known to
-        ``READY_SIGMA`` (1 σ of every group's ν̇): a run's first estimates, from a few samples
-        and the priors, are not margins.
+        Two odometry samples, ``warmup`` since the first, and every component's acceleration
+        known to ``READY_SIGMA`` (1 σ of ν̇) or settled: its variance kept ``SETTLED_RATIO`` of
+        itself over the latest odometry interval (the priors, which it sheds by orders of
+        magnitude per sample while they rule, no longer do: the sensors' noise does; slow,
+        noisy odometry may never know ν̇ to 1 m/s², and gave no margin at all).  A run's first
+        estimates, from a few samples and the priors, are not margins.
         """
         if not (self._odom_count >= 2 and self._ns is not None
                 and (self._ns - self._first_odom) * 1e-9 >= self.warmup - 1e-12):
             return False
         if self._converged:
             return True
-        self._converged = bool((self._state.rate_variance() <= READY_SIGMA ** 2).all())
+        self._converged = bool(((self._state.rate_variance() <= READY_SIGMA ** 2)
+                                | self._settled).all())
         return self._converged
 
     def _advance(self, ns: int) -> None:
@@ -719,6 +726,11 @@ class PlatformEstimator:
             state.update(_ODOMETRY, twist, variance)
         else:                                # the first odometry sample sets ν
             state.start(twist, variance)
+        if not self._converged:              # has ν̇'s variance settled (``ready``)?
+            rate_variance = state.rate_variance()
+            if self._rate_variance is not None:
+                self._settled = rate_variance >= SETTLED_RATIO * self._rate_variance
+            self._rate_variance = rate_variance
         if self._first_odom is None:
             self._first_odom = ns
         self._odom_count += 1
