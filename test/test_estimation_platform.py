@@ -185,6 +185,22 @@ def test_slow_noisy_odometry_warms_the_filter_up():
     assert math.sqrt(float(estimator._state.rate_variance()[0])) > 1.0
 
 
+def test_a_long_first_odometry_interval_does_not_warm_the_filter_up():
+    """
+    The start's posterior is the prior itself: a long first interval grows ν̇'s back to it.
+
+    Compared with it, the variance looked settled (kept 90%) at the second sample, σ ~98
+    m/s²: the priors still ruled, and the filter said ready.
+    """
+    estimator = PlatformEstimator(PlatformNoise(), G)
+    estimator.odometry(10 ** 9, np.zeros(6))
+    estimator.odometry(10 ** 9 + 800_000_000, np.zeros(6))
+    assert not estimator.ready
+    for k in range(1, 6):                      # then regular 10 Hz samples: ready again
+        estimator.odometry(10 ** 9 + 800_000_000 + k * 100_000_000, np.zeros(6))
+    assert estimator.ready
+
+
 def test_the_models_outlive_a_long_gap_between_imu_samples():
     """
     Over a long gap each group's mode settles to the Markov chain's stationary shares.

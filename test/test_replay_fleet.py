@@ -191,6 +191,18 @@ def test_the_csv_reads_the_same_without_pyarrow(tmp_path, monkeypatch):
                                       np.array(b[4:], dtype=float))
 
 
+def test_a_chunk_of_other_columns_is_refused_not_written(tmp_path):
+    """A chunk whose float columns are not the header's raises (pyarrow's writer crashed)."""
+    rows = replay._CsvRows(tmp_path / 'series.csv', ['time', 'margin', 'critical_axis',
+                                                     'alarm', 'margin_1'])
+    rows.write(['1.000000000'], np.array([[0.5, 0.5]]), [1], ['OK'])
+    with pytest.raises(ValueError, match='float columns'):
+        rows.write(['1.002000000'], np.array([[0.5]]), [1], ['OK'])
+    rows.close()
+    assert (tmp_path / 'series.csv').read_text().splitlines() == [
+        'time,margin,critical_axis,alarm,margin_1', '1.000000000,0.5,1,OK,0.5']
+
+
 def test_the_dask_engine_on_two_local_workers_gives_the_process_pool_s_results(
         tmp_path, pooled, bags):
     run = run_replay(tmp_path, *bags, '--engine', 'dask', '--jobs', '2')

@@ -883,7 +883,7 @@ class _CsvRows:
     """
     ``timeseries.csv``, written chunk by chunk: time, φ, critical axis, alarm, then floats.
 
-    With pyarrow, by its C++ CSV writer (2.5x faster than Python's formatting on a chunk of
+    With pyarrow, by its C++ CSV writer (~3x faster than Python's formatting on a chunk of
     the time series; its floats are the shortest that read back exactly), else by one format
     string per row fed column lists (several times faster than csv.writer; %.17g, also read
     back exactly).  Either way every float parses to the value computed.
@@ -899,6 +899,9 @@ class _CsvRows:
     def write(self, times: List[str], numbers: np.ndarray, axes: List[int],
               levels: List[str]) -> None:
         """Append rows: stamps as text, the float columns (φ first), axes, alarm levels."""
+        if numbers.shape[1] != len(self.columns) - 3:   # other columns than the header's
+            raise ValueError(f'timeseries.csv: {numbers.shape[1]} float columns for '
+                             f'{len(self.columns) - 3} in its header')
         if self._arrow:
             import pyarrow
             import pyarrow.csv
@@ -921,10 +924,12 @@ class _CsvRows:
 
     def close(self) -> None:
         """Flush and close the file."""
-        if self._writer is not None:
-            self._writer.close()
-            self._writer = None
-        self._file.close()
+        try:
+            if self._writer is not None:
+                self._writer.close()
+                self._writer = None
+        finally:
+            self._file.close()
 
 
 class _TimeseriesFiles:

@@ -689,8 +689,9 @@ class PlatformEstimator:
         Return True once odometry has warmed the filter up.
 
         Two odometry samples, ``warmup`` since the first, and every component's acceleration
-        known to ``READY_SIGMA`` (1 σ of ν̇) or settled: its variance kept ``SETTLED_RATIO`` of
-        itself over the latest odometry interval (the priors, which it sheds by orders of
+        known to ``READY_SIGMA`` (1 σ of ν̇) or settled: from the third sample on, its variance
+        shrank over the latest odometry interval but kept ``SETTLED_RATIO`` of itself (the
+        priors, which it sheds by orders of
         magnitude per sample while they rule, no longer do: the sensors' noise does; slow,
         noisy odometry may never know ν̇ to 1 m/s², and gave no margin at all).  A run's first
         estimates, from a few samples and the priors, are not margins.
@@ -726,10 +727,15 @@ class PlatformEstimator:
             state.update(_ODOMETRY, twist, variance)
         else:                                # the first odometry sample sets ν
             state.start(twist, variance)
-        if not self._converged:              # has ν̇'s variance settled (``ready``)?
+        if not self._converged and self._odom_count >= 1:   # ν̇'s variance settled (``ready``)?
+            # From the second sample on: the start's posterior is the prior itself, which a
+            # long first interval's prediction grows ν̇'s variance back to.  Settled: it shrank,
+            # by less than 1 - SETTLED_RATIO (one that grew, over a late sample, is not).
             rate_variance = state.rate_variance()
             if self._rate_variance is not None:
-                self._settled = rate_variance >= SETTLED_RATIO * self._rate_variance
+                previous = self._rate_variance
+                self._settled = ((rate_variance >= SETTLED_RATIO * previous)
+                                 & (rate_variance <= previous))
             self._rate_variance = rate_variance
         if self._first_odom is None:
             self._first_odom = ns
