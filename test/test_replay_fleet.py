@@ -203,6 +203,21 @@ def test_a_chunk_of_other_columns_is_refused_not_written(tmp_path):
         'time,margin,critical_axis,alarm,margin_1', '1.000000000,0.5,1,OK,0.5']
 
 
+def test_a_bag_failing_part_way_leaves_no_partial_files(tmp_path, monkeypatch):
+    """An error after the first chunk: the summary says so, no .partial time series is left."""
+    written = replay._TimeseriesFiles.add
+
+    def add_then_fail(self, series, stamps_ns):
+        written(self, series, stamps_ns)
+        raise RuntimeError('failed after the first chunk')
+
+    monkeypatch.setattr(replay._TimeseriesFiles, 'add', add_then_fail)
+    config = replay.ReplayConfig(robot='auto', output=tmp_path, plot=False)
+    report = replay._score_safely((BRAKE, config, 'brake'))
+    assert report['status'] == 'error' and 'failed after the first chunk' in report['errors'][0]
+    assert sorted(p.name for p in (tmp_path / 'brake').iterdir()) == ['summary.json']
+
+
 def test_the_dask_engine_on_two_local_workers_gives_the_process_pool_s_results(
         tmp_path, pooled, bags):
     run = run_replay(tmp_path, *bags, '--engine', 'dask', '--jobs', '2')

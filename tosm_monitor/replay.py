@@ -429,25 +429,30 @@ def _evaluate(bag: BagMessages, path: Path, config: ReplayConfig,
         scored.add(series, monitor.samples_resolved if settings.smoother else None)
 
     try:
-        _read(bag, config, monitor, report, progress, scored.joints, score_deferred, _CHUNK,
-              scored.marks if settings.smoother else None)
-    except DeferredOverflow:
-        scored.discard()
-        bag.close()
-        bag = open_bag(path)
-        if settings.smoother:
-            report['warnings'].append('a filter overflowed (finite inputs whose estimates are '
-                                      'not): scored without the smoother, as the node would')
-            settings = dataclasses.replace(settings, smoother=False)
-        monitor = StabilityMonitor(evaluator, settings)
-        scored = _Scored(config, path, out, evaluator, settings, report)
-        n_joints = evaluator.robot.n_joints
+        try:
+            _read(bag, config, monitor, report, progress, scored.joints, score_deferred,
+                  _CHUNK, scored.marks if settings.smoother else None)
+        except DeferredOverflow:
+            scored.discard()
+            bag.close()
+            bag = open_bag(path)
+            if settings.smoother:
+                report['warnings'].append('a filter overflowed (finite inputs whose estimates '
+                                          'are not): scored without the smoother, as the node '
+                                          'would')
+                settings = dataclasses.replace(settings, smoother=False)
+            monitor = StabilityMonitor(evaluator, settings)
+            scored = _Scored(config, path, out, evaluator, settings, report)
+            n_joints = evaluator.robot.n_joints
 
-        def score_online(outputs: List[MonitorOutput], final: bool) -> None:
-            scored.add(series_from_outputs(outputs, n_joints, scored.n_axes))
+            def score_online(outputs: List[MonitorOutput], final: bool) -> None:
+                scored.add(series_from_outputs(outputs, n_joints, scored.n_axes))
 
-        _read(bag, config, monitor, report, _Progress(False, '', None), scored.joints,
-              score_online, _CHUNK)
+            _read(bag, config, monitor, report, _Progress(False, '', None), scored.joints,
+                  score_online, _CHUNK)
+    except BaseException:
+        scored.discard()          # a bag that fails part-way leaves no partial files
+        raise
     finally:
         bag.close()
     if scored.invalid:          # what the online monitor reports for each of them
