@@ -211,12 +211,6 @@ def _accelerometer_h(position: np.ndarray) -> np.ndarray:
                                 for i in range(3)])
 
 
-def _propagated(f: np.ndarray, xs: np.ndarray, ps: np.ndarray, q: np.ndarray
-                ) -> Tuple[np.ndarray, np.ndarray]:
-    """Return F x and F P Fᵀ + Q of states (M, 24) and covariances (M, 24, 24), F (24, 24)."""
-    return xs @ f.T, f @ ps @ f.T + q
-
-
 class _Modes:
     """
     The filter's state and covariance: eight motion models, mixed (IMM).
@@ -271,7 +265,6 @@ class _Modes:
             self._q_factor[:, block, block][:, 3, 3] = walk[c]
             self._q_power[block, block] = power
         self._rates = (1.0 / noise.quiet_time, 1.0 / noise.manoeuvre_time)
-        self.active = slice(_ALL_MANOEUVRING, _MODELS)
         self.xs = np.zeros((1, _SIZE))
         self.ps = self._p0(np.full(6, 1e2))[None]
         self.mu = np.ones(1)
@@ -285,6 +278,11 @@ class _Modes:
     def pinned(self) -> bool:
         """Return True while the all-manoeuvring model alone runs (before ``unpin``)."""
         return len(self.mu) == 1
+
+    @property
+    def active(self) -> slice:
+        """Return the indices of the models that run (all once unpinned)."""
+        return slice(_ALL_MANOEUVRING if self.pinned else 0, _MODELS)
 
     def _p0(self, sigma: np.ndarray) -> np.ndarray:
         """Return the covariance (24, 24) of a start: ν to ``sigma``, the rest unknown."""
@@ -337,7 +335,6 @@ class _Modes:
             # mixing models that drift apart spreads cross-component covariance: from here
             # on S is never assumed diagonal (the accelerometer couples them anyway)
             self.coupled = True
-            self.active = slice(0, _MODELS)
             self.mu = np.full(_MODELS, 1.0 / _MODELS)
             self.xs = np.repeat(self.xs, _MODELS, axis=0)
             self.ps = np.repeat(self.ps, _MODELS, axis=0)
@@ -378,7 +375,7 @@ class _Modes:
                 ps = (np.tensordot(w.T, ps, axes=1)
                       + np.swapaxes(d * w.T[:, :, None], 1, 2) @ d)
                 xs, self.mu = mixed, c
-            self.xs, self.ps = _propagated(f, xs, ps, q[self.active])
+            self.xs, self.ps = xs @ f.T, f @ ps @ f.T + q[self.active]
         self._prior = (self.xs, self.ps, self.mu)
 
     def hold(self) -> None:
@@ -550,6 +547,8 @@ class _MeasuredNoise:
     def __init__(self, kind: _Measurement, window: int):
         self.kind = kind
         self.window = max(int(window), 0)
+        # per channel: the sensor's own Gaussian noise at most (``_robust_variance``)
+        self.gaussian = VIBRATION_FACTOR ** 2 * kind.variance[kind.groups]
         self.level: Optional[np.ndarray] = None       # mean squared 2nd difference / 6
         self.count = 0                                # second differences seen
         self._floor = kind.variance * MEASURED_NOISE_FLOOR ** 2
@@ -790,22 +789,28 @@ class PlatformEstimator:
         force = rotation @ specific_force
         accel_variance = self._accel_noise.variance(force)
         if gyro is not None:
-            kind = self._gyro_noise.kind
             rate = rotation @ gyro
-            gyro_variance = self._gyro_noise.variance(rate)[kind.groups]   # (settled after it)
-            state.update(_GYRO, rate, gyro_variance,
-                         noise.imu_outlier_dof if self._gyro_noise.settled else 0.0,
-                         VIBRATION_FACTOR ** 2 * kind.variance[kind.groups])
+            self._measure(_GYRO, self._gyro_noise, rate, self._gyro_noise.variance(rate))
         x = state.x
         omega, v = x[0, 3:], x[0, :3]
         # v̇ + b + ω̇ × p: the specific force less gravity and the velocity terms (ω and v the
         # estimate's, after the gyro); ω̇ × p is part of the measurement (``_accelerometer_h``)
         measured = force + g_b - _cross(omega, _cross(omega, position)) - _cross(omega, v)
-        kind = self._accel_noise.kind
-        state.update(self._accelerometer(position), measured,
-                     accel_variance[kind.groups],
-                     noise.imu_outlier_dof if self._accel_noise.settled else 0.0,
-                     VIBRATION_FACTOR ** 2 * kind.variance[kind.groups])
+        self._measure(self._accelerometer(position), self._accel_noise, measured,
+                      accel_variance)
+
+    def _measure(self, sensor: '_Sensor', measured: '_MeasuredNoise', z: np.ndarray,
+                 variance: np.ndarray) -> None:
+        """
+        Update with an IMU measurement ``z``, weighed by its ``variance`` per noise group.
+
+        Its part beyond ``VIBRATION_FACTOR``² × the datasheet's is heavy-tailed once the noise
+        is known (``_MeasuredNoise.settled``: it counts the sample just added).
+        """
+        kind = measured.kind
+        self._state.update(sensor, z, variance[kind.groups],
+                           self.noise.imu_outlier_dof if measured.settled else 0.0,
+                           measured.gaussian)
 
     def _accelerometer(self, position: np.ndarray) -> '_Sensor':
         """Return the accelerometer's measurement at the IMU position p (cached by p)."""
