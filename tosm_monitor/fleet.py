@@ -83,9 +83,14 @@ def _timestamps(seconds: Sequence[Optional[float]]):
     return pyarrow.array(ns, pyarrow.timestamp('ns', tz='UTC'), mask=~known)
 
 
-def _timeseries_table(stamp_ns: np.ndarray, columns: Sequence[str], numbers: np.ndarray,
-                      axes: Sequence[int], levels: Sequence[str]):
-    """Return rows of the time series as a pyarrow table (the CSV's columns)."""
+def timeseries_table(stamp_ns: np.ndarray, columns: Sequence[str], numbers: np.ndarray,
+                     axes: Sequence[int], levels: Sequence[str]):
+    """
+    Return rows of the time series as a pyarrow table (the CSV's columns).
+
+    ``columns`` are ``time``, ``margin``, ``critical_axis``, ``alarm``, then the float columns
+    of ``numbers`` after its first, φ; ``time`` [ns] is a UTC timestamp.
+    """
     import pyarrow
     data = {'time': pyarrow.array(np.asarray(stamp_ns, dtype=np.int64),
                                   pyarrow.timestamp('ns', tz='UTC')),
@@ -122,17 +127,15 @@ class TimeseriesWriter:
         return self.folder / ('.timeseries.parquet.partial' if k == 0
                               else f'.timeseries-{k}.parquet.partial')
 
-    def add(self, stamp_ns: np.ndarray, numbers: np.ndarray, axes: Sequence[int],
-            levels: Sequence[str]) -> None:
+    def add(self, table) -> None:
         """
-        Append rows: one row group per call, its own dictionary.
+        Append rows (``timeseries_table``): one row group per call, its own dictionary.
 
         A writer keeps every row group's metadata (~50 kB of ~70 columns) until it closes, so
         a bag of any length is written as part files of ``ROW_GROUPS_PER_FILE`` row groups
         each (~1M rows): the memory stays bounded.
         """
         import pyarrow.parquet
-        table = _timeseries_table(stamp_ns, self.columns, numbers, axes, levels)
         if self._writer is not None and self._groups >= self.ROW_GROUPS_PER_FILE:
             self._writer.close()
             self._writer = None

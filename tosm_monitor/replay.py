@@ -899,23 +899,22 @@ class _CsvRows:
         self._file = open(path, 'wb')
         self._file.write((','.join(self.columns) + '\n').encode())
         self._writer = None
-        self._arrow = fleet.available()
 
     def write(self, times: List[str], numbers: np.ndarray, axes: List[int],
-              levels: List[str]) -> None:
-        """Append rows: stamps as text, the float columns (φ first), axes, alarm levels."""
+              levels: List[str], table=None) -> None:
+        """
+        Append rows: stamps as text, the float columns (φ first), axes, alarm levels.
+
+        ``table``: the same rows as ``fleet.timeseries_table`` (the Parquet's), written by
+        pyarrow with the stamps' text for its time; None: by Python's formatting.
+        """
         if numbers.shape[1] != len(self.columns) - 3:   # other columns than the header's
             raise ValueError(f'timeseries.csv: {numbers.shape[1]} float columns for '
                              f'{len(self.columns) - 3} in its header')
-        if self._arrow:
+        if table is not None:
             import pyarrow
             import pyarrow.csv
-            data = {self.columns[0]: pyarrow.array(times, pyarrow.string()),
-                    self.columns[1]: numbers[:, 0],
-                    self.columns[2]: pyarrow.array(axes, pyarrow.int64()),
-                    self.columns[3]: pyarrow.array(levels, pyarrow.string())}
-            data.update(zip(self.columns[4:], numbers[:, 1:].T))
-            table = pyarrow.table(data)
+            table = table.set_column(0, self.columns[0], pyarrow.array(times, pyarrow.string()))
             if self._writer is None:
                 self._writer = pyarrow.csv.CSVWriter(
                     self._file, table.schema, write_options=pyarrow.csv.WriteOptions(
@@ -983,14 +982,17 @@ class _TimeseriesFiles:
                 self._csv = _CsvRows(self.partial, columns)
             if fleet.available():
                 self._parquet = fleet.TimeseriesWriter(self.out, columns)
+        # the rows as a pyarrow table once, for the Parquet and the CSV (pyarrow installed)
+        table = (fleet.timeseries_table(stamps_ns, columns, numbers, axes, levels)
+                 if self._parquet is not None else None)
         if self._parquet is not None:
-            self._parquet.add(stamps_ns, numbers, axes, levels)
+            self._parquet.add(table)
         if self._csv is None:
             return
         # The exact input stamps (float seconds lose ~100 ns at epoch scale).
         times = [f'{ns // 1_000_000_000}.{ns % 1_000_000_000:09d}' if ns is not None
                  else f'{t:.9f}' for t, ns in zip(series.stamp.tolist(), series.stamp_ns)]
-        self._csv.write(times, numbers, axes, levels)
+        self._csv.write(times, numbers, axes, levels, table)
 
     def finish(self, report: Dict[str, Any]) -> List[str]:
         """Place the files; return the outputs written (relative to the bag's folder)."""
