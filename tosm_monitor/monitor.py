@@ -1176,10 +1176,9 @@ class StabilityMonitor:
         """Return the joints' limits less the tolerance [rad or m], as lists (``_within``)."""
         return self._q_low[state_index].tolist(), self._q_high[state_index].tolist()
 
-    def _beyond_limits(self, state_index: np.ndarray, low: np.ndarray, high: np.ndarray,
-                       q: np.ndarray) -> InputRejected:
+    def _beyond_limits(self, state_index: np.ndarray, q: np.ndarray) -> InputRejected:
         """Return the rejection of positions beyond their limits (the worst joint named)."""
-        excess = np.maximum(low - q, q - high)
+        excess = np.maximum(self._q_low[state_index] - q, q - self._q_high[state_index])
         k = int(np.argmax(excess))
         joint = int(state_index[k])
         lower, upper = (limit[joint] for limit in self.robot.position_limits)
@@ -1224,8 +1223,7 @@ class StabilityMonitor:
                                                   placed.limits)
         q = sample.positions if message_index is None else sample.positions[message_index]
         if not _within(q.tolist(), *limits):
-            self._reject(source, self._beyond_limits(state_index, self._q_low[state_index],
-                                                     self._q_high[state_index], q))
+            self._reject(source, self._beyond_limits(state_index, q))
             return False
         if joint_filter is None:
             joint_filter = topic.last_filter = self._filter_for(topic, names, measured)
