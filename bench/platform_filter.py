@@ -21,14 +21,11 @@ Usage: ``python bench/platform_filter.py [--samples 3000] [--repeats 5] [--again
 import argparse
 import json
 import math
-import os
 from pathlib import Path
 import platform
-import subprocess
-import sys
 import tempfile
 
-ROOT = Path(__file__).resolve().parent.parent
+from commit_tree import ROOT, run_with, worktree
 
 # Run in a fresh process with PYTHONPATH at the source to time: prints the per-sample µs of
 # each workload, then where tosm_monitor came from.
@@ -77,11 +74,7 @@ WORKLOADS = ('odometry', 'imu')
 
 def time_source(source: Path, samples: int, work: Path) -> dict:
     """Return the per-sample µs of each workload with ``tosm_monitor`` from ``source``."""
-    out = subprocess.run([sys.executable, '-c', _TIME, str(samples)],
-                         env={**os.environ, 'PYTHONPATH': str(source)}, check=True,
-                         capture_output=True, text=True, cwd=str(work)).stdout.split()
-    if not out[-1].startswith(str(source)):
-        raise RuntimeError(f'tosm_monitor came from {out[-1]}, not {source}')
+    out = run_with(source, _TIME, [samples], work)
     return dict(zip(WORKLOADS, map(float, out[:2])))
 
 
@@ -96,19 +89,13 @@ def main() -> None:
     args = parser.parse_args()
     best = {'this': dict.fromkeys(WORKLOADS, math.inf),
             args.against: dict.fromkeys(WORKLOADS, math.inf)}
-    with tempfile.TemporaryDirectory(prefix='tosm_bench_platform_') as work:
-        tree = Path(work) / 'baseline'
-        subprocess.run(['git', '-C', str(ROOT), 'worktree', 'add', '--detach', str(tree),
-                        args.against], check=True, capture_output=True)
-        try:
-            for _ in range(args.repeats):
-                for label, source in (('this', ROOT), (args.against, tree)):
-                    times = time_source(source, args.samples, Path(work))
-                    for name in WORKLOADS:
-                        best[label][name] = min(best[label][name], times[name])
-        finally:
-            subprocess.run(['git', '-C', str(ROOT), 'worktree', 'remove', '--force',
-                            str(tree)], check=False, capture_output=True)
+    with tempfile.TemporaryDirectory(prefix='tosm_bench_platform_') as work, \
+            worktree(args.against, Path(work) / 'baseline') as tree:
+        for _ in range(args.repeats):
+            for label, source in (('this', ROOT), (args.against, tree)):
+                times = time_source(source, args.samples, Path(work))
+                for name in WORKLOADS:
+                    best[label][name] = min(best[label][name], times[name])
     ratios = {name: best['this'][name] / best[args.against][name] for name in WORKLOADS}
     print(f'PlatformEstimator per sample (python {platform.python_version()}, least of '
           f'{args.repeats} runs of {args.samples} samples, fresh processes, alternately)')

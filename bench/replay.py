@@ -30,7 +30,6 @@ import os
 from pathlib import Path
 import shutil
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -41,6 +40,7 @@ from rosbags.highlevel import AnyReader
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / 'scripts'))
 
+from commit_tree import run_with, worktree  # noqa: E402, I100  (bench/ on sys.path)
 from make_sample_bags import Scenario, write_bag  # noqa: E402, I100  (scripts/ on sys.path)
 from tosm_monitor import replay as replay_module  # noqa: E402
 from tosm_monitor.bag_reading import open_bag  # noqa: E402
@@ -185,26 +185,15 @@ def against_commit(commit: str, bag: Path, work: Path, repeats: int) -> dict:
     against the replay of its day), scoring the bag without and with the time series; the
     same ``ReplayConfig`` fields, which every version has.
     """
-    tree = work / f'commit_{commit}'
-    subprocess.run(['git', '-C', str(ROOT), 'worktree', 'add', '--detach', str(tree), commit],
-                   check=True, capture_output=True)
     times: dict = {}
-    try:
+    with worktree(commit, work / f'commit_{commit}') as tree:
         for _ in range(repeats):
             for label, source in (('this', ROOT), (commit, tree)):
                 for mode in ('none', 'timeseries'):
-                    out = subprocess.run(    # not run from a checkout: its package first
-                        [sys.executable, '-c', _TIME_SCORING, str(bag),
-                         str(work / f'out_{label}'), mode],
-                        env={**os.environ, 'PYTHONPATH': str(source)}, check=True,
-                        capture_output=True, text=True, cwd=str(work)).stdout.split()
-                    if not out[-1].startswith(str(source)):
-                        raise RuntimeError(f'{label}: tosm_monitor came from {out[-1]}')
+                    out = run_with(source, _TIME_SCORING,
+                                   [bag, work / f'out_{label}', mode], work)
                     key = (label, mode)
                     times[key] = min(times.get(key, math.inf), float(out[-2]))
-    finally:
-        subprocess.run(['git', '-C', str(ROOT), 'worktree', 'remove', '--force', str(tree)],
-                       check=False, capture_output=True)
     return {'commit': commit, 'this_s': times[('this', 'none')],
             'commit_s': times[(commit, 'none')],
             'this_timeseries_s': times[('this', 'timeseries')],
