@@ -52,7 +52,6 @@ import rclpy
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -967,7 +966,8 @@ def run_nodes(node_class: type, args: Optional[List[str]], program: str,
     """
     argv = list(sys.argv if args is None else args)
     options = build_parser(program).parse_args(remove_ros_args(argv)[1:])
-    rclpy.init(args=argv)
+    rclpy.init(args=argv, signal_handler_options=ros_context.StopSignals.RCLPY)
+    stop = ros_context.StopSignals()
     node = None
     others: List[Node] = []
     code = 0
@@ -980,25 +980,19 @@ def run_nodes(node_class: type, args: Optional[List[str]], program: str,
         executor = SingleThreadedExecutor()
         for each in [node] + others:
             executor.add_node(each)
-        executor.spin()
+        ros_context.spin(executor, stop)     # until SIGINT / SIGTERM, callbacks finished
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except _rclpy.RCLError:
-        # SIGINT / SIGTERM shut the context down while a callback published or counted
-        # subscribers: rcl then fails that call ("context is invalid").  That is the
-        # shutdown asked for, not an error; any other RCLError is one.
-        if rclpy.ok():
-            raise
     except (ConfigError, ParameterError, ParameterException) as error:
         print(f'{program}: configuration error: {error}', file=sys.stderr)
         code = 2
     finally:
+        ros_context.ignore_late_signals()    # a second Ctrl-C must not cut the clean-up short
         for each in others:
             each.destroy_node()
         if node is not None:
             node.destroy_node()
         ros_context.try_shutdown()
-        ros_context.ignore_late_signals()
     return code
 
 

@@ -1,9 +1,62 @@
-"""Shutting the rclpy context down once, whoever gets there first."""
+"""Stopping an rclpy process on SIGINT / SIGTERM in order, and shutting its context down once."""
 
 import signal
+from types import FrameType
+from typing import Optional
 
 import rclpy
+from rclpy.executors import Executor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.signals import SignalHandlerOptions
+
+#: longest wait for work in one executor turn [s]: how late a stop signal is seen when idle
+STOP_POLL_S = 0.1
+
+
+class StopSignals:
+    """
+    SIGINT and SIGTERM ask the spin loop to stop; the nodes go first, the context after them.
+
+    rclpy's own handler shuts the context down on its signal thread at once, while a callback
+    may still be running: its next log line then fails to reach ``/rosout`` ("publisher's
+    context is invalid", printed to stderr) and a publish raises.  Measured: 2 of 15 runs of
+    ``test_node.py::test_sigterm_under_load_exits_cleanly`` (CI, 2026-12-24).  Initialise
+    rclpy with ``signal_handler_options=StopSignals.RCLPY`` and install this instead: a
+    signal only sets :attr:`requested`; :func:`spin` returns at the end of the running
+    callback; the caller destroys its nodes and then shuts the context down.
+
+    Before :func:`spin` starts (nodes being built) no callback runs, and a signal raises
+    ``KeyboardInterrupt`` as Python's default SIGINT handler does, for either signal.
+    """
+
+    #: rclpy's signal handling to ask for, ``rclpy.init(signal_handler_options=...)``
+    RCLPY = SignalHandlerOptions.NO
+
+    def __init__(self) -> None:
+        self.requested: Optional[int] = None
+        self.spinning = False
+        for number in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(number, self._handle)
+
+    def _handle(self, number: int, frame: Optional[FrameType]) -> None:
+        self.requested = number
+        if not self.spinning:
+            raise KeyboardInterrupt
+
+
+def spin(executor: Executor, stop: StopSignals) -> None:
+    """
+    Execute callbacks until a stop signal, or until the context is shut down otherwise.
+
+    The same loop as ``Executor.spin``, one ``spin_once`` per turn, with a timeout so that a
+    signal arriving while no message does is seen within :data:`STOP_POLL_S`.
+    """
+    stop.spinning = True
+    try:
+        while stop.requested is None and executor.context.ok():
+            executor.spin_once(timeout_sec=STOP_POLL_S)
+    finally:
+        stop.spinning = False
 
 
 def try_shutdown() -> None:
@@ -27,11 +80,11 @@ def ignore_late_signals() -> None:
     """
     Ignore SIGINT and SIGTERM from here on: the process is shutting down.
 
-    Measured: a SIGINT while the node was being built (after ``rclpy.init``) was handled,
-    ``main`` returned 0, and yet the process then died of SIGINT at interpreter exit (exit
-    -2, no traceback) in 4 of 6 trials; with the signals ignored once the context is shut
-    down, in 1 of 6.  The rest happens inside rclpy's signal handling or CPython's
-    finalisation and is not explained here.  Ignoring is safe: nothing is left to stop.
+    Called first in the clean-up, so that a second Ctrl-C cannot cut it short.  Measured
+    under rclpy's own signal handling (before :class:`StopSignals`): a SIGINT while the node
+    was being built was handled, ``main`` returned 0, and yet the process died of SIGINT at
+    interpreter exit (exit -2) in 4 of 6 trials; with the signals ignored, 1 of 6.
+    Ignoring is safe: nothing is left to stop.
     """
     for number in (signal.SIGINT, signal.SIGTERM):
         signal.signal(number, signal.SIG_IGN)
