@@ -19,9 +19,9 @@ import time
 
 import numpy as np
 import pinocchio as pin
-from tosm_monitor.check import robot_config_path
-from tosm_monitor.robot import RobotModel
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
+from tosm_monitor.resources import robot_config_path
 
 ROBOTS = ('reference_dual_arm', 'tiago_dual')
 TARGET_SINGLE_US = 20.0      # reference robot, one state at a time

@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT / 'bench'))
 
 from make_sample_bags import Scenario, write_bag  # noqa: E402, I100  (scripts/ on sys.path)
 from replay import surging_base, swinging_arms  # noqa: E402, I100  (bench/replay.py)
-from tosm_monitor.replay import main as replay_main  # noqa: E402
+from tosm_monitor.offline.replay import main as replay_main  # noqa: E402
 
 DAY = 86400.0
 

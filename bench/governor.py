@@ -30,8 +30,8 @@ import rclpy
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
-from tosm_monitor.governor_node import TosmGovernor
-from tosm_monitor.node import TosmMonitorNode
+from tosm_monitor.ros.governor_node import TosmGovernor
+from tosm_monitor.ros.node import TosmMonitorNode
 
 TARGET_ADDED_P99_US = 1000.0
 CASES = ('baseline', 'cruise', 'stop', 'capped')

@@ -12,7 +12,7 @@ never delays publishing).  Targets, each a separate process started by the bench
 * ``echo`` (the baseline, measured in the same run): a trivial relay with the node's QoS that
   republishes every JointState at once as ``~/margin`` (Float64) then ``~/zmp``
   (PointStamped with the input stamp), the node's order, so the same matching applies;
-* ``tosm_monitor``: ``python -m tosm_monitor.node`` with the reference robot's parameters
+* ``tosm_monitor``: ``python -m tosm_monitor.ros.node`` with the reference robot's parameters
   (``log_period`` and ``markers_period`` off).
 
 The node's per-cycle outputs are lazy (built and published only with a subscriber): the bench
@@ -109,7 +109,7 @@ CLOCK_TICK = os.sysconf('SC_CLK_TCK')
 
 def run_echo() -> int:
     """Relay every JointState as ~/margin then ~/zmp, with the node's names and QoS."""
-    from tosm_monitor.node import INPUT_QOS, OUTPUT_QOS
+    from tosm_monitor.ros.node import INPUT_QOS, OUTPUT_QOS
     rclpy.init()
     node = rclpy.create_node('tosm_monitor')
     margin_pub = node.create_publisher(Float64, '~/margin', OUTPUT_QOS)
@@ -159,7 +159,7 @@ class Target:
             command = [sys.executable, str(Path(__file__).resolve()), '--echo']
         else:
             command = [sys.executable] + (['-m', 'cProfile', '-o', profile] if profile else [])
-            command += ['-m', 'tosm_monitor.node', '--ros-args', '--params-file', str(PARAMS),
+            command += ['-m', 'tosm_monitor.ros.node', '--ros-args', '--params-file', str(PARAMS),
                         '-p', 'log_period:=0.0', '-p', 'markers_period:=0.0',
                         '-p', f'estimator:={ESTIMATOR[0]}',
                         '-p', f"use_imu:={'true' if IMU_HZ[0] else 'false'}"]

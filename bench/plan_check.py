@@ -22,10 +22,10 @@ import time
 from types import SimpleNamespace
 
 import numpy as np
-from tosm_monitor.check import robot_config_path
-from tosm_monitor.plan_check import check_plan, sample_plan, trajectory_arrays
-from tosm_monitor.robot import RobotModel
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.core.plan_check import check_plan, sample_plan, trajectory_arrays
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
+from tosm_monitor.resources import robot_config_path
 
 PLANS = ((2.0, 5), (5.0, 20), (10.0, 50))     # (duration [s], points)
 ROBOTS = ('reference_dual_arm', 'tiago_dual')

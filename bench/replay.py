@@ -42,10 +42,10 @@ sys.path.insert(0, str(ROOT / 'scripts'))
 
 from commit_tree import run_with, worktree  # noqa: E402, I100  (bench/ on sys.path)
 from make_sample_bags import Scenario, write_bag  # noqa: E402, I100  (scripts/ on sys.path)
-from tosm_monitor import replay as replay_module  # noqa: E402
-from tosm_monitor.bag_reading import open_bag  # noqa: E402
 from tosm_monitor.monitor import StabilityMonitor  # noqa: E402
-from tosm_monitor.replay import main as replay_main, ReplayConfig, score_bag  # noqa: E402
+from tosm_monitor.offline import replay as replay_module  # noqa: E402
+from tosm_monitor.offline.bag_reading import open_bag  # noqa: E402
+from tosm_monitor.offline.replay import main as replay_main, ReplayConfig, score_bag  # noqa: E402
 
 TARGET_REALTIME = 50.0          # x real time, one core
 TARGET_REALTIME_BULK = 200.0    # issue 12: end to end with the time series, one core
@@ -164,7 +164,10 @@ def stage_times(bag: Path, config: ReplayConfig) -> dict:
 _TIME_SCORING = """
 import sys, time
 from pathlib import Path
-from tosm_monitor.replay import ReplayConfig, score_bag
+try:
+    from tosm_monitor.offline.replay import ReplayConfig, score_bag
+except ImportError:     # a commit before the package's layer folders (2026-12-24)
+    from tosm_monitor.replay import ReplayConfig, score_bag
 config = ReplayConfig(robot='reference_dual_arm', output=Path(sys.argv[2]), plot=False,
                       timeseries=sys.argv[3] == 'timeseries')
 score_bag(Path(sys.argv[1]), config)

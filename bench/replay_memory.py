@@ -57,7 +57,7 @@ print(peak_kb())
 """
 _REPLAY = _PEAK + """
 import contextlib, io, sys
-from tosm_monitor.replay import main
+from tosm_monitor.offline.replay import main
 with contextlib.redirect_stdout(io.StringIO()):
     main([sys.argv[1], '--robot', 'reference_dual_arm', '--output', sys.argv[2], '--quiet',
           '--fail-on', 'never'] + sys.argv[3:])

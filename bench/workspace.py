@@ -18,10 +18,10 @@ import time
 
 import numpy as np
 import pinocchio as pin
-from tosm_monitor.check import robot_config_path
-from tosm_monitor.robot import RobotModel
-from tosm_monitor.workspace import PAPER_RESOLUTION
-from tosm_monitor.workspace_cli import run
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.offline.workspace import PAPER_RESOLUTION
+from tosm_monitor.offline.workspace_cli import run
+from tosm_monitor.resources import robot_config_path
 
 TARGET_SECONDS = 60.0
 

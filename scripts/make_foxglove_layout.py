@@ -2,7 +2,7 @@
 """
 Write the Foxglove layout of the monitor's outputs: ``config/foxglove/tosm_monitor.json``.
 
-Built by ``tosm_monitor.foxglove_view.layout`` with the Foxglove SDK's typed layout builders
+Built by ``tosm_monitor.ros.foxglove_view.layout`` with the Foxglove SDK's typed layout builders
 (``foxglove-sdk``); ``test/test_foxglove.py`` checks that the file is what this script
 writes and that every topic and field it names is in the scored bag of ``tosm_replay
 --write-bag``.  Run ``python scripts/make_foxglove_layout.py`` after changing the layout; the
@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 import sys
 
-from tosm_monitor.foxglove_view import layout
+from tosm_monitor.ros.foxglove_view import layout
 
 TARGET = Path(__file__).resolve().parent.parent / 'config' / 'foxglove' / 'tosm_monitor.json'
 

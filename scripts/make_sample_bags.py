@@ -27,8 +27,8 @@ from rosbags.typesys import get_typestore, Stores
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from tosm_monitor.check import robot_config_path  # noqa: E402
-from tosm_monitor.robot import RobotModel  # noqa: E402
+from tosm_monitor.core.robot import RobotModel  # noqa: E402
+from tosm_monitor.resources import robot_config_path  # noqa: E402
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 START = 1_700_000_000.0      # [s] bag start time (a fixed epoch, so the bags are reproducible)

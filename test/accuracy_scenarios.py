@@ -45,9 +45,9 @@ import numpy as np
 from sensor_models import make_streams, sensor_model, SensorModel, Streams
 
 from tosm_monitor.alarms import AlarmLevel
+from tosm_monitor.core.robot import load_robot_config, RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
 from tosm_monitor.monitor import MonitorSettings, StabilityMonitor
-from tosm_monitor.robot import load_robot_config, RobotModel
-from tosm_monitor.stability import StabilityEvaluator
 
 __all__ = ['IMU_FRAMES', 'ROBOTS', 'SCENARIOS', 'Gridded', 'MonitorRun', 'Profile', 'TruthRun',
            'check_targets', 'estimator_field', 'estimator_name', 'load_robot', 'metrics',

@@ -25,8 +25,8 @@ import numpy as np
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
-from tosm_monitor.check import robot_config_path
-from tosm_monitor.robot import RobotModel
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.resources import robot_config_path
 import yaml
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -36,7 +36,7 @@ import xml.etree.ElementTree as ET
 import mujoco
 import numpy as np
 
-from tosm_monitor.robot import RobotModel
+from tosm_monitor.core.robot import RobotModel
 
 __all__ = ['MujocoTwin', 'Recording', 'Samples', 'contact_distances', 'mujoco_urdf']
 

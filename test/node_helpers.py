@@ -28,11 +28,11 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64, Float64MultiArray
-from tosm_monitor.check import robot_config_path
-from tosm_monitor.node import TosmMonitorNode
-from tosm_monitor.outputs import ALARM_NAME, DIAGNOSTIC_NAME
-from tosm_monitor.robot import RobotModel
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
+from tosm_monitor.resources import robot_config_path
+from tosm_monitor.ros.node import TosmMonitorNode
+from tosm_monitor.ros.outputs import ALARM_NAME, DIAGNOSTIC_NAME
 from visualization_msgs.msg import Marker, MarkerArray
 
 ROBOT = 'reference_dual_arm'

@@ -18,10 +18,10 @@ from mujoco_sim import contact_distances, MujocoTwin
 import numpy as np
 import pytest
 
-from tosm_monitor.acceleration_limits import (AccelerationLimits, emergency_stop, PLANAR,
-                                              summary, summary_batch)
-from tosm_monitor.robot import RobotModel
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.core.acceleration_limits import (AccelerationLimits, emergency_stop, PLANAR,
+                                                   summary, summary_batch)
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / 'config' / 'robots'
 ROBOTS = ('reference_dual_arm', 'tiago_dual')

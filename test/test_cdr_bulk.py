@@ -13,10 +13,9 @@ from bag_helpers import BAGS, imu, joint_state, odometry, Record, TYPESTORE, wri
 import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
-from tosm_monitor.cdr_bulk import (decode_joint_states, imu_samples, joint_state_samples,
-                                   odometry_samples)
-from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
-                                      odometry_sample)
+from tosm_monitor.conversions import imu_sample, InputRejected, joint_state_sample, odometry_sample
+from tosm_monitor.offline.cdr_bulk import (decode_joint_states, imu_samples, joint_state_samples,
+                                           odometry_samples)
 
 JOINT_STATE = 'sensor_msgs/msg/JointState'
 ODOMETRY = 'nav_msgs/msg/Odometry'
@@ -120,7 +119,7 @@ def test_the_replay_scores_alike_with_either_decoder(tmp_path, monkeypatch, bag)
     Both runs compute on this machine from the same inputs: equal bytes prove the decoded
     inputs equal (across CPUs only the tolerances of ``bag_helpers`` hold).
     """
-    from tosm_monitor import replay
+    from tosm_monitor.offline import replay
 
     path = _imu_bag(tmp_path) if bag == 'imu_bag' else BAGS / bag
     parameters = ({'use_imu': True, 'imu_topic': '/imu'} if bag == 'imu_bag' else {})

@@ -7,10 +7,11 @@ import sys
 
 import numpy as np
 import pytest
-from tosm_monitor.acceleration_limits import AccelerationLimits
-from tosm_monitor.check import main, robot_config_path, standard_cases
-from tosm_monitor.robot import RobotModel
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.core.acceleration_limits import AccelerationLimits
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
+from tosm_monitor.offline.check import main, standard_cases
+from tosm_monitor.resources import robot_config_path
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -102,7 +103,7 @@ def test_trajectory_files_are_checked_like_the_node(capsys, tmp_path):
     import yaml
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import get_typestore, Stores
-    from tosm_monitor.plan_check import check_plan
+    from tosm_monitor.core.plan_check import check_plan
 
     model = RobotModel.load(robot_config_path('tiago_dual'))
     evaluator = StabilityEvaluator(model)

@@ -5,10 +5,11 @@ import struct
 
 import numpy as np
 import pytest
-from tosm_monitor.check import main, plot_posture, robot_config_path, standard_cases
-from tosm_monitor.plots import plot_support_polygon, support_polygon_view
-from tosm_monitor.robot import RobotModel
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
+from tosm_monitor.offline.check import main, plot_posture, standard_cases
+from tosm_monitor.offline.plots import plot_support_polygon, support_polygon_view
+from tosm_monitor.resources import robot_config_path
 import yaml
 
 ROOT = Path(__file__).resolve().parent.parent

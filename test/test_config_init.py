@@ -14,12 +14,12 @@ import re
 import numpy as np
 import pinocchio as pin
 import pytest
-from tosm_monitor import check
-from tosm_monitor.config_init import draft_config, main
-from tosm_monitor.plots import support_polygon_view
+from tosm_monitor.core.robot import ConfigError, RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
+from tosm_monitor.offline import check
+from tosm_monitor.offline.config_init import draft_config, main
+from tosm_monitor.offline.plots import support_polygon_view
 from tosm_monitor.resources import resolve_path
-from tosm_monitor.robot import ConfigError, RobotModel
-from tosm_monitor.stability import StabilityEvaluator
 import yaml
 
 ROOT = Path(__file__).resolve().parent.parent

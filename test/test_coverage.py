@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from tosm_monitor.coverage import CoverageRecorder, NON_FINITE, shortfall
+from tosm_monitor.offline.coverage import CoverageRecorder, NON_FINITE, shortfall
 
 MS = 1_000_000
 

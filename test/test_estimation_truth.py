@@ -21,10 +21,10 @@ from typing import Dict
 from bag_helpers import BAGS, ROOT
 import numpy as np
 import pytest
-from tosm_monitor import replay
-from tosm_monitor.check import robot_config_path
-from tosm_monitor.robot import RobotModel
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
+from tosm_monitor.offline import replay
+from tosm_monitor.resources import robot_config_path
 
 _SPEC = importlib.util.spec_from_file_location('make_sample_bags',
                                                ROOT / 'scripts' / 'make_sample_bags.py')

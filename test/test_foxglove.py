@@ -26,9 +26,9 @@ import pytest
 from rosbags.highlevel import AnyReader
 from test_node import _launch, _process_and_probe, PARAMS
 from test_replay import run_replay
-from tosm_monitor import outputs
-from tosm_monitor.check import robot_config_path
-from tosm_monitor.robot import RobotModel
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.resources import robot_config_path
+from tosm_monitor.ros import outputs
 from websockets.sync.client import connect
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -119,7 +119,7 @@ def test_live_view_serves_the_outputs_over_the_foxglove_protocol(tmp_path):
     names = joint_names()
     home = RobotModel.load(robot_config_path('reference_dual_arm')).posture('home')
     dq = np.linspace(-0.3, 0.3, len(names))
-    with _process_and_probe([sys.executable, '-m', 'tosm_monitor.node', '--foxglove', '0',
+    with _process_and_probe([sys.executable, '-m', 'tosm_monitor.ros.node', '--foxglove', '0',
                              '--foxglove-host', '127.0.0.1', '--ros-args', '--params-file',
                              str(PARAMS / 'reference_dual_arm.yaml'), '-p', 'estimator:=lowpass',
                              '-p', 'diagnostics_period:=0.2'], tmp_path, 'live') as (_, probe):
@@ -187,7 +187,7 @@ def test_a_live_view_that_cannot_listen_is_a_configuration_error(tmp_path):
         taken.bind(('127.0.0.1', 0))
         taken.listen()
         port = taken.getsockname()[1]
-        process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--foxglove', str(port),
+        process = _launch([sys.executable, '-m', 'tosm_monitor.ros.node', '--foxglove', str(port),
                            '--foxglove-host', '127.0.0.1', '--ros-args', '--params-file',
                            str(PARAMS / 'reference_dual_arm.yaml')], tmp_path, 'taken')
         code = process.wait(timeout=60)

@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tosm_monitor.acceleration_limits import AccelerationLimits
+from tosm_monitor.core.acceleration_limits import AccelerationLimits
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
 from tosm_monitor.governor import GovernorSettings, NAV2_FLOOR, nav2_limits, VelocityGovernor
 from tosm_monitor.monitor import PreparedState
-from tosm_monitor.robot import RobotModel
-from tosm_monitor.stability import StabilityEvaluator
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / 'config' / 'robots'
 CRITICAL = 0.1
@@ -261,7 +261,7 @@ def test_the_speed_cap_is_the_largest_speed_that_stops_in_time(tiago, posture, s
 
 
 def test_the_stoppable_scale_is_where_a_bisection_on_stop_rate_ends():
-    from tosm_monitor.acceleration_limits import stop_rate, stoppable_scale
+    from tosm_monitor.core.acceleration_limits import stop_rate, stoppable_scale
     rng = np.random.default_rng(7)
     capped = 0
     for trial in range(2000):

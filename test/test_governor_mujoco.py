@@ -28,7 +28,7 @@ from mujoco_sim import MujocoTwin
 import numpy as np
 import pytest
 
-from tosm_monitor.acceleration_limits import AccelerationLimits
+from tosm_monitor.core.acceleration_limits import AccelerationLimits
 from tosm_monitor.governor import GovernorSettings, VelocityGovernor
 from tosm_monitor.monitor import PreparedState
 

@@ -23,7 +23,7 @@ import rclpy
 from rclpy.parameter import Parameter
 from test_node import _process_and_probe, _stream, PARAMS
 from tosm_monitor.governor import nav2_limits
-from tosm_monitor.governor_node import TosmGovernor
+from tosm_monitor.ros.governor_node import TosmGovernor
 
 NAMES = joint_names()
 HOME = core().robot.posture('home')
@@ -172,7 +172,7 @@ def test_invalid_parameters_are_refused():
 
 
 def test_the_executable_governs_stamped_commands(tmp_path):
-    command = [sys.executable, '-m', 'tosm_monitor.governor_node', '--ros-args',
+    command = [sys.executable, '-m', 'tosm_monitor.ros.governor_node', '--ros-args',
                '--params-file', str(PARAMS / 'reference_dual_arm.yaml'),
                '-p', 'stamped:=true']
     with _process_and_probe(command, tmp_path, 'governor') as (_, probe):

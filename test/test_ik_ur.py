@@ -1,5 +1,5 @@
 """
-Closed-form UR inverse kinematics (tosm_monitor.ik_ur) against Pinocchio forward kinematics.
+Closed-form UR inverse kinematics (tosm_monitor.core.ik_ur) against Pinocchio forward kinematics.
 
 Poses are tool0 in the arm base frame (``left_base_link`` / ``right_base_link``) of the
 reference robot, whose Pinocchio model has the platform free-flyer at the identity here.
@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 import pytest
-from tosm_monitor.ik_ur import URKinematics, wrap_angle
-from tosm_monitor.robot import RobotModel
+from tosm_monitor.core.ik_ur import URKinematics, wrap_angle
+from tosm_monitor.core.robot import RobotModel
 
 ROOT = Path(__file__).resolve().parent.parent
 ROBOTS = ROOT / 'config' / 'robots'

@@ -12,9 +12,9 @@ from pathlib import Path
 import re
 
 from node_helpers import readme_topic_table
-from tosm_monitor.parameters import load_params_file, parameter_table
-from tosm_monitor.replay import bundled_robots
-from tosm_monitor.robot import load_robot_config
+from tosm_monitor.core.robot import load_robot_config
+from tosm_monitor.offline.replay import bundled_robots
+from tosm_monitor.ros.parameters import load_params_file, parameter_table
 import yaml
 
 ROOT = Path(__file__).resolve().parent.parent

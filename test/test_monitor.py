@@ -13,13 +13,13 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from tosm_monitor.alarms import AlarmLevel, AlarmTransition
-from tosm_monitor.check import robot_config_path
 from tosm_monitor.conversions import ImuSample, InputRejected, joint_state_sample
 from tosm_monitor.conversions import JointStateSample, odometry_sample, OdometrySample
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
 from tosm_monitor.estimation import Differentiator, JointMotionEstimator
 from tosm_monitor.monitor import MonitorSettings, StabilityMonitor
-from tosm_monitor.robot import RobotModel
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.resources import robot_config_path
 
 DT = 1.0 / 512.0
 NS = 1e-9           # the monitor's filters run on integer-nanosecond stamps

@@ -15,13 +15,13 @@ from typing import List, Tuple
 import numpy as np
 import pytest
 from tosm_monitor import monitor as monitor_module
-from tosm_monitor.check import robot_config_path
 from tosm_monitor.conversions import ImuSample, JointStateSample, OdometrySample
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
 from tosm_monitor.monitor import (DeferredOverflow, MonitorSettings, PLATFORM_HISTORY,
                                   series_from_outputs, SMOOTHER_LOOKAHEAD, StabilityMonitor,
                                   TIME_RESET_SAMPLES)
-from tosm_monitor.robot import RobotModel
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.resources import robot_config_path
 
 EPOCH_NS = 1_700_000_000 * 1_000_000_000     # epoch-scale stamps, as from a robot
 

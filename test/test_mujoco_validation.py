@@ -25,8 +25,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from tosm_monitor.robot import RobotModel
-from tosm_monitor.stability import StabilityEvaluator, StabilityResult
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator, StabilityResult
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / 'config' / 'robots'
 TOLERANCE = 0.02          # |TOM_i^core - TOM_i^MuJoCo| <= TOLERANCE * TOM_norm (the issue)

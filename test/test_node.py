@@ -6,7 +6,7 @@ In-process tests run ``TosmMonitorNode`` and a probe node on one executor in a f
 messages the node processed.  Joint states carry measured velocities that are constant and
 the platform twist is constant, so q̈ and the platform acceleration are exactly zero and the
 expected margins are ``StabilityEvaluator.evaluate`` on the message state, whatever the
-timing.  The cross-process tests start ``python -m tosm_monitor.node`` (and the console
+timing.  The cross-process tests start ``python -m tosm_monitor.ros.node`` (and the console
 script) with the bundled parameter files.
 """
 
@@ -31,10 +31,10 @@ from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray
-from tosm_monitor import outputs
-from tosm_monitor.check import robot_config_path
-from tosm_monitor.robot import Payload, RobotModel
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.core.robot import Payload, RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
+from tosm_monitor.resources import robot_config_path
+from tosm_monitor.ros import outputs
 from visualization_msgs.msg import Marker, MarkerArray
 import yaml
 
@@ -834,9 +834,9 @@ def _assert_round_trip(remote, expected):
 
 
 def test_stand_alone_node_with_params_file(tmp_path):
-    """``python -m tosm_monitor.node --ros-args --params-file``: values, margins, Ctrl-C."""
+    """``python -m tosm_monitor.ros.node --ros-args --params-file``: values, margins, Ctrl-C."""
     params_file = PARAMS / 'reference_dual_arm.yaml'
-    command = [sys.executable, '-m', 'tosm_monitor.node', '--ros-args', '--params-file',
+    command = [sys.executable, '-m', 'tosm_monitor.ros.node', '--ros-args', '--params-file',
                str(params_file), '-p', 'payload.left.mass:=2.5',
                '-p', 'estimator:=lowpass']          # margins in closed form (node_helpers.FAST)
     process = _launch(command, tmp_path, 'node')
@@ -955,7 +955,7 @@ def _unparsable(tmp_path):
 def test_broken_robot_config_exits_with_code_2(tmp_path, make):
     robot_config, detail = make(tmp_path)
     result = subprocess.run(
-        [sys.executable, '-m', 'tosm_monitor.node', '--ros-args', '-p',
+        [sys.executable, '-m', 'tosm_monitor.ros.node', '--ros-args', '-p',
          f'robot_config:={robot_config}'], cwd=ROOT, capture_output=True, text=True,
         timeout=60.0, stdin=subprocess.DEVNULL)
     assert result.returncode == 2, result.stderr
@@ -967,7 +967,7 @@ def test_broken_robot_config_exits_with_code_2(tmp_path, make):
 @pytest.mark.parametrize('override', ['warn_threshold:=0.05', 'payload.left.com:=[0.0,0.1]'])
 def test_invalid_start_up_parameter_exits_with_code_2(override):
     result = subprocess.run(
-        [sys.executable, '-m', 'tosm_monitor.node', '--ros-args', '-p', override], cwd=ROOT,
+        [sys.executable, '-m', 'tosm_monitor.ros.node', '--ros-args', '-p', override], cwd=ROOT,
         capture_output=True, text=True, timeout=60.0, stdin=subprocess.DEVNULL)
     assert result.returncode == 2
     assert 'Traceback' not in result.stderr
@@ -981,7 +981,7 @@ def test_params_file_applies_under_a_namespace_and_another_node_name(tmp_path):
     both named in the log.
     """
     fqn = '/robot1/my_monitor'
-    process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
+    process = _launch([sys.executable, '-m', 'tosm_monitor.ros.node', '--ros-args',
                        '--params-file', str(PARAMS / 'tiago_dual.yaml'),
                        '-r', '__ns:=/robot1', '-r', '__node:=my_monitor'], tmp_path, 'ns')
     probe = None
@@ -1005,7 +1005,7 @@ def test_params_file_applies_under_a_namespace_and_another_node_name(tmp_path):
     old = tmp_path / 'keyed_by_name.yaml'
     data = yaml.safe_load((PARAMS / 'tiago_dual.yaml').read_text())
     old.write_text(yaml.safe_dump({'tosm_monitor': data['/**']}))
-    process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
+    process = _launch([sys.executable, '-m', 'tosm_monitor.ros.node', '--ros-args',
                        '--params-file', str(old), '-r', '__ns:=/robot1'], tmp_path, 'old')
     deadline = time.monotonic() + 30.0
     stderr = ''
@@ -1024,7 +1024,7 @@ def test_params_file_applies_under_a_namespace_and_another_node_name(tmp_path):
 
 def test_two_monitors_in_two_namespaces_are_told_apart(tmp_path):
     """Issue 11.8: status names and hardware ids carry the node's namespace."""
-    processes = [_launch([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
+    processes = [_launch([sys.executable, '-m', 'tosm_monitor.ros.node', '--ros-args',
                           '--params-file', str(PARAMS / 'reference_dual_arm.yaml'),
                           '-r', f'__ns:=/{ns}', '-p', 'diagnostics_period:=0.2'],
                          tmp_path, ns) for ns in ('robot1', 'robot2')]
@@ -1150,7 +1150,7 @@ def _process_and_probe(command, tmp_path, name: str, connect: bool = True):
 def _node_and_probe(tmp_path, name: str, *parameters: str):
     """Run the node (reference params file plus ``-p`` ``parameters``); yield a probe."""
     overrides = [item for p in parameters for item in ('-p', p)]
-    with _process_and_probe([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
+    with _process_and_probe([sys.executable, '-m', 'tosm_monitor.ros.node', '--ros-args',
                              '--params-file', str(PARAMS / 'reference_dual_arm.yaml'),
                              *overrides], tmp_path, name) as (_, probe):
         yield probe
@@ -1239,7 +1239,7 @@ def test_overflowing_inputs_are_counted_and_lose_no_good_input(tmp_path):
 def test_sigterm_under_load_exits_cleanly(tmp_path):
     """Issue 11.3: SIGTERM while 1 kHz inputs flow and outputs are subscribed: exit 0, quiet."""
     for trial in range(6):
-        process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
+        process = _launch([sys.executable, '-m', 'tosm_monitor.ros.node', '--ros-args',
                            '--params-file', str(PARAMS / 'reference_dual_arm.yaml')],
                           tmp_path, f'term{trial}')
         probe = None
@@ -1269,7 +1269,7 @@ def test_sigterm_under_load_exits_cleanly(tmp_path):
 
 def test_start_up_values_for_parameters_the_robot_lacks_are_named(tmp_path):
     """Issue 11.1: rclpy drops values for undeclared parameters; the node says which."""
-    process = _launch([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
+    process = _launch([sys.executable, '-m', 'tosm_monitor.ros.node', '--ros-args',
                        '--params-file', str(PARAMS / 'reference_dual_arm.yaml'),
                        '-p', 'cutof_hz:=5.0', '-p', 'payload.torso.mass:=1.0'], tmp_path, 'unused')
     deadline = time.monotonic() + 30.0

@@ -44,13 +44,13 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
-from tosm_monitor.check import robot_config_path
 from tosm_monitor.conversions import MAX_RATE
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
 from tosm_monitor.monitor import MonitorSettings, StabilityMonitor, TIME_RESET_SAMPLES
-from tosm_monitor.node import TosmMonitorNode
-from tosm_monitor.outputs import seconds_to_stamp
-from tosm_monitor.robot import RobotModel
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.resources import robot_config_path
+from tosm_monitor.ros.node import TosmMonitorNode
+from tosm_monitor.ros.outputs import seconds_to_stamp
 
 ROBOT = RobotModel.load(robot_config_path('reference_dual_arm'))
 NAMES = tuple(ROBOT.joint_names)

@@ -24,13 +24,13 @@ import numpy as np
 import pytest
 from rcl_interfaces.srv import ListParameters
 from test_node import _process_and_probe, PARAMS
-from tosm_monitor.check import robot_config_path
-from tosm_monitor.robot import RobotModel
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.resources import robot_config_path
 
 NODE = '/tosm_monitor'
 NAMES = joint_names()
 DQ = np.linspace(-0.3, 0.3, len(NAMES))
-LIFECYCLE = ['-c', 'import sys; from tosm_monitor.node import main_lifecycle; '
+LIFECYCLE = ['-c', 'import sys; from tosm_monitor.ros.node import main_lifecycle; '
              'sys.exit(main_lifecycle())']
 
 

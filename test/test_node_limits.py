@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Header
-from tosm_monitor import outputs
-from tosm_monitor.acceleration_limits import (AccelerationLimits, emergency_stop, summary,
-                                              SUMMARY_NAMES)
+from tosm_monitor.core.acceleration_limits import (AccelerationLimits, emergency_stop, summary,
+                                                   SUMMARY_NAMES)
+from tosm_monitor.ros import outputs
 from visualization_msgs.msg import Marker
 
 NAMES = joint_names()

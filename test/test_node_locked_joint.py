@@ -13,8 +13,8 @@ from pathlib import Path
 
 from node_helpers import Harness, joint_names, joint_state, odometry, tick
 import pytest
-from tosm_monitor.check import robot_config_path
-from tosm_monitor.robot import load_robot_config
+from tosm_monitor.core.robot import load_robot_config
+from tosm_monitor.resources import robot_config_path
 import yaml
 
 LOCKED = 'left_elbow_joint'

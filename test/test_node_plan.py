@@ -15,7 +15,7 @@ from node_helpers import core, Harness, joint_names, RECORD
 import numpy as np
 import pytest
 from sensor_msgs.msg import JointState
-from tosm_monitor.plan_check import check_plan, PLAN_NAMES, trajectory_arrays
+from tosm_monitor.core.plan_check import check_plan, PLAN_NAMES, trajectory_arrays
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 NAMES = joint_names()

@@ -14,7 +14,7 @@ import math
 from node_helpers import core, Harness, joint_names, joint_state, odometry, tick
 import numpy as np
 from std_msgs.msg import Float64, Float64MultiArray
-from tosm_monitor.prediction import extrapolate, time_to_critical
+from tosm_monitor.core.prediction import extrapolate, time_to_critical
 
 NAMES = joint_names()
 HOME = core().robot.posture('home')

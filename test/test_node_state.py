@@ -24,8 +24,8 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 from test_node import _process_and_probe, PARAMS
-from tosm_monitor import outputs
 from tosm_monitor.alarms import AlarmLevel
+from tosm_monitor.ros import outputs
 
 NAMES = joint_names()
 HOME = core().robot.posture('home')
@@ -166,7 +166,7 @@ def test_a_consumer_gets_each_cycle_whole_and_counts_what_it_missed(tmp_path):
     Every message it gets is one whole cycle (all values the core's for its stamp), and the
     jumps of ``sequence`` add up to the cycles it missed.
     """
-    with _process_and_probe([sys.executable, '-m', 'tosm_monitor.node', '--ros-args',
+    with _process_and_probe([sys.executable, '-m', 'tosm_monitor.ros.node', '--ros-args',
                              '--params-file', str(PARAMS / 'reference_dual_arm.yaml'),
                              '-p', 'estimator:=lowpass'], tmp_path, 'state',
                             connect=False) as (_, probe):

@@ -13,7 +13,7 @@ from accuracy_scenarios import load_robot
 import numpy as np
 import pytest
 
-from tosm_monitor.plan_check import check_plan, sample_plan
+from tosm_monitor.core.plan_check import check_plan, sample_plan
 
 
 @pytest.fixture(scope='module')

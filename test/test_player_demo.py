@@ -17,7 +17,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
 from sensor_msgs.msg import JointState
-from tosm_monitor.player import BagPlayer
+from tosm_monitor.offline.player import BagPlayer
 
 ROOT = Path(__file__).resolve().parent.parent
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -112,7 +112,7 @@ def test_player_publishes_with_the_history_depth_asked_for(ros):
 def test_demo_shows_margins_and_alarm_transitions():
     # 2x: the node takes 1 kHz of joint states; at 4x (2 kHz) a loaded CI host left it
     # behind the odometry and the brake's alarms unscored (CI, 2026-12-23)
-    run = subprocess.run([sys.executable, '-m', 'tosm_monitor.demo', '--rate', '2'],
+    run = subprocess.run([sys.executable, '-m', 'tosm_monitor.offline.demo', '--rate', '2'],
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                          timeout=120)
     assert run.returncode == 0, run.stdout

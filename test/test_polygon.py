@@ -1,7 +1,7 @@
 """
 Support polygon geometry: ordering, axes, distances and Plücker rows.
 
-Every expected value is computed here independently of ``tosm_monitor.polygon`` (explicit
+Every expected value is computed here independently of ``tosm_monitor.core.polygon`` (explicit
 2-D geometry, brute-force segment distances, point-force wrenches).
 """
 
@@ -9,7 +9,7 @@ from hypothesis import given, settings, strategies as st
 import numpy as np
 import pytest
 
-from tosm_monitor.polygon import convex_hull_ccw, SupportPolygon
+from tosm_monitor.core.polygon import convex_hull_ccw, SupportPolygon
 
 SETTINGS = settings(max_examples=40, deadline=None)
 

@@ -31,16 +31,17 @@ from bag_helpers import split_bag, TYPESTORE, with_chunk_crcs, write_bag
 import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
-from tosm_monitor import outputs, replay
-from tosm_monitor.acceleration_limits import (AccelerationLimits, emergency_stop, summary,
-                                              SUMMARY_NAMES)
 from tosm_monitor.alarms import AlarmLevel
-from tosm_monitor.bag_reading import open_bag
 from tosm_monitor.conversions import (InputRejected, joint_state_sample, odometry_sample,
                                       stamp_to_seconds)
+from tosm_monitor.core.acceleration_limits import (AccelerationLimits, emergency_stop, summary,
+                                                   SUMMARY_NAMES)
+from tosm_monitor.core.stability import StabilityEvaluator
 from tosm_monitor.monitor import StabilityMonitor
-from tosm_monitor.parameters import defaults, monitor_settings
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.offline import replay
+from tosm_monitor.offline.bag_reading import open_bag
+from tosm_monitor.ros import outputs
+from tosm_monitor.ros.parameters import defaults, monitor_settings
 import yaml
 
 PARAMS = ROOT / 'config' / 'params'
@@ -921,8 +922,9 @@ def test_jobs_2_gives_the_same_results_as_jobs_1(tmp_path, brake_layout):
     inputs = [str(BAGS / 'tiago_reach_brake'), str(broken), str(BAGS / 'reference_tip_over'),
               str(BAGS / 'reference_static_reach')]
     one = run_replay(tmp_path / 'one', *inputs, '--jobs', '1')
-    two = subprocess.run([sys.executable, '-m', 'tosm_monitor.replay', *inputs, '--jobs', '2',
-                          '--no-plot', '--quiet', '--output', str(tmp_path / 'two')],
+    two = subprocess.run([sys.executable, '-m', 'tosm_monitor.offline.replay', *inputs,
+                          '--jobs', '2', '--no-plot', '--quiet',
+                          '--output', str(tmp_path / 'two')],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          timeout=120)
     assert one.code == two.returncode == replay.EXIT_ERROR, two.stdout + two.stderr
@@ -1377,7 +1379,7 @@ def test_a_topic_whose_definition_does_not_parse_is_skipped_and_the_copy_is_writ
 def test_a_scored_bag_that_cannot_be_written_keeps_the_scores(tmp_path, monkeypatch):
     # writing the copy fails half-way: the summary keeps the scores and names the error,
     # the partial copy is removed, the exit code says an output is missing (2)
-    import tosm_monitor.scored_bag as scored_bag
+    import tosm_monitor.offline.scored_bag as scored_bag
 
     def broken(self, series, log_ns=None):
         raise OSError('disk full')          # after the copy of the bag was written

@@ -19,7 +19,7 @@ import numpy as np
 import pyarrow.parquet
 import pytest
 from test_replay import run_replay
-from tosm_monitor import replay
+from tosm_monitor.offline import replay
 
 BRAKE = BAGS / 'reference_reach_brake'
 TIP = BAGS / 'tiago_tip_over'

@@ -22,13 +22,12 @@ from bag_helpers import (assert_summaries_equivalent, assert_timeseries_equivale
                          synthetic_records, write_bag)
 import numpy as np
 import pytest
-from tosm_monitor import replay
+from tosm_monitor.core.robot import load_robot_config
 from tosm_monitor.monitor import StabilityMonitor
-from tosm_monitor.parameters import (load_params_file, parameter_table, ParameterValueError,
-                                     params_files, parse_override, QOS_OVERRIDES,
-                                     section_applies, unused_params_files,
-                                     validate_parameters)
-from tosm_monitor.robot import load_robot_config
+from tosm_monitor.offline import replay
+from tosm_monitor.ros.parameters import (load_params_file, parameter_table, ParameterValueError,
+                                         params_files, parse_override, QOS_OVERRIDES,
+                                         section_applies, unused_params_files, validate_parameters)
 import yaml
 
 TIAGO_BAG = BAGS / 'tiago_reach_brake'          # the torso rises to 0.35 m in it
@@ -129,7 +128,7 @@ def test_the_node_and_the_replay_share_one_table():
     """The node declares exactly the table the replay checks, with its defaults."""
     import rclpy
     from rclpy.context import Context
-    from tosm_monitor.node import TosmMonitorNode
+    from tosm_monitor.ros.node import TosmMonitorNode
 
     config = load_robot_config(replay.robot_config_path('tiago_dual'))
     table = parameter_table(config)

@@ -10,11 +10,11 @@ from types import SimpleNamespace
 from matplotlib.collections import PolyCollection
 import numpy as np
 import pytest
-from tosm_monitor import plots
 from tosm_monitor.alarms import AlarmLevel
+from tosm_monitor.core.stability import StabilityResult
 from tosm_monitor.monitor import ScoredSeries
-from tosm_monitor.series_digest import SeriesDigest
-from tosm_monitor.stability import StabilityResult
+from tosm_monitor.offline import plots
+from tosm_monitor.offline.series_digest import SeriesDigest
 
 
 def _series(t, phi, levels, axes=None, predicted=None) -> ScoredSeries:

@@ -1,7 +1,7 @@
 """
 The replay tool's numbers against the running node's, over real DDS, sample by sample.
 
-``python -m tosm_monitor.node`` runs as a subprocess with the bundled parameter file;
+``python -m tosm_monitor.ros.node`` runs as a subprocess with the bundled parameter file;
 ``BagPlayer`` plays ``bags/reference_reach_brake`` into it at rate 1 with the recorded
 stamps, and a probe node records the node's stamped outputs (reliable, deep queues, raw
 CDR, deserialised afterwards).  ``tosm_replay`` scores the same bag with the same parameter
@@ -46,14 +46,14 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.serialization import deserialize_message
 from rosbags.highlevel import AnyReader
 from std_msgs.msg import Float64, Float64MultiArray
-from tosm_monitor import replay
 from tosm_monitor.alarms import AlarmMonitor
 from tosm_monitor.conversions import joint_state_sample, odometry_sample, stamp_to_seconds
+from tosm_monitor.core.stability import StabilityEvaluator
 from tosm_monitor.estimation import Differentiator
 from tosm_monitor.monitor import StabilityMonitor
-from tosm_monitor.parameters import load_params_file, monitor_settings
-from tosm_monitor.player import BagPlayer
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.offline import replay
+from tosm_monitor.offline.player import BagPlayer
+from tosm_monitor.ros.parameters import load_params_file, monitor_settings
 from visualization_msgs.msg import Marker
 
 BAG = BAGS / 'reference_reach_brake'
@@ -192,7 +192,7 @@ def node_run(tmp_path_factory, replayed, played_bag):
     recorded = Recorded()
     with open(log_path, 'w') as log:
         process = subprocess.Popen(
-            [sys.executable, '-m', 'tosm_monitor.node', '--ros-args', '--params-file',
+            [sys.executable, '-m', 'tosm_monitor.ros.node', '--ros-args', '--params-file',
              str(PARAMS), '--params-file', str(qos_file), '-p', 'log_period:=0.0',
              '-p', 'markers_period:=0.0', '-p', ESTIMATOR,
              '-r', f'__ns:={NAMESPACE}', '-r', REMAPS[2]],

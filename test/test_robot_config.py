@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 import pytest
-from tosm_monitor.robot import ConfigError, load_robot_config, parse_robot_config, Payload
-from tosm_monitor.robot import RobotModel
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.core.robot import ConfigError, load_robot_config, parse_robot_config, Payload
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
 import yaml
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -13,7 +13,7 @@ import textwrap
 RACE = textwrap.dedent("""
     import rclpy
     from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-    from tosm_monitor import ros_context
+    from tosm_monitor.ros import ros_context
 
     rclpy.init()
     handle = rclpy.get_default_context()._Context__context
@@ -37,7 +37,7 @@ RACE = textwrap.dedent("""
 OTHER = textwrap.dedent("""
     import rclpy
     from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-    from tosm_monitor import ros_context
+    from tosm_monitor.ros import ros_context
 
     rclpy.init()
 
@@ -78,7 +78,7 @@ IN_CALLBACK = textwrap.dedent("""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from std_msgs.msg import String
-    from tosm_monitor import ros_context
+    from tosm_monitor.ros import ros_context
 
     ordered = sys.argv[1] == 'ordered'
     if ordered:

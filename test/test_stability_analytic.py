@@ -22,8 +22,8 @@ from hypothesis import given, settings, strategies as st
 import numpy as np
 import pinocchio as pin
 import pytest
-from tosm_monitor.robot import load_robot_config, parse_robot_config, Payload, RobotModel
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.core.robot import load_robot_config, parse_robot_config, Payload, RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
 import yaml
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -16,13 +16,13 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 import pytest
-from tosm_monitor import workspace
-from tosm_monitor import workspace_cli
-from tosm_monitor.robot import RobotModel
-from tosm_monitor.stability import StabilityEvaluator
-from tosm_monitor.workspace import (arm_base_placement, arm_length, case_motion, CASES,
-                                    map_workspace, pose_rotations, spiral_directions, sweep,
-                                    WorkspaceGrid)
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
+from tosm_monitor.offline import workspace
+from tosm_monitor.offline import workspace_cli
+from tosm_monitor.offline.workspace import (arm_base_placement, arm_length, case_motion, CASES,
+                                            map_workspace, pose_rotations, spiral_directions,
+                                            sweep, WorkspaceGrid)
 
 ROOT = Path(__file__).resolve().parent.parent
 ROBOTS = ROOT / 'config' / 'robots'

@@ -38,10 +38,10 @@ from typing import List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
-from tosm_monitor.acceleration_limits import (AccelerationLimits, AdmissibleSet, PLANAR,
-                                              stoppable_scale)
+from tosm_monitor.core.acceleration_limits import (AccelerationLimits, AdmissibleSet, PLANAR,
+                                                   stoppable_scale)
+from tosm_monitor.core.stability import StabilityResult
 from tosm_monitor.monitor import PreparedState
-from tosm_monitor.stability import StabilityResult
 
 __all__ = ['GOVERNOR_PARAMETERS', 'GovernorSettings', 'GovernorStep', 'VelocityGovernor',
            'nav2_limits']

@@ -28,14 +28,13 @@ from typing import Deque, Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
 from tosm_monitor.alarms import AlarmLevel, AlarmMonitor, AlarmTransition
-from tosm_monitor.conversions import (ImuSample, InputRejected, JointStateSample,
-                                      OdometrySample)
+from tosm_monitor.conversions import ImuSample, InputRejected, JointStateSample, OdometrySample
+from tosm_monitor.core.prediction import extrapolate, time_to_critical as _time_to_critical
+from tosm_monitor.core.stability import StabilityEvaluator, StabilityResult
 from tosm_monitor.estimation import (Differentiator, JointMotionEstimator, JointNoise,
                                      KalmanJointEstimator, LowPass, RowBuffer)
-from tosm_monitor.estimation.base_motion import (PlatformEstimator, PlatformNoise,
-                                                 SamplePeriod, VIBRATION_FACTOR)
-from tosm_monitor.prediction import extrapolate, time_to_critical as _time_to_critical
-from tosm_monitor.stability import StabilityEvaluator, StabilityResult
+from tosm_monitor.estimation.base_motion import (PlatformEstimator, PlatformNoise, SamplePeriod,
+                                                 VIBRATION_FACTOR)
 
 __all__ = ['DeferredOverflow', 'LockedMotion', 'MonitorOutput', 'MonitorSettings',
            'PreparedBatch',

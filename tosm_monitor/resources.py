@@ -15,7 +15,8 @@ from pathlib import Path
 import sys
 from typing import Iterator, Optional
 
-__all__ = ['PACKAGE_NAME', 'package_share', 'resolve_path', 'source_root']
+__all__ = ['PACKAGE_NAME', 'package_share', 'resolve_path', 'robot_config_path',
+           'source_root']
 
 PACKAGE_NAME = 'tosm_monitor'
 
@@ -23,6 +24,13 @@ PACKAGE_NAME = 'tosm_monitor'
 def source_root() -> Path:
     """Return the root of this package's source tree (the folder holding ``config/``)."""
     return Path(__file__).resolve().parent.parent
+
+
+def robot_config_path(robot: str) -> str:
+    """Return a config path for a bundled robot name or pass a file path through."""
+    if Path(robot).suffix in ('.yaml', '.yml') or Path(robot).exists():
+        return robot
+    return f'package://{PACKAGE_NAME}/config/robots/{robot}.yaml'
 
 
 def _candidate_shares(package: str) -> Iterator[Path]:

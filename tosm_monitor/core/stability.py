@@ -54,7 +54,7 @@ from typing import Dict, Optional
 import numpy as np
 import pinocchio as pin
 
-from tosm_monitor.robot import ConfigError, Payload, RobotModel
+from tosm_monitor.core.robot import ConfigError, Payload, RobotModel
 
 __all__ = ['StabilityEvaluator', 'StabilityResult', 'motion_cross_force']
 

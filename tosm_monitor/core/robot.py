@@ -25,7 +25,7 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
 
 import numpy as np
 import pinocchio as pin
-from tosm_monitor.polygon import SupportPolygon
+from tosm_monitor.core.polygon import SupportPolygon
 from tosm_monitor.resources import resolve_path
 import yaml
 

@@ -214,7 +214,7 @@ class URKinematics:
     @classmethod
     def from_robot(cls, robot: Any, arm: str, **kwargs: Any) -> 'URKinematics':
         """
-        Return the kinematics of an arm group of a ``tosm_monitor.robot.RobotModel``.
+        Return the kinematics of an arm group of a ``tosm_monitor.core.robot.RobotModel``.
 
         The base frame is the link carrying the arm's mount joint (``left_base_link`` for the
         reference robot's left arm), the tool frame the arm's end effector.

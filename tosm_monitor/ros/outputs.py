@@ -34,10 +34,10 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PointStamped
 import numpy as np
 from std_msgs.msg import ColorRGBA, Float64, Float64MultiArray, Header, MultiArrayDimension
-from tosm_monitor.acceleration_limits import AdmissibleSet
 from tosm_monitor.alarms import AlarmLevel
-from tosm_monitor.polygon import SupportPolygon
-from tosm_monitor.stability import StabilityResult
+from tosm_monitor.core.acceleration_limits import AdmissibleSet
+from tosm_monitor.core.polygon import SupportPolygon
+from tosm_monitor.core.stability import StabilityResult
 from visualization_msgs.msg import Marker, MarkerArray
 
 __all__ = ['ALARM_NAME', 'ALARM_TASK', 'DIAGNOSTIC_NAME', 'DIAGNOSTIC_TASK', 'CycleMessages',

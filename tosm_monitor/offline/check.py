@@ -22,23 +22,17 @@ import sys
 from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
-from tosm_monitor.acceleration_limits import AccelerationLimits, summary, SUMMARY_NAMES
-from tosm_monitor.robot import ConfigError, RobotModel
-from tosm_monitor.stability import StabilityEvaluator, StabilityResult
+from tosm_monitor.core.acceleration_limits import AccelerationLimits, summary, SUMMARY_NAMES
+from tosm_monitor.core.robot import ConfigError, RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator, StabilityResult
+from tosm_monitor.resources import robot_config_path
 
-__all__ = ['main', 'plot_posture', 'robot_config_path', 'standard_cases']
+__all__ = ['main', 'plot_posture', 'standard_cases']
 
 PAPER_SPEED = math.pi / 2          # [rad/s], paper section 5.2
 PAPER_ACCELERATION = -math.pi / 2  # [rad/s²], paper section 5.3
 BRAKING = -3.0                     # [m/s²]
 DRIVING_SPEED = 1.0                # [m/s]
-
-
-def robot_config_path(robot: str) -> str:
-    """Return a config path for a bundled robot name or pass a file path through."""
-    if Path(robot).suffix in ('.yaml', '.yml') or Path(robot).exists():
-        return robot
-    return f'package://tosm_monitor/config/robots/{robot}.yaml'
 
 
 def _first_joints(robot: RobotModel, count: int = 3) -> np.ndarray:
@@ -255,7 +249,7 @@ def load_plans(path: Path) -> List[Tuple[str, tuple]]:
                              values[:, 1:].tolist(), None, None))]
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import get_typestore, Stores
-    from tosm_monitor.plan_check import trajectory_arrays
+    from tosm_monitor.core.plan_check import trajectory_arrays
     plans = []
     try:
         with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
@@ -275,7 +269,7 @@ def load_plans(path: Path) -> List[Tuple[str, tuple]]:
 def _check_trajectories(args: argparse.Namespace, robot: RobotModel,
                         evaluator: StabilityEvaluator) -> int:
     """``--trajectory``: check each plan of the file; exit 1 if one reaches critical."""
-    from tosm_monitor.plan_check import check_plan
+    from tosm_monitor.core.plan_check import check_plan
     posture = plot_posture(robot, args.posture)
     current = robot.posture(posture) if posture is not None else np.zeros(robot.n_joints)
     critical = robot.config.critical_threshold
@@ -333,7 +327,7 @@ def _plot_limits(args: argparse.Namespace, robot: RobotModel, evaluator: Stabili
              f'α_z = 0\nbraking {BRAKING:+.0f} m/s² at {DRIVING_SPEED:.0f} m/s (the arrow), '
              'seen from above')
     try:
-        from tosm_monitor.plots import plot_admissible
+        from tosm_monitor.offline.plots import plot_admissible
         plot_admissible(path, title, sets)
     except ImportError as error:
         print(f'tosm_check: error: --plot-limits needs matplotlib ({error})', file=sys.stderr)
@@ -352,7 +346,7 @@ def _plot(args: argparse.Namespace, robot: RobotModel, evaluator: StabilityEvalu
     posture = plot_posture(robot, args.posture)
     cases = standard_cases(robot, [posture]) if posture is not None else []
     try:
-        from tosm_monitor.plots import plot_support_polygon
+        from tosm_monitor.offline.plots import plot_support_polygon
         plot_support_polygon(path, robot, evaluator, posture, cases)
     except ImportError as error:
         print(f'tosm_check: error: --plot needs matplotlib ({error})', file=sys.stderr)

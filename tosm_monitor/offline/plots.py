@@ -17,10 +17,10 @@ from typing import Any, Dict, Optional, Sequence, Tuple
 
 from matplotlib.figure import Figure
 import numpy as np
-from tosm_monitor.acceleration_limits import AdmissibleSet
-from tosm_monitor.robot import RobotModel
-from tosm_monitor.series_digest import PlotData
-from tosm_monitor.stability import StabilityEvaluator, StabilityResult
+from tosm_monitor.core.acceleration_limits import AdmissibleSet
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator, StabilityResult
+from tosm_monitor.offline.series_digest import PlotData
 
 __all__ = ['AxisView', 'DroppedContact', 'PolygonView', 'plot_replay', 'plot_support_polygon',
            'plot_sweeps', 'plot_workspace', 'support_polygon_view']

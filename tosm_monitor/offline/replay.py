@@ -37,25 +37,22 @@ import time
 from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
-from tosm_monitor import fleet
-from tosm_monitor.acceleration_limits import AccelerationLimits, summary_batch, SUMMARY_NAMES
 from tosm_monitor.alarms import AlarmLevel, AlarmMonitor
-from tosm_monitor.bag_reading import absolute_topic, BagMessages, open_bag, RawMessage
-from tosm_monitor.cdr_bulk import imu_samples, joint_state_samples, odometry_samples
-from tosm_monitor.check import robot_config_path
-from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
-                                      odometry_sample)
-from tosm_monitor.coverage import CoverageRecorder, shortfall
-from tosm_monitor.monitor import (DeferredOverflow, MonitorOutput, MonitorSettings,
-                                  ScoredSeries, series_from_outputs, SMOOTHER_LOOKAHEAD,
-                                  StabilityMonitor)
-from tosm_monitor.parameters import (defaults, load_params_file, monitor_settings,
-                                     parameter_table, ParameterValueError, parse_override,
-                                     validate_parameters)
-from tosm_monitor.resources import PACKAGE_NAME, package_share
-from tosm_monitor.robot import ConfigError, load_robot_config, Payload, RobotModel
-from tosm_monitor.series_digest import SeriesDigest
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.conversions import imu_sample, InputRejected, joint_state_sample, odometry_sample
+from tosm_monitor.core.acceleration_limits import AccelerationLimits, summary_batch, SUMMARY_NAMES
+from tosm_monitor.core.robot import ConfigError, load_robot_config, Payload, RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
+from tosm_monitor.monitor import (DeferredOverflow, MonitorOutput, MonitorSettings, ScoredSeries,
+                                  series_from_outputs, SMOOTHER_LOOKAHEAD, StabilityMonitor)
+from tosm_monitor.offline import fleet
+from tosm_monitor.offline.bag_reading import absolute_topic, BagMessages, open_bag, RawMessage
+from tosm_monitor.offline.cdr_bulk import imu_samples, joint_state_samples, odometry_samples
+from tosm_monitor.offline.coverage import CoverageRecorder, shortfall
+from tosm_monitor.offline.series_digest import SeriesDigest
+from tosm_monitor.resources import PACKAGE_NAME, package_share, robot_config_path
+from tosm_monitor.ros.parameters import (defaults, load_params_file, monitor_settings,
+                                         parameter_table, ParameterValueError, parse_override,
+                                         validate_parameters)
 
 __all__ = ['ReplayConfig', 'find_bags', 'main', 'score_bag']
 
@@ -364,7 +361,7 @@ class _Scored:
 
     def _write_bag(self, series: ScoredSeries, log_ns: np.ndarray) -> None:
         """Add a chunk's outputs to the scored copy; on a failure, name it, remove the copy."""
-        from tosm_monitor.scored_bag import ScoredBagWriter
+        from tosm_monitor.offline.scored_bag import ScoredBagWriter
         try:
             if self.scored_bag is None:
                 p = self.config.parameters
@@ -713,7 +710,7 @@ def score_bag(path: Path, config: ReplayConfig, name: Optional[str] = None
         written = report.setdefault('outputs', [])
         written += scored.finish()
         if config.plot:
-            from tosm_monitor.plots import plot_replay
+            from tosm_monitor.offline.plots import plot_replay
             plot_replay(out / 'plot.png', digest.plot_data(), report, evaluator)
             written.append('plot.png')
     return _finish_report(report, out)

@@ -17,11 +17,11 @@ from rclpy.serialization import serialize_message
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
 from std_msgs.msg import Header
-from tosm_monitor import outputs
-from tosm_monitor.bag_reading import open_bag
+from tosm_monitor.core.stability import StabilityEvaluator
 from tosm_monitor.monitor import MonitorSettings, ScoredSeries
-from tosm_monitor.parameters import NODE_NAME
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.offline.bag_reading import open_bag
+from tosm_monitor.ros import outputs
+from tosm_monitor.ros.parameters import NODE_NAME
 
 __all__ = ['ScoredBagWriter']
 

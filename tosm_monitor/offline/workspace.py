@@ -34,8 +34,8 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import pinocchio as pin
-from tosm_monitor.robot import RobotModel
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.core.robot import RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
 
 __all__ = ['CASES', 'PAPER_TABLE3', 'WorkspaceGrid', 'WorkspaceMap', 'arm_base_placement',
            'arm_chain', 'arm_length',
@@ -255,7 +255,7 @@ def map_workspace(robot: RobotModel, evaluator: StabilityEvaluator, arm: str, ca
                   progress: Optional[Callable[[float], None]] = None,
                   rotations: Optional[np.ndarray] = None) -> WorkspaceMap:
     """
-    Compute ψ over the grid for one case (one process; see ``tosm_monitor.workspace_cli``).
+    Compute ψ over the grid for one case (one process; see ``tosm_monitor.offline.workspace_cli``).
 
     Parameters
     ----------

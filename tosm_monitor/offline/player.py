@@ -23,8 +23,8 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import get_typestore, Stores
-from tosm_monitor import ros_context
-from tosm_monitor.bag_reading import absolute_topic
+from tosm_monitor.offline.bag_reading import absolute_topic
+from tosm_monitor.ros import ros_context
 
 __all__ = ['BagPlayer', 'main']
 

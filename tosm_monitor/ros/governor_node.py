@@ -34,10 +34,10 @@ from rcl_interfaces.srv import SetParameters
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from tosm_monitor.acceleration_limits import PLANAR
+from tosm_monitor.core.acceleration_limits import PLANAR
 from tosm_monitor.governor import (GOVERNOR_PARAMETERS, GovernorSettings, GovernorStep,
                                    nav2_limits, VelocityGovernor)
-from tosm_monitor.node import ParameterError, run_nodes, TosmMonitorNode
+from tosm_monitor.ros.node import ParameterError, run_nodes, TosmMonitorNode
 
 __all__ = ['TosmGovernor', 'main']
 

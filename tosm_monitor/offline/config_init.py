@@ -40,9 +40,9 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 import pinocchio as pin
+from tosm_monitor.core.robot import ConfigError, parse_robot_config, RobotModel, STANDARD_GRAVITY
+from tosm_monitor.core.stability import StabilityEvaluator
 from tosm_monitor.resources import resolve_path
-from tosm_monitor.robot import ConfigError, parse_robot_config, RobotModel, STANDARD_GRAVITY
-from tosm_monitor.stability import StabilityEvaluator
 import yaml
 
 __all__ = ['ArmDraft', 'ContactDraft', 'Draft', 'draft_config', 'LockedDraft', 'main',

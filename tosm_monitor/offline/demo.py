@@ -65,14 +65,14 @@ def main(argv: Optional[List[str]] = None) -> int:
         print(f'tosm_demo: playing at {args.rate:g}x: max_stamp_ahead raised to {ahead:.1f} s',
               flush=True)
     node = subprocess.Popen(
-        [sys.executable, '-m', 'tosm_monitor.node', '--ros-args', '--params-file', params,
+        [sys.executable, '-m', 'tosm_monitor.ros.node', '--ros-args', '--params-file', params,
          '-p', f'log_period:={args.log_period}'] + extra, env=env)
     try:
         time.sleep(1.0)            # let the node load the model and subscribe
         if node.poll() is not None:
             return node.returncode
         player = subprocess.run(
-            [sys.executable, '-m', 'tosm_monitor.player', bag, '--rate', str(args.rate),
+            [sys.executable, '-m', 'tosm_monitor.offline.player', bag, '--rate', str(args.rate),
              '--ros-args', '--log-level', 'warn'], env=env)
         time.sleep(2.0)            # the node reports the end of data as STALE
         if player.returncode != 0:

@@ -36,7 +36,7 @@ from typing import NamedTuple, Optional, Sequence
 import numpy as np
 import pinocchio as pin
 
-from tosm_monitor.stability import StabilityEvaluator, StabilityResult
+from tosm_monitor.core.stability import StabilityEvaluator, StabilityResult
 
 __all__ = ['AccelerationLimits', 'AdmissibleSet', 'Braking', 'Interval', 'PLANAR',
            'SUMMARY_NAMES', 'emergency_stop', 'limits_batch', 'stop_rate',

@@ -23,7 +23,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from tosm_monitor.stability import StabilityEvaluator, StabilityResult
+from tosm_monitor.core.stability import StabilityEvaluator, StabilityResult
 
 __all__ = ['PLAN_NAMES', 'PLAN_TOPICS', 'PlannedMargin', 'check_plan', 'sample_plan',
            'trajectory_arrays']

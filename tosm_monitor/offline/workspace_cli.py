@@ -32,13 +32,13 @@ import time
 from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
-from tosm_monitor.check import robot_config_path
-from tosm_monitor.ik_ur import URKinematics
-from tosm_monitor.robot import ConfigError, RobotModel
-from tosm_monitor.stability import StabilityEvaluator
-from tosm_monitor.workspace import (arm_base_placement, arm_chain, arm_length, CASES,
-                                    map_workspace, PAPER_RESOLUTION, PAPER_TABLE3, sweep,
-                                    WorkspaceGrid, WorkspaceMap)
+from tosm_monitor.core.ik_ur import URKinematics
+from tosm_monitor.core.robot import ConfigError, RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
+from tosm_monitor.offline.workspace import (arm_base_placement, arm_chain, arm_length, CASES,
+                                            map_workspace, PAPER_RESOLUTION, PAPER_TABLE3, sweep,
+                                            WorkspaceGrid, WorkspaceMap)
+from tosm_monitor.resources import robot_config_path
 
 __all__ = ['main', 'run']
 
@@ -218,7 +218,7 @@ def run(robot_name: str = 'reference_dual_arm', arm: str = 'left',
                      evaluations=workspace_map.evaluations)
         summary['cases'][case] = stats
         if figures:
-            from tosm_monitor.plots import plot_workspace
+            from tosm_monitor.offline.plots import plot_workspace
             plot_workspace(output / f'fig_{case}.png', workspace_map, robot.config.name, arm)
     values = np.linspace(-math.pi / 2, math.pi / 2, 61)
     sweeps = {}
@@ -236,7 +236,7 @@ def run(robot_name: str = 'reference_dual_arm', arm: str = 'left',
                                                'at_zero': float(s[len(values) // 2])}
                          for (kind, n), s in sweeps.items()}
     if figures:
-        from tosm_monitor.plots import plot_sweeps
+        from tosm_monitor.offline.plots import plot_sweeps
         for kind in ('speed', 'acceleration'):
             plot_sweeps(output / f'sweep_{kind}.png', values,
                         {n: sweeps[(kind, n)] for n in TABLE2}, kind)

@@ -21,7 +21,7 @@ from __future__ import annotations
 from typing import Dict, Optional
 
 from rclpy.serialization import serialize_message
-from tosm_monitor import outputs
+from tosm_monitor.ros import outputs
 
 __all__ = ['LiveView', 'OUTPUT_TYPES', 'layout']
 

@@ -62,21 +62,21 @@ from rclpy.timer import Timer
 from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64, Float64MultiArray, Header
-from tosm_monitor import outputs, ros_context
-from tosm_monitor.acceleration_limits import (AccelerationLimits, AdmissibleSet,
-                                              emergency_stop, summary, SUMMARY_NAMES)
 from tosm_monitor.alarms import AlarmLevel
-from tosm_monitor.check import robot_config_path
 from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
                                       odometry_sample, stamp_to_seconds)
+from tosm_monitor.core.acceleration_limits import (AccelerationLimits, AdmissibleSet,
+                                                   emergency_stop, summary, SUMMARY_NAMES)
+from tosm_monitor.core.plan_check import check_plan, PLAN_NAMES, PLAN_TOPICS, trajectory_arrays
+from tosm_monitor.core.robot import ConfigError, Payload, RobotModel
+from tosm_monitor.core.stability import StabilityEvaluator
 from tosm_monitor.governor import GOVERNOR_PARAMETERS
 from tosm_monitor.monitor import MonitorOutput, StabilityMonitor
-from tosm_monitor.parameters import (check_together, monitor_settings, parameter_table,
-                                     ParameterValueError, QOS_OVERRIDES, ROBOT_CONFIG,
-                                     unused_params_files, validate_parameters)
-from tosm_monitor.plan_check import check_plan, PLAN_NAMES, PLAN_TOPICS, trajectory_arrays
-from tosm_monitor.robot import ConfigError, Payload, RobotModel
-from tosm_monitor.stability import StabilityEvaluator
+from tosm_monitor.resources import robot_config_path
+from tosm_monitor.ros import outputs, ros_context
+from tosm_monitor.ros.parameters import (check_together, monitor_settings, parameter_table,
+                                         ParameterValueError, QOS_OVERRIDES, ROBOT_CONFIG,
+                                         unused_params_files, validate_parameters)
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -279,7 +279,7 @@ class TosmMonitorNode(Node):
     def _start_live_view(self, host: str, port: int) -> None:
         """Serve the outputs over the Foxglove WebSocket protocol (``foxglove_view``)."""
         try:
-            from tosm_monitor.foxglove_view import LiveView, OUTPUT_TYPES
+            from tosm_monitor.ros.foxglove_view import LiveView, OUTPUT_TYPES
             topics = {name: (name if name.startswith('/') else
                              self.resolve_topic_name(f'~/{name}')) for name in OUTPUT_TYPES}
             self._live = LiveView(topics, port, host, self.get_fully_qualified_name())
