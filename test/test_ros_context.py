@@ -82,8 +82,7 @@ IN_CALLBACK = textwrap.dedent("""
 
     ordered = sys.argv[1] == 'ordered'
     if ordered:
-        rclpy.init(signal_handler_options=ros_context.StopSignals.RCLPY)
-        stop = ros_context.StopSignals()
+        stop = ros_context.init()
     else:
         rclpy.init()
     node = rclpy.create_node('stopped_in_a_callback')

@@ -421,8 +421,8 @@ class _Modes:
         if dof > 0.0 and gaussian is not None and (r > gaussian).any():
             # the noise beyond the sensor's own: Student-t
             a = np.diagonal(hph, axis1=1, axis2=2)
-            r = _robust_variance(innovation * innovation, a, np.minimum(r, gaussian),
-                                 r - np.minimum(r, gaussian), dof)
+            own = np.minimum(r, gaussian)
+            r = _robust_variance(innovation * innovation, a, own, r - own, dof)
         if sensor.separable and not self.coupled:
             # Each channel measures one component, and no measurement has yet coupled them
             # (P is block-diagonal): S is diagonal, each channel a scalar update.

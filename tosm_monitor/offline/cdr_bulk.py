@@ -326,7 +326,7 @@ def imu_samples(raws: Sequence[bytes]) -> List[Optional[Tuple[Any, Any]]]:
             numbers = values[row]
             orientation = None
             if good[row] and oriented[row]:           # a fresh array, as the conversion's
-                orientation = unit_quaternion(numbers[0:4].copy())
+                orientation = unit_quaternion(numbers[0:4])
                 good[row] = orientation is not None
             if good[row]:
                 out[k] = (None, ImuSample(sec + nanosec * 1e-9, frame, orientation,

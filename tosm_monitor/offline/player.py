@@ -17,7 +17,6 @@ import sys
 import time
 from typing import Dict, List, Optional, Sequence
 
-import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -142,8 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Optional[List[str]] = None) -> int:
     """Play the bags; return the exit code (2: unreadable bag or nothing to play)."""
     args, ros_args = build_parser().parse_known_args(argv)
-    rclpy.init(args=ros_args, signal_handler_options=ros_context.StopSignals.RCLPY)
-    ros_context.StopSignals()      # no executor spins here: either signal interrupts playing
+    ros_context.init(ros_args)      # no executor spins here: either signal interrupts playing
     player = None
     code = 0
     try:

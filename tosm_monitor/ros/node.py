@@ -48,7 +48,6 @@ from nav_msgs.msg import Odometry
 import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rcl_interfaces.msg import SetParametersResult
-import rclpy
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -966,8 +965,7 @@ def run_nodes(node_class: type, args: Optional[List[str]], program: str,
     """
     argv = list(sys.argv if args is None else args)
     options = build_parser(program).parse_args(remove_ros_args(argv)[1:])
-    rclpy.init(args=argv, signal_handler_options=ros_context.StopSignals.RCLPY)
-    stop = ros_context.StopSignals()
+    stop = ros_context.init(argv)
     node = None
     others: List[Node] = []
     code = 0

@@ -2,7 +2,7 @@
 
 import signal
 from types import FrameType
-from typing import Optional
+from typing import List, Optional
 
 import rclpy
 from rclpy.executors import Executor
@@ -20,17 +20,14 @@ class StopSignals:
     rclpy's own handler shuts the context down on its signal thread at once, while a callback
     may still be running: its next log line then fails to reach ``/rosout`` ("publisher's
     context is invalid", printed to stderr) and a publish raises.  Measured: 2 of 15 runs of
-    ``test_node.py::test_sigterm_under_load_exits_cleanly`` (CI, 2026-12-24).  Initialise
-    rclpy with ``signal_handler_options=StopSignals.RCLPY`` and install this instead: a
-    signal only sets :attr:`requested`; :func:`spin` returns at the end of the running
-    callback; the caller destroys its nodes and then shuts the context down.
+    ``test_node.py::test_sigterm_under_load_exits_cleanly`` (CI, 2026-12-24).  :func:`init`
+    starts rclpy without its handler and installs this instead: a signal only sets
+    :attr:`requested`; :func:`spin` returns at the end of the running callback; the caller
+    destroys its nodes and then shuts the context down.
 
     Before :func:`spin` starts (nodes being built) no callback runs, and a signal raises
     ``KeyboardInterrupt`` as Python's default SIGINT handler does, for either signal.
     """
-
-    #: rclpy's signal handling to ask for, ``rclpy.init(signal_handler_options=...)``
-    RCLPY = SignalHandlerOptions.NO
 
     def __init__(self) -> None:
         self.requested: Optional[int] = None
@@ -42,6 +39,12 @@ class StopSignals:
         self.requested = number
         if not self.spinning:
             raise KeyboardInterrupt
+
+
+def init(args: Optional[List[str]] = None) -> StopSignals:
+    """Start rclpy's default context with ``args``, without its signal handler; return ours."""
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    return StopSignals()
 
 
 def spin(executor: Executor, stop: StopSignals) -> None:
