@@ -664,3 +664,108 @@ def test_a_sample_beyond_the_limits_changes_no_filter(evaluator, deferred):
     assert monitor.rejection_count == rejected + 1
     assert monitor.last_rejection_reason == 'limit_exceeded'
     assert list(monitor._topics['joint_states'].filters.values()) == filters
+
+
+def _one_topic_stream(evaluator, seed: int, use_imu: bool) -> List[Tuple[str, object]]:
+    """
+    Return 4 s of one topic of every joint at 500 Hz (jittered), odometry at 50 Hz, IMU at 100.
+
+    With what a run recorded at once must refuse: a gap over ``max_gap``, a sample out of
+    order, one beyond its limits, odometry and the IMU that stop (stale), odometry stamped
+    ahead of the next joint states, velocities that come and go, the joints' order changing,
+    time going back for good (the filters warm up again).
+    """
+    rng = np.random.default_rng(seed)
+    names = tuple(evaluator.robot.joint_names)
+    home = evaluator.robot.posture('home')
+    base = evaluator.robot.config.base_frame
+    stream = []
+    ns = EPOCH_NS
+    for k in range(2000):
+        ns += 2_000_000
+        if k == 400:
+            ns += 300_000_000                                       # a gap over max_gap
+        if k == 1700:
+            ns -= 3 * 10**9                                         # time goes back for good
+        stamp_ns = ns + int(rng.integers(-100_000, 100_000))
+        t = (stamp_ns - EPOCH_NS) * 1e-9
+        if k % 10 == 3 and not 1000 < k < 1200:                     # odometry stops a while
+            twist = np.array([0.5 * np.sin(t), 0.0, 0.0, 0.0, 0.0, 0.3 * np.cos(t)])
+            at = stamp_ns + int(rng.integers(-400_000, 600_000))     # at times ahead
+            stream.append(('odom', OdometrySample(at * 1e-9, base, twist, at)))
+        if use_imu and k % 5 == 1 and not 1500 < k < 1650:        # the IMU stops a while
+            roll = 0.03 * np.sin(t)
+            orientation = np.array([np.sin(roll / 2), 0.0, 0.0, np.cos(roll / 2)])
+            accel = np.array([0.3 * np.cos(t), 0.0, 9.81]) + rng.normal(0, 0.02, 3)
+            stream.append(('imu', ImuSample(t + EPOCH_NS * 1e-9, base, orientation, accel,
+                                            stamp_ns - 200_000)))
+        q = home + 0.4 * np.sin(2 * np.pi * 0.7 * t + np.arange(12))
+        dq = 0.4 * 2 * np.pi * 0.7 * np.cos(2 * np.pi * 0.7 * t + np.arange(12))
+        if k == 777:
+            q[3] = 100.0                                            # beyond its limits
+        if k == 555:
+            stamp_ns -= 30_000_000                                  # out of order
+        order = slice(None, None, -1) if 600 <= k < 700 else slice(None)
+        velocities = None if 1300 <= k < 1450 else dq[order]
+        stream.append(('joint_states', JointStateSample(stamp_ns * 1e-9, names[order],
+                                                        q[order], velocities, stamp_ns)))
+    return stream
+
+
+@pytest.mark.parametrize('estimator', ['lowpass', 'kalman'])
+@pytest.mark.parametrize('seed, use_imu, warmup', [(11, False, 0.0), (12, True, 0.03)])
+def test_a_run_recorded_at_once_equals_one_by_one(evaluator, seed, use_imu, warmup, estimator):
+    """
+    ``record_joint_run`` (the replay's runs between odometry messages) is ``record_joint_state``.
+
+    Runs of every length, cut at random; a run it cannot take whole changes nothing and is
+    fed sample by sample.  The states, numbers, statistics and problems are those of feeding
+    every sample alone; the runs taken whole and the ones refused are both many.
+    """
+    stream = _one_topic_stream(evaluator, seed, use_imu)
+    settings = dataclasses.replace(_settings(evaluator, use_imu, estimator),
+                                   kalman_warmup=warmup)
+    single = StabilityMonitor(evaluator, settings, deferred=True)
+    single_problems, _ = _feed(single, stream, deferred=True)
+    expected = single.score_batch(single.resolve())
+
+    rng = np.random.default_rng(seed)
+    runs = StabilityMonitor(evaluator, settings, deferred=True)
+    problems, taken, refused, pending = [], 0, 0, []
+
+    def flush():
+        nonlocal taken, refused
+        if len(pending) > 1 and runs.record_joint_run(pending, 'joint_states'):
+            taken += 1
+        else:
+            refused += len(pending) > 1
+            problems.extend(_feed(runs, [('joint_states', s) for s in pending], True)[0])
+        pending.clear()
+
+    for topic, sample in stream:
+        if topic != 'joint_states':
+            flush()
+            _feed(runs, [(topic, sample)], True)
+            continue
+        pending.append(sample)
+        if rng.random() < 0.15:
+            flush()
+    flush()
+    series = runs.score_batch(runs.resolve())
+
+    assert problems == single_problems and runs.problem == single.problem
+    assert len(set(problems)) >= 4                            # the stream is irregular
+    assert runs.stats['joint_states'] == single.stats['joint_states']
+    if estimator == 'kalman':
+        assert taken > 100 and refused > 20
+    else:
+        assert taken == 0                 # the low-pass filters record sample by sample
+    assert len(series) > 1500 and series.stamp_ns == expected.stamp_ns
+    for name in ('q', 'dq', 'ddq', 'twist', 'accel'):
+        np.testing.assert_allclose(getattr(series.states, name),
+                                   getattr(expected.states, name), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(series.result.margins, expected.result.margins, rtol=0,
+                               atol=1e-12)
+    np.testing.assert_array_equal(series.level, expected.level)
+    np.testing.assert_array_equal(series.joint_age, expected.joint_age)
+    np.testing.assert_array_equal(series.odom_age, expected.odom_age)

@@ -24,7 +24,7 @@ from bisect import bisect_left, bisect_right
 from collections import Counter, deque, OrderedDict
 from dataclasses import dataclass, field
 import math
-from typing import Deque, Dict, List, NamedTuple, Optional, Tuple
+from typing import Deque, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 from tosm_monitor.alarms import AlarmLevel, AlarmMonitor, AlarmTransition
@@ -1170,6 +1170,120 @@ class StabilityMonitor:
                              -1 if gravity is None else imu_row, joint_age,
                              0.0 if odom_age is None else odom_age))
         return True
+
+    def record_joint_run(self, samples: Sequence[JointStateSample],
+                         source: str = 'joint_states') -> bool:
+        """
+        Deferred mode: feed consecutive samples of one topic at once, if each gives a state.
+
+        The samples must follow each other on ``source`` with no other input between them.
+        Returns True having recorded them all, exactly as ``record_joint_state`` one by one
+        would (each accepted, each giving a state, nothing rejected); False having changed
+        nothing, when that is not certain beforehand (a new joint set, stamps out of order
+        or after a gap, a position beyond its limits, a stale or missing input, a filter
+        warming up, locked joints reported, the smoother): then feed them one by one.
+        Checked for the run at once and recorded at once, instead of ~20 µs per sample.
+        """
+        topic = self._topics.get(source)
+        joint_filter = topic.last_filter if topic is not None else None
+        if (not self.deferred or self._smoothing or joint_filter is None
+                or not joint_filter.covers_all or joint_filter.locked is not None
+                or joint_filter.last_ns is None or topic.last_ns is None
+                or not hasattr(joint_filter.estimator, 'record_run')):
+            return False
+        names, measured = joint_filter.names, joint_filter.measured
+        for sample in samples:
+            if (sample.stamp_ns is None or (sample.velocities is not None) != measured
+                    or sample.names != names):
+                return False
+        ns = [sample.stamp_ns for sample in samples]
+        if ns[0] <= topic.last_ns:
+            return False
+        last, max_gap = joint_filter.last_ns, self._max_gap_ns
+        for stamp_ns in ns:
+            if not 0 < stamp_ns - last <= max_gap:
+                return False
+            last = stamp_ns
+        index = joint_filter.message_index
+        q = np.array([sample.positions for sample in samples])
+        dq = np.array([sample.velocities for sample in samples]) if measured else None
+        if index is not None:
+            q = q[:, index]
+            dq = dq[:, index] if measured else None
+        low, high = (np.array(limit) for limit in joint_filter.limits)
+        if ((q < low) | (q > high)).any():
+            return False
+        estimator = joint_filter.estimator
+        if not estimator.continues(ns, measured):
+            return False
+        stamps = [sample.stamp for sample in samples]
+        odom_age = self._run_ages(stamps, ns)
+        if odom_age is False:
+            return False
+        # Accepted, each giving a state: what _joint_sample and record_joint_state do.
+        n, first = len(samples), self._samples
+        stats = self.stats.get(source)
+        if stats is None:
+            stats = self.stats[source] = InputStats()
+        stats.accepted += n
+        stats.last_stamp = stamps[-1]
+        stats.backwards_run = 0
+        if self.first_stamp != self.first_stamp:
+            self.first_stamp = stamps[0]
+        topic.last_stamp, topic.last_ns = stamps[-1], ns[-1]
+        joint_filter.last_ns = ns[-1]
+        estimator.record_run(ns, q, dq)
+        joint_filter.rows.extend(range(first, first + n))
+        owners = np.repeat(self._owner[None], n, axis=0)
+        state_index = joint_filter.state_index
+        owners[:, state_index] = np.arange(first, first + n)[:, None]
+        self._owners.extend(owners)
+        self._owner[state_index] = first + n - 1
+        self._samples = first + n
+        self._joint_stamp[state_index] = stamps[-1]
+        self._all_fresh = True
+        self._recorded_last = True
+        self.problem = None
+        row = self._odom_row
+        if self._platform is not None:
+            self._entry_row = row
+        odom_row = -1 if odom_age is None else row
+        gravity = self._imu_gravity if self.settings.use_imu else None
+        imu_row = -1 if gravity is None else (row if self._platform is not None
+                                              else self._imu_row)
+        self._states.extend(zip(stamps, ns, [odom_row] * n, [imu_row] * n,
+                                [0.0] * n, [0.0] * n if odom_age is None else odom_age))
+        return True
+
+    def _run_ages(self, stamps: List[float], ns: List[int]):
+        """
+        Return the odometry age of each of a run's states [s] (None: no odometry used).
+
+        False if a state would not be evaluated (``_state_inputs``'s rules, but for the
+        joints' own freshness: the run's joint set has every joint, each sample fresh).
+        """
+        settings = self.settings
+        if self._platform is not None:
+            log = self._platform_log
+            if log and log[-1].ns > ns[0]:
+                return False           # the platform as at earlier stamps: one by one
+        odom_age = None
+        if self._odom is not None or settings.require_odometry:
+            if self._odom is None or not self._odom_ready:
+                return False
+            odom_stamp = self._odom.stamp
+            odom_age = [stamp - odom_stamp for stamp in stamps]
+            timeout = self._timeout('odom', settings.odom_timeout)
+            if max(odom_age) > timeout or -min(odom_age) > timeout:
+                return False
+        if settings.use_imu:
+            if self._imu_stamp is None:
+                return False
+            timeout = self._timeout('imu', settings.imu_timeout)
+            if (stamps[-1] - self._imu_stamp > timeout
+                    or self._imu_stamp - stamps[0] > timeout):
+                return False
+        return odom_age
 
     def _limits(self, state_index: np.ndarray) -> Tuple[List[float], List[float]]:
         """Return the joints' limits less the tolerance [rad or m], as lists (``_within``)."""

@@ -829,6 +829,53 @@ class KalmanJointEstimator(JointRuns):
         self._rec_counted.append(not self.clock.learning)
         return ready
 
+    def continues(self, ts: Sequence[float], measured: bool) -> bool:
+        """
+        Return True if samples at times ``ts`` would each continue the run, with estimates.
+
+        That is: each after the one before it (the first after the latest sample), none
+        after a gap, the same velocity mode, and the run past its warm-up (every later
+        sample then is too: the clock's times increase), so ``record_run`` may take them.
+        """
+        if (self._last_t is None or measured != self._measured or self._count < 2
+                or self.clock._t < self.warmup - 1e-12 or not len(ts)):
+            return False
+        last, unit, max_gap = self._last_t, self.time_unit, self.max_gap
+        for t in ts:
+            if not t > last or (t - last) * unit > max_gap:
+                return False
+            last = t
+        return True
+
+    def record_run(self, ts: Sequence[float], q: np.ndarray, dq: Optional[np.ndarray] = None
+                   ) -> None:
+        """
+        Store samples (times ``ts`` (n,), rows of ``q`` and ``dq``) that ``continues`` allows.
+
+        The same as ``record`` of each in turn (the clock, the timing test, the position
+        noise and the gain schedule step sample by sample; the rows are stored at once).
+        """
+        measured = dq is not None
+        schedules = self._schedules[measured]
+        keys, intervals, counted = self._rec_keys, self._rec_interval, self._rec_counted
+        clock, whole = self.clock, self._whole
+        for k, t in enumerate(ts):
+            _, sample_time, interval = self._advance(t, measured, q[k])
+            intervals.append(interval)
+            if whole:
+                keys.append(2 * schedules[0].step(interval) + measured)
+            else:
+                keys.append(tuple(2 * s.step(interval) + measured for s in schedules))
+            counted.append(not clock.learning)
+        n = len(ts)
+        self._rec_ready.extend([True] * n)
+        self._rec_q.extend(q)
+        if measured:
+            first = self._rec_v.extend(dq)
+            self._rec_vrow.extend(range(first, first + n))
+        else:
+            self._rec_vrow.extend([-1] * n)
+
     def recorded(self, smooth: bool = False, emit: Optional[int] = None
                  ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """

@@ -151,6 +151,18 @@ class RowBuffer:
         self.size += 1
         return self.size - 1
 
+    def extend(self, rows: np.ndarray) -> int:
+        """Append rows (n, width) at once; return the index of the first."""
+        first, n = self.size, len(rows)
+        if first + n > len(self._data):
+            capacity = max(2 * len(self._data), first + n)
+            grown = np.empty((capacity, self._data.shape[1]), dtype=self._data.dtype)
+            grown[:first] = self._data[:first]
+            self._data = grown
+        self._data[first:first + n] = rows
+        self.size = first + n
+        return first
+
     def array(self) -> np.ndarray:
         """Return the rows so far, (size, width) (a view: later appends may change it)."""
         return self._data[:self.size]

@@ -130,6 +130,12 @@ class CoverageRecorder:
         self._log.append(int(log_ns))
         self._cause.append(code)
 
+    def add_recorded(self, stamps_ns: List[int], log_ns: List[int]) -> None:
+        """Add joint states read that each gave a state (``add`` with cause '' for each)."""
+        self._ns.extend(stamps_ns)
+        self._log.extend(log_ns)
+        self._cause.extend([0] * len(stamps_ns))
+
     def settle(self, margin_ns: np.ndarray, rows: Optional[int] = None) -> np.ndarray:
         """
         Match the joint states read since the last call with their margins, at ``margin_ns``.

@@ -38,7 +38,8 @@ from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Sequ
 
 import numpy as np
 from tosm_monitor.alarms import AlarmLevel, AlarmMonitor
-from tosm_monitor.conversions import imu_sample, InputRejected, joint_state_sample, odometry_sample
+from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
+                                      JointStateSample, odometry_sample)
 from tosm_monitor.core.acceleration_limits import AccelerationLimits, summary_batch, SUMMARY_NAMES
 from tosm_monitor.core.robot import ConfigError, load_robot_config, Payload, RobotModel
 from tosm_monitor.core.stability import StabilityEvaluator
@@ -241,11 +242,67 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
     deserialize = bag.deserialize
     feed = monitor.record_joint_state if monitor.deferred else monitor.joint_state
     joint_count, due, last_ns = 0, False, None
+    # Good joint samples of one topic in a row (joint count, log time, sample), fed at once
+    # (``StabilityMonitor.record_joint_run``) when the next message is another's.
+    run: List[Tuple[int, int, JointStateSample]] = []
+    run_topic = ''
 
     def marked(stamp_ns: Optional[int], log_ns: int, cause: str = '') -> None:
         joints.add(stamp_ns, log_ns, cause)
         marks.append(monitor.samples_recorded)
     add = joints.add if marks is None else marked
+
+    def gap_rule(stamp: float) -> None:
+        nonlocal last_joint
+        if last_joint is None:
+            last_joint = stamp
+        elif stamp > last_joint:
+            if stamp - last_joint > max_gap:
+                gaps.append({'start': last_joint, 'duration': stamp - last_joint})
+            last_joint = stamp
+
+    def one(topic: str, log_time: int, sample: JointStateSample) -> None:
+        """Feed one good joint sample; add it to the coverage with its cause."""
+        rejections = monitor.rejection_count
+        state = feed(sample, topic)
+        gap_rule(sample.stamp)
+        cause = ''
+        if not state:
+            if monitor.rejection_count != rejections:
+                cause = f'rejected: {monitor.last_rejection_reason}'
+            elif monitor.problem:
+                cause = monitor.problem.split(':')[0]
+                problems[cause] = problems.get(cause, 0) + 1
+            else:
+                cause = 'no margin'
+        elif state is not True:
+            outputs.append(state)
+        add(sample.stamp_ns if sample.stamp_ns is not None
+            else round(sample.stamp * 1e9), log_time, cause)
+
+    def feed_run(topic: str, part: List[Tuple[int, int, JointStateSample]]) -> None:
+        if len(part) > 1 and monitor.record_joint_run([p[2] for p in part], topic):
+            for _, log_time, sample in part:
+                gap_rule(sample.stamp)
+            joints.add_recorded([p[2].stamp_ns for p in part], [p[1] for p in part])
+            return
+        for _, log_time, sample in part:
+            one(topic, log_time, sample)
+
+    def flush() -> None:
+        """Feed the run of good joint samples; score where a chunk ends (see above)."""
+        nonlocal due, last_ns, outputs
+        begin = 0
+        for k, (count, _, sample) in enumerate(run):
+            due = due or not count % chunk
+            if due and sample.stamp_ns != last_ns:
+                feed_run(run_topic, run[begin:k])
+                score(outputs, False)
+                outputs, due, begin = [], False, k
+            last_ns = sample.stamp_ns
+        feed_run(run_topic, run[begin:])
+        run.clear()
+
     for count, (topic, msgtype, log_time, data, msg, sample) in enumerate(
             _decoded(bag.messages(wanted), _decoders(config)), 1):
         if not count & 1023:
@@ -254,6 +311,15 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
         is_joint = topic in joint_topics
         if is_joint:
             joint_count += 1
+            if msg is None and type(sample) is JointStateSample and marks is None:
+                if run and topic != run_topic:
+                    flush()
+                run.append((joint_count, log_time, sample))
+                run_topic = topic
+                continue
+        if run:
+            flush()
+        if is_joint:
             due = due or not joint_count % chunk
         if msg is None and sample is None:
             try:
@@ -273,28 +339,7 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
                     score(outputs, False)
                     outputs, due = [], False
                 last_ns = sample.stamp_ns
-                rejections = monitor.rejection_count
-                state = feed(sample, topic)
-                stamp = sample.stamp
-                if last_joint is None:
-                    last_joint = stamp
-                elif stamp > last_joint:
-                    if stamp - last_joint > max_gap:
-                        gaps.append({'start': last_joint, 'duration': stamp - last_joint})
-                    last_joint = stamp
-                cause = ''
-                if not state:
-                    if monitor.rejection_count != rejections:
-                        cause = f'rejected: {monitor.last_rejection_reason}'
-                    elif monitor.problem:
-                        cause = monitor.problem.split(':')[0]
-                        problems[cause] = problems.get(cause, 0) + 1
-                    else:
-                        cause = 'no margin'
-                elif state is not True:
-                    outputs.append(state)
-                add(sample.stamp_ns if sample.stamp_ns is not None
-                    else round(stamp * 1e9), log_time, cause)
+                one(topic, log_time, sample)
             elif type(sample) is InputRejected:
                 raise sample
             elif topic == odom:
@@ -305,6 +350,8 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
             monitor.reject(topic, error)
             if is_joint:
                 add(_header_ns(msg), log_time, f'rejected: {error.reason}')
+    if run:
+        flush()
     score(outputs, True)
     report['messages_read'] = read
     report['gaps'] = gaps
