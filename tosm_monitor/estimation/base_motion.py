@@ -211,6 +211,15 @@ def _accelerometer_h(position: np.ndarray) -> np.ndarray:
                                 for i in range(3)])
 
 
+_POWERS = np.arange(6, dtype=float)     # the exponents of t in Q(t) (``_Modes._propagation``)
+# F(t) = I + t N₁ + t²/2 N₂ (24, 24): the constant-jerk transition of each component (ν̇ → ν,
+# ν̈ → ν̇; ν̈ → ν), the biases stay
+_STEP_1 = np.zeros((_SIZE, _SIZE))
+_STEP_1[_RATE_ROWS - 1, _RATE_ROWS] = _STEP_1[_RATE_ROWS, _JERK_ROWS] = 1.0
+_STEP_2 = np.zeros((_SIZE, _SIZE))
+_STEP_2[_RATE_ROWS - 1, _JERK_ROWS] = 1.0
+
+
 class _Modes:
     """
     The filter's state and covariance: eight motion models, mixed (IMM).
@@ -257,7 +266,7 @@ class _Modes:
         power[:3, :3] = _Q_POWER
         power[3, 3] = 1.0
         self._q_factor = np.zeros((_MODELS, _SIZE, _SIZE))
-        self._q_power = np.zeros((_SIZE, _SIZE))
+        self._q_power = np.zeros((_SIZE, _SIZE), dtype=int)
         for c in range(6):
             block = slice(_ROWS * c, _ROWS * (c + 1))
             self._q_factor[:, block, block][:, :3, :3] = (self.psd[:, c, None, None]
@@ -270,7 +279,7 @@ class _Modes:
         self.mu = np.ones(1)
         self._prior: Optional[tuple] = None            # (xs, ps, mu) before the latest sample
         self._cached_t = -1.0
-        self._cached: Tuple[np.ndarray, np.ndarray] = (np.eye(_SIZE), self._q_factor)
+        self._cached: Tuple[np.ndarray, np.ndarray] = (_EYE, self._q_factor)
         self.started = False
         self.coupled = False           # a measurement coupled the components (P not blocks)
 
@@ -363,7 +372,6 @@ class _Modes:
 
     def predict(self, t: float) -> None:
         if t > 0.0 and self.started:
-            f, q = self._propagation(t)
             xs, ps = self.xs, self.ps
             if not self.pinned:
                 # mixing: each model j starts from the mixture of the models it may come from
@@ -372,9 +380,10 @@ class _Modes:
                 w = self.mu[:, None] * switching / c       # w[i, j]: model i's share in j
                 mixed = w.T @ xs                           # (8, 24)
                 d = xs[None, :, :] - mixed[:, None, :]     # [j, i]: x_i - x_j
-                ps = (np.tensordot(w.T, ps, axes=1)
+                ps = ((w.T @ ps.reshape(len(ps), -1)).reshape(ps.shape)   # Σ_i w_ij P_i
                       + np.swapaxes(d * w.T[:, :, None], 1, 2) @ d)
                 xs, self.mu = mixed, c
+            f, q = self._propagation(t)
             self.xs, self.ps = xs @ f.T, f @ ps @ f.T + q[self.active]
         self._prior = (self.xs, self.ps, self.mu)
 
@@ -386,10 +395,8 @@ class _Modes:
         """Return F(t) (24, 24: constant jerk, the biases stay) and Q(t) (8, 24, 24), cached."""
         if t != self._cached_t:
             # dense: numpy's matmul of (M, 24, 24) stacks beats the block structure's
-            f = np.eye(_SIZE)
-            f[_JERK_ROWS - 2, _JERK_ROWS] = t * t / 2.0
-            f[_JERK_ROWS - 2, _JERK_ROWS - 1] = f[_JERK_ROWS - 1, _JERK_ROWS] = t
-            self._cached = (f, self._q_factor * t ** self._q_power)
+            self._cached = (_EYE + t * _STEP_1 + (0.5 * t * t) * _STEP_2,
+                            self._q_factor * (t ** _POWERS)[self._q_power])
             self._cached_t = t
         return self._cached
 
@@ -460,6 +467,7 @@ class _Sensor(NamedTuple):
 
 
 _EYES = {k: np.eye(k) for k in (3, 6)}
+_EYE = np.eye(_SIZE)
 _ODOMETRY = _Sensor.of(_ODOMETRY_H)
 _GYRO = _Sensor.of(_GYRO_H)
 
