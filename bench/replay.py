@@ -13,14 +13,18 @@ temporary folder, then measures, in the same run:
 * ``score_bag`` with ``--smoother`` (the RTS smoother, post-analysis), without the time
   series: what it costs over the filter;
 * batches of copies of the bag with ``--jobs 1`` and ``--jobs 2`` (with the time series);
-* where the time of one ``--no-csv`` run goes, stage by stage (``stage_times``).
+* where the time of one ``--no-csv`` run goes, stage by stage (``stage_times``);
+* with ``--imu HZ`` (default 200; 0: not), the same bag with sensor_msgs/Imu at that rate
+  (level, in the base frame, the surge's specific force with σ 0.02 m/s² and a 0.002 rad/s
+  gyro's noise, seeded) scored with ``use_imu`` on: what the IMU costs (the platform filter's
+  update at each sample), per state, and with ``--against`` against that commit too.
 
 Prints a table, then as its last line one JSON object with the same figures.
 With ``--against COMMIT``, also the replay of that commit of this repository (a temporary git
 worktree), against this checkout's, alternately in fresh processes.
 
 Usage: ``python bench/replay.py [--seconds 60] [--rate 500] [--copies 4] [--repeats 3]
-[--against COMMIT]``.
+[--imu 200] [--against COMMIT]``.
 """
 
 import argparse
@@ -33,19 +37,23 @@ import statistics
 import sys
 import tempfile
 import time
+from typing import Optional
 
 import numpy as np
 from rosbags.highlevel import AnyReader
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / 'scripts'))
 
 from commit_tree import run_with, worktree  # noqa: E402, I100  (bench/ on sys.path)
-from make_sample_bags import Scenario, write_bag  # noqa: E402, I100  (scripts/ on sys.path)
+from make_sample_bags import Scenario, TYPESTORE, write_bag  # noqa: E402, I100  (scripts/)
+from tosm_monitor.core.robot import load_robot_config  # noqa: E402
 from tosm_monitor.monitor import StabilityMonitor  # noqa: E402
 from tosm_monitor.offline import replay as replay_module  # noqa: E402
 from tosm_monitor.offline.bag_reading import open_bag  # noqa: E402
 from tosm_monitor.offline.replay import main as replay_main, ReplayConfig, score_bag  # noqa: E402
+from tosm_monitor.resources import robot_config_path  # noqa: E402
 
 TARGET_REALTIME = 50.0          # x real time, one core
 TARGET_REALTIME_BULK = 200.0    # issue 12: end to end with the time series, one core
@@ -70,6 +78,48 @@ def surging_base(t):
     out = np.zeros((len(t), 6))
     out[:, 0] = 0.8 * np.sin(2 * math.pi * 0.1 * t)
     return out
+
+
+def with_imu(bag: Path, target: Path, rate: float, frame: str) -> Path:
+    """
+    Write ``bag`` with sensor_msgs/Imu at ``rate`` [Hz] added as ``/imu``; return its path.
+
+    Level (orientation identity), in ``frame``; the specific force of ``surging_base``'s surge
+    plus gravity, σ 0.02 m/s², the gyro 0 with σ 0.002 rad/s (seeded): a typical MEMS IMU on
+    a platform that drives back and forth.
+    """
+    types = TYPESTORE.types
+    vector, header = types['geometry_msgs/msg/Vector3'], types['std_msgs/msg/Header']
+    imu_t = types['sensor_msgs/msg/Imu']
+    rng = np.random.default_rng(0)
+    with Reader(bag) as reader:
+        records = [(t, c.topic, c.msgtype, bytes(raw)) for c, t, raw in reader.messages()]
+    start, end = min(r[0] for r in records), max(r[0] for r in records)
+    period = round(1e9 / rate)
+    for ns in range(start + period // 2, end, period):
+        t = (ns - start) * 1e-9
+        force = np.array([0.8 * 2 * math.pi * 0.1 * math.cos(2 * math.pi * 0.1 * t), 0.0,
+                          9.81]) + rng.normal(0.0, 0.02, 3)
+        rate_ = rng.normal(0.0, 0.002, 3)
+        stamp = types['builtin_interfaces/msg/Time'](sec=ns // 10**9, nanosec=ns % 10**9)
+        msg = imu_t(header=header(stamp=stamp, frame_id=frame),
+                    orientation=types['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0,
+                                                                      w=1.0),
+                    orientation_covariance=np.zeros(9),
+                    angular_velocity=vector(x=rate_[0], y=rate_[1], z=rate_[2]),
+                    angular_velocity_covariance=np.zeros(9),
+                    linear_acceleration=vector(x=force[0], y=force[1], z=force[2]),
+                    linear_acceleration_covariance=np.zeros(9))
+        records.append((ns, '/imu', imu_t.__msgtype__,
+                        TYPESTORE.serialize_cdr(msg, imu_t.__msgtype__)))
+    records.sort(key=lambda r: r[0])
+    with Writer(target, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connections = {}
+        for ns, topic, msgtype, data in records:
+            if topic not in connections:
+                connections[topic] = writer.add_connection(topic, msgtype, typestore=TYPESTORE)
+            writer.write(connections[topic], ns, data)
+    return target
 
 
 def median_time(function, repeats: int) -> float:
@@ -168,8 +218,9 @@ try:
     from tosm_monitor.offline.replay import ReplayConfig, score_bag
 except ImportError:     # a commit before the package's layer folders (2026-12-24)
     from tosm_monitor.replay import ReplayConfig, score_bag
+imu = {'use_imu': True, 'imu_topic': '/imu'} if sys.argv[3] == 'imu' else {}
 config = ReplayConfig(robot='reference_dual_arm', output=Path(sys.argv[2]), plot=False,
-                      timeseries=sys.argv[3] == 'timeseries')
+                      timeseries=sys.argv[3] == 'timeseries', parameters=imu)
 score_bag(Path(sys.argv[1]), config)
 start = time.perf_counter()
 score_bag(Path(sys.argv[1]), config)
@@ -179,30 +230,39 @@ print(tosm_monitor.__file__)
 """
 
 
-def against_commit(commit: str, bag: Path, work: Path, repeats: int) -> dict:
+def against_commit(commit: str, bag: Path, work: Path, repeats: int,
+                   imu_bag: Optional[Path] = None) -> dict:
     """
     Return the least scoring times [s] of this checkout and of ``commit``, run alternately.
 
     Each run is a fresh process with ``tosm_monitor`` from this checkout or from a temporary
     git worktree of ``commit`` (its defaults, whatever they were: issue 10's 1.5x is per state
-    against the replay of its day), scoring the bag without and with the time series; the
-    same ``ReplayConfig`` fields, which every version has.
+    against the replay of its day), scoring the bag without and with the time series, and
+    ``imu_bag`` (if given) with ``use_imu`` on; the same ``ReplayConfig`` fields and node
+    parameters, which every version has.
     """
     times: dict = {}
+    modes = [('none', bag), ('timeseries', bag)] + ([('imu', imu_bag)] if imu_bag else [])
     with worktree(commit, work / f'commit_{commit}') as tree:
         for _ in range(repeats):
             for label, source in (('this', ROOT), (commit, tree)):
-                for mode in ('none', 'timeseries'):
+                for mode, path in modes:
                     out = run_with(source, _TIME_SCORING,
-                                   [bag, work / f'out_{label}', mode], work)
+                                   [path, work / f'out_{label}', mode], work)
                     key = (label, mode)
                     times[key] = min(times.get(key, math.inf), float(out[-2]))
-    return {'commit': commit, 'this_s': times[('this', 'none')],
-            'commit_s': times[(commit, 'none')],
-            'this_timeseries_s': times[('this', 'timeseries')],
-            'commit_timeseries_s': times[(commit, 'timeseries')],
-            'ratio': times[('this', 'none')] / times[(commit, 'none')],
-            'ratio_timeseries': times[('this', 'timeseries')] / times[(commit, 'timeseries')]}
+    result = {'commit': commit, 'this_s': times[('this', 'none')],
+              'commit_s': times[(commit, 'none')],
+              'this_timeseries_s': times[('this', 'timeseries')],
+              'commit_timeseries_s': times[(commit, 'timeseries')],
+              'ratio': times[('this', 'none')] / times[(commit, 'none')],
+              'ratio_timeseries': times[('this', 'timeseries')]
+              / times[(commit, 'timeseries')]}
+    if imu_bag:
+        result.update({'this_imu_s': times[('this', 'imu')],
+                       'commit_imu_s': times[(commit, 'imu')],
+                       'ratio_imu': times[('this', 'imu')] / times[(commit, 'imu')]})
+    return result
 
 
 def main() -> None:
@@ -216,6 +276,8 @@ def main() -> None:
                         help='also time the replay of a git commit of this repository (e.g. '
                         "764ce2e, the replay of issue 10's day) against this checkout's, "
                         'alternately in fresh processes')
+    parser.add_argument('--imu', type=float, default=200.0, metavar='HZ',
+                        help='also score the bag with an IMU at this rate, use_imu on (0: not)')
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix='tosm_bench_replay_'))
     try:
@@ -247,6 +309,14 @@ def main() -> None:
         parquet_s = median_time(lambda: score_bag(bag, config), args.repeats)
         stages = min((stage_times(bag, config) for _ in range(args.repeats)),
                      key=lambda st: st['total'])            # the least disturbed run
+        imu_bag, imu_s = None, None
+        if args.imu > 0:
+            imu_bag = with_imu(bag, work / 'bench_dual_arm_imu', args.imu, load_robot_config(
+                robot_config_path('reference_dual_arm')).base_frame)
+            with_imu_config = ReplayConfig(robot='reference_dual_arm', output=work / 'out_imu',
+                                           plot=False, timeseries=False,
+                                           parameters={'use_imu': True, 'imu_topic': '/imu'})
+            imu_s = median_time(lambda: score_bag(imu_bag, with_imu_config), args.repeats)
         batch = work / 'batch'
         batch.mkdir()
         for k in range(args.copies):
@@ -285,7 +355,9 @@ def main() -> None:
             'batch_jobs2_realtime_factor': args.copies * args.seconds / batch_s[2],
             'jobs2_speedup': batch_s[1] / batch_s[2],
             'stages_s': stages,
-            'against': (against_commit(args.against, bag, work, args.repeats)
+            'imu_hz': args.imu, 'score_imu_s': imu_s,
+            'imu_over_score': imu_s / score_s if imu_s else None,
+            'against': (against_commit(args.against, bag, work, args.repeats, imu_bag)
                         if args.against else None),
             'vectorised_floor_realtime_factor': args.seconds / (
                 stages['total'] - stages['bookkeeping']),
@@ -314,6 +386,8 @@ def main() -> None:
              args.seconds / csv_s),
             ('scoring + Parquet only, --no-csv', parquet_s, states / parquet_s, 'states/s',
              args.seconds / parquet_s),
+        ] + ([(f'scoring, IMU at {args.imu:g} Hz, use_imu', imu_s, states / imu_s, 'states/s',
+               args.seconds / imu_s)] if imu_s else []) + [
             (f'{args.copies} bags, --jobs 1', batch_s[1], args.copies * states / batch_s[1],
              'states/s', args.copies * args.seconds / batch_s[1]),
             (f'{args.copies} bags, --jobs 2', batch_s[2], args.copies * states / batch_s[2],
@@ -343,6 +417,11 @@ def main() -> None:
                   f"= {other['ratio_timeseries']:.2f}")
             targets['over_commit_le_1_5'] = max(other['ratio'], other['ratio_timeseries']) \
                 <= TARGET_KALMAN_OVER_LOWPASS
+            if 'ratio_imu' in other:
+                print(f"with the IMU at {args.imu:g} Hz: {other['this_imu_s']:.3f} s / "
+                      f"{other['commit_imu_s']:.3f} s = {other['ratio_imu']:.2f} per state")
+                targets['over_commit_imu_le_1_5'] = \
+                    other['ratio_imu'] <= TARGET_KALMAN_OVER_LOWPASS
         for name, met in targets.items():
             print(f"target {name}: {'met' if met else 'NOT met'}")
         print(json.dumps({'benchmark': 'replay', **figures, 'targets': targets}))
