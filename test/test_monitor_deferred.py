@@ -751,6 +751,7 @@ def test_a_run_recorded_at_once_equals_one_by_one(evaluator, seed, use_imu, warm
         if rng.random() < 0.15:
             flush()
     flush()
+    assert not runs.record_joint_run([], 'joint_states')           # nothing to take
     series = runs.score_batch(runs.resolve())
 
     assert problems == single_problems and runs.problem == single.problem

@@ -1186,7 +1186,7 @@ class StabilityMonitor:
         """
         topic = self._topics.get(source)
         joint_filter = topic.last_filter if topic is not None else None
-        if (not self.deferred or self._smoothing or joint_filter is None
+        if (not samples or not self.deferred or self._smoothing or joint_filter is None
                 or not joint_filter.covers_all or joint_filter.locked is not None
                 or joint_filter.last_ns is None or topic.last_ns is None
                 or not hasattr(joint_filter.estimator, 'record_run')):
@@ -1280,8 +1280,8 @@ class StabilityMonitor:
             if self._imu_stamp is None:
                 return False
             timeout = self._timeout('imu', settings.imu_timeout)
-            if (stamps[-1] - self._imu_stamp > timeout
-                    or self._imu_stamp - stamps[0] > timeout):
+            if (max(stamps) - self._imu_stamp > timeout
+                    or self._imu_stamp - min(stamps) > timeout):
                 return False
         return odom_age
 
