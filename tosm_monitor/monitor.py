@@ -1210,8 +1210,7 @@ class StabilityMonitor:
         if index is not None:
             q = q[:, index]
             dq = dq[:, index] if measured else None
-        low, high = (np.array(limit) for limit in joint_filter.limits)
-        if ((q < low) | (q > high)).any():
+        if not all(_within(row, *joint_filter.limits) for row in q.tolist()):
             return False
         estimator = joint_filter.estimator
         if not estimator.continues(ns, measured):

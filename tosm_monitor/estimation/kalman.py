@@ -746,6 +746,11 @@ class KalmanJointEstimator(JointRuns):
             return [s.start() for s in schedules]
         return [s.step(interval) for s in schedules]
 
+    def _gain_key(self, run_index: int, interval: float, measured: bool):
+        """Return a recorded sample's gain key: 2 × gain index + measured (a tuple per class)."""
+        ids = self._gain_ids(run_index, interval, measured)
+        return 2 * ids[0] + measured if self._whole else tuple(2 * i + measured for i in ids)
+
     def _ready(self, run_index: int, sample_time: float, measured: bool) -> bool:
         return run_index >= (1 if measured else 2) and sample_time >= self.warmup - 1e-12
 
@@ -818,13 +823,12 @@ class KalmanJointEstimator(JointRuns):
         """
         measured = dq is not None
         run_index, sample_time, interval = self._advance(t, measured, q)
-        ids = self._gain_ids(run_index, interval, measured)
+        key = self._gain_key(run_index, interval, measured)
         ready = self._ready(run_index, sample_time, measured)
         self._rec_q.append(q)
         self._rec_vrow.append(self._rec_v.append(dq) if measured else -1)
         self._rec_interval.append(interval if run_index else -1.0)
-        self._rec_keys.append(2 * ids[0] + measured if self._whole
-                              else tuple(2 * i + measured for i in ids))
+        self._rec_keys.append(key)
         self._rec_ready.append(ready)
         self._rec_counted.append(not self.clock.learning)
         return ready
@@ -856,17 +860,12 @@ class KalmanJointEstimator(JointRuns):
         noise and the gain schedule step sample by sample; the rows are stored at once).
         """
         measured = dq is not None
-        schedules = self._schedules[measured]
         keys, intervals, counted = self._rec_keys, self._rec_interval, self._rec_counted
-        clock, whole = self.clock, self._whole
         for k, t in enumerate(ts):
-            _, sample_time, interval = self._advance(t, measured, q[k])
+            run_index, _, interval = self._advance(t, measured, q[k])
             intervals.append(interval)
-            if whole:
-                keys.append(2 * schedules[0].step(interval) + measured)
-            else:
-                keys.append(tuple(2 * s.step(interval) + measured for s in schedules))
-            counted.append(not clock.learning)
+            keys.append(self._gain_key(run_index, interval, measured))
+            counted.append(not self.clock.learning)
         n = len(ts)
         self._rec_ready.extend([True] * n)
         self._rec_q.extend(q)

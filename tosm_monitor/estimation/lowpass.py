@@ -146,7 +146,7 @@ class RowBuffer:
     def append(self, row) -> int:
         """Append one row (anything that broadcasts to the width); return its index."""
         if self.size == len(self._data):
-            self._data = np.concatenate([self._data, np.empty_like(self._data)])
+            self._grow(1)
         self._data[self.size] = row
         self.size += 1
         return self.size - 1
@@ -155,13 +155,17 @@ class RowBuffer:
         """Append rows (n, width) at once; return the index of the first."""
         first, n = self.size, len(rows)
         if first + n > len(self._data):
-            capacity = max(2 * len(self._data), first + n)
-            grown = np.empty((capacity, self._data.shape[1]), dtype=self._data.dtype)
-            grown[:first] = self._data[:first]
-            self._data = grown
+            self._grow(n)
         self._data[first:first + n] = rows
         self.size = first + n
         return first
+
+    def _grow(self, count: int) -> None:
+        """Make room for ``count`` more rows: double the capacity (or more, if that is short)."""
+        capacity = max(2 * len(self._data), self.size + count)
+        grown = np.empty((capacity, self._data.shape[1]), dtype=self._data.dtype)
+        grown[:self.size] = self._data[:self.size]
+        self._data = grown
 
     def array(self) -> np.ndarray:
         """Return the rows so far, (size, width) (a view: later appends may change it)."""

@@ -282,24 +282,37 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
 
     def feed_run(topic: str, part: List[Tuple[int, int, JointStateSample]]) -> None:
         if len(part) > 1 and monitor.record_joint_run([p[2] for p in part], topic):
-            for _, log_time, sample in part:
+            for *_, sample in part:
                 gap_rule(sample.stamp)
             joints.add_recorded([p[2].stamp_ns for p in part], [p[1] for p in part])
             return
         for _, log_time, sample in part:
             one(topic, log_time, sample)
 
-    def flush() -> None:
-        """Feed the run of good joint samples; score where a chunk ends (see above)."""
+    def chunk_ends(stamp_ns: Optional[int], before: Callable[[], None] = lambda: None
+                   ) -> bool:
+        """
+        Score the chunk before a joint sample if one is due and its stamp is new (above).
+
+        ``before`` runs first when it does (feeds the chunk's samples still held).
+        """
         nonlocal due, last_ns, outputs
+        ends = due and stamp_ns != last_ns
+        if ends:
+            before()
+            score(outputs, False)
+            outputs, due = [], False
+        last_ns = stamp_ns
+        return ends
+
+    def flush() -> None:
+        """Feed the run of good joint samples, scoring where a chunk ends."""
+        nonlocal due
         begin = 0
         for k, (count, _, sample) in enumerate(run):
             due = due or not count % chunk
-            if due and sample.stamp_ns != last_ns:
-                feed_run(run_topic, run[begin:k])
-                score(outputs, False)
-                outputs, due, begin = [], False, k
-            last_ns = sample.stamp_ns
+            if chunk_ends(sample.stamp_ns, lambda: feed_run(run_topic, run[begin:k])):
+                begin = k
         feed_run(run_topic, run[begin:])
         run.clear()
 
@@ -335,10 +348,7 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
                     sample = joint_state_sample(msg)
                 elif type(sample) is InputRejected:
                     raise sample
-                if due and sample.stamp_ns != last_ns:
-                    score(outputs, False)
-                    outputs, due = [], False
-                last_ns = sample.stamp_ns
+                chunk_ends(sample.stamp_ns)
                 one(topic, log_time, sample)
             elif type(sample) is InputRejected:
                 raise sample
