@@ -14,7 +14,8 @@ frame — and the truth's at the same instants, and evaluates the core again (ba
 
 Error as in ``bench/accuracy.py``: |TOM_i − truth_i| / TOM_norm over all axes and the states
 before the truth's zero (after its warm-up), max and p99 [%], and the time of the worst state
-[s from the run's start].  Prints a table, then as its last line one JSON object.
+[s] (``accuracy_scenarios.error_figures``, the bench's own).  Prints a table, then as its
+last line one JSON object.
 
 Usage: ``python bench/attribution.py [--robot reference_dual_arm] [--scenario slope]
 [--sensors realistic] [--seed 0] [--estimator kalman]``.
@@ -63,8 +64,7 @@ def _inputs(robot: str, scenario: str, sensors: str, seed: int, estimator: str) 
     true = {name: getattr(record, name)[rows] for name in INPUTS}
     monitored = np.array([monitor.outputs[k].result.tom for k in kept])
     return {'t': t, 'estimate': estimate, 'true': true, 'truth': run.tom[rows],
-            'tom_norm': run.tom_norm, 'evaluator': evaluator, 'monitored': monitored,
-            'start': float(times[0])}
+            'tom_norm': run.tom_norm, 'evaluator': evaluator, 'monitored': monitored}
 
 
 def _mixed(base: dict, other: dict, parts: Dict[str, Optional[Sequence[int]]]) -> dict:
@@ -95,14 +95,9 @@ def cases(data: dict) -> Dict[str, dict]:
     return out
 
 
-def errors(data: dict, inputs: dict) -> dict:
-    """Return max and p99 of the error [% of TOM_norm] and the worst state's time [s]."""
-    result = data['evaluator'].evaluate_batch(*(inputs[name] for name in INPUTS))
-    error = np.abs(np.asarray(result.tom) - data['truth']) / data['tom_norm']
-    worst = int(error.max(axis=1).argmax())
-    return {'max_pct': 100.0 * float(error.max()),
-            'p99_pct': 100.0 * float(np.percentile(error, 99)),
-            'worst_time': float(data['t'][worst] - data['start'])}
+def errors(data: dict, tom: np.ndarray) -> dict:
+    """Return the error figures of moments ``tom`` (``accuracy_scenarios.error_figures``)."""
+    return scenarios.error_figures(np.asarray(tom), data['truth'], data['tom_norm'], data['t'])
 
 
 def main() -> None:
@@ -116,11 +111,13 @@ def main() -> None:
     parser.add_argument('--estimator', default='kalman', help='MonitorSettings.estimator')
     args = parser.parse_args()
     data = _inputs(args.robot, args.scenario, args.sensors, args.seed, args.estimator)
-    monitored = np.abs(data['monitored'] - data['truth']) / data['tom_norm']
-    rows = {name: errors(data, inputs) for name, inputs in cases(data).items()}
+    evaluate = data['evaluator'].evaluate_batch
+    rows = {name: errors(data, evaluate(*(inputs[key] for key in INPUTS)).tom)
+            for name, inputs in cases(data).items()}
+    monitored = errors(data, data['monitored'])
     print(f'{args.robot} {args.scenario} {args.sensors}, seed {args.seed}, {args.estimator}: '
           f"{len(data['t'])} states; error in % of TOM_norm; the monitor's own "
-          f'{100 * monitored.max():.2f} / {100 * np.percentile(monitored, 99):.2f}')
+          f"{monitored['max_pct']:.2f} / {monitored['p99_pct']:.2f}")
     print(f"{'case':<26}{'max %':>8}{'p99 %':>8}{'worst [s]':>11}")
     for name, row in rows.items():
         print(f"{name:<26}{row['max_pct']:>8.2f}{row['p99_pct']:>8.2f}"
@@ -128,9 +125,7 @@ def main() -> None:
     print(json.dumps({'benchmark': 'attribution', 'robot': args.robot,
                       'scenario': args.scenario, 'sensors': args.sensors, 'seed': args.seed,
                       'estimator': args.estimator, 'states': len(data['t']),
-                      'monitor_max_pct': 100 * float(monitored.max()),
-                      'monitor_p99_pct': 100 * float(np.percentile(monitored, 99)),
-                      'cases': rows}))
+                      'monitor': monitored, 'cases': rows}))
 
 
 if __name__ == '__main__':

@@ -41,13 +41,15 @@ from typing import Optional
 
 import numpy as np
 from rosbags.highlevel import AnyReader
-from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from rosbags.rosbag2 import Reader
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / 'scripts'))
+sys.path.insert(0, str(ROOT / 'test'))
 
 from commit_tree import run_with, worktree  # noqa: E402, I100  (bench/ on sys.path)
-from make_sample_bags import Scenario, TYPESTORE, write_bag  # noqa: E402, I100  (scripts/)
+from bag_helpers import imu, Record, write_bag  # noqa: E402, I100  (test/ on sys.path)
+from make_sample_bags import Scenario, write_bag as write_sample_bag  # noqa: E402, I100
 from tosm_monitor.core.robot import load_robot_config  # noqa: E402
 from tosm_monitor.monitor import StabilityMonitor  # noqa: E402
 from tosm_monitor.offline import replay as replay_module  # noqa: E402
@@ -88,38 +90,19 @@ def with_imu(bag: Path, target: Path, rate: float, frame: str) -> Path:
     plus gravity, σ 0.02 m/s², the gyro 0 with σ 0.002 rad/s (seeded): a typical MEMS IMU on
     a platform that drives back and forth.
     """
-    types = TYPESTORE.types
-    vector, header = types['geometry_msgs/msg/Vector3'], types['std_msgs/msg/Header']
-    imu_t = types['sensor_msgs/msg/Imu']
     rng = np.random.default_rng(0)
     with Reader(bag) as reader:
-        records = [(t, c.topic, c.msgtype, bytes(raw)) for c, t, raw in reader.messages()]
-    start, end = min(r[0] for r in records), max(r[0] for r in records)
+        topics = {c.topic: c.msgtype for c in reader.connections}
+        records = [Record(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
+    start, end = min(r.log_ns for r in records), max(r.log_ns for r in records)
     period = round(1e9 / rate)
     for ns in range(start + period // 2, end, period):
         t = (ns - start) * 1e-9
         force = np.array([0.8 * 2 * math.pi * 0.1 * math.cos(2 * math.pi * 0.1 * t), 0.0,
                           9.81]) + rng.normal(0.0, 0.02, 3)
-        rate_ = rng.normal(0.0, 0.002, 3)
-        stamp = types['builtin_interfaces/msg/Time'](sec=ns // 10**9, nanosec=ns % 10**9)
-        msg = imu_t(header=header(stamp=stamp, frame_id=frame),
-                    orientation=types['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0,
-                                                                      w=1.0),
-                    orientation_covariance=np.zeros(9),
-                    angular_velocity=vector(x=rate_[0], y=rate_[1], z=rate_[2]),
-                    angular_velocity_covariance=np.zeros(9),
-                    linear_acceleration=vector(x=force[0], y=force[1], z=force[2]),
-                    linear_acceleration_covariance=np.zeros(9))
-        records.append((ns, '/imu', imu_t.__msgtype__,
-                        TYPESTORE.serialize_cdr(msg, imu_t.__msgtype__)))
-    records.sort(key=lambda r: r[0])
-    with Writer(target, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
-        connections = {}
-        for ns, topic, msgtype, data in records:
-            if topic not in connections:
-                connections[topic] = writer.add_connection(topic, msgtype, typestore=TYPESTORE)
-            writer.write(connections[topic], ns, data)
-    return target
+        records.append(Record('/imu', ns, imu(ns, force, frame, rng.normal(0.0, 0.002, 3))))
+    records.sort(key=lambda r: r.log_ns)
+    return write_bag(target, records, {**topics, '/imu': 'sensor_msgs/msg/Imu'})
 
 
 def median_time(function, repeats: int) -> float:
@@ -283,7 +266,7 @@ def main() -> None:
     try:
         scenario = Scenario('bench_dual_arm', 'reference_dual_arm', args.seconds, args.rate,
                             50.0, swinging_arms, surging_base, 'benchmark')
-        bag = write_bag(scenario, work)
+        bag = write_sample_bag(scenario, work)
         size_mb = sum(f.stat().st_size for f in bag.iterdir()) / 1e6
         messages = read_and_deserialise(bag)
         states = int(round(args.seconds * args.rate))

@@ -50,7 +50,8 @@ from tosm_monitor.core.stability import StabilityEvaluator
 from tosm_monitor.monitor import MonitorSettings, StabilityMonitor
 
 __all__ = ['IMU_FRAMES', 'ROBOTS', 'SCENARIOS', 'Gridded', 'MonitorRun', 'Profile', 'TruthRun',
-           'check_targets', 'estimator_field', 'estimator_name', 'load_robot', 'metrics',
+           'check_targets', 'error_figures', 'estimator_field', 'estimator_name',
+           'load_robot', 'metrics',
            'monitor_settings', 'run_monitor', 'score', 'truth_run', 'unicycle_ground']
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / 'config' / 'robots'
@@ -575,6 +576,23 @@ def _onset_ms(t: np.ndarray, flag: np.ndarray, at: float, missing: str):
     return 1e3 * (float(t[later[0]]) - at) if len(later) else missing
 
 
+def error_figures(tom: np.ndarray, truth: np.ndarray, tom_norm: float, t: np.ndarray
+                  ) -> dict:
+    """
+    Return the error figures of moments ``tom`` (M, n) [N·m] against ``truth`` at times ``t``.
+
+    ``max_pct``, ``p99_pct``: max and 99th percentile of |TOM_i - truth_i| / ``tom_norm``
+    over all axes [%]; ``p99_worst_pct`` the 99th percentile of each state's worst axis;
+    ``worst_time`` the worst state's time [s].
+    """
+    errors = np.abs(tom - truth) / tom_norm
+    worst = errors.max(axis=1)
+    return {'max_pct': 100.0 * float(errors.max()),
+            'p99_pct': 100.0 * float(np.percentile(errors, 99)),
+            'p99_worst_pct': 100.0 * float(np.percentile(worst, 99)),
+            'worst_time': float(t[int(worst.argmax())])}
+
+
 def metrics(run: TruthRun, streams: Streams, monitor: MonitorRun) -> dict:
     """
     Compare the monitor's outputs with the truth; return the figures (times in s or ms).
@@ -630,14 +648,9 @@ def metrics(run: TruthRun, streams: Streams, monitor: MonitorRun) -> dict:
     phi = np.array([float(monitor.outputs[k].result.margin) for k in kept])
     level = np.array([int(monitor.outputs[k].level) for k in kept])
     window = (t >= start) & (t < run.valid_until)
-    errors = np.abs(tom - truth_tom[index]) / run.tom_norm              # (M, n)
     if window.any():
-        inside = errors[window]
-        worst = inside.max(axis=1)
-        result.update(max_pct=100.0 * float(inside.max()),
-                      p99_pct=100.0 * float(np.percentile(inside, 99)),
-                      p99_worst_pct=100.0 * float(np.percentile(worst, 99)),
-                      worst_time=float(t[window][int(worst.argmax())]))
+        result.update(error_figures(tom[window], truth_tom[index][window], run.tom_norm,
+                                    t[window]))
     else:
         result.update(max_pct=None, p99_pct=None, p99_worst_pct=None, worst_time=None)
     result['phi_min_estimate'] = float(phi[t < run.valid_until].min()) \

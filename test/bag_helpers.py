@@ -131,15 +131,17 @@ def odometry(ns: int, twist: Sequence[float] = (0.0,) * 6, child: str = 'base_li
     return TYPESTORE.serialize_cdr(msg, ODOMETRY)
 
 
-def imu(ns: int, specific_force: Sequence[float], frame: str = 'base_link') -> bytes:
-    """Return a serialised sensor_msgs/Imu stamped ``ns``: level, at rest but for the force."""
+def imu(ns: int, specific_force: Sequence[float], frame: str = 'base_link',
+        rate: Sequence[float] = (0.0, 0.0, 0.0)) -> bytes:
+    """Return a serialised sensor_msgs/Imu stamped ``ns``: level, the force and gyro ``rate``."""
     types = TYPESTORE.types
     vector = types['geometry_msgs/msg/Vector3']
     fx, fy, fz = (float(v) for v in specific_force)
+    wx, wy, wz = (float(v) for v in rate)
     msg = types['sensor_msgs/msg/Imu'](
         header=_header(ns, frame),
         orientation=types['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0, w=1.0),
-        orientation_covariance=np.zeros(9), angular_velocity=vector(x=0.0, y=0.0, z=0.0),
+        orientation_covariance=np.zeros(9), angular_velocity=vector(x=wx, y=wy, z=wz),
         angular_velocity_covariance=np.zeros(9), linear_acceleration=vector(x=fx, y=fy, z=fz),
         linear_acceleration_covariance=np.zeros(9))
     return TYPESTORE.serialize_cdr(msg, 'sensor_msgs/msg/Imu')
