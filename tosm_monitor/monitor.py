@@ -659,6 +659,7 @@ class StabilityMonitor:
         self._imu_gravity: Optional[np.ndarray] = None
         self._imu_accel: Optional[np.ndarray] = None
         self._imu_frames: Dict[str, Tuple[np.ndarray, np.ndarray]] = {}
+        self._gravity_norm = float(np.linalg.norm(evaluator.default_gravity))   # |g| [m/s²]
         self._platform: Optional[PlatformEstimator] = None
         if settings.estimator == 'kalman':
             self._platform = PlatformEstimator(settings.platform, evaluator.default_gravity,
@@ -936,8 +937,8 @@ class StabilityMonitor:
         except InputRejected as error:
             self._reject(source, error)
             return
-        g = float(np.linalg.norm(self.evaluator.default_gravity))
         if sample.orientation is not None:
+            g = self._gravity_norm
             x, y, z, w = sample.orientation
             # Third row of R_WI = the world z axis in IMU coordinates.
             world_z = np.array([2 * (x * z - w * y), 2 * (y * z + w * x),

@@ -50,13 +50,15 @@ from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
 
+from tosm_monitor.estimation import imm_kernels
+
 __all__ = ['PlatformEstimator', 'PlatformNoise', 'PlatformState', 'SamplePeriod']
 
 READY_SIGMA = 1.0       # [m/s², rad/s²] σ of ν̇ below which the priors no longer rule it
 SETTLED_RATIO = 0.9     # [-] ν̇'s variance kept this much of itself over an odometry interval
 MEASURED_NOISE_FLOOR = 0.01   # [-] the IMU's measured σ is used down to this × the datasheet's
 VIBRATION_FACTOR = 3.0  # [-] measured IMU σ beyond this × the datasheet's: the mount's
-ROBUST_ITERATIONS = 3   # variational Bayes steps of the Student-t update (``_robust_variance``)
+ROBUST_ITERATIONS = 3   # variational Bayes steps of the Student-t update (``imm_kernels``)
 NOISE_KNOWN = 8        # second differences after which the IMU's measured noise is known
 
 
@@ -105,8 +107,9 @@ class PlatformNoise:
         ``MEASURED_NOISE_FLOOR`` of it) when the sensor is better; 0 uses the datasheet's.
     imu_outlier_dof
         The IMU's noise is Student-t with this many degrees of freedom ν [-]
-        (``_robust_variance``): samples far from the prediction — jolts of the mount — are
-        weighed down instead of followed; 0 = Gaussian noise (every sample weighed alike).
+        (``imm_kernels.robust_variance``): samples far from the prediction — jolts of the
+        mount — are weighed down instead of followed; 0 = Gaussian noise (every sample
+        weighed alike).
 
     """
 
@@ -129,21 +132,20 @@ class PlatformNoise:
     manoeuvre_time: float = 0.5
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Return a × b of two 3-vectors (np.cross costs ~10-30 µs a call on 3-vectors)."""
-    a0, a1, a2 = a.tolist()
-    b0, b1, b2 = b.tolist()
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
-
-
 def _rotate(vector: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rotate ``vector`` by the rotation vector ``angle`` [rad] (Rodrigues)."""
-    theta = math.sqrt(float(angle @ angle))
-    if theta < 1e-12:
-        return vector + _cross(angle, vector)
-    axis = angle / theta
-    return (vector * math.cos(theta) + _cross(axis, vector) * math.sin(theta)
-            + axis * float(axis @ vector) * (1.0 - math.cos(theta)))
+    """Rotate ``vector`` by the rotation vector ``angle`` [rad] (Rodrigues; in floats: fast)."""
+    v0, v1, v2 = vector.tolist()
+    a0, a1, a2 = angle.tolist()
+    theta = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    if theta < 1e-12:                      # v + angle × v
+        cos, sin, along = 1.0, 1.0, 0.0
+    else:
+        a0, a1, a2 = a0 / theta, a1 / theta, a2 / theta
+        cos, sin = math.cos(theta), math.sin(theta)
+        along = (a0 * v0 + a1 * v1 + a2 * v2) * (1.0 - cos)
+    return np.array([v0 * cos + (a1 * v2 - a2 * v1) * sin + a0 * along,
+                     v1 * cos + (a2 * v0 - a0 * v2) * sin + a1 * along,
+                     v2 * cos + (a0 * v1 - a1 * v0) * sin + a2 * along])
 
 
 def _transitions(t: np.ndarray) -> np.ndarray:
@@ -200,6 +202,8 @@ def _measurement_matrix(pairs) -> np.ndarray:
 
 _ODOMETRY_H = _measurement_matrix([[(c, 0, 1.0)] for c in range(6)])            # ν
 _GYRO_H = _measurement_matrix([[(c, 0, 1.0), (c, 3, 1.0)] for c in (3, 4, 5)])   # ω + b_g
+_NO_GYRO_H = _GYRO_H[:0]             # an IMU sample without angular velocity
+_NONE = np.zeros(0)
 
 
 def _accelerometer_h(position: np.ndarray) -> np.ndarray:
@@ -211,13 +215,19 @@ def _accelerometer_h(position: np.ndarray) -> np.ndarray:
                                 for i in range(3)])
 
 
-_POWERS = np.arange(6, dtype=float)     # the exponents of t in Q(t) (``_Modes._propagation``)
-# F(t) = I + t N₁ + t²/2 N₂ (24, 24): the constant-jerk transition of each component (ν̇ → ν,
-# ν̈ → ν̇; ν̈ → ν), the biases stay
-_STEP_1 = np.zeros((_SIZE, _SIZE))
-_STEP_1[_RATE_ROWS - 1, _RATE_ROWS] = _STEP_1[_RATE_ROWS, _JERK_ROWS] = 1.0
-_STEP_2 = np.zeros((_SIZE, _SIZE))
-_STEP_2[_RATE_ROWS - 1, _JERK_ROWS] = 1.0
+_POWERS = np.arange(6, dtype=float)     # the exponents of t in Q(t) (``_Modes._process_noise``)
+
+
+_UNUSED = np.eye(1)
+_CACHED = 64             # intervals kept in ``_Modes``' caches
+
+
+def _cache(cache: dict, key: float, value: np.ndarray) -> np.ndarray:
+    """Keep ``value`` in ``cache`` under ``key`` (emptied when full); return it."""
+    if len(cache) >= _CACHED:
+        cache.clear()
+    cache[key] = value
+    return value
 
 
 class _Modes:
@@ -251,8 +261,8 @@ class _Modes:
     models apart (a braking onset's lag in acceleration shows as millimetres per second), so
     a cruising model's narrower prediction would win and lag every manoeuvre; the IMU's
     accelerometer and gyro see the difference within samples.
-    Written out for all models at once: no maintained numpy library offers an IMM (filterpy's
-    runs one filter object per model, ~20 numpy calls per model and sample).
+    The arithmetic, for all models at once, is compiled (``imm_kernels``: no maintained
+    library offers an IMM over stacked models; filterpy runs one filter object per model).
     """
 
     def __init__(self, noise: 'PlatformNoise'):
@@ -278,10 +288,13 @@ class _Modes:
         self.ps = self._p0(np.full(6, 1e2))[None]
         self.mu = np.ones(1)
         self._prior: Optional[tuple] = None            # (xs, ps, mu) before the latest sample
-        self._cached_t = -1.0
-        self._cached: Tuple[np.ndarray, np.ndarray] = (_EYE, self._q_factor)
+        # Q(t) and the switching probabilities by t: the intervals between samples repeat
+        # (an IMU's and odometry's periods and their beat)
+        self._noises: dict = {}
+        self._switchings: dict = {}
+        self._x: Optional[np.ndarray] = None   # the combined estimate (``x``), once asked,
+        self._x_of: tuple = ()                   # of these xs and mu
         self.started = False
-        self.coupled = False           # a measurement coupled the components (P not blocks)
 
     @property
     def pinned(self) -> bool:
@@ -314,8 +327,12 @@ class _Modes:
 
     @property
     def x(self) -> np.ndarray:
-        """Return the combined estimate (4, 6): row r of component c at [r, c]."""
-        return (self.mu @ self.xs).reshape(6, _ROWS).T
+        """Return the combined estimate (4, 6): row r of component c at [r, c] (read-only)."""
+        if self._x is None or self._x_of[0] is not self.xs or self._x_of[1] is not self.mu:
+            self._x = (self.mu @ self.xs).reshape(6, _ROWS).T   # kept until they change
+            self._x.flags.writeable = False
+            self._x_of = (self.xs, self.mu)
+        return self._x
 
     @property
     def p(self) -> np.ndarray:
@@ -341,9 +358,6 @@ class _Modes:
     def unpin(self) -> None:
         """Let the cruising models take part (from a sample that sees accelerations)."""
         if self.pinned:                   # they start from the estimate so far
-            # mixing models that drift apart spreads cross-component covariance: from here
-            # on S is never assumed diagonal (the accelerometer couples them anyway)
-            self.coupled = True
             self.mu = np.full(_MODELS, 1.0 / _MODELS)
             self.xs = np.repeat(self.xs, _MODELS, axis=0)
             self.ps = np.repeat(self.ps, _MODELS, axis=0)
@@ -357,7 +371,11 @@ class _Modes:
         λ_c / (λ_c + λ_m) (1 - e^{-(λ_c + λ_m) t}), manoeuvre with λ_m / (λ_c + λ_m) (...),
         both > 0 for t > 0 and at most the stationary shares (1 - e^{-t/stay} for each on its
         own reached 1 after a long gap, and a model of probability 0 then divided by 0).
+        Cached by ``t`` (the samples' intervals repeat).
         """
+        switching = self._switchings.get(t)
+        if switching is not None:
+            return switching
         leave_cruise, leave_manoeuvre = self._rates
         total = leave_cruise + leave_manoeuvre
         settled = -math.expm1(-t * total)
@@ -368,37 +386,26 @@ class _Modes:
         for _ in range(_MODE_GROUPS - 1):             # the Kronecker product of the groups'
             n = 2 * len(switching)
             switching = (switching[:, None, :, None] * group[None, :, None, :]).reshape(n, n)
-        return switching
+        return _cache(self._switchings, t, switching)
 
     def predict(self, t: float) -> None:
+        """Predict every model by ``t`` [s], after mixing them (``imm_kernels.predict``)."""
         if t > 0.0 and self.started:
-            xs, ps = self.xs, self.ps
-            if not self.pinned:
-                # mixing: each model j starts from the mixture of the models it may come from
-                switching = self._switching(t)
-                c = self.mu @ switching                    # predicted model probabilities
-                w = self.mu[:, None] * switching / c       # w[i, j]: model i's share in j
-                mixed = w.T @ xs                           # (8, 24)
-                d = xs[None, :, :] - mixed[:, None, :]     # [j, i]: x_i - x_j
-                ps = ((w.T @ ps.reshape(len(ps), -1)).reshape(ps.shape)   # Σ_i w_ij P_i
-                      + np.swapaxes(d * w.T[:, :, None], 1, 2) @ d)
-                xs, self.mu = mixed, c
-            f, q = self._propagation(t)
-            self.xs, self.ps = xs @ f.T, f @ ps @ f.T + q[self.active]
+            switching = _UNUSED if self.pinned else self._switching(t)   # M = 1: no mixing
+            self._set(*imm_kernels.predict(self.xs, self.ps, self.mu, switching, t,
+                                           self._process_noise(t)))
         self._prior = (self.xs, self.ps, self.mu)
 
     def hold(self) -> None:
         """Take a sample at the latest one's time (or before it): its prior is the state now."""
         self._prior = (self.xs, self.ps, self.mu)
 
-    def _propagation(self, t: float) -> Tuple[np.ndarray, np.ndarray]:
-        """Return F(t) (24, 24: constant jerk, the biases stay) and Q(t) (8, 24, 24), cached."""
-        if t != self._cached_t:
-            # dense: numpy's matmul of (M, 24, 24) stacks beats the block structure's
-            self._cached = (_EYE + t * _STEP_1 + (0.5 * t * t) * _STEP_2,
-                            self._q_factor * (t ** _POWERS)[self._q_power])
-            self._cached_t = t
-        return self._cached
+    def _process_noise(self, t: float) -> np.ndarray:
+        """Return Q(t) of the active models (M, 24, 24), cached by ``t``."""
+        q = self._noises.get(t)
+        if q is None:
+            q = _cache(self._noises, t, self._q_factor * (t ** _POWERS)[self._q_power])
+        return q[self.active]
 
     def start(self, twist: np.ndarray, variance: np.ndarray) -> None:
         """Start at the first odometry sample: ν = ``twist``, its variance per component."""
@@ -408,107 +415,41 @@ class _Modes:
         self.ps = np.repeat(self._p0(np.sqrt(variance))[None], len(self.mu), axis=0)
         self._prior = None
         self.started = True
-        self.coupled = False
 
-    def update(self, sensor: '_Sensor', z: np.ndarray, r: np.ndarray,
+    def update(self, h: np.ndarray, z: np.ndarray, r: np.ndarray,
                dof: float = 0.0, gaussian: Optional[np.ndarray] = None) -> None:
         """
-        Measure ``z`` (k,) = H x + noise (``sensor.h`` (k, 24)), the noise's variance ``r`` (k,).
+        Measure ``z`` (k,) = H x + noise (``h`` (k, 24)), the noise's variance ``r`` (k,).
 
         ``dof`` > 0: the part of ``r`` beyond ``gaussian`` (k,) is Student-t with ``dof``
-        degrees of freedom (``_robust_variance``, channel by channel); 0: all Gaussian.
+        degrees of freedom (``imm_kernels.robust_variance``, channel by channel); 0: all
+        Gaussian.  The models' probabilities are weighed by their likelihoods once unpinned.
         """
-        if not self.started:
-            return
-        h = sensor.h
-        x, p = self.xs, self.ps                          # (M, 24), (M, 24, 24)
-        hp = h @ p                                       # (M, k, 24) = (P Hᵀ)ᵀ
-        hph = hp @ h.T                                   # (M, k, k)
-        innovation = z - x @ h.T                         # (M, k)
-        if dof > 0.0 and gaussian is not None and (r > gaussian).any():
-            # the noise beyond the sensor's own: Student-t
-            a = np.diagonal(hph, axis1=1, axis2=2)
-            own = np.minimum(r, gaussian)
-            r = _robust_variance(innovation * innovation, a, own, r - own, dof)
-        if sensor.separable and not self.coupled:
-            # Each channel measures one component, and no measurement has yet coupled them
-            # (P is block-diagonal): S is diagonal, each channel a scalar update.
-            s = np.diagonal(hph, axis1=1, axis2=2) + r   # (M, k)
-            weighed = innovation / s                     # S⁻¹ e
-            gain = np.swapaxes(hp, 1, 2) / s[:, None, :]
-        else:
-            self.coupled = True
-            s = hph + r[..., :, None] * _EYES[len(z)]    # (M, k, k)
-            # S⁻¹ [H P, e] in one solve: the gain's transpose, and the innovation weighed
-            solved = np.linalg.solve(s, np.concatenate([hp, innovation[..., None]], axis=2))
-            gain = np.swapaxes(solved[..., :-1], 1, 2)   # (M, 24, k)
-            weighed = solved[..., -1]
-        self.xs = x + (weighed[:, None, :] @ hp)[:, 0]  # x + K e = x + (H P)ᵀ S⁻¹ e
-        updated = p - gain @ hp
-        self.ps = 0.5 * (updated + np.swapaxes(updated, 1, 2))
-        if not self.pinned:      # model probabilities: each model's likelihood of the sample
-            log_det = (np.log(s).sum(axis=1) if s.ndim == 2 else np.linalg.slogdet(s)[1])
-            log_like = -0.5 * ((innovation * weighed).sum(axis=1) + log_det)
-            weighted = self.mu * np.exp(log_like - log_like.max())
-            self.mu = weighted / weighted.sum()
+        if self.started:
+            self._set(*imm_kernels.update(
+                self.xs, self.ps, self.mu, h, z, r, r if gaussian is None else gaussian,
+                float(dof), ROBUST_ITERATIONS, not self.pinned))
 
+    def measure_imu(self, gyro_h: np.ndarray, gyro: np.ndarray, gyro_noise: tuple,
+                    accel_h: np.ndarray, specific: np.ndarray, position: np.ndarray,
+                    accel_noise: tuple) -> None:
+        """
+        Measure one IMU sample: the gyro, then the accelerometer (``imm_kernels.imu_update``).
 
-class _Sensor(NamedTuple):
-    """A measurement's H (k, 24), and whether each of its channels sees one component only."""
+        ``gyro_h`` (0 or 3, 24) and ``gyro`` (in B) [rad/s]; ``accel_h`` (3, 24),
+        ``specific`` = R_BI f_I + g_B [m/s²], ``position`` p [m]; each noise (variance,
+        Gaussian part, Student-t ν) as ``update``'s ``r``, ``gaussian``, ``dof``.
+        """
+        if self.started:
+            (gyro_r, gyro_gaussian, gyro_dof), (r, gaussian, dof) = gyro_noise, accel_noise
+            self._set(*imm_kernels.imu_update(
+                self.xs, self.ps, self.mu, gyro_h, gyro, gyro_r, gyro_gaussian,
+                float(gyro_dof), accel_h, specific, position, r, gaussian, float(dof),
+                ROBUST_ITERATIONS, not self.pinned))
 
-    h: np.ndarray
-    separable: bool
-
-    @classmethod
-    def of(cls, h: np.ndarray) -> '_Sensor':
-        components = [set(np.flatnonzero(row) // _ROWS) for row in h]
-        return cls(h, all(len(c) == 1 for c in components)
-                   and len(set.union(*components)) == len(components))
-
-
-_EYES = {k: np.eye(k) for k in (3, 6)}
-_EYE = np.eye(_SIZE)
-_ODOMETRY = _Sensor.of(_ODOMETRY_H)
-_GYRO = _Sensor.of(_GYRO_H)
-
-
-def _robust_variance(e2: np.ndarray, a: np.ndarray, gaussian: np.ndarray,
-                     excess: np.ndarray, dof: float) -> np.ndarray:
-    """
-    Return the variance to weigh a measurement by whose noise is partly heavy-tailed.
-
-    The noise is the sensor's own, Gaussian of variance ``gaussian`` (the measured variance
-    up to ``VIBRATION_FACTOR``² × the datasheet's: datasheets are optimistic, and at a low
-    rate the second differences also hold some of the platform's own motion), plus what its
-    mount adds (vibration, jolts: the measured noise beyond that, ``excess``), which is not
-    Gaussian: Student-t of ``dof`` degrees of freedom ν, i.e.
-    Gaussian of variance excess / λ with λ ~ Gamma(ν/2, ν/2).  λ by the variational Bayes
-    update of Piché, Särkkä & Hartikainen (2012, "Recursive outlier-robust filtering and
-    smoothing for nonlinear systems using the multivariate Student-t distribution"), for a
-    scalar measurement: λ = (ν + 1) / (ν + E[n_x²] / excess), n_x the mount's part of the
-    residual under the posterior that the variance gaussian + excess / λ gives, iterated
-    ``ROBUST_ITERATIONS`` times from λ = 1.  A sample that agrees with the prediction keeps
-    λ ≈ 1 (the Kalman update with the measured noise); a jolt far off is weighed down by as
-    much as it is off, and not followed.  A sensor within ``VIBRATION_FACTOR`` of its
-    datasheet's noise (``excess`` 0) is weighed as Gaussian: a good IMU's samples are
-    believed, however far they are from a prediction (a manoeuvre the model did not
-    expect).  ``e2`` the squared innovation, ``a`` = h P hᵀ the prediction's variance, all
-    of one shape.  Written by hand: no maintained library offers it for many scalar filters
-    at once.
-    """
-    lam = np.ones_like(e2)
-    mount = excess > 0.0
-    scale = np.where(mount, excess, 1.0)
-    for _ in range(ROBUST_ITERATIONS):
-        part = excess / lam
-        noise = gaussian + part
-        s = a + noise
-        shrink = noise / s                   # the posterior residual: innovation · noise / s
-        residual2 = e2 * shrink * shrink + a * shrink
-        share = part / noise                 # the mount's share of the residual
-        mount2 = residual2 * share * share + gaussian * share
-        lam = np.where(mount, (dof + 1.0) / (dof + mount2 / scale), 1.0)
-    return gaussian + excess / lam
+    def _set(self, xs: np.ndarray, ps: np.ndarray, mu: np.ndarray) -> None:
+        """Take the models' new states, covariances and probabilities."""
+        self.xs, self.ps, self.mu = xs, ps, mu
 
 
 class _Measurement(NamedTuple):
@@ -516,23 +457,22 @@ class _Measurement(NamedTuple):
     The noise groups of what one sensor measures: the twist components ``columns``.
 
     ``groups`` each column's noise group (linear, tilt, yaw) counted from the first one
-    measured, ``variance`` the datasheet's per group [(m/s)², (m/s²)² or (rad/s)²], ``starts``
-    each group's first column and ``counts`` its number of columns.
+    measured, ``variance`` the datasheet's per group [(m/s)², (m/s²)² or (rad/s)²],
+    ``bounds`` each group's (first, last + 1) column.
     """
 
     groups: np.ndarray
     variance: np.ndarray
-    starts: np.ndarray
-    counts: np.ndarray
+    bounds: Tuple[Tuple[int, int], ...]
 
     @classmethod
     def of(cls, columns: slice, sigma: Tuple[float, float, float]) -> '_Measurement':
         """Return the groups of ``columns``; ``sigma`` the σ of each of the three groups."""
         groups = _GROUP_OF[columns] - _GROUP_OF[columns][0]
         first, last = int(_GROUP_OF[columns][0]), int(_GROUP_OF[columns][-1]) + 1
-        starts = np.flatnonzero(np.r_[True, groups[1:] != groups[:-1]])
-        counts = np.diff(np.r_[starts, len(groups)]).astype(float)
-        return cls(groups, np.array(sigma, dtype=float)[first:last] ** 2, starts, counts)
+        starts = np.flatnonzero(np.r_[True, groups[1:] != groups[:-1]]).tolist()
+        bounds = tuple(zip(starts, starts[1:] + [len(groups)]))
+        return cls(groups, np.array(sigma, dtype=float)[first:last] ** 2, bounds)
 
 
 class _MeasuredNoise:
@@ -555,7 +495,9 @@ class _MeasuredNoise:
     def __init__(self, kind: _Measurement, window: int):
         self.kind = kind
         self.window = max(int(window), 0)
-        # per channel: the sensor's own Gaussian noise at most (``_robust_variance``)
+        # per channel: the sensor's own Gaussian noise at most (``imm_kernels.robust_variance``:
+        # the measured variance up to VIBRATION_FACTOR² × the datasheet's, as datasheets are
+        # optimistic and at a low rate the second differences also hold some of the motion)
         self.gaussian = VIBRATION_FACTOR ** 2 * kind.variance[kind.groups]
         self.level: Optional[np.ndarray] = None       # mean squared 2nd difference / 6
         self.count = 0                                # second differences seen
@@ -571,15 +513,15 @@ class _MeasuredNoise:
         kind = self.kind
         if not self.window:
             return kind.variance
-        last = self._last
+        last, now = self._last, sample.tolist()        # floats: 3-vectors, numpy's calls cost
         if len(last) == 2:
-            d2 = sample - 2.0 * last[1] + last[0]
-            shown = np.add.reduceat(d2 * d2, kind.starts) / (6.0 * kind.counts)
+            d2 = [(u - 2.0 * b + a) ** 2 for u, b, a in zip(now, last[1], last[0])]
+            shown = np.array([sum(d2[i:j]) / (6.0 * (j - i)) for i, j in kind.bounds])
             self.count += 1                 # the mean of the first ``window``, then exponential
             self.level = shown if self.level is None else (
                 self.level + (shown - self.level) / min(self.count, self.window))
             last.pop(0)
-        last.append(sample)
+        last.append(now)
         if self.level is None:
             return kind.variance
         return np.maximum(self._floor, self.level)
@@ -618,6 +560,17 @@ class PlatformState(NamedTuple):
         # F(dt) x written out (the same as the matrix product while dt <= the horizon)
         return (x[0] + dt * x[1] + (h * dt - 0.5 * h * h) * x[2], x[1] + h * x[2],
                 x[2].copy() if dt <= self.jerk_horizon else np.zeros(6))
+
+
+def _warm_up() -> None:
+    """Compile or load the IMM's kernels once per process, before the first sample needs them."""
+    global _WARM
+    if not _WARM:
+        imm_kernels.warm_up()
+        _WARM = True
+
+
+_WARM = False
 
 
 class SamplePeriod:
@@ -667,6 +620,7 @@ class PlatformEstimator:
         self._accel_noise = _MeasuredNoise(_Measurement.of(slice(0, 3), (
             noise.accel, 0.0, 0.0)), noise.imu_noise_window)
         self.default_gravity = np.array(gravity, dtype=float)
+        _warm_up()
         self._accelerometers: dict = {}       # the accelerometer's H per IMU position
         self.warmup = float(warmup)
         self.origin: Optional[int] = None     # [ns] the first sample's stamp: snapshot times
@@ -731,7 +685,7 @@ class PlatformEstimator:
         self._advance(ns)
         state, variance = self._state, self._odom_kind.variance[_GROUP_OF]
         if state.started:
-            state.update(_ODOMETRY, twist, variance)
+            state.update(_ODOMETRY_H, twist, variance)
         else:                                # the first odometry sample sets ν
             state.start(twist, variance)
         if not self._converged and self._odom_count >= 1:   # ν̇'s variance settled (``ready``)?
@@ -795,40 +749,41 @@ class PlatformEstimator:
         state = self._state
         state.unpin()
         force = rotation @ specific_force
-        accel_variance = self._accel_noise.variance(force)
-        if gyro is not None:
-            rate = rotation @ gyro
-            self._measure(_GYRO, self._gyro_noise, rate, self._gyro_noise.variance(rate))
-        x = state.x
-        omega, v = x[0, 3:], x[0, :3]
-        # v̇ + b + ω̇ × p: the specific force less gravity and the velocity terms (ω and v the
-        # estimate's, after the gyro); ω̇ × p is part of the measurement (``_accelerometer_h``)
-        measured = force + g_b - _cross(omega, _cross(omega, position)) - _cross(omega, v)
-        self._measure(self._accelerometer(position), self._accel_noise, measured,
-                      accel_variance)
+        accel = self._weights(self._accel_noise, force)
+        if gyro is None:
+            gyro_h, rate, gyro_weights = _NO_GYRO_H, _NONE, (_NONE, _NONE, 0.0)
+        else:
+            gyro_h, rate = _GYRO_H, rotation @ gyro
+            gyro_weights = self._weights(self._gyro_noise, rate)
+        # the gyro, then the accelerometer: v̇ + b + ω̇ × p = the specific force less gravity
+        # and the velocity terms, ω × (ω × p) + ω × v with ω and v the estimate's after the
+        # gyro; ω̇ × p is part of the measurement (``_accelerometer_h``)
+        state.measure_imu(gyro_h, rate, gyro_weights, self._accelerometer(position),
+                          force + g_b, position, accel)
 
-    def _measure(self, sensor: '_Sensor', measured: '_MeasuredNoise', z: np.ndarray,
-                 variance: np.ndarray) -> None:
+    def _weights(self, measured: '_MeasuredNoise', sample: np.ndarray
+                 ) -> Tuple[np.ndarray, np.ndarray, float]:
         """
-        Update with an IMU measurement ``z``, weighed by its ``variance`` per noise group.
+        Return the noise of an IMU measurement: (variance, Gaussian part, Student-t ν).
 
-        Its part beyond ``VIBRATION_FACTOR``² × the datasheet's is heavy-tailed once the noise
-        is known (``_MeasuredNoise.settled``: it counts the sample just added).
+        Per channel, from the sample's measured noise (``_MeasuredNoise.variance``, which
+        takes the sample in).  The part beyond ``VIBRATION_FACTOR``² × the datasheet's is
+        heavy-tailed once the noise is known (``_MeasuredNoise.settled``: it counts the
+        sample just added).
         """
-        kind = measured.kind
-        self._state.update(sensor, z, variance[kind.groups],
-                           self.noise.imu_outlier_dof if measured.settled else 0.0,
-                           measured.gaussian)
+        variance = measured.variance(sample)[measured.kind.groups]
+        return (variance, measured.gaussian,
+                self.noise.imu_outlier_dof if measured.settled else 0.0)
 
-    def _accelerometer(self, position: np.ndarray) -> '_Sensor':
-        """Return the accelerometer's measurement at the IMU position p (cached by p)."""
+    def _accelerometer(self, position: np.ndarray) -> np.ndarray:
+        """Return the accelerometer's H (3, 24) at the IMU position p (cached by p)."""
         key = tuple(position.tolist())
-        sensor = self._accelerometers.get(key)
-        if sensor is None:
+        h = self._accelerometers.get(key)
+        if h is None:
             if len(self._accelerometers) > 16:        # IMU frames are few: bound it anyway
                 self._accelerometers.clear()
-            sensor = self._accelerometers[key] = _Sensor(_accelerometer_h(position), False)
-        return sensor
+            h = self._accelerometers[key] = _accelerometer_h(position)
+        return h
 
     @property
     def bias(self) -> np.ndarray:

@@ -43,6 +43,7 @@ from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sam
 from tosm_monitor.core.acceleration_limits import AccelerationLimits, summary_batch, SUMMARY_NAMES
 from tosm_monitor.core.robot import ConfigError, load_robot_config, Payload, RobotModel
 from tosm_monitor.core.stability import StabilityEvaluator
+from tosm_monitor.estimation import imm_kernels
 from tosm_monitor.monitor import (DeferredOverflow, MonitorOutput, MonitorSettings, ScoredSeries,
                                   series_from_outputs, SMOOTHER_LOOKAHEAD, StabilityMonitor)
 from tosm_monitor.offline import fleet
@@ -789,6 +790,8 @@ def _settings_report(config: ReplayConfig, robot: RobotModel, evaluator: Stabili
         names = [n for n in names if n != 'cutoff_hz'] + ['prediction_horizon'] + sorted(
             n for n in defaults() if n.startswith('kalman.'))
     estimator = {name: config.parameters.get(name, defaults()[name]) for name in names}
+    if settings.estimator == 'kalman':    # the platform filter's arithmetic (rounding only)
+        estimator['imm_backend'] = imm_kernels.describe()
     return {
         'robot': robot.config.name, 'robot_config': robot.config.source,
         'robot_from': ('auto-detected from the joint names' if config.robot == 'auto'

@@ -69,6 +69,7 @@ from tosm_monitor.core.acceleration_limits import (AccelerationLimits, Admissibl
 from tosm_monitor.core.plan_check import check_plan, PLAN_NAMES, PLAN_TOPICS, trajectory_arrays
 from tosm_monitor.core.robot import ConfigError, Payload, RobotModel
 from tosm_monitor.core.stability import StabilityEvaluator
+from tosm_monitor.estimation import imm_kernels
 from tosm_monitor.governor import GOVERNOR_PARAMETERS
 from tosm_monitor.monitor import MonitorOutput, StabilityMonitor
 from tosm_monitor.resources import robot_config_path
@@ -197,7 +198,9 @@ class TosmMonitorNode(Node):
             f'monitoring {config.name} ({self.robot.n_joints} joints, '
             f'{self.robot.polygon.n_axes} tip-over axes, TOM_norm '
             f'{self.evaluator.tom_norm:.1f} N·m) from {p["joint_state_topics"]} and '
-            f'{p["odom_topic"] or "no odometry (platform at rest)"}')
+            f'{p["odom_topic"] or "no odometry (platform at rest)"}'
+            + (f'; platform filter arithmetic: {imm_kernels.describe()}'
+               if settings.estimator == 'kalman' else ''))
 
     def _activate(self) -> None:
         """Create the publishers, subscriptions and timers; publish the start-up alarm."""

@@ -1,0 +1,179 @@
+"""The platform filter's IMM arithmetic, each backend, against the textbook equations."""
+
+import numpy as np
+import pytest
+
+from tosm_monitor.estimation import imm_kernels
+from tosm_monitor.estimation.base_motion import (_accelerometer_h, _GYRO_H, PlatformEstimator,
+                                                 PlatformNoise)
+
+N = 24          # six twist components, rows ν, ν̇, ν̈, bias
+BACKENDS = imm_kernels.backends()
+
+
+@pytest.fixture(params=sorted(BACKENDS))
+def kernels(request) -> imm_kernels.Backend:
+    """Each backend available here (numba's with numba installed, numpy's always)."""
+    return BACKENDS[request.param]
+
+
+def test_numba_is_the_backend_when_installed():
+    pytest.importorskip('numba')
+    assert imm_kernels.BACKEND == 'numba' and 'numba' in imm_kernels.describe()
+
+
+def _models(rng, m: int, n: int = N):
+    """Return random states (m, n), SPD covariances (m, n, n) and probabilities (m,)."""
+    a = rng.standard_normal((m, n, n))
+    ps = a @ np.swapaxes(a, 1, 2) / n + 0.1 * np.eye(n)
+    mu = rng.uniform(0.1, 1.0, m)
+    return rng.standard_normal((m, n)), ps, mu / mu.sum()
+
+
+def _transition(t: float, n: int = N) -> np.ndarray:
+    """Return F(t): per component ν += t ν̇ + t²/2 ν̈, ν̇ += t ν̈; the bias stays."""
+    block = np.eye(4)
+    block[0, 1] = block[1, 2] = t
+    block[0, 2] = t * t / 2.0
+    return np.kron(np.eye(n // 4), block)
+
+
+def _gaussian_update(x, p, h, z, r):
+    """Return the Kalman update (x, P) and the log-likelihood of one model (dense numpy)."""
+    s = h @ p @ h.T + np.diag(r)
+    k = p @ h.T @ np.linalg.inv(s)
+    e = z - h @ x
+    log_like = -0.5 * (e @ np.linalg.solve(s, e) + np.linalg.slogdet(s)[1])
+    return x + k @ e, p - k @ h @ p, log_like
+
+
+@pytest.mark.parametrize('m', [1, 8])
+def test_predict_is_mixing_then_f_p_ft_plus_q(kernels, m):
+    rng = np.random.default_rng(m)
+    xs, ps, mu = _models(rng, m)
+    switching = rng.uniform(0.05, 1.0, (m, m))
+    switching /= switching.sum(axis=1, keepdims=True)
+    q = _models(rng, m)[1] * 1e-3
+    t = 0.013
+    got_x, got_p, got_mu = kernels.predict(xs, ps, mu, switching, t, q)
+    if m > 1:
+        c = mu @ switching
+        w = mu[:, None] * switching / c                   # w[i, j]
+        mixed = w.T @ xs
+        start = np.array([sum(w[i, j] * (ps[i] + np.outer(xs[i] - mixed[j], xs[i] - mixed[j]))
+                              for i in range(m)) for j in range(m)])
+    else:
+        c, mixed, start = mu, xs, ps
+    f = _transition(t)
+    np.testing.assert_allclose(got_mu, c, rtol=1e-12)
+    np.testing.assert_allclose(got_x, mixed @ f.T, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(got_p, f @ start @ f.T + q, rtol=1e-10, atol=1e-12)
+    assert got_x is not xs and got_p is not ps          # the inputs are left as they are
+    np.testing.assert_array_equal(kernels.predict(xs, ps, mu, switching, t, q)[1], got_p)
+
+
+@pytest.mark.parametrize('h', [_GYRO_H, _accelerometer_h(np.array([0.1, 0.4, 1.2])),
+                               np.random.default_rng(5).standard_normal((6, N))],
+                         ids=['gyro', 'accelerometer', 'dense 6 x 24'])
+def test_update_is_the_kalman_update_and_the_likelihood_weighs_the_models(kernels, h):
+    rng = np.random.default_rng(len(h))
+    xs, ps, mu = _models(rng, 8)
+    z = rng.standard_normal(len(h))
+    r = rng.uniform(0.01, 0.1, len(h))
+    got_x, got_p, got_mu = kernels.update(xs, ps, mu, h, z, r, r, 0.0, 3, True)
+    expected = [_gaussian_update(xs[m], ps[m], h, z, r) for m in range(8)]
+    for m, (x, p, _) in enumerate(expected):
+        np.testing.assert_allclose(got_x[m], x, rtol=1e-9, atol=1e-11)
+        np.testing.assert_allclose(got_p[m], p, rtol=1e-9, atol=1e-11)
+        np.testing.assert_array_equal(got_p[m], got_p[m].T)   # symmetrised
+    like = np.array([e[2] for e in expected])
+    weighted = mu * np.exp(like - like.max())
+    np.testing.assert_allclose(got_mu, weighted / weighted.sum(), rtol=1e-10)
+    kept = kernels.update(xs, ps, mu, h, z, r, r, 0.0, 3, False)[2]
+    np.testing.assert_array_equal(kept, mu)                  # weigh=False: μ stays
+    assert not np.shares_memory(got_x, xs) and not np.shares_memory(got_p, ps)
+
+
+def test_robust_variance_follows_small_innovations_and_discounts_jolts(kernels):
+    gaussian, excess, a = 1e-4, 9e-4, 2e-4
+    # excess 0: Gaussian; dof large: λ -> 1 (the plain variance)
+    assert kernels.robust_variance(1.0, a, gaussian, 0.0, 4.0, 3) == pytest.approx(gaussian)
+    assert kernels.robust_variance(1e-4, a, gaussian, excess, 1e9, 3) == pytest.approx(
+        gaussian + excess, rel=1e-6)
+    agreeing = kernels.robust_variance(0.0, a, gaussian, excess, 4.0, 3)
+    assert gaussian + excess / ((4.0 + 1.0) / 4.0) <= agreeing <= gaussian + excess
+    far = [kernels.robust_variance(e2, a, gaussian, excess, 4.0, 3)
+           for e2 in (1e-2, 1e-1, 1.0)]
+    assert far[0] < far[1] < far[2]                         # weighed down as far as it is off
+    assert far[2] > 100 * (gaussian + excess)
+    # in the update: a channel beyond its Gaussian part is weighed by the robust variance
+    rng = np.random.default_rng(3)
+    xs, ps, mu = _models(rng, 2)
+    ps *= 1e-4                     # a prediction as certain as the sensor
+    h, z = _GYRO_H, xs[:, 20].mean() + np.array([0.0, 0.0, 1.0])
+    r, g = np.full(3, gaussian + excess), np.full(3, gaussian)
+    robust = kernels.update(xs, ps, mu, h, z, r, g, 4.0, 3, True)
+    plain = kernels.update(xs, ps, mu, h, z, r, g, 0.0, 3, True)
+    moved = [np.abs(out[0] - xs)[:, 20].max() for out in (robust, plain)]
+    assert moved[0] < 0.1 * moved[1]                         # the jolt is not followed
+
+
+def test_imu_update_is_the_gyro_then_the_accelerometer_at_the_updated_rates(kernels):
+    rng = np.random.default_rng(11)
+    xs, ps, mu = _models(rng, 8)
+    position = np.array([0.0, 0.4, 1.2])
+    accel_h = _accelerometer_h(position)
+    gyro, specific = rng.standard_normal(3), rng.standard_normal(3) + [0.0, 0.0, 9.81]
+    gyro_r, accel_r = np.full(3, 4e-6), np.full(3, 4e-4)
+    got = kernels.imu_update(xs, ps, mu, _GYRO_H, gyro, gyro_r, gyro_r, 0.0, accel_h,
+                             specific, position, accel_r, accel_r, 0.0, 3, True)
+    after = kernels.update(xs, ps, mu, _GYRO_H, gyro, gyro_r, gyro_r, 0.0, 3, True)
+    combined = (after[2] @ after[0]).reshape(6, 4)[:, 0]
+    v, w = combined[:3], combined[3:]
+    z = specific - np.cross(w, np.cross(w, position)) - np.cross(w, v)
+    expected = kernels.update(*after, accel_h, z, accel_r, accel_r, 0.0, 3, True)
+    for g, e in zip(got, expected):
+        np.testing.assert_allclose(g, e, rtol=1e-12, atol=1e-14)
+    # without a gyro: the accelerometer alone, at the prior's rates
+    alone = kernels.imu_update(xs, ps, mu, _GYRO_H[:0], np.zeros(0), np.zeros(0),
+                               np.zeros(0), 0.0, accel_h, specific, position, accel_r,
+                               accel_r, 0.0, 3, True)
+    combined = (mu @ xs).reshape(6, 4)[:, 0]
+    v, w = combined[:3], combined[3:]
+    z = specific - np.cross(w, np.cross(w, position)) - np.cross(w, v)
+    expected = kernels.update(xs, ps, mu, accel_h, z, accel_r, accel_r, 0.0, 3, True)
+    for g, e in zip(alone, expected):
+        np.testing.assert_allclose(g, e, rtol=1e-12, atol=1e-14)
+
+
+def _platform_run(samples: int = 600) -> np.ndarray:
+    """Return the platform filter's estimates (n, 4, 6) along a drive, turn and a jolt."""
+    rng = np.random.default_rng(0)
+    estimator = PlatformEstimator(PlatformNoise(imu_noise_window=20), np.array([0, 0, -9.81]))
+    position = np.array([0.0, 0.4, 1.2])
+    out = []
+    for k in range(samples):
+        t = k * 0.005
+        surge, yaw = np.clip(t - 0.5, 0.0, 1.0), 0.5 * np.sin(2.0 * t)
+        ns = 10 ** 9 + k * 5_000_000
+        if k % 4 == 0:
+            estimator.odometry(ns, np.array([surge, 0, 0, 0, 0, yaw])
+                               + 0.005 * rng.standard_normal(6))
+        force = np.array([float(0.5 < t < 1.5), 0.0, 9.81]) + 0.02 * rng.standard_normal(3)
+        if k == 300:
+            force[0] += 5.0                                  # a jolt of the mount
+        estimator.imu(ns, np.eye(3), position, np.array([0, 0, -9.81]),
+                      np.array([0, 0, yaw]) + 0.002 * rng.standard_normal(3), force)
+        out.append(np.array(estimator.saved().x))
+    return np.array(out)
+
+
+def test_the_backends_give_the_same_platform_estimates(monkeypatch):
+    if 'numba' not in BACKENDS:
+        pytest.skip('numba is not installed: one backend only')
+    compiled = _platform_run()
+    for step in ('predict', 'update', 'imu_update'):
+        monkeypatch.setattr(imm_kernels, step, getattr(BACKENDS['numpy'], step))
+    plain = _platform_run()
+    assert np.abs(compiled[:, 1]).max() > 0.5                # it did accelerate
+    np.testing.assert_allclose(plain, compiled, rtol=1e-8, atol=1e-9)

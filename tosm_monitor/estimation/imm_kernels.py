@@ -1,0 +1,494 @@
+"""
+The platform filter's arithmetic for all its motion models at once: compiled, or numpy.
+
+The interacting multiple model filter of ``base_motion`` (README R9k) keeps eight models of a
+24-state constant-jerk Kalman filter.  Its matrices are small — (8, 24, 24) stacks, a few
+thousand multiply-adds per step — so with numpy an IMU sample is ~60 numpy calls of a few µs
+each, ~0.4 ms (``bench/platform_filter.py``), most of it the calls' own cost: at a 200 Hz IMU
+several times the rest of the replay per joint state.  No maintained library offers an IMM
+over stacked models (filterpy runs one filter object per model), so its steps are written
+here twice, with the same signatures and the same equations:
+
+* as loops, compiled by numba (``BACKEND`` 'numba', when numba is installed: it is in
+  ``requirements.txt``; ROS 2 Jazzy's rosdep has no key for it on Ubuntu 24.04, so a colcon
+  install may lack it).  Compiled on first use and cached on disk (``cache=True``: a process
+  loads them in ~0.3 s after numba's import, ~0.5 s; compiling takes ~7 s once per machine and
+  version of this file; ``warm_up`` does it before a node subscribes);
+* with numpy over the stacks (``BACKEND`` 'numpy': without numba, or with the environment
+  variable ``TOSM_MONITOR_IMM=numpy``).
+
+The steps:
+
+* ``predict``: the IMM's mixing (each model starts from the mixture of the models it may come
+  from) and the constant-jerk prediction P ← F P Fᵀ + Q, F = I + t N₁ + t²/2 N₂ per component
+  (ν̇ → ν, ν̈ → ν̇, ν̈ → ν; the bias stays);
+* ``update``: one measurement z = H x + noise in every model, the Student-t reweighing of its
+  noise (``robust_variance``), and the models' probabilities by their likelihoods;
+* ``imu_update``: an IMU sample, the gyro's update then the accelerometer's.
+
+Both are plain IEEE 754 floating point (no fast-math); they differ in the order of their
+sums, so they agree to rounding, not to the bit (``test/test_imm_kernels.py`` checks each
+against the textbook equations).  A run's numbers come from one backend: the node's and the
+replay's on one machine are the same; the replay's summary states which
+(``settings.estimator.imm_backend``).
+"""
+
+import math
+import os
+from typing import Callable, Dict, NamedTuple
+
+import numpy as np
+
+try:
+    import numba
+except ImportError:          # pragma: no cover - numba is in requirements.txt
+    numba = None
+
+__all__ = ['BACKEND', 'backends', 'imu_update', 'predict', 'robust_variance', 'update',
+           'warm_up']
+
+ROWS = 4            # rows of each twist component in the state: ν, ν̇, ν̈, sensor bias
+
+
+def _compiled(function: Callable) -> Callable:
+    """Return ``function`` compiled by numba (cached on disk), or itself without numba."""
+    return numba.njit(cache=True)(function) if numba is not None else function
+
+
+@_compiled
+def _predict_loops(xs, ps, mu, switching, t, q):  # pragma: no cover - compiled
+    """
+    Return the models' (states, covariances, probabilities) predicted by ``t``.
+
+    Parameters
+    ----------
+    xs, ps, mu
+        States (M, n), covariances (M, n, n) and probabilities (M,) of the M models; n a
+        multiple of ``ROWS``.
+    switching
+        P(model j after t | model i before) [i, j], (M, M); unused when M = 1.
+    t
+        The interval [s], > 0.
+    q
+        Each model's process noise Q(t) (M, n, n).
+
+    Returns
+    -------
+    tuple
+        New arrays (the inputs are left as they are): with M > 1 each model mixed first,
+        x_j = Σ_i w_ij x_i, P_j = Σ_i w_ij (P_i + (x_i - x_j)(x_i - x_j)ᵀ),
+        w_ij = μ_i π_ij / c_j, c_j = Σ_i μ_i π_ij the predicted probabilities; then
+        x ← F x, P ← F P Fᵀ + Q.
+
+    """
+    m, n = xs.shape
+    if m > 1:
+        c = np.zeros(m)
+        for i in range(m):
+            for j in range(m):
+                c[j] += mu[i] * switching[i, j]
+        mixed = np.zeros((m, n))
+        start = np.zeros((m, n, n))
+        d = np.empty(n)
+        for j in range(m):
+            for i in range(m):
+                w = mu[i] * switching[i, j] / c[j]
+                for a in range(n):
+                    mixed[j, a] += w * xs[i, a]
+            out = start[j]
+            for i in range(m):
+                w = mu[i] * switching[i, j] / c[j]
+                for a in range(n):
+                    d[a] = xs[i, a] - mixed[j, a]
+                p = ps[i]
+                for a in range(n):
+                    wd = w * d[a]
+                    for b in range(n):
+                        out[a, b] += w * p[a, b] + wd * d[b]
+        xs, ps, mu = mixed, start, c
+    half = 0.5 * t * t
+    x_out = xs.copy()
+    p_out = np.empty_like(ps)
+    rows = np.empty((n, n))                 # F P
+    for k in range(m):
+        for r in range(0, n, ROWS):
+            x_out[k, r] = xs[k, r] + t * xs[k, r + 1] + half * xs[k, r + 2]
+            x_out[k, r + 1] = xs[k, r + 1] + t * xs[k, r + 2]
+        p = ps[k]
+        for r in range(0, n, ROWS):
+            for b in range(n):
+                rows[r, b] = p[r, b] + t * p[r + 1, b] + half * p[r + 2, b]
+                rows[r + 1, b] = p[r + 1, b] + t * p[r + 2, b]
+                rows[r + 2, b] = p[r + 2, b]
+                rows[r + 3, b] = p[r + 3, b]
+        out = p_out[k]
+        for a in range(n):
+            for r in range(0, n, ROWS):
+                out[a, r] = rows[a, r] + t * rows[a, r + 1] + half * rows[a, r + 2]
+                out[a, r + 1] = rows[a, r + 1] + t * rows[a, r + 2]
+                out[a, r + 2] = rows[a, r + 2]
+                out[a, r + 3] = rows[a, r + 3]
+            for b in range(n):
+                out[a, b] += q[k, a, b]
+    return x_out, p_out, mu.copy()
+
+
+@_compiled
+def _robust_variance_loops(e2, a, gaussian, excess, dof, iterations):  # pragma: no cover
+    """
+    Return the variance to weigh a scalar measurement by whose noise is partly heavy-tailed.
+
+    The noise is the sensor's own, Gaussian of variance ``gaussian``, plus what its mount adds
+    (vibration, jolts: ``excess``), which is not Gaussian: Student-t of ``dof`` degrees of
+    freedom ν, i.e. Gaussian of variance excess / λ with λ ~ Gamma(ν/2, ν/2).  λ by the
+    variational Bayes update of Piché, Särkkä & Hartikainen (2012, "Recursive outlier-robust
+    filtering and smoothing for nonlinear systems using the multivariate Student-t
+    distribution"), for a scalar measurement: λ = (ν + 1) / (ν + E[n_x²] / excess), n_x the
+    mount's part of the residual under the posterior that the variance gaussian + excess / λ
+    gives, iterated ``iterations`` times from λ = 1.  A sample that agrees with the
+    prediction keeps λ ≈ 1 (the Kalman update with the measured noise); a jolt far off is
+    weighed down by as much as it is off, and not followed.  ``excess`` 0 (a sensor within
+    ``base_motion.VIBRATION_FACTOR`` of its datasheet's noise) is weighed as Gaussian: a
+    good IMU's samples are believed, however far they are from a prediction (a manoeuvre the
+    model did not expect).  ``e2`` the squared innovation, ``a`` = h P hᵀ the prediction's
+    variance [the measurement's unit²].
+    """
+    if excess <= 0.0:
+        return gaussian + excess
+    lam = 1.0
+    for _ in range(iterations):
+        part = excess / lam
+        noise = gaussian + part
+        shrink = noise / (a + noise)     # the posterior residual: innovation · noise / s
+        residual2 = e2 * shrink * shrink + a * shrink
+        share = part / noise             # the heavy-tailed part's share of the residual
+        tail2 = residual2 * share * share + gaussian * share
+        lam = (dof + 1.0) / (dof + tail2 / excess)
+    return gaussian + excess / lam
+
+
+@_compiled
+def _update_loops(xs, ps, mu, h, z, r, gaussian, dof, iterations, weigh):  # pragma: no cover
+    """
+    Return the models' (states, covariances, probabilities) after measuring ``z``.
+
+    Parameters
+    ----------
+    xs, ps, mu
+        States (M, n), covariances (M, n, n) and probabilities (M,) of the models.
+    h
+        The measurement matrix H (k, n).
+    z
+        The measurement (k,).
+    r
+        The variance of its noise per channel (k,) (independent channels).
+    gaussian
+        The Gaussian part of ``r`` (k,).
+    dof
+        > 0: the rest of ``r`` (r - gaussian where r exceeds it) is Student-t with ``dof``
+        degrees of freedom (``robust_variance``, channel by channel with the model's own
+        prediction); 0: all of ``r`` is Gaussian.
+    iterations
+        Variational Bayes steps of the Student-t reweighing.
+    weigh
+        True: the probabilities become μ_m L_m / Σ μ L, L_m = N(e_m; 0, S_m) each model's
+        likelihood of the sample; False: they stay.
+
+    Returns
+    -------
+    tuple
+        New arrays: x + K e, (P - K H P) symmetrised, μ; K = P Hᵀ S⁻¹ by the Cholesky
+        factor of S = H P Hᵀ + R, e = z - H x.
+
+    """
+    m, n = xs.shape
+    k = len(z)
+    xs = xs.copy()
+    ps = ps.copy()
+    mu = mu.copy()
+    hp = np.empty((k, n))            # H P, then S⁻¹ H P (row by row)
+    solved = np.empty((k, n))
+    s = np.empty((k, k))
+    low = np.zeros((k, k))           # S = L Lᵀ
+    e = np.empty(k)
+    y = np.empty(k)
+    log_like = np.empty(m)
+    for model in range(m):
+        x, p = xs[model], ps[model]
+        for i in range(k):
+            acc = z[i]
+            for j in range(n):
+                acc -= h[i, j] * x[j]
+            e[i] = acc
+            for b in range(n):
+                hp[i, b] = 0.0
+            for j in range(n):
+                if h[i, j] != 0.0:               # H is sparse: a few terms per row
+                    for b in range(n):
+                        hp[i, b] += h[i, j] * p[j, b]
+        for i in range(k):
+            for i2 in range(k):
+                acc = 0.0
+                for j in range(n):
+                    acc += hp[i, j] * h[i2, j]
+                s[i, i2] = acc
+        for i in range(k):
+            variance = r[i]
+            if dof > 0.0 and variance > gaussian[i]:
+                variance = _robust_variance_loops(e[i] * e[i], s[i, i], gaussian[i],
+                                                  variance - gaussian[i], dof, iterations)
+            s[i, i] += variance
+        log_det = 0.0
+        for i in range(k):
+            for j in range(i + 1):
+                acc = s[i, j]
+                for c in range(j):
+                    acc -= low[i, c] * low[j, c]
+                if i == j:
+                    low[i, i] = math.sqrt(acc)
+                    log_det += 2.0 * math.log(low[i, i])
+                else:
+                    low[i, j] = acc / low[j, j]
+        # S⁻¹ [H P | e]: forward, then back substitution, all columns at once
+        for i in range(k):
+            for b in range(n):
+                acc = hp[i, b]
+                for c in range(i):
+                    acc -= low[i, c] * solved[c, b]
+                solved[i, b] = acc / low[i, i]
+            acc = e[i]
+            for c in range(i):
+                acc -= low[i, c] * y[c]
+            y[i] = acc / low[i, i]
+        for i in range(k - 1, -1, -1):
+            for b in range(n):
+                acc = solved[i, b]
+                for c in range(i + 1, k):
+                    acc -= low[c, i] * solved[c, b]
+                solved[i, b] = acc / low[i, i]
+            acc = y[i]
+            for c in range(i + 1, k):
+                acc -= low[c, i] * y[c]
+            y[i] = acc / low[i, i]
+        quadratic = 0.0
+        for i in range(k):
+            quadratic += e[i] * y[i]
+        log_like[model] = -0.5 * (quadratic + log_det)
+        for b in range(n):                       # x + (H P)ᵀ S⁻¹ e
+            acc = 0.0
+            for i in range(k):
+                acc += hp[i, b] * y[i]
+            x[b] += acc
+        for i in range(k):                       # P - (H P)ᵀ S⁻¹ H P
+            for a in range(n):
+                f = hp[i, a]
+                for b in range(n):
+                    p[a, b] -= f * solved[i, b]
+        for a in range(n):
+            for b in range(a + 1, n):
+                mean = 0.5 * (p[a, b] + p[b, a])
+                p[a, b] = mean
+                p[b, a] = mean
+    if weigh and m > 1:
+        best = log_like.max()
+        total = 0.0
+        for model in range(m):
+            mu[model] *= math.exp(log_like[model] - best)
+            total += mu[model]
+        for model in range(m):
+            mu[model] /= total
+    return xs, ps, mu
+
+
+@_compiled
+def _imu_update_loops(xs, ps, mu, gyro_h, gyro, gyro_r, gyro_gaussian, gyro_dof, accel_h,
+                      specific, position, accel_r, accel_gaussian, accel_dof, iterations,
+                      weigh):  # pragma: no cover - compiled
+    """
+    Return the models' (states, covariances, probabilities) after one IMU sample.
+
+    The gyro's update first (``update`` with ``gyro_h``, ``gyro`` and its noise ``gyro_r``,
+    ``gyro_gaussian``, ``gyro_dof``; no rows in ``gyro_h``: none), then the accelerometer's:
+    z = ``specific`` - ω × (ω × p) - ω × v (``specific`` = R_BI f_I + g_B [m/s²], p =
+    ``position`` the IMU in B [m], ω and v the combined estimate's after the gyro), measured
+    through ``accel_h`` with ``accel_r``, ``accel_gaussian``, ``accel_dof``
+    (``base_motion.PlatformEstimator.imu``).  ``iterations``, ``weigh``: as ``update``'s.
+    """
+    if gyro_h.shape[0] > 0:
+        xs, ps, mu = _update_loops(xs, ps, mu, gyro_h, gyro, gyro_r, gyro_gaussian,
+                                   gyro_dof, iterations, weigh)
+    v = np.zeros(3)
+    w = np.zeros(3)
+    for model in range(len(mu)):
+        for c in range(3):
+            v[c] += mu[model] * xs[model, ROWS * c]
+            w[c] += mu[model] * xs[model, ROWS * (3 + c)]
+    px, py, pz = position[0], position[1], position[2]
+    wp = np.array([w[1] * pz - w[2] * py, w[2] * px - w[0] * pz, w[0] * py - w[1] * px])
+    z = np.empty(3)
+    z[0] = specific[0] - (w[1] * wp[2] - w[2] * wp[1]) - (w[1] * v[2] - w[2] * v[1])
+    z[1] = specific[1] - (w[2] * wp[0] - w[0] * wp[2]) - (w[2] * v[0] - w[0] * v[2])
+    z[2] = specific[2] - (w[0] * wp[1] - w[1] * wp[0]) - (w[0] * v[1] - w[1] * v[0])
+    return _update_loops(xs, ps, mu, accel_h, z, accel_r, accel_gaussian, accel_dof,
+                         iterations, weigh)
+
+
+def _robust_variance_numpy(e2, a, gaussian, excess, dof, iterations):
+    """Return ``_robust_variance_loops`` of arrays (or numbers), element by element."""
+    e2, a, gaussian, excess = np.broadcast_arrays(*map(np.asarray, (e2, a, gaussian, excess)))
+    lam = np.ones_like(e2, dtype=float)
+    tail = excess > 0.0
+    scale = np.where(tail, excess, 1.0)
+    for _ in range(iterations):
+        part = excess / lam
+        noise = gaussian + part
+        shrink = noise / (a + noise)
+        residual2 = e2 * shrink * shrink + a * shrink
+        share = np.divide(part, noise, out=np.zeros_like(part), where=noise > 0.0)
+        tail2 = residual2 * share * share + gaussian * share
+        lam = np.where(tail, (dof + 1.0) / (dof + tail2 / scale), 1.0)
+    return gaussian + excess / lam
+
+
+_STEPS: Dict[int, tuple] = {}        # I, N₁, N₂ of F(t) = I + t N₁ + t²/2 N₂, by state size
+_EYES: Dict[int, np.ndarray] = {}    # the identity (k, k) by k
+_TRANSITIONS: Dict[tuple, np.ndarray] = {}     # F(t) by (t, n): the intervals repeat
+
+
+def _transition(t: float, n: int) -> np.ndarray:
+    """Return F(t) (n, n): per component ν += t ν̇ + t²/2 ν̈, ν̇ += t ν̈; the bias stays."""
+    f = _TRANSITIONS.get((t, n))
+    if f is not None:
+        return f
+    steps = _STEPS.get(n)
+    if steps is None:
+        rate = np.arange(0, n, ROWS) + 1
+        one, two = np.zeros((n, n)), np.zeros((n, n))
+        one[rate - 1, rate] = one[rate, rate + 1] = 1.0
+        two[rate - 1, rate + 1] = 1.0
+        steps = _STEPS[n] = (np.eye(n), one, two)
+    eye, one, two = steps
+    if len(_TRANSITIONS) >= 64:                # jittered stamps: bounded
+        _TRANSITIONS.clear()
+    f = _TRANSITIONS[(t, n)] = eye + t * one + (0.5 * t * t) * two
+    return f
+
+
+def _eye(k: int) -> np.ndarray:
+    """Return the identity (k, k), cached."""
+    eye = _EYES.get(k)
+    if eye is None:
+        eye = _EYES[k] = np.eye(k)
+    return eye
+
+
+def _predict_numpy(xs, ps, mu, switching, t, q):
+    """Return ``_predict_loops``'s result, with numpy over the stacks."""
+    if len(mu) > 1:
+        c = mu @ switching                         # predicted model probabilities
+        w = mu[:, None] * switching / c            # w[i, j]: model i's share in j
+        mixed = w.T @ xs
+        d = xs[None, :, :] - mixed[:, None, :]     # [j, i]: x_i - x_j
+        ps = ((w.T @ ps.reshape(len(ps), -1)).reshape(ps.shape)       # Σ_i w_ij P_i
+              + np.swapaxes(d * w.T[:, :, None], 1, 2) @ d)
+        xs, mu = mixed, c
+    f = _transition(t, xs.shape[1])
+    return xs @ f.T, f @ ps @ f.T + q, mu.copy()
+
+
+def _update_numpy(xs, ps, mu, h, z, r, gaussian, dof, iterations, weigh):
+    """Return ``_update_loops``'s result, with numpy over the stacks."""
+    hp = h @ ps                                    # (M, k, n) = (P Hᵀ)ᵀ
+    hph = hp @ h.T                                 # (M, k, k)
+    innovation = z - xs @ h.T                      # (M, k)
+    if dof > 0.0 and (r > gaussian).any():         # the noise beyond the Gaussian: Student-t
+        own = np.minimum(r, gaussian)
+        r = _robust_variance_numpy(innovation * innovation,
+                                   np.diagonal(hph, axis1=1, axis2=2), own, r - own, dof,
+                                   iterations)
+    k = len(z)
+    if not hph.reshape(len(hph), -1)[:, :-1].reshape(len(hph), k - 1, k + 1)[:, :, 1:].any():
+        # S is diagonal (each channel measures one component, and no measurement has yet
+        # coupled them: odometry alone): a scalar update per channel, no solve
+        s = np.diagonal(hph, axis1=1, axis2=2) + r           # (M, k)
+        weighed = innovation / s                             # S⁻¹ e
+        updated = ps - (np.swapaxes(hp, 1, 2) / s[:, None, :]) @ hp
+        log_det = np.log(s).sum(axis=1)
+    else:
+        s = hph + r[..., :, None] * _eye(k)                  # (M, k, k)
+        # S⁻¹ [H P, e] in one solve: the gain's transpose, and the innovation weighed
+        solved = np.linalg.solve(s, np.concatenate([hp, innovation[..., None]], axis=2))
+        weighed = solved[..., -1]
+        updated = ps - np.swapaxes(solved[..., :-1], 1, 2) @ hp
+        log_det = np.linalg.slogdet(s)[1]
+    new_mu = mu.copy()
+    if weigh and len(mu) > 1:        # each model's likelihood of the sample
+        log_like = -0.5 * ((innovation * weighed).sum(axis=1) + log_det)
+        weighted = mu * np.exp(log_like - log_like.max())
+        new_mu = weighted / weighted.sum()
+    return (xs + (weighed[:, None, :] @ hp)[:, 0], 0.5 * (updated + np.swapaxes(updated, 1, 2)),
+            new_mu)
+
+
+def _imu_update_numpy(xs, ps, mu, gyro_h, gyro, gyro_r, gyro_gaussian, gyro_dof, accel_h,
+                      specific, position, accel_r, accel_gaussian, accel_dof, iterations,
+                      weigh):
+    """Return ``_imu_update_loops``'s result, with numpy over the stacks."""
+    if len(gyro_h):
+        xs, ps, mu = _update_numpy(xs, ps, mu, gyro_h, gyro, gyro_r, gyro_gaussian, gyro_dof,
+                                   iterations, weigh)
+    nu = (mu @ xs)[::ROWS].tolist()
+    v, w = np.array(nu[:3]), np.array(nu[3:6])
+    z = specific - _cross(w, _cross(w, position)) - _cross(w, v)
+    return _update_numpy(xs, ps, mu, accel_h, z, accel_r, accel_gaussian, accel_dof,
+                         iterations, weigh)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Return a × b of two 3-vectors (np.cross costs ~10-30 µs a call on 3-vectors)."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+class Backend(NamedTuple):
+    """One implementation of the steps (module docstring)."""
+
+    predict: Callable
+    update: Callable
+    imu_update: Callable
+    robust_variance: Callable
+
+
+def backends() -> Dict[str, Backend]:
+    """Return the backends available here, by name ('numba' only with numba installed)."""
+    found = {'numpy': Backend(_predict_numpy, _update_numpy, _imu_update_numpy,
+                              _robust_variance_numpy)}
+    if numba is not None:
+        found['numba'] = Backend(_predict_loops, _update_loops, _imu_update_loops,
+                                 _robust_variance_loops)
+    return found
+
+
+BACKEND = ('numba' if numba is not None and os.environ.get('TOSM_MONITOR_IMM', 'numba')
+           != 'numpy' else 'numpy')
+"""The backend in use: 'numba' (compiled) or 'numpy'."""
+predict, update, imu_update, robust_variance = backends()[BACKEND]
+
+
+def describe() -> str:
+    """Return the backend in use, with its library's version (for reports)."""
+    return (f'numba {numba.__version__} (compiled)' if BACKEND == 'numba'
+            else f'numpy {np.__version__}')
+
+
+def warm_up() -> None:
+    """Compile (or load from the disk cache) the kernels, on a tiny problem."""
+    xs, ps, mu = np.zeros((2, ROWS)), np.stack([np.eye(ROWS)] * 2), np.full(2, 0.5)
+    xs, ps, mu = predict(xs, ps, mu, np.full((2, 2), 0.5), 0.01, ps)
+    h = np.eye(ROWS)[:1]
+    update(xs, ps, mu, h, np.zeros(1), np.ones(1), np.ones(1), 4.0, 3, True)
+    n = 6 * ROWS
+    xs, ps = np.zeros((2, n)), np.stack([np.eye(n)] * 2)
+    h, ones = np.eye(n)[:3], np.ones(3)
+    imu_update(xs, ps, mu, h, ones, ones, ones, 4.0, h, ones, ones, ones, ones, 4.0, 3, True)
