@@ -9,6 +9,9 @@ Two workloads, each fed to a fresh estimator with the default ``PlatformNoise``:
 * ``imu``: a 200 Hz IMU 0.4 m off the yaw axis and 1.2 m up (the reference robot's
   ``left_base_link``), with odometry at 50 Hz between its samples.
 
+Each with the arithmetic the monitor gives such a filter (``imm_kernels.choose``: numpy's for
+odometry alone, numba's compiled kernels with an IMU when numba is installed).
+
 The baseline is the same workload through the platform filter of ``--against COMMIT``
 (default ``cae45da``, the filter before its joint covariance), in a temporary git worktree:
 both run in fresh processes, alternately, and each figure is the least per-sample time of its
@@ -35,6 +38,12 @@ import numpy as np
 import tosm_monitor
 from tosm_monitor.estimation.base_motion import PlatformEstimator, PlatformNoise
 samples = int(sys.argv[1])
+# the arithmetic the monitor gives a filter fusing an IMU (this checkout: imm_kernels.choose)
+try:
+    from tosm_monitor.estimation.imm_kernels import choose
+    IMU = {'backend': choose(True)}
+except ImportError:                  # a commit before the backends
+    IMU = {}
 G = np.array([0.0, 0.0, -9.81])
 R, P = np.eye(3), np.array([0.0, 0.4, 1.2])
 rng = np.random.default_rng(0)
@@ -54,7 +63,7 @@ def odometry():
 
 
 def imu():
-    estimator = PlatformEstimator(PlatformNoise(), G)
+    estimator = PlatformEstimator(PlatformNoise(), G, **IMU)
     estimator.odometry(10 ** 9, twists[0])
     start = time.perf_counter()
     for k in range(samples):

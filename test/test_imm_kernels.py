@@ -8,18 +8,20 @@ from tosm_monitor.estimation.base_motion import (_accelerometer_h, _GYRO_H, Plat
                                                  PlatformNoise)
 
 N = 24          # six twist components, rows ν, ν̇, ν̈, bias
-BACKENDS = imm_kernels.backends()
+BACKENDS = ['numba', 'numpy'] if imm_kernels.numba_available() else ['numpy']
 
 
-@pytest.fixture(params=sorted(BACKENDS))
+@pytest.fixture(params=BACKENDS)
 def kernels(request) -> imm_kernels.Backend:
     """Each backend available here (numba's with numba installed, numpy's always)."""
-    return BACKENDS[request.param]
+    return imm_kernels.backend(request.param)
 
 
-def test_numba_is_the_backend_when_installed():
-    pytest.importorskip('numba')
-    assert imm_kernels.BACKEND == 'numba' and 'numba' in imm_kernels.describe()
+def test_the_compiled_backend_fuses_the_imu_and_numpy_odometry_alone():
+    assert imm_kernels.choose(False) == 'numpy'
+    assert imm_kernels.choose(True) == ('numba' if imm_kernels.numba_available() else 'numpy')
+    with pytest.raises(ValueError, match='unknown IMM backend'):
+        imm_kernels.backend('fortran')
 
 
 def _models(rng, m: int, n: int = N):
@@ -146,10 +148,11 @@ def test_imu_update_is_the_gyro_then_the_accelerometer_at_the_updated_rates(kern
         np.testing.assert_allclose(g, e, rtol=1e-12, atol=1e-14)
 
 
-def _platform_run(samples: int = 600) -> np.ndarray:
+def _platform_run(backend: str, samples: int = 600) -> np.ndarray:
     """Return the platform filter's estimates (n, 4, 6) along a drive, turn and a jolt."""
     rng = np.random.default_rng(0)
-    estimator = PlatformEstimator(PlatformNoise(imu_noise_window=20), np.array([0, 0, -9.81]))
+    estimator = PlatformEstimator(PlatformNoise(imu_noise_window=20), np.array([0, 0, -9.81]),
+                                  backend=backend)
     position = np.array([0.0, 0.4, 1.2])
     out = []
     for k in range(samples):
@@ -168,12 +171,9 @@ def _platform_run(samples: int = 600) -> np.ndarray:
     return np.array(out)
 
 
-def test_the_backends_give_the_same_platform_estimates(monkeypatch):
+def test_the_backends_give_the_same_platform_estimates():
     if 'numba' not in BACKENDS:
         pytest.skip('numba is not installed: one backend only')
-    compiled = _platform_run()
-    for step in ('predict', 'update', 'imu_update'):
-        monkeypatch.setattr(imm_kernels, step, getattr(BACKENDS['numpy'], step))
-    plain = _platform_run()
+    compiled, plain = _platform_run('numba'), _platform_run('numpy')
     assert np.abs(compiled[:, 1]).max() > 0.5                # it did accelerate
     np.testing.assert_allclose(plain, compiled, rtol=1e-8, atol=1e-9)

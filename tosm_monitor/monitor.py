@@ -33,6 +33,7 @@ from tosm_monitor.core.prediction import extrapolate, time_to_critical as _time_
 from tosm_monitor.core.stability import StabilityEvaluator, StabilityResult
 from tosm_monitor.estimation import (Differentiator, JointMotionEstimator, JointNoise,
                                      KalmanJointEstimator, LowPass, RowBuffer)
+from tosm_monitor.estimation import imm_kernels
 from tosm_monitor.estimation.base_motion import (PlatformEstimator, PlatformNoise, SamplePeriod,
                                                  VIBRATION_FACTOR)
 
@@ -663,7 +664,8 @@ class StabilityMonitor:
         self._platform: Optional[PlatformEstimator] = None
         if settings.estimator == 'kalman':
             self._platform = PlatformEstimator(settings.platform, evaluator.default_gravity,
-                                               settings.kalman_warmup)
+                                               settings.kalman_warmup,
+                                               imm_kernels.choose(settings.use_imu))
         self._periods = {'odom': SamplePeriod(), 'imu': SamplePeriod()}
         self._platform_rows = RowBuffer(   # deferred: the filter after each sample
             _SNAPSHOT + (PlatformEstimator.COVARIANCE_SIZE if settings.smoother else 0))

@@ -261,11 +261,12 @@ class _Modes:
     models apart (a braking onset's lag in acceleration shows as millimetres per second), so
     a cruising model's narrower prediction would win and lag every manoeuvre; the IMU's
     accelerometer and gyro see the difference within samples.
-    The arithmetic, for all models at once, is compiled (``imm_kernels``: no maintained
-    library offers an IMM over stacked models; filterpy runs one filter object per model).
+    The arithmetic, for all models at once, is ``kernels`` (``imm_kernels``: compiled or
+    numpy; no maintained library offers an IMM over stacked models).
     """
 
-    def __init__(self, noise: 'PlatformNoise'):
+    def __init__(self, noise: 'PlatformNoise', kernels: imm_kernels.Backend):
+        self._kernels = kernels
         group_psd = np.array([noise.linear_psd, noise.tilt_psd, noise.angular_psd])
         quiet = np.array([noise.quiet_ratio, 1.0])
         self.psd = quiet[_MANOEUVRING[:, _MODE_GROUP_OF]] * group_psd[_GROUP_OF]   # (8, 6)
@@ -389,11 +390,11 @@ class _Modes:
         return _cache(self._switchings, t, switching)
 
     def predict(self, t: float) -> None:
-        """Predict every model by ``t`` [s], after mixing them (``imm_kernels.predict``)."""
+        """Predict every model by ``t`` [s], after mixing them (the kernels' ``predict``)."""
         if t > 0.0 and self.started:
             switching = _UNUSED if self.pinned else self._switching(t)   # M = 1: no mixing
-            self._set(*imm_kernels.predict(self.xs, self.ps, self.mu, switching, t,
-                                           self._process_noise(t)))
+            self._set(*self._kernels.predict(self.xs, self.ps, self.mu, switching, t,
+                                             self._process_noise(t)))
         self._prior = (self.xs, self.ps, self.mu)
 
     def hold(self) -> None:
@@ -426,7 +427,7 @@ class _Modes:
         Gaussian.  The models' probabilities are weighed by their likelihoods once unpinned.
         """
         if self.started:
-            self._set(*imm_kernels.update(
+            self._set(*self._kernels.update(
                 self.xs, self.ps, self.mu, h, z, r, r if gaussian is None else gaussian,
                 float(dof), ROBUST_ITERATIONS, not self.pinned))
 
@@ -434,7 +435,7 @@ class _Modes:
                     accel_h: np.ndarray, specific: np.ndarray, position: np.ndarray,
                     accel_noise: tuple) -> None:
         """
-        Measure one IMU sample: the gyro, then the accelerometer (``imm_kernels.imu_update``).
+        Measure one IMU sample: the gyro, then the accelerometer (``imu_update``).
 
         ``gyro_h`` (0 or 3, 24) and ``gyro`` (in B) [rad/s]; ``accel_h`` (3, 24),
         ``specific`` = R_BI f_I + g_B [m/s²], ``position`` p [m]; each noise (variance,
@@ -442,7 +443,7 @@ class _Modes:
         """
         if self.started:
             (gyro_r, gyro_gaussian, gyro_dof), (r, gaussian, dof) = gyro_noise, accel_noise
-            self._set(*imm_kernels.imu_update(
+            self._set(*self._kernels.imu_update(
                 self.xs, self.ps, self.mu, gyro_h, gyro, gyro_r, gyro_gaussian,
                 float(gyro_dof), accel_h, specific, position, r, gaussian, float(dof),
                 ROBUST_ITERATIONS, not self.pinned))
@@ -562,17 +563,6 @@ class PlatformState(NamedTuple):
                 x[2].copy() if dt <= self.jerk_horizon else np.zeros(6))
 
 
-def _warm_up() -> None:
-    """Compile or load the IMM's kernels once per process, before the first sample needs them."""
-    global _WARM
-    if not _WARM:
-        imm_kernels.warm_up()
-        _WARM = True
-
-
-_WARM = False
-
-
 class SamplePeriod:
     """A stream's sample period: the running mean of its intervals [s] (20 samples)."""
 
@@ -607,11 +597,17 @@ class PlatformEstimator:
         Default gravity in B [m/s²] (without IMU, or before its first orientation).
     warmup
         Time from the first odometry sample to the first estimate [s].
+    backend
+        The arithmetic of its models (``imm_kernels.backend``): 'numpy', or 'numba' (compiled:
+        ~3× less per IMU sample, for ~100 MB and ~0.8 s per process; ``imm_kernels.choose``).
 
     """
 
-    def __init__(self, noise: PlatformNoise, gravity: np.ndarray, warmup: float = 0.05):
+    def __init__(self, noise: PlatformNoise, gravity: np.ndarray, warmup: float = 0.05,
+                 backend: str = 'numpy'):
         self.noise = noise
+        self.backend = backend
+        self._kernels = imm_kernels.backend(backend)
         # σ per noise group (linear, tilt, yaw) of each sensor, and the components it measures
         self._odom_kind = _Measurement.of(slice(0, 6), (
             noise.odom_linear, noise.odom_angular, noise.odom_angular))
@@ -620,7 +616,6 @@ class PlatformEstimator:
         self._accel_noise = _MeasuredNoise(_Measurement.of(slice(0, 3), (
             noise.accel, 0.0, 0.0)), noise.imu_noise_window)
         self.default_gravity = np.array(gravity, dtype=float)
-        _warm_up()
         self._accelerometers: dict = {}       # the accelerometer's H per IMU position
         self.warmup = float(warmup)
         self.origin: Optional[int] = None     # [ns] the first sample's stamp: snapshot times
@@ -628,7 +623,7 @@ class PlatformEstimator:
 
     def reset(self) -> None:
         """Forget everything (the next odometry sample starts afresh)."""
-        self._state = _Modes(self.noise)
+        self._state = _Modes(self.noise, self._kernels)
         self._gyro_noise.reset()
         self._accel_noise.reset()
         self._ns: Optional[int] = None

@@ -7,15 +7,17 @@ thousand multiply-adds per step — so with numpy an IMU sample is ~60 numpy cal
 each, ~0.4 ms (``bench/platform_filter.py``), most of it the calls' own cost: at a 200 Hz IMU
 several times the rest of the replay per joint state.  No maintained library offers an IMM
 over stacked models (filterpy runs one filter object per model), so its steps are written
-here twice, with the same signatures and the same equations:
+here twice, with the same signatures and the same equations (``backend``):
 
-* as loops, compiled by numba (``BACKEND`` 'numba', when numba is installed: it is in
-  ``requirements.txt``; ROS 2 Jazzy's rosdep has no key for it on Ubuntu 24.04, so a colcon
-  install may lack it).  Compiled on first use and cached on disk (``cache=True``: a process
-  loads them in ~0.3 s after numba's import, ~0.5 s; compiling takes ~7 s once per machine and
-  version of this file; ``warm_up`` does it before a node subscribes);
-* with numpy over the stacks (``BACKEND`` 'numpy': without numba, or with the environment
-  variable ``TOSM_MONITOR_IMM=numpy``).
+* 'numba': as loops, compiled by numba.  Compiled on first use and cached on disk
+  (``cache=True``); numba's import and the loaded kernels cost a process ~0.8 s and ~100 MB of
+  resident memory (compiling ~7 s once per machine and version of this file), so it is used
+  where it pays: by a filter that fuses an IMU (``base_motion.PlatformEstimator``), ~3× less
+  per IMU sample.  numba is in ``requirements.txt``; ROS 2 Jazzy's rosdep has no key for it on
+  Ubuntu 24.04, so a colcon install may lack it: then numpy's runs;
+* 'numpy': with numpy over the stacks; odometry alone (10-100 Hz, ~60 µs a sample), or every
+  filter with the environment variable ``TOSM_MONITOR_IMM=numpy`` (numba is then never
+  imported).
 
 The steps:
 
@@ -28,34 +30,23 @@ The steps:
 
 Both are plain IEEE 754 floating point (no fast-math); they differ in the order of their
 sums, so they agree to rounding, not to the bit (``test/test_imm_kernels.py`` checks each
-against the textbook equations).  A run's numbers come from one backend: the node's and the
-replay's on one machine are the same; the replay's summary states which
-(``settings.estimator.imm_backend``).
+against the textbook equations).  The choice follows the settings alone (``choose``): the
+node's and the replay's numbers on one machine come from the same backend, and the replay's
+summary states which (``settings.estimator.imm_backend``).
 """
 
+import importlib.util
 import math
 import os
 from typing import Callable, Dict, NamedTuple
 
 import numpy as np
 
-try:
-    import numba
-except ImportError:          # pragma: no cover - numba is in requirements.txt
-    numba = None
-
-__all__ = ['BACKEND', 'backends', 'imu_update', 'predict', 'robust_variance', 'update',
-           'warm_up']
+__all__ = ['Backend', 'backend', 'choose', 'describe', 'numba_available']
 
 ROWS = 4            # rows of each twist component in the state: ν, ν̇, ν̈, sensor bias
 
 
-def _compiled(function: Callable) -> Callable:
-    """Return ``function`` compiled by numba (cached on disk), or itself without numba."""
-    return numba.njit(cache=True)(function) if numba is not None else function
-
-
-@_compiled
 def _predict_loops(xs, ps, mu, switching, t, q):  # pragma: no cover - compiled
     """
     Return the models' (states, covariances, probabilities) predicted by ``t``.
@@ -133,7 +124,6 @@ def _predict_loops(xs, ps, mu, switching, t, q):  # pragma: no cover - compiled
     return x_out, p_out, mu.copy()
 
 
-@_compiled
 def _robust_variance_loops(e2, a, gaussian, excess, dof, iterations):  # pragma: no cover
     """
     Return the variance to weigh a scalar measurement by whose noise is partly heavy-tailed.
@@ -167,7 +157,6 @@ def _robust_variance_loops(e2, a, gaussian, excess, dof, iterations):  # pragma:
     return gaussian + excess / lam
 
 
-@_compiled
 def _update_loops(xs, ps, mu, h, z, r, gaussian, dof, iterations, weigh):  # pragma: no cover
     """
     Return the models' (states, covariances, probabilities) after measuring ``z``.
@@ -300,7 +289,6 @@ def _update_loops(xs, ps, mu, h, z, r, gaussian, dof, iterations, weigh):  # pra
     return xs, ps, mu
 
 
-@_compiled
 def _imu_update_loops(xs, ps, mu, gyro_h, gyro, gyro_r, gyro_gaussian, gyro_dof, accel_h,
                       specific, position, accel_r, accel_gaussian, accel_dof, iterations,
                       weigh):  # pragma: no cover - compiled
@@ -460,35 +448,66 @@ class Backend(NamedTuple):
     robust_variance: Callable
 
 
-def backends() -> Dict[str, Backend]:
-    """Return the backends available here, by name ('numba' only with numba installed)."""
-    found = {'numpy': Backend(_predict_numpy, _update_numpy, _imu_update_numpy,
-                              _robust_variance_numpy)}
-    if numba is not None:
-        found['numba'] = Backend(_predict_loops, _update_loops, _imu_update_loops,
-                                 _robust_variance_loops)
+# The loops, in the order numba compiles them (each calls those before it by its global name,
+# which ``_compile`` rebinds to its compiled dispatcher first).
+_LOOPS = ('_robust_variance_loops', '_update_loops', '_imu_update_loops', '_predict_loops')
+_BACKENDS: Dict[str, Backend] = {
+    'numpy': Backend(_predict_numpy, _update_numpy, _imu_update_numpy, _robust_variance_numpy)}
+
+
+def numba_available() -> bool:
+    """Return True if numba can be used (installed, and not ``TOSM_MONITOR_IMM=numpy``)."""
+    if os.environ.get('TOSM_MONITOR_IMM', '') == 'numpy':
+        return False
+    return importlib.util.find_spec('numba') is not None
+
+
+def choose(with_imu: bool) -> str:
+    """Return the backend a platform filter uses: 'numba' to fuse an IMU (if available)."""
+    return 'numba' if with_imu and numba_available() else 'numpy'
+
+
+def backend(name: str) -> Backend:
+    """
+    Return the backend ``name`` ('numba' or 'numpy'), ready to run.
+
+    'numba': numba imported, the loops compiled (or loaded from the disk cache) and run once
+    on a tiny problem, the first time in a process; ImportError without numba.
+    """
+    found = _BACKENDS.get(name)
+    if found is None:
+        if name != 'numba':
+            raise ValueError(f'unknown IMM backend {name!r}: numba or numpy')
+        found = _BACKENDS[name] = _compile()
     return found
 
 
-BACKEND = ('numba' if numba is not None and os.environ.get('TOSM_MONITOR_IMM', 'numba')
-           != 'numpy' else 'numpy')
-"""The backend in use: 'numba' (compiled) or 'numpy'."""
-predict, update, imu_update, robust_variance = backends()[BACKEND]
+def describe(name: str) -> str:
+    """Return the backend ``name`` with its library's version (for reports)."""
+    if name == 'numba':
+        import numba
+        return f'numba {numba.__version__} (compiled)'
+    return f'numpy {np.__version__}'
 
 
-def describe() -> str:
-    """Return the backend in use, with its library's version (for reports)."""
-    return (f'numba {numba.__version__} (compiled)' if BACKEND == 'numba'
-            else f'numpy {np.__version__}')
+def _compile() -> Backend:
+    """Return the loops compiled by numba (``cache=True``), each run once."""
+    import numba
+    module = globals()
+    for name in _LOOPS:
+        if not isinstance(module[name], numba.core.dispatcher.Dispatcher):
+            module[name] = numba.njit(cache=True)(module[name])
+    compiled = Backend(_predict_loops, _update_loops, _imu_update_loops, _robust_variance_loops)
+    _warm_up(compiled)
+    return compiled
 
 
-def warm_up() -> None:
-    """Compile (or load from the disk cache) the kernels, on a tiny problem."""
-    xs, ps, mu = np.zeros((2, ROWS)), np.stack([np.eye(ROWS)] * 2), np.full(2, 0.5)
-    xs, ps, mu = predict(xs, ps, mu, np.full((2, 2), 0.5), 0.01, ps)
-    h = np.eye(ROWS)[:1]
-    update(xs, ps, mu, h, np.zeros(1), np.ones(1), np.ones(1), 4.0, 3, True)
+def _warm_up(kernels: Backend) -> None:
+    """Run each step on a tiny problem (numba compiles, or loads its disk cache)."""
     n = 6 * ROWS
-    xs, ps = np.zeros((2, n)), np.stack([np.eye(n)] * 2)
+    xs, ps, mu = np.zeros((2, n)), np.stack([np.eye(n)] * 2), np.full(2, 0.5)
+    xs, ps, mu = kernels.predict(xs, ps, mu, np.full((2, 2), 0.5), 0.01, ps)
     h, ones = np.eye(n)[:3], np.ones(3)
-    imu_update(xs, ps, mu, h, ones, ones, ones, 4.0, h, ones, ones, ones, ones, 4.0, 3, True)
+    kernels.update(xs, ps, mu, h, ones, ones, ones, 4.0, 3, True)
+    kernels.imu_update(xs, ps, mu, h, ones, ones, ones, 4.0, h, ones, ones, ones, ones, 4.0, 3,
+                       True)

@@ -199,7 +199,8 @@ class TosmMonitorNode(Node):
             f'{self.robot.polygon.n_axes} tip-over axes, TOM_norm '
             f'{self.evaluator.tom_norm:.1f} N·m) from {p["joint_state_topics"]} and '
             f'{p["odom_topic"] or "no odometry (platform at rest)"}'
-            + (f'; platform filter arithmetic: {imm_kernels.describe()}'
+            + ('; platform filter arithmetic: '
+               + imm_kernels.describe(imm_kernels.choose(settings.use_imu))
                if settings.estimator == 'kalman' else ''))
 
     def _activate(self) -> None:
