@@ -1,5 +1,9 @@
 """The platform filter's IMM arithmetic, each backend, against the textbook equations."""
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -177,3 +181,26 @@ def test_the_backends_give_the_same_platform_estimates():
     compiled, plain = _platform_run('numba'), _platform_run('numpy')
     assert np.abs(compiled[:, 1]).max() > 0.5                # it did accelerate
     np.testing.assert_allclose(plain, compiled, rtol=1e-8, atol=1e-9)
+
+
+def _imports_numba(code: str, **env: str) -> bool:
+    """Return whether a fresh interpreter running ``code`` has imported numba."""
+    script = code + '\nimport sys\nprint("numba" in sys.modules)'
+    out = subprocess.run([sys.executable, '-c', script], env={**os.environ, **env},
+                         capture_output=True, text=True, check=True)
+    return out.stdout.split()[-1] == 'True'
+
+
+def test_numba_is_imported_only_by_a_filter_that_fuses_an_imu():
+    odometry_only = ('import numpy as np\n'
+                     'import tosm_monitor.monitor, tosm_monitor.offline.replay\n'
+                     'from tosm_monitor.estimation.base_motion import PlatformEstimator, '
+                     'PlatformNoise\n'
+                     'from tosm_monitor.estimation import imm_kernels\n'
+                     'PlatformEstimator(PlatformNoise(), np.zeros(3), '
+                     'backend=imm_kernels.choose(False))')
+    assert not _imports_numba(odometry_only)         # its ~100 MB not paid without an IMU
+    with_imu = odometry_only.replace('choose(False)', 'choose(True)')
+    assert not _imports_numba(with_imu, TOSM_MONITOR_IMM='numpy')
+    if 'numba' in BACKENDS:
+        assert _imports_numba(with_imu)

@@ -107,7 +107,7 @@ class PlatformNoise:
         ``MEASURED_NOISE_FLOOR`` of it) when the sensor is better; 0 uses the datasheet's.
     imu_outlier_dof
         The IMU's noise is Student-t with this many degrees of freedom ν [-]
-        (``imm_kernels.robust_variance``): samples far from the prediction — jolts of the
+        (``imm_kernels`` robust variance): samples far from the prediction — jolts of the
         mount — are weighed down instead of followed; 0 = Gaussian noise (every sample
         weighed alike).
 
@@ -423,7 +423,7 @@ class _Modes:
         Measure ``z`` (k,) = H x + noise (``h`` (k, 24)), the noise's variance ``r`` (k,).
 
         ``dof`` > 0: the part of ``r`` beyond ``gaussian`` (k,) is Student-t with ``dof``
-        degrees of freedom (``imm_kernels.robust_variance``, channel by channel); 0: all
+        degrees of freedom (``imm_kernels`` robust variance, channel by channel); 0: all
         Gaussian.  The models' probabilities are weighed by their likelihoods once unpinned.
         """
         if self.started:
@@ -496,7 +496,7 @@ class _MeasuredNoise:
     def __init__(self, kind: _Measurement, window: int):
         self.kind = kind
         self.window = max(int(window), 0)
-        # per channel: the sensor's own Gaussian noise at most (``imm_kernels.robust_variance``:
+        # per channel: the sensor's own Gaussian noise at most (``imm_kernels`` robust variance:
         # the measured variance up to VIBRATION_FACTOR² × the datasheet's, as datasheets are
         # optimistic and at a low rate the second differences also hold some of the motion)
         self.gaussian = VIBRATION_FACTOR ** 2 * kind.variance[kind.groups]
