@@ -204,3 +204,22 @@ def test_numba_is_imported_only_by_a_filter_that_fuses_an_imu():
     assert not _imports_numba(with_imu, TOSM_MONITOR_IMM='numpy')
     if 'numba' in BACKENDS:
         assert _imports_numba(with_imu)
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_probabilities_that_all_underflow_leave_the_filter_not_finite_without_raising(backend):
+    # a 3 rad/s yaw-rate spike at rest with Gaussian IMU noise (no measured noise, so no
+    # Student-t): every model's likelihood underflows (found by a second reader's fuzzing,
+    # where numba's default error model raised ZeroDivisionError out of the filter)
+    estimator = PlatformEstimator(PlatformNoise(imu_noise_window=0), np.array([0, 0, -9.81]),
+                                  backend=backend)
+    finite = []
+    with np.errstate(all='ignore'):
+        for k in range(21):
+            ns = 10 ** 9 + k * 5_000_000
+            if k % 4 == 0:
+                estimator.odometry(ns, np.zeros(6))
+            estimator.imu(ns, np.eye(3), np.array([0.3, 0.1, 0.2]), np.array([0, 0, -9.81]),
+                          np.array([0.0, 0.0, 3.0 if k == 20 else 0.0]), np.array([0, 0, 9.81]))
+            finite.append(estimator.finite)
+    assert all(finite[:-1]) and not finite[-1]       # the monitor restarts such a filter

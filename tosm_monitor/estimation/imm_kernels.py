@@ -195,8 +195,8 @@ def _update_loops(xs, ps, mu, h, z, r, gaussian, dof, iterations, weigh):  # pra
     xs = xs.copy()
     ps = ps.copy()
     mu = mu.copy()
-    hp = np.empty((k, n))            # H P, then S⁻¹ H P (row by row)
-    solved = np.empty((k, n))
+    hp = np.empty((k, n))            # H P
+    solved = np.empty((k, n))        # S⁻¹ H P
     s = np.empty((k, k))
     low = np.zeros((k, k))           # S = L Lᵀ
     e = np.empty(k)
@@ -496,7 +496,11 @@ def _compile() -> Backend:
     module = globals()
     for name in _LOOPS:
         if not isinstance(module[name], numba.core.dispatcher.Dispatcher):
-            module[name] = numba.njit(cache=True)(module[name])
+            # error_model='numpy': a division by zero gives inf / NaN as numpy's does (numba's
+            # default raises ZeroDivisionError): model probabilities that all underflow
+            # become NaN, the filter is not ``finite`` and the monitor restarts it, as with
+            # numpy's backend, instead of an exception out of the node's callback
+            module[name] = numba.njit(cache=True, error_model='numpy')(module[name])
     compiled = Backend(_predict_loops, _update_loops, _imu_update_loops, _robust_variance_loops)
     _warm_up(compiled)
     return compiled
