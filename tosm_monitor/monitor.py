@@ -169,6 +169,11 @@ class MonitorSettings:
                               self.prismatic_snap_psd)
         return JointNoise(self.joint_resolution, self.joint_velocity_noise, self.joint_snap_psd)
 
+    @property
+    def platform_backend(self) -> str:
+        """Return the arithmetic of the Kalman platform filter (``imm_kernels.choose``)."""
+        return imm_kernels.choose(self.use_imu)
+
 
 @dataclass
 class LockedMotion:
@@ -665,7 +670,7 @@ class StabilityMonitor:
         if settings.estimator == 'kalman':
             self._platform = PlatformEstimator(settings.platform, evaluator.default_gravity,
                                                settings.kalman_warmup,
-                                               imm_kernels.choose(settings.use_imu))
+                                               settings.platform_backend)
         self._periods = {'odom': SamplePeriod(), 'imu': SamplePeriod()}
         self._platform_rows = RowBuffer(   # deferred: the filter after each sample
             _SNAPSHOT + (PlatformEstimator.COVARIANCE_SIZE if settings.smoother else 0))

@@ -494,13 +494,12 @@ def _compile() -> Backend:
     """Return the loops compiled by numba (``cache=True``), each run once."""
     import numba
     module = globals()
-    for name in _LOOPS:
-        if not isinstance(module[name], numba.core.dispatcher.Dispatcher):
-            # error_model='numpy': a division by zero gives inf / NaN as numpy's does (numba's
-            # default raises ZeroDivisionError): model probabilities that all underflow
-            # become NaN, the filter is not ``finite`` and the monitor restarts it, as with
-            # numpy's backend, instead of an exception out of the node's callback
-            module[name] = numba.njit(cache=True, error_model='numpy')(module[name])
+    for name in _LOOPS:                # once per process (``backend`` keeps the result)
+        # error_model='numpy': a division by zero gives inf / NaN as numpy's does (numba's
+        # default raises ZeroDivisionError): model probabilities that all underflow
+        # become NaN, the filter is not ``finite`` and the monitor restarts it, as with
+        # numpy's backend, instead of an exception out of the node's callback
+        module[name] = numba.njit(cache=True, error_model='numpy')(module[name])
     compiled = Backend(_predict_loops, _update_loops, _imu_update_loops, _robust_variance_loops)
     _warm_up(compiled)
     return compiled

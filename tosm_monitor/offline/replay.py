@@ -791,7 +791,7 @@ def _settings_report(config: ReplayConfig, robot: RobotModel, evaluator: Stabili
             n for n in defaults() if n.startswith('kalman.'))
     estimator = {name: config.parameters.get(name, defaults()[name]) for name in names}
     if settings.estimator == 'kalman':    # the platform filter's arithmetic (rounding only)
-        estimator['imm_backend'] = imm_kernels.describe(imm_kernels.choose(settings.use_imu))
+        estimator['imm_backend'] = imm_kernels.describe(settings.platform_backend)
     return {
         'robot': robot.config.name, 'robot_config': robot.config.source,
         'robot_from': ('auto-detected from the joint names' if config.robot == 'auto'

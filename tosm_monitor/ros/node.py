@@ -200,7 +200,7 @@ class TosmMonitorNode(Node):
             f'{self.evaluator.tom_norm:.1f} N·m) from {p["joint_state_topics"]} and '
             f'{p["odom_topic"] or "no odometry (platform at rest)"}'
             + ('; platform filter arithmetic: '
-               + imm_kernels.describe(imm_kernels.choose(settings.use_imu))
+               + imm_kernels.describe(settings.platform_backend)
                if settings.estimator == 'kalman' else ''))
 
     def _activate(self) -> None:
