@@ -206,14 +206,34 @@ def test_numba_is_imported_only_by_a_filter_that_fuses_an_imu():
         assert _imports_numba(with_imu)
 
 
+def test_a_model_ruled_out_stays_out_and_the_others_are_weighed(kernels):
+    # μ = 0 for the model that fits best, by more than exp's range: μ_m L_m / Σ μ L is the
+    # possible models' own weighing (scaled by the best of them, not by the impossible one)
+    rng = np.random.default_rng(5)
+    xs, ps, mu = _models(rng, 4)
+    h, r = np.eye(N)[[0, 4, 8]], np.full(3, 1e-6)     # the linear velocity
+    z = xs[0] @ h.T                                    # model 0 fits exactly; the others far
+    xs[1:, [0, 4, 8]] += 100.0
+    mu = np.array([0.0, 0.5, 0.3, 0.2])
+    with np.errstate(divide='raise', over='raise', invalid='raise'):    # underflow is 0
+        got = kernels.update(xs, ps, mu, h, z, r, r, 0.0, 3, True)[2]
+    like = np.array([_gaussian_update(xs[m], ps[m], h, z, r)[2] for m in range(4)])
+    assert like[0] - like[1:].max() > 800.0            # beyond exp's range
+    weighted = mu[1:] * np.exp(like[1:] - like[1:].max())
+    np.testing.assert_allclose(got, np.concatenate([[0.0], weighted / weighted.sum()]),
+                               rtol=1e-9, atol=1e-300)
+
+
 @pytest.mark.parametrize('backend', BACKENDS)
-def test_probabilities_that_all_underflow_leave_the_filter_not_finite_without_raising(backend):
+def test_a_gyro_spike_that_rules_models_out_leaves_the_filter_finite(backend):
     # a 3 rad/s yaw-rate spike at rest with Gaussian IMU noise (no measured noise, so no
-    # Student-t): every model's likelihood underflows (found by a second reader's fuzzing,
-    # where numba's default error model raised ZeroDivisionError out of the filter)
+    # Student-t): the gyro's update leaves one model possible (the others' probabilities
+    # underflow to 0), and the accelerometer's likelihoods favour one of those by more than
+    # exp's range.  Found by a second reader's fuzzing: numba's default error model raised
+    # ZeroDivisionError out of the filter; weighed by the best model of them all, 0 · inf made
+    # every probability NaN and the monitor restarted the filter.
     estimator = PlatformEstimator(PlatformNoise(imu_noise_window=0), np.array([0, 0, -9.81]),
                                   backend=backend)
-    finite = []
     with np.errstate(all='ignore'):
         for k in range(21):
             ns = 10 ** 9 + k * 5_000_000
@@ -221,5 +241,6 @@ def test_probabilities_that_all_underflow_leave_the_filter_not_finite_without_ra
                 estimator.odometry(ns, np.zeros(6))
             estimator.imu(ns, np.eye(3), np.array([0.3, 0.1, 0.2]), np.array([0, 0, -9.81]),
                           np.array([0.0, 0.0, 3.0 if k == 20 else 0.0]), np.array([0, 0, 9.81]))
-            finite.append(estimator.finite)
-    assert all(finite[:-1]) and not finite[-1]       # the monitor restarts such a filter
+            assert estimator.finite, k
+    mu = estimator._state.mu
+    assert mu.sum() == pytest.approx(1.0) and (mu >= 0.0).all()

@@ -866,6 +866,36 @@ class StabilityMonitor:
         self._odom_ready = platform.ready
         self._snapshot()
 
+    def _platform_imu(self, sample: ImuSample, ns: int, rotation: np.ndarray,
+                      position: np.ndarray, gravity: np.ndarray) -> None:
+        """
+        Kalman estimator: measure one IMU sample (see ``imu``).
+
+        Gaps: odometry silent beyond both its gap rule and its timeout restarts the filter
+        (its return would, no margin uses the filter until then, and the IMU alone would carry
+        the velocity over the gap: after a 130 s gap of both inputs the estimate grew by
+        squares over the IMU's first samples); an IMU silent beyond its own gap rule starts
+        its measured noise's second differences afresh.
+        """
+        platform = self._platform
+        self._periods['imu'].update(ns)
+        if (platform.started and self._platform_gap('odom', ns, self._odom_ns)
+                and ns - self._odom_ns > self._timeout('odom', self.settings.odom_timeout) * 1e9):
+            self._reset_platform()
+            self._odom_ready = False
+        elif self._imu_stamp is not None and self._platform_gap('imu', ns, self._imu_ns):
+            platform.imu_gap()
+        platform.imu(ns, rotation, position, None if sample.orientation is None else gravity,
+                     sample.angular_velocity, sample.linear_acceleration)
+        if not platform.finite:
+            self._reset_platform()
+            self._odom_ready = False
+        self._snapshot()
+        self._imu_gravity = platform.gravity if platform.gravity is not None else gravity
+        self._imu_position = position
+        self._imu_stamp, self._imu_ns = sample.stamp, ns
+        self._log_platform(ns)
+
     def _snapshot(self) -> None:
         """Deferred mode: keep the platform filter's state after a sample for ``resolve``."""
         if self.deferred:
@@ -954,19 +984,7 @@ class StabilityMonitor:
         else:
             gravity = self.evaluator.default_gravity
         if self._platform is not None:
-            self._periods['imu'].update(ns)
-            self._platform.imu(ns, rotation, position,
-                               None if sample.orientation is None else gravity,
-                               sample.angular_velocity, sample.linear_acceleration)
-            if not self._platform.finite:
-                self._reset_platform()
-                self._odom_ready = False
-            self._snapshot()
-            self._imu_gravity = self._platform.gravity if self._platform.gravity is not None \
-                else gravity
-            self._imu_position = position
-            self._imu_stamp, self._imu_ns = sample.stamp, ns
-            self._log_platform(ns)
+            self._platform_imu(sample, ns, rotation, position, gravity)
             self._accept(source, sample.stamp)
             return
         if self._imu_stamp is not None and ns - self._imu_ns > self._max_gap_ns:

@@ -37,13 +37,15 @@ back with the time constant
 mean of the n orientations so far, not the first alone).
 
 Between measurements the state is predicted: the estimate at a joint state's stamp is
-F(t - t_e) x_e from the latest measurement t_e (the jerk carried for at most the mean interval
+F(t - t_e) x_e from the latest measurement t_e (the jerk carried for at most the median interval
 between measurements), so odometry at 10 Hz and an IMU at 30 Hz still give a platform state
 for every joint state.
 """
 
 from __future__ import annotations
 
+import bisect
+from collections import deque
 from dataclasses import dataclass
 import math
 from typing import NamedTuple, Optional, Tuple
@@ -551,7 +553,7 @@ class PlatformState(NamedTuple):
         Return (twist, acceleration, jerk) in B at ``ns``, each (6,).
 
         Predicted from the measurement: at constant jerk for up to ``jerk_horizon`` (the
-        mean interval between the platform's measurements), then at constant acceleration.
+        median interval between the platform's measurements), then at constant acceleration.
         The jerk is the noisiest state; carried on over a gap (a 10 Hz odometry sample late)
         it would make up accelerations.
         """
@@ -564,17 +566,35 @@ class PlatformState(NamedTuple):
 
 
 class SamplePeriod:
-    """A stream's sample period: the running mean of its intervals [s] (20 samples)."""
+    """
+    A stream's sample period: the median of its latest ``WINDOW`` intervals [s].
+
+    The median, not the mean: a gap (seconds, minutes) is not the stream's rate.  The running
+    mean carried one into every rule that scales with the period for the samples after it:
+    after a 130 s gap of 50 Hz odometry its timeout was 4.8 s half a second later, and a
+    margin was given from odometry 4.8 s old.  A change of rate moves the median within
+    ``WINDOW`` / 2 samples.
+    """
+
+    WINDOW = 20
 
     def __init__(self):
         self.period = 0.0
         self.count = 0
         self._last: Optional[int] = None
+        self._recent: deque = deque()     # the latest intervals, in arrival order
+        self._sorted: list = []           # the same, in order of size
 
     def add(self, interval: float) -> float:
         """Add one interval [s]; return the period [s]."""
-        self.count = min(self.count + 1, 20)
-        self.period += (interval - self.period) / self.count
+        recent, ordered = self._recent, self._sorted
+        if len(recent) == self.WINDOW:
+            del ordered[bisect.bisect_left(ordered, recent.popleft())]
+        recent.append(interval)
+        bisect.insort(ordered, interval)
+        n = self.count = len(ordered)
+        half = n // 2
+        self.period = ordered[half] if n % 2 else 0.5 * (ordered[half - 1] + ordered[half])
         return self.period
 
     def update(self, ns: int) -> float:
@@ -638,6 +658,16 @@ class PlatformEstimator:
         self._rate_variance: Optional[np.ndarray] = None   # ν̇'s at the latest odometry sample
         self._settled = np.zeros(6, dtype=bool)
         self._intervals = SamplePeriod()  # between measurements
+
+    @property
+    def started(self) -> bool:
+        """Return True once odometry has started the filter (IMU samples before are not fused)."""
+        return self._first_odom is not None
+
+    def imu_gap(self) -> None:
+        """After a gap of the IMU: its measured noise's second differences start afresh."""
+        self._gyro_noise.reset()
+        self._accel_noise.reset()
 
     @property
     def ready(self) -> bool:

@@ -279,10 +279,17 @@ def _update_loops(xs, ps, mu, h, z, r, gaussian, dof, iterations, weigh):  # pra
                 p[a, b] = mean
                 p[b, a] = mean
     if weigh and m > 1:
-        best = log_like.max()
+        # scaled by the likeliest model among the possible ones (μ > 0): scaled by a model of
+        # μ = 0 whose likelihood outweighs theirs by more than exp's range, every product
+        # would be 0 (0/0); a model of μ = 0 stays 0 (0 · e^(ℓ - best) with ℓ - best capped
+        # at 0, not 0 · inf)
+        best = -math.inf
+        for model in range(m):
+            if mu[model] > 0.0 and log_like[model] > best:
+                best = log_like[model]
         total = 0.0
         for model in range(m):
-            mu[model] *= math.exp(log_like[model] - best)
+            mu[model] *= math.exp(min(log_like[model] - best, 0.0))
             total += mu[model]
         for model in range(m):
             mu[model] /= total
@@ -412,7 +419,9 @@ def _update_numpy(xs, ps, mu, h, z, r, gaussian, dof, iterations, weigh):
     new_mu = mu.copy()
     if weigh and len(mu) > 1:        # each model's likelihood of the sample
         log_like = -0.5 * ((innovation * weighed).sum(axis=1) + log_det)
-        weighted = mu * np.exp(log_like - log_like.max())
+        # scaled by the likeliest possible model (μ > 0; ``_update_loops``)
+        best = log_like[mu > 0.0].max(initial=-np.inf)
+        weighted = mu * np.exp(np.minimum(log_like - best, 0.0))
         new_mu = weighted / weighted.sum()
     return (xs + (weighed[:, None, :] @ hp)[:, 0], 0.5 * (updated + np.swapaxes(updated, 1, 2)),
             new_mu)
