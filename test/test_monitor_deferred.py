@@ -713,13 +713,18 @@ def _one_topic_stream(evaluator, seed: int, use_imu: bool) -> List[Tuple[str, ob
 
 
 @pytest.mark.parametrize('estimator', ['lowpass', 'kalman'])
-@pytest.mark.parametrize('seed, use_imu, warmup', [(11, False, 0.0), (12, True, 0.03)])
-def test_a_run_recorded_at_once_equals_one_by_one(evaluator, seed, use_imu, warmup, estimator):
+@pytest.mark.parametrize('seed, use_imu, warmup, span', [
+    (11, False, 0.0, False), (12, True, 0.03, False), (13, False, 0.0, True),
+    (14, True, 0.03, True)])
+def test_a_run_recorded_at_once_equals_one_by_one(evaluator, seed, use_imu, warmup, span,
+                                                  estimator):
     """
-    ``record_joint_run`` (the replay's runs between odometry messages) is ``record_joint_state``.
+    ``record_joint_run`` (the replay's runs of joint states) is ``record_joint_state``.
 
     Runs of every length, cut at random; a run it cannot take whole changes nothing and is
-    fed sample by sample.  The states, numbers, statistics and problems are those of feeding
+    fed sample by sample.  ``span``: runs go on across the platform's messages, fed as they
+    come, each sample's platform part taken before them (``platform_parts``; Kalman only),
+    as the replay does.  The states, numbers, statistics and problems are those of feeding
     every sample alone; the runs taken whole and the ones refused are both many.
     """
     stream = _one_topic_stream(evaluator, seed, use_imu)
@@ -731,24 +736,38 @@ def test_a_run_recorded_at_once_equals_one_by_one(evaluator, seed, use_imu, warm
 
     rng = np.random.default_rng(seed)
     runs = StabilityMonitor(evaluator, settings, deferred=True)
-    problems, taken, refused, pending = [], 0, 0, []
+    problems, taken, refused, pending, parts = [], 0, 0, [], []
+    spans = span and runs.platform_parts([]) is not None
+    assert spans == (span and estimator == 'kalman')
 
     def flush():
         nonlocal taken, refused
-        if len(pending) > 1 and runs.record_joint_run(pending, 'joint_states'):
+        mixed = parts if parts else None
+        if mixed:
+            parts.extend(runs.platform_parts(pending[len(parts):]))
+        if len(pending) > 1 and runs.record_joint_run(pending, 'joint_states', mixed):
             taken += 1
         else:
             refused += len(pending) > 1
-            problems.extend(_feed(runs, [('joint_states', s) for s in pending], True)[0])
+            for k, sample in enumerate(pending):
+                rejections = runs.rejection_count
+                if not runs.record_joint_state(sample, 'joint_states',
+                                               None if mixed is None else mixed[k]):
+                    problems.append(runs.problem if runs.rejection_count == rejections
+                                    else 'rejected')
         pending.clear()
+        parts.clear()
 
     for topic, sample in stream:
         if topic != 'joint_states':
-            flush()
+            if spans and pending:
+                parts.extend(runs.platform_parts(pending[len(parts):]))
+            else:
+                flush()
             _feed(runs, [(topic, sample)], True)
             continue
         pending.append(sample)
-        if rng.random() < 0.15:
+        if rng.random() < (0.03 if spans else 0.15):
             flush()
     flush()
     assert not runs.record_joint_run([], 'joint_states')           # nothing to take
@@ -758,10 +777,10 @@ def test_a_run_recorded_at_once_equals_one_by_one(evaluator, seed, use_imu, warm
     assert len(set(problems)) >= 4                            # the stream is irregular
     assert runs.stats['joint_states'] == single.stats['joint_states']
     if estimator == 'kalman':
-        assert taken > 100 and refused > 20
+        assert taken > (30 if spans else 100) and refused > (5 if spans else 20), (taken, refused)
     else:
         assert taken == 0                 # the low-pass filters record sample by sample
-    assert len(series) > 1500 and series.stamp_ns == expected.stamp_ns
+    assert len(series) > 1400 and series.stamp_ns == expected.stamp_ns
     for name in ('q', 'dq', 'ddq', 'twist', 'accel'):
         np.testing.assert_allclose(getattr(series.states, name),
                                    getattr(expected.states, name), rtol=1e-12, atol=1e-12)

@@ -1164,12 +1164,15 @@ class StabilityMonitor:
                              0.0 if odom_age is None else odom_age, sample.stamp_ns, *jerks)
 
     def record_joint_state(self, sample: JointStateSample,
-                           source: str = 'joint_states') -> bool:
+                           source: str = 'joint_states', part: Optional[tuple] = None
+                           ) -> bool:
         """
         Deferred mode: feed one joint-state sample; return True if it gives a state.
 
         Everything but the numbers is as ``prepare``: the same acceptance, ``problem`` and
-        ``stats``.  ``resolve`` computes the recorded states.
+        ``stats``.  ``resolve`` computes the recorded states.  ``part``: the platform's part
+        of its state from ``platform_parts`` (taken when the sample came, before platform
+        messages fed since).
         """
         if not self.deferred:
             raise RuntimeError('record_joint_state() needs deferred=True')
@@ -1178,7 +1181,8 @@ class StabilityMonitor:
             if self._rejections == rejections:     # accepted, no state (rejected: no change)
                 self._recorded_last = False
             return False
-        inputs = self._state_inputs(sample.stamp, _nanoseconds(sample.stamp, sample.stamp_ns))
+        inputs = self._state_inputs(sample.stamp, _nanoseconds(sample.stamp, sample.stamp_ns),
+                                    part)
         if inputs is None:
             self._recorded_last = False
             return False
@@ -1198,17 +1202,21 @@ class StabilityMonitor:
         return True
 
     def record_joint_run(self, samples: Sequence[JointStateSample],
-                         source: str = 'joint_states') -> bool:
+                         source: str = 'joint_states', parts: Optional[List[tuple]] = None
+                         ) -> bool:
         """
         Deferred mode: feed consecutive samples of one topic at once, if each gives a state.
 
-        The samples must follow each other on ``source`` with no other input between them.
-        Returns True having recorded them all, exactly as ``record_joint_state`` one by one
-        would (each accepted, each giving a state, nothing rejected); False having changed
-        nothing, when that is not certain beforehand (a new joint set, stamps out of order
-        or after a gap, a position beyond its limits, a stale or missing input, a filter
-        warming up, locked joints reported, the smoother): then feed them one by one.
-        Checked for the run at once and recorded at once, instead of ~20 µs per sample.
+        The samples must follow each other on ``source`` with no other joint state between
+        them, and no platform message unless ``parts`` is given: then each sample's
+        platform part as ``platform_parts`` took it when the sample came (platform messages
+        fed between the samples, in their order).  Returns True having recorded them all,
+        exactly as ``record_joint_state`` one by one would (each accepted, each giving a
+        state, nothing rejected); False having changed nothing, when that is not certain
+        beforehand (a new joint set, stamps out of order or after a gap, a position beyond
+        its limits, a stale or missing input, a filter warming up, locked joints reported,
+        the smoother): then feed them one by one (with their ``parts``).  Checked for the
+        run at once and recorded at once, instead of ~20 µs per sample.
         """
         topic = self._topics.get(source)
         joint_filter = topic.last_filter if topic is not None else None
@@ -1242,9 +1250,18 @@ class StabilityMonitor:
         if not estimator.continues(ns, measured):
             return False
         stamps = [sample.stamp for sample in samples]
-        odom_age = self._run_ages(stamps, ns)
-        if odom_age is False:
-            return False
+        if parts is None:
+            odom_age = self._run_ages(stamps, ns)
+            if odom_age is False:
+                return False
+        else:
+            if len(parts) != len(samples) or any(part[0] is not None for part in parts):
+                return False               # a state not given: one by one, with its problem
+            odom_age = [part[1] for part in parts]
+            if all(age is None for age in odom_age):
+                odom_age = None            # no odometry used (none yet, none required)
+            elif any(age is None for age in odom_age):
+                return False               # the first odometry sample came in the run
         # Accepted, each giving a state: what _joint_sample and record_joint_state do.
         n, first = len(samples), self._samples
         stats = self.stats.get(source)
@@ -1269,6 +1286,14 @@ class StabilityMonitor:
         self._all_fresh = True
         self._recorded_last = True
         self.problem = None
+        ages = [0.0] * n if odom_age is None else odom_age
+        if parts is not None:              # the platform as each sample found it
+            rows = [part[3] for part in parts]
+            self._entry_row = rows[-1]
+            odom_rows = [-1] * n if odom_age is None else rows
+            imu_rows = [-1 if part[2] is None else part[3] for part in parts]
+            self._states.extend(zip(stamps, ns, odom_rows, imu_rows, [0.0] * n, ages))
+            return True
         row = self._odom_row
         if self._platform is not None:
             self._entry_row = row
@@ -1276,8 +1301,7 @@ class StabilityMonitor:
         gravity = self._imu_gravity if self.settings.use_imu else None
         imu_row = -1 if gravity is None else (row if self._platform is not None
                                               else self._imu_row)
-        self._states.extend(zip(stamps, ns, [odom_row] * n, [imu_row] * n,
-                                [0.0] * n, [0.0] * n if odom_age is None else odom_age))
+        self._states.extend(zip(stamps, ns, [odom_row] * n, [imu_row] * n, [0.0] * n, ages))
         return True
 
     def _run_ages(self, stamps: List[float], ns: List[int]):
@@ -1429,14 +1453,16 @@ class StabilityMonitor:
 
     # -- evaluation ----------------------------------------------------------------------------
 
-    def _state_inputs(self, stamp: float, ns: int) -> Optional[tuple]:
+    def _state_inputs(self, stamp: float, ns: int, part: Optional[tuple] = None
+                      ) -> Optional[tuple]:
         """
         Check freshness; return (joint age, odometry age, twist, accel, gravity) or None.
 
         None, with ``problem`` set, when a joint or the odometry or IMU is missing, stale or
         warming up.  Odometry age is None without odometry; in deferred mode twist, accel and
         gravity are None (``resolve`` fills them in) except that gravity is not None when
-        the IMU is used.
+        the IMU is used.  ``part``: the platform's part as ``platform_parts`` gave it when
+        the sample came (deferred, Kalman), instead of the platform as it is now.
         """
         settings = self.settings
         if self._all_fresh:
@@ -1452,6 +1478,13 @@ class StabilityMonitor:
             self.problem = (f"{'missing' if never else 'stale'} joints: {names[:6]}"
                             f"{' …' if len(names) > 6 else ''}")
             return None
+        if self._platform is not None and self.deferred:
+            problem, odom_age, gravity, self._entry_row = (
+                self._platform_part(stamp, ns) if part is None else part)
+            if problem is not None:
+                self.problem = problem
+                return None
+            return stamp - oldest, odom_age, None, None, gravity
         twist = accel = odom_age = None
         entry = self._platform_entry(ns) if self._platform is not None else None
         odom_stamp = self._odom.stamp if self._odom is not None else None
@@ -1502,6 +1535,58 @@ class StabilityMonitor:
             else:
                 twist = accel = self._platform_jerk = np.zeros(6)
         return stamp - oldest, odom_age, twist, accel, gravity
+
+    def _platform_part(self, stamp: float, ns: int) -> tuple:
+        """
+        Deferred, Kalman: the platform's part of ``_state_inputs`` for a joint state now.
+
+        (problem or None, odometry age [s] or None, gravity or None (None: no IMU used), the
+        platform snapshot row of the state): ``_state_inputs``'s rules for the odometry and
+        the IMU, with the platform filter as it was at ``stamp`` (``_platform_entry``).
+        """
+        settings = self.settings
+        entry = self._platform_entry(ns)
+        odom_stamp = self._odom.stamp if self._odom is not None else None
+        odom_ready, imu_stamp, imu_gravity = self._odom_ready, self._imu_stamp, self._imu_gravity
+        row = self._odom_row
+        if entry is not None:
+            odom_stamp, odom_ready = entry.odom_stamp, entry.ready
+            imu_stamp, imu_gravity, row = entry.imu_stamp, entry.gravity, entry.state
+        odom_age = gravity = None
+        if self._odom is not None or settings.require_odometry:
+            if odom_stamp is None:
+                return 'no odometry received yet', None, None, row
+            odom_age = stamp - odom_stamp
+            timeout = self._timeout('odom', settings.odom_timeout)
+            if abs(odom_age) > timeout:
+                return (f'odometry stale: {odom_age:.3f} s from the joint state '
+                        f'(timeout {timeout:.3f} s)', None, None, row)
+            if not odom_ready:
+                return 'odometry filter warming up', None, None, row
+        if settings.use_imu:
+            if imu_stamp is None:
+                return 'no IMU sample received yet', None, None, row
+            timeout = self._timeout('imu', settings.imu_timeout)
+            if abs(stamp - imu_stamp) > timeout:
+                return (f'IMU stale: {stamp - imu_stamp:.3f} s from the joint state '
+                        f'(timeout {timeout:.3f} s)', None, None, row)
+            gravity = imu_gravity
+        return None, odom_age, gravity, row
+
+    def platform_parts(self, samples: Sequence[JointStateSample]) -> Optional[List[tuple]]:
+        """
+        Deferred, Kalman: the platform's part of each sample's state, as the platform is now.
+
+        For a run of joint samples (``record_joint_run``) that platform messages will
+        follow before the run is recorded: taken before each of them, for the samples since
+        the one before, the run's states are those of feeding every message in its order.
+        None where runs do not span platform messages (online, or no Kalman platform filter).
+        """
+        if not self.deferred or self._platform is None:
+            return None
+        part = self._platform_part
+        return [part(sample.stamp, _nanoseconds(sample.stamp, sample.stamp_ns))
+                for sample in samples]
 
     def _timeout(self, kind: str, seconds: float) -> float:
         """Return the staleness limit of an input [s]: its own rate counts (Kalman)."""

@@ -502,32 +502,44 @@ class _MeasuredNoise:
         # the measured variance up to VIBRATION_FACTOR² × the datasheet's, as datasheets are
         # optimistic and at a low rate the second differences also hold some of the motion)
         self.gaussian = VIBRATION_FACTOR ** 2 * kind.variance[kind.groups]
-        self.level: Optional[np.ndarray] = None       # mean squared 2nd difference / 6
+        self._level: Optional[list] = None            # mean squared 2nd difference / 6
         self.count = 0                                # second differences seen
-        self._floor = kind.variance * MEASURED_NOISE_FLOOR ** 2
+        # per channel: the datasheet's variance, the floor, the channel's group (floats and
+        # lists: the vectors have 3 channels, and numpy's calls cost more than the arithmetic)
+        self._datasheet = kind.variance[kind.groups]
+        self._floor = (kind.variance * MEASURED_NOISE_FLOOR ** 2)[kind.groups].tolist()
+        self._groups = kind.groups.tolist()
         self.reset()
 
     def reset(self) -> None:
         """Forget the latest samples (after a gap); the level learned stays."""
         self._last: list = []
 
+    @property
+    def level(self) -> Optional[np.ndarray]:
+        """Return the measured variance per group (None before three samples)."""
+        return None if self._level is None else np.array(self._level)
+
     def variance(self, sample: np.ndarray) -> np.ndarray:
-        """Add a sample (in B); return the variance per group to use with it."""
-        kind = self.kind
+        """Add a sample (in B); return the variance per channel to use with it."""
         if not self.window:
-            return kind.variance
-        last, now = self._last, sample.tolist()        # floats: 3-vectors, numpy's calls cost
+            return self._datasheet
+        last, now = self._last, sample.tolist()
         if len(last) == 2:
             d2 = [(u - 2.0 * b + a) ** 2 for u, b, a in zip(now, last[1], last[0])]
-            shown = np.array([sum(d2[i:j]) / (6.0 * (j - i)) for i, j in kind.bounds])
+            shown = [sum(d2[i:j]) / (6.0 * (j - i)) for i, j in self.kind.bounds]
             self.count += 1                 # the mean of the first ``window``, then exponential
-            self.level = shown if self.level is None else (
-                self.level + (shown - self.level) / min(self.count, self.window))
+            level, n = self._level, min(self.count, self.window)
+            self._level = shown if level is None else [
+                old + (new - old) / n for old, new in zip(level, shown)]
             last.pop(0)
         last.append(now)
-        if self.level is None:
-            return kind.variance
-        return np.maximum(self._floor, self.level)
+        level = self._level
+        if level is None:
+            return self._datasheet
+        # the floor where the level is below it (a NaN level stays NaN, as numpy's maximum)
+        return np.array([floor if floor > level[g] else level[g]
+                         for floor, g in zip(self._floor, self._groups)])
 
     @property
     def settled(self) -> bool:
@@ -796,7 +808,7 @@ class PlatformEstimator:
         heavy-tailed once the noise is known (``_MeasuredNoise.settled``: it counts the
         sample just added).
         """
-        variance = measured.variance(sample)[measured.kind.groups]
+        variance = measured.variance(sample)
         return (variance, measured.gaussian,
                 self.noise.imu_outlier_dof if measured.settled else 0.0)
 
@@ -864,13 +876,18 @@ class PlatformEstimator:
         self._started_before = state.started
         self._snapshots += 1
         x = state.x
-        at = 0 if self._ns is None else self._ns - self.origin     # none yet: just reset
-        parts = [[float(at)], x[:3, :3].ravel(), x[:3, 3:].ravel(),
-                 gravity, [starts, self.jerk_horizon]]
+        out = np.empty(self.SNAPSHOT_SIZE + (self.COVARIANCE_SIZE if covariances else 0))
+        out[0] = 0 if self._ns is None else self._ns - self.origin     # none yet: just reset
+        out[1:10].reshape(3, 3)[:] = x[:3, :3]
+        out[10:19].reshape(3, 3)[:] = x[:3, 3:]
+        out[19:22] = gravity
+        out[22] = starts
+        out[23] = self.jerk_horizon
         if covariances:     # of ν, ν̇, ν̈ (the bias is a near-constant the smoother leaves)
-            parts += [state.p[:, :3, :3].ravel(), state.prior[:, :3, :3].ravel(),
-                      state.effective_psd]
-        return np.concatenate(parts)
+            out[24:78] = state.p[:, :3, :3].ravel()
+            out[78:132] = state.prior[:, :3, :3].ravel()
+            out[132:] = state.effective_psd
+        return out
 
     @staticmethod
     def smoothed_batch(snapshots: np.ndarray, rows: np.ndarray, ns: np.ndarray

@@ -38,8 +38,8 @@ from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Sequ
 
 import numpy as np
 from tosm_monitor.alarms import AlarmLevel, AlarmMonitor
-from tosm_monitor.conversions import (imu_sample, InputRejected, joint_state_sample,
-                                      JointStateSample, odometry_sample)
+from tosm_monitor.conversions import (imu_sample, ImuSample, InputRejected, joint_state_sample,
+                                      JointStateSample, odometry_sample, OdometrySample)
 from tosm_monitor.core.acceleration_limits import AccelerationLimits, summary_batch, SUMMARY_NAMES
 from tosm_monitor.core.robot import ConfigError, load_robot_config, Payload, RobotModel
 from tosm_monitor.core.stability import StabilityEvaluator
@@ -213,6 +213,7 @@ def _decoded(messages: Iterable[RawMessage], decoders: Dict[Tuple[str, str], Cal
 
 
 _CHUNK = 16384          # joint states read between two scorings (the replay's memory bound)
+_RUN_SPLIT = 16         # a run refused whole is tried in halves down to this many samples
 
 
 def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
@@ -244,9 +245,16 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
     feed = monitor.record_joint_state if monitor.deferred else monitor.joint_state
     joint_count, due, last_ns = 0, False, None
     # Good joint samples of one topic in a row (joint count, log time, sample), fed at once
-    # (``StabilityMonitor.record_joint_run``) when the next message is another's.
+    # (``StabilityMonitor.record_joint_run``) when the next message is another topic's.  A
+    # platform message between them (odometry, IMU) is fed at once and the run goes on, with
+    # the platform's part of each state taken before it (``platform_parts``; Kalman): per
+    # run, not per IMU sample (with a 200 Hz IMU the runs were 4× as many, and shorter).
     run: List[Tuple[int, int, JointStateSample]] = []
+    parts: List[tuple] = []          # the platform's part of run[:len(parts)] (a mixed run)
     run_topic = ''
+    spans = monitor.platform_parts([]) is not None and marks is None
+    platform_types = (OdometrySample, ImuSample)
+    crossed = False                  # a chunk's end falls in the run (it ends it there)
 
     def marked(stamp_ns: Optional[int], log_ns: int, cause: str = '') -> None:
         joints.add(stamp_ns, log_ns, cause)
@@ -262,10 +270,11 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
                 gaps.append({'start': last_joint, 'duration': stamp - last_joint})
             last_joint = stamp
 
-    def one(topic: str, log_time: int, sample: JointStateSample) -> None:
+    def one(topic: str, log_time: int, sample: JointStateSample,
+            part: Optional[tuple] = None) -> None:
         """Feed one good joint sample; add it to the coverage with its cause."""
         rejections = monitor.rejection_count
-        state = feed(sample, topic)
+        state = feed(sample, topic) if part is None else feed(sample, topic, part)
         gap_rule(sample.stamp)
         cause = ''
         if not state:
@@ -281,14 +290,20 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
         add(sample.stamp_ns if sample.stamp_ns is not None
             else round(sample.stamp * 1e9), log_time, cause)
 
-    def feed_run(topic: str, part: List[Tuple[int, int, JointStateSample]]) -> None:
-        if len(part) > 1 and monitor.record_joint_run([p[2] for p in part], topic):
+    def feed_run(topic: str, part: List[Tuple[int, int, JointStateSample]],
+                 platform: Optional[List[tuple]]) -> None:
+        if len(part) > 1 and monitor.record_joint_run([p[2] for p in part], topic, platform):
             for *_, sample in part:
                 gap_rule(sample.stamp)
             joints.add_recorded([p[2].stamp_ns for p in part], [p[1] for p in part])
             return
-        for _, log_time, sample in part:
-            one(topic, log_time, sample)
+        if len(part) > _RUN_SPLIT:     # refused (a sample gives no state): halves, in order
+            half = len(part) // 2
+            feed_run(topic, part[:half], None if platform is None else platform[:half])
+            feed_run(topic, part[half:], None if platform is None else platform[half:])
+            return
+        for k, (_, log_time, sample) in enumerate(part):
+            one(topic, log_time, sample, None if platform is None else platform[k])
 
     def chunk_ends(stamp_ns: Optional[int], before: Callable[[], None] = lambda: None
                    ) -> bool:
@@ -308,14 +323,20 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
 
     def flush() -> None:
         """Feed the run of good joint samples, scoring where a chunk ends."""
-        nonlocal due
+        nonlocal due, crossed
+        mixed = bool(parts)
+        if mixed:                      # the samples since the run's last platform message
+            parts.extend(monitor.platform_parts([r[2] for r in run[len(parts):]]))
         begin = 0
         for k, (count, _, sample) in enumerate(run):
             due = due or not count % chunk
-            if chunk_ends(sample.stamp_ns, lambda: feed_run(run_topic, run[begin:k])):
+            if chunk_ends(sample.stamp_ns, lambda: feed_run(
+                    run_topic, run[begin:k], parts[begin:k] if mixed else None)):
                 begin = k
-        feed_run(run_topic, run[begin:])
+        feed_run(run_topic, run[begin:], parts[begin:] if mixed else None)
         run.clear()
+        parts.clear()
+        crossed = False
 
     for count, (topic, msgtype, log_time, data, msg, sample) in enumerate(
             _decoded(bag.messages(wanted), _decoders(config)), 1):
@@ -330,7 +351,18 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
                     flush()
                 run.append((joint_count, log_time, sample))
                 run_topic = topic
+                crossed = crossed or not joint_count % chunk
                 continue
+        if (run and spans and not is_joint and type(sample) in platform_types
+                and not (due or crossed) and (topic == odom or topic == imu)):
+            # a good platform message inside a run: the states so far take the platform as
+            # it is, then the run goes on (a chunk's end ends it: flushed as before)
+            parts.extend(monitor.platform_parts([r[2] for r in run[len(parts):]]))
+            if topic == odom:
+                monitor.odometry(sample, topic)
+            else:
+                monitor.imu(sample, topic)
+            continue
         if run:
             flush()
         if is_joint:
