@@ -152,6 +152,26 @@ def test_imu_update_is_the_gyro_then_the_accelerometer_at_the_updated_rates(kern
         np.testing.assert_allclose(g, e, rtol=1e-12, atol=1e-14)
 
 
+def test_imu_step_is_predict_then_imu_update(kernels):
+    rng = np.random.default_rng(12)
+    xs, ps, mu = _models(rng, 8)
+    switching = rng.uniform(0.05, 1.0, (8, 8))
+    switching /= switching.sum(axis=1, keepdims=True)
+    q = np.stack([_transition(0.005) @ np.diag(rng.uniform(0.0, 1e-3, N))
+                  @ _transition(0.005).T for _ in range(8)])
+    position = np.array([0.0, 0.4, 1.2])
+    gyro, specific = rng.standard_normal(3), rng.standard_normal(3) + [0.0, 0.0, 9.81]
+    gyro_r, accel_r = np.full(3, 4e-6), np.full(3, 4e-4)
+    imu = (_GYRO_H, gyro, gyro_r, gyro_r, 4.0, _accelerometer_h(position), specific, position,
+           accel_r, accel_r / 2.0, 4.0, 3, True)
+    got = kernels.imu_step(xs, ps, mu, switching, 0.005, q, *imu)
+    prior = kernels.predict(xs, ps, mu, switching, 0.005, q)
+    expected = prior + kernels.imu_update(*prior, *imu)
+    assert len(got) == 6
+    for g, e in zip(got, expected):            # the same loops in the same order
+        np.testing.assert_allclose(g, e, rtol=1e-13, atol=1e-15)
+
+
 def _platform_run(backend: str, samples: int = 600) -> np.ndarray:
     """Return the platform filter's estimates (n, 4, 6) along a drive, turn and a jolt."""
     rng = np.random.default_rng(0)
@@ -222,6 +242,27 @@ def test_a_model_ruled_out_stays_out_and_the_others_are_weighed(kernels):
     weighted = mu[1:] * np.exp(like[1:] - like[1:].max())
     np.testing.assert_allclose(got, np.concatenate([[0.0], weighted / weighted.sum()]),
                                rtol=1e-9, atol=1e-300)
+
+
+@pytest.mark.parametrize('coupled', [False, True])
+def test_an_s_not_positive_definite_leaves_that_model_not_finite(kernels, coupled):
+    # P has lost positive definiteness (no Joseph form; a second reader's harsh fuzzing):
+    # numba's Cholesky factor of S gives NaN, and numpy's backend the same (it gave a finite
+    # update of no meaning, or LinAlgError out of the filter where S was singular): the
+    # filter is not finite and the monitor restarts it.  Model 0 broken, model 1 fine.
+    rng = np.random.default_rng(7)
+    xs, ps, mu = _models(rng, 2)
+    h = np.eye(N)[[0, 4, 8]]                   # v_x, v_y, v_z
+    if coupled:                                # S not diagonal: numpy's dense path
+        h[0, 4] = 1.0
+    indefinite = ps.copy()                     # cov(v_x, v_y) beyond both variances
+    indefinite[0, 0, 4] = indefinite[0, 4, 0] = 5.0 * max(ps[0, 0, 0], ps[0, 4, 4])
+    singular = ps.copy()                       # S = 0: nothing measured has a variance
+    singular[0, :, [0, 4, 8]] = singular[0, [0, 4, 8], :] = 0.0
+    for p, r in ((indefinite, np.full(3, 1e-4)), (singular, np.zeros(3))):
+        with np.errstate(all='ignore'):
+            x = kernels.update(xs, p, mu, h, np.ones(3), r, r, 0.0, 3, False)[0]
+        assert not np.isfinite(x[0]).all() and np.isfinite(x[1]).all()
 
 
 @pytest.mark.parametrize('backend', BACKENDS)

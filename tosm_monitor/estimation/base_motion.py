@@ -450,6 +450,22 @@ class _Modes:
                 float(gyro_dof), accel_h, specific, position, r, gaussian, float(dof),
                 ROBUST_ITERATIONS, not self.pinned))
 
+    def predict_and_measure_imu(self, t: float, gyro_h: np.ndarray, gyro: np.ndarray,
+                                gyro_noise: tuple, accel_h: np.ndarray, specific: np.ndarray,
+                                position: np.ndarray, accel_noise: tuple) -> None:
+        """
+        ``predict`` by ``t`` [s] (> 0), then ``measure_imu`` (its arguments): one kernel call.
+
+        Started and not pinned (else ``predict``, ``unpin`` and ``measure_imu`` in turn).
+        """
+        (gyro_r, gyro_gaussian, gyro_dof), (r, gaussian, dof) = gyro_noise, accel_noise
+        step = self._kernels.imu_step(
+            self.xs, self.ps, self.mu, self._switching(t), t, self._process_noise(t), gyro_h,
+            gyro, gyro_r, gyro_gaussian, float(gyro_dof), accel_h, specific, position, r,
+            gaussian, float(dof), ROBUST_ITERATIONS, True)
+        self._prior = step[:3]
+        self._set(*step[3:])
+
     def _set(self, xs: np.ndarray, ps: np.ndarray, mu: np.ndarray) -> None:
         """Take the models' new states, covariances and probabilities."""
         self.xs, self.ps, self.mu = xs, ps, mu
@@ -782,9 +798,6 @@ class PlatformEstimator:
                 self.origin = ns
             self._ns = ns if self._ns is None else max(self._ns, ns)
             return                        # no state to measure into before odometry
-        self._advance(ns)
-        state = self._state
-        state.unpin()
         force = rotation @ specific_force
         accel = self._weights(self._accel_noise, force)
         if gyro is None:
@@ -795,6 +808,17 @@ class PlatformEstimator:
         # the gyro, then the accelerometer: v̇ + b + ω̇ × p = the specific force less gravity
         # and the velocity terms, ω × (ω × p) + ω × v with ω and v the estimate's after the
         # gyro; ω̇ × p is part of the measurement (``_accelerometer_h``)
+        state = self._state
+        dt = (ns - self._ns) * 1e-9 if self._ns is not None else 0.0
+        if dt > 0.0 and state.started and not state.pinned:    # the usual sample: one call
+            self._intervals.add(dt)
+            self._ns = ns
+            state.predict_and_measure_imu(dt, gyro_h, rate, gyro_weights,
+                                          self._accelerometer(position), force + g_b,
+                                          position, accel)
+            return
+        self._advance(ns)
+        state.unpin()
         state.measure_imu(gyro_h, rate, gyro_weights, self._accelerometer(position),
                           force + g_b, position, accel)
 

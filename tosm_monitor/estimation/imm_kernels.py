@@ -26,7 +26,9 @@ The steps:
   (ν̇ → ν, ν̈ → ν̇, ν̈ → ν; the bias stays);
 * ``update``: one measurement z = H x + noise in every model, the Student-t reweighing of its
   noise (``robust_variance``), and the models' probabilities by their likelihoods;
-* ``imu_update``: an IMU sample, the gyro's update then the accelerometer's.
+* ``imu_update``: an IMU sample, the gyro's update then the accelerometer's;
+* ``imu_step``: ``predict`` then ``imu_update`` in one call (the prior is kept for the
+  smoother): what each IMU sample costs, less one call's overhead.
 
 Both are plain IEEE 754 floating point (no fast-math); they differ in the order of their
 sums, so they agree to rounding, not to the bit (``test/test_imm_kernels.py`` checks each
@@ -38,7 +40,7 @@ summary states which (``settings.estimator.imm_backend``).
 import importlib.util
 import math
 import os
-from typing import Callable, Dict, NamedTuple
+from typing import Callable, Dict, NamedTuple, Optional
 
 import numpy as np
 
@@ -328,6 +330,22 @@ def _imu_update_loops(xs, ps, mu, gyro_h, gyro, gyro_r, gyro_gaussian, gyro_dof,
                          iterations, weigh)
 
 
+def _imu_step_loops(xs, ps, mu, switching, t, q, gyro_h, gyro, gyro_r, gyro_gaussian,
+                    gyro_dof, accel_h, specific, position, accel_r, accel_gaussian, accel_dof,
+                    iterations, weigh):  # pragma: no cover - compiled
+    """
+    Return the prior and the posterior of one IMU sample ``t`` [s] after the latest one.
+
+    ``predict`` by ``t`` (``switching``, ``q`` as its), then ``imu_update`` of the prediction:
+    (prior states, covariances, probabilities, then the posterior's), in one call.
+    """
+    pxs, pps, pmu = _predict_loops(xs, ps, mu, switching, t, q)
+    uxs, ups, umu = _imu_update_loops(pxs, pps, pmu, gyro_h, gyro, gyro_r, gyro_gaussian,
+                                      gyro_dof, accel_h, specific, position, accel_r,
+                                      accel_gaussian, accel_dof, iterations, weigh)
+    return pxs, pps, pmu, uxs, ups, umu
+
+
 def _robust_variance_numpy(e2, a, gaussian, excess, dof, iterations):
     """Return ``_robust_variance_loops`` of arrays (or numbers), element by element."""
     e2, a, gaussian, excess = np.broadcast_arrays(*map(np.asarray, (e2, a, gaussian, excess)))
@@ -406,16 +424,27 @@ def _update_numpy(xs, ps, mu, h, z, r, gaussian, dof, iterations, weigh):
         # S is diagonal (each channel measures one component, and no measurement has yet
         # coupled them: odometry alone): a scalar update per channel, no solve
         s = np.diagonal(hph, axis1=1, axis2=2) + r           # (M, k)
+        broken = None if (s > 0.0).all() else ~(s > 0.0).all(axis=1)
+        if broken is not None:
+            s = np.where(broken[:, None], 1.0, s)
         weighed = innovation / s                             # S⁻¹ e
         updated = ps - (np.swapaxes(hp, 1, 2) / s[:, None, :]) @ hp
         log_det = np.log(s).sum(axis=1)
     else:
         s = hph + r[..., :, None] * _eye(k)                  # (M, k, k)
+        broken = _not_positive_definite(s)
+        if broken is not None:
+            s = np.where(broken[:, None, None], _eye(k), s)
         # S⁻¹ [H P, e] in one solve: the gain's transpose, and the innovation weighed
         solved = np.linalg.solve(s, np.concatenate([hp, innovation[..., None]], axis=2))
         weighed = solved[..., -1]
         updated = ps - np.swapaxes(solved[..., :-1], 1, 2) @ hp
         log_det = np.linalg.slogdet(s)[1]
+    if broken is not None:
+        # S not positive definite (P has lost it): NaN in those models, as the loops' Cholesky
+        # factor gives (the filter is then not finite and the monitor restarts it), not a
+        # finite update of no meaning (nor LinAlgError of a singular S out of the filter)
+        weighed[broken], updated[broken], log_det[broken] = np.nan, np.nan, np.nan
     new_mu = mu.copy()
     if weigh and len(mu) > 1:        # each model's likelihood of the sample
         log_like = -0.5 * ((innovation * weighed).sum(axis=1) + log_det)
@@ -425,6 +454,22 @@ def _update_numpy(xs, ps, mu, h, z, r, gaussian, dof, iterations, weigh):
         new_mu = weighted / weighted.sum()
     return (xs + (weighed[:, None, :] @ hp)[:, 0], 0.5 * (updated + np.swapaxes(updated, 1, 2)),
             new_mu)
+
+
+def _not_positive_definite(s: np.ndarray) -> Optional[np.ndarray]:
+    """Return which matrices of ``s`` (M, k, k) have no Cholesky factor (None: all have)."""
+    try:
+        np.linalg.cholesky(s)
+        return None
+    except np.linalg.LinAlgError:
+        pass
+    broken = np.zeros(len(s), dtype=bool)
+    for model, one in enumerate(s):
+        try:
+            np.linalg.cholesky(one)
+        except np.linalg.LinAlgError:
+            broken[model] = True
+    return broken
 
 
 def _imu_update_numpy(xs, ps, mu, gyro_h, gyro, gyro_r, gyro_gaussian, gyro_dof, accel_h,
@@ -441,6 +486,16 @@ def _imu_update_numpy(xs, ps, mu, gyro_h, gyro, gyro_r, gyro_gaussian, gyro_dof,
                          iterations, weigh)
 
 
+def _imu_step_numpy(xs, ps, mu, switching, t, q, gyro_h, gyro, gyro_r, gyro_gaussian, gyro_dof,
+                    accel_h, specific, position, accel_r, accel_gaussian, accel_dof, iterations,
+                    weigh):
+    """Return ``_imu_step_loops``'s result, with numpy over the stacks."""
+    prior = _predict_numpy(xs, ps, mu, switching, t, q)
+    return prior + _imu_update_numpy(*prior, gyro_h, gyro, gyro_r, gyro_gaussian, gyro_dof,
+                                     accel_h, specific, position, accel_r, accel_gaussian,
+                                     accel_dof, iterations, weigh)
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Return a × b of two 3-vectors (np.cross costs ~10-30 µs a call on 3-vectors)."""
     a0, a1, a2 = a.tolist()
@@ -455,13 +510,16 @@ class Backend(NamedTuple):
     update: Callable
     imu_update: Callable
     robust_variance: Callable
+    imu_step: Callable          # predict, then imu_update: one call per IMU sample
 
 
 # The loops, in the order numba compiles them (each calls those before it by its global name,
 # which ``_compile`` rebinds to its compiled dispatcher first).
-_LOOPS = ('_robust_variance_loops', '_update_loops', '_imu_update_loops', '_predict_loops')
+_LOOPS = ('_robust_variance_loops', '_update_loops', '_imu_update_loops', '_predict_loops',
+          '_imu_step_loops')
 _BACKENDS: Dict[str, Backend] = {
-    'numpy': Backend(_predict_numpy, _update_numpy, _imu_update_numpy, _robust_variance_numpy)}
+    'numpy': Backend(_predict_numpy, _update_numpy, _imu_update_numpy, _robust_variance_numpy,
+                     _imu_step_numpy)}
 
 
 def numba_available() -> bool:
@@ -509,7 +567,8 @@ def _compile() -> Backend:
         # become NaN, the filter is not ``finite`` and the monitor restarts it, as with
         # numpy's backend, instead of an exception out of the node's callback
         module[name] = numba.njit(cache=True, error_model='numpy')(module[name])
-    compiled = Backend(_predict_loops, _update_loops, _imu_update_loops, _robust_variance_loops)
+    compiled = Backend(_predict_loops, _update_loops, _imu_update_loops, _robust_variance_loops,
+                       _imu_step_loops)
     _warm_up(compiled)
     return compiled
 
@@ -523,3 +582,5 @@ def _warm_up(kernels: Backend) -> None:
     kernels.update(xs, ps, mu, h, ones, ones, ones, 4.0, 3, True)
     kernels.imu_update(xs, ps, mu, h, ones, ones, ones, 4.0, h, ones, ones, ones, ones, 4.0, 3,
                        True)
+    kernels.imu_step(xs, ps, mu, np.full((2, 2), 0.5), 0.01, ps, h, ones, ones, ones, 4.0, h,
+                     ones, ones, ones, ones, 4.0, 3, True)
