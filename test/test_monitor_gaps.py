@@ -102,3 +102,55 @@ def test_the_sample_period_is_the_streams_rate_not_its_gaps():
         ns += 100_000_000
         period.update(ns)
     assert period.period == pytest.approx(0.1)
+
+
+def _feed(monitor, base, names, q, events, epoch):
+    """Feed (arrival [ns], kind, stamp [ns]) in order; return the outputs after 1 s."""
+    outputs = []
+    for _, kind, ns in sorted(events):
+        stamp, t = ns * 1e-9, (ns - epoch) * 1e-9
+        if kind == 'odom':
+            monitor.odometry(OdometrySample(stamp, base, TWIST.copy(), ns))
+        elif kind == 'imu':
+            monitor.imu(ImuSample(stamp, base, np.array([0.0, 0.0, 0.0, 1.0]),
+                                  np.array([0.0, 0.0, 9.81]), ns))
+        else:
+            output = monitor.joint_state(JointStateSample(stamp, names, q, None, ns))
+            if t > 1.0:
+                outputs.append((t, output, monitor.problem))
+    return outputs
+
+
+def test_late_odometry_stamps_do_not_restart_the_filter_every_cycle(evaluator):
+    # 10 Hz odometry whose stamps lag 160 ms (its latency), IMU and joints current: at each
+    # cycle some IMU sample came 0.25 s after the latest odometry stamp, its gap rule and
+    # timeout; restarting the filter there (a second reader's finding) left no margin at all.
+    epoch = 1_700_000_000 * 10 ** 9
+    events = [(epoch + k * 100_000_000 + 160_000_000, 'odom', epoch + k * 100_000_000)
+              for k in range(30)]
+    events += [(epoch + k * 5_000_000 + 1, 'imu', epoch + k * 5_000_000 + 1) for k in range(600)]
+    events += [(epoch + k * 2_000_000 + 2, 'js', epoch + k * 2_000_000 + 2) for k in range(1500)]
+    drive = _Drive(evaluator)
+    outputs = _feed(drive.monitor, drive.base, drive.names, drive.q, events, epoch)
+    given = sum(output is not None for _, output, _ in outputs)
+    assert given > 0.85 * len(outputs)              # stale odometry (> 0.25 s) only
+    assert all(problem.startswith('odometry stale') for _, output, problem in outputs
+               if output is None)
+
+
+def test_an_imu_gap_among_its_first_intervals_does_not_stretch_its_timeout(evaluator):
+    # Two IMU samples 5 ms apart, one 5 s later: the median of two intervals was 2.5 s and the
+    # IMU fresh for 6.25 s (a second reader's finding); the rate rule waits for two intervals
+    # and takes the shortest of the first ones.
+    epoch = 1_700_000_000 * 10 ** 9
+    events = [(epoch + k * 20_000_000, 'odom', epoch + k * 20_000_000) for k in range(400)]
+    events += [(epoch + ms * 1_000_000, 'imu', epoch + ms * 1_000_000) for ms in (0, 5, 5000)]
+    events += [(epoch + k * 2_000_000 + 1, 'js', epoch + k * 2_000_000 + 1) for k in range(4000)]
+    drive = _Drive(evaluator)
+    outputs = _feed(drive.monitor, drive.base, drive.names, drive.q, events, epoch)
+    imu_times = [0.0, 0.005, 5.0]
+    for t, output, _ in outputs:
+        if output is not None:
+            age = min(t - s for s in imu_times if s <= t + 1e-9)
+            assert age <= 0.1 + 1e-9, t                  # imu_timeout
+    assert any(output is not None for _, output, _ in outputs)   # just after the third

@@ -556,6 +556,7 @@ class InputStats:
 
 _SNAPSHOT = PlatformEstimator.SNAPSHOT_SIZE
 IMU_VIBRATION_FACTOR = VIBRATION_FACTOR   # measured IMU σ over the configured one: vibration
+ODOMETRY_LOST = 10            # odometry silent this many timeouts: the IMU restarts the filter
 PLATFORM_HISTORY = 1024        # platform measurements kept (~4 s of 50 Hz odometry + 200 Hz IMU)
 
 
@@ -851,7 +852,7 @@ class StabilityMonitor:
 
     def _platform_gap(self, kind: str, ns: int, last_ns: int) -> bool:
         """Return True if ``ns`` follows ``last_ns`` by more than the gap rule for ``kind``."""
-        gap = max(self._max_gap_ns, self.settings.rate_timeouts * self._periods[kind].period * 1e9)
+        gap = max(self._max_gap_ns, self.settings.rate_timeouts * self._periods[kind].rate * 1e9)
         return ns - last_ns > gap
 
     def _platform_odometry(self, sample: OdometrySample, ns: int) -> None:
@@ -871,16 +872,19 @@ class StabilityMonitor:
         """
         Kalman estimator: measure one IMU sample (see ``imu``).
 
-        Gaps: odometry silent beyond both its gap rule and its timeout restarts the filter
-        (its return would, no margin uses the filter until then, and the IMU alone would carry
-        the velocity over the gap: after a 130 s gap of both inputs the estimate grew by
-        squares over the IMU's first samples); an IMU silent beyond its own gap rule starts
-        its measured noise's second differences afresh.
+        Gaps: odometry silent for ``ODOMETRY_LOST`` times both its gap rule and its timeout
+        restarts the filter (its return would, no margin uses the filter until then, and the
+        IMU alone would carry the velocity over the gap: after a 130 s gap of both inputs the
+        estimate grew by squares over the IMU's first samples; not at once beyond them: the
+        IMU's stamps may lead odometry's by its latency, and a 10 Hz odometry 160 ms late then
+        restarted the filter every cycle); an IMU silent beyond its own gap rule starts its
+        measured noise's second differences afresh.
         """
         platform = self._platform
         self._periods['imu'].update(ns)
-        if (platform.started and self._platform_gap('odom', ns, self._odom_ns)
-                and ns - self._odom_ns > self._timeout('odom', self.settings.odom_timeout) * 1e9):
+        if platform.started and ns - self._odom_ns > ODOMETRY_LOST * max(
+                self._timeout('odom', self.settings.odom_timeout) * 1e9,
+                self._max_gap_ns, self.settings.rate_timeouts * self._periods['odom'].rate * 1e9):
             self._reset_platform()
             self._odom_ready = False
         elif self._imu_stamp is not None and self._platform_gap('imu', ns, self._imu_ns):
@@ -1230,6 +1234,9 @@ class StabilityMonitor:
             if (sample.stamp_ns is None or (sample.velocities is not None) != measured
                     or sample.names != names):
                 return False
+        if parts is not None and (len(parts) != len(samples)
+                                  or any(part[0] is not None for part in parts)):
+            return False                   # a state not given: one by one, with its problem
         ns = [sample.stamp_ns for sample in samples]
         if ns[0] <= topic.last_ns:
             return False
@@ -1255,8 +1262,6 @@ class StabilityMonitor:
             if odom_age is False:
                 return False
         else:
-            if len(parts) != len(samples) or any(part[0] is not None for part in parts):
-                return False               # a state not given: one by one, with its problem
             odom_age = [part[1] for part in parts]
             if all(age is None for age in odom_age):
                 odom_age = None            # no odometry used (none yet, none required)
@@ -1525,9 +1530,7 @@ class StabilityMonitor:
                 accel = _imu_platform_accel(np.zeros(6) if twist is None else twist,
                                             np.zeros(6) if accel is None else accel,
                                             self._imu_accel, self._imu_position)
-        if self._platform is not None and self.deferred:
-            self._entry_row = self._odom_row if entry is None else entry.state
-        elif self._platform is not None:
+        if self._platform is not None:           # online (deferred: ``_platform_part``)
             if entry is not None and entry.ready:
                 twist, accel, self._platform_jerk = entry.state.at(ns)
             elif entry is None and self._platform.ready:
@@ -1592,7 +1595,7 @@ class StabilityMonitor:
         """Return the staleness limit of an input [s]: its own rate counts (Kalman)."""
         if self._platform is None:
             return seconds
-        return max(seconds, self.settings.rate_timeouts * self._periods[kind].period)
+        return max(seconds, self.settings.rate_timeouts * self._periods[kind].rate)
 
     def resolve(self, final: bool = True) -> PreparedBatch:
         """

@@ -613,6 +613,20 @@ class SamplePeriod:
         self._recent: deque = deque()     # the latest intervals, in arrival order
         self._sorted: list = []           # the same, in order of size
 
+    @property
+    def rate(self) -> float:
+        """
+        Return the period that timeouts and gap rules may scale with [s] (0: not yet known).
+
+        Not before two intervals (the first may be a gap), the shortest of them until
+        ``WINDOW`` / 2, then the median: a gap never sets it (an IMU's two samples 5 ms
+        apart and one 5 s later made the median 2.5 s and its timeout 6.25 s).
+        """
+        n = self.count
+        if n < 2:
+            return 0.0
+        return self._sorted[0] if n < self.WINDOW // 2 else self.period
+
     def add(self, interval: float) -> float:
         """Add one interval [s]; return the period [s]."""
         recent, ordered = self._recent, self._sorted

@@ -443,7 +443,9 @@ def _update_numpy(xs, ps, mu, h, z, r, gaussian, dof, iterations, weigh):
     if broken is not None:
         # S not positive definite (P has lost it): NaN in those models, as the loops' Cholesky
         # factor gives (the filter is then not finite and the monitor restarts it), not a
-        # finite update of no meaning (nor LinAlgError of a singular S out of the filter)
+        # finite update of no meaning (nor LinAlgError of a singular S out of the filter).
+        # A non-finite S is not caught here (numpy's Cholesky passes NaN and inf through);
+        # its update is not finite anyway
         weighed[broken], updated[broken], log_det[broken] = np.nan, np.nan, np.nan
     new_mu = mu.copy()
     if weigh and len(mu) > 1:        # each model's likelihood of the sample
