@@ -850,10 +850,13 @@ class StabilityMonitor:
         self._odom, self._odom_ns = sample, ns
         self._accept(source, sample.stamp)
 
+    def _gap_ns(self, kind: str) -> float:
+        """Return the gap rule of ``kind`` [ns]: max(``max_gap``, ``rate_timeouts`` periods)."""
+        return max(self._max_gap_ns, self.settings.rate_timeouts * self._periods[kind].rate * 1e9)
+
     def _platform_gap(self, kind: str, ns: int, last_ns: int) -> bool:
         """Return True if ``ns`` follows ``last_ns`` by more than the gap rule for ``kind``."""
-        gap = max(self._max_gap_ns, self.settings.rate_timeouts * self._periods[kind].rate * 1e9)
-        return ns - last_ns > gap
+        return ns - last_ns > self._gap_ns(kind)
 
     def _platform_odometry(self, sample: OdometrySample, ns: int) -> None:
         """Kalman estimator: measure the odometry twist (see ``odometry``)."""
@@ -882,9 +885,10 @@ class StabilityMonitor:
         """
         platform = self._platform
         self._periods['imu'].update(ns)
-        if platform.started and ns - self._odom_ns > ODOMETRY_LOST * max(
-                self._timeout('odom', self.settings.odom_timeout) * 1e9,
-                self._max_gap_ns, self.settings.rate_timeouts * self._periods['odom'].rate * 1e9):
+        silent = ns - self._odom_ns      # at least ODOMETRY_LOST × max_gap before the rest
+        if (platform.started and silent > ODOMETRY_LOST * self._max_gap_ns
+                and silent > ODOMETRY_LOST * max(self._gap_ns('odom'), self._timeout(
+                    'odom', self.settings.odom_timeout) * 1e9)):
             self._reset_platform()
             self._odom_ready = False
         elif self._imu_stamp is not None and self._platform_gap('imu', ns, self._imu_ns):
@@ -1483,54 +1487,26 @@ class StabilityMonitor:
             self.problem = (f"{'missing' if never else 'stale'} joints: {names[:6]}"
                             f"{' …' if len(names) > 6 else ''}")
             return None
-        if self._platform is not None and self.deferred:
-            problem, odom_age, gravity, self._entry_row = (
-                self._platform_part(stamp, ns) if part is None else part)
-            if problem is not None:
-                self.problem = problem
-                return None
+        problem, odom_age, gravity, row, entry = (self._platform_part(stamp, ns) if part is None
+                                                  else part)
+        if problem is not None:
+            self.problem = problem
+            return None
+        if self.deferred:
+            if self._platform is not None:
+                self._entry_row = row
             return stamp - oldest, odom_age, None, None, gravity
-        twist = accel = odom_age = None
-        entry = self._platform_entry(ns) if self._platform is not None else None
-        odom_stamp = self._odom.stamp if self._odom is not None else None
-        odom_ready, imu_stamp, imu_gravity = self._odom_ready, self._imu_stamp, self._imu_gravity
-        if entry is not None:
-            odom_stamp, odom_ready = entry.odom_stamp, entry.ready
-            imu_stamp, imu_gravity = entry.imu_stamp, entry.gravity
-        if self._odom is not None or settings.require_odometry:
-            if odom_stamp is None:
-                self.problem = 'no odometry received yet'
+        twist = accel = None
+        if odom_age is not None and self._platform is None:   # Kalman: the filter's, below
+            twist, accel = self._odom.twist, self._odom_accel
+        if settings.use_imu and self._platform is None:
+            if self._imu_accel is None:
+                self.problem = 'IMU filter restarting (its output overflowed)'
                 return None
-            odom_age = stamp - odom_stamp
-            timeout = self._timeout('odom', settings.odom_timeout)
-            if abs(odom_age) > timeout:
-                self.problem = (f'odometry stale: {odom_age:.3f} s from the joint state '
-                                f'(timeout {timeout:.3f} s)')
-                return None
-            if not odom_ready:
-                self.problem = 'odometry filter warming up'
-                return None
-            if not self.deferred:
-                twist, accel = self._odom.twist, self._odom_accel
-        gravity = None
-        if settings.use_imu:
-            if imu_stamp is None:
-                self.problem = 'no IMU sample received yet'
-                return None
-            timeout = self._timeout('imu', settings.imu_timeout)
-            if abs(stamp - imu_stamp) > timeout:
-                self.problem = (f'IMU stale: {stamp - imu_stamp:.3f} s from the joint '
-                                f'state (timeout {timeout:.3f} s)')
-                return None
-            gravity = imu_gravity
-            if self._platform is None and not self.deferred:
-                if self._imu_accel is None:
-                    self.problem = 'IMU filter restarting (its output overflowed)'
-                    return None
-                accel = _imu_platform_accel(np.zeros(6) if twist is None else twist,
-                                            np.zeros(6) if accel is None else accel,
-                                            self._imu_accel, self._imu_position)
-        if self._platform is not None:           # online (deferred: ``_platform_part``)
+            accel = _imu_platform_accel(np.zeros(6) if twist is None else twist,
+                                        np.zeros(6) if accel is None else accel,
+                                        self._imu_accel, self._imu_position)
+        if self._platform is not None:
             if entry is not None and entry.ready:
                 twist, accel, self._platform_jerk = entry.state.at(ns)
             elif entry is None and self._platform.ready:
@@ -1541,14 +1517,15 @@ class StabilityMonitor:
 
     def _platform_part(self, stamp: float, ns: int) -> tuple:
         """
-        Deferred, Kalman: the platform's part of ``_state_inputs`` for a joint state now.
+        Return the platform's part of ``_state_inputs`` for a joint state now.
 
         (problem or None, odometry age [s] or None, gravity or None (None: no IMU used), the
-        platform snapshot row of the state): ``_state_inputs``'s rules for the odometry and
-        the IMU, with the platform filter as it was at ``stamp`` (``_platform_entry``).
+        platform snapshot row of the state (deferred, Kalman), the platform filter's entry
+        at ``stamp`` or None (Kalman: ``_platform_entry``)): the odometry's and the IMU's
+        rules, missing, stale or warming up, for every estimator and mode.
         """
         settings = self.settings
-        entry = self._platform_entry(ns)
+        entry = self._platform_entry(ns) if self._platform is not None else None
         odom_stamp = self._odom.stamp if self._odom is not None else None
         odom_ready, imu_stamp, imu_gravity = self._odom_ready, self._imu_stamp, self._imu_gravity
         row = self._odom_row
@@ -1558,23 +1535,23 @@ class StabilityMonitor:
         odom_age = gravity = None
         if self._odom is not None or settings.require_odometry:
             if odom_stamp is None:
-                return 'no odometry received yet', None, None, row
+                return 'no odometry received yet', None, None, row, entry
             odom_age = stamp - odom_stamp
             timeout = self._timeout('odom', settings.odom_timeout)
             if abs(odom_age) > timeout:
                 return (f'odometry stale: {odom_age:.3f} s from the joint state '
-                        f'(timeout {timeout:.3f} s)', None, None, row)
+                        f'(timeout {timeout:.3f} s)', None, None, row, entry)
             if not odom_ready:
-                return 'odometry filter warming up', None, None, row
+                return 'odometry filter warming up', None, None, row, entry
         if settings.use_imu:
             if imu_stamp is None:
-                return 'no IMU sample received yet', None, None, row
+                return 'no IMU sample received yet', None, None, row, entry
             timeout = self._timeout('imu', settings.imu_timeout)
             if abs(stamp - imu_stamp) > timeout:
                 return (f'IMU stale: {stamp - imu_stamp:.3f} s from the joint state '
-                        f'(timeout {timeout:.3f} s)', None, None, row)
+                        f'(timeout {timeout:.3f} s)', None, None, row, entry)
             gravity = imu_gravity
-        return None, odom_age, gravity, row
+        return None, odom_age, gravity, row, entry
 
     def platform_parts(self, samples: Sequence[JointStateSample]) -> Optional[List[tuple]]:
         """

@@ -44,10 +44,10 @@ for every joint state.
 
 from __future__ import annotations
 
-import bisect
 from collections import deque
 from dataclasses import dataclass
 import math
+import statistics
 from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
@@ -608,10 +608,13 @@ class SamplePeriod:
 
     def __init__(self):
         self.period = 0.0
-        self.count = 0
         self._last: Optional[int] = None
-        self._recent: deque = deque()     # the latest intervals, in arrival order
-        self._sorted: list = []           # the same, in order of size
+        self._recent: deque = deque(maxlen=self.WINDOW)    # the latest intervals [s]
+
+    @property
+    def count(self) -> int:
+        """Return the intervals the period is of (up to ``WINDOW``)."""
+        return len(self._recent)
 
     @property
     def rate(self) -> float:
@@ -622,21 +625,15 @@ class SamplePeriod:
         ``WINDOW`` / 2, then the median: a gap never sets it (an IMU's two samples 5 ms
         apart and one 5 s later made the median 2.5 s and its timeout 6.25 s).
         """
-        n = self.count
+        n = len(self._recent)
         if n < 2:
             return 0.0
-        return self._sorted[0] if n < self.WINDOW // 2 else self.period
+        return min(self._recent) if n < self.WINDOW // 2 else self.period
 
     def add(self, interval: float) -> float:
         """Add one interval [s]; return the period [s]."""
-        recent, ordered = self._recent, self._sorted
-        if len(recent) == self.WINDOW:
-            del ordered[bisect.bisect_left(ordered, recent.popleft())]
-        recent.append(interval)
-        bisect.insort(ordered, interval)
-        n = self.count = len(ordered)
-        half = n // 2
-        self.period = ordered[half] if n % 2 else 0.5 * (ordered[half - 1] + ordered[half])
+        self._recent.append(interval)
+        self.period = statistics.median(self._recent)
         return self.period
 
     def update(self, ns: int) -> float:
@@ -735,16 +732,32 @@ class PlatformEstimator:
 
     def _advance(self, ns: int) -> None:
         """Predict to ``ns``; a sample stamped before the latest one is applied there."""
+        self._predict(self._step(ns))
+
+    def _step(self, ns: int) -> float:
+        """
+        Move the filter's time to ``ns``; return the interval to predict by [s].
+
+        0 for the first sample, and for one stamped at or before the latest: applied there.
+        """
         if self.origin is None:
             self.origin = ns
-        if self._ns is not None:
-            dt = (ns - self._ns) * 1e-9
-            if dt <= 0.0:             # no prediction; the smoother's prior is the state now
-                self._state.hold()
-                return
-            self._state.predict(dt)
-            self._intervals.add(dt)
+        if self._ns is None:
+            self._ns = ns
+            return 0.0
+        dt = (ns - self._ns) * 1e-9
+        if dt <= 0.0:
+            return 0.0
+        self._intervals.add(dt)
         self._ns = ns
+        return dt
+
+    def _predict(self, dt: float) -> None:
+        """Predict by ``dt`` [s]; 0: no prediction, the smoother's prior is the state now."""
+        if dt > 0.0:
+            self._state.predict(dt)
+        else:
+            self._state.hold()
 
     def odometry(self, ns: int, twist: np.ndarray) -> None:
         """Measure the twist [v; ω] in B [m/s, rad/s] at ``ns`` (after the previous sample)."""
@@ -823,15 +836,13 @@ class PlatformEstimator:
         # and the velocity terms, ω × (ω × p) + ω × v with ω and v the estimate's after the
         # gyro; ω̇ × p is part of the measurement (``_accelerometer_h``)
         state = self._state
-        dt = (ns - self._ns) * 1e-9 if self._ns is not None else 0.0
+        dt = self._step(ns)
         if dt > 0.0 and state.started and not state.pinned:    # the usual sample: one call
-            self._intervals.add(dt)
-            self._ns = ns
             state.predict_and_measure_imu(dt, gyro_h, rate, gyro_weights,
                                           self._accelerometer(position), force + g_b,
                                           position, accel)
             return
-        self._advance(ns)
+        self._predict(dt)
         state.unpin()
         state.measure_imu(gyro_h, rate, gyro_weights, self._accelerometer(position),
                           force + g_b, position, accel)
