@@ -2,12 +2,15 @@
 """
 Benchmark the platform filter (``PlatformEstimator``) alone, against a commit's.
 
-Two workloads, each fed to a fresh estimator with the default ``PlatformNoise``:
+Three workloads, each fed to a fresh estimator with the default ``PlatformNoise``:
 
 * ``odometry``: odometry alone at 50 Hz (the node's default, ``use_imu`` off), with the calls
   the monitor makes per sample (``ready``, ``finite``, ``snapshot``, ``saved``);
 * ``imu``: a 200 Hz IMU 0.4 m off the yaw axis and 1.2 m up (the reference robot's
-  ``left_base_link``), with odometry at 50 Hz between its samples.
+  ``left_base_link``), with odometry at 50 Hz between its samples;
+* ``imu_jitter``: the same with every stamp jittered by up to ±50 µs (a driver that stamps a
+  sample when it reads it): no interval repeats, so nothing the filter makes per interval
+  (the models' switching probabilities, Q(t)) comes from a cache.
 
 Each with the arithmetic the monitor gives such a filter (``imm_kernels.choose``: numpy's for
 odometry alone, numba's compiled kernels with an IMU when numba is installed).
@@ -50,6 +53,7 @@ rng = np.random.default_rng(0)
 twists = 0.01 * rng.standard_normal((samples, 6))
 gyros = 0.002 * rng.standard_normal((samples, 3))
 forces = np.array([0.0, 0.0, 9.81]) + 0.02 * rng.standard_normal((samples, 3))
+jitters = rng.integers(-50_000, 50_000, samples)        # [ns]
 
 
 def odometry():
@@ -62,12 +66,12 @@ def odometry():
     return (time.perf_counter() - start) / samples
 
 
-def imu():
+def imu(jitter=False):
     estimator = PlatformEstimator(PlatformNoise(), G, **IMU)
     estimator.odometry(10 ** 9, twists[0])
     start = time.perf_counter()
     for k in range(samples):
-        ns = 10 ** 9 + (k + 1) * 5_000_000
+        ns = 10 ** 9 + (k + 1) * 5_000_000 + (int(jitters[k]) if jitter else 0)
         if k % 4 == 3:
             estimator.odometry(ns, twists[k])
         estimator.imu(ns, R, P, G, gyros[k], forces[k])
@@ -75,16 +79,16 @@ def imu():
 
 
 odometry(), imu()                  # warm-up: imports, caches
-print(odometry() * 1e6, imu() * 1e6, tosm_monitor.__file__)
+print(odometry() * 1e6, imu() * 1e6, imu(jitter=True) * 1e6, tosm_monitor.__file__)
 """
 
-WORKLOADS = ('odometry', 'imu')
+WORKLOADS = ('odometry', 'imu', 'imu_jitter')
 
 
 def time_source(source: Path, samples: int, work: Path) -> dict:
     """Return the per-sample µs of each workload with ``tosm_monitor`` from ``source``."""
     out = run_with(source, _TIME, [samples], work)
-    return dict(zip(WORKLOADS, map(float, out[:2])))
+    return dict(zip(WORKLOADS, map(float, out[:3])))
 
 
 def main() -> None:
@@ -110,7 +114,8 @@ def main() -> None:
           f'{args.repeats} runs of {args.samples} samples, fresh processes, alternately)')
     print(f"{'workload':<44}{'this [µs]':>11}{args.against + ' [µs]':>16}{'ratio':>8}")
     labels = {'odometry': "odometry 50 Hz alone (+ the monitor's calls)",
-              'imu': 'IMU 200 Hz off the yaw axis (+ odometry)'}
+              'imu': 'IMU 200 Hz off the yaw axis (+ odometry)',
+              'imu_jitter': 'the same, stamps jittered ±50 µs'}
     for name in WORKLOADS:
         print(f"{labels[name]:<44}{best['this'][name]:>11.1f}"
               f'{best[args.against][name]:>16.1f}{ratios[name]:>8.2f}')

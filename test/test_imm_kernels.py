@@ -172,6 +172,146 @@ def test_imu_step_is_predict_then_imu_update(kernels):
         np.testing.assert_allclose(g, e, rtol=1e-13, atol=1e-15)
 
 
+def _noise_state(channels_groups=(0, 0, 1)):
+    """Return a measured noise's state (last, counts, level) and its sheet and groups."""
+    sheet = np.array([[4e-6, 4e-6, 9e-6], [4e-10, 4e-10, 9e-10], [3.6e-5, 3.6e-5, 8.1e-5]])
+    return (np.zeros((2, 3)), np.zeros(2, dtype=np.int64), np.zeros(3), sheet,
+            np.array(channels_groups, dtype=np.int64))
+
+
+def test_measured_variance_is_the_mean_squared_second_difference(kernels):
+    rng = np.random.default_rng(21)
+    samples = rng.standard_normal((14, 3)) * [0.01, 0.02, 0.03]
+    last, counts, level, sheet, groups = _noise_state()
+    window, expected_level, got = 5, None, []
+    for k, sample in enumerate(samples):
+        got.append(kernels.measured_variance(sample, last, counts, level, sheet, groups,
+                                             window))
+        if k >= 2:                # per group: the mean squared second difference / 6
+            d2 = (samples[k] - 2 * samples[k - 1] + samples[k - 2]) ** 2
+            shown = np.array([d2[:2].mean(), d2[2]]) / 6.0
+            n = min(k - 1, window)
+            expected_level = shown if expected_level is None else (
+                expected_level + (shown - expected_level) / n)
+            np.testing.assert_allclose(level[:2], expected_level, rtol=1e-13)
+            np.testing.assert_allclose(got[-1], np.maximum(expected_level[groups], sheet[1]),
+                                       rtol=1e-13)
+        else:                     # fewer than three samples: the datasheet's
+            np.testing.assert_array_equal(got[-1], sheet[0])
+    assert counts.tolist() == [2, 12]
+    counts[0] = 0                 # a gap: the second differences start afresh, the level stays
+    before = level.copy()
+    for sample in (samples[0], samples[5]):
+        np.testing.assert_allclose(kernels.measured_variance(
+            sample, last, counts, level, sheet, groups, window),
+            np.maximum(before[groups], sheet[1]), rtol=1e-13)
+    np.testing.assert_array_equal(level, before)
+    quiet = np.zeros(3)           # a sensor better than its datasheet: down to the floor
+    for _ in range(200):
+        floor = kernels.measured_variance(quiet, last, counts, level, sheet, groups, window)
+    np.testing.assert_allclose(floor, sheet[1], rtol=1e-12)
+    np.testing.assert_array_equal(kernels.measured_variance(
+        samples[0], *_noise_state()[:3], sheet, groups, 0), sheet[0])     # window 0: never
+    last, counts, level = _noise_state()[:3]
+    for sample in (samples[0], samples[1], np.full(3, np.nan), samples[2]):
+        nan = kernels.measured_variance(sample, last, counts, level, sheet, groups, window)
+    assert np.isnan(nan).all()    # a NaN level stays NaN (not the floor)
+
+
+def _rotation_z(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_gravity_turns_at_the_rate_less_the_gyro_bias_then_blends(kernels):
+    rng = np.random.default_rng(22)
+    xs, _, mu = _models(rng, 8)
+    combined = (mu @ xs).reshape(6, 4)
+    g = np.array([0.0, 1.7, -9.66])
+    rotation = _rotation_z(0.3)
+    gyro, dt = np.array([0.2, -0.1, 0.5]), 0.01
+    rate = rotation @ gyro - combined[3:, 3]               # the gyro less its bias, in B
+
+    def turned(rate):             # g fixed in the world: in B it turns at -ω
+        angle = -rate * dt
+        theta = np.linalg.norm(angle)
+        k = np.array([[0, -angle[2], angle[1]], [angle[2], 0, -angle[0]],
+                      [-angle[1], angle[0], 0]]) / theta
+        return (np.eye(3) + np.sin(theta) * k + (1 - np.cos(theta)) * k @ k) @ g
+    observed = np.array([0.1, 1.6, -9.67])
+    got = kernels.gravity(g, observed, 0.0, dt, rotation, gyro, True, xs, mu)
+    np.testing.assert_allclose(got, turned(rate), rtol=1e-12)
+    np.testing.assert_allclose(kernels.gravity(g, observed, 0.25, dt, rotation, gyro, True, xs,
+                                               mu), 0.75 * turned(rate) + 0.25 * observed,
+                               rtol=1e-12)
+    np.testing.assert_allclose(kernels.gravity(g, observed, 0.0, dt, rotation, gyro, False,
+                                               xs, mu), turned(combined[3:, 0]), rtol=1e-12)
+    still = np.zeros_like(xs)     # no rotation: as it was
+    np.testing.assert_array_equal(kernels.gravity(g, observed, 0.0, dt, rotation, gyro * 0,
+                                                  True, still, mu), g)
+
+
+def test_switching_is_each_mode_groups_markov_chain_and_q_its_powers_of_t(kernels):
+    rates, t = np.array([0.5, 2.0]), 0.013
+    settled = 1.0 - np.exp(-t * rates.sum())
+    group = np.array([[1.0 - 0.2 * settled, 0.2 * settled], [0.8 * settled, 1 - 0.8 * settled]])
+    switching = kernels.switching(t, rates, 8)
+    np.testing.assert_allclose(switching, np.kron(np.kron(group, group), group), rtol=1e-13)
+    np.testing.assert_allclose(switching.sum(axis=1), 1.0, rtol=1e-14)
+    rng = np.random.default_rng(24)
+    factor = rng.uniform(0.0, 1.0, (8, N, N))
+    power = rng.integers(0, 6, (N, N))
+    np.testing.assert_allclose(kernels.process_noise(t, factor, power), factor * t ** power,
+                               rtol=1e-14)
+
+
+@pytest.mark.parametrize('has_gyro', [True, False])
+def test_imu_sample_is_gravity_and_measured_noise_then_imu_step(kernels, has_gyro):
+    rng = np.random.default_rng(23)
+    xs, ps, mu = _models(rng, 8)
+    rates, t = np.array([0.5, 2.0]), 0.005
+    factor = rng.uniform(0.0, 1e-3, (8, N, N))
+    power = rng.integers(0, 6, (N, N))
+    q = kernels.process_noise(t, factor, power)
+    q = (q + np.swapaxes(q, 1, 2)) / 2.0
+    factor = q / t ** power                   # Q(t) symmetric
+    position, rotation = np.array([0.0, 0.4, 1.2]), _rotation_z(0.4)
+    gravity, observed = np.array([0.0, 0.1, -9.81]), np.array([0.05, 0.12, -9.8])
+    gyro, force = rng.standard_normal(3), rng.standard_normal(3) + [0.0, 0.0, 9.81]
+    gyro_h = _GYRO_H if has_gyro else _GYRO_H[:0]
+    accel_sheet = np.array([[4e-4] * 3, [4e-8] * 3, [3.6e-3] * 3])
+    sheet = np.stack([accel_sheet, _noise_state()[3]])
+    groups = np.array([[0, 0, 0], [0, 0, 1]], dtype=np.int64)
+    last = rng.standard_normal((2, 2, 3)) * 0.01
+    counts = np.array([[2, 9], [2, 9]], dtype=np.int64)     # settled (known = 8)
+    level = np.abs(rng.standard_normal((2, 3))) * 1e-4
+    state = (last.copy(), counts.copy(), level.copy())
+    got = kernels.imu_sample(xs, ps, mu, t, rates, factor, power, gravity, observed, 0.1,
+                             0.005, rotation, position, gyro, has_gyro, force, gyro_h,
+                             _accelerometer_h(position), *state, sheet, groups, 20, 8, 4.0, 3)
+    g = kernels.gravity(gravity, observed, 0.1, 0.005, rotation, gyro, has_gyro, xs, mu)
+    accel_r = kernels.measured_variance(rotation @ force, last[0], counts[0], level[0],
+                                        sheet[0], groups[0], 20)
+    gyro_r = (kernels.measured_variance(rotation @ gyro, last[1], counts[1], level[1],
+                                        sheet[1], groups[1], 20) if has_gyro else np.zeros(0))
+    expected = kernels.imu_step(xs, ps, mu, kernels.switching(t, rates, 8), t,
+                                kernels.process_noise(t, factor, power), gyro_h,
+                                rotation @ gyro, gyro_r, sheet[1, 2], 4.0 if has_gyro else 0.0,
+                                _accelerometer_h(position), rotation @ force + g, position,
+                                accel_r, sheet[0, 2], 4.0, 3, True)
+    assert len(got) == 8
+    for a, b in zip(got, expected + (g, expected[5] @ expected[3])):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+    for a, b in zip(state, (last, counts, level)):          # the noise's state moved alike
+        np.testing.assert_allclose(a, b, rtol=1e-13)
+    if not has_gyro:
+        np.testing.assert_array_equal(state[0][1], last[1])   # the gyro's untouched
+    got = kernels.imu_sample(xs, ps, mu, t, rates, factor, power, gravity, observed, -1.0,
+                             0.005, rotation, position, gyro, has_gyro, force, gyro_h,
+                             _accelerometer_h(position), *state, sheet, groups, 20, 8, 4.0, 3)
+    np.testing.assert_array_equal(got[6], gravity)           # blend < 0: gravity as it was
+
+
 def _platform_run(backend: str, samples: int = 600) -> np.ndarray:
     """Return the platform filter's estimates (n, 4, 6) along a drive, turn and a jolt."""
     rng = np.random.default_rng(0)

@@ -891,7 +891,8 @@ class StabilityMonitor:
                     'odom', self.settings.odom_timeout) * 1e9)):
             self._reset_platform()
             self._odom_ready = False
-        elif self._imu_stamp is not None and self._platform_gap('imu', ns, self._imu_ns):
+        elif (self._imu_stamp is not None and ns - self._imu_ns > self._max_gap_ns
+              and self._platform_gap('imu', ns, self._imu_ns)):     # (the rule >= max_gap)
             platform.imu_gap()
         platform.imu(ns, rotation, position, None if sample.orientation is None else gravity,
                      sample.angular_velocity, sample.linear_acceleration)

@@ -25,7 +25,7 @@ weighed by how well each predicted the samples.  Measurements, each at its own r
   walk of density ``bias_walk``): odometry's velocity and the integrated accelerations
   disagree by exactly it, so it is estimated all the time, moving or still.
 
-The IMU's noise is measured from its samples (``_MeasuredNoise``: vibration of its mount, or a
+The IMU's noise is measured from its samples (``_ImuNoise``: vibration of its mount, or a
 sensor better than its datasheet) and weighs it instead of the datasheet's ``accel`` /
 ``gyro``.
 
@@ -104,7 +104,7 @@ class PlatformNoise:
         acceleration at each odometry sample).
     imu_noise_window
         Samples over which the IMU's noise is measured from its second differences [-]
-        (``_MeasuredNoise``): the filter weighs the IMU by the measured noise, above the
+        (``_ImuNoise``): the filter weighs the IMU by the measured noise, above the
         datasheet's ``accel`` / ``gyro`` when the mount vibrates, below it (down to
         ``MEASURED_NOISE_FLOOR`` of it) when the sensor is better; 0 uses the datasheet's.
     imu_outlier_dof
@@ -132,22 +132,6 @@ class PlatformNoise:
     quiet_ratio: float = 1e-3
     quiet_time: float = 2.0
     manoeuvre_time: float = 0.5
-
-
-def _rotate(vector: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rotate ``vector`` by the rotation vector ``angle`` [rad] (Rodrigues; in floats: fast)."""
-    v0, v1, v2 = vector.tolist()
-    a0, a1, a2 = angle.tolist()
-    theta = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-    if theta < 1e-12:                      # v + angle × v
-        cos, sin, along = 1.0, 1.0, 0.0
-    else:
-        a0, a1, a2 = a0 / theta, a1 / theta, a2 / theta
-        cos, sin = math.cos(theta), math.sin(theta)
-        along = (a0 * v0 + a1 * v1 + a2 * v2) * (1.0 - cos)
-    return np.array([v0 * cos + (a1 * v2 - a2 * v1) * sin + a0 * along,
-                     v1 * cos + (a2 * v0 - a0 * v2) * sin + a1 * along,
-                     v2 * cos + (a0 * v1 - a1 * v0) * sin + a2 * along])
 
 
 def _transitions(t: np.ndarray) -> np.ndarray:
@@ -206,6 +190,7 @@ _ODOMETRY_H = _measurement_matrix([[(c, 0, 1.0)] for c in range(6)])            
 _GYRO_H = _measurement_matrix([[(c, 0, 1.0), (c, 3, 1.0)] for c in (3, 4, 5)])   # ω + b_g
 _NO_GYRO_H = _GYRO_H[:0]             # an IMU sample without angular velocity
 _NONE = np.zeros(0)
+_ZERO3 = np.zeros(3)
 
 
 def _accelerometer_h(position: np.ndarray) -> np.ndarray:
@@ -215,9 +200,6 @@ def _accelerometer_h(position: np.ndarray) -> np.ndarray:
     return _measurement_matrix([[(i, 1, 1.0), (i, 3, 1.0)]
                                 + [(3 + j, 1, arm[i][j]) for j in range(3) if arm[i][j]]
                                 for i in range(3)])
-
-
-_POWERS = np.arange(6, dtype=float)     # the exponents of t in Q(t) (``_Modes._process_noise``)
 
 
 _UNUSED = np.eye(1)
@@ -279,14 +261,14 @@ class _Modes:
         power[:3, :3] = _Q_POWER
         power[3, 3] = 1.0
         self._q_factor = np.zeros((_MODELS, _SIZE, _SIZE))
-        self._q_power = np.zeros((_SIZE, _SIZE), dtype=int)
+        self._q_power = np.zeros((_SIZE, _SIZE), dtype=np.int64)
         for c in range(6):
             block = slice(_ROWS * c, _ROWS * (c + 1))
             self._q_factor[:, block, block][:, :3, :3] = (self.psd[:, c, None, None]
                                                           * _Q_FACTOR)
             self._q_factor[:, block, block][:, 3, 3] = walk[c]
             self._q_power[block, block] = power
-        self._rates = (1.0 / noise.quiet_time, 1.0 / noise.manoeuvre_time)
+        self._rates = np.array([1.0 / noise.quiet_time, 1.0 / noise.manoeuvre_time])
         self.xs = np.zeros((1, _SIZE))
         self.ps = self._p0(np.full(6, 1e2))[None]
         self.mu = np.ones(1)
@@ -374,22 +356,14 @@ class _Modes:
         λ_c / (λ_c + λ_m) (1 - e^{-(λ_c + λ_m) t}), manoeuvre with λ_m / (λ_c + λ_m) (...),
         both > 0 for t > 0 and at most the stationary shares (1 - e^{-t/stay} for each on its
         own reached 1 after a long gap, and a model of probability 0 then divided by 0).
-        Cached by ``t`` (the samples' intervals repeat).
+        Cached by ``t`` (an IMU's and odometry's intervals repeat, unless their stamps jitter:
+        ``imu_sample`` makes them itself).
         """
         switching = self._switchings.get(t)
-        if switching is not None:
-            return switching
-        leave_cruise, leave_manoeuvre = self._rates
-        total = leave_cruise + leave_manoeuvre
-        settled = -math.expm1(-t * total)
-        a = leave_cruise / total * settled            # cruise -> manoeuvre
-        b = leave_manoeuvre / total * settled         # manoeuvre -> cruise
-        group = np.array([[1.0 - a, a], [b, 1.0 - b]])
-        switching = group
-        for _ in range(_MODE_GROUPS - 1):             # the Kronecker product of the groups'
-            n = 2 * len(switching)
-            switching = (switching[:, None, :, None] * group[None, :, None, :]).reshape(n, n)
-        return _cache(self._switchings, t, switching)
+        if switching is None:          # the kernels' (the same arithmetic as ``imu_sample``'s)
+            switching = _cache(self._switchings, t,
+                               self._kernels.switching(t, self._rates, _MODELS))
+        return switching
 
     def predict(self, t: float) -> None:
         """Predict every model by ``t`` [s], after mixing them (the kernels' ``predict``)."""
@@ -407,7 +381,8 @@ class _Modes:
         """Return Q(t) of the active models (M, 24, 24), cached by ``t``."""
         q = self._noises.get(t)
         if q is None:
-            q = _cache(self._noises, t, self._q_factor * (t ** _POWERS)[self._q_power])
+            q = _cache(self._noises, t,
+                       self._kernels.process_noise(t, self._q_factor, self._q_power))
         return q[self.active]
 
     def start(self, twist: np.ndarray, variance: np.ndarray) -> None:
@@ -450,21 +425,30 @@ class _Modes:
                 float(gyro_dof), accel_h, specific, position, r, gaussian, float(dof),
                 ROBUST_ITERATIONS, not self.pinned))
 
-    def predict_and_measure_imu(self, t: float, gyro_h: np.ndarray, gyro: np.ndarray,
-                                gyro_noise: tuple, accel_h: np.ndarray, specific: np.ndarray,
-                                position: np.ndarray, accel_noise: tuple) -> None:
+    def imu_sample(self, t: float, gravity: np.ndarray, observed: Optional[np.ndarray],
+                   blend: float, gravity_dt: float, rotation: np.ndarray, position: np.ndarray,
+                   gyro: np.ndarray, has_gyro: bool, force: np.ndarray, gyro_h: np.ndarray,
+                   accel_h: np.ndarray, noises: '_ImuNoise', dof: float) -> np.ndarray:
         """
-        ``predict`` by ``t`` [s] (> 0), then ``measure_imu`` (its arguments): one kernel call.
+        ``predict`` by ``t`` [s] (> 0), then measure one raw IMU sample: one kernel call.
 
-        Started and not pinned (else ``predict``, ``unpin`` and ``measure_imu`` in turn).
+        The kernels' ``imu_sample`` (its arguments; ``noises`` holds the measured noise's
+        state, ``dof`` its Student-t ν).  Started and not pinned (else ``predict``, ``unpin``
+        and ``measure_imu`` in turn).  Returns g_B after the sample (``gravity`` if ``blend``
+        < 0).
         """
-        (gyro_r, gyro_gaussian, gyro_dof), (r, gaussian, dof) = gyro_noise, accel_noise
-        step = self._kernels.imu_step(
-            self.xs, self.ps, self.mu, self._switching(t), t, self._process_noise(t), gyro_h,
-            gyro, gyro_r, gyro_gaussian, float(gyro_dof), accel_h, specific, position, r,
-            gaussian, float(dof), ROBUST_ITERATIONS, True)
+        step = self._kernels.imu_sample(
+            self.xs, self.ps, self.mu, t, self._rates, self._q_factor, self._q_power, gravity,
+            gravity if observed is None else observed, blend, gravity_dt, rotation, position,
+            gyro, has_gyro, force, gyro_h, accel_h, noises.last, noises.counts, noises.levels,
+            noises.sheet, noises.groups, noises.window, noises.known, float(dof),
+            ROBUST_ITERATIONS)
         self._prior = step[:3]
-        self._set(*step[3:])
+        self._set(*step[3:6])
+        x = step[7].reshape(6, _ROWS).T           # the combined estimate, made by the kernel
+        x.flags.writeable = False
+        self._x, self._x_of = x, (self.xs, self.mu)
+        return step[6]
 
     def _set(self, xs: np.ndarray, ps: np.ndarray, mu: np.ndarray) -> None:
         """Take the models' new states, covariances and probabilities."""
@@ -494,79 +478,63 @@ class _Measurement(NamedTuple):
         return cls(groups, np.array(sigma, dtype=float)[first:last] ** 2, bounds)
 
 
-class _MeasuredNoise:
+class _ImuNoise:
     """
-    The noise of a sensor as its samples show it: from their second differences.
+    The noise of the IMU's accelerometer and gyro as their samples show it: second differences.
 
     A rigid body's acceleration and rate change smoothly from one IMU sample to the next,
     so the second difference u_k - 2 u_{k-1} + u_{k-2} of a measured vector is its noise
     (variance 6 σ² for white noise) plus vibration of the mount: whatever changes faster
-    than the platform can.  Its mean, / 6, per group of the measurement (``kind``) — over
-    the samples so far until there are ``window`` of them, then exponential with weight
+    than the platform can.  Its mean, / 6, per group of the measurement (``_Measurement``) —
+    over the samples so far until there are ``window`` of them, then exponential with weight
     1/``window`` (not exponential from the first: that one sample's draw would weigh
     e⁻¹ after ``window`` samples) — is the variance the filter uses: larger than the datasheet's
     when the mount vibrates, smaller when the sensor is better than its datasheet (or
     simulated without noise), but never below ``MEASURED_NOISE_FLOOR``² of it.
     Independent of the filter's estimate, so the filter cannot explain vibration away by
-    following it.
+    following it.  The arithmetic is ``imm_kernels.measured_variance`` (also inside
+    ``imu_sample``); this holds its state, per sensor: 0 the accelerometer, 1 the gyro.
     """
 
-    def __init__(self, kind: _Measurement, window: int):
-        self.kind = kind
+    def __init__(self, kinds: Tuple[_Measurement, _Measurement], window: int):
         self.window = max(int(window), 0)
-        # per channel: the sensor's own Gaussian noise at most (``imm_kernels`` robust variance:
-        # the measured variance up to VIBRATION_FACTOR² × the datasheet's, as datasheets are
-        # optimistic and at a low rate the second differences also hold some of the motion)
-        self.gaussian = VIBRATION_FACTOR ** 2 * kind.variance[kind.groups]
-        self._level: Optional[list] = None            # mean squared 2nd difference / 6
-        self.count = 0                                # second differences seen
-        # per channel: the datasheet's variance, the floor, the channel's group (floats and
-        # lists: the vectors have 3 channels, and numpy's calls cost more than the arithmetic)
-        self._datasheet = kind.variance[kind.groups]
-        self._floor = (kind.variance * MEASURED_NOISE_FLOOR ** 2)[kind.groups].tolist()
-        self._groups = kind.groups.tolist()
-        self.reset()
+        # per sensor and channel: the datasheet's variance, the floor, and the sensor's own
+        # Gaussian noise at most (``imm_kernels`` robust variance: the measured variance up to
+        # VIBRATION_FACTOR² × the datasheet's, as datasheets are optimistic and at a low rate
+        # the second differences also hold some of the motion)
+        self.sheet = np.stack([np.stack([kind.variance[kind.groups],
+                                         (kind.variance * MEASURED_NOISE_FLOOR ** 2)[kind.groups],
+                                         VIBRATION_FACTOR ** 2 * kind.variance[kind.groups]])
+                               for kind in kinds])
+        self.groups = np.stack([kind.groups for kind in kinds]).astype(np.int64)
+        # the state ``measured_variance`` updates in place, per sensor: the latest two samples,
+        # [samples of them held, second differences seen], the level per group (mean squared
+        # second difference / 6; known once one second difference is seen)
+        self.last = np.zeros((2, 2, 3))
+        self.counts = np.zeros((2, 2), dtype=np.int64)
+        self.levels = np.zeros((2, 3))
+        self.known = min(self.window, NOISE_KNOWN)   # second differences that make it known
 
     def reset(self) -> None:
-        """Forget the latest samples (after a gap); the level learned stays."""
-        self._last: list = []
+        """Forget the latest samples (after a gap); the levels learned stay."""
+        self.counts[:, 0] = 0
 
-    @property
-    def level(self) -> Optional[np.ndarray]:
-        """Return the measured variance per group (None before three samples)."""
-        return None if self._level is None else np.array(self._level)
+    def level(self, sensor: int) -> Optional[np.ndarray]:
+        """Return the measured variance per group of ``sensor`` (None before three samples)."""
+        if not self.counts[sensor, 1]:
+            return None
+        return self.levels[sensor, :int(self.groups[sensor, -1]) + 1].copy()
 
-    def variance(self, sample: np.ndarray) -> np.ndarray:
-        """Add a sample (in B); return the variance per channel to use with it."""
-        if not self.window:
-            return self._datasheet
-        last, now = self._last, sample.tolist()
-        if len(last) == 2:
-            d2 = [(u - 2.0 * b + a) ** 2 for u, b, a in zip(now, last[1], last[0])]
-            shown = [sum(d2[i:j]) / (6.0 * (j - i)) for i, j in self.kind.bounds]
-            self.count += 1                 # the mean of the first ``window``, then exponential
-            level, n = self._level, min(self.count, self.window)
-            self._level = shown if level is None else [
-                old + (new - old) / n for old, new in zip(level, shown)]
-            last.pop(0)
-        last.append(now)
-        level = self._level
-        if level is None:
-            return self._datasheet
-        # the floor where the level is below it (a NaN level stays NaN, as numpy's maximum)
-        return np.array([floor if floor > level[g] else level[g]
-                         for floor, g in zip(self._floor, self._groups)])
-
-    @property
-    def settled(self) -> bool:
+    def settled(self, sensor: int) -> bool:
         """
-        Return True once the level is known: ``NOISE_KNOWN`` second differences (or ``window``).
+        Return True once ``sensor``'s level is known: ``NOISE_KNOWN`` second differences.
 
-        Their mean is then rough (successive second differences overlap: 1σ ~40% of the
-        variance for white noise), but the split of the noise into the sensor's Gaussian
-        part and the mount's heavy-tailed excess needs its order of magnitude only.
+        (Or ``window``.)  Their mean is then rough (successive second differences overlap:
+        1σ ~40% of the variance for white noise), but the split of the noise into the
+        sensor's Gaussian part and the mount's heavy-tailed excess needs its order of
+        magnitude only.
         """
-        return self.count >= min(self.window, NOISE_KNOWN) > 0
+        return self.counts[sensor, 1] >= self.known > 0
 
 
 class PlatformState(NamedTuple):
@@ -670,10 +638,9 @@ class PlatformEstimator:
         # σ per noise group (linear, tilt, yaw) of each sensor, and the components it measures
         self._odom_kind = _Measurement.of(slice(0, 6), (
             noise.odom_linear, noise.odom_angular, noise.odom_angular))
-        self._gyro_noise = _MeasuredNoise(_Measurement.of(slice(3, 6), (
-            0.0, noise.gyro, noise.gyro)), noise.imu_noise_window)
-        self._accel_noise = _MeasuredNoise(_Measurement.of(slice(0, 3), (
-            noise.accel, 0.0, 0.0)), noise.imu_noise_window)
+        self._imu_noise = _ImuNoise((_Measurement.of(slice(0, 3), (noise.accel, 0.0, 0.0)),
+                                     _Measurement.of(slice(3, 6), (0.0, noise.gyro, noise.gyro))),
+                                    noise.imu_noise_window)
         self.default_gravity = np.array(gravity, dtype=float)
         self._accelerometers: dict = {}       # the accelerometer's H per IMU position
         self.warmup = float(warmup)
@@ -683,8 +650,7 @@ class PlatformEstimator:
     def reset(self) -> None:
         """Forget everything (the next odometry sample starts afresh)."""
         self._state = _Modes(self.noise, self._kernels)
-        self._gyro_noise.reset()
-        self._accel_noise.reset()
+        self._imu_noise.reset()
         self._ns: Optional[int] = None
         self._first_odom: Optional[int] = None
         self._odom_count = 0
@@ -705,8 +671,7 @@ class PlatformEstimator:
 
     def imu_gap(self) -> None:
         """After a gap of the IMU: its measured noise's second differences start afresh."""
-        self._gyro_noise.reset()
-        self._accel_noise.reset()
+        self._imu_noise.reset()
 
     @property
     def ready(self) -> bool:
@@ -800,66 +765,78 @@ class PlatformEstimator:
             ω_I [rad/s] and f_I [m/s²] in the IMU frame.
 
         """
-        noise = self.noise
+        kernels = self._kernels
+        blend, gravity_dt = -1.0, 0.0            # blend < 0: gravity stays as it is
         if gravity is not None:
             if self.gravity is None:
                 self.gravity = np.array(gravity, dtype=float)
                 self._gravity_count = 1
             else:
-                dt = max((ns - self._gravity_ns) * 1e-9, 0.0)
                 # Gravity is fixed in the world: in B it turns at -ω (the gyro's rotation,
-                # no lag); the orientation corrects it slowly (its noise averages out).
-                rate = (rotation @ gyro - self._state.x[3, 3:] if gyro is not None
-                        else self._state.x[0, 3:])
-                turned = _rotate(self.gravity, -rate * dt)
-                # at first the mean of the orientations so far, until the time constant's
+                # no lag); the orientation corrects it slowly (its noise averages out): at
+                # first the mean of the orientations so far, until the time constant's
                 # low-pass weighs a sample more (one noisy sample would set gravity for τ)
+                gravity_dt = max((ns - self._gravity_ns) * 1e-9, 0.0)
                 self._gravity_count += 1
-                blend = max(-math.expm1(-dt / noise.gravity_time_constant),
+                blend = max(-math.expm1(-gravity_dt / self.noise.gravity_time_constant),
                             1.0 / self._gravity_count)
-                self.gravity = turned + blend * (gravity - turned)
             self._gravity_ns = ns
-        g_b = self.gravity if self.gravity is not None else self.default_gravity
+        has_gyro = gyro is not None
+        if not has_gyro:
+            gyro = _ZERO3
+        state = self._state
         if self._first_odom is None:
+            if blend >= 0.0:
+                self.gravity = kernels.gravity(self.gravity, gravity, blend, gravity_dt,
+                                               rotation, gyro, has_gyro, state.xs, state.mu)
             if self.origin is None:
                 self.origin = ns
             self._ns = ns if self._ns is None else max(self._ns, ns)
             return                        # no state to measure into before odometry
-        force = rotation @ specific_force
-        accel = self._weights(self._accel_noise, force)
-        if gyro is None:
-            gyro_h, rate, gyro_weights = _NO_GYRO_H, _NONE, (_NONE, _NONE, 0.0)
-        else:
-            gyro_h, rate = _GYRO_H, rotation @ gyro
-            gyro_weights = self._weights(self._gyro_noise, rate)
         # the gyro, then the accelerometer: v̇ + b + ω̇ × p = the specific force less gravity
         # and the velocity terms, ω × (ω × p) + ω × v with ω and v the estimate's after the
         # gyro; ω̇ × p is part of the measurement (``_accelerometer_h``)
-        state = self._state
+        gyro_h = _GYRO_H if has_gyro else _NO_GYRO_H
+        accel_h = self._accelerometer(position)
         dt = self._step(ns)
         if dt > 0.0 and state.started and not state.pinned:    # the usual sample: one call
-            state.predict_and_measure_imu(dt, gyro_h, rate, gyro_weights,
-                                          self._accelerometer(position), force + g_b,
-                                          position, accel)
+            g = state.imu_sample(
+                dt, self.gravity if self.gravity is not None else self.default_gravity, gravity,
+                blend, gravity_dt, rotation, position, gyro, has_gyro, specific_force, gyro_h,
+                accel_h, self._imu_noise, self.noise.imu_outlier_dof)
+            if blend >= 0.0:
+                self.gravity = g
             return
+        if blend >= 0.0:
+            self.gravity = kernels.gravity(self.gravity, gravity, blend, gravity_dt, rotation,
+                                           gyro, has_gyro, state.xs, state.mu)
+        g_b = self.gravity if self.gravity is not None else self.default_gravity
+        force = rotation @ specific_force
+        accel = self._weights(0, force)
+        if has_gyro:
+            rate = rotation @ gyro
+            gyro_weights = self._weights(1, rate)
+        else:
+            rate, gyro_weights = _NONE, (_NONE, _NONE, 0.0)
         self._predict(dt)
         state.unpin()
-        state.measure_imu(gyro_h, rate, gyro_weights, self._accelerometer(position),
-                          force + g_b, position, accel)
+        state.measure_imu(gyro_h, rate, gyro_weights, accel_h, force + g_b, position, accel)
 
-    def _weights(self, measured: '_MeasuredNoise', sample: np.ndarray
-                 ) -> Tuple[np.ndarray, np.ndarray, float]:
+    def _weights(self, sensor: int, sample: np.ndarray) -> Tuple[np.ndarray, np.ndarray, float]:
         """
         Return the noise of an IMU measurement: (variance, Gaussian part, Student-t ν).
 
-        Per channel, from the sample's measured noise (``_MeasuredNoise.variance``, which
-        takes the sample in).  The part beyond ``VIBRATION_FACTOR``² × the datasheet's is
-        heavy-tailed once the noise is known (``_MeasuredNoise.settled``: it counts the
-        sample just added).
+        Per channel, from the sample's measured noise (``imm_kernels.measured_variance``,
+        which takes the sample in) of ``sensor`` (0 the accelerometer, 1 the gyro).  The part
+        beyond ``VIBRATION_FACTOR``² × the datasheet's is heavy-tailed once the noise is
+        known (``_ImuNoise.settled``: it counts the sample just added).
         """
-        variance = measured.variance(sample)
-        return (variance, measured.gaussian,
-                self.noise.imu_outlier_dof if measured.settled else 0.0)
+        noises = self._imu_noise
+        variance = self._kernels.measured_variance(
+            sample, noises.last[sensor], noises.counts[sensor], noises.levels[sensor],
+            noises.sheet[sensor], noises.groups[sensor], noises.window)
+        return (variance, noises.sheet[sensor, 2],
+                self.noise.imu_outlier_dof if noises.settled(sensor) else 0.0)
 
     def _accelerometer(self, position: np.ndarray) -> np.ndarray:
         """Return the accelerometer's H (3, 24) at the IMU position p (cached by p)."""
@@ -880,10 +857,10 @@ class PlatformEstimator:
         """
         Return σ of the accelerometer and of the gyro as their samples show it (or None).
 
-        [m/s², rad/s]: from the second differences (``_MeasuredNoise``), the gyro's the larger
+        [m/s², rad/s]: from the second differences (``_ImuNoise``), the gyro's the larger
         of tilt and yaw; None before three IMU samples or with ``imu_noise_window`` 0.
         """
-        accel, gyro = self._accel_noise.level, self._gyro_noise.level
+        accel, gyro = self._imu_noise.level(0), self._imu_noise.level(1)
         return (None if accel is None else math.sqrt(max(float(accel[0]), 0.0)),
                 None if gyro is None else math.sqrt(max(float(gyro.max()), 0.0)))
 

@@ -28,7 +28,19 @@ The steps:
   noise (``robust_variance``), and the models' probabilities by their likelihoods;
 * ``imu_update``: an IMU sample, the gyro's update then the accelerometer's;
 * ``imu_step``: ``predict`` then ``imu_update`` in one call (the prior is kept for the
-  smoother): what each IMU sample costs, less one call's overhead.
+  smoother);
+* ``switching``, ``process_noise``: the models' switching probabilities and Q(t) over an
+  interval;
+* ``gravity``: gravity in the base frame, turned at the platform's rate and pulled toward the
+  sample's orientation (the complementary filter of ``base_motion``);
+* ``measured_variance``: an IMU sample taken into its measured noise (second differences),
+  the variance to weigh it by;
+* ``imu_sample``: a raw IMU sample's whole step, ``gravity``, the sample rotated into the base
+  frame, ``measured_variance`` of the accelerometer and the gyro, the interval's
+  ``switching`` and ``process_noise`` (an IMU's stamps jitter: every interval is new), then
+  ``imu_step``: one call
+  per IMU sample (with numpy's Python around the kernels, gravity, the noise and the
+  rotations cost about what the kernels do: ~30 µs of ~150 µs a sample in the monitor).
 
 Both are plain IEEE 754 floating point (no fast-math); they differ in the order of their
 sums, so they agree to rounding, not to the bit (``test/test_imm_kernels.py`` checks each
@@ -346,6 +358,200 @@ def _imu_step_loops(xs, ps, mu, switching, t, q, gyro_h, gyro, gyro_r, gyro_gaus
     return pxs, pps, pmu, uxs, ups, umu
 
 
+def _switching_loops(t, rates, m):  # pragma: no cover - compiled
+    """
+    Return P(model j after ``t`` | model i before) [i, j] (m, m) of m = 2^G models.
+
+    Each of the G mode groups is a two-state Markov chain (cruising, manoeuvring) with the
+    rates ``rates`` = (1 / quiet time, 1 / manoeuvre time) [1/s]; model i has group g
+    manoeuvring where bit G - 1 - g of i is set; the groups switch independently
+    (``base_motion._Modes._switching`` gives the model).
+    """
+    leave_cruise, leave_manoeuvre = rates[0], rates[1]
+    total = leave_cruise + leave_manoeuvre
+    settled = -math.expm1(-t * total)
+    a = leave_cruise / total * settled            # cruise -> manoeuvre
+    b = leave_manoeuvre / total * settled         # manoeuvre -> cruise
+    group = np.empty((2, 2))
+    group[0, 0], group[0, 1], group[1, 0], group[1, 1] = 1.0 - a, a, b, 1.0 - b
+    groups = 0
+    while (1 << groups) < m:
+        groups += 1
+    out = np.empty((m, m))
+    for i in range(m):
+        for j in range(m):
+            prod = 1.0
+            for g in range(groups):               # the first group the highest bit
+                shift = groups - 1 - g
+                factor = group[(i >> shift) & 1, (j >> shift) & 1]
+                prod = factor if g == 0 else prod * factor
+            out[i, j] = prod
+    return out
+
+
+def _process_noise_loops(t, factor, power):  # pragma: no cover - compiled
+    """Return Q(t) = ``factor`` · t^``power`` (M, n, n), the exponents (n, n) 0-5."""
+    powers = np.empty(6)
+    for k in range(6):
+        powers[k] = t ** float(k)
+    m, n = factor.shape[0], factor.shape[1]
+    q = np.empty((m, n, n))
+    for model in range(m):
+        for a in range(n):
+            for b in range(n):
+                q[model, a, b] = factor[model, a, b] * powers[power[a, b]]
+    return q
+
+
+def _gravity_loops(gravity, observed, blend, dt, rotation, gyro, has_gyro, xs,
+                   mu):  # pragma: no cover - compiled
+    """
+    Return gravity in B (3,) after ``dt`` [s]: turned at the platform's rate, blended.
+
+    ``gravity`` g_B before [m/s²], turned by -ω dt (Rodrigues), ω = R_BI ω_I less the gyro
+    bias (``has_gyro``; ``gyro`` ω_I [rad/s], ``rotation`` R_BI) or else the estimate's
+    angular velocity (both the combined estimate of ``xs``, ``mu``), then pulled toward
+    ``observed`` (g_B from the sample's orientation) by ``blend`` (0-1; README R9k).
+    """
+    m = len(mu)
+    rate = np.empty(3)
+    for c in range(3):
+        bias = 0.0
+        omega = 0.0
+        for model in range(m):
+            bias += mu[model] * xs[model, ROWS * (3 + c) + 3]
+            omega += mu[model] * xs[model, ROWS * (3 + c)]
+        if has_gyro:
+            rate[c] = (rotation[c, 0] * gyro[0] + rotation[c, 1] * gyro[1]
+                       + rotation[c, 2] * gyro[2]) - bias
+        else:
+            rate[c] = omega
+    v0, v1, v2 = gravity[0], gravity[1], gravity[2]
+    a0, a1, a2 = -rate[0] * dt, -rate[1] * dt, -rate[2] * dt
+    theta = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    if theta < 1e-12:                      # v + angle × v
+        cos, sin, along = 1.0, 1.0, 0.0
+    else:
+        a0, a1, a2 = a0 / theta, a1 / theta, a2 / theta
+        cos, sin = math.cos(theta), math.sin(theta)
+        along = (a0 * v0 + a1 * v1 + a2 * v2) * (1.0 - cos)
+    turned = np.empty(3)
+    turned[0] = v0 * cos + (a1 * v2 - a2 * v1) * sin + a0 * along
+    turned[1] = v1 * cos + (a2 * v0 - a0 * v2) * sin + a1 * along
+    turned[2] = v2 * cos + (a0 * v1 - a1 * v0) * sin + a2 * along
+    out = np.empty(3)
+    for c in range(3):
+        out[c] = turned[c] + blend * (observed[c] - turned[c])
+    return out
+
+
+def _measured_variance_loops(sample, last, counts, level, sheet, groups,
+                             window):  # pragma: no cover - compiled
+    """
+    Take an IMU sample into its measured noise; return the variance per channel to use.
+
+    The second differences of ``base_motion._ImuNoise`` (its docstring): ``sample``
+    (k,) in B; ``last`` (2, k) the two samples before, ``counts`` [samples held in
+    ``last`` (0-2), second differences so far] and ``level`` (per group: their mean / 6),
+    all updated in place; ``sheet`` (3, k) per channel the datasheet's variance, the floor
+    and the Gaussian part; ``groups`` (k,) each channel's group (ascending); ``window`` the
+    average's length (0: the datasheet's variance, nothing measured).
+    """
+    k = len(sample)
+    out = np.empty(k)
+    if window == 0:
+        for c in range(k):
+            out[c] = sheet[0, c]
+        return out
+    if counts[0] == 2:
+        counts[1] += 1                    # the mean of the first ``window``, then exponential
+        count = counts[1]
+        n = min(count, window)
+        i = 0
+        while i < k:
+            group = groups[i]
+            j = i
+            acc = 0.0
+            while j < k and groups[j] == group:
+                d = sample[j] - 2.0 * last[1, j] + last[0, j]
+                acc += d * d
+                j += 1
+            shown = acc / (6.0 * (j - i))
+            level[group] = shown if count == 1 else level[group] + (shown - level[group]) / n
+            i = j
+        for c in range(k):
+            last[0, c] = last[1, c]
+            last[1, c] = sample[c]
+    else:
+        for c in range(k):
+            last[counts[0], c] = sample[c]
+        counts[0] += 1
+    for c in range(k):
+        if counts[1] == 0:
+            out[c] = sheet[0, c]
+        else:        # the floor where the level is below it (a NaN level stays NaN)
+            out[c] = sheet[1, c] if sheet[1, c] > level[groups[c]] else level[groups[c]]
+    return out
+
+
+def _imu_sample_loops(xs, ps, mu, t, rates, q_factor, q_power, gravity, observed, blend,
+                      gravity_dt,
+                      rotation, position, gyro, has_gyro, force, gyro_h, accel_h, last, counts,
+                      level, sheet, groups, window, known, dof,
+                      iterations):  # pragma: no cover - compiled
+    """
+    Return one raw IMU sample's filter step: ``imu_step`` with its inputs made first.
+
+    The switching probabilities over ``t`` (``switching``, ``rates``) and Q(t)
+    (``process_noise``, ``q_factor``, ``q_power``); gravity (``gravity`` g_B before, and when
+    ``blend`` >= 0 turned over ``gravity_dt`` and blended toward ``observed``: ``gravity``'s
+    arguments), the sample's specific force
+    R_BI f_I + g_B and rate R_BI ω_I in B (``force`` f_I, ``gyro`` ω_I, ``has_gyro``), their
+    measured noise (``measured_variance`` of the accelerometer, index 0 of ``last``,
+    ``counts``, ``level``, ``sheet``, ``groups``, and of the gyro, index 1; Student-t of
+    ``dof`` once ``known`` second differences are in (``known`` 0: never)), then ``imu_step``
+    by ``t`` with ``gyro_h`` (no rows without a gyro) and ``accel_h`` at ``position``.
+
+    Returns
+    -------
+    tuple
+        ``imu_step``'s six arrays, then g_B (3,) and the posterior's combined estimate Σ μ x
+        (n,).
+
+    """
+    g = _gravity_loops(gravity, observed, blend, gravity_dt, rotation, gyro, has_gyro, xs,
+                       mu) if blend >= 0.0 else gravity.copy()
+    specific = np.empty(3)
+    rate = np.empty(3)
+    for c in range(3):
+        specific[c] = (rotation[c, 0] * force[0] + rotation[c, 1] * force[1]
+                       + rotation[c, 2] * force[2])
+        rate[c] = (rotation[c, 0] * gyro[0] + rotation[c, 1] * gyro[1]
+                   + rotation[c, 2] * gyro[2])
+    accel_r = _measured_variance_loops(specific, last[0], counts[0], level[0], sheet[0],
+                                       groups[0], window)
+    accel_dof = dof if known > 0 and counts[0, 1] >= known else 0.0
+    for c in range(3):
+        specific[c] += g[c]
+    if has_gyro:
+        gyro_r = _measured_variance_loops(rate, last[1], counts[1], level[1], sheet[1],
+                                          groups[1], window)
+        gyro_dof = dof if known > 0 and counts[1, 1] >= known else 0.0
+    else:
+        gyro_r = np.empty(0)
+        gyro_dof = 0.0
+    pxs, pps, pmu, uxs, ups, umu = _imu_step_loops(
+        xs, ps, mu, _switching_loops(t, rates, len(mu)), t,
+        _process_noise_loops(t, q_factor, q_power), gyro_h, rate, gyro_r, sheet[1, 2], gyro_dof,
+        accel_h, specific, position, accel_r, sheet[0, 2], accel_dof, iterations, True)
+    m, n = uxs.shape
+    combined = np.zeros(n)
+    for model in range(m):
+        for a in range(n):
+            combined[a] += umu[model] * uxs[model, a]
+    return pxs, pps, pmu, uxs, ups, umu, g, combined
+
+
 def _robust_variance_numpy(e2, a, gaussian, excess, dof, iterations):
     """Return ``_robust_variance_loops`` of arrays (or numbers), element by element."""
     e2, a, gaussian, excess = np.broadcast_arrays(*map(np.asarray, (e2, a, gaussian, excess)))
@@ -498,6 +704,114 @@ def _imu_step_numpy(xs, ps, mu, switching, t, q, gyro_h, gyro, gyro_r, gyro_gaus
                                      accel_dof, iterations, weigh)
 
 
+def _switching_numpy(t, rates, m):
+    """Return ``_switching_loops``'s result, with numpy (the Kronecker product of the groups)."""
+    leave_cruise, leave_manoeuvre = rates[0], rates[1]
+    total = leave_cruise + leave_manoeuvre
+    settled = -math.expm1(-t * total)
+    a = leave_cruise / total * settled            # cruise -> manoeuvre
+    b = leave_manoeuvre / total * settled         # manoeuvre -> cruise
+    group = np.array([[1.0 - a, a], [b, 1.0 - b]])
+    switching = group
+    while len(switching) < m:
+        n = 2 * len(switching)
+        switching = (switching[:, None, :, None] * group[None, :, None, :]).reshape(n, n)
+    return switching
+
+
+_POWERS = np.arange(6, dtype=float)     # the exponents of t in Q(t)
+
+
+def _process_noise_numpy(t, factor, power):
+    """Return ``_process_noise_loops``'s result, with numpy."""
+    return factor * (t ** _POWERS)[power]
+
+
+def _gravity_numpy(gravity, observed, blend, dt, rotation, gyro, has_gyro, xs, mu):
+    """Return ``_gravity_loops``'s result, with numpy (and the rotation in floats)."""
+    x = (mu @ xs).reshape(-1, ROWS).T
+    rate = rotation @ gyro - x[3, 3:] if has_gyro else x[0, 3:]
+    turned = _rotate(gravity, -rate * dt)
+    return turned + blend * (observed - turned)
+
+
+def _rotate(vector: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rotate ``vector`` by the rotation vector ``angle`` [rad] (Rodrigues; in floats: fast)."""
+    v0, v1, v2 = vector.tolist()
+    a0, a1, a2 = angle.tolist()
+    theta = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    if theta < 1e-12:                      # v + angle × v
+        cos, sin, along = 1.0, 1.0, 0.0
+    else:
+        a0, a1, a2 = a0 / theta, a1 / theta, a2 / theta
+        cos, sin = math.cos(theta), math.sin(theta)
+        along = (a0 * v0 + a1 * v1 + a2 * v2) * (1.0 - cos)
+    return np.array([v0 * cos + (a1 * v2 - a2 * v1) * sin + a0 * along,
+                     v1 * cos + (a2 * v0 - a0 * v2) * sin + a1 * along,
+                     v2 * cos + (a0 * v1 - a1 * v0) * sin + a2 * along])
+
+
+def _measured_variance_numpy(sample, last, counts, level, sheet, groups, window):
+    """Return ``_measured_variance_loops``'s result (the same updates in place), in floats."""
+    if not window:
+        return sheet[0]
+    held = int(counts[0])
+    channel_groups = groups.tolist()
+    if held == 2:
+        before, latest = last.tolist()
+        size = channel_groups[-1] + 1
+        sums, widths = [0.0] * size, [0] * size
+        for u, b, a, group in zip(sample.tolist(), latest, before, channel_groups):
+            sums[group] += (u - 2.0 * b + a) ** 2
+            widths[group] += 1
+        shown = [total / (6.0 * width) for total, width in zip(sums, widths)]
+        count = int(counts[1]) + 1        # the mean of the first ``window``, then exponential
+        counts[1] = count
+        n = min(count, window)
+        level[:size] = shown if count == 1 else [
+            old + (new - old) / n for old, new in zip(level.tolist(), shown)]
+        last[0] = last[1]
+        last[1] = sample
+    else:
+        last[held] = sample
+        counts[0] = held + 1
+    if counts[1] == 0:
+        return sheet[0]
+    levels = level.tolist()
+    # the floor where the level is below it (a NaN level stays NaN, as numpy's maximum)
+    return np.array([floor if floor > levels[g] else levels[g]
+                     for floor, g in zip(sheet[1].tolist(), channel_groups)])
+
+
+def _imu_sample_numpy(xs, ps, mu, t, rates, q_factor, q_power, gravity, observed, blend,
+                      gravity_dt,
+                      rotation, position, gyro, has_gyro, force, gyro_h, accel_h, last, counts,
+                      level, sheet, groups, window, known, dof, iterations):
+    """Return ``_imu_sample_loops``'s result, with numpy."""
+    g = (_gravity_numpy(gravity, observed, blend, gravity_dt, rotation, gyro, has_gyro, xs, mu)
+         if blend >= 0.0 else gravity.copy())
+    specific = rotation @ force
+    accel_r = _measured_variance_numpy(specific, last[0], counts[0], level[0], sheet[0],
+                                       groups[0], window)
+    accel_dof = dof if known > 0 and counts[0, 1] >= known else 0.0
+    if has_gyro:
+        rate = rotation @ gyro
+        gyro_r = _measured_variance_numpy(rate, last[1], counts[1], level[1], sheet[1],
+                                          groups[1], window)
+        gyro_dof = dof if known > 0 and counts[1, 1] >= known else 0.0
+    else:
+        rate, gyro_r, gyro_dof = _NONE, _NONE, 0.0
+    step = _imu_step_numpy(xs, ps, mu, _switching_numpy(t, rates, len(mu)), t,
+                           _process_noise_numpy(t, q_factor, q_power), gyro_h, rate, gyro_r,
+                           sheet[1, 2],
+                           gyro_dof, accel_h, specific + g, position, accel_r, sheet[0, 2],
+                           accel_dof, iterations, True)
+    return step + (g, step[5] @ step[3])
+
+
+_NONE = np.zeros(0)
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Return a × b of two 3-vectors (np.cross costs ~10-30 µs a call on 3-vectors)."""
     a0, a1, a2 = a.tolist()
@@ -512,16 +826,23 @@ class Backend(NamedTuple):
     update: Callable
     imu_update: Callable
     robust_variance: Callable
-    imu_step: Callable          # predict, then imu_update: one call per IMU sample
+    imu_step: Callable          # predict, then imu_update
+    switching: Callable         # the models' switching probabilities over an interval
+    process_noise: Callable     # the models' Q(t)
+    gravity: Callable           # gravity in B turned and blended (complementary filter)
+    measured_variance: Callable  # an IMU sample's measured noise
+    imu_sample: Callable        # gravity, measured noise, imu_step: one call per IMU sample
 
 
 # The loops, in the order numba compiles them (each calls those before it by its global name,
 # which ``_compile`` rebinds to its compiled dispatcher first).
 _LOOPS = ('_robust_variance_loops', '_update_loops', '_imu_update_loops', '_predict_loops',
-          '_imu_step_loops')
+          '_imu_step_loops', '_switching_loops', '_process_noise_loops', '_gravity_loops',
+          '_measured_variance_loops', '_imu_sample_loops')
 _BACKENDS: Dict[str, Backend] = {
     'numpy': Backend(_predict_numpy, _update_numpy, _imu_update_numpy, _robust_variance_numpy,
-                     _imu_step_numpy)}
+                     _imu_step_numpy, _switching_numpy, _process_noise_numpy, _gravity_numpy,
+                     _measured_variance_numpy, _imu_sample_numpy)}
 
 
 def numba_available() -> bool:
@@ -570,7 +891,8 @@ def _compile() -> Backend:
         # numpy's backend, instead of an exception out of the node's callback
         module[name] = numba.njit(cache=True, error_model='numpy')(module[name])
     compiled = Backend(_predict_loops, _update_loops, _imu_update_loops, _robust_variance_loops,
-                       _imu_step_loops)
+                       _imu_step_loops, _switching_loops, _process_noise_loops, _gravity_loops,
+                       _measured_variance_loops, _imu_sample_loops)
     _warm_up(compiled)
     return compiled
 
@@ -586,3 +908,9 @@ def _warm_up(kernels: Backend) -> None:
                        True)
     kernels.imu_step(xs, ps, mu, np.full((2, 2), 0.5), 0.01, ps, h, ones, ones, ones, 4.0, h,
                      ones, ones, ones, ones, 4.0, 3, True)
+    groups = np.zeros((2, 3), dtype=np.int64)
+    kernels.imu_sample(xs, ps, mu, 0.01, np.ones(2), ps, np.zeros((n, n), dtype=np.int64),
+                       ones, ones, 0.5, 0.01,
+                       np.eye(3), ones, ones, True, ones, h, h, np.zeros((2, 2, 3)),
+                       np.zeros((2, 2), dtype=np.int64), np.zeros((2, 3)),
+                       np.ones((2, 3, 3)), groups, 10, 8, 4.0, 3)
