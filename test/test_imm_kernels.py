@@ -343,6 +343,30 @@ def test_the_backends_give_the_same_platform_estimates():
     np.testing.assert_allclose(plain, compiled, rtol=1e-8, atol=1e-9)
 
 
+def test_a_filter_fed_any_array_layout_compiles_nothing_after_the_warm_up():
+    # pinocchio's rotations are F-ordered, a caller may pass lists or integers: a compile at
+    # a sample would stall the node's callback for seconds
+    if 'numba' not in BACKENDS:
+        pytest.skip('numba is not installed')
+    imm_kernels.backend('numba')
+    signatures = {name: len(getattr(imm_kernels, name).signatures)
+                  for name in imm_kernels._LOOPS}
+    estimator = PlatformEstimator(PlatformNoise(), np.array([0, 0, -9.81]), backend='numba')
+    rotation = np.asfortranarray(np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]))
+    estimator.imu(10 ** 9, rotation, [0, 0.4, 1.2], [0, 0, -10], [0, 0, 0], [0, 0, 10])
+    for k in range(1, 40):
+        ns = 10 ** 9 + k * 5_000_000 + (7 if k % 3 else 0)
+        if k % 4 == 1:
+            estimator.odometry(ns, np.zeros(6))
+        gravity = None if k % 5 == 0 else np.array([0, 0, -10])            # integers
+        gyro = None if k % 7 == 0 else [0.0, 0.0, 0.1]
+        estimator.imu(ns - (2_000_000 if k == 9 else 0), rotation, np.array([0.0, 0.4, 1.2]),
+                      gravity, gyro, np.array([0.1, 0.0, 9.8], dtype=np.float32))
+    assert estimator.finite and not estimator._state.pinned      # the fast path ran
+    assert {name: len(getattr(imm_kernels, name).signatures)
+            for name in imm_kernels._LOOPS} == signatures
+
+
 def _imports_numba(code: str, **env: str) -> bool:
     """Return whether a fresh interpreter running ``code`` has imported numba."""
     script = code + '\nimport sys\nprint("numba" in sys.modules)'

@@ -273,8 +273,8 @@ class _Modes:
         self.ps = self._p0(np.full(6, 1e2))[None]
         self.mu = np.ones(1)
         self._prior: Optional[tuple] = None            # (xs, ps, mu) before the latest sample
-        # Q(t) and the switching probabilities by t: the intervals between samples repeat
-        # (an IMU's and odometry's periods and their beat)
+        # Q(t) and the switching probabilities by t, for odometry and the IMU's first samples
+        # (``imu_sample`` makes its own: an IMU's jittered stamps never repeat an interval)
         self._noises: dict = {}
         self._switchings: dict = {}
         self._x: Optional[np.ndarray] = None   # the combined estimate (``x``), once asked,
@@ -460,22 +460,19 @@ class _Measurement(NamedTuple):
     The noise groups of what one sensor measures: the twist components ``columns``.
 
     ``groups`` each column's noise group (linear, tilt, yaw) counted from the first one
-    measured, ``variance`` the datasheet's per group [(m/s)², (m/s²)² or (rad/s)²],
-    ``bounds`` each group's (first, last + 1) column.
+    measured (ascending), ``variance`` the datasheet's per group [(m/s)², (m/s²)² or
+    (rad/s)²].
     """
 
     groups: np.ndarray
     variance: np.ndarray
-    bounds: Tuple[Tuple[int, int], ...]
 
     @classmethod
     def of(cls, columns: slice, sigma: Tuple[float, float, float]) -> '_Measurement':
         """Return the groups of ``columns``; ``sigma`` the σ of each of the three groups."""
         groups = _GROUP_OF[columns] - _GROUP_OF[columns][0]
         first, last = int(_GROUP_OF[columns][0]), int(_GROUP_OF[columns][-1]) + 1
-        starts = np.flatnonzero(np.r_[True, groups[1:] != groups[:-1]]).tolist()
-        bounds = tuple(zip(starts, starts[1:] + [len(groups)]))
-        return cls(groups, np.array(sigma, dtype=float)[first:last] ** 2, bounds)
+        return cls(groups, np.array(sigma, dtype=float)[first:last] ** 2)
 
 
 class _ImuNoise:
@@ -766,8 +763,16 @@ class PlatformEstimator:
 
         """
         kernels = self._kernels
+        # C-ordered float64, as the kernels were compiled for (pinocchio's rotations are
+        # F-ordered: numba would compile anew, seconds, at the first sample)
+        rotation = np.ascontiguousarray(rotation, dtype=float)
+        position = np.ascontiguousarray(position, dtype=float)
+        specific_force = np.ascontiguousarray(specific_force, dtype=float)
+        has_gyro = gyro is not None
+        gyro = np.ascontiguousarray(gyro, dtype=float) if has_gyro else _ZERO3
         blend, gravity_dt = -1.0, 0.0            # blend < 0: gravity stays as it is
         if gravity is not None:
+            gravity = np.ascontiguousarray(gravity, dtype=float)
             if self.gravity is None:
                 self.gravity = np.array(gravity, dtype=float)
                 self._gravity_count = 1
@@ -781,9 +786,6 @@ class PlatformEstimator:
                 blend = max(-math.expm1(-gravity_dt / self.noise.gravity_time_constant),
                             1.0 / self._gravity_count)
             self._gravity_ns = ns
-        has_gyro = gyro is not None
-        if not has_gyro:
-            gyro = _ZERO3
         state = self._state
         if self._first_odom is None:
             if blend >= 0.0:

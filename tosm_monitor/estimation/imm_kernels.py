@@ -11,10 +11,12 @@ here twice, with the same signatures and the same equations (``backend``):
 
 * 'numba': as loops, compiled by numba.  Compiled on first use and cached on disk
   (``cache=True``); numba's import and the loaded kernels cost a process ~0.8 s and ~100 MB of
-  resident memory (compiling ~7 s once per machine and version of this file), so it is used
-  where it pays: by a filter that fuses an IMU (``base_motion.PlatformEstimator``), ~3× less
-  per IMU sample.  numba is in ``requirements.txt``; ROS 2 Jazzy's rosdep has no key for it on
-  Ubuntu 24.04, so a colcon install may lack it: then numpy's runs;
+  resident memory (compiling ~10-20 s once per machine and version of this file, when the
+  first such filter is made: ``backend`` compiles every step for the arrays the filter
+  passes, C-ordered float64), so it is used where it pays: by a filter that fuses an IMU
+  (``base_motion.PlatformEstimator``), ~3× less per IMU sample.  numba is in
+  ``requirements.txt``; ROS 2 Jazzy's rosdep has no key for it on Ubuntu 24.04, so a colcon
+  install may lack it: then numpy's runs;
 * 'numpy': with numpy over the stacks; odometry alone (10-100 Hz, ~60 µs a sample), or every
   filter with the environment variable ``TOSM_MONITOR_IMM=numpy`` (numba is then never
   imported).
@@ -38,9 +40,9 @@ The steps:
 * ``imu_sample``: a raw IMU sample's whole step, ``gravity``, the sample rotated into the base
   frame, ``measured_variance`` of the accelerometer and the gyro, the interval's
   ``switching`` and ``process_noise`` (an IMU's stamps jitter: every interval is new), then
-  ``imu_step``: one call
-  per IMU sample (with numpy's Python around the kernels, gravity, the noise and the
-  rotations cost about what the kernels do: ~30 µs of ~150 µs a sample in the monitor).
+  ``imu_step``: one call per IMU sample (before, in Python around the kernels, these cost
+  about a third of an IMU sample: ``bench/platform_filter.py``, 117 → 83 µs, and with
+  jittered stamps 153 → 87 µs).
 
 Both are plain IEEE 754 floating point (no fast-math); they differ in the order of their
 sums, so they agree to rounding, not to the bit (``test/test_imm_kernels.py`` checks each
@@ -742,6 +744,8 @@ def _rotate(vector: np.ndarray, angle: np.ndarray) -> np.ndarray:
     theta = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
     if theta < 1e-12:                      # v + angle × v
         cos, sin, along = 1.0, 1.0, 0.0
+    elif not theta < math.inf:             # an overflowed rate: NaN, as the loops' (not raised)
+        return np.full(3, math.nan)
     else:
         a0, a1, a2 = a0 / theta, a1 / theta, a2 / theta
         cos, sin = math.cos(theta), math.sin(theta)
@@ -762,7 +766,8 @@ def _measured_variance_numpy(sample, last, counts, level, sheet, groups, window)
         size = channel_groups[-1] + 1
         sums, widths = [0.0] * size, [0] * size
         for u, b, a, group in zip(sample.tolist(), latest, before, channel_groups):
-            sums[group] += (u - 2.0 * b + a) ** 2
+            d = u - 2.0 * b + a
+            sums[group] += d * d           # (inf beyond the range, as the loops', not raised)
             widths[group] += 1
         shown = [total / (6.0 * width) for total, width in zip(sums, widths)]
         count = int(counts[1]) + 1        # the mean of the first ``window``, then exponential
@@ -908,9 +913,15 @@ def _warm_up(kernels: Backend) -> None:
                        True)
     kernels.imu_step(xs, ps, mu, np.full((2, 2), 0.5), 0.01, ps, h, ones, ones, ones, 4.0, h,
                      ones, ones, ones, ones, 4.0, 3, True)
-    groups = np.zeros((2, 3), dtype=np.int64)
-    kernels.imu_sample(xs, ps, mu, 0.01, np.ones(2), ps, np.zeros((n, n), dtype=np.int64),
-                       ones, ones, 0.5, 0.01,
-                       np.eye(3), ones, ones, True, ones, h, h, np.zeros((2, 2, 3)),
-                       np.zeros((2, 2), dtype=np.int64), np.zeros((2, 3)),
-                       np.ones((2, 3, 3)), groups, 10, 8, 4.0, 3)
+    # the IMU's steps with the arrays ``base_motion`` passes (C-ordered float64, int64
+    # indices, the noise's state as slices of its stacks): nothing is compiled at a sample
+    power = np.zeros((n, n), dtype=np.int64)
+    last, counts = np.zeros((2, 2, 3)), np.zeros((2, 2), dtype=np.int64)
+    levels, sheet, groups = np.zeros((2, 3)), np.ones((2, 3, 3)), np.zeros((2, 3), dtype=np.int64)
+    kernels.switching(0.01, np.ones(2), 2)
+    kernels.process_noise(0.01, ps, power)
+    kernels.gravity(ones, ones, 0.5, 0.01, np.eye(3), ones, True, xs, mu)
+    kernels.measured_variance(ones, last[0], counts[0], levels[0], sheet[0], groups[0], 10)
+    kernels.imu_sample(xs, ps, mu, 0.01, np.ones(2), ps, power, ones, ones, 0.5, 0.01,
+                       np.eye(3), ones, ones, True, ones, h, h, last, counts, levels, sheet,
+                       groups, 10, 8, 4.0, 3)
