@@ -299,8 +299,8 @@ def test_imu_sample_is_gravity_and_measured_noise_then_imu_step(kernels, has_gyr
                                 rotation @ gyro, gyro_r, sheet[1, 2], 4.0 if has_gyro else 0.0,
                                 _accelerometer_h(position), rotation @ force + g, position,
                                 accel_r, sheet[0, 2], 4.0, 3, True)
-    assert len(got) == 8
-    for a, b in zip(got, expected + (g, expected[5] @ expected[3])):
+    assert len(got) == 7
+    for a, b in zip(got, expected + (g,)):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
     for a, b in zip(state, (last, counts, level)):          # the noise's state moved alike
         np.testing.assert_allclose(a, b, rtol=1e-13)

@@ -445,9 +445,6 @@ class _Modes:
             ROBUST_ITERATIONS)
         self._prior = step[:3]
         self._set(*step[3:6])
-        x = step[7].reshape(6, _ROWS).T           # the combined estimate, made by the kernel
-        x.flags.writeable = False
-        self._x, self._x_of = x, (self.xs, self.mu)
         return step[6]
 
     def _set(self, xs: np.ndarray, ps: np.ndarray, mu: np.ndarray) -> None:

@@ -497,9 +497,8 @@ def _measured_variance_loops(sample, last, counts, level, sheet, groups,
 
 
 def _imu_sample_loops(xs, ps, mu, t, rates, q_factor, q_power, gravity, observed, blend,
-                      gravity_dt,
-                      rotation, position, gyro, has_gyro, force, gyro_h, accel_h, last, counts,
-                      level, sheet, groups, window, known, dof,
+                      gravity_dt, rotation, position, gyro, has_gyro, force, gyro_h, accel_h,
+                      last, counts, level, sheet, groups, window, known, dof,
                       iterations):  # pragma: no cover - compiled
     """
     Return one raw IMU sample's filter step: ``imu_step`` with its inputs made first.
@@ -517,8 +516,7 @@ def _imu_sample_loops(xs, ps, mu, t, rates, q_factor, q_power, gravity, observed
     Returns
     -------
     tuple
-        ``imu_step``'s six arrays, then g_B (3,) and the posterior's combined estimate Σ μ x
-        (n,).
+        ``imu_step``'s six arrays, then g_B (3,).
 
     """
     g = _gravity_loops(gravity, observed, blend, gravity_dt, rotation, gyro, has_gyro, xs,
@@ -546,12 +544,7 @@ def _imu_sample_loops(xs, ps, mu, t, rates, q_factor, q_power, gravity, observed
         xs, ps, mu, _switching_loops(t, rates, len(mu)), t,
         _process_noise_loops(t, q_factor, q_power), gyro_h, rate, gyro_r, sheet[1, 2], gyro_dof,
         accel_h, specific, position, accel_r, sheet[0, 2], accel_dof, iterations, True)
-    m, n = uxs.shape
-    combined = np.zeros(n)
-    for model in range(m):
-        for a in range(n):
-            combined[a] += umu[model] * uxs[model, a]
-    return pxs, pps, pmu, uxs, ups, umu, g, combined
+    return pxs, pps, pmu, uxs, ups, umu, g
 
 
 def _robust_variance_numpy(e2, a, gaussian, excess, dof, iterations):
@@ -789,9 +782,8 @@ def _measured_variance_numpy(sample, last, counts, level, sheet, groups, window)
 
 
 def _imu_sample_numpy(xs, ps, mu, t, rates, q_factor, q_power, gravity, observed, blend,
-                      gravity_dt,
-                      rotation, position, gyro, has_gyro, force, gyro_h, accel_h, last, counts,
-                      level, sheet, groups, window, known, dof, iterations):
+                      gravity_dt, rotation, position, gyro, has_gyro, force, gyro_h, accel_h,
+                      last, counts, level, sheet, groups, window, known, dof, iterations):
     """Return ``_imu_sample_loops``'s result, with numpy."""
     g = (_gravity_numpy(gravity, observed, blend, gravity_dt, rotation, gyro, has_gyro, xs, mu)
          if blend >= 0.0 else gravity.copy())
@@ -806,12 +798,10 @@ def _imu_sample_numpy(xs, ps, mu, t, rates, q_factor, q_power, gravity, observed
         gyro_dof = dof if known > 0 and counts[1, 1] >= known else 0.0
     else:
         rate, gyro_r, gyro_dof = _NONE, _NONE, 0.0
-    step = _imu_step_numpy(xs, ps, mu, _switching_numpy(t, rates, len(mu)), t,
+    return _imu_step_numpy(xs, ps, mu, _switching_numpy(t, rates, len(mu)), t,
                            _process_noise_numpy(t, q_factor, q_power), gyro_h, rate, gyro_r,
-                           sheet[1, 2],
-                           gyro_dof, accel_h, specific + g, position, accel_r, sheet[0, 2],
-                           accel_dof, iterations, True)
-    return step + (g, step[5] @ step[3])
+                           sheet[1, 2], gyro_dof, accel_h, specific + g, position, accel_r,
+                           sheet[0, 2], accel_dof, iterations, True) + (g,)
 
 
 _NONE = np.zeros(0)
