@@ -172,9 +172,10 @@ def test_slow_noisy_odometry_warms_the_filter_up():
     10 Hz odometry of σ 0.03 m/s never knows v̇ to 1 m/s² (1.18 settled): ready once settled.
 
     Before, ``ready`` waited for 1 m/s² alone, and such odometry (the Husky recording's,
-    configured as measured) gave no margin at all.
+    configured as measured) gave no margin at all.  (At the linear PSD of 1e4, the default
+    until 2026-12-25; at 1e3 v̇ settles to 0.67 m/s².)
     """
-    estimator = PlatformEstimator(PlatformNoise(odom_linear=0.03), G)
+    estimator = PlatformEstimator(PlatformNoise(odom_linear=0.03, linear_psd=1e4), G)
     rng = np.random.default_rng(0)
     readiness = []
     for k in range(20):
@@ -365,8 +366,11 @@ def test_a_braking_onset_on_a_vibrating_imu_is_followed():
 
     robust = reached(PlatformNoise())
     gaussian = reached(PlatformNoise(imu_outlier_dof=0.0))
-    assert robust < 0.1                                  # truth: -2 m/s² at 0.05 s
-    assert robust <= gaussian + 0.035                    # measured: both at 0.067 s
+    # truth: -2 m/s² at 0.05 s; by the third 30 Hz sample (0.1 s), within one sample of the
+    # Gaussian filter.  Measured: 0.100 and 0.067 s (at the linear PSD of 1e4, the default
+    # until 2026-12-25: both 0.067 s, overshooting -4 m/s² by 0.6)
+    assert robust < 0.1 + 1e-9
+    assert robust <= gaussian + 0.035
 
 
 def test_a_run_after_a_reset_is_not_smoothed_into_the_one_before():

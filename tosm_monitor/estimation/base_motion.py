@@ -81,6 +81,10 @@ class PlatformNoise:
         wheels cannot roll or pitch until it tips (or its suspension gives), so tilt is
         modelled much stiffer than yaw: gyro noise on ω_x, ω_y would otherwise read as
         angular accelerations about the tip-over axes, where the robot's inertia is largest.
+        ``linear_psd`` is 1e3, not 1e4 (until 2026-12-25): an accelerometer off the yaw axis
+        sees v̇_x and the yaw acceleration through its lever arm as one sum, and the agile
+        v_x model's broader prediction then lost a drive ramp's small change to the
+        yaw-manoeuvring model (README R9k, *Accuracy*).
     quiet_ratio
         The same while it cruises, as a fraction of the manoeuvring PSD [-].  With an IMU
         the filter runs every combination of cruising and manoeuvring mode groups and weighs
@@ -119,7 +123,7 @@ class PlatformNoise:
     odom_angular: float = 0.01
     accel: float = 0.02
     gyro: float = 0.002
-    linear_psd: float = 1e4
+    linear_psd: float = 1e3
     angular_psd: float = 3e3
     tilt_psd: float = 10.0
     gravity_time_constant: float = 0.5

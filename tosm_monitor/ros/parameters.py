@@ -146,7 +146,7 @@ PARAMETERS: Dict[str, ParameterSpec] = {
     'kalman.imu_gyro_noise': ParameterSpec(
         0.002, 'σ of one IMU angular-velocity sample [rad/s]', True, (1e-9, 100.0)),
     'kalman.platform_linear_psd': ParameterSpec(
-        1e4, "process noise of the platform's linear jerk rate while it manoeuvres [m²/s⁷]",
+        1e3, "process noise of the platform's linear jerk rate while it manoeuvres [m²/s⁷]",
         True, (1e-9, 1e15)),
     'kalman.platform_angular_psd': ParameterSpec(
         3e3, "process noise of the platform's yaw jerk rate while it manoeuvres [rad²/s⁷]",
