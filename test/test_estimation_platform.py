@@ -167,6 +167,64 @@ def test_an_imu_off_the_yaw_axis_sees_a_turn_through_its_lever_arm():
     assert np.mean(linear) < 0.16
 
 
+def _ramp(noise: PlatformNoise, seed: int, position=(0.0, 0.4, 0.3)) -> np.ndarray:
+    """
+    Drive straight: v̇_x up to 1.5 m/s² over 0.2 s from 1.0 s, back to 0 over 0.15 s from 1.8 s.
+
+    Quintic ramps; no rotation.  The IMU (200 Hz, σ 0.02 m/s² and 0.002 rad/s) at
+    ``position`` in B, odometry at 50 Hz (σ 0.005).  Rows (t, true v̇_x, estimated v̇_x,
+    estimated α_z) at every IMU sample once the filter is ready.
+    """
+    def step(s: float) -> float:
+        s = min(max(s, 0.0), 1.0)
+        return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+
+    rng = np.random.default_rng(seed)
+    estimator = PlatformEstimator(noise, G)
+    rows, speed = [], 0.0
+    for k in range(600):
+        ns = 10 ** 9 + k * 5_000_000
+        t = k * 0.005
+        accel = 1.5 * (step((t - 1.0) / 0.2) - step((t - 1.8) / 0.15))
+        if k % 4 == 0:
+            estimator.odometry(ns, np.array([speed, 0, 0, 0, 0, 0])
+                               + 0.005 * rng.normal(size=6))
+        estimator.imu(ns, EYE, np.array(position, dtype=float), G,
+                      0.002 * rng.normal(size=3),
+                      np.array([accel, 0.0, 0.0]) - G + 0.02 * rng.normal(size=3))
+        if estimator.ready:
+            estimate = estimator.state_at(ns)[1]
+            rows.append((t, accel, estimate[0], estimate[5]))
+        speed += accel * 0.005
+    return np.array(rows)
+
+
+def test_a_drive_ramp_seen_off_the_yaw_axis_is_not_read_as_yaw_acceleration():
+    """
+    The accelerometer 0.4 m off the yaw axis measures v̇_x − 0.4 ω̇_z as one sum.
+
+    At a ramp's start and end the model with the yaw manoeuvring took that sum's small
+    change when the v_x model was agile enough (linear PSD 1e4, the default until
+    2026-12-25) for its broader prediction to lose it: yaw acceleration where there is none,
+    v̇_x off by 0.4 times it, until the gyro's rates told them apart.  Over seeds 0-4, max
+    |α_z| over the ramps 0.12 against 0.23 rad/s² at 1e4, max |v̇_x error| 0.07 against 0.11
+    m/s².
+    """
+    def figures(noise: PlatformNoise) -> tuple:
+        yaw, linear = [], []
+        for seed in range(5):
+            rows = _ramp(noise, seed)
+            ramps = rows[(rows[:, 0] >= 0.95) & (rows[:, 0] < 2.2)]
+            yaw.append(np.abs(ramps[:, 3]).max())
+            linear.append(np.abs(ramps[:, 2] - ramps[:, 1]).max())
+        return float(np.mean(yaw)), float(np.mean(linear))
+
+    yaw, linear = figures(PlatformNoise())
+    agile_yaw, agile_linear = figures(PlatformNoise(linear_psd=1e4))
+    assert yaw < 0.16 and yaw < 0.7 * agile_yaw
+    assert linear < 0.09 and linear < 0.8 * agile_linear
+
+
 def test_slow_noisy_odometry_warms_the_filter_up():
     """
     10 Hz odometry of σ 0.03 m/s never knows v̇ to 1 m/s² (1.18 settled): ready once settled.
