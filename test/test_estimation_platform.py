@@ -225,6 +225,54 @@ def test_a_drive_ramp_seen_off_the_yaw_axis_is_not_read_as_yaw_acceleration():
     assert linear < 0.09 and linear < 0.8 * agile_linear
 
 
+def _braking_on_odometry(noise: PlatformNoise, imu_from: float = None) -> np.ndarray:
+    """
+    50 Hz odometry of a brake: from 1 m/s, -2 m/s² reached over 0.2 s (quintic) from 1.0 s.
+
+    With ``imu_from`` [s] a 200 Hz IMU (level, at B's origin) joins from then on.  Rows (t,
+    true v̇_x, estimated v̇_x) at every odometry sample once the filter is ready.
+    """
+    def accel(t: float) -> float:
+        s = min(max((t - 1.0) / 0.2, 0.0), 1.0)
+        return -2.0 * s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+
+    estimator = PlatformEstimator(noise, G)
+    rows, speed = [], 1.0
+    for k in range(400):                   # 2 s at 200 Hz, odometry every 4th step
+        ns = 10 ** 9 + k * 5_000_000
+        t = k * 0.005
+        if imu_from is not None and t >= imu_from:
+            estimator.imu(ns, EYE, ORIGIN, G, np.zeros(3), np.array([accel(t), 0, 0]) - G)
+        if k % 4 == 0:
+            estimator.odometry(ns, np.array([speed, 0, 0, 0, 0, 0]))
+            if estimator.ready:
+                rows.append((t, accel(t), estimator.state_at(ns)[1][0]))
+        speed += accel(t) * 0.005
+    return np.array(rows)
+
+
+def test_odometry_alone_weighs_the_platform_by_its_own_linear_psd():
+    """
+    Without an IMU the one model's linear PSD is ``linear_psd_without_imu`` (1e4).
+
+    From 50 Hz velocities alone, 1e3 (the IMU's models' PSD) lags a braking onset more:
+    measured, max |v̇_x error| 0.45 against 0.25 m/s².  Once the IMU joins, its models'
+    (the start they take from the odometry's model differs by its covariance: 3e-4 m/s²).
+    """
+    alone = _braking_on_odometry(PlatformNoise())
+    same = _braking_on_odometry(PlatformNoise(linear_psd=1e4, linear_psd_without_imu=1e4))
+    lower = _braking_on_odometry(PlatformNoise(linear_psd_without_imu=1e3))
+    np.testing.assert_allclose(alone, same, rtol=1e-12, atol=1e-12)
+    error = np.abs(alone[:, 2] - alone[:, 1]).max()
+    assert error < 0.7 * np.abs(lower[:, 2] - lower[:, 1]).max()
+    # from the IMU's first sample on, the models' PSDs: without_imu no longer matters there
+    late = [_braking_on_odometry(PlatformNoise(linear_psd_without_imu=psd), imu_from=0.5)
+            for psd in (1e4, 1e3)]
+    assert not np.allclose(late[0][:, 2], late[1][:, 2], rtol=0, atol=1e-9)
+    after = late[0][:, 0] > 0.6
+    np.testing.assert_allclose(late[0][after, 2], late[1][after, 2], rtol=0, atol=1e-3)
+
+
 def test_slow_noisy_odometry_warms_the_filter_up():
     """
     10 Hz odometry of σ 0.03 m/s never knows v̇ to 1 m/s² (1.18 settled): ready once settled.

@@ -48,7 +48,7 @@ from collections import deque
 from dataclasses import dataclass
 import math
 import statistics
-from typing import NamedTuple, Optional, Tuple
+from typing import Hashable, NamedTuple, Optional, Tuple
 
 import numpy as np
 
@@ -85,6 +85,12 @@ class PlatformNoise:
         sees v̇_x and the yaw acceleration through its lever arm as one sum, and the agile
         v_x model's broader prediction then lost a drive ramp's small change to the
         yaw-manoeuvring model (README R9k, *Accuracy*).
+    linear_psd_without_imu
+        ``linear_psd`` of the one model that runs while no IMU sample has come (odometry
+        alone) [m²/s⁷].  The PSD sets what the filter follows through its measurements: from
+        an accelerometer at 200 Hz, 1e3 still gives the acceleration ~24 Hz of bandwidth;
+        from 50 Hz velocities alone, 1e4 gives ~6.5 Hz, and 1e3 lagged every braking onset
+        (the sample bags' brakes: 8.8 → 13.9% of TOM_norm).
     quiet_ratio
         The same while it cruises, as a fraction of the manoeuvring PSD [-].  With an IMU
         the filter runs every combination of cruising and manoeuvring mode groups and weighs
@@ -124,6 +130,7 @@ class PlatformNoise:
     accel: float = 0.02
     gyro: float = 0.002
     linear_psd: float = 1e3
+    linear_psd_without_imu: float = 1e4
     angular_psd: float = 3e3
     tilt_psd: float = 10.0
     gravity_time_constant: float = 0.5
@@ -210,7 +217,7 @@ _UNUSED = np.eye(1)
 _CACHED = 64             # intervals kept in ``_Modes``' caches
 
 
-def _cache(cache: dict, key: float, value: np.ndarray) -> np.ndarray:
+def _cache(cache: dict, key: Hashable, value: np.ndarray) -> np.ndarray:
     """Keep ``value`` in ``cache`` under ``key`` (emptied when full); return it."""
     if len(cache) >= _CACHED:
         cache.clear()
@@ -258,20 +265,21 @@ class _Modes:
         group_psd = np.array([noise.linear_psd, noise.tilt_psd, noise.angular_psd])
         quiet = np.array([noise.quiet_ratio, 1.0])
         self.psd = quiet[_MANOEUVRING[:, _MODE_GROUP_OF]] * group_psd[_GROUP_OF]   # (8, 6)
+        # the one model of odometry alone (before ``unpin``): all-manoeuvring, its own linear PSD
+        self._psd_alone = self.psd[_ALL_MANOEUVRING:_ALL_MANOEUVRING + 1].copy()
+        self._psd_alone[0, _GROUP_OF == 0] = noise.linear_psd_without_imu
         self.bias_prior = np.array([noise.bias_prior] * 3 + [noise.gyro_bias_prior] * 3)
         walk = np.array([noise.bias_walk] * 3 + [noise.gyro_bias_walk] * 3)
         # Q(t) = factor · t^power per model, block-diagonal; the biases' random walk: walk · t
         power = np.zeros((_ROWS, _ROWS))
         power[:3, :3] = _Q_POWER
         power[3, 3] = 1.0
-        self._q_factor = np.zeros((_MODELS, _SIZE, _SIZE))
         self._q_power = np.zeros((_SIZE, _SIZE), dtype=np.int64)
         for c in range(6):
             block = slice(_ROWS * c, _ROWS * (c + 1))
-            self._q_factor[:, block, block][:, :3, :3] = (self.psd[:, c, None, None]
-                                                          * _Q_FACTOR)
-            self._q_factor[:, block, block][:, 3, 3] = walk[c]
             self._q_power[block, block] = power
+        self._q_factor = self._q_factors(self.psd, walk)
+        self._q_alone = self._q_factors(self._psd_alone, walk)
         self._rates = np.array([1.0 / noise.quiet_time, 1.0 / noise.manoeuvre_time])
         self.xs = np.zeros((1, _SIZE))
         self.ps = self._p0(np.full(6, 1e2))[None]
@@ -284,6 +292,16 @@ class _Modes:
         self._x: Optional[np.ndarray] = None   # the combined estimate (``x``), once asked,
         self._x_of: tuple = ()                   # of these xs and mu
         self.started = False
+
+    @staticmethod
+    def _q_factors(psd: np.ndarray, walk: np.ndarray) -> np.ndarray:
+        """Return Q(t)'s factors (M, 24, 24) of models of PSDs ``psd`` (M, 6), biases' ``walk``."""
+        factor = np.zeros((len(psd), _SIZE, _SIZE))
+        for c in range(6):
+            block = slice(_ROWS * c, _ROWS * (c + 1))
+            factor[:, block, block][:, :3, :3] = psd[:, c, None, None] * _Q_FACTOR
+            factor[:, block, block][:, 3, 3] = walk[c]
+        return factor
 
     @property
     def pinned(self) -> bool:
@@ -342,7 +360,7 @@ class _Modes:
     @property
     def effective_psd(self) -> np.ndarray:
         """Return the models' process noise weighed by their probabilities, per component."""
-        return self.mu @ self.psd[self.active]
+        return self.mu @ (self._psd_alone if self.pinned else self.psd)
 
     def unpin(self) -> None:
         """Let the cruising models take part (from a sample that sees accelerations)."""
@@ -382,12 +400,13 @@ class _Modes:
         self._prior = (self.xs, self.ps, self.mu)
 
     def _process_noise(self, t: float) -> np.ndarray:
-        """Return Q(t) of the active models (M, 24, 24), cached by ``t``."""
-        q = self._noises.get(t)
+        """Return Q(t) of the active models (M, 24, 24), cached by ``t`` (and ``pinned``)."""
+        key = (t, self.pinned)
+        q = self._noises.get(key)
         if q is None:
-            q = _cache(self._noises, t,
-                       self._kernels.process_noise(t, self._q_factor, self._q_power))
-        return q[self.active]
+            q = _cache(self._noises, key, self._kernels.process_noise(
+                t, self._q_alone if self.pinned else self._q_factor, self._q_power))
+        return q
 
     def start(self, twist: np.ndarray, variance: np.ndarray) -> None:
         """Start at the first odometry sample: ν = ``twist``, its variance per component."""

@@ -148,6 +148,9 @@ PARAMETERS: Dict[str, ParameterSpec] = {
     'kalman.platform_linear_psd': ParameterSpec(
         1e3, "process noise of the platform's linear jerk rate while it manoeuvres [m²/s⁷]",
         True, (1e-9, 1e15)),
+    'kalman.platform_linear_psd_without_imu': ParameterSpec(
+        1e4, 'the same while no IMU is fused (odometry alone): from 10-50 Hz velocities the '
+        'filter needs more of it to follow a braking onset [m²/s⁷]', True, (1e-9, 1e15)),
     'kalman.platform_angular_psd': ParameterSpec(
         3e3, "process noise of the platform's yaw jerk rate while it manoeuvres [rad²/s⁷]",
         True, (1e-9, 1e15)),
@@ -548,6 +551,7 @@ def monitor_settings(values: Mapping[str, Any], base_frame: str, warn: float,
             odom_angular=float(v['kalman.odom_angular_noise']),
             accel=float(v['kalman.imu_accel_noise']), gyro=float(v['kalman.imu_gyro_noise']),
             linear_psd=float(v['kalman.platform_linear_psd']),
+            linear_psd_without_imu=float(v['kalman.platform_linear_psd_without_imu']),
             angular_psd=float(v['kalman.platform_angular_psd']),
             tilt_psd=float(v['kalman.platform_tilt_psd']),
             quiet_ratio=float(v['kalman.platform_quiet_ratio']),
