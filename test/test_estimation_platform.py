@@ -273,15 +273,60 @@ def test_odometry_alone_weighs_the_platform_by_its_own_linear_psd():
     np.testing.assert_allclose(late[0][after, 2], late[1][after, 2], rtol=0, atol=1e-3)
 
 
+def test_an_interval_seen_before_and_after_the_first_imu_sample_takes_each_its_noise():
+    """
+    Q(t) is cached by the interval and by whether the one model of odometry alone runs.
+
+    Odometry 2 ms before the first IMU sample and then 2 ms after every fourth: the 2 ms
+    interval recurs once the eight models run.  By the interval alone the one model's Q
+    (1, 24, 24) was reused for the eight (numpy spreads it over them: v̇ off by 0.11 m/s²;
+    the compiled loops read past it).  Equal to a filter that makes every Q afresh.
+    """
+    def run(afresh: bool) -> np.ndarray:
+        rng = np.random.default_rng(0)
+        estimator = PlatformEstimator(PlatformNoise(), G)
+        rows = []
+        for k in range(200):
+            ns = 10 ** 9 + k * 5_000_000
+            if afresh:
+                estimator._state._noises.clear()
+            if k == 0:
+                estimator.odometry(ns - 2_000_000, np.array([1.0, 0, 0, 0, 0, 0]))
+            estimator.imu(ns, EYE, np.array([0.0, 0.4, 0.3]), G, 0.002 * rng.normal(size=3),
+                          -G + 0.02 * rng.normal(size=3))
+            if k % 4 == 0:
+                if afresh:
+                    estimator._state._noises.clear()
+                estimator.odometry(ns + 2_000_000, np.array([1.0, 0, 0, 0, 0, 0])
+                                   + 0.005 * rng.normal(size=6))
+                rows.append(estimator.state_at(ns + 2_000_000)[1].copy())
+        return np.array(rows)
+
+    np.testing.assert_allclose(run(False), run(True), rtol=0, atol=1e-12)
+
+
+def test_the_smoother_interpolates_odometry_alone_with_its_own_psd():
+    """The snapshots' process noise (the smoother's) is the one model's until the IMU joins."""
+    estimator = PlatformEstimator(PlatformNoise(), G)
+    for k in range(10):
+        estimator.odometry(10 ** 9 + k * 20_000_000, np.array([1.0, 0, 0, 0, 0, 0]))
+    psd = estimator.snapshot(True)[132:]
+    assert psd[:3].tolist() == [1e4] * 3                 # linear_psd_without_imu
+    estimator.imu(10 ** 9 + 200_000_000, EYE, ORIGIN, G, np.zeros(3), -G)
+    estimator.imu(10 ** 9 + 205_000_000, EYE, ORIGIN, G, np.zeros(3), -G)
+    assert estimator.snapshot(True)[132:135].max() <= 1e3   # the models' mixture of 1e3, 1
+
+
 def test_slow_noisy_odometry_warms_the_filter_up():
     """
     10 Hz odometry of σ 0.03 m/s never knows v̇ to 1 m/s² (1.18 settled): ready once settled.
 
     Before, ``ready`` waited for 1 m/s² alone, and such odometry (the Husky recording's,
-    configured as measured) gave no margin at all.  (At the linear PSD of 1e4, the default
-    until 2026-12-25; at 1e3 v̇ settles to 0.67 m/s².)
+    configured as measured) gave no margin at all.  (At odometry's linear PSD of 1e4, its
+    default; at 1e3 v̇ settles to 0.67 m/s².)
     """
-    estimator = PlatformEstimator(PlatformNoise(odom_linear=0.03, linear_psd=1e4), G)
+    estimator = PlatformEstimator(PlatformNoise(odom_linear=0.03, linear_psd_without_imu=1e4),
+                                  G)
     rng = np.random.default_rng(0)
     readiness = []
     for k in range(20):

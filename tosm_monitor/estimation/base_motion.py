@@ -81,10 +81,10 @@ class PlatformNoise:
         wheels cannot roll or pitch until it tips (or its suspension gives), so tilt is
         modelled much stiffer than yaw: gyro noise on ω_x, ω_y would otherwise read as
         angular accelerations about the tip-over axes, where the robot's inertia is largest.
-        ``linear_psd`` is 1e3, not 1e4 (until 2026-12-25): an accelerometer off the yaw axis
-        sees v̇_x and the yaw acceleration through its lever arm as one sum, and the agile
-        v_x model's broader prediction then lost a drive ramp's small change to the
-        yaw-manoeuvring model (README R9k, *Accuracy*).
+        With an IMU (the eight models).  ``linear_psd`` defaults to 1e3 (1e4 until
+        2026-12-25): an accelerometer off the yaw axis sees v̇_x and the yaw acceleration
+        through its lever arm as one sum, and at 1e4 the v_x model's broader prediction lost
+        a drive ramp's small change to the yaw-manoeuvring model (README R9k, *Accuracy*).
     linear_psd_without_imu
         ``linear_psd`` of the one model that runs while no IMU sample has come (odometry
         alone) [m²/s⁷].  The PSD sets what the filter follows through its measurements: from
@@ -248,14 +248,16 @@ class _Modes:
     arm (measured: realistic max 4.5% instead of 2.6% of TOM_norm on the reference base).  An
     omnidirectional base's v_y manoeuvres: its roll and pitch then share that agility.
 
-    ``xs`` (M, 24) and ``ps`` (M, 24, 24) are the active models' states and covariances
-    (``active``: their indices), ``x`` (4, 6) the combined estimate by row and component,
-    ``p`` (6, 4, 4) each component's block of its covariance and ``prior`` the same before
-    the latest sample.  Until ``unpin`` (the first IMU sample) the all-manoeuvring model
-    alone runs (M = 1): odometry's velocities at 10-50 Hz, with their noise, hardly tell the
-    models apart (a braking onset's lag in acceleration shows as millimetres per second), so
-    a cruising model's narrower prediction would win and lag every manoeuvre; the IMU's
-    accelerometer and gyro see the difference within samples.
+    ``xs`` (M, 24) and ``ps`` (M, 24, 24) are the running models' states and covariances,
+    ``x`` (4, 6) the combined estimate by row and component, ``p`` (6, 4, 4) each
+    component's block of its covariance and ``prior`` the same before the latest sample.
+    Until ``unpin`` (the first IMU sample) the all-manoeuvring model alone runs (M = 1):
+    odometry's velocities at 10-50 Hz, with their noise, hardly tell the models apart (a
+    braking onset's lag in acceleration shows as millimetres per second), so a cruising
+    model's narrower prediction would win and lag every manoeuvre; the IMU's accelerometer
+    and gyro see the difference within samples.  That one model has its own linear PSD
+    (``PlatformNoise.linear_psd_without_imu``): velocities alone need more of it to follow
+    a braking onset.
     The arithmetic, for all models at once, is ``kernels`` (``imm_kernels``: compiled or
     numpy; no maintained library offers an IMM over stacked models).
     """
@@ -307,11 +309,6 @@ class _Modes:
     def pinned(self) -> bool:
         """Return True while the all-manoeuvring model alone runs (before ``unpin``)."""
         return len(self.mu) == 1
-
-    @property
-    def active(self) -> slice:
-        """Return the indices of the models that run (all once unpinned)."""
-        return slice(_ALL_MANOEUVRING if self.pinned else 0, _MODELS)
 
     def _p0(self, sigma: np.ndarray) -> np.ndarray:
         """Return the covariance (24, 24) of a start: ν to ``sigma``, the rest unknown."""

@@ -146,7 +146,8 @@ PARAMETERS: Dict[str, ParameterSpec] = {
     'kalman.imu_gyro_noise': ParameterSpec(
         0.002, 'σ of one IMU angular-velocity sample [rad/s]', True, (1e-9, 100.0)),
     'kalman.platform_linear_psd': ParameterSpec(
-        1e3, "process noise of the platform's linear jerk rate while it manoeuvres [m²/s⁷]",
+        1e3, "process noise of the platform's linear jerk rate while it manoeuvres, with an IMU "
+        '[m²/s⁷]',
         True, (1e-9, 1e15)),
     'kalman.platform_linear_psd_without_imu': ParameterSpec(
         1e4, 'the same while no IMU is fused (odometry alone): from 10-50 Hz velocities the '
