@@ -6,7 +6,8 @@ braking, braking until a wheel lifts, an 8° slope), seen through noise-free and
 sensors (seed 1: another draw than ``bench/accuracy.py``'s), scored as the bench scores
 them.  The issue's targets are the bench's to report (max ≤ 1% / 3%, p99 ≤ 0.5% / 1.5%);
 these bounds are what the estimator has been measured to keep with room (the worst over
-seeds 0–2: noise-free max 1.97%, p99 0.48%; realistic max 8.1%, p99 2.9%), so that a change
+seeds 0–2: noise-free max 1.93%, p99 0.51%; realistic max 9.1%, p99 2.7%, all on TIAGo++'s
+tip; 2026-12-25, the linear PSD 1e3), so that a change
 that makes it clearly worse fails here, on any CPU.  Never a time.
 """
 
