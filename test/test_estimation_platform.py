@@ -311,7 +311,7 @@ def test_the_smoother_interpolates_odometry_alone_with_its_own_psd():
     for k in range(10):
         estimator.odometry(10 ** 9 + k * 20_000_000, np.array([1.0, 0, 0, 0, 0, 0]))
     psd = estimator.snapshot(True)[132:]
-    assert psd[:3].tolist() == [1e4] * 3                 # linear_psd_without_imu
+    assert psd[:3] == pytest.approx([1e4] * 3, rel=1e-12)   # linear_psd_without_imu
     estimator.imu(10 ** 9 + 200_000_000, EYE, ORIGIN, G, np.zeros(3), -G)
     estimator.imu(10 ** 9 + 205_000_000, EYE, ORIGIN, G, np.zeros(3), -G)
     assert estimator.snapshot(True)[132:135].max() <= 1e3   # the models' mixture of 1e3, 1

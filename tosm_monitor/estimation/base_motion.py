@@ -188,6 +188,22 @@ _MANOEUVRING = np.array([[(m >> (_MODE_GROUPS - 1 - g)) & 1 for g in range(_MODE
                          for m in range(_MODELS)])
 
 
+def _q_powers() -> np.ndarray:
+    """
+    Return the exponents of t in Q(t) = factor · t^power (24, 24), block-diagonal.
+
+    Per component the constant-jerk model's over [ν, ν̇, ν̈] and the bias's random walk (t¹);
+    0 off the blocks (where every factor is 0).
+    """
+    block = np.zeros((_ROWS, _ROWS), dtype=np.int64)
+    block[:3, :3] = _Q_POWER
+    block[3, 3] = 1
+    return np.kron(np.eye(6, dtype=np.int64), block)
+
+
+_Q_POWERS = _q_powers()
+
+
 def _measurement_matrix(pairs) -> np.ndarray:
     """Return H (k, 24) of k measured sums, each a list of (component, row, coefficient)."""
     h = np.zeros((len(pairs), _SIZE))
@@ -272,14 +288,8 @@ class _Modes:
         self._psd_alone[0, _GROUP_OF == 0] = noise.linear_psd_without_imu
         self.bias_prior = np.array([noise.bias_prior] * 3 + [noise.gyro_bias_prior] * 3)
         walk = np.array([noise.bias_walk] * 3 + [noise.gyro_bias_walk] * 3)
-        # Q(t) = factor · t^power per model, block-diagonal; the biases' random walk: walk · t
-        power = np.zeros((_ROWS, _ROWS))
-        power[:3, :3] = _Q_POWER
-        power[3, 3] = 1.0
-        self._q_power = np.zeros((_SIZE, _SIZE), dtype=np.int64)
-        for c in range(6):
-            block = slice(_ROWS * c, _ROWS * (c + 1))
-            self._q_power[block, block] = power
+        # Q(t) = factor · t^power per model (``_Q_POWERS``); the biases' random walk: walk · t
+        self._q_power = _Q_POWERS
         self._q_factor = self._q_factors(self.psd, walk)
         self._q_alone = self._q_factors(self._psd_alone, walk)
         self._rates = np.array([1.0 / noise.quiet_time, 1.0 / noise.manoeuvre_time])
@@ -397,7 +407,7 @@ class _Modes:
         self._prior = (self.xs, self.ps, self.mu)
 
     def _process_noise(self, t: float) -> np.ndarray:
-        """Return Q(t) of the active models (M, 24, 24), cached by ``t`` (and ``pinned``)."""
+        """Return Q(t) of the running models (M, 24, 24), cached by ``t`` and ``pinned``."""
         key = (t, self.pinned)
         q = self._noises.get(key)
         if q is None:

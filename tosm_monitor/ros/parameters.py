@@ -150,8 +150,9 @@ PARAMETERS: Dict[str, ParameterSpec] = {
         '[m²/s⁷]',
         True, (1e-9, 1e15)),
     'kalman.platform_linear_psd_without_imu': ParameterSpec(
-        1e4, 'the same while no IMU is fused (odometry alone): from 10-50 Hz velocities the '
-        'filter needs more of it to follow a braking onset [m²/s⁷]', True, (1e-9, 1e15)),
+        1e4, "process noise of the platform's linear jerk rate while no IMU is fused (odometry "
+        'alone): from 10-50 Hz velocities the filter needs more of it to follow a braking '
+        'onset [m²/s⁷]', True, (1e-9, 1e15)),
     'kalman.platform_angular_psd': ParameterSpec(
         3e3, "process noise of the platform's yaw jerk rate while it manoeuvres [rad²/s⁷]",
         True, (1e-9, 1e15)),
