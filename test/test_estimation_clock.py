@@ -204,3 +204,85 @@ def test_the_smoother_gives_its_rows_in_parts_as_in_one_call():
                                    rtol=0, atol=1e-9, err_msg=name)
     with pytest.raises(RuntimeError, match='smoothed or filtered'):
         whole.recorded()
+
+
+def _irregular_stream(seed: int, samples: int = 7000):
+    """
+    Return ``_stream``'s samples with what a run must carry through as sample by sample.
+
+    A pause of 12.5 periods (the clock resyncs), the rate halved for a while (the gains
+    of another interval), and from sample 3000 on the positions of joints 0-5 noisier by 8
+    encoder steps for 600 samples (their class's measured noise rises and falls again: gains
+    retuned while residuals are sparse).
+    """
+    rng = np.random.default_rng(seed)
+    out, shift = [], 0
+    for k, (ns, q, dq, _) in enumerate(_stream(seed % 2 == 1, seed, samples)):
+        if k == 1500:
+            shift += round(12.5 * PERIOD * 1e9)
+        if 4000 <= k < 4600 and k % 2:
+            continue                                  # 250 Hz for a while
+        if 3000 <= k < 3600:
+            q = q.copy()
+            q[:6] += 8 * STEP * rng.normal(size=6)
+        out.append((ns + shift, q, dq))
+    return out
+
+
+@pytest.mark.parametrize('seed, measured, clock', [
+    (7, True, 'estimated'), (8, False, 'estimated'), (9, True, 'stamps'),
+    (10, False, 'estimated')])
+def test_a_run_recorded_at_once_is_recorded_sample_by_sample(seed, measured, clock):
+    """
+    ``record_run`` (the replay's runs) gives ``record``'s rows, sample for sample.
+
+    Two noise classes (gains per class) configured coarser than the encoders (their
+    measured noise retunes the gains), the noise measured (window 20) and remeasured within
+    runs, the clock learning, regular, resynced, and the timing test
+    deciding while runs go on; runs of random length, each taken whole where ``continues``
+    allows it.  The clock, the noise, the gain keys, intervals and every estimate agree.
+    """
+    noises = [JointNoise(32 * STEP, 0.01, 1e4)] * 6 + [JointNoise(16 * STEP, 0.02, 1e4)] * 6
+
+    def estimator():
+        return KalmanJointEstimator(noises, clock=clock, noise_window=20)
+    single, runs = estimator(), estimator()
+    stream = _irregular_stream(seed)
+    for ns, q, dq in stream:
+        single.record(ns, q, dq if measured else None)
+    rng = np.random.default_rng(seed)
+    taken, retuned, resynced, k = 0, 0, 0, 0
+    while k < len(stream):
+        part = stream[k:k + int(rng.integers(1, 400))]
+        k += len(part)
+        ts = [ns for ns, _, _ in part]
+        q = np.array([row for _, row, _ in part])
+        dq = np.array([row for _, _, row in part]) if measured else None
+        if len(part) > 1 and runs.continues(ts, measured):
+            steps, resyncs = list(runs.position_noise.steps), runs.clock.resyncs
+            runs.record_run(ts, q, dq)
+            taken += 1
+            retuned += runs.position_noise.steps != steps
+            resynced += runs.clock.resyncs != resyncs
+        else:
+            for ns, row, velocities in part:
+                runs.record(ns, row, velocities if measured else None)
+    assert taken > 10 and retuned >= 1 and resynced >= 1, (taken, retuned, resynced)
+    assert runs._rec_keys == single._rec_keys
+    np.testing.assert_allclose(runs._rec_interval, single._rec_interval, rtol=1e-12, atol=0)
+    assert runs._rec_counted == single._rec_counted
+    assert runs._rec_ready == single._rec_ready
+    for name in ('regular', 'resyncs', 'stamp_time', 'clock_time', 'period'):
+        assert getattr(runs.clock, name) == pytest.approx(getattr(single.clock, name),
+                                                          rel=1e-12), name
+    if clock == 'estimated':
+        assert runs._timing.prefer_stamps == single._timing.prefer_stamps
+        assert runs._timing.decided == single._timing.decided
+    assert runs.position_noise.steps == single.position_noise.steps
+    np.testing.assert_allclose(runs.position_noise.measured, single.position_noise.measured,
+                               rtol=1e-12)
+    for got, expected in zip(runs.recorded(), single.recorded()):
+        np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(runs.recorded_jerk, single.recorded_jerk, rtol=1e-12,
+                               atol=1e-9)
+    assert runs.velocity_rejections == single.velocity_rejections

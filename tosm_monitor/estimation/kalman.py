@@ -106,6 +106,41 @@ class JointNoise:
         return self.resolution / math.sqrt(12.0)
 
 
+def _visible(period: Optional[float], c0: float) -> bool:
+    """Return True if deviations of variance ``c0`` [s²] show jitter of a ``period`` [s] clock."""
+    return period is not None and c0 > (JITTER_VISIBLE * period) ** 2
+
+
+def _learning(samples: int, alpha: float, period: Optional[float], c0: float) -> bool:
+    """Return True while a clock of gain ``alpha`` learns (``SampleClock.learning``)."""
+    return samples < CLOCK_WINDOW and alpha < 1.0 and _visible(period, c0)
+
+
+def _judged(d: float, samples: int, c0: float, c1: float, last_d: Optional[float],
+            regular: bool, alpha: float, period: Optional[float]) -> tuple:
+    """
+    Return ``SampleClock``'s interval statistics after an interval deviation ``d`` [s].
+
+    (samples, c0, c1, last d, regular) from those before it, with the clock's α and period
+    [s]: c0, c1 the deviations' variance and lag-1 covariance, averaged over up to
+    ``CLOCK_WINDOW`` intervals; ``regular`` decided by ρ = c1 / c0 and ``JITTER_VISIBLE``.
+    """
+    w = 1.0 / min(samples + 1, CLOCK_WINDOW)
+    c0 += w * (d * d - c0)
+    if last_d is not None:
+        c1 += w * (d * last_d - c1)
+    samples += 1
+    if samples < CLOCK_WINDOW or alpha >= 1.0:
+        return samples, c0, c1, d, regular
+    rho = c1 / c0 if c0 > 0.0 else 0.0
+    visible = _visible(period, c0)
+    if regular and (rho > REGULAR_RHO[1] or not visible):
+        regular = False
+    elif not regular and rho < REGULAR_RHO[0] and visible:
+        regular = True
+    return samples, c0, c1, d, regular
+
+
 class SampleClock:
     """
     The sampling instants behind the stamps of one stream (see the module docstring).
@@ -163,7 +198,7 @@ class SampleClock:
 
         Stamps more exact than that (a clock's own, rounded to nanoseconds) need no clock.
         """
-        return self.period is not None and self._c0 > (JITTER_VISIBLE * self.period) ** 2
+        return _visible(self.period, self._c0)
 
     @property
     def learning(self) -> bool:
@@ -172,28 +207,12 @@ class SampleClock:
 
         That is: fewer than ``CLOCK_WINDOW`` intervals judged, and their jitter visible.
         """
-        return self._samples < CLOCK_WINDOW and self.alpha < 1.0 and self.jitter_visible
+        return _learning(self._samples, self.alpha, self.period, self._c0)
 
     @property
     def autocorrelation(self) -> float:
         """Return ρ, the lag-1 autocorrelation of the interval deviations [-]."""
         return self._c1 / self._c0 if self._c0 > 0.0 else 0.0
-
-    def _judge(self, d: float) -> None:
-        """Add an interval deviation ``d`` [s] to the statistics; decide ``regular``."""
-        w = 1.0 / min(self._samples + 1, CLOCK_WINDOW)
-        self._c0 += w * (d * d - self._c0)
-        if self._last_d is not None:
-            self._c1 += w * (d * self._last_d - self._c1)
-        self._last_d = d
-        self._samples += 1
-        if self._samples < CLOCK_WINDOW or self.alpha >= 1.0:
-            return
-        rho = self.autocorrelation
-        if self.regular and (rho > REGULAR_RHO[1] or not self.jitter_visible):
-            self.regular = False
-        elif not self.regular and rho < REGULAR_RHO[0] and self.jitter_visible:
-            self.regular = True
 
     def update(self, ns: int, prefer_stamps: bool = False) -> Tuple[float, float]:
         """
@@ -202,47 +221,95 @@ class SampleClock:
         Times are seconds from the run's first stamp; the first interval is 0.
         ``prefer_stamps``: return the stamp's time even while ``regular``.
         """
-        if self._origin is None:
-            self._origin = ns
-            return 0.0, 0.0
-        stamp = (ns - self._origin) * 1e-9
-        previous, last_stamp = self._t, self.stamp_time
-        self.stamp_time = stamp
-        if self.period is None:
-            self.period = self._mean = stamp - last_stamp
-            self._t = self.clock_time = stamp
-            return stamp, stamp - previous
-        periods = max(1.0, round((stamp - self.clock_time) / self.period))
-        predicted = self.clock_time + periods * self.period
-        residual = stamp - predicted
-        if abs(residual) > RESYNC * self.period:       # a rate change, a pause: start over
-            self.resyncs += 1
-            if periods == 1.0:
-                self.period = stamp - last_stamp
-            self.clock_time = stamp
-            self._t = max(stamp, previous + 1e-9)
-            self._on_clock = False
-            return self._t, self._t - previous
-        raw = (stamp - last_stamp) / periods
-        self._judge(raw - self._mean)
-        self._mean += (raw - self._mean) / min(self._samples, CLOCK_WINDOW)
-        if self._samples < CLOCK_WINDOW:
-            self.period = self._mean             # until the tracker has a good start
-            self.clock_time = stamp
-        else:
-            self.clock_time = predicted + self.alpha * residual
-            self.period += self.beta * residual / periods
-        on_clock = self.regular and not prefer_stamps
-        if on_clock and self._on_clock:
-            # On the clock: the interval is the period; the phase correction α r moves the
-            # clock's time but is not read as motion (it is the stamps' noise, filtered).
-            interval = periods * self.period
-            self._t = self.clock_time
-        else:
-            self._t = max(self.clock_time if on_clock else stamp, previous + 1e-9)
-            interval = self._t - previous
-        self._on_clock = on_clock
-        return self._t, interval
+        times: List[float] = []
+        intervals: List[float] = []
+        self.run((ns,), 0, prefer_stamps, False, times, intervals, [])
+        return times[0], intervals[0]
+
+    def run(self, stamps: Sequence[int], start: int, prefer_stamps: bool, watch: bool,
+            times: List[float], intervals: List[float], learning: List[bool]) -> int:
+        """
+        ``update`` by ``stamps[start:]`` [ns] in turn; return the index after the last taken.
+
+        Appends each sample's time and interval [s] (``update``'s) and whether the clock
+        still learns after it (``learning``).  ``watch``: stop after the first sample after
+        which the intervals look regular or the clock learns (the samples ``TimingTest``
+        takes, which may change ``prefer_stamps`` for the next).  The one implementation of
+        the clock (``update`` is a run of one): a run's samples in one loop over local
+        variables (the replay's runs of joint states: ~4× less per sample than ``update``
+        one by one).
+        """
+        alpha, beta, window = self.alpha, self.beta, CLOCK_WINDOW
+        origin, t, stamp_time, clock_time = self._origin, self._t, self.stamp_time, self.clock_time
+        period, mean, on_clock_before = self.period, self._mean, self._on_clock
+        samples, c0, c1, last_d, regular = (self._samples, self._c0, self._c1, self._last_d,
+                                            self.regular)
+        resyncs = self.resyncs
+        k, end = start, len(stamps)
+        while k < end:
+            ns = stamps[k]
+            k += 1
+            if origin is None:
+                origin = ns
+                t = 0.0                 # (restart set it so)
+                times.append(0.0)
+                intervals.append(0.0)
+            else:
+                stamp = (ns - origin) * 1e-9
+                previous, last_stamp = t, stamp_time
+                stamp_time = stamp
+                if period is None:
+                    period = mean = stamp - last_stamp
+                    t = clock_time = stamp
+                    times.append(stamp)
+                    intervals.append(stamp - previous)
+                else:
+                    periods = max(1.0, round((stamp - clock_time) / period))
+                    predicted = clock_time + periods * period
+                    residual = stamp - predicted
+                    if abs(residual) > RESYNC * period:   # a rate change, a pause: start over
+                        resyncs += 1
+                        if periods == 1.0:
+                            period = stamp - last_stamp
+                        clock_time = stamp
+                        t = max(stamp, previous + 1e-9)
+                        on_clock_before = False
+                        times.append(t)
+                        intervals.append(t - previous)
+                    else:
+                        raw = (stamp - last_stamp) / periods
+                        samples, c0, c1, last_d, regular = _judged(
+                            raw - mean, samples, c0, c1, last_d, regular, alpha, period)
+                        mean += (raw - mean) / min(samples, window)
+                        if samples < window:
+                            period = mean        # until the tracker has a good start
+                            clock_time = stamp
+                        else:
+                            clock_time = predicted + alpha * residual
+                            period += beta * residual / periods
+                        on_clock = regular and not prefer_stamps
+                        if on_clock and on_clock_before:
+                            # On the clock: the interval is the period; the phase correction
+                            # α r moves the clock's time but is not read as motion (it is the
+                            # stamps' noise, filtered).
+                            interval = periods * period
+                            t = clock_time
+                        else:
+                            t = max(clock_time if on_clock else stamp, previous + 1e-9)
+                            interval = t - previous
+                        on_clock_before = on_clock
+                        times.append(t)
+                        intervals.append(interval)
+            learns = _learning(samples, alpha, period, c0)
+            learning.append(learns)
+            if watch and (regular or learns):
+                break
+        self._origin, self._t, self.stamp_time, self.clock_time = origin, t, stamp_time, clock_time
+        self.period, self._mean, self._on_clock = period, mean, on_clock_before
+        self._samples, self._c0, self._c1, self._last_d, self.regular = (samples, c0, c1, last_d,
+                                                                         regular)
+        self.resyncs = resyncs
+        return k
 
 
 class TimingTest:
@@ -402,6 +469,41 @@ class PositionNoise:
                 return _NONE
         elif not (np.abs(q - self._q[(slot - 1) & 3]) > self._threshold).any():
             return _NONE                          # learning, but nothing moves: no residual
+        return self._residual(slot)
+
+    def add_run(self, times: Sequence[float], q: np.ndarray) -> List[Tuple[int, int, float]]:
+        """
+        ``add`` each of a run's samples (times [s], rows of ``q``) in turn.
+
+        Returns (row, class, σ_q used from that row on) of each change, in order.  Once a
+        class is measured only the rows with a residual are looked at (and the last four
+        kept): the same residuals and changes as ``add`` row by row.
+        """
+        changes: List[Tuple[int, int, float]] = []
+        k, n = 0, len(times)
+        while k < n and not self._sparse:
+            changes.extend((k, c, self.used(c)) for c in self.add(times[k], q[k]))
+            k += 1
+        before = self._samples - k               # this run's samples before its row 0
+        first = max(k, 3 - before)               # the rows of 4 samples or more
+        due = first + (-(before + first + 1)) % NOISE_EVERY      # samples % NOISE_EVERY == 0
+        for row in range(due, n, NOISE_EVERY):
+            self._keep(times, q, max(k, row - 3), row + 1, before)
+            changes.extend((row, c, self.used(c)) for c in self._residual((before + row) & 3))
+        self._keep(times, q, max(k, n - 4), n, before)
+        return changes
+
+    def _keep(self, times: Sequence[float], q: np.ndarray, begin: int, end: int,
+              before: int) -> None:
+        """Put rows ``begin``..``end`` of a run into the ring, as ``add`` would have."""
+        for row in range(begin, end):
+            slot = (before + row) & 3
+            self._q[slot] = q[row]
+            self._t[slot] = times[row]
+        self._samples = max(self._samples, before + end)
+
+    def _residual(self, slot: int) -> Sequence[int]:
+        """Take the residual of the sample in ``slot`` (its three before it in the ring)."""
         order = _RING_ORDER[slot]                                  # oldest first
         window = self._q[order]
         times = [self._t[k] for k in order]
@@ -597,6 +699,24 @@ class _GainSchedule:
         key = round(math.log(max(interval, 1e-9)) / _LOG_STEP)
         if self._is_steady and key == self._interval:
             return self._steady[key][0]
+        return self._step(key)
+
+    def steps(self, intervals: Sequence[float]) -> List[int]:
+        """Return ``step``'s gain index of each of a run's intervals [s] in turn."""
+        indices: List[int] = []
+        steady = self._steady[self._interval][0] if self._is_steady else -1
+        log, size = math.log, _LOG_STEP
+        for interval in intervals:
+            key = round(log(max(interval, 1e-9)) / size)
+            if steady >= 0 and key == self._interval:
+                indices.append(steady)
+            else:
+                indices.append(self._step(key))
+                steady = self._steady[key][0] if self._is_steady else -1
+        return indices
+
+    def _step(self, key: int) -> int:
+        """``step`` of an interval's key, unless the gains are steady at that key."""
         self._steps += 1
         if self._is_steady or self._steps > _SETTLE_STEPS:
             entry = self._steady.get(key)
@@ -856,17 +976,47 @@ class KalmanJointEstimator(JointRuns):
         """
         Store samples (times ``ts`` (n,), rows of ``q`` and ``dq``) that ``continues`` allows.
 
-        The same as ``record`` of each in turn (the clock, the timing test, the position
-        noise and the gain schedule step sample by sample; the rows are stored at once).
+        The same as ``record`` of each in turn, stage by stage over the run: the clock (with
+        the timing test at the samples it takes: its choice is the clock's next input), the
+        position noise (at the samples with a residual, once measured), then the gain
+        schedule (retuned at the rows where the noise changed), and the rows stored at once.
+        Each stage depends only on those before it, so the order is ``record``'s.
         """
         measured = dq is not None
-        keys, intervals, counted = self._rec_keys, self._rec_interval, self._rec_counted
-        for k, t in enumerate(ts):
-            run_index, _, interval = self._advance(t, measured, q[k])
-            intervals.append(interval)
-            keys.append(self._gain_key(run_index, interval, measured))
-            counted.append(not self.clock.learning)
         n = len(ts)
+        if not self._count & 1023 and not self._rec_keys:   # ``_advance``'s, at its first row
+            self._compact()
+        self._last_t, self._measured = ts[-1], measured    # the run rules (``continues``)
+        self._count += n
+        unit = self.time_unit
+        ns = ([int(t) for t in ts] if unit == 1e-9
+              else [int(round(t * unit * 1e9)) for t in ts])      # ``_advance``'s
+        clock, timing = self.clock, self._timing
+        times: List[float] = []
+        intervals: List[float] = []
+        learning: List[bool] = []
+        k = 0
+        while k < n:
+            watch = timing is not None and not timing.decided
+            k = clock.run(ns, k, timing is not None and timing.prefer_stamps, watch, times,
+                          intervals, learning)
+            if watch and (clock.regular or learning[-1]):
+                timing.add(clock.stamp_time, clock.clock_time, q[k - 1])
+        changes = [] if self.position_noise is None else self.position_noise.add_run(times, q)
+        schedules = self._schedules[measured]
+        ids: List[List[int]] = [[] for _ in schedules]
+        begin = 0
+        for row, c, sigma in changes + [(n, -1, 0.0)]:
+            for gains, schedule in zip(ids, schedules):
+                gains.extend(schedule.steps(intervals[begin:row]))
+            begin = row
+            if c >= 0:                                       # the noise measured anew
+                for each in self._schedules.values():
+                    each[c].retune(sigma)
+        keys = [[2 * i + measured for i in gains] for gains in ids]
+        self._rec_keys.extend(keys[0] if self._whole else zip(*keys))
+        self._rec_interval.extend(intervals)
+        self._rec_counted.extend([not learns for learns in learning])
         self._rec_ready.extend([True] * n)
         self._rec_q.extend(q)
         if measured:
