@@ -100,6 +100,39 @@ def test_update_is_the_kalman_update_and_the_likelihood_weighs_the_models(kernel
     assert not np.shares_memory(got_x, xs) and not np.shares_memory(got_p, ps)
 
 
+def test_a_selected_update_is_numpys_update_of_unit_rows_while_independent():
+    """
+    ``selected_update`` (the pinned filter's odometry) is numpy's update, while S is diagonal.
+
+    A covariance of six independent blocks measured at each block's first row, as odometry
+    alone keeps it: the same state and covariance (to rounding: one nonzero term in each of
+    the general update's sums), and the textbook update; blocks coupled (an IMU sample
+    measured them) or an S not positive: None, for the general update to answer.
+    """
+    rng = np.random.default_rng(4)
+    blocks = [rng.standard_normal((4, 4)) for _ in range(6)]
+    p = np.zeros((N, N))
+    for c, a in enumerate(blocks):
+        p[4 * c:4 * c + 4, 4 * c:4 * c + 4] = a @ a.T + 0.1 * np.eye(4)
+    x, z, r = rng.standard_normal(N), rng.standard_normal(6), rng.uniform(1e-4, 1e-2, 6)
+    columns = np.arange(0, N, 4)
+    h = np.eye(N)[columns]
+    got = imm_kernels.selected_update(x[None], p[None], columns, z, r)
+    general = imm_kernels.backend('numpy').update(x[None], p[None], np.ones(1), h, z, r, r, 0.0,
+                                                  3, False)
+    for a, b in zip(got, general):
+        np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-14)
+    x_expected, p_expected, _ = _gaussian_update(x, p, h, z, r)
+    np.testing.assert_allclose(got[0][0], x_expected, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(got[1][0], p_expected, rtol=1e-9, atol=1e-12)
+    coupled = p.copy()
+    coupled[0, 4] = coupled[4, 0] = 0.1                       # ν_x and ν_y correlated
+    assert imm_kernels.selected_update(x[None], coupled[None], columns, z, r) is None
+    broken = p.copy()
+    broken[8, 8] = -1.0                                       # a negative variance
+    assert imm_kernels.selected_update(x[None], broken[None], columns, z, r) is None
+
+
 def test_robust_variance_follows_small_innovations_and_discounts_jolts(kernels):
     gaussian, excess, a = 1e-4, 9e-4, 2e-4
     # excess 0: Gaussian; dof large: λ -> 1 (the plain variance)

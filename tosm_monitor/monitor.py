@@ -1256,7 +1256,8 @@ class StabilityMonitor:
         if index is not None:
             q = q[:, index]
             dq = dq[:, index] if measured else None
-        if not all(_within(row, *joint_filter.limits) for row in q.tolist()):
+        low, high = joint_filter.limits
+        if ((q < low) | (q > high)).any():        # ``_within``'s rule, for all rows at once
             return False
         estimator = joint_filter.estimator
         if not estimator.continues(ns, measured):
@@ -1525,32 +1526,53 @@ class StabilityMonitor:
         at ``stamp`` or None (Kalman: ``_platform_entry``)): the odometry's and the IMU's
         rules, missing, stale or warming up, for every estimator and mode.
         """
+        return self._platform_run((stamp,), (ns,))[0]
+
+    def _platform_run(self, stamps: Sequence[float], ns: Sequence[int]) -> List[tuple]:
+        """``_platform_part`` of each of joint states stamped ``stamps`` [s], ``ns``, now."""
         settings = self.settings
-        entry = self._platform_entry(ns) if self._platform is not None else None
-        odom_stamp = self._odom.stamp if self._odom is not None else None
-        odom_ready, imu_stamp, imu_gravity = self._odom_ready, self._imu_stamp, self._imu_gravity
-        row = self._odom_row
-        if entry is not None:
-            odom_stamp, odom_ready = entry.odom_stamp, entry.ready
-            imu_stamp, imu_gravity, row = entry.imu_stamp, entry.gravity, entry.state
+        log = self._platform_log if self._platform is not None else None
+        latest = log[-1].ns if log else None
+        now = (self._odom.stamp if self._odom is not None else None, self._odom_ready,
+               self._imu_stamp, self._imu_gravity, self._odom_row)
+        with_odometry = self._odom is not None or settings.require_odometry
+        odom_timeout = self._timeout('odom', settings.odom_timeout) if with_odometry else 0.0
+        imu_timeout = self._timeout('imu', settings.imu_timeout) if settings.use_imu else 0.0
+        parts = []
+        for stamp, stamp_ns in zip(stamps, ns):
+            entry = self._platform_entry(stamp_ns) if latest is not None and latest > stamp_ns \
+                else None
+            if entry is None:
+                odom_stamp, odom_ready, imu_stamp, imu_gravity, row = now
+            else:
+                odom_stamp, odom_ready, imu_stamp, imu_gravity, row = (
+                    entry.odom_stamp, entry.ready, entry.imu_stamp, entry.gravity, entry.state)
+            parts.append(self._platform_rules(stamp, odom_stamp, odom_ready, imu_stamp,
+                                              imu_gravity, row, entry, with_odometry,
+                                              odom_timeout, imu_timeout))
+        return parts
+
+    def _platform_rules(self, stamp: float, odom_stamp: Optional[float], odom_ready: bool,
+                        imu_stamp: Optional[float], imu_gravity: Optional[np.ndarray], row: int,
+                        entry: Optional['_PlatformEntry'], with_odometry: bool,
+                        odom_timeout: float, imu_timeout: float) -> tuple:
+        """``_platform_part`` of a joint state at ``stamp`` [s] from the platform then."""
         odom_age = gravity = None
-        if self._odom is not None or settings.require_odometry:
+        if with_odometry:
             if odom_stamp is None:
                 return 'no odometry received yet', None, None, row, entry
             odom_age = stamp - odom_stamp
-            timeout = self._timeout('odom', settings.odom_timeout)
-            if abs(odom_age) > timeout:
+            if abs(odom_age) > odom_timeout:
                 return (f'odometry stale: {odom_age:.3f} s from the joint state '
-                        f'(timeout {timeout:.3f} s)', None, None, row, entry)
+                        f'(timeout {odom_timeout:.3f} s)', None, None, row, entry)
             if not odom_ready:
                 return 'odometry filter warming up', None, None, row, entry
-        if settings.use_imu:
+        if self.settings.use_imu:
             if imu_stamp is None:
                 return 'no IMU sample received yet', None, None, row, entry
-            timeout = self._timeout('imu', settings.imu_timeout)
-            if abs(stamp - imu_stamp) > timeout:
+            if abs(stamp - imu_stamp) > imu_timeout:
                 return (f'IMU stale: {stamp - imu_stamp:.3f} s from the joint state '
-                        f'(timeout {timeout:.3f} s)', None, None, row, entry)
+                        f'(timeout {imu_timeout:.3f} s)', None, None, row, entry)
             gravity = imu_gravity
         return None, odom_age, gravity, row, entry
 
@@ -1565,9 +1587,9 @@ class StabilityMonitor:
         """
         if not self.deferred or self._platform is None:
             return None
-        part = self._platform_part
-        return [part(sample.stamp, _nanoseconds(sample.stamp, sample.stamp_ns))
-                for sample in samples]
+        return self._platform_run([sample.stamp for sample in samples],
+                                  [_nanoseconds(sample.stamp, sample.stamp_ns)
+                                   for sample in samples])
 
     def _timeout(self, kind: str, seconds: float) -> float:
         """Return the staleness limit of an input [s]: its own rate counts (Kalman)."""

@@ -214,6 +214,7 @@ def _measurement_matrix(pairs) -> np.ndarray:
 
 
 _ODOMETRY_H = _measurement_matrix([[(c, 0, 1.0)] for c in range(6)])            # ν
+_ODOMETRY_COLUMNS = np.flatnonzero(_ODOMETRY_H.any(axis=0))                      # its rows
 _GYRO_H = _measurement_matrix([[(c, 0, 1.0), (c, 3, 1.0)] for c in (3, 4, 5)])   # ω + b_g
 _NO_GYRO_H = _GYRO_H[:0]             # an IMU sample without angular velocity
 _NONE = np.zeros(0)
@@ -425,18 +426,27 @@ class _Modes:
         self.started = True
 
     def update(self, h: np.ndarray, z: np.ndarray, r: np.ndarray,
-               dof: float = 0.0, gaussian: Optional[np.ndarray] = None) -> None:
+               dof: float = 0.0, gaussian: Optional[np.ndarray] = None,
+               columns: Optional[np.ndarray] = None) -> None:
         """
         Measure ``z`` (k,) = H x + noise (``h`` (k, 24)), the noise's variance ``r`` (k,).
 
         ``dof`` > 0: the part of ``r`` beyond ``gaussian`` (k,) is Student-t with ``dof``
         degrees of freedom (``imm_kernels`` robust variance, channel by channel); 0: all
         Gaussian.  The models' probabilities are weighed by their likelihoods once unpinned.
+        ``columns``: H's rows are the unit rows of these states (the odometry's): while
+        pinned, ``imm_kernels.selected_update`` (numpy's numbers, in either backend).
         """
-        if self.started:
-            self._set(*self._kernels.update(
-                self.xs, self.ps, self.mu, h, z, r, r if gaussian is None else gaussian,
-                float(dof), ROBUST_ITERATIONS, not self.pinned))
+        if not self.started:
+            return
+        if columns is not None and self.pinned and not dof:
+            updated = imm_kernels.selected_update(self.xs, self.ps, columns, z, r)
+            if updated is not None:
+                self._set(*updated)
+                return
+        self._set(*self._kernels.update(
+            self.xs, self.ps, self.mu, h, z, r, r if gaussian is None else gaussian,
+            float(dof), ROBUST_ITERATIONS, not self.pinned))
 
     def measure_imu(self, gyro_h: np.ndarray, gyro: np.ndarray, gyro_noise: tuple,
                     accel_h: np.ndarray, specific: np.ndarray, position: np.ndarray,
@@ -754,7 +764,7 @@ class PlatformEstimator:
         self._advance(ns)
         state, variance = self._state, self._odom_kind.variance[_GROUP_OF]
         if state.started:
-            state.update(_ODOMETRY_H, twist, variance)
+            state.update(_ODOMETRY_H, twist, variance, columns=_ODOMETRY_COLUMNS)
         else:                                # the first odometry sample sets ν
             state.start(twist, variance)
         if not self._converged and self._odom_count >= 1:   # ν̇'s variance settled (``ready``)?
