@@ -8,6 +8,7 @@ multiples of 1/64 s, so every comparison below is exact in floating point.
 import math
 
 from hypothesis import given, settings, strategies as st
+import numpy as np
 import pytest
 from tosm_monitor.alarms import AlarmLevel, AlarmMonitor, AlarmTransition
 
@@ -270,3 +271,28 @@ def test_rules_hold_on_random_sequences(sequence, dwell):
                     break
                 run_start = time_k
             assert run_start is not None and t - run_start >= dwell
+
+
+@settings(max_examples=300, deadline=None)
+@given(SEQUENCES, st.sampled_from([0.0, D, 3 * D]), st.integers(1, 40))
+def test_a_batch_run_is_update_sample_by_sample(sequence, dwell, cut):
+    """``run`` (the replay's batches, stretches at OK passed at once) is ``update`` in turn."""
+    times = list(np.cumsum([steps * STEP for steps, _ in sequence]))
+    margins = [margin for _, margin in sequence]
+    single, batched = _alarm(dwell), _alarm(dwell)
+    expected = [(single.update(t, m), int(single.level)) for t, m in zip(times, margins)]
+    levels, transitions = [], []
+    for begin in range(0, len(times), cut):                 # batches of ``cut`` samples
+        got = batched.run(times[begin:begin + cut], np.array(margins[begin:begin + cut]))
+        levels += got[0]
+        transitions += got[1]
+    assert levels == [level for _, level in expected]
+    assert transitions == [t for t, _ in expected if t is not None]
+    assert (batched.level, batched._calm_since) == (single.level, single._calm_since)
+
+
+def test_a_batch_run_stops_at_a_non_finite_margin_as_update_does():
+    alarm = _alarm()
+    with pytest.raises(ValueError, match='non-finite'):
+        alarm.run([0.0, STEP, 2 * STEP], np.array([C, math.nan, 1.0]))
+    assert alarm.level == CRITICAL                          # the sample before it counted

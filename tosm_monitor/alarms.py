@@ -1,7 +1,8 @@
 """
 Threshold alarms on the margin φ: OK / WARN / CRITICAL with hysteresis and a minimum dwell.
 
-Pure Python; the node and the replay tool share it so that both report the same episodes.
+Pure Python; the node and the replay tool share it so that both report the same episodes
+(the replay feeds a batch at once: ``AlarmMonitor.run``).
 
 Rules (φ the margin, w > c the warn and critical thresholds, h >= 0 the hysteresis, d >= 0
 the dwell [s]):
@@ -17,7 +18,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 import enum
 import math
-from typing import Optional
+from typing import List, Optional, Sequence, Tuple
+
+import numpy as np
 
 __all__ = ['AlarmLevel', 'AlarmMonitor', 'AlarmTransition']
 
@@ -139,6 +142,51 @@ class AlarmMonitor:
         if self.level != previous:
             return AlarmTransition(time, previous, self.level, margin)
         return None
+
+    def run(self, times: Sequence[float], margins: np.ndarray
+            ) -> Tuple[List[int], List[AlarmTransition]]:
+        """
+        ``update`` by each sample in turn; return the level after each and the transitions.
+
+        At OK, a stretch of margins above the warn threshold changes nothing (no level, no
+        dwell: ``update`` would only stop a dwell that cannot run at OK), so it is passed at
+        once; elsewhere sample by sample.  ``margins`` (n,) [-], ``times`` [s].
+        """
+        margins = np.asarray(margins, dtype=float)
+        if not np.isfinite(margins).all():            # ``update`` raises at the first one
+            return self._one_by_one(times, margins.tolist())
+        stirring = np.flatnonzero(margins <= self.warn).tolist() + [len(margins)]
+        values = margins.tolist()
+        levels: List[int] = []
+        transitions: List[AlarmTransition] = []
+        k, next_stir, n = 0, 0, len(values)
+        while k < n:
+            if self.level == AlarmLevel.OK:
+                while stirring[next_stir] < k:
+                    next_stir += 1
+                end = stirring[next_stir]
+                if end > k:                           # quiet until ``end``: nothing changes
+                    levels.extend([int(AlarmLevel.OK)] * (end - k))
+                    self._calm_since = None
+                    k = end
+                    continue
+            transition = self.update(times[k], values[k])
+            if transition is not None:
+                transitions.append(transition)
+            levels.append(int(self.level))
+            k += 1
+        return levels, transitions
+
+    def _one_by_one(self, times: Sequence[float], margins: List[float]
+                    ) -> Tuple[List[int], List[AlarmTransition]]:
+        levels: List[int] = []
+        transitions: List[AlarmTransition] = []
+        for time, margin in zip(times, margins):
+            transition = self.update(time, margin)
+            if transition is not None:
+                transitions.append(transition)
+            levels.append(int(self.level))
+        return levels, transitions
 
     def reset(self) -> None:
         """Forget the state (level OK, no dwell running)."""

@@ -1820,16 +1820,10 @@ class StabilityMonitor:
                      predicted: Optional[StabilityResult] = None) -> ScoredSeries:
         """Deferred mode: run the alarm over the evaluated states, in order."""
         valid = np.asarray(result.valid, dtype=bool)
-        margins = np.asarray(result.margin, dtype=float).tolist()
-        stamps = batch.stamp.tolist()
-        levels = np.zeros(len(stamps), dtype=np.int64)
-        transitions: List[AlarmTransition] = []
-        alarm = self.alarm
-        for k in np.flatnonzero(valid).tolist():
-            transition = alarm.update(stamps[k], margins[k])
-            if transition is not None:
-                transitions.append(transition)
-            levels[k] = alarm.level
+        rows = np.flatnonzero(valid)
+        levels = np.zeros(len(valid), dtype=np.int64)
+        levels[rows], transitions = self.alarm.run(batch.stamp[rows].tolist(),
+                                                   np.asarray(result.margin, dtype=float)[rows])
         if self._recorded_last and not self._states and len(valid) and not valid[-1]:
             self.problem = 'no margin: non-finite state'    # as the online monitor ends
         keep = np.flatnonzero(valid)

@@ -1189,13 +1189,15 @@ def _linear_recursion(combined: np.ndarray, f: np.ndarray, q: np.ndarray, v: np.
     out = np.empty((n, 4, m))
     if n == 0:
         return out, 0
-    stacked = np.empty((6, m))
+    stacked = np.empty((n, 6, m))         # [F_k x_{k-1}; q_k; v_k] of every row
+    stacked[:, 4] = q
+    stacked[:, 5] = v
     x = np.array(start, dtype=float)
-    for k in range(n):
-        np.matmul(f[k], x, out=stacked[:4])
-        stacked[4] = q[k]
-        stacked[5] = v[k]
-        x = out[k] = combined[k] @ stacked
+    matmul = np.matmul
+    for k in range(n):                    # each product into its place: no temporaries
+        row = stacked[k]
+        matmul(f[k], x, out=row[:4])
+        x = matmul(combined[k], row, out=out[k])
     gated = np.flatnonzero(np.isfinite(gates))
     if len(gated) == 0:
         return out, 0
@@ -1208,10 +1210,10 @@ def _linear_recursion(combined: np.ndarray, f: np.ndarray, q: np.ndarray, v: np.
     x = previous[first].copy()
     rejected = 0
     for k in range(first, n):
-        np.matmul(f[k], x, out=stacked[:4])
-        stacked[4] = q[k]
-        stacked[5], off = _gate(v[k], stacked[1], gates[k])
+        row = stacked[k]
+        matmul(f[k], x, out=row[:4])
+        row[5], off = _gate(v[k], row[1], gates[k])
         if counted[k]:
             rejected += off
-        x = out[k] = combined[k] @ stacked
+        x = matmul(combined[k], row, out=out[k])
     return out, rejected
