@@ -15,6 +15,7 @@ the dwell [s]):
 
 from __future__ import annotations
 
+from bisect import bisect_left
 from dataclasses import dataclass
 import enum
 import math
@@ -148,28 +149,31 @@ class AlarmMonitor:
         """
         ``update`` by each sample in turn; return the level after each and the transitions.
 
-        At OK, a stretch of margins above the warn threshold changes nothing (no level, no
-        dwell: ``update`` would only stop a dwell that cannot run at OK), so it is passed at
-        once; elsewhere sample by sample.  ``margins`` (n,) [-], ``times`` [s].
+        A stretch of samples that hold the level changes nothing (``update`` would only stop
+        a dwell, which none is then running) and is passed at once: at OK φ > w, at WARN
+        c < φ <= w + h, at CRITICAL φ <= c + h (escalation none, de-escalation no calmer
+        level); the others sample by sample.  ``margins`` (n,) [-], ``times`` [s].
         """
         margins = np.asarray(margins, dtype=float)
         if not np.isfinite(margins).all():            # ``update`` raises at the first one
             return self._one_by_one(times, margins.tolist())
-        stirring = np.flatnonzero(margins <= self.warn).tolist() + [len(margins)]
+        warn, critical, hysteresis = self.warn, self.critical, self.hysteresis
+        holds = {AlarmLevel.OK: margins > warn,
+                 AlarmLevel.WARN: (margins > critical) & (margins <= warn + hysteresis),
+                 AlarmLevel.CRITICAL: margins <= critical + hysteresis}
+        moves = {level: np.flatnonzero(~held).tolist() + [len(margins)]
+                 for level, held in holds.items()}      # the samples that may change it
         values = margins.tolist()
         levels: List[int] = []
         transitions: List[AlarmTransition] = []
-        k, next_stir, n = 0, 0, len(values)
+        k, n = 0, len(values)
         while k < n:
-            if self.level == AlarmLevel.OK:
-                while stirring[next_stir] < k:
-                    next_stir += 1
-                end = stirring[next_stir]
-                if end > k:                           # quiet until ``end``: nothing changes
-                    levels.extend([int(AlarmLevel.OK)] * (end - k))
-                    self._calm_since = None
-                    k = end
-                    continue
+            end = moves[self.level][bisect_left(moves[self.level], k)]
+            if end > k:                               # held until ``end``: nothing changes
+                levels.extend([int(self.level)] * (end - k))
+                self._calm_since = None
+                k = end
+                continue
             transition = self.update(times[k], values[k])
             if transition is not None:
                 transitions.append(transition)
