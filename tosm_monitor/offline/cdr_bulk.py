@@ -111,11 +111,18 @@ class _Layout:
         if offset != len(data):
             raise ValueError('bytes after the message')
         self.prefix = data[12:self.arrays[0][0]]     # frame_id, names, position count
+        # the counts as their bytes: compared without unpacking them (``fits``)
+        self._count_bytes = [(offset, offset + 4, struct.pack('<I', count))
+                             for offset, count in self.counts]
 
     def fits(self, data: bytes) -> bool:
         """Return True if ``data`` (of this layout's length) has this layout."""
-        return data.startswith(self.prefix, 12) and all(
-            struct.unpack_from('<I', data, offset)[0] == count for offset, count in self.counts)
+        if not data.startswith(self.prefix, 12):
+            return False
+        for begin, end, count in self._count_bytes:
+            if data[begin:end] != count:
+                return False
+        return True
 
 
 class _FixedLayout:
@@ -156,15 +163,22 @@ def _groups(raws: Sequence[bytes], parse: Callable[[bytes], Any] = _Layout) -> l
         if len(raw) < 16 or raw[:2] != _LITTLE:
             continue
         data = bytes(raw)
-        layout = next((known for known in layouts.get(len(data), ()) if known.fits(data)),
-                      None)
+        layout = None
+        for known in layouts.get(len(data), ()):
+            if known.fits(data):
+                layout = known
+                break
         if layout is None:
             try:
                 layout = parse(data)
             except (ValueError, struct.error, UnicodeDecodeError):
                 continue
             layouts.setdefault(len(data), []).append(layout)
-        groups.setdefault(id(layout), (layout, []))[1].append(k)
+        group = groups.get(id(layout))
+        if group is None:
+            groups[id(layout)] = (layout, [k])
+        else:
+            group[1].append(k)
     decoded = []
     for layout, members in groups.values():
         block = np.frombuffer(b''.join(bytes(raws[k]) for k in members),
