@@ -116,31 +116,6 @@ def _learning(samples: int, alpha: float, period: Optional[float], c0: float) ->
     return samples < CLOCK_WINDOW and alpha < 1.0 and _visible(period, c0)
 
 
-def _judged(d: float, samples: int, c0: float, c1: float, last_d: Optional[float],
-            regular: bool, alpha: float, period: Optional[float]) -> tuple:
-    """
-    Return ``SampleClock``'s interval statistics after an interval deviation ``d`` [s].
-
-    (samples, c0, c1, last d, regular) from those before it, with the clock's α and period
-    [s]: c0, c1 the deviations' variance and lag-1 covariance, averaged over up to
-    ``CLOCK_WINDOW`` intervals; ``regular`` decided by ρ = c1 / c0 and ``JITTER_VISIBLE``.
-    """
-    w = 1.0 / min(samples + 1, CLOCK_WINDOW)
-    c0 += w * (d * d - c0)
-    if last_d is not None:
-        c1 += w * (d * last_d - c1)
-    samples += 1
-    if samples < CLOCK_WINDOW or alpha >= 1.0:
-        return samples, c0, c1, d, regular
-    rho = c1 / c0 if c0 > 0.0 else 0.0
-    visible = _visible(period, c0)
-    if regular and (rho > REGULAR_RHO[1] or not visible):
-        regular = False
-    elif not regular and rho < REGULAR_RHO[0] and visible:
-        regular = True
-    return samples, c0, c1, d, regular
-
-
 class SampleClock:
     """
     The sampling instants behind the stamps of one stream (see the module docstring).
@@ -278,8 +253,23 @@ class SampleClock:
                         intervals.append(t - previous)
                     else:
                         raw = (stamp - last_stamp) / periods
-                        samples, c0, c1, last_d, regular = _judged(
-                            raw - mean, samples, c0, c1, last_d, regular, alpha, period)
+                        # the interval statistics: c0, c1 the deviations' variance and
+                        # lag-1 covariance over up to CLOCK_WINDOW intervals; regular by
+                        # ρ = c1 / c0 once the window is full (the period before this one)
+                        d = raw - mean
+                        w = 1.0 / min(samples + 1, window)
+                        c0 += w * (d * d - c0)
+                        if last_d is not None:
+                            c1 += w * (d * last_d - c1)
+                        last_d = d
+                        samples += 1
+                        if samples >= window and alpha < 1.0:
+                            rho = c1 / c0 if c0 > 0.0 else 0.0
+                            visible = _visible(period, c0)
+                            if regular and (rho > REGULAR_RHO[1] or not visible):
+                                regular = False
+                            elif not regular and rho < REGULAR_RHO[0] and visible:
+                                regular = True
                         mean += (raw - mean) / min(samples, window)
                         if samples < window:
                             period = mean        # until the tracker has a good start
