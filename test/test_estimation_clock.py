@@ -268,6 +268,7 @@ def test_a_run_recorded_at_once_is_recorded_sample_by_sample(seed, measured, clo
             for ns, row, velocities in part:
                 runs.record(ns, row, velocities if measured else None)
     assert taken > 10 and retuned >= 1 and resynced >= 1, (taken, retuned, resynced)
+    runs.record_run([], np.zeros((0, 12)))                     # nothing: nothing changes
     assert runs._rec_keys == single._rec_keys
     np.testing.assert_allclose(runs._rec_interval, single._rec_interval, rtol=1e-12, atol=0)
     assert runs._rec_counted == single._rec_counted

@@ -107,7 +107,8 @@ def test_a_selected_update_is_numpys_update_of_unit_rows_while_independent():
     A covariance of six independent blocks measured at each block's first row, as odometry
     alone keeps it: the same state and covariance (to rounding: one nonzero term in each of
     the general update's sums), and the textbook update; blocks coupled (an IMU sample
-    measured them) or an S not positive: None, for the general update to answer.
+    measured them), an S not positive or a P not finite: None, for the general update to
+    answer (which makes the state not finite: the filter restarts).
     """
     rng = np.random.default_rng(4)
     blocks = [rng.standard_normal((4, 4)) for _ in range(6)]
@@ -131,6 +132,11 @@ def test_a_selected_update_is_numpys_update_of_unit_rows_while_independent():
     broken = p.copy()
     broken[8, 8] = -1.0                                       # a negative variance
     assert imm_kernels.selected_update(x[None], broken[None], columns, z, r) is None
+    overflowed = p.copy()
+    overflowed[3, 3] = np.inf             # a row not measured: ``update``'s state is NaN
+    assert not np.isfinite(imm_kernels.backend('numpy').update(
+        x[None], overflowed[None], np.ones(1), h, z, r, r, 0.0, 3, False)[0]).all()
+    assert imm_kernels.selected_update(x[None], overflowed[None], columns, z, r) is None
 
 
 def test_robust_variance_follows_small_innovations_and_discounts_jolts(kernels):

@@ -281,6 +281,9 @@ class _Modes:
 
     def __init__(self, noise: 'PlatformNoise', kernels: imm_kernels.Backend):
         self._kernels = kernels
+        # numpy's backend: the pinned filter's odometry updates by ``selected_update``, its
+        # numbers to the bit (numba's loops solve S by Cholesky: they round differently)
+        self._selected = kernels is imm_kernels.backend('numpy')
         group_psd = np.array([noise.linear_psd, noise.tilt_psd, noise.angular_psd])
         quiet = np.array([noise.quiet_ratio, 1.0])
         self.psd = quiet[_MANOEUVRING[:, _MODE_GROUP_OF]] * group_psd[_GROUP_OF]   # (8, 6)
@@ -435,11 +438,11 @@ class _Modes:
         degrees of freedom (``imm_kernels`` robust variance, channel by channel); 0: all
         Gaussian.  The models' probabilities are weighed by their likelihoods once unpinned.
         ``columns``: H's rows are the unit rows of these states (the odometry's): while
-        pinned, ``imm_kernels.selected_update`` (numpy's numbers, in either backend).
+        pinned and with numpy's backend, ``imm_kernels.selected_update`` (its numbers).
         """
         if not self.started:
             return
-        if columns is not None and self.pinned and not dof:
+        if columns is not None and self.pinned and not dof and self._selected:
             updated = imm_kernels.selected_update(self.xs, self.ps, columns, z, r)
             if updated is not None:
                 self._set(*updated)

@@ -18,9 +18,9 @@ here twice, with the same signatures and the same equations (``backend``):
   ``requirements.txt``; ROS 2 Jazzy's rosdep has no key for it on Ubuntu 24.04, so a colcon
   install may lack it: then numpy's runs;
 * 'numpy': with numpy over the stacks; odometry alone (10-100 Hz, ~60 µs a sample; its
-  update of one model measuring velocities directly is ``selected_update``, in either
-  backend), or every filter with the environment variable ``TOSM_MONITOR_IMM=numpy`` (numba
-  is then never imported).
+  update of one model measuring velocities directly is ``selected_update``), or every
+  filter with the environment variable ``TOSM_MONITOR_IMM=numpy`` (numba is then never
+  imported).
 
 The steps:
 
@@ -672,9 +672,12 @@ def selected_update(xs: np.ndarray, ps: np.ndarray, columns: np.ndarray, z: np.n
     the general products (odometry alone, the pinned filter: ~40 → ~18 µs a sample).  The
     numbers are the numpy backend's to the bit: every sum that ``_update_numpy`` forms over
     H's zeros, or over two components' independent blocks, has one nonzero term.  None when S
-    is not diagonal or not positive (then ``update``, which answers a broken S).
+    is not diagonal or not positive, or P not finite (then ``update``, which answers a broken
+    S, and spreads a non-finite P into the state, which restarts the filter).
     """
     p = ps[0]
+    if not math.isfinite(p.sum()):
+        return None                      # ``update`` spreads it into x (the filter restarts)
     hp = p[columns]                                    # H P: rows of P
     s = hp[:, columns]
     diagonal = np.diagonal(s)

@@ -204,15 +204,32 @@ class SampleClock:
     def run(self, stamps: Sequence[int], start: int, prefer_stamps: bool, watch: bool,
             times: List[float], intervals: List[float], learning: List[bool]) -> int:
         """
-        ``update`` by ``stamps[start:]`` [ns] in turn; return the index after the last taken.
+        ``update`` by ``stamps[start:]`` in turn; return the index after the last one taken.
 
-        Appends each sample's time and interval [s] (``update``'s) and whether the clock
-        still learns after it (``learning``).  ``watch``: stop after the first sample after
-        which the intervals look regular or the clock learns (the samples ``TimingTest``
-        takes, which may change ``prefer_stamps`` for the next).  The one implementation of
-        the clock (``update`` is a run of one): a run's samples in one loop over local
-        variables (the replay's runs of joint states: ~4× less per sample than ``update``
-        one by one).
+        The one implementation of the clock (``update`` is a run of one): a run's samples in
+        one loop over local variables (the replay's runs of joint states).
+
+        Parameters
+        ----------
+        stamps
+            Sample stamps [ns].
+        start
+            Index of the first stamp to take.
+        prefer_stamps
+            ``update``'s, for every sample taken.
+        watch
+            Stop after the first sample after which the intervals look regular or the clock
+            learns (the samples ``TimingTest`` takes, which may change ``prefer_stamps`` for
+            the next).
+        times, intervals, learning
+            Appended per sample taken: its time and interval [s] (``update``'s) and whether
+            the clock still learns after it.
+
+        Returns
+        -------
+        int
+            The index after the last stamp taken.
+
         """
         alpha, beta, window = self.alpha, self.beta, CLOCK_WINDOW
         origin, t, stamp_time, clock_time = self._origin, self._t, self.stamp_time, self.clock_time
@@ -974,6 +991,8 @@ class KalmanJointEstimator(JointRuns):
         """
         measured = dq is not None
         n = len(ts)
+        if not n:
+            return
         if not self._count & 1023 and not self._rec_keys:   # ``_advance``'s, at its first row
             self._compact()
         self._last_t, self._measured = ts[-1], measured    # the run rules (``continues``)

@@ -142,7 +142,6 @@ class _FixedLayout:
         if start + 8 * doubles != len(data):
             raise ValueError('not the fixed layout')
         self.arrays = [(start, doubles)]
-        self.counts: List[Tuple[int, int]] = []
         self.prefix = data[12:start]
 
     def fits(self, data: bytes) -> bool:
