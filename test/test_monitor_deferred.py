@@ -19,8 +19,8 @@ from tosm_monitor.conversions import ImuSample, JointStateSample, OdometrySample
 from tosm_monitor.core.robot import RobotModel
 from tosm_monitor.core.stability import StabilityEvaluator
 from tosm_monitor.monitor import (DeferredOverflow, MonitorSettings, PLATFORM_HISTORY,
-                                  series_from_outputs, SMOOTHER_LOOKAHEAD, StabilityMonitor,
-                                  TIME_RESET_SAMPLES)
+                                  ScoredSeries, series_from_outputs, SMOOTHER_LOOKAHEAD,
+                                  StabilityMonitor, TIME_RESET_SAMPLES)
 from tosm_monitor.resources import robot_config_path
 
 EPOCH_NS = 1_700_000_000 * 1_000_000_000     # epoch-scale stamps, as from a robot
@@ -712,27 +712,39 @@ def _one_topic_stream(evaluator, seed: int, use_imu: bool) -> List[Tuple[str, ob
     return stream
 
 
-@pytest.mark.parametrize('estimator', ['lowpass', 'kalman'])
+@pytest.mark.parametrize('estimator', ['lowpass', 'kalman', 'smoother'])
 @pytest.mark.parametrize('seed, use_imu, warmup, span', [
     (11, False, 0.0, False), (12, True, 0.03, False), (13, False, 0.0, True),
     (14, True, 0.03, True)])
 def test_a_run_recorded_at_once_equals_one_by_one(evaluator, seed, use_imu, warmup, span,
-                                                  estimator):
+                                                  estimator, monkeypatch):
     """
     ``record_joint_run`` (the replay's runs of joint states) is ``record_joint_state``.
 
     Runs of every length, cut at random; a run it cannot take whole changes nothing and is
     fed sample by sample.  ``span``: runs go on across the platform's messages, fed as they
     come, each sample's platform part taken before them (``platform_parts``; Kalman only),
-    as the replay does.  The states, numbers, statistics and problems are those of feeding
-    every sample alone; the runs taken whole and the ones refused are both many.
+    as the replay does.  'smoother': the Kalman estimator's RTS smoother, resolved in parts
+    at the same points of the stream.  The states, numbers, statistics and problems are those
+    of feeding every sample alone; the runs taken whole and the ones refused are both many.
     """
     stream = _one_topic_stream(evaluator, seed, use_imu)
+    smoother = estimator == 'smoother'
+    estimator = 'kalman' if smoother else estimator
     settings = dataclasses.replace(_settings(evaluator, use_imu, estimator),
-                                   kalman_warmup=warmup)
+                                   kalman_warmup=warmup, smoother=smoother)
     single = StabilityMonitor(evaluator, settings, deferred=True)
-    single_problems, _ = _feed(single, stream, deferred=True)
-    expected = single.score_batch(single.resolve())
+    # the smoother is resolved in parts, at the same points of the stream for both, each
+    # holding back the states of the latest 0.5 s of samples (20 s: none of this stream's)
+    cuts = set(range(400, len(stream), 400)) if smoother else set()
+    monkeypatch.setattr(monitor_module, 'SMOOTHER_LOOKAHEAD', 0.5)
+    single_problems, expected = [], []
+    for begin in [0] + sorted(cuts):
+        end = min([c for c in cuts if c > begin] + [len(stream)])
+        single_problems += _feed(single, stream[begin:end], deferred=True)[0]
+        expected.append(single.score_batch(single.resolve(final=end == len(stream))))
+    expected_lengths = [len(part) for part in expected]
+    expected = _joined(expected)
 
     rng = np.random.default_rng(seed)
     runs = StabilityMonitor(evaluator, settings, deferred=True)
@@ -758,7 +770,11 @@ def test_a_run_recorded_at_once_equals_one_by_one(evaluator, seed, use_imu, warm
         pending.clear()
         parts.clear()
 
-    for topic, sample in stream:
+    series = []
+    for k, (topic, sample) in enumerate(stream):
+        if k in cuts:
+            flush()
+            series.append(runs.score_batch(runs.resolve(final=False)))
         if topic != 'joint_states':
             if spans and pending:
                 parts.extend(runs.platform_parts(pending[len(parts):]))
@@ -771,7 +787,9 @@ def test_a_run_recorded_at_once_equals_one_by_one(evaluator, seed, use_imu, warm
             flush()
     flush()
     assert not runs.record_joint_run([], 'joint_states')           # nothing to take
-    series = runs.score_batch(runs.resolve())
+    series.append(runs.score_batch(runs.resolve()))
+    assert [len(part) for part in series] == expected_lengths      # each part's states
+    series = _joined(series)
 
     assert problems == single_problems and runs.problem == single.problem
     assert len(set(problems)) >= 4                            # the stream is irregular
@@ -780,12 +798,21 @@ def test_a_run_recorded_at_once_equals_one_by_one(evaluator, seed, use_imu, warm
         assert taken > (30 if spans else 100) and refused > (5 if spans else 20), (taken, refused)
     else:
         assert taken == 0                 # the low-pass filters record sample by sample
-    assert len(series) > 1400 and series.stamp_ns == expected.stamp_ns
+    assert len(series['stamp_ns']) > 1400 and series['stamp_ns'] == expected['stamp_ns']
+    if smoother:            # parts given before the end, each of states of runs taken whole
+        assert sum(length > 100 for length in expected_lengths[:-1]) >= 4, expected_lengths
+    for name in ('q', 'dq', 'ddq', 'twist', 'accel', 'margins'):
+        np.testing.assert_allclose(series[name], expected[name], rtol=1e-12, atol=1e-12)
+    for name in ('level', 'joint_age', 'odom_age'):
+        np.testing.assert_array_equal(series[name], expected[name])
+
+
+def _joined(parts: List[ScoredSeries]) -> dict:
+    """Return the stamps, states, margins, levels and ages of scored parts, one after another."""
+    joined = {'stamp_ns': [ns for part in parts for ns in part.stamp_ns]}
     for name in ('q', 'dq', 'ddq', 'twist', 'accel'):
-        np.testing.assert_allclose(getattr(series.states, name),
-                                   getattr(expected.states, name), rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(series.result.margins, expected.result.margins, rtol=0,
-                               atol=1e-12)
-    np.testing.assert_array_equal(series.level, expected.level)
-    np.testing.assert_array_equal(series.joint_age, expected.joint_age)
-    np.testing.assert_array_equal(series.odom_age, expected.odom_age)
+        joined[name] = np.concatenate([getattr(part.states, name) for part in parts])
+    joined['margins'] = np.concatenate([part.result.margins for part in parts])
+    for name in ('level', 'joint_age', 'odom_age'):
+        joined[name] = np.concatenate([getattr(part, name) for part in parts])
+    return joined

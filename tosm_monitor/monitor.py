@@ -1223,13 +1223,14 @@ class StabilityMonitor:
         exactly as ``record_joint_state`` one by one would (each accepted, each giving a
         state, nothing rejected); False having changed nothing, when that is not certain
         beforehand (a new joint set, stamps out of order or after a gap, a position beyond
-        its limits, a stale or missing input, a filter warming up, locked joints reported,
-        the smoother): then feed them one by one (with their ``parts``).  Checked for the
-        run at once and recorded at once, instead of ~20 µs per sample.
+        its limits, a stale or missing input, a filter warming up, locked joints reported):
+        then feed them one by one (with their ``parts``).  Checked for the run at once and
+        recorded at once, instead of ~20 µs per sample; with the smoother, each sample's
+        progress and state counted as ``record_joint_state`` counts them.
         """
         topic = self._topics.get(source)
         joint_filter = topic.last_filter if topic is not None else None
-        if (not samples or not self.deferred or self._smoothing or joint_filter is None
+        if (not samples or not self.deferred or joint_filter is None
                 or not joint_filter.covers_all or joint_filter.locked is not None
                 or joint_filter.last_ns is None or topic.last_ns is None
                 or not hasattr(joint_filter.estimator, 'record_run')):
@@ -1286,6 +1287,10 @@ class StabilityMonitor:
         topic.last_stamp, topic.last_ns = stamps[-1], ns[-1]
         joint_filter.last_ns = ns[-1]
         estimator.record_run(ns, q, dq)
+        if self._smoothing:                # ``_joint_sample``'s and ``record_joint_state``'s
+            for stamp_ns in ns:
+                self._advance_progress(stamp_ns)
+            self._state_samples.extend(range(first, first + n))
         joint_filter.rows.extend(range(first, first + n))
         owners = np.repeat(self._owner[None], n, axis=0)
         state_index = joint_filter.state_index

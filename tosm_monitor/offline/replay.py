@@ -292,10 +292,13 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
 
     def feed_run(topic: str, part: List[Tuple[int, int, JointStateSample]],
                  platform: Optional[List[tuple]]) -> None:
+        before = monitor.samples_recorded
         if len(part) > 1 and monitor.record_joint_run([p[2] for p in part], topic, platform):
             for *_, sample in part:
                 gap_rule(sample.stamp)
             joints.add_recorded([p[2].stamp_ns for p in part], [p[1] for p in part])
+            if marks is not None:          # ``marked``'s, per sample: one more each
+                marks.extend(range(before + 1, before + len(part) + 1))
             return
         if len(part) > _RUN_SPLIT:     # refused (a sample gives no state): halves, in order
             half = len(part) // 2
@@ -346,7 +349,7 @@ def _read(bag: BagMessages, config: ReplayConfig, monitor: StabilityMonitor,
         is_joint = topic in joint_topics
         if is_joint:
             joint_count += 1
-            if msg is None and type(sample) is JointStateSample and marks is None:
+            if msg is None and type(sample) is JointStateSample:
                 if run and topic != run_topic:
                     flush()
                 run.append((joint_count, log_time, sample))
