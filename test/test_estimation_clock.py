@@ -287,3 +287,57 @@ def test_a_run_recorded_at_once_is_recorded_sample_by_sample(seed, measured, clo
     np.testing.assert_allclose(runs.recorded_jerk, single.recorded_jerk, rtol=1e-12,
                                atol=1e-9)
     assert runs.velocity_rejections == single.velocity_rejections
+
+
+@pytest.mark.parametrize('bits, rate, measured', [
+    (19, 500.0, False), (19, 500.0, True), (19, 1000.0, False), (12, 1000.0, False)])
+def test_a_runs_first_estimate_waits_until_its_acceleration_is_known(bits, rate, measured):
+    """
+    A run's first estimate comes once q̈'s σ is within 2× its steady value, not before.
+
+    From its first three positions alone σ(q̈) is ~20 rad/s² (19 bits, 500 Hz) to ~100
+    (12 bits, 1 kHz): a margin from those read the encoder's steps as accelerations.  The
+    first estimate's error, and every later one's, is within a few steady σ.
+    """
+    step = 2.0 * math.pi / 2 ** bits
+    estimator = KalmanJointEstimator([JointNoise(step, 0.01, 1e4)], clock='stamps', warmup=0.0)
+    schedule = estimator._schedules[measured][0]
+    first, errors = None, []
+    for k in range(int(0.3 * rate)):
+        t = k / rate
+        q = np.array([round(0.5 * math.sin(3.0 * t + 1.0) / step) * step])
+        dq = np.array([1.5 * math.cos(3.0 * t + 1.0)])
+        out = estimator.update(round(t * 1e9), q, dq if measured else None)
+        if out is not None:
+            first = k if first is None else first
+            errors.append(abs(out[1][0] + 4.5 * math.sin(3.0 * t + 1.0)))
+    steady = math.sqrt(schedule._steady_q2[schedule._interval]) if schedule._steady_q2 else \
+        math.sqrt(schedule._p[2, 2])
+    assert first is not None and first >= 4            # not from the first 3 samples
+    assert max(errors) < 6.0 * steady + 0.05, (first, max(errors), steady)
+
+
+def test_a_switch_of_velocity_mode_keeps_the_learned_clock():
+    """
+    A new filter of the same joints (velocities gone) takes the stream's learned clock.
+
+    Jittering stamps of a regular sampler: a fresh clock takes them for sampling instants
+    while it learns, and a filter started so in mid-motion read q̇ δt as acceleration.
+    """
+    stream = _stream(False, 12, samples=1600)
+    noises = [JointNoise(STEP, 0.01, 1e4)] * JOINTS
+    before = KalmanJointEstimator(noises)
+    for ns, q, dq, _ in stream[:1200]:
+        before.update(ns, q, dq)
+    assert before.clock.regular and not before.clock.learning
+    errors = {}
+    for adopted in (True, False):
+        after = KalmanJointEstimator(noises)
+        if adopted:
+            after.adopt_clock(before)
+            assert after.clock.regular and after.clock.period == before.clock.period
+        errors[adopted] = max(
+            float(np.abs(out[1] - ddq).max()) for out, ddq in
+            ((after.update(ns, q), ddq) for ns, q, _, ddq in stream[1200:1450])
+            if out is not None)
+    assert errors[True] < 1.0 and errors[False] > 3.0 * errors[True], errors

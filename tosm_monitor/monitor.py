@@ -1053,6 +1053,9 @@ class StabilityMonitor:
                                len(state_index) == self.robot.n_joints,
                                locked=self._locked_layout(names),
                                limits=self._limits(state_index))
+        other = topic.filters.get((names, not measured))
+        if other is not None and hasattr(created.estimator, 'adopt_clock'):
+            created.estimator.adopt_clock(other.estimator)   # the stream's stamps, learned
         topic.filters[key] = created
         if len(topic.filters) > self.FILTERS_PER_TOPIC:
             topic.filters.popitem(last=False)

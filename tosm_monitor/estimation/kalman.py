@@ -48,6 +48,7 @@ agree to rounding.
 from __future__ import annotations
 
 from collections import OrderedDict
+import copy
 from dataclasses import dataclass
 import math
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -68,6 +69,7 @@ TIMING_RATIO = 2.0           # TimingTest: how much better one timing must fit t
 _STEADY_RTOL = 1e-12         # covariance change below which the gains are steady
 _PRIOR_STD = (10.0, 100.0, 1.0e4)   # prior std of q̇, q̈, q⃛ at a run's first sample
 VELOCITY_GATE = 6.0          # [σ] a measured velocity farther from the prediction is not used
+READY_FACTOR = 2.0           # a run's first estimate: σ of q̈ within this × its steady value
 _SETTLE_STEPS = 100          # samples of a run with gains made sample by sample
 _SETTLE_ITERATIONS = 5000    # at most, to the fixed point of one interval's covariance
 _SETTLE_RTOL = 1e-6          # close enough to it (the gains then agree to about as much)
@@ -603,6 +605,7 @@ class _GainSchedule:
         self.smoother_gains: List[np.ndarray] = [np.zeros((4, 4))]
         self.gates: List[float] = [math.inf]     # velocity innovation bound per gain entry
         self._steady: 'OrderedDict[int, Tuple[int, np.ndarray]]' = OrderedDict()
+        self._steady_q2: Dict[int, float] = {}    # q̈'s steady variance by interval key
         self._models: Dict[int, Tuple[np.ndarray, np.ndarray]] = {}
         self._p = self._p0
         self._interval: Optional[int] = None
@@ -640,9 +643,38 @@ class _GainSchedule:
         self.r = self.r.copy()
         self.r[0, 0] = position_sigma ** 2
         self._steady.clear()
+        self._steady_q2.clear()
         self._interval = None
         self._is_steady = False
         self._steps = 0
+
+    def settled(self) -> bool:
+        """
+        Return True if q̈'s variance is within ``READY_FACTOR``² of its steady value.
+
+        After the latest sample, against the steady value of that interval (True once the
+        gains are steady).  A run's first estimates come from its first samples and the
+        priors: from three 19-bit positions 2 ms apart σ(q̈) is ~20 rad/s², and ~100 from
+        12-bit ones at 1 kHz, against 0.1 and 7 once steady (the covariance alone tells, so
+        the rule holds for ``record`` as for ``update``).
+        """
+        if self._is_steady:
+            return True
+        key = self._interval
+        if key is None:
+            return False
+        steady = self._steady_q2.get(key)
+        if steady is None:              # the covariance's fixed point (``_settle``'s), its q̈
+            f, q = self._model(key)
+            p = self._p0
+            for _ in range(_SETTLE_ITERATIONS):
+                after = self._recursion(f, q, p)[4]
+                done = np.all(np.abs(after - p) <= _SETTLE_RTOL * np.abs(after))
+                p = after
+                if done:
+                    break
+            steady = self._steady_q2[key] = float(p[2, 2])
+        return float(self._p[2, 2]) <= READY_FACTOR ** 2 * steady
 
     def start(self) -> int:
         """Return the gain index of a run's first sample (state set from the measurement)."""
@@ -771,7 +803,8 @@ class KalmanJointEstimator(JointRuns):
     clock_gain
         ``SampleClock`` gain α.
     warmup
-        Time from a run's first sample to its first estimate [s].
+        Time from a run's first sample to its first estimate, at least [s] (the estimate
+        also waits for q̈'s σ within ``READY_FACTOR`` × its steady value: ``_ready``).
     noise_window
         Residuals over which ``PositionNoise`` measures each class's position noise; the
         gains are then made for what it finds (0: the configured noise only).
@@ -808,6 +841,7 @@ class KalmanJointEstimator(JointRuns):
         self._last_t: Optional[float] = None
         self._measured: Optional[bool] = None
         self._count = 0
+        self._run_ready = False           # the run has given estimates (``_ready``)
         # record(): positions, measured velocities and their row (-1: none), intervals,
         # gain keys (2 × gain index + measured, per class), ready
         self._rec_q = RowBuffer(self.size)
@@ -839,7 +873,26 @@ class KalmanJointEstimator(JointRuns):
             self.position_noise.reset()
         self._last_t = None
         self._count = 0
+        self._run_ready = False
         self.jerk = None
+
+    def adopt_clock(self, other: 'KalmanJointEstimator') -> None:
+        """
+        Take ``other``'s sampling clock and timing choice, from a new run (nothing recorded).
+
+        The stamps' clock is the stream's, not the filter's: a switch between measured and
+        estimated velocities (a new filter of the same joints) keeps what was learned of it.
+        A fresh clock uses the jittering stamps as sampling instants while it learns
+        (``CLOCK_WINDOW`` intervals), and a filter started so in mid-motion read q̇ δt as
+        motion: q̈ off by 150 rad/s² (19-bit encoders, ±0.1 ms jitter, 2.6 rad/s).
+        """
+        self.clock = copy.deepcopy(other.clock)
+        self.clock.restart()
+        if self._timing is not None and other._timing is not None:
+            self._timing.prefer_stamps = other._timing.prefer_stamps
+            self._timing.decided = other._timing.decided
+            self._timing.energy = list(other._timing.energy)
+            self._timing._samples = other._timing._samples
 
     def _advance(self, t: float, measured: bool, q: np.ndarray) -> Tuple[int, float, float]:
         """Apply the run rules (``JointRuns``); return (index in run, time, interval)."""
@@ -879,7 +932,18 @@ class KalmanJointEstimator(JointRuns):
         return 2 * ids[0] + measured if self._whole else tuple(2 * i + measured for i in ids)
 
     def _ready(self, run_index: int, sample_time: float, measured: bool) -> bool:
-        return run_index >= (1 if measured else 2) and sample_time >= self.warmup - 1e-12
+        """
+        Return True if a sample gives estimates: from the run's first that does on.
+
+        That is: the 2nd sample with measured velocities, else the 3rd, ``warmup`` after the
+        run's first, and every class's q̈ known to ``READY_FACTOR`` × its steady σ
+        (``_GainSchedule.settled``).
+        """
+        if not self._run_ready:
+            self._run_ready = (run_index >= (1 if measured else 2)
+                               and sample_time >= self.warmup - 1e-12
+                               and all(s.settled() for s in self._schedules[measured]))
+        return self._run_ready
 
     def update(self, t: float, q: np.ndarray, dq: Optional[np.ndarray] = None
                ) -> Optional[Tuple[np.ndarray, np.ndarray]]:
@@ -965,11 +1029,11 @@ class KalmanJointEstimator(JointRuns):
         Return True if samples at times ``ts`` would each continue the run, with estimates.
 
         That is: each after the one before it (the first after the latest sample), none
-        after a gap, the same velocity mode, and the run past its warm-up (every later
-        sample then is too: the clock's times increase), so ``record_run`` may take them.
+        after a gap, the same velocity mode, and the run giving estimates already (``_ready``:
+        every later sample of the run then does), so ``record_run`` may take them.
         """
-        if (self._last_t is None or measured != self._measured or self._count < 2
-                or self.clock._t < self.warmup - 1e-12 or not len(ts)):
+        if (self._last_t is None or measured != self._measured or not self._run_ready
+                or not len(ts)):
             return False
         last, unit, max_gap = self._last_t, self.time_unit, self.max_gap
         for t in ts:

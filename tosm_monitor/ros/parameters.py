@@ -128,7 +128,9 @@ PARAMETERS: Dict[str, ParameterSpec] = {
     'kalman.clock_gain': ParameterSpec(
         0.02, 'gain of the sampling-clock tracker [-]', True, (1e-4, 1.0)),
     'kalman.warmup': ParameterSpec(
-        0.0, "time from a filter's first sample to its first estimate [s]", True,
+        0.0, "time from a filter's first sample to its first estimate, at least [s] (the "
+        'estimate also waits until the sigma of its joint accelerations is within 2x its '
+        'steady value: ~12 samples of 19-bit positions at 500 Hz)', True,
         (0.0, 10.0)),
     'kalman.joint_noise_window': ParameterSpec(
         32, 'residuals per joint (of the joints in motion; one every 32 samples once measured) '
