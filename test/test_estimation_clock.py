@@ -311,8 +311,7 @@ def test_a_runs_first_estimate_waits_until_its_acceleration_is_known(bits, rate,
         if out is not None:
             first = k if first is None else first
             errors.append(abs(out[1][0] + 4.5 * math.sin(3.0 * t + 1.0)))
-    steady = math.sqrt(schedule._steady_q2[schedule._interval]) if schedule._steady_q2 else \
-        math.sqrt(schedule._p[2, 2])
+    steady = math.sqrt(schedule._p[2, 2])                  # the gains steady by now
     assert first is not None and first >= 4            # not from the first 3 samples
     assert max(errors) < 6.0 * steady + 0.05, (first, max(errors), steady)
 

@@ -70,6 +70,7 @@ _STEADY_RTOL = 1e-12         # covariance change below which the gains are stead
 _PRIOR_STD = (10.0, 100.0, 1.0e4)   # prior std of q̇, q̈, q⃛ at a run's first sample
 VELOCITY_GATE = 6.0          # [σ] a measured velocity farther from the prediction is not used
 READY_FACTOR = 2.0           # a run's first estimate: σ of q̈ within this × its steady value
+_READY_STEP = math.log1p(0.1)  # ... that of the interval rounded to a relative 10%
 _SETTLE_STEPS = 100          # samples of a run with gains made sample by sample
 _SETTLE_ITERATIONS = 5000    # at most, to the fixed point of one interval's covariance
 _SETTLE_RTOL = 1e-6          # close enough to it (the gains then agree to about as much)
@@ -605,7 +606,7 @@ class _GainSchedule:
         self.smoother_gains: List[np.ndarray] = [np.zeros((4, 4))]
         self.gates: List[float] = [math.inf]     # velocity innovation bound per gain entry
         self._steady: 'OrderedDict[int, Tuple[int, np.ndarray]]' = OrderedDict()
-        self._steady_q2: Dict[int, float] = {}    # q̈'s steady variance by interval key
+        self._steady_q2: Dict[int, float] = {}    # q̈'s steady variance by 10% interval
         self._models: Dict[int, Tuple[np.ndarray, np.ndarray]] = {}
         self._p = self._p0
         self._interval: Optional[int] = None
@@ -660,16 +661,20 @@ class _GainSchedule:
         """
         if self._is_steady:
             return True
-        key = self._interval
-        if key is None:
+        if self._interval is None:
             return False
+        # the steady value of the interval rounded to 10% (a factor of 2 of σ does not tell
+        # closer intervals apart; jittered stamps would make a fixed point per 0.5% key, ms
+        # each, at every run's start)
+        key = round(self._interval * _LOG_STEP / _READY_STEP)
         steady = self._steady_q2.get(key)
         if steady is None:              # the covariance's fixed point (``_settle``'s), its q̈
-            f, q = self._model(key)
+            t = math.exp(key * _READY_STEP)
+            f, q = _transition(t), _process_noise(t, self.psd)
             p = self._p0
-            for _ in range(_SETTLE_ITERATIONS):
+            for _ in range(_SETTLE_ITERATIONS):      # to 1e-4 of q̈'s: enough for a bound
                 after = self._recursion(f, q, p)[4]
-                done = np.all(np.abs(after - p) <= _SETTLE_RTOL * np.abs(after))
+                done = abs(after[2, 2] - p[2, 2]) <= 1e-4 * after[2, 2]
                 p = after
                 if done:
                     break
