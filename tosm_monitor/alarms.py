@@ -155,12 +155,11 @@ class AlarmMonitor:
         level); the others sample by sample.  ``margins`` (n,) [-], ``times`` [s].
         """
         margins = np.asarray(margins, dtype=float)
-        if not np.isfinite(margins).all():            # ``update`` raises at the first one
-            return self._one_by_one(times, margins.tolist())
+        finite = np.isfinite(margins)                 # else ``update``, which raises there
         warn, critical, hysteresis = self.warn, self.critical, self.hysteresis
-        holds = {AlarmLevel.OK: margins > warn,
+        holds = {AlarmLevel.OK: finite & (margins > warn),
                  AlarmLevel.WARN: (margins > critical) & (margins <= warn + hysteresis),
-                 AlarmLevel.CRITICAL: margins <= critical + hysteresis}
+                 AlarmLevel.CRITICAL: finite & (margins <= critical + hysteresis)}
         moves = {level: np.flatnonzero(~held).tolist() + [len(margins)]
                  for level, held in holds.items()}      # the samples that may change it
         values = margins.tolist()
@@ -179,17 +178,6 @@ class AlarmMonitor:
                 transitions.append(transition)
             levels.append(int(self.level))
             k += 1
-        return levels, transitions
-
-    def _one_by_one(self, times: Sequence[float], margins: List[float]
-                    ) -> Tuple[List[int], List[AlarmTransition]]:
-        levels: List[int] = []
-        transitions: List[AlarmTransition] = []
-        for time, margin in zip(times, margins):
-            transition = self.update(time, margin)
-            if transition is not None:
-                transitions.append(transition)
-            levels.append(int(self.level))
         return levels, transitions
 
     def reset(self) -> None:

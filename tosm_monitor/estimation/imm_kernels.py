@@ -668,8 +668,9 @@ def selected_update(xs: np.ndarray, ps: np.ndarray, columns: np.ndarray, z: np.n
     ``xs`` (1, n), ``ps`` (1, n, n); the measurement z (k,) = x[``columns``] + noise of
     variance ``r`` (k,), Gaussian (H's rows are unit rows: odometry's velocities).  While no
     measurement has coupled the components the channels' innovations are independent (S
-    diagonal): then x and P are updated from the rows of P that H selects, ~2× cheaper than
-    the general products (odometry alone, the pinned filter: ~40 → ~18 µs a sample).  The
+    diagonal): then x and P are updated from the rows of P that H selects, cheaper than the
+    general products (odometry alone, the pinned filter: ~37 → ~27 µs a sample, timed in a
+    scratch micro-benchmark of both on one covariance).  The
     numbers are the numpy backend's to the bit: every sum that ``_update_numpy`` forms over
     H's zeros, or over two components' independent blocks, has one nonzero term.  None when S
     is not diagonal or not positive, or P not finite (then ``update``, which answers a broken

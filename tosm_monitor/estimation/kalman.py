@@ -669,15 +669,9 @@ class _GainSchedule:
         key = round(self._interval * _LOG_STEP / _READY_STEP)
         steady = self._steady_q2.get(key)
         if steady is None:              # the covariance's fixed point (``_settle``'s), its q̈
-            t = math.exp(key * _READY_STEP)
-            f, q = _transition(t), _process_noise(t, self.psd)
-            p = self._p0
-            for _ in range(_SETTLE_ITERATIONS):      # to 1e-4 of q̈'s: enough for a bound
-                after = self._recursion(f, q, p)[4]
-                done = abs(after[2, 2] - p[2, 2]) <= 1e-4 * after[2, 2]
-                p = after
-                if done:
-                    break
+            t = math.exp(key * _READY_STEP)        # to 1e-4 of q̈'s: enough for a bound
+            p = self._fixed_point(_transition(t), _process_noise(t, self.psd), self._p0, 1e-4,
+                                  (2, 2))
             steady = self._steady_q2[key] = float(p[2, 2])
         return float(self._p[2, 2]) <= READY_FACTOR ** 2 * steady
 
@@ -715,16 +709,26 @@ class _GainSchedule:
         self.smoother_gains.append(np.linalg.solve(prior, f @ p_before).T)
         return len(self.gains) - 1
 
-    def _settle(self, key: int) -> Tuple[int, np.ndarray]:
-        """Return the steady gains of one interval: the covariance iterated to its fixed point."""
-        f, q = self._model(key)
-        p = self._p
+    def _fixed_point(self, f: np.ndarray, q: np.ndarray, p: np.ndarray, rtol: float,
+                     part: tuple = ()) -> np.ndarray:
+        """
+        Return the covariance iterated from ``p`` until ``part`` of it (all: ``()``) settles.
+
+        That is: until a step changes it by at most ``rtol`` of itself (at most
+        ``_SETTLE_ITERATIONS`` steps of model ``f``, ``q``).
+        """
         for _ in range(_SETTLE_ITERATIONS):
-            prior, s, k, i_kh, after = self._recursion(f, q, p)
-            done = np.all(np.abs(after - p) <= _SETTLE_RTOL * np.abs(after))
+            after = self._recursion(f, q, p)[4]
+            done = np.all(np.abs(after[part] - p[part]) <= rtol * np.abs(after[part]))
             p = after
             if done:
                 break
+        return p
+
+    def _settle(self, key: int) -> Tuple[int, np.ndarray]:
+        """Return the steady gains of one interval: the covariance iterated to its fixed point."""
+        f, q = self._model(key)
+        p = self._fixed_point(f, q, self._p, _SETTLE_RTOL)
         prior, s, k, i_kh, p = self._recursion(f, q, p)
         entry = (self._entry(f, p, prior, s, k, i_kh), p)
         self._steady[key] = entry
@@ -740,13 +744,10 @@ class _GainSchedule:
         sample while a run starts, then (or as soon as it has converged) the steady gains of
         that interval, made once and reused (irregular streams cost a look-up, too).
         """
-        key = round(math.log(max(interval, 1e-9)) / _LOG_STEP)
-        if self._is_steady and key == self._interval:
-            return self._steady[key][0]
-        return self._step(key)
+        return self.steps((interval,))[0]
 
     def steps(self, intervals: Sequence[float]) -> List[int]:
-        """Return ``step``'s gain index of each of a run's intervals [s] in turn."""
+        """Return ``step``'s gain index of each of a run's intervals [s], in turn."""
         indices: List[int] = []
         steady = self._steady[self._interval][0] if self._is_steady else -1
         log, size = math.log, _LOG_STEP
@@ -894,30 +895,48 @@ class KalmanJointEstimator(JointRuns):
         self.clock = copy.deepcopy(other.clock)
         self.clock.restart()
         if self._timing is not None and other._timing is not None:
-            self._timing.prefer_stamps = other._timing.prefer_stamps
-            self._timing.decided = other._timing.decided
-            self._timing.energy = list(other._timing.energy)
-            self._timing._samples = other._timing._samples
+            self._timing = copy.deepcopy(other._timing)
+            self._timing.reset()
 
     def _advance(self, t: float, measured: bool, q: np.ndarray) -> Tuple[int, float, float]:
         """Apply the run rules (``JointRuns``); return (index in run, time, interval)."""
         run_index = self._next_in_run(t, measured)
-        if not run_index & 1023 and not self._rec_keys:   # no gain index held: bound them
-            self._compact()
-        ns = int(t) if self.time_unit == 1e-9 else int(round(t * self.time_unit * 1e9))
+        self._bound_gains(run_index)
         clock = self.clock
         if self._timing is None:
-            timed = clock.update(ns)
+            timed = clock.update(self._ns(t))
         else:
-            timed = clock.update(ns, self._timing.prefer_stamps)
-            # only while the choice can matter: the intervals look regular, or may come to
-            if (clock.regular or clock.learning) and not self._timing.decided:
+            timed = clock.update(self._ns(t), self._timing.prefer_stamps)
+            if self._timing_takes():
                 self._timing.add(clock.stamp_time, clock.clock_time, q)
         if self.position_noise is not None:
             for c in self.position_noise.add(timed[0], q):      # the noise measured anew
-                for schedules in self._schedules.values():
-                    schedules[c].retune(self.position_noise.used(c))
+                self._retune(c, self.position_noise.used(c))
         return (run_index,) + timed
+
+    def _ns(self, t: float) -> int:
+        """Return a sample time in nanoseconds (``time_unit``)."""
+        return int(t) if self.time_unit == 1e-9 else int(round(t * self.time_unit * 1e9))
+
+    def _bound_gains(self, run_index: int) -> None:
+        """Compact the gain tables every 1024 samples of a run, when no gain index is held."""
+        if not run_index & 1023 and not self._rec_keys:
+            self._compact()
+
+    def _timing_takes(self) -> bool:
+        """
+        Return True if ``TimingTest`` takes the latest sample.
+
+        Only while the choice can matter: the intervals look regular, or may come to.
+        """
+        clock = self.clock
+        return (self._timing is not None and not self._timing.decided
+                and (clock.regular or clock.learning))
+
+    def _retune(self, c: int, sigma: float) -> None:
+        """Make class ``c``'s gains, with and without velocities, for σ_q ``sigma`` [rad or m]."""
+        for schedules in self._schedules.values():
+            schedules[c].retune(sigma)
 
     def _compact(self) -> None:
         """Bound the gain tables (``_GainSchedule.compact``); no sample may hold an index."""
@@ -1062,13 +1081,10 @@ class KalmanJointEstimator(JointRuns):
         n = len(ts)
         if not n:
             return
-        if not self._count & 1023 and not self._rec_keys:   # ``_advance``'s, at its first row
-            self._compact()
+        self._bound_gains(self._count)               # ``_advance``'s, at the run's first row
         self._last_t, self._measured = ts[-1], measured    # the run rules (``continues``)
         self._count += n
-        unit = self.time_unit
-        ns = ([int(t) for t in ts] if unit == 1e-9
-              else [int(round(t * unit * 1e9)) for t in ts])      # ``_advance``'s
+        ns = [self._ns(t) for t in ts]
         clock, timing = self.clock, self._timing
         times: List[float] = []
         intervals: List[float] = []
@@ -1078,7 +1094,7 @@ class KalmanJointEstimator(JointRuns):
             watch = timing is not None and not timing.decided
             k = clock.run(ns, k, timing is not None and timing.prefer_stamps, watch, times,
                           intervals, learning)
-            if watch and (clock.regular or learning[-1]):
+            if watch and self._timing_takes():
                 timing.add(clock.stamp_time, clock.clock_time, q[k - 1])
         changes = [] if self.position_noise is None else self.position_noise.add_run(times, q)
         schedules = self._schedules[measured]
@@ -1089,8 +1105,7 @@ class KalmanJointEstimator(JointRuns):
                 gains.extend(schedule.steps(intervals[begin:row]))
             begin = row
             if c >= 0:                                       # the noise measured anew
-                for each in self._schedules.values():
-                    each[c].retune(sigma)
+                self._retune(c, sigma)
         keys = [[2 * i + measured for i in gains] for gains in ids]
         self._rec_keys.extend(keys[0] if self._whole else zip(*keys))
         self._rec_interval.extend(intervals)
