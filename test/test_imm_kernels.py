@@ -100,43 +100,58 @@ def test_update_is_the_kalman_update_and_the_likelihood_weighs_the_models(kernel
     assert not np.shares_memory(got_x, xs) and not np.shares_memory(got_p, ps)
 
 
-def test_a_selected_update_is_numpys_update_of_unit_rows_while_independent():
+def test_the_pinned_blocks_are_the_full_filter_of_unit_rows_while_independent():
     """
-    ``selected_update`` (the pinned filter's odometry) is numpy's update, while S is diagonal.
+    The pinned filter's blocks are numpy's ``predict`` and ``update`` on the whole matrices.
 
-    A covariance of six independent blocks measured at each block's first row, as odometry
-    alone keeps it: the same state and covariance (to rounding: one nonzero term in each of
-    the general update's sums), and the textbook update; blocks coupled (an IMU sample
-    measured them), an S not positive or a P not finite: None, for the general update to
-    answer (which makes the state not finite: the filter restarts).
+    ``pinned_predict`` and ``pinned_update`` (odometry alone) run block by block.
+
+    A covariance of six independent blocks measured at one row of each block (ν or ν̇), as
+    odometry alone keeps it, over steps of several intervals: the same state and covariance (to
+    rounding: each of the full products' sums has one nonzero term per block), the textbook
+    update, and P stays block-diagonal.  An S not positive or a P not finite: None, for the
+    general update to answer (which makes the state not finite: the filter restarts).
     """
     rng = np.random.default_rng(4)
-    blocks = [rng.standard_normal((4, 4)) for _ in range(6)]
+    general = imm_kernels.backend('numpy')
+    blocks = np.array([a @ a.T + 0.1 * np.eye(4) for a in rng.standard_normal((6, 4, 4))])
+    noise = np.array([a @ a.T * 1e-3 for a in rng.standard_normal((6, 4, 4))])
+    q = np.zeros((N, N))
+    for c in range(6):
+        q[4 * c:4 * c + 4, 4 * c:4 * c + 4] = noise[c]
+    xb = rng.standard_normal((6, 4))
+    x, p = xb.reshape(1, N), _full(blocks)[None]
+    for t, row in ((0.02, 0), (0.013, 1), (0.1, 0)):
+        h = np.eye(N)[4 * np.arange(6) + row]
+        xb, blocks = imm_kernels.pinned_predict(xb, blocks, t, noise)
+        x, p, _ = general.predict(x, p, np.ones(1), np.eye(1), t, q[None])
+        np.testing.assert_allclose(xb.reshape(1, N), x, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(_full(blocks)[None], p, rtol=1e-13, atol=1e-13)
+        z, r = rng.standard_normal(6), rng.uniform(1e-4, 1e-2, 6)
+        x_expected, p_expected, _ = _gaussian_update(x[0], p[0], h, z, r)
+        xb, blocks = imm_kernels.pinned_update(xb, blocks, row, z, r)
+        x, p, _ = general.update(x, p, np.ones(1), h, z, r, r, 0.0, 3, False)
+        np.testing.assert_allclose(xb.reshape(1, N), x, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(_full(blocks)[None], p, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(xb.ravel(), x_expected, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(_full(blocks), p_expected, rtol=1e-9, atol=1e-12)
+    z, r = rng.standard_normal(6), rng.uniform(1e-4, 1e-2, 6)
+    broken = blocks.copy()
+    broken[2, 0, 0] = -1.0                                    # a negative variance
+    assert imm_kernels.pinned_update(xb, broken, 0, z, r) is None
+    overflowed = blocks.copy()
+    overflowed[0, 3, 3] = np.inf          # a row not measured: ``update``'s state is NaN
+    assert not np.isfinite(general.update(
+        x, _full(overflowed)[None], np.ones(1), h, z, r, r, 0.0, 3, False)[0]).all()
+    assert imm_kernels.pinned_update(xb, overflowed, 0, z, r) is None
+
+
+def _full(blocks: np.ndarray) -> np.ndarray:
+    """Return the block-diagonal (24, 24) matrix of six blocks (6, 4, 4)."""
     p = np.zeros((N, N))
-    for c, a in enumerate(blocks):
-        p[4 * c:4 * c + 4, 4 * c:4 * c + 4] = a @ a.T + 0.1 * np.eye(4)
-    x, z, r = rng.standard_normal(N), rng.standard_normal(6), rng.uniform(1e-4, 1e-2, 6)
-    columns = np.arange(0, N, 4)
-    h = np.eye(N)[columns]
-    got = imm_kernels.selected_update(x[None], p[None], columns, z, r)
-    general = imm_kernels.backend('numpy').update(x[None], p[None], np.ones(1), h, z, r, r, 0.0,
-                                                  3, False)
-    for a, b in zip(got, general):
-        np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-14)
-    x_expected, p_expected, _ = _gaussian_update(x, p, h, z, r)
-    np.testing.assert_allclose(got[0][0], x_expected, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(got[1][0], p_expected, rtol=1e-9, atol=1e-12)
-    coupled = p.copy()
-    coupled[0, 4] = coupled[4, 0] = 0.1                       # ν_x and ν_y correlated
-    assert imm_kernels.selected_update(x[None], coupled[None], columns, z, r) is None
-    broken = p.copy()
-    broken[8, 8] = -1.0                                       # a negative variance
-    assert imm_kernels.selected_update(x[None], broken[None], columns, z, r) is None
-    overflowed = p.copy()
-    overflowed[3, 3] = np.inf             # a row not measured: ``update``'s state is NaN
-    assert not np.isfinite(imm_kernels.backend('numpy').update(
-        x[None], overflowed[None], np.ones(1), h, z, r, r, 0.0, 3, False)[0]).all()
-    assert imm_kernels.selected_update(x[None], overflowed[None], columns, z, r) is None
+    for c, block in enumerate(blocks):
+        p[4 * c:4 * c + 4, 4 * c:4 * c + 4] = block
+    return p
 
 
 def test_robust_variance_follows_small_innovations_and_discounts_jolts(kernels):

@@ -202,6 +202,21 @@ def _q_powers() -> np.ndarray:
 
 
 _Q_POWERS = _q_powers()
+_Q_POWER_LIST = np.arange(6, dtype=float)      # the exponents of t in Q(t), ``_Q_POWERS``'s
+
+
+def _diagonal_blocks(matrix: np.ndarray) -> np.ndarray:
+    """Return the six diagonal blocks (6, 4, 4) of a (24, 24) matrix (a copy)."""
+    every = np.arange(6)
+    return matrix.reshape(6, _ROWS, 6, _ROWS)[every, :, every, :]
+
+
+def _block_diagonal(blocks: np.ndarray) -> np.ndarray:
+    """Return the block-diagonal (24, 24) matrix of six blocks (6, 4, 4)."""
+    matrix = np.zeros((6, _ROWS, 6, _ROWS))
+    every = np.arange(6)
+    matrix[every, :, every, :] = blocks
+    return matrix.reshape(_SIZE, _SIZE)
 
 
 def _measurement_matrix(pairs) -> np.ndarray:
@@ -214,7 +229,6 @@ def _measurement_matrix(pairs) -> np.ndarray:
 
 
 _ODOMETRY_H = _measurement_matrix([[(c, 0, 1.0)] for c in range(6)])            # ν
-_ODOMETRY_COLUMNS = np.flatnonzero(_ODOMETRY_H.any(axis=0))                      # its rows
 _GYRO_H = _measurement_matrix([[(c, 0, 1.0), (c, 3, 1.0)] for c in (3, 4, 5)])   # ω + b_g
 _NO_GYRO_H = _GYRO_H[:0]             # an IMU sample without angular velocity
 _NONE = np.zeros(0)
@@ -268,6 +282,9 @@ class _Modes:
     ``xs`` (M, 24) and ``ps`` (M, 24, 24) are the running models' states and covariances,
     ``x`` (4, 6) the combined estimate by row and component, ``p`` (6, 4, 4) each
     component's block of its covariance and ``prior`` the same before the latest sample.
+    While pinned (below) the covariance is block-diagonal and kept as its blocks (``_pb``;
+    ``ps`` is formed when asked): the six components are independent four-state filters
+    (``imm_kernels.pinned_predict``, ``pinned_update``), a fraction of the full products.
     Until ``unpin`` (the first IMU sample) the all-manoeuvring model alone runs (M = 1):
     odometry's velocities at 10-50 Hz, with their noise, hardly tell the models apart (a
     braking onset's lag in acceleration shows as millimetres per second), so a cruising
@@ -281,9 +298,6 @@ class _Modes:
 
     def __init__(self, noise: 'PlatformNoise', kernels: imm_kernels.Backend):
         self._kernels = kernels
-        # numpy's backend: the pinned filter's odometry updates by ``selected_update``, its
-        # numbers to the bit (numba's loops solve S by Cholesky: they round differently)
-        self._selected = kernels is imm_kernels.backend('numpy')
         group_psd = np.array([noise.linear_psd, noise.tilt_psd, noise.angular_psd])
         quiet = np.array([noise.quiet_ratio, 1.0])
         self.psd = quiet[_MANOEUVRING[:, _MODE_GROUP_OF]] * group_psd[_GROUP_OF]   # (8, 6)
@@ -296,14 +310,19 @@ class _Modes:
         self._q_power = _Q_POWERS
         self._q_factor = self._q_factors(self.psd, walk)
         self._q_alone = self._q_factors(self._psd_alone, walk)
+        self._q_alone_blocks = _diagonal_blocks(self._q_alone[0])
         self._rates = np.array([1.0 / noise.quiet_time, 1.0 / noise.manoeuvre_time])
         self.xs = np.zeros((1, _SIZE))
-        self.ps = self._p0(np.full(6, 1e2))[None]
+        # the covariances (M, 24, 24), or None while pinned until asked (``ps``); pinned, the
+        # blocks (6, 4, 4) of the one model's, else None (and after a fallback to ``ps``)
+        self._ps: Optional[np.ndarray] = None
+        self._pb: Optional[np.ndarray] = self._p0(np.full(6, 1e2))
         self.mu = np.ones(1)
-        self._prior: Optional[tuple] = None            # (xs, ps, mu) before the latest sample
+        self._prior: Optional[tuple] = None     # (xs, ps, mu, pb) before the latest sample
         # Q(t) and the switching probabilities by t, for odometry and the IMU's first samples
         # (``imu_sample`` makes its own: an IMU's jittered stamps never repeat an interval)
         self._noises: dict = {}
+        self._noise_blocks: dict = {}
         self._switchings: dict = {}
         self._x: Optional[np.ndarray] = None   # the combined estimate (``x``), once asked,
         self._x_of: tuple = ()                   # of these xs and mu
@@ -324,17 +343,32 @@ class _Modes:
         """Return True while the all-manoeuvring model alone runs (before ``unpin``)."""
         return len(self.mu) == 1
 
+    @property
+    def ps(self) -> np.ndarray:
+        """Return the running models' covariances (M, 24, 24)."""
+        if self._ps is None:
+            self._ps = _block_diagonal(self._pb)[None]
+        return self._ps
+
     def _p0(self, sigma: np.ndarray) -> np.ndarray:
-        """Return the covariance (24, 24) of a start: ν to ``sigma``, the rest unknown."""
+        """Return the blocks (6, 4, 4) of a start's covariance: ν to ``sigma``, the rest unknown.
+
+        (The pinned model's; ``_block_diagonal`` forms the whole matrix.)
+        """
         diagonal = np.empty((6, _ROWS))
         diagonal[:, 0] = sigma * sigma
         diagonal[:, 1], diagonal[:, 2] = 1e4, 1e6
         diagonal[:, 3] = self.bias_prior ** 2
-        return np.diag(diagonal.ravel())
+        blocks = np.zeros((6, _ROWS, _ROWS))
+        blocks[:, np.arange(_ROWS), np.arange(_ROWS)] = diagonal
+        return blocks
 
     @staticmethod
-    def _blocks(xs: np.ndarray, ps: np.ndarray, mu: np.ndarray) -> np.ndarray:
+    def _blocks(xs: np.ndarray, ps: Optional[np.ndarray], mu: np.ndarray,
+                pb: Optional[np.ndarray] = None) -> np.ndarray:
         """Return each component's block (6, 4, 4) of the models' mixture's covariance."""
+        if pb is not None:
+            return pb
         if len(mu) == 1:
             p = ps[0]
         else:           # moment matched: Σ μ (P + (x - x̄)(x - x̄)ᵀ)
@@ -354,8 +388,8 @@ class _Modes:
 
     @property
     def p(self) -> np.ndarray:
-        """Return each component's block (6, 4, 4) of the combined covariance."""
-        return self._blocks(self.xs, self.ps, self.mu)
+        """Return each component's block (6, 4, 4) of the combined covariance (read-only)."""
+        return self._blocks(self.xs, self._ps, self.mu, self._pb)
 
     @property
     def prior(self) -> np.ndarray:
@@ -364,6 +398,8 @@ class _Modes:
 
     def rate_variance(self) -> np.ndarray:
         """Return the combined variance of each component's ν̇ (6,)."""
+        if self._pb is not None:
+            return self._pb[:, 1, 1].copy()
         rates = self.xs[:, _RATE_ROWS]
         d = rates - self.mu @ rates
         return self.mu @ (self.ps[:, _RATE_ROWS, _RATE_ROWS] + d * d)
@@ -378,7 +414,7 @@ class _Modes:
         if self.pinned:                   # they start from the estimate so far
             self.mu = np.full(_MODELS, 1.0 / _MODELS)
             self.xs = np.repeat(self.xs, _MODELS, axis=0)
-            self.ps = np.repeat(self.ps, _MODELS, axis=0)
+            self._ps, self._pb = np.repeat(self.ps, _MODELS, axis=0), None
 
     def _switching(self, t: float) -> np.ndarray:
         """
@@ -401,14 +437,19 @@ class _Modes:
     def predict(self, t: float) -> None:
         """Predict every model by ``t`` [s], after mixing them (the kernels' ``predict``)."""
         if t > 0.0 and self.started:
-            switching = _UNUSED if self.pinned else self._switching(t)   # M = 1: no mixing
-            self._set(*self._kernels.predict(self.xs, self.ps, self.mu, switching, t,
-                                             self._process_noise(t)))
-        self._prior = (self.xs, self.ps, self.mu)
+            if self._pb is not None:
+                xb, pb = imm_kernels.pinned_predict(self.xs.reshape(6, _ROWS), self._pb, t,
+                                                    self._pinned_noise(t))
+                self._set_blocks(xb, pb)
+            else:
+                switching = _UNUSED if self.pinned else self._switching(t)   # M = 1: no mixing
+                self._set(*self._kernels.predict(self.xs, self.ps, self.mu, switching, t,
+                                                 self._process_noise(t)))
+        self.hold()
 
     def hold(self) -> None:
         """Take a sample at the latest one's time (or before it): its prior is the state now."""
-        self._prior = (self.xs, self.ps, self.mu)
+        self._prior = (self.xs, self._ps, self.mu, self._pb)
 
     def _process_noise(self, t: float) -> np.ndarray:
         """Return Q(t) of the running models (M, 24, 24), cached by ``t`` and ``pinned``."""
@@ -419,33 +460,46 @@ class _Modes:
                 t, self._q_alone if self.pinned else self._q_factor, self._q_power))
         return q
 
+    def _pinned_noise(self, t: float) -> np.ndarray:
+        """Return the blocks (6, 4, 4) of the pinned model's Q(t), cached by ``t``."""
+        q = self._noise_blocks.get(t)
+        if q is None:     # each element as ``_process_noise``'s: factor · t^power
+            q = _cache(self._noise_blocks, t,
+                       self._q_alone_blocks * (t ** _Q_POWER_LIST)[_Q_POWERS[:_ROWS, :_ROWS]])
+        return q
+
     def start(self, twist: np.ndarray, variance: np.ndarray) -> None:
         """Start at the first odometry sample: ν = ``twist``, its variance per component."""
         x = np.zeros((6, _ROWS))
         x[:, 0] = twist
-        self.xs = np.repeat(x.reshape(1, _SIZE), len(self.mu), axis=0)
-        self.ps = np.repeat(self._p0(np.sqrt(variance))[None], len(self.mu), axis=0)
+        blocks = self._p0(np.sqrt(variance))
+        if self.pinned:
+            self._set_blocks(x, blocks)
+        else:
+            self.xs = np.repeat(x.reshape(1, _SIZE), len(self.mu), axis=0)
+            self._ps = np.repeat(_block_diagonal(blocks)[None], len(self.mu), axis=0)
         self._prior = None
         self.started = True
 
     def update(self, h: np.ndarray, z: np.ndarray, r: np.ndarray,
                dof: float = 0.0, gaussian: Optional[np.ndarray] = None,
-               columns: Optional[np.ndarray] = None) -> None:
+               unit_row: Optional[int] = None) -> None:
         """
         Measure ``z`` (k,) = H x + noise (``h`` (k, 24)), the noise's variance ``r`` (k,).
 
         ``dof`` > 0: the part of ``r`` beyond ``gaussian`` (k,) is Student-t with ``dof``
         degrees of freedom (``imm_kernels`` robust variance, channel by channel); 0: all
         Gaussian.  The models' probabilities are weighed by their likelihoods once unpinned.
-        ``columns``: H's rows are the unit rows of these states (the odometry's): while
-        pinned and with numpy's backend, ``imm_kernels.selected_update`` (its numbers).
+        ``unit_row``: H's rows are the unit rows of this row of every component (the
+        odometry's, ν): while pinned, ``imm_kernels.pinned_update``.
         """
         if not self.started:
             return
-        if columns is not None and self.pinned and not dof and self._selected:
-            updated = imm_kernels.selected_update(self.xs, self.ps, columns, z, r)
+        if unit_row is not None and self._pb is not None and not dof:
+            updated = imm_kernels.pinned_update(self.xs.reshape(6, _ROWS), self._pb, unit_row,
+                                                z, r)
             if updated is not None:
-                self._set(*updated)
+                self._set_blocks(*updated)
                 return
         self._set(*self._kernels.update(
             self.xs, self.ps, self.mu, h, z, r, r if gaussian is None else gaussian,
@@ -486,13 +540,18 @@ class _Modes:
             gyro, has_gyro, force, gyro_h, accel_h, noises.last, noises.counts, noises.levels,
             noises.sheet, noises.groups, noises.window, noises.known, float(dof),
             ROBUST_ITERATIONS)
-        self._prior = step[:3]
+        self._prior = (*step[:3], None)
         self._set(*step[3:6])
         return step[6]
 
     def _set(self, xs: np.ndarray, ps: np.ndarray, mu: np.ndarray) -> None:
         """Take the models' new states, covariances and probabilities."""
-        self.xs, self.ps, self.mu = xs, ps, mu
+        self.xs, self._ps, self.mu, self._pb = xs, ps, mu, None
+
+    def _set_blocks(self, xb: np.ndarray, pb: np.ndarray) -> None:
+        """Take the pinned model's new state (6, 4) and covariance blocks (6, 4, 4)."""
+        pb.flags.writeable = False
+        self.xs, self._ps, self._pb = xb.reshape(1, _SIZE), None, pb
 
 
 class _Measurement(NamedTuple):
@@ -767,7 +826,7 @@ class PlatformEstimator:
         self._advance(ns)
         state, variance = self._state, self._odom_kind.variance[_GROUP_OF]
         if state.started:
-            state.update(_ODOMETRY_H, twist, variance, columns=_ODOMETRY_COLUMNS)
+            state.update(_ODOMETRY_H, twist, variance, unit_row=0)
         else:                                # the first odometry sample sets ν
             state.start(twist, variance)
         if not self._converged and self._odom_count >= 1:   # ν̇'s variance settled (``ready``)?

@@ -17,10 +17,12 @@ here twice, with the same signatures and the same equations (``backend``):
   (``base_motion.PlatformEstimator``), ~3× less per IMU sample.  numba is in
   ``requirements.txt``; ROS 2 Jazzy's rosdep has no key for it on Ubuntu 24.04, so a colcon
   install may lack it: then numpy's runs;
-* 'numpy': with numpy over the stacks; odometry alone (10-100 Hz, ~60 µs a sample; its
-  update of one model measuring velocities directly is ``selected_update``), or every
-  filter with the environment variable ``TOSM_MONITOR_IMM=numpy`` (numba is then never
-  imported).
+* 'numpy': with numpy over the stacks; odometry alone (10-100 Hz), or every filter with the
+  environment variable ``TOSM_MONITOR_IMM=numpy`` (numba is then never imported).
+
+Whichever the backend, the pinned filter (one model, odometry alone, before the first IMU
+sample) runs its six twist components as the independent four-state filters they are
+(``pinned_predict``, ``pinned_update``).
 
 The steps:
 
@@ -55,11 +57,12 @@ summary states which (``settings.estimator.imm_backend``).
 import importlib.util
 import math
 import os
-from typing import Callable, Dict, NamedTuple, Optional
+from typing import Callable, Dict, NamedTuple, Optional, Tuple
 
 import numpy as np
 
-__all__ = ['Backend', 'backend', 'choose', 'describe', 'numba_available', 'selected_update']
+__all__ = ['Backend', 'backend', 'choose', 'describe', 'numba_available', 'pinned_predict',
+           'pinned_update']
 
 ROWS = 4            # rows of each twist component in the state: ν, ν̇, ν̈, sensor bias
 
@@ -660,37 +663,44 @@ def _update_numpy(xs, ps, mu, h, z, r, gaussian, dof, iterations, weigh):
             new_mu)
 
 
-def selected_update(xs: np.ndarray, ps: np.ndarray, columns: np.ndarray, z: np.ndarray,
-                    r: np.ndarray) -> Optional[tuple]:
+def pinned_predict(xb: np.ndarray, pb: np.ndarray, t: float, qb: np.ndarray
+                   ) -> Tuple[np.ndarray, np.ndarray]:
     """
-    Return ``update``'s result for one model measuring state components directly, or None.
+    Return ``predict``'s state and covariance for the pinned model, component by component.
 
-    ``xs`` (1, n), ``ps`` (1, n, n); the measurement z (k,) = x[``columns``] + noise of
-    variance ``r`` (k,), Gaussian (H's rows are unit rows: odometry's velocities).  While no
-    measurement has coupled the components the channels' innovations are independent (S
-    diagonal): then x and P are updated from the rows of P that H selects, cheaper than the
-    general products (odometry alone, the pinned filter: ~37 → ~27 µs a sample, timed in a
-    scratch micro-benchmark of both on one covariance).  The
-    numbers are the numpy backend's to the bit: every sum that ``_update_numpy`` forms over
-    H's zeros, or over two components' independent blocks, has one nonzero term.  None when S
-    is not diagonal or not positive, or P not finite (then ``update``, which answers a broken
-    S, and spreads a non-finite P into the state, which restarts the filter).
+    ``xb`` (6, 4) and ``pb`` (6, 4, 4): each twist component's rows (ν, ν̇, ν̈, bias) and its
+    block of a block-diagonal covariance, ``qb`` (6, 4, 4) the blocks of Q(t).  The pinned
+    filter (one model, odometry alone) keeps P block-diagonal: its start is diagonal, F(t)
+    and Q(t) are block-diagonal and odometry's H has one unit row per component, so it is
+    six independent four-state filters; their (4, 4) products cost a fraction of the full
+    (24, 24) ones, whose sums add zeros (``_Modes``: ~39 -> ~20 µs an odometry sample,
+    predict and update, timed in a scratch micro-benchmark of both on one covariance).
     """
-    p = ps[0]
-    if not math.isfinite(p.sum()):
-        return None                      # ``update`` spreads it into x (the filter restarts)
-    hp = p[columns]                                    # H P: rows of P
-    s = hp[:, columns]
-    diagonal = np.diagonal(s)
-    if np.count_nonzero(s) > np.count_nonzero(diagonal):
-        return None                                    # coupled channels: the general update
-    s = diagonal + r
-    if not s.min() > 0.0:
+    f = _transition(t, ROWS)
+    return xb @ f.T, f @ pb @ f.T + qb
+
+
+def pinned_update(xb: np.ndarray, pb: np.ndarray, row: int, z: np.ndarray, r: np.ndarray
+                  ) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    """
+    Return ``update``'s state and covariance for the pinned model, or None.
+
+    ``xb`` (6, 4), ``pb`` (6, 4, 4) as ``pinned_predict``'s; the measurement z (6,) =
+    x[:, ``row``] + Gaussian noise of variance ``r`` (6,), one row of every component
+    (odometry's velocities): the channels are independent, each a scalar update of its block,
+    x += K e and P -= P Hᵀ H P / s with K = P Hᵀ / s.  The numbers are those of numpy's
+    ``update`` on the full matrices up to rounding (its sums over H's zeros and the other
+    blocks add exact zeros; the products are grouped differently).  None when an S is not
+    positive or P not finite (then ``update`` on the full matrices, which answers a broken S,
+    and spreads a non-finite P into the state, which restarts the filter).
+    """
+    column = pb[:, :, row]                             # (6, 4): P Hᵀ per block
+    s = column[:, row] + r
+    if not (s.min() > 0.0 and math.isfinite(pb.sum())):
         return None
-    weighed = (z - xs[0, columns]) / s
-    updated = p - (hp.T / s) @ hp
-    return ((xs[0] + weighed @ hp)[None], (0.5 * (updated + updated.T))[None],
-            np.ones(1))
+    xb = xb + (column / s[:, None]) * (z - xb[:, row])[:, None]
+    pb = pb - (column[:, :, None] * column[:, None, :]) / s[:, None, None]
+    return xb, 0.5 * (pb + np.swapaxes(pb, 1, 2))
 
 
 def _not_positive_definite(s: np.ndarray) -> Optional[np.ndarray]:
