@@ -1546,8 +1546,6 @@ class StabilityMonitor:
         with_odometry = self._odom is not None or settings.require_odometry
         odom_timeout = self._timeout('odom', settings.odom_timeout) if with_odometry else 0.0
         imu_timeout = self._timeout('imu', settings.imu_timeout) if settings.use_imu else 0.0
-        if len(ns) > 1 and (latest is None or latest <= min(ns)):     # a run (the replay's)
-            return self._platform_now(stamps, now, with_odometry, odom_timeout, imu_timeout)
         parts = []
         for stamp, stamp_ns in zip(stamps, ns):
             entry = self._platform_entry(stamp_ns) if latest is not None and latest > stamp_ns \
@@ -1561,40 +1559,6 @@ class StabilityMonitor:
                                               imu_gravity, row, entry, with_odometry,
                                               odom_timeout, imu_timeout))
         return parts
-
-    def _platform_now(self, stamps: Sequence[float], now: tuple, with_odometry: bool,
-                      odom_timeout: float, imu_timeout: float) -> List[tuple]:
-        """
-        ``_platform_run`` of joint states that all take the platform as it is now (``now``).
-
-        The rules over the stamps at once; a state that breaks one gets ``_platform_rules``'s
-        answer (its message), the others the same as it gives (a run of a replay: every
-        state within the timeouts of one odometry and IMU sample).
-        """
-        odom_stamp, odom_ready, imu_stamp, imu_gravity, row = now
-        stamp = np.array(stamps, dtype=float)
-        passes = np.ones(len(stamp), dtype=bool)
-        ages: Sequence[Optional[float]] = [None] * len(stamp)
-        if with_odometry:
-            if odom_stamp is None or not odom_ready:
-                passes[:] = False
-            else:
-                age = stamp - odom_stamp
-                passes &= np.abs(age) <= odom_timeout
-                ages = age.tolist()
-        gravity = None
-        if self.settings.use_imu:
-            if imu_stamp is None:
-                passes[:] = False
-            else:
-                passes &= np.abs(stamp - imu_stamp) <= imu_timeout
-            gravity = imu_gravity
-        if passes.all():
-            return [(None, age, gravity, row, None) for age in ages]
-        return [(None, age, gravity, row, None) if passed else self._platform_rules(
-                    one, odom_stamp, odom_ready, imu_stamp, imu_gravity, row, None,
-                    with_odometry, odom_timeout, imu_timeout)
-                for one, age, passed in zip(stamps, ages, passes.tolist())]
 
     def _platform_rules(self, stamp: float, odom_stamp: Optional[float], odom_ready: bool,
                         imu_stamp: Optional[float], imu_gravity: Optional[np.ndarray], row: int,
