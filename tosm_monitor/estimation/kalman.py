@@ -23,9 +23,14 @@ irregular but true sampling instants (each interval drawn afresh) give ρ = 0.  
 ρ < ``REGULAR_RHO`` (over ``CLOCK_WINDOW`` intervals) the samples are taken to lie on a
 regular clock, tracked by a critically damped α-β filter (t̂_k = t̂_{k-1} + m T̂ + α r,
 T̂ += β r / m, β = α² / (2 - α), r the stamp's residual, m the periods since the last sample:
-dropped samples are accepted); otherwise, and until enough intervals are seen, the stamps
-are the sampling instants.  A stamp more than ``RESYNC`` periods off resyncs the clock (a rate
-change, a pause).  ``clock='stamps'`` always uses the stamps.
+dropped samples are accepted), started as the least-squares line through its stamps so far
+(``_growing_gains``); otherwise the stamps are the sampling instants.  While the first
+intervals are seen and the stamps' jitter is visible (the clock learns) the clock's times
+are used and ``TimingTest`` weighs both, and a run's first estimate waits until the times are
+known (``KalmanJointEstimator._times_known``).  Once the tracker has settled
+(``CLOCK_SETTLED``), a stamp more than ``RESYNC`` periods off the clock is an outlier, and
+with the next off too resyncs the clock (a rate change, a shifted phase).
+``clock='stamps'`` always uses the stamps.
 
 The intervals alone cannot tell a regular sampler with jittering stamps from a sampler that
 itself jitters and stamps each reading when it is taken (a control loop stamping its read;
@@ -65,11 +70,14 @@ CLOCK_WINDOW = 200           # [samples] window of the clock's noise statistics
 REGULAR_RHO = (-0.35, -0.25)  # ρ below the first: a regular clock; above the second: stamps
 JITTER_VISIBLE = 1e-3        # [periods] interval deviations that show stamp jitter
 TIMING_DECIDED = 20.0        # TimingTest: how much better, over a window, to decide for good
+TIMING_FIRST = 8             # TimingTest: residuals before a learning clock's times are used
 TIMING_RATIO = 2.0           # TimingTest: how much better one timing must fit to be chosen
 _STEADY_RTOL = 1e-12         # covariance change below which the gains are steady
 _PRIOR_STD = (10.0, 100.0, 1.0e4)   # prior std of q̇, q̈, q⃛ at a run's first sample
 VELOCITY_GATE = 6.0          # [σ] a measured velocity farther from the prediction is not used
 READY_FACTOR = 2.0           # a run's first estimate: σ of q̈ within this × its steady value
+CLOCK_SETTLED = 0.08         # ... and, while the clock learns, its tracker's gain at most this
+YOUNG_INTERVALS = 8          # a fresh clock's first intervals, each one period
 _READY_STEP = math.log1p(0.1)  # ... that of the interval rounded to a relative 10%
 _SETTLE_STEPS = 100          # samples of a run with gains made sample by sample
 _SETTLE_ITERATIONS = 5000    # at most, to the fixed point of one interval's covariance
@@ -119,6 +127,17 @@ def _learning(samples: int, alpha: float, period: Optional[float], c0: float) ->
     return samples < CLOCK_WINDOW and alpha < 1.0 and _visible(period, c0)
 
 
+def _growing_gains(memory: int) -> Tuple[float, float]:
+    """
+    Return the clock tracker's least-squares gains (α_n, β_n) at its sample n = ``memory``.
+
+    The line through its samples 0..n, from the line through the first two at n = 1 (the
+    growing-memory α-β filter: α_n = 2 (2n + 1) / ((n + 2)(n + 1)), β_n = 6 / ((n + 2)(n + 1))).
+    """
+    return (2.0 * (2 * memory + 1) / ((memory + 2) * (memory + 1)),
+            6.0 / ((memory + 2) * (memory + 1)))
+
+
 class SampleClock:
     """
     The sampling instants behind the stamps of one stream (see the module docstring).
@@ -150,6 +169,13 @@ class SampleClock:
     def __init__(self, gain: float = 0.02):
         self.alpha = min(float(gain), 1.0)
         self.beta = self.alpha ** 2 / (2.0 - self.alpha)
+        # the tracker's samples from which α-β's gains hold, and from which it is settled
+        # (its gain at most CLOCK_SETTLED; at once for a clock that follows the stamps)
+        self._fixed = self._settled = 1
+        while _growing_gains(self._fixed)[0] > self.alpha:
+            self._fixed += 1
+        while _growing_gains(self._settled)[0] > max(CLOCK_SETTLED, self.alpha):
+            self._settled += 1
         self.reset()
 
     def reset(self) -> None:
@@ -161,6 +187,7 @@ class SampleClock:
         self._last_d: Optional[float] = None
         self._samples = 0
         self.restart()
+        self._memory = 0                  # the tracker's samples so far (``_growing_gains``)
 
     def restart(self) -> None:
         """Start a new run at the next stamp (after a gap): keep what is known of the clock."""
@@ -168,6 +195,7 @@ class SampleClock:
         self._t = 0.0                     # the latest time returned
         self.stamp_time = self.clock_time = 0.0
         self._on_clock = False            # the latest time returned was the clock's
+        self._off = False                 # the latest stamp was off the clock, alone so far
 
     @property
     def jitter_visible(self) -> bool:
@@ -186,6 +214,17 @@ class SampleClock:
         That is: fewer than ``CLOCK_WINDOW`` intervals judged, and their jitter visible.
         """
         return _learning(self._samples, self.alpha, self.period, self._c0)
+
+    @property
+    def young(self) -> bool:
+        """
+        Return True while the tracker's gain is above ``CLOCK_SETTLED``.
+
+        While the tracker's memory is short (a fresh clock's first ~50 samples, ~50 after a
+        resync) each stamp moves its time by a good part of the stamp's jitter: as times,
+        those steps are q̇ δt of noise in the positions.
+        """
+        return self._memory < self._settled
 
     @property
     def autocorrelation(self) -> float:
@@ -239,11 +278,13 @@ class SampleClock:
         period, mean, on_clock_before = self.period, self._mean, self._on_clock
         samples, c0, c1, last_d, regular = (self._samples, self._c0, self._c1, self._last_d,
                                             self.regular)
-        resyncs = self.resyncs
+        resyncs, memory, off_before = self.resyncs, self._memory, self._off
+        fixed, settled_from = self._fixed, self._settled
         k, end = start, len(stamps)
         while k < end:
             ns = stamps[k]
             k += 1
+            learns: Optional[bool] = None       # after the sample (once known)
             if origin is None:
                 origin = ns
                 t = 0.0                 # (restart set it so)
@@ -256,48 +297,79 @@ class SampleClock:
                 if period is None:
                     period = mean = stamp - last_stamp
                     t = clock_time = stamp
+                    memory = 1                   # the line through the first two stamps
                     times.append(stamp)
                     intervals.append(stamp - previous)
                 else:
-                    periods = max(1.0, round((stamp - clock_time) / period))
+                    # the tracker's least-squares gains at this sample (growing memory).
+                    # The periods since the last sample (dropped samples) by the clock once
+                    # it has settled; before, by the stamps' interval over their mean, and
+                    # the first YOUNG_INTERVALS one each (a young clock's period, and the
+                    # mean of a few intervals, may be off by a good part of their jitter:
+                    # counted as two, intervals kept it so).  A settled clock that a stamp
+                    # is RESYNC periods off is off the clock.
+                    if memory + 1 < fixed:
+                        gain, rate_gain = _growing_gains(memory + 1)
+                    else:
+                        gain, rate_gain = alpha, beta
+                    settled = memory + 1 >= settled_from
+                    if settled:
+                        periods = max(1.0, round((stamp - clock_time) / period))
+                    elif memory < YOUNG_INTERVALS:
+                        periods = 1.0
+                    else:
+                        periods = max(1.0, round((stamp - last_stamp) / mean))
                     predicted = clock_time + periods * period
                     residual = stamp - predicted
-                    if abs(residual) > RESYNC * period:   # a rate change, a pause: start over
+                    off = settled and abs(residual) > RESYNC * period
+                    if off and off_before:       # a rate change, a pause: start over
+                        off_before = False
                         resyncs += 1
-                        if periods == 1.0:
+                        if periods == 1.0:       # the line through the last two stamps
                             period = stamp - last_stamp
+                            memory = 1
                         clock_time = stamp
                         t = max(stamp, previous + 1e-9)
                         on_clock_before = False
                         times.append(t)
                         intervals.append(t - previous)
                     else:
-                        raw = (stamp - last_stamp) / periods
-                        # the interval statistics: c0, c1 the deviations' variance and
-                        # lag-1 covariance over up to CLOCK_WINDOW intervals; regular by
-                        # ρ = c1 / c0 once the window is full (the period before this one)
-                        d = raw - mean
-                        w = 1.0 / min(samples + 1, window)
-                        c0 += w * (d * d - c0)
-                        if last_d is not None:
-                            c1 += w * (d * last_d - c1)
-                        last_d = d
-                        samples += 1
-                        if samples >= window and alpha < 1.0:
-                            rho = c1 / c0 if c0 > 0.0 else 0.0
-                            visible = _visible(period, c0)
-                            if regular and (rho > REGULAR_RHO[1] or not visible):
-                                regular = False
-                            elif not regular and rho < REGULAR_RHO[0] and visible:
-                                regular = True
-                        mean += (raw - mean) / min(samples, window)
-                        if samples < window:
-                            period = mean        # until the tracker has a good start
-                            clock_time = stamp
+                        if off:
+                            # One stamp off the clock: an outlier of its jitter, unless the
+                            # next is off too (a rate change, a shifted phase: then a
+                            # resync).  The clock steps on by its periods, untouched.
+                            off_before = True
+                            clock_time = predicted
                         else:
-                            clock_time = predicted + alpha * residual
-                            period += beta * residual / periods
-                        on_clock = regular and not prefer_stamps
+                            off_before = False
+                            raw = (stamp - last_stamp) / periods
+                            # the interval statistics: c0, c1 the deviations' variance and
+                            # lag-1 covariance over up to CLOCK_WINDOW intervals; regular by
+                            # ρ = c1 / c0 once the window is full (the period before this one)
+                            d = raw - mean
+                            w = 1.0 / min(samples + 1, window)
+                            c0 += w * (d * d - c0)
+                            if last_d is not None:
+                                c1 += w * (d * last_d - c1)
+                            last_d = d
+                            samples += 1
+                            if samples >= window and alpha < 1.0:
+                                rho = c1 / c0 if c0 > 0.0 else 0.0
+                                visible = _visible(period, c0)
+                                if regular and (rho > REGULAR_RHO[1] or not visible):
+                                    regular = False
+                                elif not regular and rho < REGULAR_RHO[0] and visible:
+                                    regular = True
+                            mean += (raw - mean) / min(samples, window)
+                            # the tracker: least squares over its samples so far while those
+                            # weigh more than α (growing memory), then α-β
+                            memory += 1
+                            clock_time = predicted + gain * residual
+                            period += rate_gain * residual / periods
+                        # on the clock once the intervals look regular, and while it learns
+                        # (the stamps' jitter visible: the timing test weighs both timings)
+                        learns = _learning(samples, alpha, period, c0)
+                        on_clock = (regular or learns) and not prefer_stamps
                         if on_clock and on_clock_before:
                             # On the clock: the interval is the period; the phase correction
                             # α r moves the clock's time but is not read as motion (it is the
@@ -310,7 +382,8 @@ class SampleClock:
                         on_clock_before = on_clock
                         times.append(t)
                         intervals.append(interval)
-            learns = _learning(samples, alpha, period, c0)
+            if learns is None:
+                learns = _learning(samples, alpha, period, c0)
             learning.append(learns)
             if watch and (regular or learns):
                 break
@@ -318,7 +391,7 @@ class SampleClock:
         self.period, self._mean, self._on_clock = period, mean, on_clock_before
         self._samples, self._c0, self._c1, self._last_d, self.regular = (samples, c0, c1, last_d,
                                                                          regular)
-        self.resyncs = resyncs
+        self.resyncs, self._memory, self._off = resyncs, memory, off_before
         return k
 
 
@@ -333,13 +406,23 @@ class TimingTest:
     stamps' times and once on the clock's: with the wrong times the residual holds q̇ δt
     (δt the difference of the two times), with the right ones the positions' own noise and
     q⃛ T³.  The sums of the squared residuals over all joints, exponentially weighted over
-    ``CLOCK_WINDOW`` samples, decide with a factor ``TIMING_RATIO`` of hysteresis; without
-    motion the two are alike and nothing changes.
+    ``CLOCK_WINDOW`` samples, each with what the positions' own noise gives on either timing
+    (20 σ_q² per joint and sample on a regular clock) added, decide with a factor
+    ``TIMING_RATIO`` of hysteresis: without motion the two are alike and nothing changes
+    (residuals of quantisation alone tipped the ratio at random, and a stream at rest chose
+    the jittering stamps until it moved).
 
     Once one timing fits ``TIMING_DECIDED`` times better over ``CLOCK_WINDOW`` samples the
     choice is final (it is the driver's; the test then costs nothing).  It runs only while the
     intervals look regular or the clock is still learned: otherwise the stamps are used and
     there is nothing to choose.
+
+    Parameters
+    ----------
+    size
+        Joints.
+    sigmas
+        Each joint's position noise σ_q [rad or m] (None: 0).
 
     Attributes
     ----------
@@ -347,15 +430,21 @@ class TimingTest:
         True once the stamps fit the positions clearly better than the clock.
     decided
         True once the choice is final.
+    residuals
+        Samples weighed so far (each with a residual on both timings).
 
     """
 
-    def __init__(self, size: int):
+    def __init__(self, size: int, sigmas: Optional[Sequence[float]] = None):
         self._q = np.zeros((3, size))       # the last three positions, oldest first
         self.prefer_stamps = False
         self.decided = False
         self.energy = [0.0, 0.0]            # weighted Σ r² on (stamp, clock) times [rad²]
-        self._samples = 0
+        # a residual's energy from the positions' own noise on a regular clock: Σ 20 σ_q²
+        # (``PositionNoise``), and its weighted sum
+        self._noise = 20.0 * float(np.sum(np.square(sigmas))) if sigmas is not None else 0.0
+        self.floor = 0.0
+        self.residuals = 0
         self.reset()
 
     def reset(self) -> None:
@@ -382,13 +471,14 @@ class TimingTest:
                 energy = (residual * residual).sum(axis=1).tolist()
                 keep = 1.0 - 1.0 / CLOCK_WINDOW
                 self.energy = [keep * e + r for e, r in zip(self.energy, energy)]
-                stamps, clock = self.energy
+                self.floor = keep * self.floor + self._noise
+                stamps, clock = (e + self.floor for e in self.energy)
                 if self.prefer_stamps and clock * TIMING_RATIO < stamps:
                     self.prefer_stamps = False
                 elif not self.prefer_stamps and stamps * TIMING_RATIO < clock:
                     self.prefer_stamps = True
-                self._samples += 1
-                self.decided = self._samples >= CLOCK_WINDOW and (
+                self.residuals += 1
+                self.decided = self.residuals >= CLOCK_WINDOW and (
                     min(stamps, clock) * TIMING_DECIDED < max(stamps, clock))
             times.pop(0)
         times.append((stamp_time, clock_time))
@@ -827,7 +917,8 @@ class KalmanJointEstimator(JointRuns):
         self.time_unit = float(time_unit)
         self.warmup = float(warmup)
         self.clock = SampleClock(clock_gain if clock == 'estimated' else 1.0)
-        self._timing = TimingTest(self.size) if clock == 'estimated' else None
+        self._timing = (TimingTest(self.size, [noise.position_sigma for noise in noises])
+                        if clock == 'estimated' else None)
         classes: Dict[JointNoise, List[int]] = {}
         for k, noise in enumerate(noises):
             classes.setdefault(noise, []).append(k)
@@ -888,9 +979,10 @@ class KalmanJointEstimator(JointRuns):
 
         The stamps' clock is the stream's, not the filter's: a switch between measured and
         estimated velocities (a new filter of the same joints) keeps what was learned of it.
-        A fresh clock uses the jittering stamps as sampling instants while it learns
-        (``CLOCK_WINDOW`` intervals), and a filter started so in mid-motion read q̇ δt as
-        motion: q̈ off by 150 rad/s² (19-bit encoders, ±0.1 ms jitter, 2.6 rad/s).
+        A fresh clock learns for ``CLOCK_WINDOW`` intervals, and a run's first estimate waits
+        until its times are known (``_times_known``: ~60 samples of a regular sampler's
+        jittering stamps); with the stamps as the times, a filter started so in mid-motion
+        read q̇ δt as motion (q̈ off by 150 rad/s²: 19-bit encoders, ±0.1 ms, 2.6 rad/s).
         """
         self.clock = copy.deepcopy(other.clock)
         self.clock.restart()
@@ -912,6 +1004,8 @@ class KalmanJointEstimator(JointRuns):
         if self.position_noise is not None:
             for c in self.position_noise.add(timed[0], q):      # the noise measured anew
                 self._retune(c, self.position_noise.used(c))
+        if run_index and not self._run_ready and not self._times_known():
+            run_index, self._count = 0, 1             # the run starts here (the clock stays)
         return (run_index,) + timed
 
     def _ns(self, t: float) -> int:
@@ -932,6 +1026,24 @@ class KalmanJointEstimator(JointRuns):
         clock = self.clock
         return (self._timing is not None and not self._timing.decided
                 and (clock.regular or clock.learning))
+
+    def _times_known(self) -> bool:
+        """
+        Return True once the samples' times can be trusted for a run's first estimate.
+
+        That is: the clock does not learn, or the timing test has weighed ``TIMING_FIRST``
+        residuals on a clock no longer young (a stamp stream that is the sampler's own, such
+        as a control loop's, is then told from one that jitters, if the joints move) and the
+        clock is still not young or the stamps are the times.  Until then every sample
+        starts the run afresh (``_advance``; until the run's first estimate, after which a
+        run goes on): no estimate carries a history of times that may be the wrong ones.
+        """
+        clock, timing = self.clock, self._timing
+        if not clock.learning:
+            return True
+        if timing is None:
+            return not clock.young
+        return timing.residuals >= TIMING_FIRST and (timing.prefer_stamps or not clock.young)
 
     def _retune(self, c: int, sigma: float) -> None:
         """Make class ``c``'s gains, with and without velocities, for σ_q ``sigma`` [rad or m]."""
@@ -960,12 +1072,13 @@ class KalmanJointEstimator(JointRuns):
         Return True if a sample gives estimates: from the run's first that does on.
 
         That is: the 2nd sample with measured velocities, else the 3rd, ``warmup`` after the
-        run's first, and every class's q̈ known to ``READY_FACTOR`` × its steady σ
-        (``_GainSchedule.settled``).
+        run's first, every class's q̈ known to ``READY_FACTOR`` × its steady σ
+        (``_GainSchedule.settled``), and the times known (``_times_known``).
         """
         if not self._run_ready:
             self._run_ready = (run_index >= (1 if measured else 2)
                                and sample_time >= self.warmup - 1e-12
+                               and self._times_known()
                                and all(s.settled() for s in self._schedules[measured]))
         return self._run_ready
 
