@@ -351,9 +351,10 @@ class _Modes:
         return self._ps
 
     def _p0(self, sigma: np.ndarray) -> np.ndarray:
-        """Return the blocks (6, 4, 4) of a start's covariance: ν to ``sigma``, the rest unknown.
+        """
+        Return the blocks (6, 4, 4) of a start's covariance: ν to ``sigma``, the rest unknown.
 
-        (The pinned model's; ``_block_diagonal`` forms the whole matrix.)
+        (``_block_diagonal`` forms the whole matrix.)
         """
         diagonal = np.empty((6, _ROWS))
         diagonal[:, 0] = sigma * sigma

@@ -220,9 +220,9 @@ class SampleClock:
         """
         Return True while the tracker's gain is above ``CLOCK_SETTLED``.
 
-        While the tracker's memory is short (a fresh clock's first ~50 samples, ~50 after a
-        resync) each stamp moves its time by a good part of the stamp's jitter: as times,
-        those steps are q̇ δt of noise in the positions.
+        While the tracker's memory is short (a fresh clock's first ~50 samples, and again
+        after a resync that relearns the period) each stamp moves its time by a good part of
+        the stamp's jitter: as times, those steps are q̇ δt of noise in the positions.
         """
         return self._memory < self._settled
 
@@ -284,7 +284,7 @@ class SampleClock:
         while k < end:
             ns = stamps[k]
             k += 1
-            learns: Optional[bool] = None       # after the sample (once known)
+            learns: Optional[bool] = None       # the clock learns after it (where known)
             if origin is None:
                 origin = ns
                 t = 0.0                 # (restart set it so)
@@ -409,8 +409,8 @@ class TimingTest:
     ``CLOCK_WINDOW`` samples, each with what the positions' own noise gives on either timing
     (20 σ_q² per joint and sample on a regular clock) added, decide with a factor
     ``TIMING_RATIO`` of hysteresis: without motion the two are alike and nothing changes
-    (residuals of quantisation alone tipped the ratio at random, and a stream at rest chose
-    the jittering stamps until it moved).
+    (residuals of rounding or quantisation alone tipped the ratio at random, and a stream at
+    rest chose the jittering stamps until it moved).
 
     Once one timing fits ``TIMING_DECIDED`` times better over ``CLOCK_WINDOW`` samples the
     choice is final (it is the driver's; the test then costs nothing).  It runs only while the
