@@ -13,6 +13,7 @@ import math
 
 from node_helpers import core, Harness, joint_names, joint_state, odometry, tick
 import numpy as np
+import pytest
 from std_msgs.msg import Float64, Float64MultiArray
 from tosm_monitor.core.prediction import extrapolate, time_to_critical
 
@@ -77,6 +78,9 @@ def test_prediction_by_hand():
     assert time_to_critical(0.5, 0.3, 0.2, 0.1) == (0.5 - 0.1) / ((0.5 - 0.3) / 0.2)
     assert time_to_critical(0.5, 0.6, 0.2, 0.1) == math.inf     # rising
     assert time_to_critical(0.5, 0.5, 0.2, 0.1) == math.inf     # flat
+    assert time_to_critical(0.5, 0.5 - 4e-16, 0.2, 0.1) == math.inf      # rounding: flat
+    assert time_to_critical(np.array([0.5]), np.array([0.5 - 4e-16]), 0.2, 0.1)[0] == math.inf
+    assert time_to_critical(0.5, 0.5 - 1e-6, 0.2, 0.1) == pytest.approx(0.4 * 0.2 / 1e-6)
     assert time_to_critical(0.05, 0.3, 0.2, 0.1) == 0.0         # already critical
     np.testing.assert_array_equal(time_to_critical(np.array([0.5, 0.05]), np.array([0.3, 0.0]),
                                                    0.2, 0.1), [0.4, 0.0])

@@ -9,8 +9,10 @@ twist, its rate and its jerk (all in the base frame B).  Over a horizon h, at co
 
 gravity in B unchanged; the core evaluated there gives the predicted margin φ(h) and its axes.
 The time to critical extrapolates φ linearly through φ(0) and φ(h):
-t_c = (φ - φ_crit) / ((φ - φ(h)) / h) when φ(h) < φ, 0 when φ ≤ φ_crit already, and ∞ when φ
-is not falling.  Works on single states (1-D arrays) and batches (leading dimension N).
+t_c = (φ - φ_crit) / ((φ - φ(h)) / h) when φ(h) < φ - ``FALLING``, 0 when φ ≤ φ_crit already,
+and ∞ when φ is not falling (a fall below ``FALLING`` over the horizon is the rounding of the
+two evaluations, ~1e-15 at rest: it gave t_c of 1e15 s).  Works on single states (1-D
+arrays) and batches (leading dimension N).
 """
 
 from __future__ import annotations
@@ -20,7 +22,9 @@ from typing import Tuple
 
 import numpy as np
 
-__all__ = ['extrapolate', 'time_to_critical']
+__all__ = ['FALLING', 'extrapolate', 'time_to_critical']
+
+FALLING = 1e-9      # [-] the least fall of φ over the horizon that is one (not rounding)
 
 
 def extrapolate(horizon: float, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray,
@@ -52,12 +56,12 @@ def time_to_critical(margin, predicted, horizon: float, critical: float):
         m, p = float(margin), float(predicted)
         if m <= critical:
             return 0.0
-        slope = (m - p) / float(horizon)
-        return (m - critical) / slope if slope > 0.0 else math.inf
+        fall = m - p
+        return (m - critical) / (fall / float(horizon)) if fall > FALLING else math.inf
     margin = np.asarray(margin, dtype=float)
     predicted = np.asarray(predicted, dtype=float)
-    rate = (margin - predicted) / float(horizon)          # > 0: φ falling
+    fall = margin - predicted                             # > FALLING: φ falling
     with np.errstate(divide='ignore', invalid='ignore'):
-        ahead = np.where(rate > 0.0, (margin - critical) / rate, np.inf)
+        ahead = np.where(fall > FALLING, (margin - critical) / (fall / float(horizon)), np.inf)
     out = np.where(margin <= critical, 0.0, ahead)
     return float(out) if out.ndim == 0 else out
