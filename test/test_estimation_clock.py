@@ -144,20 +144,99 @@ def test_a_short_first_interval_does_not_halve_the_clock():
     assert errors.max() < 1.0
 
 
-def test_a_stamp_far_off_the_clock_alone_is_an_outlier():
+def test_a_stamp_far_off_the_clock_that_the_positions_place_on_it_is_an_outlier():
     """
-    One stamp a third of a period off a settled clock is its jitter's outlier: no resync.
+    One stamp a third of a period off a settled clock, in motion: the jitter's outlier.
 
-    A resync took the period from the interval before it and made the clock young again:
-    times noisy by a good part of the jitter for ~50 samples.  Two off in a row resync.
+    The positions fit the clock's time (the quadratic through the three samples before),
+    not the stamp's: no resync (a resync took the period from the interval before it and
+    made the clock young again: times noisy by a good part of the jitter for ~50 samples).
+    Two off in a row resync.
     """
     outliers = dict.fromkeys(range(600, 2000, 250), 0.7e-3)     # 0.35 periods late
     clean, expected = _run(_stream(False, 5), True)
     estimator, errors = _run(_stream(False, 5, jitters=outliers), True)
     assert estimator.clock.resyncs == 0 and clean.clock.resyncs == 0
     assert errors.max() < 1.2 * expected.max()
-    shifted = dict.fromkeys(range(600, 602), 0.7e-3)            # two in a row: a shift
-    assert _run(_stream(False, 5, jitters=shifted), True)[0].clock.resyncs == 1
+    twice = dict.fromkeys(range(600, 602), 0.7e-3)              # two in a row
+    assert _run(_stream(False, 5, jitters=twice), True)[0].clock.resyncs == 1
+
+
+def _shifted_stream(seed: int, shift: float, at: int = 1500, samples: int = 2500,
+                    jitter: float = JITTER):
+    """Return ``_stream``'s regular sampler, every sample from ``at`` on ``shift`` [s] later."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(samples):
+        t = 100.0 + k * PERIOD + (shift if k >= at else 0.0)
+        q = np.round((0.5 + 0.3 * np.sin(OMEGA * t + PHASE)) / STEP) * STEP
+        ddq = -0.3 * OMEGA ** 2 * np.sin(OMEGA * t + PHASE)
+        out.append((round((t + jitter * rng.normal()) * 1e9), q, None, ddq))
+    return out
+
+
+@pytest.mark.parametrize('jitter', [JITTER, 1e-5])
+@pytest.mark.parametrize('shift', [0.4, -0.4, 2.5])
+def test_a_shifted_phase_resyncs_the_clock_at_once_and_keeps_its_period(shift, jitter):
+    """
+    A pause of k + ½ periods or a shifted phase: one resync, the period kept.
+
+    The first stamp off the clock is taken as it is (its positions fit it, not the clock's
+    time) and resyncs the phase.  The resync takes the period from the interval before it,
+    0.4 periods longer or shorter here, and the next stamp fits the old period better: it
+    comes back.  Before: the first shifted stamp taken for an outlier and given the clock's
+    time, half a period off (q̈ off by 45–58 rad/s²; with 10 µs of jitter the timing test
+    then decided for good for the stamps), or the period relearnt from the interval (19–35).
+    """
+    estimator, errors = _run(_shifted_stream(3, shift * PERIOD, jitter=jitter), False)
+    _, clean = _run(_shifted_stream(3, 0.0, jitter=jitter), False)
+    assert estimator.clock.resyncs == 1
+    assert estimator.clock.period == pytest.approx(PERIOD, rel=1e-3)
+    assert not estimator._timing.prefer_stamps
+    assert errors.max() < 15.0 * clean.max()                  # ~0.4 without, ~3-6 with it
+    assert np.median(errors[-500:]) < 1.1 * np.median(clean[-500:])
+
+
+@pytest.mark.parametrize('ratio', [1.1, 4.0 / 3.0, 1.4])
+def test_a_rate_change_is_learnt(ratio):
+    """
+    The period of a slower sampler is relearnt (the resync takes it from the interval).
+
+    With the first stamp off the clock taken for an outlier when nothing placed it, a rate
+    of 1.4 periods alternated stamps off the clock with stamps two periods on, never two off
+    in a row: the clock kept its period, every interval 0.4-1.2 ms off.
+    """
+    rng = np.random.default_rng(0)
+    true = np.concatenate([100.0 + PERIOD * np.arange(600),
+                           100.0 + PERIOD * 600 + ratio * PERIOD * np.arange(3000)])
+    clock = SampleClock(0.02)
+    intervals = [clock.update(round((t + 1e-5 * rng.normal()) * 1e9))[1] for t in true]
+    assert clock.period == pytest.approx(ratio * PERIOD, rel=1e-3)
+    assert np.abs(np.array(intervals[-1000:]) - ratio * PERIOD).max() < 0.1 * PERIOD
+
+
+def test_dropped_samples_among_a_fresh_clocks_first_do_not_skew_it():
+    """
+    Samples 3 and 4 of a fresh stream dropped (discovery, a late subscription).
+
+    The young clock counts an interval's periods by the median of its first intervals and
+    this one; each counted as one period, the 3-period interval skewed the least-squares
+    line (2.5 ms at sample 6), the timing test chose the stamps and the estimates were off
+    by 17–37 rad/s², 18–22 after 1 s.
+    """
+    stream = [sample for k, sample in enumerate(_stream(False, 2, samples=2000))
+              if k not in (3, 4)]
+    estimator = KalmanJointEstimator([JointNoise(STEP, 0.01, 1e4)] * JOINTS)
+    errors = [float(np.abs(out[1] - ddq).max()) for out, ddq in
+              ((estimator.update(ns, q), ddq) for ns, q, _, ddq in stream) if out is not None]
+    assert estimator.clock.period == pytest.approx(PERIOD, rel=1e-3)
+    assert not estimator._timing.prefer_stamps and estimator.clock.regular
+    assert max(errors) < 1.5
+
+
+def test_a_clock_gain_must_be_positive():
+    with pytest.raises(ValueError, match='clock gain'):
+        SampleClock(0.0)          # (its growing memory never reached the gain: a hang)
 
 
 @pytest.mark.parametrize('amplitude', [0.0, 4e-5])
