@@ -224,14 +224,16 @@ def test_dropped_samples_among_a_fresh_clocks_first_do_not_skew_it():
     line (2.5 ms at sample 6), the timing test chose the stamps and the estimates were off
     by 17–37 rad/s², 18–22 after 1 s.
     """
-    stream = [sample for k, sample in enumerate(_stream(False, 2, samples=2000))
-              if k not in (3, 4)]
-    estimator = KalmanJointEstimator([JointNoise(STEP, 0.01, 1e4)] * JOINTS)
-    errors = [float(np.abs(out[1] - ddq).max()) for out, ddq in
-              ((estimator.update(ns, q), ddq) for ns, q, _, ddq in stream) if out is not None]
-    assert estimator.clock.period == pytest.approx(PERIOD, rel=1e-3)
-    assert not estimator._timing.prefer_stamps and estimator.clock.regular
-    assert max(errors) < 1.5
+    for seed in (0, 2, 3):
+        stream = [sample for k, sample in enumerate(_stream(False, seed, samples=2000))
+                  if k not in (3, 4)]
+        estimator = KalmanJointEstimator([JointNoise(STEP, 0.01, 1e4)] * JOINTS)
+        errors = [float(np.abs(out[1] - ddq).max()) for out, ddq in
+                  ((estimator.update(ns, q), ddq) for ns, q, _, ddq in stream)
+                  if out is not None]
+        assert estimator.clock.period == pytest.approx(PERIOD, rel=1e-3)
+        assert not estimator._timing.prefer_stamps and estimator.clock.regular
+        assert max(errors) < 1.5, seed
 
 
 def test_a_clock_gain_must_be_positive():
