@@ -13,7 +13,6 @@ sampling at 500 Hz; errors against the exact acceleration after 1 s.
 """
 
 import math
-from typing import Optional
 
 import numpy as np
 import pytest
@@ -27,26 +26,17 @@ OMEGA = 2.0 * math.pi * (0.5 + 0.1 * np.arange(JOINTS))
 PHASE = np.arange(JOINTS, dtype=float)
 
 
-def _stream(sampler_jitters: bool, seed: int, samples: int = 4000, moving: bool = True,
-            period: float = PERIOD, jitters: Optional[dict] = None, amplitude: float = 0.3,
-            rest=0.5):
-    """
-    Return [(stamp ns, positions, velocities, exact accelerations)] of one stream.
-
-    ``jitters``: the jitter [s] of the samples it names (by index), instead of a draw;
-    ``rest``: the positions about which the joints swing [rad].
-    """
+def _stream(sampler_jitters: bool, seed: int, samples: int = 4000, moving: bool = True):
+    """Return [(stamp ns, positions, velocities, exact accelerations)] of one stream."""
     rng = np.random.default_rng(seed)
-    amplitude = amplitude if moving else 0.0
+    amplitude = 0.3 if moving else 0.0
     out = []
     for k in range(samples):
         jitter = JITTER * rng.normal()
-        if jitters and k in jitters:
-            jitter = jitters[k]
-        grid = 100.0 + k * period
+        grid = 100.0 + k * PERIOD
         t = grid + jitter if sampler_jitters else grid        # when the reading is taken
         stamp = grid + jitter
-        q = rest + amplitude * np.sin(OMEGA * t + PHASE)
+        q = 0.5 + amplitude * np.sin(OMEGA * t + PHASE)
         dq = amplitude * OMEGA * np.cos(OMEGA * t + PHASE)
         ddq = -amplitude * OMEGA ** 2 * np.sin(OMEGA * t + PHASE)
         out.append((round(stamp * 1e9), np.round(q / STEP) * STEP,
@@ -91,173 +81,6 @@ def test_the_times_that_fit_the_positions_are_used(seed, measured):
         right[sampler_jitters] = float(np.median(errors))
     # the two samplers are estimated equally well
     assert right[True] == pytest.approx(right[False], rel=0.1)
-
-
-@pytest.mark.parametrize('period', [PERIOD, 0.001])
-@pytest.mark.parametrize('sampler_jitters', [False, True])
-def test_a_stream_started_in_motion_gives_no_estimate_before_its_times_are_known(
-        sampler_jitters, period):
-    """
-    A stream's first estimates, in motion, are as good as its later ones (both samplers).
-
-    While a fresh clock learns (``CLOCK_WINDOW`` intervals) the stamps' jitter is visible and
-    it is not yet known which times are the samples': a young clock's (``SampleClock.young``:
-    least squares over its first stamps), or the stamps.  Read on the wrong ones, q̇ δt was
-    acceleration: 4-20 rad/s² (against ~0.5 later) over the first 0.4 s, and with σ = 0.1 ms
-    at 1 kHz the first intervals' jitter made a clock of 0.6 ms that counted some intervals
-    twice.  Now a run's first estimate waits until the timing test has weighed its residuals
-    on a clock no longer young (``_times_known``; the run starts afresh until then): within
-    0.15 s, and with a clock's stamps not before the clock is young no more.
-    """
-    worst = []
-    for seed in range(4):
-        stream = _stream(sampler_jitters, 20 + seed, samples=round(2.0 / period), period=period)
-        estimator = KalmanJointEstimator([JointNoise(STEP, 0.01, 1e4)] * JOINTS,
-                                         noise_window=32)
-        early, late, first = [], [], None
-        for k, (ns, q, dq, ddq) in enumerate(stream):
-            out = estimator.update(ns, q, dq if seed % 2 else None)
-            if out is not None:
-                first = k if first is None else first
-                (early if k * period < 1.0 else late).append(float(np.abs(out[1] - ddq).max()))
-        assert estimator._timing.prefer_stamps == sampler_jitters
-        assert first * period < 0.15
-        if not sampler_jitters:
-            assert first >= 48                       # the clock young no more (CLOCK_SETTLED)
-        worst.append((max(early), max(late)))
-    for early, late in worst:
-        assert early < 2.0 * late, worst
-
-
-def test_a_short_first_interval_does_not_halve_the_clock():
-    """
-    A fresh clock counts its first ``YOUNG_INTERVALS`` intervals as one period each.
-
-    σ = 0.1 ms at 1 kHz, the first interval 0.65 ms: a clock whose period came from it took
-    some of the next intervals (1 ms ± 0.14) for two, and kept a period of ~0.6 ms.
-    """
-    stream = _stream(False, 3, samples=1500, period=0.001,
-                     jitters={0: 2e-4, 1: -1.5e-4})
-    estimator, errors = _run(stream, True)
-    assert estimator.clock.period == pytest.approx(0.001, rel=1e-3)
-    assert estimator.clock.resyncs == 0 and not estimator._timing.prefer_stamps
-    assert errors.max() < 1.0
-
-
-def test_a_stamp_far_off_the_clock_that_the_positions_place_on_it_is_an_outlier():
-    """
-    One stamp a third of a period off a settled clock, in motion: the jitter's outlier.
-
-    The positions fit the clock's time (the quadratic through the three samples before),
-    not the stamp's: no resync (a resync took the period from the interval before it and
-    made the clock young again: times noisy by a good part of the jitter for ~50 samples).
-    Two off in a row resync.
-    """
-    outliers = dict.fromkeys(range(600, 2000, 250), 0.7e-3)     # 0.35 periods late
-    clean, expected = _run(_stream(False, 5), True)
-    estimator, errors = _run(_stream(False, 5, jitters=outliers), True)
-    assert estimator.clock.resyncs == 0 and clean.clock.resyncs == 0
-    assert errors.max() < 1.2 * expected.max()
-    twice = dict.fromkeys(range(600, 602), 0.7e-3)              # two in a row
-    assert _run(_stream(False, 5, jitters=twice), True)[0].clock.resyncs == 1
-
-
-def _shifted_stream(seed: int, shift: float, at: int = 1500, samples: int = 2500,
-                    jitter: float = JITTER):
-    """Return ``_stream``'s regular sampler, every sample from ``at`` on ``shift`` [s] later."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for k in range(samples):
-        t = 100.0 + k * PERIOD + (shift if k >= at else 0.0)
-        q = np.round((0.5 + 0.3 * np.sin(OMEGA * t + PHASE)) / STEP) * STEP
-        ddq = -0.3 * OMEGA ** 2 * np.sin(OMEGA * t + PHASE)
-        out.append((round((t + jitter * rng.normal()) * 1e9), q, None, ddq))
-    return out
-
-
-@pytest.mark.parametrize('jitter', [JITTER, 1e-5])
-@pytest.mark.parametrize('shift', [0.4, -0.4, 2.5])
-def test_a_shifted_phase_resyncs_the_clock_at_once_and_keeps_its_period(shift, jitter):
-    """
-    A pause of k + ½ periods or a shifted phase: one resync, the period kept.
-
-    The first stamp off the clock is taken as it is (its positions fit it, not the clock's
-    time) and resyncs the phase.  The resync takes the period from the interval before it,
-    0.4 periods longer or shorter here, and the next stamp fits the old period better: it
-    comes back.  Before: the first shifted stamp taken for an outlier and given the clock's
-    time, half a period off (q̈ off by 45–58 rad/s²; with 10 µs of jitter the timing test
-    then decided for good for the stamps), or the period relearnt from the interval (19–35).
-    """
-    estimator, errors = _run(_shifted_stream(3, shift * PERIOD, jitter=jitter), False)
-    _, clean = _run(_shifted_stream(3, 0.0, jitter=jitter), False)
-    assert estimator.clock.resyncs == 1
-    assert estimator.clock.period == pytest.approx(PERIOD, rel=1e-3)
-    assert not estimator._timing.prefer_stamps
-    assert errors.max() < 15.0 * clean.max()                  # ~0.4 without, ~3-6 with it
-    assert np.median(errors[-500:]) < 1.1 * np.median(clean[-500:])
-
-
-@pytest.mark.parametrize('ratio', [1.1, 4.0 / 3.0, 1.4])
-def test_a_rate_change_is_learnt(ratio):
-    """
-    The period of a slower sampler is relearnt (the resync takes it from the interval).
-
-    With the first stamp off the clock taken for an outlier when nothing placed it, a rate
-    of 1.4 periods alternated stamps off the clock with stamps two periods on, never two off
-    in a row: the clock kept its period, every interval 0.4-1.2 ms off.
-    """
-    rng = np.random.default_rng(0)
-    true = np.concatenate([100.0 + PERIOD * np.arange(600),
-                           100.0 + PERIOD * 600 + ratio * PERIOD * np.arange(3000)])
-    clock = SampleClock(0.02)
-    intervals = [clock.update(round((t + 1e-5 * rng.normal()) * 1e9))[1] for t in true]
-    assert clock.period == pytest.approx(ratio * PERIOD, rel=1e-3)
-    assert np.abs(np.array(intervals[-1000:]) - ratio * PERIOD).max() < 0.1 * PERIOD
-
-
-def test_dropped_samples_among_a_fresh_clocks_first_do_not_skew_it():
-    """
-    Samples 3 and 4 of a fresh stream dropped (discovery, a late subscription).
-
-    The young clock counts an interval's periods by the median of its first intervals and
-    this one; each counted as one period, the 3-period interval skewed the least-squares
-    line (2.5 ms at sample 6), the timing test chose the stamps and the estimates were off
-    by 17–37 rad/s², 18–22 after 1 s.
-    """
-    for seed in (0, 2, 3):
-        stream = [sample for k, sample in enumerate(_stream(False, seed, samples=2000))
-                  if k not in (3, 4)]
-        estimator = KalmanJointEstimator([JointNoise(STEP, 0.01, 1e4)] * JOINTS)
-        errors = [float(np.abs(out[1] - ddq).max()) for out, ddq in
-                  ((estimator.update(ns, q), ddq) for ns, q, _, ddq in stream)
-                  if out is not None]
-        assert estimator.clock.period == pytest.approx(PERIOD, rel=1e-3)
-        assert not estimator._timing.prefer_stamps and estimator.clock.regular
-        assert max(errors) < 1.5, seed
-
-
-def test_a_clock_gain_must_be_positive():
-    with pytest.raises(ValueError, match='clock gain'):
-        SampleClock(0.0)          # (its growing memory never reached the gain: a hang)
-
-
-@pytest.mark.parametrize('amplitude', [0.0, 4e-5])
-@pytest.mark.parametrize('seed', range(3))
-def test_positions_at_rest_do_not_choose_the_timing(seed, amplitude):
-    """
-    Residuals of rounding or quantisation alone never tip the timing test to the stamps.
-
-    Joints at rest, or moving a few encoder counts (the stamps' jitter invisible in them):
-    the residuals on either timing are the rounding of the extrapolation (~1e-16 rad) or
-    the encoder's.  Without the noise they hold (a floor on both sums) one of them won at
-    random, and a stream at rest chose the jittering stamps until it moved
-    (``bench/accuracy.py``, reference slope: max 3.2% instead of 2.9% of TOM_norm).
-    """
-    rest = 0.5 + 0.7 * np.sin(PHASE + seed)             # arbitrary, quantised, postures
-    for k in range(2):
-        stream = _stream(False, 10 * seed + k, samples=1500, amplitude=amplitude, rest=rest)
-        estimator, _ = _run(stream, True)
-        assert estimator._timing.residuals > 1000 and not estimator._timing.prefer_stamps
 
 
 def test_without_motion_the_interval_rule_stands():
@@ -497,10 +320,8 @@ def test_a_switch_of_velocity_mode_keeps_the_learned_clock():
     """
     A new filter of the same joints (velocities gone) takes the stream's learned clock.
 
-    Jittering stamps of a regular sampler: a fresh clock learns for ``CLOCK_WINDOW``
-    intervals, and its first estimates wait until its tracker has settled (a filter started
-    in mid-motion on the stamps, or on a young clock, read q̇ δt as acceleration); the
-    learned clock gives them at once, both as accurate.
+    Jittering stamps of a regular sampler: a fresh clock takes them for sampling instants
+    while it learns, and a filter started so in mid-motion read q̇ δt as acceleration.
     """
     stream = _stream(False, 12, samples=1600)
     noises = [JointNoise(STEP, 0.01, 1e4)] * JOINTS
@@ -508,15 +329,14 @@ def test_a_switch_of_velocity_mode_keeps_the_learned_clock():
     for ns, q, dq, _ in stream[:1200]:
         before.update(ns, q, dq)
     assert before.clock.regular and not before.clock.learning
-    errors, first = {}, {}
+    errors = {}
     for adopted in (True, False):
         after = KalmanJointEstimator(noises)
         if adopted:
             after.adopt_clock(before)
             assert after.clock.regular and after.clock.period == before.clock.period
-        rows = [(k, float(np.abs(out[1] - ddq).max())) for k, (out, ddq) in enumerate(
-            (after.update(ns, q), ddq) for ns, q, _, ddq in stream[1200:1450])
-            if out is not None]
-        first[adopted], errors[adopted] = rows[0][0], max(error for _, error in rows)
-    assert errors[True] < 1.0 and errors[False] < 1.0, errors
-    assert first[True] < 20 and first[False] > 40, first       # the clock settled: 50 samples
+        errors[adopted] = max(
+            float(np.abs(out[1] - ddq).max()) for out, ddq in
+            ((after.update(ns, q), ddq) for ns, q, _, ddq in stream[1200:1450])
+            if out is not None)
+    assert errors[True] < 1.0 and errors[False] > 3.0 * errors[True], errors

@@ -23,14 +23,9 @@ irregular but true sampling instants (each interval drawn afresh) give ρ = 0.  
 ρ < ``REGULAR_RHO`` (over ``CLOCK_WINDOW`` intervals) the samples are taken to lie on a
 regular clock, tracked by a critically damped α-β filter (t̂_k = t̂_{k-1} + m T̂ + α r,
 T̂ += β r / m, β = α² / (2 - α), r the stamp's residual, m the periods since the last sample:
-dropped samples are accepted), started as the least-squares line through its stamps so far
-(``_growing_gains``); otherwise the stamps are the sampling instants.  While the first
-intervals are seen and the stamps' jitter is visible (the clock learns) the clock's times
-are used and ``TimingTest`` weighs both, and a run's first estimate waits until the times are
-known (``KalmanJointEstimator._times_known``).  Once the tracker has settled
-(``CLOCK_SETTLED``), a stamp more than ``RESYNC`` periods off the clock is an outlier if the
-positions place it on the clock's time, else (and the second in a row) it resyncs the clock (a
-rate change, a shifted phase).  ``clock='stamps'`` always uses the stamps.
+dropped samples are accepted); otherwise, and until enough intervals are seen, the stamps
+are the sampling instants.  A stamp more than ``RESYNC`` periods off resyncs the clock (a rate
+change, a pause).  ``clock='stamps'`` always uses the stamps.
 
 The intervals alone cannot tell a regular sampler with jittering stamps from a sampler that
 itself jitters and stamps each reading when it is taken (a control loop stamping its read;
@@ -56,7 +51,6 @@ from collections import OrderedDict
 import copy
 from dataclasses import dataclass
 import math
-import statistics
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -66,19 +60,16 @@ __all__ = ['JointNoise', 'KalmanJointEstimator', 'PositionNoise', 'SampleClock',
 
 GAIN_QUANTUM = 0.005        # [-] relative resolution of the intervals the gains are made for
 _LOG_STEP = math.log1p(GAIN_QUANTUM)
-RESYNC = 0.3                 # [periods] a stamp farther off a settled clock: outlier or resync
+RESYNC = 0.3                 # [periods] a stamp farther from the clock resyncs it
 CLOCK_WINDOW = 200           # [samples] window of the clock's noise statistics
 REGULAR_RHO = (-0.35, -0.25)  # ρ below the first: a regular clock; above the second: stamps
 JITTER_VISIBLE = 1e-3        # [periods] interval deviations that show stamp jitter
 TIMING_DECIDED = 20.0        # TimingTest: how much better, over a window, to decide for good
-TIMING_FIRST = 8             # TimingTest: residuals before a run's first estimate (clock learns)
 TIMING_RATIO = 2.0           # TimingTest: how much better one timing must fit to be chosen
 _STEADY_RTOL = 1e-12         # covariance change below which the gains are steady
 _PRIOR_STD = (10.0, 100.0, 1.0e4)   # prior std of q̇, q̈, q⃛ at a run's first sample
 VELOCITY_GATE = 6.0          # [σ] a measured velocity farther from the prediction is not used
 READY_FACTOR = 2.0           # a run's first estimate: σ of q̈ within this × its steady value
-CLOCK_SETTLED = 0.08         # ... and, while the clock learns, its tracker's gain at most this
-YOUNG_INTERVALS = 9          # a young clock's intervals whose median counts the periods
 _READY_STEP = math.log1p(0.1)  # ... that of the interval rounded to a relative 10%
 _SETTLE_STEPS = 100          # samples of a run with gains made sample by sample
 _SETTLE_ITERATIONS = 5000    # at most, to the fixed point of one interval's covariance
@@ -128,39 +119,6 @@ def _learning(samples: int, alpha: float, period: Optional[float], c0: float) ->
     return samples < CLOCK_WINDOW and alpha < 1.0 and _visible(period, c0)
 
 
-def _growing_gains(memory: int) -> Tuple[float, float]:
-    """
-    Return the clock tracker's least-squares gains (α_n, β_n) at its sample n = ``memory``.
-
-    The line through its samples 0..n, from the line through the first two at n = 1 (the
-    growing-memory α-β filter: α_n = 2 (2n + 1) / ((n + 2)(n + 1)), β_n = 6 / ((n + 2)(n + 1))).
-    """
-    return (2.0 * (2 * memory + 1) / ((memory + 2) * (memory + 1)),
-            6.0 / ((memory + 2) * (memory + 1)))
-
-
-def _remainder(elapsed: float, period: float) -> float:
-    """Return ``elapsed`` [s] less its nearest whole number (at least 1) of ``period``."""
-    return elapsed - max(1.0, round(elapsed / period)) * period
-
-
-def _clock_time(on: bool, prefer_stamps: bool, on_before: bool, periods: float, period: float,
-                clock_time: float, stamp: float, previous: float) -> Tuple[float, float, bool]:
-    """
-    Return a sample's (time, interval, on the clock) [s] (``SampleClock.run``).
-
-    On the clock (``on`` and not ``prefer_stamps``) after a sample on it: the interval is the
-    periods since that sample; the phase correction α r moves the clock's time but is not
-    read as motion (it is the stamps' noise, filtered).  Else the time is the clock's or the
-    stamp's, after the previous one.
-    """
-    on_clock = on and not prefer_stamps
-    if on_clock and on_before:
-        return clock_time, periods * period, True
-    t = max(clock_time if on_clock else stamp, previous + 1e-9)
-    return t, t - previous, on_clock
-
-
 class SampleClock:
     """
     The sampling instants behind the stamps of one stream (see the module docstring).
@@ -173,10 +131,7 @@ class SampleClock:
     Parameters
     ----------
     gain
-        α of the regular clock's tracker [-], > 0; 1 (or more) always follows the stamps.
-    noise
-        What the positions' own noise gives the energy of a quadratic's residual (``run``'s
-        ``positions``; ``TimingTest``'s) [rad² or m²].
+        α of the regular clock's tracker [-]; 1 (or more) always follows the stamps.
 
     Attributes
     ----------
@@ -192,19 +147,9 @@ class SampleClock:
 
     """
 
-    def __init__(self, gain: float = 0.02, noise: float = 0.0):
-        if not float(gain) > 0.0:
-            raise ValueError(f'clock gain must be > 0, got {gain!r}')
+    def __init__(self, gain: float = 0.02):
         self.alpha = min(float(gain), 1.0)
-        self._noise = float(noise)       # a residual's energy from the positions' own noise
         self.beta = self.alpha ** 2 / (2.0 - self.alpha)
-        # the tracker's samples from which α-β's gains hold, and from which it is settled
-        # (its gain at most CLOCK_SETTLED; at once for a clock that follows the stamps)
-        self._fixed = self._settled = 1
-        while _growing_gains(self._fixed)[0] > self.alpha:
-            self._fixed += 1
-        while _growing_gains(self._settled)[0] > max(CLOCK_SETTLED, self.alpha):
-            self._settled += 1
         self.reset()
 
     def reset(self) -> None:
@@ -216,8 +161,6 @@ class SampleClock:
         self._last_d: Optional[float] = None
         self._samples = 0
         self.restart()
-        self._memory = 0                  # the tracker's samples so far (``_growing_gains``)
-        self._young: List[float] = []     # its first intervals [s] (while young)
 
     def restart(self) -> None:
         """Start a new run at the next stamp (after a gap): keep what is known of the clock."""
@@ -225,10 +168,6 @@ class SampleClock:
         self._t = 0.0                     # the latest time returned
         self.stamp_time = self.clock_time = 0.0
         self._on_clock = False            # the latest time returned was the clock's
-        self._off = False                 # the latest stamp was off the clock
-        # (period, memory, young) before a resync that relearns the period, for one sample
-        self._before: Optional[tuple] = None
-        self._recent: List[tuple] = []    # (time, positions) of the latest three samples
 
     @property
     def jitter_visible(self) -> bool:
@@ -249,41 +188,24 @@ class SampleClock:
         return _learning(self._samples, self.alpha, self.period, self._c0)
 
     @property
-    def young(self) -> bool:
-        """
-        Return True while the tracker's gain is above ``CLOCK_SETTLED`` (and above α).
-
-        While the tracker's memory is short (a fresh clock's first ~50 samples, and again
-        after a resync that relearns the period) each stamp moves its time by a good part of
-        the stamp's jitter: as times, those steps are q̇ δt of noise in the positions.
-        """
-        return self._memory < self._settled
-
-    @property
     def autocorrelation(self) -> float:
         """Return ρ, the lag-1 autocorrelation of the interval deviations [-]."""
         return self._c1 / self._c0 if self._c0 > 0.0 else 0.0
 
-    def update(self, ns: int, prefer_stamps: bool = False,
-               positions: Optional[np.ndarray] = None, clock_fits: bool = False
-               ) -> Tuple[float, float]:
+    def update(self, ns: int, prefer_stamps: bool = False) -> Tuple[float, float]:
         """
         Return (sample time, interval from the previous one) [s] of stamp ``ns``.
 
         Times are seconds from the run's first stamp; the first interval is 0.
-        ``prefer_stamps``: return the stamp's time even while ``regular``; ``positions``:
-        the sample's, and ``clock_fits`` (``run``).
+        ``prefer_stamps``: return the stamp's time even while ``regular``.
         """
         times: List[float] = []
         intervals: List[float] = []
-        self.run((ns,), 0, prefer_stamps, False, times, intervals, [],
-                 None if positions is None else (positions,), clock_fits)
+        self.run((ns,), 0, prefer_stamps, False, times, intervals, [])
         return times[0], intervals[0]
 
     def run(self, stamps: Sequence[int], start: int, prefer_stamps: bool, watch: bool,
-            times: List[float], intervals: List[float], learning: List[bool],
-            positions: Optional[Sequence[np.ndarray]] = None, clock_fits: bool = False
-            ) -> int:
+            times: List[float], intervals: List[float], learning: List[bool]) -> int:
         """
         ``update`` by ``stamps[start:]`` in turn; return the index after the last one taken.
 
@@ -305,16 +227,6 @@ class SampleClock:
         times, intervals, learning
             Appended per sample taken: its time and interval [s] (``update``'s) and whether
             the clock still learns after it.
-        positions
-            Each stamp's positions (or None): a stamp off a settled clock is the jitter's
-            outlier if the positions fit the clock's time clearly better than the stamp's
-            (``_fits_clock``; not two in a row), else a rate change or a shifted phase (a
-            resync).
-        clock_fits
-            The positions fit the clock's times clearly better than the stamps
-            (``TimingTest.clock_fits``): its times are used also when the intervals have not
-            shown a regular clock (yet: the window's ρ converges slowly after a young clock's
-            first intervals, and the stamps were used until it did).
 
         Returns
         -------
@@ -327,14 +239,11 @@ class SampleClock:
         period, mean, on_clock_before = self.period, self._mean, self._on_clock
         samples, c0, c1, last_d, regular = (self._samples, self._c0, self._c1, self._last_d,
                                             self.regular)
-        resyncs, memory, young = self.resyncs, self._memory, self._young
-        off_before, recent, before = self._off, self._recent, self._before
-        fixed, settled_from = self._fixed, self._settled
+        resyncs = self.resyncs
         k, end = start, len(stamps)
         while k < end:
             ns = stamps[k]
             k += 1
-            learns: Optional[bool] = None       # the clock learns after it (where known)
             if origin is None:
                 origin = ns
                 t = 0.0                 # (restart set it so)
@@ -347,69 +256,23 @@ class SampleClock:
                 if period is None:
                     period = mean = stamp - last_stamp
                     t = clock_time = stamp
-                    memory, young = 1, [period]  # the line through the first two stamps
                     times.append(stamp)
                     intervals.append(stamp - previous)
                 else:
-                    # the tracker's least-squares gains at this sample (growing memory).
-                    # The periods since the last sample (dropped samples) by the clock once
-                    # it has settled; before, by the stamps' interval over the median of the
-                    # young clock's first intervals and this one (its period, and their
-                    # mean, may be off by a good part of their jitter, or by a dropped
-                    # sample: intervals counted as two or as one kept them so).
-                    if before is not None:
-                        # After a resync that took the period from one interval: the old
-                        # period back if this stamp fits it better (a shifted phase, not a
-                        # rate change)
-                        old_period, old_memory, old_young = before
-                        before = None
-                        if (abs(_remainder(stamp - clock_time, old_period))
-                                < abs(_remainder(stamp - clock_time, period))):
-                            period, memory, young = old_period, old_memory, old_young
-                    if memory + 1 < fixed:
-                        gain, rate_gain = _growing_gains(memory + 1)
-                    else:
-                        gain, rate_gain = alpha, beta
-                    settled = memory + 1 >= settled_from
-                    if settled:
-                        periods = max(1.0, round((stamp - clock_time) / period))
-                    else:
-                        periods = max(1.0, round((stamp - last_stamp) / statistics.median(
-                            young + [stamp - last_stamp])))
+                    periods = max(1.0, round((stamp - clock_time) / period))
                     predicted = clock_time + periods * period
                     residual = stamp - predicted
-                    off = settled and abs(residual) > RESYNC * period
-                    outlier = off and not off_before and self._fits_clock(
-                        recent, stamp, predicted, positions, k - 1)
-                    if off and not outlier:      # a rate change, a pause: start over
+                    if abs(residual) > RESYNC * period:   # a rate change, a pause: start over
                         resyncs += 1
-                        off_before = False
-                        if periods == 1.0:       # the line through the last two stamps
-                            before = (period, memory, young)
+                        if periods == 1.0:
                             period = stamp - last_stamp
-                            memory, young = 1, [period]
                         clock_time = stamp
                         t = max(stamp, previous + 1e-9)
                         on_clock_before = False
                         times.append(t)
                         intervals.append(t - previous)
-                    elif outlier:
-                        # One stamp off the clock whose positions fit the clock's time: the
-                        # jitter's outlier (a second in a row resyncs).  The clock steps on by
-                        # its periods, untouched.
-                        off_before = True
-                        clock_time = predicted
-                        learns = _learning(samples, alpha, period, c0)
-                        t, interval, on_clock_before = _clock_time(
-                            regular or learns or clock_fits, prefer_stamps, on_clock_before,
-                            periods, period, clock_time, stamp, previous)
-                        times.append(t)
-                        intervals.append(interval)
                     else:
-                        off_before = False
                         raw = (stamp - last_stamp) / periods
-                        if not settled and len(young) < YOUNG_INTERVALS:
-                            young.append(raw)
                         # the interval statistics: c0, c1 the deviations' variance and
                         # lag-1 covariance over up to CLOCK_WINDOW intervals; regular by
                         # ρ = c1 / c0 once the window is full (the period before this one)
@@ -428,25 +291,26 @@ class SampleClock:
                             elif not regular and rho < REGULAR_RHO[0] and visible:
                                 regular = True
                         mean += (raw - mean) / min(samples, window)
-                        # the tracker: least squares over its samples so far while those
-                        # weigh more than α (growing memory), then α-β
-                        memory += 1
-                        clock_time = predicted + gain * residual
-                        period += rate_gain * residual / periods
-                        # on the clock once the intervals look regular, and while it learns
-                        # (the stamps' jitter visible: the timing test weighs both timings)
-                        learns = _learning(samples, alpha, period, c0)
-                        t, interval, on_clock_before = _clock_time(
-                            regular or learns or clock_fits, prefer_stamps, on_clock_before,
-                            periods, period, clock_time, stamp, previous)
+                        if samples < window:
+                            period = mean        # until the tracker has a good start
+                            clock_time = stamp
+                        else:
+                            clock_time = predicted + alpha * residual
+                            period += beta * residual / periods
+                        on_clock = regular and not prefer_stamps
+                        if on_clock and on_clock_before:
+                            # On the clock: the interval is the period; the phase correction
+                            # α r moves the clock's time but is not read as motion (it is the
+                            # stamps' noise, filtered).
+                            interval = periods * period
+                            t = clock_time
+                        else:
+                            t = max(clock_time if on_clock else stamp, previous + 1e-9)
+                            interval = t - previous
+                        on_clock_before = on_clock
                         times.append(t)
                         intervals.append(interval)
-            if positions is not None:
-                recent.append((t, positions[k - 1]))
-                if len(recent) > 3:
-                    del recent[0]
-            if learns is None:
-                learns = _learning(samples, alpha, period, c0)
+            learns = _learning(samples, alpha, period, c0)
             learning.append(learns)
             if watch and (regular or learns):
                 break
@@ -454,31 +318,8 @@ class SampleClock:
         self.period, self._mean, self._on_clock = period, mean, on_clock_before
         self._samples, self._c0, self._c1, self._last_d, self.regular = (samples, c0, c1, last_d,
                                                                          regular)
-        self.resyncs, self._memory, self._young = resyncs, memory, young
-        self._off, self._recent, self._before = off_before, recent, before
+        self.resyncs = resyncs
         return k
-
-    def _fits_clock(self, recent: List[tuple], stamp: float, predicted: float,
-                    positions: Optional[Sequence[np.ndarray]], index: int) -> bool:
-        """
-        Return True if the positions fit the clock's time clearly better than the stamp's.
-
-        Each is the latest three samples' quadratic extrapolated to the time (``TimingTest``'s
-        residual, with the positions' own noise added to both): by ``TIMING_RATIO``.  False
-        without positions, or with fewer than three samples before.
-        """
-        if positions is None or len(recent) < 3:
-            return False
-        (t0, q0), (t1, q1), (t2, q2) = recent
-        if not (t0 < t1 < t2 < min(stamp, predicted)):
-            return False
-        q = positions[index]
-        energies = []
-        for at in (stamp, predicted):
-            w0, w1, w2 = TimingTest._weights((t0, t1, t2), at)
-            residual = q - (w0 * q0 + w1 * q1 + w2 * q2)
-            energies.append(float(residual @ residual) + self._noise)
-        return energies[1] * TIMING_RATIO < energies[0]
 
 
 class TimingTest:
@@ -492,47 +333,29 @@ class TimingTest:
     stamps' times and once on the clock's: with the wrong times the residual holds q̇ δt
     (δt the difference of the two times), with the right ones the positions' own noise and
     q⃛ T³.  The sums of the squared residuals over all joints, exponentially weighted over
-    ``CLOCK_WINDOW`` samples, each with what the positions' own noise gives on either timing
-    (20 σ_q² per joint and sample on a regular clock) added, decide with a factor
-    ``TIMING_RATIO`` of hysteresis: without motion the two are alike and nothing changes
-    (residuals of rounding or quantisation alone tipped the ratio at random, and a stream at
-    rest chose the jittering stamps until it moved).
+    ``CLOCK_WINDOW`` samples, decide with a factor ``TIMING_RATIO`` of hysteresis; without
+    motion the two are alike and nothing changes.
 
     Once one timing fits ``TIMING_DECIDED`` times better over ``CLOCK_WINDOW`` samples the
     choice is final (it is the driver's; the test then costs nothing).  It runs only while the
     intervals look regular or the clock is still learned: otherwise the stamps are used and
     there is nothing to choose.
 
-    Parameters
-    ----------
-    size
-        Joints.
-    noise
-        What the positions' own noise gives a residual's energy, Σ 20 σ_q² over the joints
-        (white noise on a regular clock) [rad² or m²].
-
     Attributes
     ----------
     prefer_stamps
         True once the stamps fit the positions clearly better than the clock.
-    clock_fits
-        True while the clock fits them clearly better than the stamps.
     decided
         True once the choice is final.
-    residuals
-        Samples weighed so far (each with a residual on both timings).
 
     """
 
-    def __init__(self, size: int, noise: float = 0.0):
+    def __init__(self, size: int):
         self._q = np.zeros((3, size))       # the last three positions, oldest first
         self.prefer_stamps = False
-        self.clock_fits = False
         self.decided = False
         self.energy = [0.0, 0.0]            # weighted Σ r² on (stamp, clock) times [rad²]
-        self._noise = float(noise)         # a residual's energy from the positions' noise
-        self.floor = 0.0
-        self.residuals = 0
+        self._samples = 0
         self.reset()
 
     def reset(self) -> None:
@@ -559,15 +382,13 @@ class TimingTest:
                 energy = (residual * residual).sum(axis=1).tolist()
                 keep = 1.0 - 1.0 / CLOCK_WINDOW
                 self.energy = [keep * e + r for e, r in zip(self.energy, energy)]
-                self.floor = keep * self.floor + self._noise
-                stamps, clock = (e + self.floor for e in self.energy)
-                self.clock_fits = clock * TIMING_RATIO < stamps
+                stamps, clock = self.energy
                 if self.prefer_stamps and clock * TIMING_RATIO < stamps:
                     self.prefer_stamps = False
                 elif not self.prefer_stamps and stamps * TIMING_RATIO < clock:
                     self.prefer_stamps = True
-                self.residuals += 1
-                self.decided = self.residuals >= CLOCK_WINDOW and (
+                self._samples += 1
+                self.decided = self._samples >= CLOCK_WINDOW and (
                     min(stamps, clock) * TIMING_DECIDED < max(stamps, clock))
             times.pop(0)
         times.append((stamp_time, clock_time))
@@ -1005,10 +826,8 @@ class KalmanJointEstimator(JointRuns):
         self.max_gap = float(max_gap)
         self.time_unit = float(time_unit)
         self.warmup = float(warmup)
-        # a residual's energy from the positions' own noise: 20 σ_q² per joint and sample
-        noise_energy = 20.0 * sum(noise.position_sigma ** 2 for noise in noises)
-        self.clock = SampleClock(clock_gain if clock == 'estimated' else 1.0, noise_energy)
-        self._timing = TimingTest(self.size, noise_energy) if clock == 'estimated' else None
+        self.clock = SampleClock(clock_gain if clock == 'estimated' else 1.0)
+        self._timing = TimingTest(self.size) if clock == 'estimated' else None
         classes: Dict[JointNoise, List[int]] = {}
         for k, noise in enumerate(noises):
             classes.setdefault(noise, []).append(k)
@@ -1069,10 +888,9 @@ class KalmanJointEstimator(JointRuns):
 
         The stamps' clock is the stream's, not the filter's: a switch between measured and
         estimated velocities (a new filter of the same joints) keeps what was learned of it.
-        A fresh clock learns for ``CLOCK_WINDOW`` intervals, and a run's first estimate waits
-        until its times are known (``_times_known``: ~60 samples of a regular sampler's
-        jittering stamps); with the stamps as the times, a filter started so in mid-motion
-        read q̇ δt as motion (q̈ off by 150 rad/s²: 19-bit encoders, ±0.1 ms, 2.6 rad/s).
+        A fresh clock uses the jittering stamps as sampling instants while it learns
+        (``CLOCK_WINDOW`` intervals), and a filter started so in mid-motion read q̇ δt as
+        motion: q̈ off by 150 rad/s² (19-bit encoders, ±0.1 ms jitter, 2.6 rad/s).
         """
         self.clock = copy.deepcopy(other.clock)
         self.clock.restart()
@@ -1086,17 +904,14 @@ class KalmanJointEstimator(JointRuns):
         self._bound_gains(run_index)
         clock = self.clock
         if self._timing is None:
-            timed = clock.update(self._ns(t), positions=q)
+            timed = clock.update(self._ns(t))
         else:
-            timed = clock.update(self._ns(t), self._timing.prefer_stamps, q,
-                                 self._timing.clock_fits)
+            timed = clock.update(self._ns(t), self._timing.prefer_stamps)
             if self._timing_takes():
                 self._timing.add(clock.stamp_time, clock.clock_time, q)
         if self.position_noise is not None:
             for c in self.position_noise.add(timed[0], q):      # the noise measured anew
                 self._retune(c, self.position_noise.used(c))
-        if run_index and not self._run_ready and not self._times_known():
-            run_index, self._count = 0, 1             # the run starts here (the clock stays)
         return (run_index,) + timed
 
     def _ns(self, t: float) -> int:
@@ -1117,25 +932,6 @@ class KalmanJointEstimator(JointRuns):
         clock = self.clock
         return (self._timing is not None and not self._timing.decided
                 and (clock.regular or clock.learning))
-
-    def _times_known(self) -> bool:
-        """
-        Return True once the samples' times can be trusted for a run's first estimate.
-
-        That is: the clock does not learn, or the timing test has weighed ``TIMING_FIRST``
-        residuals (from the stream's first samples on: a stamp stream that is the sampler's
-        own, such as a control loop's, is then told from one that jitters, if the joints
-        move) and the stamps are the times or the clock is no longer young.  Until then every
-        sample starts the run afresh (``_advance``; until the run's first estimate, after
-        which a run goes on): no estimate carries a history of times that may be the wrong
-        ones.
-        """
-        clock, timing = self.clock, self._timing
-        if not clock.learning:
-            return True
-        if timing is None:
-            return not clock.young
-        return timing.residuals >= TIMING_FIRST and (timing.prefer_stamps or not clock.young)
 
     def _retune(self, c: int, sigma: float) -> None:
         """Make class ``c``'s gains, with and without velocities, for σ_q ``sigma`` [rad or m]."""
@@ -1164,13 +960,12 @@ class KalmanJointEstimator(JointRuns):
         Return True if a sample gives estimates: from the run's first that does on.
 
         That is: the 2nd sample with measured velocities, else the 3rd, ``warmup`` after the
-        run's first, every class's q̈ known to ``READY_FACTOR`` × its steady σ
-        (``_GainSchedule.settled``), and the times known (``_times_known``).
+        run's first, and every class's q̈ known to ``READY_FACTOR`` × its steady σ
+        (``_GainSchedule.settled``).
         """
         if not self._run_ready:
             self._run_ready = (run_index >= (1 if measured else 2)
                                and sample_time >= self.warmup - 1e-12
-                               and self._times_known()
                                and all(s.settled() for s in self._schedules[measured]))
         return self._run_ready
 
@@ -1298,7 +1093,7 @@ class KalmanJointEstimator(JointRuns):
         while k < n:
             watch = timing is not None and not timing.decided
             k = clock.run(ns, k, timing is not None and timing.prefer_stamps, watch, times,
-                          intervals, learning, q, timing is not None and timing.clock_fits)
+                          intervals, learning)
             if watch and self._timing_takes():
                 timing.add(clock.stamp_time, clock.clock_time, q[k - 1])
         changes = [] if self.position_noise is None else self.position_noise.add_run(times, q)

@@ -130,8 +130,7 @@ PARAMETERS: Dict[str, ParameterSpec] = {
     'kalman.warmup': ParameterSpec(
         0.0, "time from a filter's first sample to its first estimate, at least [s] (the "
         'estimate also waits until the sigma of its joint accelerations is within 2x its '
-        'steady value: ~12 samples of 19-bit positions at 500 Hz; and, while the clock of '
-        'jittering stamps is learned, until the sample times are known: ~60 samples)', True,
+        'steady value: ~12 samples of 19-bit positions at 500 Hz)', True,
         (0.0, 10.0)),
     'kalman.joint_noise_window': ParameterSpec(
         32, 'residuals per joint (of the joints in motion; one every 32 samples once measured) '
