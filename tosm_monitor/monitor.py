@@ -1828,20 +1828,18 @@ class StabilityMonitor:
                      predicted: Optional[StabilityResult] = None) -> ScoredSeries:
         """Deferred mode: run the alarm over the evaluated states, in order."""
         valid = np.asarray(result.valid, dtype=bool)
-        rows = np.flatnonzero(valid)
-        levels = np.zeros(len(valid), dtype=np.int64)
-        levels[rows], transitions = self.alarm.run(batch.stamp[rows].tolist(),
-                                                   np.asarray(result.margin, dtype=float)[rows])
+        keep = np.flatnonzero(valid)
+        levels, transitions = self.alarm.run(batch.stamp[keep].tolist(),
+                                             np.asarray(result.margin, dtype=float)[keep])
         if self._recorded_last and not self._states and len(valid) and not valid[-1]:
             self.problem = 'no margin: non-finite state'    # as the online monitor ends
-        keep = np.flatnonzero(valid)
         horizon, time_left = self.settings.prediction_horizon, None
         if predicted is not None:
             predicted = predicted.select(keep)
             time_left = _time_to_critical(result.margin[keep], predicted.margin, horizon,
                                           self.alarm.critical)
         return ScoredSeries(batch.stamp[keep], [batch.stamp_ns[k] for k in keep.tolist()],
-                            result.select(keep), levels[keep], transitions,
+                            result.select(keep), np.array(levels, dtype=np.int64), transitions,
                             batch.joint_age[keep], batch.odom_age[keep], batch.q[keep],
                             predicted, time_left, horizon if predicted is not None else 0.0,
                             batch.select(keep))

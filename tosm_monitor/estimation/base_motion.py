@@ -202,7 +202,6 @@ def _q_powers() -> np.ndarray:
 
 
 _Q_POWERS = _q_powers()
-_Q_POWER_LIST = np.arange(6, dtype=float)      # the exponents of t in Q(t), ``_Q_POWERS``'s
 
 
 def _diagonal_blocks(matrix: np.ndarray) -> np.ndarray:
@@ -311,6 +310,8 @@ class _Modes:
         self._q_factor = self._q_factors(self.psd, walk)
         self._q_alone = self._q_factors(self._psd_alone, walk)
         self._q_alone_blocks = _diagonal_blocks(self._q_alone[0])
+        # numpy's Q(t) for the pinned model's blocks (any backend: ``imm_kernels``)
+        self._block_noise = imm_kernels.backend('numpy').process_noise
         self._rates = np.array([1.0 / noise.quiet_time, 1.0 / noise.manoeuvre_time])
         self.xs = np.zeros((1, _SIZE))
         # the covariances (M, 24, 24), or None while pinned until asked (``ps``); pinned, the
@@ -464,9 +465,9 @@ class _Modes:
     def _pinned_noise(self, t: float) -> np.ndarray:
         """Return the blocks (6, 4, 4) of the pinned model's Q(t), cached by ``t``."""
         q = self._noise_blocks.get(t)
-        if q is None:     # each element as ``_process_noise``'s: factor · t^power
-            q = _cache(self._noise_blocks, t,
-                       self._q_alone_blocks * (t ** _Q_POWER_LIST)[_Q_POWERS[:_ROWS, :_ROWS]])
+        if q is None:
+            q = _cache(self._noise_blocks, t, self._block_noise(
+                t, self._q_alone_blocks, _Q_POWERS[:_ROWS, :_ROWS]))
         return q
 
     def start(self, twist: np.ndarray, variance: np.ndarray) -> None:

@@ -673,8 +673,8 @@ def pinned_predict(xb: np.ndarray, pb: np.ndarray, t: float, qb: np.ndarray
     filter (one model, odometry alone) keeps P block-diagonal: its start is diagonal, F(t)
     and Q(t) are block-diagonal and odometry's H has one unit row per component, so it is
     six independent four-state filters; their (4, 4) products cost a fraction of the full
-    (24, 24) ones, whose sums add zeros (``_Modes``: ~39 -> ~20 µs an odometry sample,
-    predict and update, timed in a scratch micro-benchmark of both on one covariance).
+    (24, 24) ones, whose sums add zeros (``PlatformEstimator.odometry`` with its readiness
+    and snapshot: 64 -> 47 µs a sample, a scratch loop in alternating processes).
     """
     f = _transition(t, ROWS)
     return xb @ f.T, f @ pb @ f.T + qb
